@@ -1,0 +1,53 @@
+import re
+
+import pytest
+
+from uniada_sim.config import ScenarioError, envs_dir, load_scenario, parse_scenario, scenario_names
+
+
+def _text(**replace):
+    text = (envs_dir() / "highway.toml").read_text()
+    for old, new in replace.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    return text
+
+
+def test_shipped_scenarios_load():
+    names = scenario_names()
+    assert {"highway", "merge", "intersection", "racetrack"} <= set(names)
+    for name in names:
+        sc = load_scenario(name)
+        assert sc["camera"]["height"] >= 16 and sc["episode"]["policy_frequency"] >= 1
+
+
+@pytest.mark.parametrize("old,new,pattern", [
+    ("vehicles_count = 20", "vehicle_count = 20", r"\[traffic\] unknown key 'vehicle_count'.*vehicles_count"),
+    ("height = 64 ", "height = 4 ", r"\[camera\] height = 4: expected int in \[16, 1024\]"),
+    ("height = 64 ", "height = 64.5 ", r"\[camera\] height = 64.5: expected int"),
+    ("offroad_terminal = true", "offroad_terminal = 1", r"\[episode\] offroad_terminal = 1: expected bool"),
+    ("acceleration_range = [-5.0, 5.0]", "acceleration_range = [1.0, 5.0]",
+     r"acceleration_range = \[1.0, 5.0\]: expected \[low, high\] with low < 0 < high"),
+    ('base = "highway-v0"', 'base = "highway-v9"', r"\[scenario\] base = 'highway-v9': expected one of"),
+    ("policy_frequency = 5 ", "policy_frequency = 30 ", r"policy_frequency = 30: expected at most simulation_frequency"),
+    ("[camera]", "[kamera]", r"unknown section \[kamera\]"),
+    ("scaling = 2.5 ", "", r"\[camera\] missing key 'scaling'"),
+])
+def test_bad_values_name_file_key_and_expectation(tmp_path, old, new, pattern):
+    path = tmp_path / "bad.toml"
+    with pytest.raises(ScenarioError, match=re.escape(str(path)) + ".*" + pattern):
+        parse_scenario(path, _text(**{old: new}))
+
+
+def test_invalid_toml_and_missing_file(tmp_path):
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        parse_scenario(tmp_path / "x.toml", "[scenario\nbase=")
+    with pytest.raises(ScenarioError, match="no such scenario file.*known scenarios"):
+        load_scenario("nonexistent")
+
+
+def test_overrides_are_validated_like_the_file():
+    sc = load_scenario("highway", {"camera": {"height": 96}})
+    assert sc["camera"]["height"] == 96
+    with pytest.raises(ScenarioError, match=r"\[camera\] unknown key 'heigth'"):
+        load_scenario("highway", {"camera": {"heigth": 96}})

@@ -1,0 +1,117 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import uniada_sim
+from uniada_sim.actions import acceleration_scale, steering_scale_deg, to_normalised, to_physical
+from uniada_sim.camera import BlackFrameError
+from uniada_sim.env import CameraDrivingEnv
+
+from .conftest import SHORT
+
+IDS = [eid for eid in gym.registry if eid.startswith("uniada_sim/")]
+
+
+def test_registry_holds_every_scenario_and_is_idempotent():
+    assert {uniada_sim.env_id(s) for s in ("highway", "merge", "intersection", "racetrack")} <= set(IDS)
+    assert uniada_sim.register_envs() == uniada_sim.register_envs()
+
+
+@pytest.mark.parametrize("eid", IDS)
+def test_check_env(eid):
+    env = gym.make(eid).unwrapped
+    check_env(env, skip_render_check=True)
+    env.close()
+
+
+def test_observation_and_info(short_env):
+    obs, info = short_env.reset(seed=3)
+    assert obs["image"].shape == (64, 128, 3) and obs["image"].dtype == np.uint8
+    assert obs["speed"].dtype == np.float32 and obs["speed"][0] == pytest.approx(info["speed"], abs=1e-4)
+    obs, _, term, trunc, info = short_env.step(np.array([0.2, 0.0]))
+    for key in ("crashed", "offroad", "lane_departure", "speed", "position", "heading", "distance", "ttc",
+                "lead_gap", "action_physical"):
+        assert key in info
+    assert info["distance"] > 0
+    np.testing.assert_allclose(info["action_physical"], [1.0, 0.0])
+    assert info["ttc"] > 0
+
+
+def test_same_seed_same_frames_and_trajectory(short_env):
+    def run(seed):
+        obs, _ = short_env.reset(seed=seed)
+        frames, poses = [obs["image"]], []
+        rng = np.random.default_rng(0)
+        for _ in range(6):
+            obs, _, term, trunc, info = short_env.step(rng.uniform(-0.3, 0.3, 2))
+            frames.append(obs["image"])
+            poses.append(info["position"])
+        return np.stack(frames), np.stack(poses)
+
+    f1, p1 = run(11)
+    f2, p2 = run(11)
+    f3, _ = run(12)
+    assert np.array_equal(f1, f2) and np.array_equal(p1, p2)
+    assert not np.array_equal(f1, f3)
+
+
+def test_truncates_after_duration(short_env):
+    short_env.reset(seed=0)
+    steps, done = 0, False
+    while not done:
+        _, _, term, trunc, info = short_env.step(np.zeros(2))
+        steps += 1
+        done = term or trunc
+    assert trunc and not term and steps == 2 * 5
+
+
+def test_leaving_the_road_is_reported_and_terminates():
+    env = CameraDrivingEnv("highway", overrides=dict(SHORT, episode={"duration": 20}))
+    env.reset(seed=0)
+    for _ in range(100):
+        _, _, term, trunc, info = env.step(np.array([0.0, 1.0]))  # hard right
+        if term or trunc:
+            break
+    assert term and info["offroad"] and not info["crashed"]
+    env.close()
+
+
+def test_lane_departure_fires_once_per_crossing(short_env):
+    short_env.reset(seed=0)
+    events = []
+    for _ in range(8):
+        _, _, term, trunc, info = short_env.step(np.array([0.0, 0.08]))
+        events.append(info["lane_departure"])
+        if term or trunc:
+            break
+    assert sum(events) >= 1
+    assert not any(a and b for a, b in zip(events, events[1:]))
+
+
+def test_black_frames_never_reach_a_policy(short_env, monkeypatch):
+    short_env.reset(seed=0)
+    monkeypatch.setattr(short_env.base, "render", lambda: np.zeros((200, 200, 3), np.uint8))
+    with pytest.raises(BlackFrameError, match="SDL_VIDEODRIVER"):
+        short_env.step(np.zeros(2))
+
+
+def test_bad_actions_are_rejected(short_env):
+    short_env.reset(seed=0)
+    with pytest.raises(ValueError, match="expected 2 finite values"):
+        short_env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="expected 2 finite values"):
+        short_env.step(np.zeros(3))
+
+
+def test_action_mapping_roundtrip_and_units():
+    acc_r, steer_r = (-5.0, 5.0), (-math.pi / 4, math.pi / 4)
+    a = np.array([[1.0, -1.0], [0.0, 0.5], [-0.4, 0.0]])
+    phys = to_physical(a, acc_r, steer_r)
+    np.testing.assert_allclose(phys[0], [5.0, -math.pi / 4])
+    np.testing.assert_allclose(phys[1], [0.0, math.pi / 8])
+    np.testing.assert_allclose(to_normalised(phys, acc_r, steer_r), a)
+    assert steering_scale_deg(steer_r) == pytest.approx(45.0)
+    assert acceleration_scale(acc_r) == pytest.approx(5.0)

@@ -1,0 +1,115 @@
+import h5py
+import numpy as np
+import pytest
+
+from uniada_sim.cli import main
+from uniada_sim.recording import Recording, RecordingError, RecordingWriter
+from uniada_sim.rollout import ExpertPolicy, run_episode
+
+
+@pytest.fixture
+def recorded(short_env, tmp_path):
+    path = tmp_path / "rec.h5"
+    eps = [run_episode(short_env, ExpertPolicy(), seed=s) for s in (0, 1)]
+    with RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape) as w:
+        for ep in eps:
+            w.write(ep)
+    return path, eps
+
+
+def test_roundtrip_is_lossless_and_lazy(recorded):
+    path, eps = recorded
+    with Recording(path) as rec:
+        assert len(rec) == 2 and rec.complete and rec.frame_shape == (64, 128, 3)
+        assert "highway" in rec.attrs["scenario_toml"] and rec.attrs["versions"]["torch"].startswith("2.13")
+        for ep, stored in zip(eps, rec):
+            assert isinstance(stored.frames, h5py.Dataset)  # not loaded
+            np.testing.assert_array_equal(stored.frames[()], ep.frames)
+            np.testing.assert_array_equal(stored.labels, ep.labels)
+            np.testing.assert_array_equal(stored.actions_physical, ep.actions_physical)
+            assert stored.seed == ep.seed
+        batches = list(rec.iter_batches(4))
+        assert sum(len(b[0]) for b in batches) == rec.total_frames
+        assert max(len(b[0]) for b in batches) == 4
+
+
+def test_frames_are_compressed(recorded):
+    path, _ = recorded
+    with Recording(path) as rec:
+        assert rec.episode(0).frames.compression == "gzip"
+
+
+def test_truncated_file(recorded, tmp_path):
+    path, _ = recorded
+    bad = tmp_path / "trunc.h5"
+    bad.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(RecordingError, match="trunc.h5.*(truncated or corrupted|corrupted recording)"):
+        Recording(bad)
+
+
+def test_wrong_dtype_missing_dataset_and_version(recorded, tmp_path):
+    path, _ = recorded
+    with h5py.File(path, "a") as f:
+        del f["episodes/000001/speeds"]
+        f["episodes/000001/speeds"] = np.zeros(10, np.int32)
+    with pytest.raises(RecordingError, match=r"episodes/000001/speeds: dtype int32, expected float32"):
+        Recording(path)
+    with h5py.File(path, "a") as f:
+        del f["episodes/000001/speeds"]
+    with pytest.raises(RecordingError, match=r"episodes/000001/speeds: missing dataset"):
+        Recording(path)
+    with h5py.File(path, "a") as f:
+        f.attrs["format_version"] = 99
+    with pytest.raises(RecordingError, match="format_version 99 is not supported"):
+        Recording(path)
+
+
+def test_foreign_files(tmp_path):
+    foreign = tmp_path / "other.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = np.arange(3)
+    with pytest.raises(RecordingError, match="other.h5: not a uniada-sim recording"):
+        Recording(foreign)
+    text = tmp_path / "notes.h5"
+    text.write_text("hello")
+    with pytest.raises(RecordingError, match="not a readable HDF5 file"):
+        Recording(text)
+    with pytest.raises(RecordingError, match="no such recording file"):
+        Recording(tmp_path / "missing.h5")
+
+
+def test_interrupted_write_keeps_finished_episodes_and_resumes(short_env, tmp_path):
+    path = tmp_path / "rec.h5"
+    ep = run_episode(short_env, ExpertPolicy(), seed=0)
+    with pytest.raises(KeyboardInterrupt):
+        with RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape) as w:
+            w.write(ep)
+            raise KeyboardInterrupt
+    assert not path.with_name("rec.h5.partial").exists()
+    with Recording(path) as rec:
+        assert len(rec) == 1 and not rec.complete
+    w = RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape, resume=True)
+    assert w.episodes_written == 1
+    w.write(ep)
+    w.close()
+    with Recording(path) as rec:
+        assert len(rec) == 2 and rec.complete
+    with pytest.raises(RecordingError, match="cannot resume: attribute 'seed'"):
+        RecordingWriter(path, short_env.scenario, 5, "expert", short_env.frame_shape, resume=True)
+
+
+def test_cli_record(short_toml, tmp_path, capsys):
+    out = tmp_path / "cli.h5"
+    assert main(["record", "--scenario", str(short_toml), "--episodes", "2", "--seed", "4", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert '"seed": 4' in printed and '"seed": 5' in printed and "wrote" in printed
+    with Recording(out) as rec:
+        assert len(rec) == 2 and rec.attrs["seed"] == 4 and rec.episode(1).seed == 5
+        assert len(rec.episode(0)) == 10
+
+
+def test_cli_record_rejects_bad_scenario(short_toml, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(short_toml.read_text().replace("scaling = ", "zoom = "))
+    with pytest.raises(SystemExit, match=r"bad.toml: \[camera\] unknown key 'zoom'"):
+        main(["record", "--scenario", str(bad), "--out", str(tmp_path / "x.h5")])

@@ -1,0 +1,213 @@
+"""CameraDrivingEnv: a gymnasium env over highway-env with an ego camera frame.
+
+Example::
+
+    import gymnasium as gym, uniada_sim
+    env = gym.make("uniada_sim/highway-v0")
+    obs, info = env.reset(seed=0)
+    obs["image"].shape, obs["speed"]        # (64, 128, 3) uint8, [m/s]
+    obs, r, terminated, truncated, info = env.step([0.0, 0.0])
+    info["crashed"], info["offroad"], info["lane_departure"], info["ttc"]
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-env's ids)
+import numpy as np
+from gymnasium import spaces
+
+from .actions import to_physical
+from .camera import check_frame, ego_view, render_size
+from .config import Scenario, load_scenario
+
+MAX_SPEED = 40.0  # [m/s], highway-env's Vehicle.MAX_SPEED
+
+
+def _base_class(base_id: str) -> type:
+    """highway-env's class for ``base_id`` with its reward terms switched off.
+
+    Its rewards assume discrete actions (merge's ``action in [0, 2]`` fails on
+    a continuous action) and this env reports events instead of rewards.
+    """
+    cls = gym.spec(base_id).entry_point
+    if isinstance(cls, str):
+        module, name = cls.split(":")
+        cls = getattr(__import__(module, fromlist=[name]), name)
+    return type(f"Continuous{cls.__name__}", (cls,), {
+        "_reward": lambda self, action: 0.0,
+        "_rewards": lambda self, action: (_ for _ in ()).throw(NotImplementedError()),
+    })
+
+
+def highway_config(sc: Scenario) -> dict[str, Any]:
+    """The highway-env config dict a scenario translates to."""
+    ep, act, cam, traffic = sc["episode"], sc["action"], sc["camera"], sc["traffic"]
+    cfg: dict[str, Any] = {
+        "observation": {"type": "Kinematics", "vehicles_count": 1},
+        "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True,
+                   "acceleration_range": tuple(act["acceleration_range"]),
+                   "steering_range": tuple(act["steering_range"]), "clip": True},
+        "simulation_frequency": ep["simulation_frequency"],
+        "policy_frequency": ep["policy_frequency"],
+        # Truncation and off-road termination are decided here, not by highway-env.
+        "duration": 10 * ep["duration"] + 100,
+        "offroad_terminal": False,
+        "terminate_off_road": False,
+        "offscreen_rendering": True,
+        "screen_width": render_size(cam["height"], cam["width"], cam["ego_position"]),
+        "screen_height": render_size(cam["height"], cam["width"], cam["ego_position"]),
+        "centering_position": [0.5, 0.5],
+        "scaling": cam["scaling"],
+    }
+    for key, value in traffic.items():
+        cfg[key] = None if value == "random" else value
+    return cfg
+
+
+class CameraDrivingEnv(gym.Env):
+    """Drive the ego of a highway-env scenario from its camera frame.
+
+    Observation: ``{"image": uint8 (H, W, 3), "speed": float32 (1,) [m/s]}``.
+    Action: ``[acceleration, steering]`` in [-1, 1], mapped linearly to the
+    scenario's ranges (see :mod:`uniada_sim.actions`).
+    Terminates on a crash, on the scenario's own goal (merge passed,
+    intersection exited) and, if ``offroad_terminal``, on leaving every lane;
+    truncates after ``duration`` seconds.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    def __init__(self, scenario: str | Scenario = "highway", render_mode: str | None = None,
+                 overrides: dict[str, dict[str, Any]] | None = None):
+        self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, overrides)
+        if isinstance(scenario, Scenario) and overrides:
+            raise ValueError("overrides apply to a scenario name, not to a loaded Scenario")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}: expected None or 'rgb_array'")
+        self.render_mode = render_mode
+        sc = self.scenario
+        self.base_id = sc["scenario"]["base"]
+        cam = sc["camera"]
+        self.frame_shape = (cam["height"], cam["width"], 3)
+        self.acceleration_range = tuple(sc["action"]["acceleration_range"])
+        self.steering_range = tuple(sc["action"]["steering_range"])
+        self.policy_frequency = sc["episode"]["policy_frequency"]
+        self.max_steps = int(round(sc["episode"]["duration"] * self.policy_frequency))
+        self.metadata = dict(self.metadata, render_fps=self.policy_frequency)
+        self.observation_space = spaces.Dict({
+            "image": spaces.Box(0, 255, self.frame_shape, np.uint8),
+            "speed": spaces.Box(-MAX_SPEED, MAX_SPEED, (1,), np.float32),
+        })
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.base = _base_class(self.base_id)(config=highway_config(sc), render_mode="rgb_array")
+        self.destination: str | None = None
+        self._square: np.ndarray | None = None
+
+    # -- helpers -------------------------------------------------------------
+    @property
+    def ego(self):
+        return self.base.vehicle
+
+    @property
+    def road(self):
+        return self.base.road
+
+    def _offroad(self) -> bool:
+        ego = self.ego
+        if ego.on_road:
+            return False
+        # on_road only checks the closest lane; "off-road" means outside every lane.
+        return not any(lane.on_lane(ego.position) for lane in self.road.network.lanes_list())
+
+    def _lane_state(self) -> tuple[float, bool]:
+        ego = self.ego
+        _, lateral = ego.lane.local_coordinates(ego.position)
+        width = ego.lane.width_at(ego.lane.local_coordinates(ego.position)[0])
+        return float(lateral), abs(lateral) > width / 2 - ego.WIDTH / 2
+
+    def _lead(self) -> tuple[float, float]:
+        """(gap [m], time to collision [s]) to the vehicle ahead in the ego's lane."""
+        ego = self.ego
+        front, _ = self.road.neighbour_vehicles(ego, ego.lane_index)
+        if front is None:
+            return math.inf, math.inf
+        gap = ego.lane_distance_to(front) - (ego.LENGTH + front.LENGTH) / 2
+        closing = ego.speed - front.speed * math.cos(front.heading - ego.heading)
+        ttc = max(gap, 0.0) / closing if closing > 1e-6 else math.inf
+        return float(gap), float(ttc)
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        self._square = check_frame(self.base.render())
+        cam = self.scenario["camera"]
+        image = check_frame(ego_view(self._square, self.ego.heading, cam["height"], cam["width"],
+                                     cam["ego_position"]))
+        return {"image": image, "speed": np.array([np.clip(self.ego.speed, -MAX_SPEED, MAX_SPEED)],
+                                                  dtype=np.float32)}
+
+    def _info(self) -> dict[str, Any]:
+        ego = self.ego
+        lateral, over = self._lane_state()
+        gap, ttc = self._lead()
+        offroad = self._offroad()
+        info = {
+            "crashed": bool(ego.crashed),
+            "offroad": offroad,
+            "lane_departure": bool(over and not self._over_marking),
+            "over_marking": bool(over),
+            "lateral_offset": lateral,          # [m] from the closest lane's centre
+            "lane_index": "/".join(map(str, ego.lane_index)),
+            "speed": float(ego.speed),          # [m/s]
+            "position": np.array(ego.position, dtype=np.float64),  # [m], world frame
+            "heading": float(ego.heading),      # [rad]
+            "distance": self._distance,         # [m] travelled since reset
+            "lead_gap": gap,                    # [m], inf without a lead vehicle
+            "ttc": ttc,                         # [s], inf when not closing in
+            "time": self._steps / self.policy_frequency,  # [s]
+            "destination": self.destination,
+        }
+        self._over_marking = over
+        return info
+
+    # -- gymnasium API -------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if self.base_id == "intersection-v0":
+            dest = self.scenario["traffic"]["destination"]
+            self.destination = f"o{int(self.np_random.integers(1, 4))}" if dest == "random" else dest
+            self.base.config["destination"] = self.destination
+        base_seed = int(self.np_random.integers(0, 2**31 - 1))
+        self.base.reset(seed=base_seed)
+        self._steps = 0
+        self._distance = 0.0
+        self._over_marking = self._lane_state()[1]
+        obs = self._observe()
+        return obs, self._info()
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action {action!r}: expected 2 finite values [acceleration, steering] in [-1, 1]")
+        before = np.array(self.ego.position)
+        _, _, goal, _, _ = self.base.step(np.clip(a, -1.0, 1.0))
+        self._steps += 1
+        self._distance += float(np.linalg.norm(self.ego.position - before))
+        obs = self._observe()
+        info = self._info()
+        info["action_physical"] = to_physical(a, self.acceleration_range, self.steering_range)
+        info["goal_reached"] = bool(goal and not info["crashed"])
+        terminated = bool(info["crashed"] or goal
+                          or (self.scenario["episode"]["offroad_terminal"] and info["offroad"]))
+        truncated = bool(self._steps >= self.max_steps and not terminated)
+        reward = float(info["speed"] / MAX_SPEED) * (not info["crashed"] and not info["offroad"])
+        return obs, reward, terminated, truncated, info
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return None if self._square is None else self._square.copy()
+        return None
+
+    def close(self):
+        self.base.close()
