@@ -34,7 +34,7 @@ class ExpertConfig:
     shield_margin: float = 1.5      # [m] clearance added to the vehicles' half lengths
     max_lateral_acc: float = 3.0    # [m/s^2] for the curve speed limit
     cruise_speed: float = 25.0      # [m/s] when the lane has no speed limit
-    noise_std: float = 0.0          # executed-action noise (normalised units)
+    noise_std: float | tuple[float, float] = 0.0  # executed-action noise std, normalised (acc, steer)
     noise_prob: float = 1.0         # fraction of steps with noise
 
 
@@ -182,7 +182,8 @@ class ExpertDriver:
         clean = self.clean_action()
         executed = clean
         cfg = self.config
-        if cfg.noise_std > 0 and self.rng.random() < cfg.noise_prob:
-            noise = self.rng.normal(0.0, cfg.noise_std, size=2)
+        std = np.broadcast_to(np.asarray(cfg.noise_std, dtype=np.float64), (2,))
+        if std.any() and self.rng.random() < cfg.noise_prob:
+            noise = self.rng.normal(0.0, 1.0, size=2) * std
             executed = np.clip(clean + noise, -1.0, 1.0).astype(np.float32)
         return clean, executed

@@ -23,7 +23,8 @@ class ExpertPolicy:
 
     def __init__(self, config: ExpertConfig | None = None):
         self.config = config or ExpertConfig()
-        self.name = "expert" if self.config.noise_std == 0 else f"expert(noise_std={self.config.noise_std})"
+        std = self.config.noise_std
+        self.name = "expert" if not np.any(std) else f"expert(noise_std={std})"
         self.expert: ExpertDriver | None = None
 
     def reset(self, env, seed: int) -> None:

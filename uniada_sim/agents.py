@@ -1,0 +1,171 @@
+"""Trained agents: one folder per agent under ``agents/`` (rl-baselines3-zoo style).
+
+``agents/<name>/`` holds ``model.safetensors`` (weights), ``config.json`` (the
+architecture, its arguments, the scenario, the exact training config and the
+weights' SHA-256), ``versions.json``, ``eval.json`` and ``README.md`` (the
+model card). :func:`load_agent` rebuilds the module, checks the hash and loads
+the weights with strict key and shape checks; nothing is unpickled.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from .models import build_model
+
+WEIGHTS, CONFIG = "model.safetensors", "config.json"
+
+
+class AgentError(ValueError):
+    """An agent folder is missing, incomplete, tampered with or does not match its architecture."""
+
+
+def agents_dir() -> Path:
+    env = os.environ.get("UNIADA_SIM_AGENTS")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "agents"
+
+
+def agent_names() -> list[str]:
+    d = agents_dir()
+    return sorted(p.name for p in d.iterdir() if (p / CONFIG).is_file()) if d.is_dir() else []
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def save_agent(folder: str | Path, model: torch.nn.Module, arch: str, arch_kwargs: dict, scenario: str,
+               extra: dict[str, Any] | None = None) -> Path:
+    """Write weights and config.json atomically into ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / (WEIGHTS + ".partial")
+    save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp))
+    os.replace(tmp, folder / WEIGHTS)
+    cfg = {"arch": arch, "arch_kwargs": arch_kwargs, "scenario": scenario,
+           "weights_sha256": sha256(folder / WEIGHTS), **(extra or {})}
+    _atomic_json(folder / CONFIG, cfg)
+    return folder
+
+
+@dataclass
+class Agent:
+    name: str
+    folder: Path
+    config: dict[str, Any]
+    model: torch.nn.Module
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        kw = self.config["arch_kwargs"]
+        return (kw["height"], kw["width"], 3)
+
+    @property
+    def weights_sha256(self) -> str:
+        return self.config["weights_sha256"]
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if (p / CONFIG).is_file():
+        return p
+    q = agents_dir() / str(name_or_path)
+    if (q / CONFIG).is_file():
+        return q
+    raise AgentError(f"agent {str(name_or_path)!r}: no folder with {CONFIG} at {p} or {q}; "
+                     f"shipped agents: {agent_names()}")
+
+
+def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
+    """Find an agent by name (``agents/<name>``) or folder and load it in eval mode."""
+    folder = resolve(name_or_path)
+    try:
+        cfg = json.loads((folder / CONFIG).read_text())
+    except json.JSONDecodeError as err:
+        raise AgentError(f"{folder / CONFIG}: not valid JSON: {err}") from None
+    for key in ("arch", "arch_kwargs", "scenario", "weights_sha256"):
+        if key not in cfg:
+            raise AgentError(f"{folder / CONFIG}: missing field {key!r}")
+    weights = folder / WEIGHTS
+    if not weights.is_file():
+        raise AgentError(f"{weights}: weights file missing")
+    digest = sha256(weights)
+    if digest != cfg["weights_sha256"]:
+        raise AgentError(f"{weights}: SHA-256 {digest[:12]}… does not match weights_sha256 "
+                         f"{cfg['weights_sha256'][:12]}… in {CONFIG} (file modified or replaced)")
+    try:
+        model = build_model(cfg["arch"], **cfg["arch_kwargs"])
+    except (TypeError, ValueError) as err:
+        raise AgentError(f"{folder / CONFIG}: arch {cfg['arch']!r} / arch_kwargs: {err}") from None
+    try:
+        state = load_file(str(weights))
+    except Exception as err:  # safetensors raises its own error types
+        raise AgentError(f"{weights}: not a readable safetensors file: {err}") from None
+    expected = model.state_dict()
+    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+    if missing or unexpected:
+        raise AgentError(f"{weights}: does not match architecture {cfg['arch']!r}: missing keys {missing[:5]}, "
+                         f"unexpected keys {unexpected[:5]}")
+    for k, v in expected.items():
+        if state[k].shape != v.shape:
+            raise AgentError(f"{weights}: tensor {k!r} has shape {tuple(state[k].shape)}, architecture "
+                             f"{cfg['arch']!r} expects {tuple(v.shape)}")
+    model.load_state_dict(state, strict=True)
+    model.to(device).eval()
+    return Agent(folder.name, folder, cfg, model)
+
+
+class AgentPolicy:
+    """A trained agent as a rollout driver; optional per-frame noise goes through apply_perturbation.
+
+    ``noise_eps`` > 0 adds fresh uniform noise in [-eps, eps] pixel levels to every frame.
+    """
+
+    def __init__(self, agent: Agent, noise_eps: float = 0.0, perturbation: np.ndarray | None = None):
+        self.agent = agent
+        self.noise_eps = float(noise_eps)
+        self.perturbation = perturbation
+        self.name = f"agent:{agent.name}" + (f"+noise{noise_eps:g}" if noise_eps else "")
+        self.rng = np.random.default_rng(0)
+
+    def reset(self, env, seed: int) -> None:
+        if env.frame_shape != self.agent.frame_shape:
+            raise AgentError(f"agent {self.agent.name!r} expects frames {self.agent.frame_shape}, "
+                             f"scenario {env.scenario.name!r} renders {env.frame_shape}")
+        self.rng = np.random.default_rng([seed, 7])
+        self.expert = None
+
+    @torch.no_grad()
+    def predict(self, image: np.ndarray, speed: float) -> np.ndarray:
+        from .perturb import apply_perturbation, uniform_noise
+
+        frame = image
+        if self.noise_eps > 0:
+            frame = apply_perturbation(image, uniform_noise(image.shape, self.noise_eps, self.rng))
+        if self.perturbation is not None:
+            frame = apply_perturbation(frame, self.perturbation)
+        x = torch.as_tensor(np.asarray(frame, dtype=np.float32))[None]
+        out = self.agent.model(x, torch.tensor([speed], dtype=torch.float32))
+        return out[0].numpy().astype(np.float32)
+
+    def act(self, obs):
+        a = self.predict(obs["image"], float(obs["speed"][0]))
+        return a, a

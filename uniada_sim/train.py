@@ -1,0 +1,287 @@
+"""Behaviour cloning with DART-style noisy demonstrations and DAgger, in one file.
+
+Read top to bottom:
+1. record expert demonstrations: clean episodes, plus episodes in which noise
+   is added to the *executed* action while each frame keeps the clean expert
+   label (DART; the policy sees recoveries from states the clean expert never visits);
+2. fit the policy to the labels (weighted MSE on normalised acceleration and
+   steering) with photometric and pixel-noise augmentation, so that random
+   noise is not itself an attack;
+3. DAgger: the policy drives, the expert labels every visited frame, the data
+   are aggregated and the policy is fitted again;
+4. save the agent folder (weights, the exact config, versions).
+
+Every stage writes a checkpoint (``checkpoint.pt``: tensors only, loaded with
+``weights_only=True``) atomically; ``--resume`` continues from it. With the
+same seed the run is reproducible on the CPU.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .models import build_model
+
+
+@dataclass
+class TrainConfig:
+    scenario: str = "highway"                 # envs/<scenario>.toml
+    arch: str = "pilotnet"                    # pilotnet | cilrs
+    out: str = "agents/highway-pilotnet"      # agent folder
+    seed: int = 0                             # torch seed; demonstration seeds start at data_seed
+    data_seed: int = 0                        # episode seeds for demonstrations (evaluation uses >= 100000)
+    clean_episodes: int = 8                   # expert episodes without noise
+    noisy_episodes: int = 16                  # DART episodes
+    noise_std: tuple = (0.3, 0.06)            # executed-action noise std, normalised (acc, steer)
+    epochs: int = 12                          # epochs on the demonstrations
+    dagger_iters: int = 2                     # DAgger rounds
+    dagger_episodes: int = 8                  # policy-driven episodes per round
+    dagger_epochs: int = 6                    # epochs after each round (on all data)
+    batch_size: int = 64
+    lr: float = 1e-3                          # Adam
+    lr_final: float = 1e-4                    # cosine decay target within each fit
+    weight_decay: float = 1e-5
+    steer_weight: float = 10.0                # loss weight of steering vs acceleration
+    speed_weight: float = 0.05                # CILRS speed-prediction loss weight
+    aug_noise: float = 12.0                   # max amplitude of uniform / sign pixel noise [levels]
+    aug_brightness: float = 15.0              # max brightness offset [levels]
+    aug_contrast: float = 0.15                # max relative contrast change
+    workers: int = 2                          # processes for demonstrations and DAgger rollouts
+    recordings: list = field(default_factory=list)  # extra recordings to train on (paths)
+
+
+# -- data ---------------------------------------------------------------------
+
+def _record(job):
+    """Worker: one episode (expert or policy-driven with expert labels); returns arrays."""
+    scenario, seed, kind, payload = job
+    torch.set_num_threads(1)
+    from .env import CameraDrivingEnv
+    from .expert import ExpertConfig, ExpertDriver
+    from .rollout import ExpertPolicy, run_episode
+
+    env = CameraDrivingEnv(scenario)
+    if kind == "expert":
+        ep = run_episode(env, ExpertPolicy(ExpertConfig(noise_std=tuple(payload))), seed=seed)
+    else:  # DAgger: the policy drives, the expert labels
+        arch, kwargs, state = payload
+        model = build_model(arch, **kwargs)
+        model.load_state_dict(state)
+        model.eval()
+
+        class Labelled:
+            name = "dagger"
+
+            def reset(self, env_, seed_):
+                self.expert = ExpertDriver(env_, seed=seed_)
+                self.expert.reset()
+
+            @torch.no_grad()
+            def act(self, obs):
+                label = self.expert.clean_action()
+                a = model(torch.as_tensor(obs["image"], dtype=torch.float32)[None],
+                          torch.tensor([float(obs["speed"][0])]))[0].numpy()
+                return a.astype(np.float32), label
+
+        ep = run_episode(env, Labelled(), seed=seed)
+    return ep.frames, ep.speeds, ep.labels, bool(ep.crashed.any()), bool(ep.offroad.any())
+
+
+def collect(jobs, workers: int, desc: str):
+    frames, speeds, labels, fails = [], [], [], 0
+    with ProcessPoolExecutor(workers) as pool:
+        for f, s, lab, crash, off in tqdm(pool.map(_record, jobs), total=len(jobs), desc=desc, unit="episode"):
+            frames.append(f)
+            speeds.append(s)
+            labels.append(lab)
+            fails += crash or off
+    return (torch.from_numpy(np.concatenate(frames)), torch.from_numpy(np.concatenate(speeds)),
+            torch.from_numpy(np.concatenate(labels)), fails)
+
+
+def load_recordings(paths):
+    from .recording import Recording
+
+    frames, speeds, labels = [], [], []
+    for p in paths:
+        with Recording(p) as rec:
+            for ep in rec:
+                frames.append(ep.frames[()])
+                speeds.append(ep.speeds)
+                labels.append(ep.labels)
+    return torch.from_numpy(np.concatenate(frames)), torch.from_numpy(np.concatenate(speeds)), \
+        torch.from_numpy(np.concatenate(labels))
+
+
+# -- augmentation (batched) ---------------------------------------------------
+
+def augment(x: torch.Tensor, cfg: TrainConfig, g: torch.Generator) -> torch.Tensor:
+    """Photometric jitter and uniform / sign pixel noise on a float (B, H, W, 3) batch in [0, 255]."""
+    b = x.shape[0]
+    u = lambda *shape: torch.rand(*shape, generator=g)  # noqa: E731
+    contrast = 1 + cfg.aug_contrast * (2 * u(b, 1, 1, 1) - 1)
+    gain = 1 + 0.05 * (2 * u(b, 1, 1, 3) - 1)
+    bright = cfg.aug_brightness * (2 * u(b, 1, 1, 1) - 1)
+    x = (x - 127.5) * contrast * gain + 127.5 + bright
+    amp = cfg.aug_noise * u(b, 1, 1, 1) * (u(b, 1, 1, 1) < 0.7)
+    noise = 2 * u(*x.shape) - 1
+    sign = u(b, 1, 1, 1) < 0.3
+    noise = torch.where(sign, torch.sign(noise), noise)
+    return (x + amp * noise).clamp(0, 255)
+
+
+# -- fitting ------------------------------------------------------------------
+
+def loss_fn(model, frames, speeds, labels, cfg: TrainConfig):
+    w = torch.tensor([1.0, cfg.steer_weight])
+    if hasattr(model, "forward_all"):
+        pred, speed_pred = model.forward_all(frames, speeds)
+        speed_loss = torch.nn.functional.l1_loss(speed_pred / 30.0, speeds / 30.0)
+    else:
+        pred, speed_loss = model(frames, speeds), torch.zeros(())
+    act_loss = (((pred - labels) ** 2) * w).mean()
+    return act_loss + cfg.speed_weight * speed_loss, act_loss
+
+
+def fit(model, data, epochs: int, cfg: TrainConfig, g: torch.Generator, desc: str, on_epoch=None,
+        start_epoch: int = 0, opt=None):
+    frames, speeds, labels = data
+    opt = opt or torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n = frames.shape[0]
+    steps = (n + cfg.batch_size - 1) // cfg.batch_size
+    history = []
+    for epoch in range(start_epoch, epochs):
+        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + np.cos(np.pi * epoch / max(epochs, 1)))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        model.train()
+        perm = torch.randperm(n, generator=g)
+        total = 0.0
+        for i in tqdm(range(steps), desc=f"{desc} epoch {epoch + 1}/{epochs}", unit="batch", leave=False):
+            idx = perm[i * cfg.batch_size:(i + 1) * cfg.batch_size]
+            x = augment(frames[idx].float(), cfg, g)
+            loss, act_loss = loss_fn(model, x, speeds[idx], labels[idx], cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += act_loss.item() * len(idx)
+        history.append(total / n)
+        if on_epoch:
+            on_epoch(epoch + 1, opt, total / n)
+    return history
+
+
+# -- checkpoints --------------------------------------------------------------
+
+def save_checkpoint(path: Path, model, opt, g, stage: str, epoch: int, extra: dict | None = None) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    state = {"model": model.state_dict(), "opt": opt.state_dict(), "rng": g.get_state(),
+             "torch_rng": torch.get_rng_state(), "stage": stage, "epoch": epoch, **(extra or {})}
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path):
+    return torch.load(path, weights_only=True)
+
+
+# -- the run ------------------------------------------------------------------
+
+def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
+    from .agents import save_agent
+    from .env import CameraDrivingEnv
+    from .recording import package_versions
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    data_path = out / "train_data.pt"
+    torch.manual_seed(cfg.seed)
+    torch.use_deterministic_algorithms(True)
+    g = torch.Generator().manual_seed(cfg.seed)
+    env = CameraDrivingEnv(cfg.scenario)
+    h, w, _ = env.frame_shape
+    arch_kwargs = {"height": h, "width": w}
+    model = build_model(cfg.arch, **arch_kwargs)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    t0 = time.time()
+    log_rows: list[dict] = []
+
+    ckpt = load_checkpoint(ckpt_path) if resume and ckpt_path.is_file() else None
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["opt"])
+        g.set_state(ckpt["rng"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        log(f"resuming from {ckpt_path}: stage {ckpt['stage']} epoch {ckpt['epoch']}")
+    if ckpt is not None and data_path.is_file():
+        d = torch.load(data_path, weights_only=True)
+        data = (d["frames"], d["speeds"], d["labels"])
+    else:
+        jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0)) for i in range(cfg.clean_episodes)]
+        jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std))
+                 for i in range(cfg.noisy_episodes)]
+        f, s, lab, fails = collect(jobs, cfg.workers, "demonstrations")
+        log(f"demonstrations: {len(f)} frames from {len(jobs)} episodes ({fails} ended in a failure)")
+        if cfg.recordings:
+            rf, rs, rl = load_recordings(cfg.recordings)
+            f, s, lab = torch.cat([f, rf]), torch.cat([s, rs]), torch.cat([lab, rl])
+        data = (f, s, lab)
+        _save_data(data_path, data)
+
+    stages = [("bc", cfg.epochs)] + [(f"dagger{k + 1}", cfg.dagger_epochs) for k in range(cfg.dagger_iters)]
+    done_stage = ckpt["stage"] if ckpt is not None else None
+    done_epoch = ckpt["epoch"] if ckpt is not None else 0
+    skipping = done_stage is not None
+    for k, (stage, epochs) in enumerate(stages):
+        if skipping and stage != done_stage:
+            continue
+        start = 0
+        if skipping:
+            skipping, start = False, done_epoch
+            if start >= epochs:
+                continue
+        elif stage.startswith("dagger"):
+            state = {kk: v.clone() for kk, v in model.state_dict().items()}
+            jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger", (cfg.arch, arch_kwargs, state))
+                    for i in range(cfg.dagger_episodes)]
+            f, s, lab, fails = collect(jobs, cfg.workers, f"{stage} rollouts")
+            log(f"{stage}: policy drove {len(jobs)} episodes, {fails} failed; +{len(f)} expert-labelled frames")
+            log_rows.append({"stage": stage, "rollout_failures": fails, "episodes": len(jobs)})
+            data = tuple(torch.cat([a, b]) for a, b in zip(data, (f, s, lab)))
+            _save_data(data_path, data)
+            opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+        def on_epoch(epoch, opt_, loss, stage=stage):
+            log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss})
+            save_checkpoint(ckpt_path, model, opt_, g, stage, epoch)
+
+        hist = fit(model, data, epochs, cfg, g, stage, on_epoch=on_epoch, start_epoch=start, opt=opt)
+        if hist:
+            log(f"{stage}: train loss {hist[0]:.4f} -> {hist[-1]:.4f} on {len(data[0])} frames")
+
+    model.eval()
+    save_agent(out, model, cfg.arch, arch_kwargs, cfg.scenario,
+               extra={"train_config": _jsonable(asdict(cfg)), "frames_trained": int(len(data[0])),
+                      "train_seconds": round(time.time() - t0, 1)})
+    (out / "versions.json").write_text(json.dumps(package_versions(), indent=2) + "\n")
+    (out / "train_log.json").write_text(json.dumps(log_rows, indent=1) + "\n")
+    return {"frames": int(len(data[0])), "log": log_rows}
+
+
+def _save_data(path: Path, data) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    torch.save({"frames": data[0], "speeds": data[1], "labels": data[2]}, tmp)
+    os.replace(tmp, path)
+
+
+def _jsonable(d):
+    return json.loads(json.dumps(d, default=list))
