@@ -159,12 +159,137 @@ def cmd_drive(args) -> int:
     return 0
 
 
+def _attack_common(p) -> None:
+    p.add_argument("--agent", required=True, help="victim agent name (agents/<name>) or folder")
+    p.add_argument("--recording", type=Path, required=True, help="recording (.h5) whose frames are attacked")
+    p.add_argument("--eps", type=float, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
+    p.add_argument("--clips", type=int, default=1, help="number of clips: clip k = episode k (default: 1)")
+    p.add_argument("--clip-len", type=int, default=60, help="frames per clip from the episode start (default: 60)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1], help="+1 steer right, -1 left")
+    p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1], help="+1 accelerate, -1 brake")
+
+
+def _load_victim(args):
+    from .agents import AgentError, load_agent
+    from .metrics import Units
+    from .offline import recording_clips
+
+    try:
+        agent = load_agent(args.agent, device=args.device)
+    except AgentError as err:
+        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+    try:
+        clips = recording_clips(args.recording, args.clips, args.clip_len)
+    except Exception as err:  # RecordingError / ValueError with the file named
+        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+    if clips[0].frames.shape[1:] != agent.frame_shape:
+        raise SystemExit(f"uniada-sim {args.command}: {args.recording} has frames {clips[0].frames.shape[1:]}, "
+                         f"agent {agent.name!r} expects {agent.frame_shape}")
+    from .config import load_scenario
+
+    sc = load_scenario(agent.config["scenario"])
+    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
+    return agent, clips, units
+
+
+def _add_attack(sub) -> None:
+    p = sub.add_parser("attack", help="generate a perturbation offline from a recording; print ME / SR")
+    _attack_common(p)
+    p.add_argument("--method", default="uniada", help="attack method (see uniada_sim.attacks.ATTACKS)")
+    p.add_argument("--epochs", type=int, default=None, help="override the method's epochs (UniAda family, DeepBillboard)")
+    p.add_argument("--grad-space", default=None, choices=["pixel", "unit"],
+                   help="UniAda family: gradients w.r.t. [0,255] (paper, default) or [0,1] images (authors' code)")
+    p.add_argument("--out", type=Path, required=True, help="artifact .npz")
+    p.add_argument("--plot", type=Path, default=None, help="PNG of the ME and AWS weight traces")
+    p.set_defaults(func=cmd_attack)
+
+
+def cmd_attack(args) -> int:
+    from .artifact import file_sha256, save_perturbation
+    from .attacks import ATTACKS, AttackError
+    from .offline import plot_traces, run_attack
+
+    if args.method not in ATTACKS:
+        raise SystemExit(f"uniada-sim attack: --method {args.method!r}: expected one of {sorted(ATTACKS)}")
+    agent, clips, units = _load_victim(args)
+    clip = clips[0]
+    kw = {}
+    if args.epochs is not None:
+        kw["epochs"] = args.epochs
+    if args.grad_space is not None:
+        kw["grad_space"] = args.grad_space
+    directions = {"steer": args.steer_direction, "acc": args.acc_direction}
+    try:
+        result, metrics = run_attack(agent.model, clip, args.method, args.eps, args.seed, units, args.device,
+                                     directions=directions, progress=True, **kw)
+    except (AttackError, ValueError, TypeError) as err:
+        raise SystemExit(f"uniada-sim attack: {err}") from None
+    meta = {"method": args.method, "universal": result.universal, "eps": args.eps, "directions": directions,
+            "hyperparameters": result.params, "agent": agent.name, "agent_weights_sha256": agent.weights_sha256,
+            "recording": str(args.recording), "recording_sha256": file_sha256(args.recording),
+            "clip": clip.name, "frames": int(len(clip.frames)), "seed": args.seed,
+            "wall_time_s": result.wall_time_s, "metrics": metrics, "units": {"steer": "deg", "acc": "m/s^2"},
+            "scenario": agent.config["scenario"]}
+    save_perturbation(args.out, result.tau, meta, result.traces)
+    print(f"{args.method} eps={args.eps:g} on {clip.name} ({len(clip.frames)} frames, {result.wall_time_s:.1f} s)")
+    for obj, m in metrics.items():
+        unit = "deg" if obj == "steer" else "m/s^2"
+        extra = f" ({m['ME_kmh']:+.2f} km/h-style)" if obj == "acc" else ""
+        sr = ", ".join(f">{k}: {100 * v:.0f}%" for k, v in m["SR"].items())
+        print(f"  {obj:<5} ME {m['ME']:+.3f} {unit}{extra}   SR {sr}")
+    print(f"wrote {args.out}")
+    if args.plot and "clip_me" in result.traces:
+        plot_traces(args.plot, result.traces, ATTACKS[args.method].objectives, units,
+                    title=f"{args.method} on {agent.name}, eps={args.eps:g}")
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _add_offline(sub) -> None:
+    p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
+    _attack_common(p)
+    p.add_argument("--methods", default="all", help="comma list or 'all'")
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--out-dir", type=Path, default=Path("runs/offline"))
+    p.set_defaults(func=cmd_offline)
+
+
+def cmd_offline(args) -> int:
+    from .attacks import ATTACKS
+    from .offline import evaluate_offline, summary_tables, write_outputs
+
+    agent, clips, units = _load_victim(args)
+    methods = list(ATTACKS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
+    bad = [m for m in methods if m not in ATTACKS]
+    if bad:
+        raise SystemExit(f"uniada-sim offline: unknown methods {bad}; expected {sorted(ATTACKS)} or 'all'")
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    rows = evaluate_offline(agent.model, clips, methods, args.eps, args.runs, args.seed, units, args.device,
+                            results_path=args.out_dir / "rows.jsonl")
+    tables = summary_tables(rows, units)
+    header = (f"Victim `{agent.name}` (weights {agent.weights_sha256[:12]}), recording `{args.recording}`, "
+              f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
+              f"seeds {args.seed}..{args.seed + args.runs - 1}. Steering in degrees (x{units.steer_deg:.2f} per "
+              f"normalised unit), acceleration in m/s² (x{units.acc_ms2:g}); km/h-style = m/s² x 3.6.")
+    print(header)
+    print(tables["me"])
+    print(tables["sr"])
+    print(tables["ttest"])
+    for p in write_outputs(args.out_dir, rows, tables, header):
+        print(f"wrote {p}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="uniada-sim", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_record(sub)
     _add_train(sub)
     _add_drive(sub)
+    _add_attack(sub)
+    _add_offline(sub)
     return parser
 
 

@@ -38,18 +38,18 @@ class TrainConfig:
     out: str = "agents/highway-pilotnet"      # agent folder
     seed: int = 0                             # torch seed; demonstration seeds start at data_seed
     data_seed: int = 0                        # episode seeds for demonstrations (evaluation uses >= 100000)
-    clean_episodes: int = 8                   # expert episodes without noise
-    noisy_episodes: int = 16                  # DART episodes
-    noise_std: tuple = (0.3, 0.06)            # executed-action noise std, normalised (acc, steer)
+    clean_episodes: int = 10                  # expert episodes without noise
+    noisy_episodes: int = 30                 # DART episodes
+    noise_std: tuple = (0.3, 0.15)            # executed-action noise std, normalised (acc, steer)
     epochs: int = 12                          # epochs on the demonstrations
-    dagger_iters: int = 2                     # DAgger rounds
-    dagger_episodes: int = 8                  # policy-driven episodes per round
+    dagger_iters: int = 3                     # DAgger rounds
+    dagger_episodes: int = 10                 # policy-driven episodes per round
     dagger_epochs: int = 6                    # epochs after each round (on all data)
     batch_size: int = 64
     lr: float = 1e-3                          # Adam
     lr_final: float = 1e-4                    # cosine decay target within each fit
     weight_decay: float = 1e-5
-    steer_weight: float = 10.0                # loss weight of steering vs acceleration
+    steer_weight: float = 4.0                 # loss weight of steering vs acceleration
     speed_weight: float = 0.05                # CILRS speed-prediction loss weight
     aug_noise: float = 12.0                   # max amplitude of uniform / sign pixel noise [levels]
     aug_brightness: float = 15.0              # max brightness offset [levels]

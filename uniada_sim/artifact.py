@@ -1,0 +1,104 @@
+"""Perturbation artifacts: the tensor plus everything needed to trust and reuse it.
+
+One ``.npz`` file, written atomically and read with ``allow_pickle=False``:
+
+* ``tau`` — float32, (H, W, 3) for a universal perturbation or (N, H, W, 3) for
+  an image-specific method, in pixel levels, within [-eps, eps];
+* ``metadata`` — a JSON string: format, version, method, universal, eps
+  (levels), directions, hyperparameters, victim agent name and weights SHA-256,
+  recording path and SHA-256, seed, wall time, offline metrics, frame shape;
+* ``trace_<name>`` — float arrays of the per-step traces (loss, ME, AWS weights…).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ARTIFACT_FORMAT = "uniada-sim-perturbation"
+ARTIFACT_VERSION = 1
+
+
+class ArtifactError(ValueError):
+    """A perturbation file is missing, malformed or does not fit its use."""
+
+
+@dataclass
+class Perturbation:
+    tau: np.ndarray
+    metadata: dict[str, Any]
+    traces: dict[str, np.ndarray]
+
+    @property
+    def universal(self) -> bool:
+        return bool(self.metadata["universal"])
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        return tuple(self.tau.shape[-3:])
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_perturbation(path: str | Path, tau: np.ndarray, metadata: dict[str, Any],
+                      traces: dict[str, np.ndarray] | None = None) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": ARTIFACT_FORMAT, "format_version": ARTIFACT_VERSION, **metadata}
+    arrays = {"tau": np.asarray(tau, dtype=np.float32),
+              "metadata": np.array(json.dumps(meta, sort_keys=True, default=_jsonable))}
+    for k, v in (traces or {}).items():
+        arrays[f"trace_{k}"] = np.asarray(v, dtype=np.float64)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+def load_perturbation(path: str | Path) -> Perturbation:
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"{path}: no such perturbation file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            files = set(z.files)
+            if "tau" not in files or "metadata" not in files:
+                raise ArtifactError(f"{path}: not a perturbation artifact (needs arrays 'tau' and 'metadata', "
+                                    f"has {sorted(files)})")
+            tau = z["tau"]
+            meta = json.loads(str(z["metadata"]))
+            traces = {k[len("trace_"):]: z[k] for k in files if k.startswith("trace_")}
+    except ArtifactError:
+        raise
+    except (OSError, ValueError, json.JSONDecodeError) as err:
+        raise ArtifactError(f"{path}: unreadable perturbation file: {err}") from None
+    if meta.get("format") != ARTIFACT_FORMAT or meta.get("format_version") != ARTIFACT_VERSION:
+        raise ArtifactError(f"{path}: metadata format {meta.get('format')!r} v{meta.get('format_version')!r}, "
+                            f"expected {ARTIFACT_FORMAT!r} v{ARTIFACT_VERSION}")
+    if tau.dtype != np.float32 or tau.ndim not in (3, 4) or tau.shape[-1] != 3:
+        raise ArtifactError(f"{path}: tau is {tau.dtype} {tau.shape}: expected float32 (H, W, 3) or (N, H, W, 3)")
+    eps = float(meta.get("eps", 0))
+    if not np.isfinite(tau).all() or np.abs(tau).max(initial=0) > eps + 1e-4:
+        raise ArtifactError(f"{path}: tau exceeds its eps = {eps} levels or holds non-finite values")
+    return Perturbation(tau, meta, traces)
+
+
+def _jsonable(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serialisable: {type(o)}")
