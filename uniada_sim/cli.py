@@ -282,6 +282,114 @@ def cmd_offline(args) -> int:
     return 0
 
 
+DEFAULT_AGENT = "highway-pilotnet"
+ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
+          "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
+
+
+def ensure_perturbation(agent, method: str, eps: float, seed: int = 0, log=print) -> Path:
+    """The shipped artifact perturbations/<agent>-<method>-eps<eps>.npz, generated on the spot if missing
+    (from 60 frames of the agent's own clean driving, seed 50000)."""
+    from .artifact import file_sha256, save_perturbation
+    from .config import load_scenario
+    from .env import CameraDrivingEnv
+    from .metrics import Units
+    from .offline import Clip, run_attack
+    from .agents import AgentPolicy
+    from .rollout import run_episode
+
+    path = Path("perturbations") / f"{agent.name}-{method}-eps{eps:g}.npz"
+    if path.is_file():
+        return path
+    log(f"{path} not found: generating it from the agent's own driving (seed 50000, 60 frames)")
+    env = CameraDrivingEnv(agent.config["scenario"])
+    ep = run_episode(env, AgentPolicy(agent), seed=50000, max_steps=60)
+    sc = load_scenario(agent.config["scenario"])
+    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
+    clip = Clip("agent-seed50000[0:60]", ep.frames, ep.speeds, "generated")
+    result, metrics = run_attack(agent.model, clip, method, eps, seed, units)
+    save_perturbation(path, result.tau, {
+        "method": method, "universal": result.universal, "eps": eps, "directions": {"steer": 1, "acc": 1},
+        "hyperparameters": result.params, "agent": agent.name, "agent_weights_sha256": agent.weights_sha256,
+        "recording": "generated: agent episode seed 50000, first 60 frames", "recording_sha256": None,
+        "clip": clip.name, "frames": len(clip.frames), "seed": seed, "wall_time_s": result.wall_time_s,
+        "metrics": metrics, "scenario": agent.config["scenario"]}, result.traces)
+    return path
+
+
+def _add_compare(sub) -> None:
+    p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
+    p.add_argument("--agent", default=DEFAULT_AGENT, help=f"victim agent (default: {DEFAULT_AGENT})")
+    p.add_argument("--scenario", default=None, help="scenario (default: the agent's own)")
+    p.add_argument("--perturbation", type=Path, default=None,
+                   help="universal artifact .npz; its method joins --methods (default: shipped or generated)")
+    p.add_argument("--methods", default="uniada,noise",
+                   help="comma list: universal methods (uniada, uniequal, single-steer, deepbillboard, ...), "
+                        "fgsm-online, pa-online, noise (= noise-uniform), noise-sign; clean is always run")
+    p.add_argument("--eps", type=float, default=2.0, help="eps for online attackers, noise and generated artifacts [levels]")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=100_000)
+    p.add_argument("--backend", default="process", choices=["process", "ray", "serial"])
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
+    p.add_argument("--out-dir", type=Path, default=None, help="default: runs/compare/<agent>-eps<eps>")
+    p.set_defaults(func=cmd_compare)
+
+
+def cmd_compare(args) -> int:
+    from .agents import AgentError, load_agent
+    from .artifact import ArtifactError, load_perturbation
+    from .attacks import ATTACKS
+    from .compare import Condition, compare, markdown_table, summarise, write_report
+    from .config import load_scenario
+    from .metrics import Units
+    from .online import check_artifact
+
+    try:
+        agent = load_agent(args.agent)
+    except AgentError as err:
+        raise SystemExit(f"uniada-sim compare: {err}") from None
+    scenario = args.scenario or agent.config["scenario"]
+    sc = load_scenario(scenario)
+    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    conditions = [Condition("clean", "clean", None, args.eps)]
+    given = None
+    if args.perturbation is not None:
+        try:
+            given = load_perturbation(args.perturbation)
+            check_artifact(given, agent.frame_shape, None if args.allow_transfer else agent, str(args.perturbation))
+        except ArtifactError as err:
+            raise SystemExit(f"uniada-sim compare: {err}") from None
+        name = given.metadata.get("method", "perturbation")
+        conditions.append(Condition(f"{name}@{given.metadata['eps']:g}", "universal", str(args.perturbation),
+                                    float(given.metadata["eps"])))
+        methods = [m for m in methods if m != name]
+    for m in methods:
+        if m in ONLINE:
+            if m != "clean":
+                conditions.append(Condition(m, ONLINE[m], None, args.eps))
+        elif m in ATTACKS and ATTACKS[m].universal:
+            path = ensure_perturbation(agent, m, args.eps)
+            conditions.append(Condition(f"{m}@{args.eps:g}", "universal", str(path), args.eps))
+        else:
+            raise SystemExit(f"uniada-sim compare: method {m!r}: expected a universal attack "
+                             f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
+    out_dir = args.out_dir or Path("runs/compare") / f"{agent.name}-{scenario}-eps{args.eps:g}"
+    rows = compare(str(agent.folder), scenario, conditions, args.episodes, args.seed, units, out_dir,
+                   args.backend, args.workers, allow_transfer=args.allow_transfer)
+    summary = summarise(rows)
+    header = (f"Victim `{agent.name}` on `{scenario}`, {args.episodes} paired episodes, seeds {args.seed}.."
+              f"{args.seed + args.episodes - 1}; conditions: " + ", ".join(
+                  f"{c.name}" + (f" (`{c.perturbation}`)" if c.perturbation else "") for c in conditions) +
+              f". Steering in deg (x{units.steer_deg:.2f}), acceleration in m/s².")
+    print(header)
+    print(markdown_table(summary))
+    for p in write_report(out_dir, rows, summary, header):
+        print(f"wrote {p}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="uniada-sim", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -290,6 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_drive(sub)
     _add_attack(sub)
     _add_offline(sub)
+    _add_compare(sub)
     return parser
 
 

@@ -159,7 +159,7 @@ def fit(model, data, epochs: int, cfg: TrainConfig, g: torch.Generator, desc: st
     steps = (n + cfg.batch_size - 1) // cfg.batch_size
     history = []
     for epoch in range(start_epoch, epochs):
-        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + np.cos(np.pi * epoch / max(epochs, 1)))
+        lr = float(cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + np.cos(np.pi * epoch / max(epochs, 1))))
         for group in opt.param_groups:
             group["lr"] = lr
         model.train()

@@ -1,0 +1,150 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from uniada_sim.agents import load_agent, save_agent
+from uniada_sim.artifact import ArtifactError, load_perturbation, save_perturbation
+from uniada_sim.compare import Condition, compare, mcnemar_exact, summarise
+from uniada_sim.metrics import Units
+from uniada_sim.models import build_model
+from uniada_sim.online import AttackedPolicy, PerturbationWrapper
+
+
+class FakeCameraEnv(gym.Env):
+    """A tiny env with the camera env's observation layout; frames are a seeded ramp."""
+
+    def __init__(self, shape=(64, 128, 3)):
+        self.observation_space = spaces.Dict({"image": spaces.Box(0, 255, shape, np.uint8),
+                                              "speed": spaces.Box(-40, 40, (1,), np.float32)})
+        self.action_space = spaces.Box(-1, 1, (2,), np.float32)
+        self.shape = shape
+
+    def _obs(self):
+        img = (np.arange(np.prod(self.shape)) % 256).astype(np.uint8).reshape(self.shape)
+        img[0, 0] = 255
+        img[0, 1] = 0
+        return {"image": img, "speed": np.array([20.0], np.float32)}
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self._obs(), {}
+
+    def step(self, action):
+        return self._obs(), 0.0, False, False, {}
+
+
+@pytest.fixture
+def artifact(tmp_path):
+    torch.manual_seed(0)
+    folder = save_agent(tmp_path / "victim", build_model("pilotnet").eval(), "pilotnet",
+                        {"height": 64, "width": 128}, "highway")
+    agent = load_agent(folder)
+    tau = np.random.default_rng(1).uniform(-2, 2, (64, 128, 3)).astype(np.float32)
+    path = save_perturbation(tmp_path / "p.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0,
+                                                       "agent": "victim",
+                                                       "agent_weights_sha256": agent.weights_sha256})
+    return agent, load_perturbation(path), path
+
+
+def test_wrapper_applies_exactly_the_artifact(artifact):
+    agent, pert, _ = artifact
+    env = PerturbationWrapper(FakeCameraEnv(), pert, agent=agent)
+    clean, _ = FakeCameraEnv().reset(seed=0)
+    obs, _ = env.reset(seed=0)
+    expected = np.clip(np.round(clean["image"].astype(np.float32) + pert.tau), 0, 255).astype(np.uint8)
+    assert obs["image"].dtype == np.uint8 and np.array_equal(obs["image"], expected)
+    assert obs["image"][0, 0, 0] == 255 or pert.tau[0, 0, 0] < 0  # clipped at the top of the range
+    diff = obs["image"].astype(int) - clean["image"].astype(int)
+    assert np.abs(diff).max() <= 2
+    raw = PerturbationWrapper(FakeCameraEnv(), pert, quantize=False, agent=agent)
+    obs_f, _ = raw.reset(seed=0)
+    np.testing.assert_allclose(obs_f["image"], np.clip(clean["image"] + pert.tau, 0, 255), atol=1e-5)
+    assert raw.observation_space["image"].dtype == np.float32
+
+
+def test_wrapper_refuses_mismatches(artifact, tmp_path):
+    agent, pert, _ = artifact
+    with pytest.raises(ArtifactError, match=r"perturbation shape \(64, 128, 3\) does not match the camera frame \(32, 64, 3\)"):
+        PerturbationWrapper(FakeCameraEnv((32, 64, 3)), pert)
+    torch.manual_seed(1)
+    other = load_agent(save_agent(tmp_path / "other", build_model("pilotnet"), "pilotnet",
+                                  {"height": 64, "width": 128}, "highway"))
+    with pytest.raises(ArtifactError, match="made for victim 'victim'.*not for 'other'"):
+        PerturbationWrapper(FakeCameraEnv(), pert, agent=other)
+    PerturbationWrapper(FakeCameraEnv(), pert, agent=other, allow_transfer=True)  # on purpose: allowed
+    per_frame = load_perturbation(save_perturbation(tmp_path / "f.npz", np.zeros((3, 64, 128, 3), np.float32),
+                                                    {"method": "fgsm", "universal": False, "eps": 2.0}))
+    with pytest.raises(ArtifactError, match="image-specific"):
+        PerturbationWrapper(FakeCameraEnv(), per_frame)
+
+
+def test_attacked_policy_uses_the_same_apply_function(artifact):
+    agent, pert, _ = artifact
+    obs, _ = FakeCameraEnv().reset(seed=0)
+    wrapped, _ = PerturbationWrapper(FakeCameraEnv(), pert, agent=agent).reset(seed=0)
+    pol = AttackedPolicy(agent, "universal", pert)
+    assert np.array_equal(pol.perturbed(obs["image"], 20.0), wrapped["image"].astype(np.float32))
+    for mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online"):
+        p = AttackedPolicy(agent, mode, eps=3.0)
+        p.rng = np.random.default_rng(0)
+        d = p.perturbed(obs["image"], 20.0) - obs["image"]
+        assert np.abs(d).max() <= 3 and np.abs(d).max() >= 1
+    with torch.no_grad():
+        pol.reset(type("E", (), {"frame_shape": (64, 128, 3)})(), 0)
+        attacked, clean = pol.act(obs)
+        direct = agent.model(torch.as_tensor(wrapped["image"]).float()[None], torch.tensor([20.0]))[0].numpy()
+    np.testing.assert_allclose(attacked, direct, atol=1e-5)
+
+
+def test_mcnemar_exact_against_hand_values():
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(0, 5) == pytest.approx(2 / 32)
+    assert mcnemar_exact(1, 9) == pytest.approx(2 * (1 + 10) / 1024)
+    assert mcnemar_exact(3, 3) == 1.0
+
+
+def test_summary_rates_and_pairing():
+    rows = []
+    for seed in range(10):
+        base = {"steps": 10, "distance_m": 100.0, "lane_departures": 1, "goal_reached": False,
+                "online_me_steer_deg": 0.0, "online_me_acc_ms2": 0.0, "online_sr_steer@1": 0.0}
+        rows.append({**base, "condition": "clean", "seed": seed, "crashed": seed == 0, "offroad": False,
+                     "failure": seed == 0, "time_to_failure_s": 1.0 if seed == 0 else None})
+        fail = seed < 6
+        rows.append({**base, "condition": "uniada", "seed": seed, "crashed": False, "offroad": fail,
+                     "failure": fail, "time_to_failure_s": 2.0 if fail else None, "online_me_steer_deg": 3.0})
+    s = summarise(rows)
+    assert s["clean"]["failure_rate"] == 0.1 and s["uniada"]["offroad_rate"] == 0.6
+    assert s["uniada"]["mcnemar"] == {"clean_only": 0, "attacked_only": 5, "p": pytest.approx(2 / 32)}
+    assert s["uniada"]["lane_departures_per_km"][0] == pytest.approx(10.0)
+    assert s["uniada"]["time_to_failure_s"][0] == 2.0 and s["uniada"]["online_me_steer_deg"][0] == 3.0
+    lo, hi = s["uniada"]["failure_ci"]
+    assert lo < 0.6 < hi
+
+
+@pytest.mark.parametrize("extra_backend", ["process", "ray"])
+def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backend):
+    if extra_backend == "ray":
+        pytest.importorskip("ray", reason="ray is an optional extra: pip install -e '.[ray]'")
+    agent, pert, path = artifact
+    conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0),
+             Condition("noise", "noise-uniform", None, 2.0)]
+    units = Units(steer_deg=8.59, acc_ms2=5.0)
+    kw = dict(agent=str(agent.folder), scenario="highway", conditions=conds, episodes=2, seed=7, units=units)
+    serial = compare(**kw, backend="serial")
+    pooled = compare(**kw, backend=extra_backend, workers=2)
+    key = lambda rows: [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6), r["failure"],  # noqa: E731
+                         round(r["online_me_steer_deg"], 6)) for r in rows]
+    assert key(serial) == key(pooled)
+    assert [r["seed"] for r in serial if r["condition"] == "clean"] == [7, 8]
+    assert [r["seed"] for r in serial if r["condition"] == "noise"] == [7, 8]
+    clean = [r for r in serial if r["condition"] == "clean"]
+    assert all(r["online_me_steer_deg"] == 0.0 for r in clean)  # clean: attacked action == clean action
+    # resume: a second call with an output folder reuses finished episodes
+    out = tmp_path / "cmp"
+    first = compare(**kw, backend="serial", out_dir=out)
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    again = compare(**kw, backend="serial", out_dir=out)
+    assert key(first) == key(again) and len((out / "episodes.jsonl").read_text().splitlines()) == len(lines)

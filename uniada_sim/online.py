@@ -1,0 +1,123 @@
+"""Online injection: perturb camera frames while the car drives.
+
+* :class:`PerturbationWrapper` — a gymnasium observation wrapper that adds a
+  universal perturbation artifact to every camera frame, through
+  :func:`uniada_sim.perturb.apply_perturbation` (the function the offline
+  metrics use): clip to [0, 255], then quantise to uint8 by default.
+* :class:`AttackedPolicy` — a rollout driver that, every step, runs the victim
+  on the clean frame and on the attacked frame, executes the attacked action
+  and keeps both, so that online ME / SR compare the two on the same frame.
+  Its ``mode`` chooses the attacker: ``clean``, ``universal`` (an artifact),
+  ``fgsm-online`` / ``pa-online`` (white-box, image-specific, computed live on
+  each frame), ``noise-uniform`` / ``noise-sign`` (random controls at the same eps).
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from .artifact import ArtifactError, Perturbation
+from .perturb import apply_perturbation
+
+MODES = ("clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
+
+
+def check_artifact(pert: Perturbation, frame_shape, agent=None, where: str = "perturbation") -> None:
+    """Refuse an artifact that was not made for these frames or this victim."""
+    if not pert.universal:
+        raise ArtifactError(f"{where}: method {pert.metadata.get('method')!r} is image-specific; only a universal "
+                            "perturbation can be injected as it is (use the fgsm-online / pa-online attackers)")
+    if tuple(pert.frame_shape) != tuple(frame_shape):
+        raise ArtifactError(f"{where}: perturbation shape {tuple(pert.frame_shape)} does not match the camera "
+                            f"frame {tuple(frame_shape)}")
+    if agent is not None:
+        want = pert.metadata.get("agent_weights_sha256")
+        if want and want != agent.weights_sha256:
+            raise ArtifactError(f"{where}: made for victim {pert.metadata.get('agent')!r} (weights "
+                                f"{want[:12]}…), not for {agent.name!r} (weights {agent.weights_sha256[:12]}…); "
+                                "pass allow_transfer=True to measure transfer on purpose")
+
+
+class PerturbationWrapper(gym.ObservationWrapper):
+    """Add a universal perturbation to ``obs["image"]`` of every step.
+
+    Example::
+
+        env = PerturbationWrapper(gym.make("uniada_sim/highway-v0"), load_perturbation("p.npz"))
+        obs, _ = env.reset(seed=0)     # obs["image"] == clip(frame + tau), rounded, uint8
+
+    ``quantize=False`` keeps the exact float sum (the image space becomes float32).
+    """
+
+    def __init__(self, env: gym.Env, perturbation: Perturbation, quantize: bool = True, agent=None,
+                 allow_transfer: bool = False):
+        super().__init__(env)
+        space = env.observation_space
+        if not isinstance(space, spaces.Dict) or "image" not in space.spaces:
+            raise TypeError(f"PerturbationWrapper needs a Dict observation space with 'image', got {space}")
+        check_artifact(perturbation, space["image"].shape, None if allow_transfer else agent)
+        self.tau = perturbation.tau
+        self.quantize = quantize
+        if not quantize:
+            img = spaces.Box(0.0, 255.0, space["image"].shape, np.float32)
+            self.observation_space = spaces.Dict({**space.spaces, "image": img})
+
+    def observation(self, obs):
+        img = apply_perturbation(obs["image"], self.tau, quantize=self.quantize)
+        return {**obs, "image": img.astype(np.uint8) if self.quantize else img}
+
+
+class AttackedPolicy:
+    """The victim driving under attack; keeps (clean action, attacked action) per step."""
+
+    def __init__(self, agent, mode: str = "clean", perturbation: Perturbation | None = None, eps: float = 2.0,
+                 quantize: bool = True, directions: dict | None = None, allow_transfer: bool = False):
+        if mode not in MODES:
+            raise ValueError(f"mode {mode!r}: expected one of {MODES}")
+        if mode == "universal":
+            if perturbation is None:
+                raise ValueError("mode 'universal' needs a perturbation artifact")
+            check_artifact(perturbation, agent.frame_shape, None if allow_transfer else agent)
+            eps = float(perturbation.metadata["eps"])
+        self.agent, self.mode, self.eps, self.quantize = agent, mode, float(eps), quantize
+        self.tau = None if perturbation is None else torch.as_tensor(perturbation.tau)
+        self.directions = directions or {"steer": 1, "acc": 1}
+        self.name = mode
+        self.attack = None
+        if mode in ("fgsm-online", "pa-online"):
+            from .attacks import get_attack
+
+            self.attack = get_attack(mode.split("-")[0], agent.model, eps=self.eps, directions=self.directions,
+                                     quantize=quantize)
+
+    def reset(self, env, seed: int) -> None:
+        if env.frame_shape != self.agent.frame_shape:
+            raise ArtifactError(f"agent {self.agent.name!r} expects frames {self.agent.frame_shape}, "
+                                f"scenario renders {env.frame_shape}")
+        self.rng = np.random.default_rng([seed, 99])
+        self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def perturbed(self, frame: np.ndarray, speed: float) -> np.ndarray:
+        if self.mode == "clean":
+            return frame.astype(np.float32)
+        if self.mode == "universal":
+            return apply_perturbation(frame, self.tau.numpy(), quantize=self.quantize)
+        if self.mode == "noise-uniform":
+            return apply_perturbation(frame, self.rng.uniform(-self.eps, self.eps, frame.shape), quantize=self.quantize)
+        if self.mode == "noise-sign":
+            return apply_perturbation(frame, self.eps * self.rng.choice([-1.0, 1.0], frame.shape),
+                                      quantize=self.quantize)
+        res = self.attack.generate(frame[None], np.array([speed], np.float32))
+        return apply_perturbation(frame, res.tau[0], quantize=self.quantize)
+
+    @torch.no_grad()
+    def act(self, obs):
+        frame, speed = obs["image"], float(obs["speed"][0])
+        pert = self.perturbed(frame, speed)
+        x = torch.as_tensor(np.stack([frame.astype(np.float32), pert]))
+        out = self.agent.model(x, torch.tensor([speed, speed], dtype=torch.float32)).numpy().astype(np.float32)
+        clean, attacked = out[0], out[1]
+        self.pairs.append((clean, attacked))
+        return attacked, clean
