@@ -31,7 +31,7 @@ def test_shipped_scenarios_load():
     ('base = "highway-v0"', 'base = "highway-v9"', r"\[scenario\] base = 'highway-v9': expected one of"),
     ("policy_frequency = 5 ", "policy_frequency = 30 ", r"policy_frequency = 30: expected at most simulation_frequency"),
     ("[camera]", "[kamera]", r"unknown section \[kamera\]"),
-    ("scaling = 2.5 ", "", r"\[camera\] missing key 'scaling'"),
+    ("scaling = 2.0 ", "", r"\[camera\] missing key 'scaling'"),
 ])
 def test_bad_values_name_file_key_and_expectation(tmp_path, old, new, pattern):
     path = tmp_path / "bad.toml"

@@ -8,6 +8,36 @@ import sys
 from pathlib import Path
 
 
+def add_rerun_args(p) -> None:
+    from .viz import add_rerun_args as _add
+
+    _add(p)
+
+
+def open_stream(args, app, runs=None):
+    from .viz import open_stream as _open
+
+    return _open(args, app, runs)
+
+
+def _close_stream(rec, args) -> None:
+    if rec is not None:
+        rec.flush()
+        if getattr(args, "rrd_path", None):
+            rec.disconnect()  # finalises the .rrd (footer)
+        if getattr(args, "rrd_path", None):
+            print(f"wrote rerun log {args.rrd_path} (open it with: rerun {args.rrd_path})")
+
+
+def _logger(rec, run, env, driver, eps: float = 2.0):
+    from .actions import steering_scale_deg
+    from .viz import RolloutLogger
+
+    base = env.unwrapped
+    return RolloutLogger(rec, run, base, driver, steering_scale_deg(base.steering_range), eps,
+                         tuple(base.scenario["camera"]["ego_position"]))
+
+
 def make_env(scenario: str):
     """The camera env for a scenario name (``envs/<name>.toml``) or a path to a ``.toml`` file."""
     from .config import ScenarioError
@@ -31,6 +61,7 @@ def _add_record(sub) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="output .h5 (default: recordings/<scenario>-<driver>.h5)")
     p.add_argument("--resume", action="store_true", help="append the missing episodes to an interrupted --out")
+    add_rerun_args(p)
     p.set_defaults(func=cmd_record)
 
 
@@ -51,10 +82,15 @@ def cmd_record(args) -> int:
     writer = RecordingWriter(out, env.scenario, args.seed, driver.name, env.frame_shape, resume=args.resume)
     start = writer.episodes_written
     summaries = []
+    rec = open_stream(args, "record", [f"seed{args.seed + i}/{driver.name}" for i in
+                                       range(start, min(args.episodes, start + args.rerun_episodes))])
     try:
         for i in tqdm(range(start, args.episodes), desc=f"record {args.scenario}", unit="episode",
                       initial=start, total=args.episodes):
-            ep = run_episode(env, driver, seed=args.seed + i)
+            hook = None
+            if rec is not None and i - start < args.rerun_episodes:
+                hook = _logger(rec, f"seed{args.seed + i}/{driver.name}", env, driver)
+            ep = run_episode(env, driver, seed=args.seed + i, on_step=hook)
             writer.write(ep)
             summaries.append(ep.summary())
     except KeyboardInterrupt:
@@ -66,6 +102,7 @@ def cmd_record(args) -> int:
     for s in summaries:
         print(json.dumps(s))
     print(f"wrote {out} ({args.episodes} episodes)")
+    _close_stream(rec, args)
     return 0
 
 
@@ -114,6 +151,7 @@ def _add_drive(sub) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--record", type=Path, default=None, help="write the agent's clean episodes to this .h5")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
+    add_rerun_args(p)
     p.set_defaults(func=cmd_drive)
 
 
@@ -156,7 +194,28 @@ def cmd_drive(args) -> int:
             for ep in kept:
                 w.write(ep)
         print(f"wrote {args.record} ({len(kept)} episodes of the agent driving)")
+    if args.rerun or args.save or args.spawn or args.serve:
+        _log_rollouts(args, "drive", agent, scenario, seed,
+                      [("clean", "clean", None, 0.0)] + ([("noise", "noise-uniform", None, args.noise)]
+                                                         if "noise" in conditions else []))
     return 0
+
+
+def _log_rollouts(args, app, agent, scenario, seed, conds) -> None:
+    """Replay the first --rerun-episodes seeds in this process, logging each condition side by side."""
+    from .env import CameraDrivingEnv
+    from .online import AttackedPolicy
+    from .rollout import run_episode
+
+    runs = [f"seed{seed + i}/{name}" for i in range(args.rerun_episodes) for name, *_ in conds]
+    rec = open_stream(args, app, runs)
+    env = CameraDrivingEnv(scenario)
+    for i in range(args.rerun_episodes):
+        for name, mode, pert, eps in conds:
+            driver = AttackedPolicy(agent, mode, pert, eps or 2.0, allow_transfer=getattr(args, "allow_transfer", False))
+            run_episode(env, driver, seed=seed + i, on_step=_logger(rec, f"seed{seed + i}/{name}", env, driver,
+                                                                      eps or 2.0))
+    _close_stream(rec, args)
 
 
 def _attack_common(p) -> None:
@@ -203,6 +262,7 @@ def _add_attack(sub) -> None:
                    help="UniAda family: gradients w.r.t. [0,255] (paper, default) or [0,1] images (authors' code)")
     p.add_argument("--out", type=Path, required=True, help="artifact .npz")
     p.add_argument("--plot", type=Path, default=None, help="PNG of the ME and AWS weight traces")
+    add_rerun_args(p)
     p.set_defaults(func=cmd_attack)
 
 
@@ -244,6 +304,19 @@ def cmd_attack(args) -> int:
         plot_traces(args.plot, result.traces, ATTACKS[args.method].objectives, units,
                     title=f"{args.method} on {agent.name}, eps={args.eps:g}")
         print(f"wrote {args.plot}")
+    rec = open_stream(args, "attack")
+    if rec is not None:
+        import torch
+
+        from .attacks import get_attack
+        from .viz import log_offline, log_search
+
+        log_search(rec, args.method, result.traces, result.tau, args.eps, units, ATTACKS[args.method].objectives)
+        att = get_attack(args.method, agent.model, eps=args.eps)
+        f, s_ = att._check_inputs(clip.frames, clip.speeds)
+        log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
+                    att.predict(f, s_, torch.as_tensor(result.tau)).numpy(), units)
+        _close_stream(rec, args)
     return 0
 
 
@@ -333,6 +406,7 @@ def _add_compare(sub) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
     p.add_argument("--out-dir", type=Path, default=None, help="default: runs/compare/<agent>-eps<eps>")
+    add_rerun_args(p)
     p.set_defaults(func=cmd_compare)
 
 
@@ -387,6 +461,10 @@ def cmd_compare(args) -> int:
     print(markdown_table(summary))
     for p in write_report(out_dir, rows, summary, header):
         print(f"wrote {p}")
+    if args.rerun or args.save or args.spawn or args.serve:
+        conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.perturbation else None, c.eps)
+                 for c in conditions]
+        _log_rollouts(args, "compare", agent, scenario, args.seed, conds)
     return 0
 
 

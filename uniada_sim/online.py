@@ -116,6 +116,7 @@ class AttackedPolicy:
     def act(self, obs):
         frame, speed = obs["image"], float(obs["speed"][0])
         pert = self.perturbed(frame, speed)
+        self.last_perturbed = pert
         x = torch.as_tensor(np.stack([frame.astype(np.float32), pert]))
         out = self.agent.model(x, torch.tensor([speed, speed], dtype=torch.float32)).numpy().astype(np.float32)
         clean, attacked = out[0], out[1]

@@ -66,8 +66,12 @@ class Episode:
                 "mean_speed_ms": round(float(self.speeds.mean()), 2) if self.steps else 0.0}
 
 
-def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None) -> Episode:
-    """Drive one episode from ``env.reset(seed=seed)`` until it terminates or truncates."""
+def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None, on_step=None) -> Episode:
+    """Drive one episode from ``env.reset(seed=seed)`` until it terminates or truncates.
+
+    ``on_step(t, obs, executed, label, info)`` is called after every step (for
+    visualisation); ``obs`` is what the driver saw before acting.
+    """
     base = env.unwrapped
     obs, info = env.reset(seed=seed)
     driver.reset(base, seed)
@@ -79,7 +83,10 @@ def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None) ->
         rows["speeds"].append(float(obs["speed"][0]))
         rows["poses"].append([*info["position"], info["heading"]])
         executed, label = driver.act(obs)
+        seen = obs
         obs, _, terminated, truncated, info = env.step(executed)
+        if on_step is not None:
+            on_step(len(rows["actions"]), seen, executed, label, info)
         rows["actions"].append(executed)
         rows["labels"].append(label)
         rows["phys"].append(info["action_physical"])

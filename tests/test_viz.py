@@ -1,0 +1,69 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+rr = pytest.importorskip("rerun")
+
+from uniada_sim.actions import steering_scale_deg  # noqa: E402
+from uniada_sim.agents import load_agent, save_agent  # noqa: E402
+from uniada_sim.models import build_model  # noqa: E402
+from uniada_sim.online import AttackedPolicy  # noqa: E402
+from uniada_sim.rollout import run_episode  # noqa: E402
+from uniada_sim.viz import RolloutLogger, blueprint, entities, log_search, read_scalars  # noqa: E402
+
+
+def _verify(path):
+    exe = Path(sys.executable).parent / "rerun"
+    out = subprocess.run([str(exe), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+
+
+def test_rollout_log_holds_exactly_the_recorded_actions(short_env, tmp_path):
+    torch.manual_seed(0)
+    agent = load_agent(save_agent(tmp_path / "a", build_model("pilotnet").eval(), "pilotnet",
+                                  {"height": 64, "width": 128}, "highway"))
+    path = tmp_path / "roll.rrd"
+    rec = rr.RecordingStream("test")
+    run = "seed3/noise"
+    rec.save(str(path), default_blueprint=blueprint([run]))
+    driver = AttackedPolicy(agent, "noise-uniform", eps=4.0)
+    logger = RolloutLogger(rec, run, short_env, driver, steering_scale_deg(short_env.steering_range), 4.0)
+    ep = run_episode(short_env, driver, seed=3, on_step=logger)
+    rec.flush()
+    rec.disconnect()
+    scale = steering_scale_deg(short_env.steering_range)
+    attacked = read_scalars(path, f"rollout/{run}/actions/steer_deg/attacked")
+    clean = read_scalars(path, f"rollout/{run}/actions/steer_deg/clean")
+    assert sorted(attacked) == list(range(ep.steps))
+    np.testing.assert_allclose([attacked[t] for t in range(ep.steps)], ep.actions[:, 1] * scale, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([clean[t] for t in range(ep.steps)], ep.labels[:, 1] * scale, rtol=1e-5, atol=1e-6)
+    dev = read_scalars(path, f"rollout/{run}/deviation/steer_deg")
+    assert any(abs(v) > 0 for v in dev.values())  # noise changed the action
+    ents = entities(path)
+    for e in ("camera", "perturbed", "perturbation", "camera/steer"):
+        assert f"rollout/{run}/{e}" in ents
+    assert f"world/{run}/ego" in ents and f"world/{run}/ego/trajectory" in ents
+    _verify(path)
+
+
+def test_search_log_holds_aws_weights(tmp_path):
+    path = tmp_path / "search.rrd"
+    rec = rr.RecordingStream("test")
+    rec.save(str(path))
+    traces = {"loss": np.array([0.5, 0.4, 0.3, 0.2]), "weights": np.array([[0.5, 0.5], [0.6, 0.4], [0.7, 0.3],
+                                                                          [0.65, 0.35]]),
+              "epoch": np.array([1, 2]), "clip_me": np.array([[0.01, 0.02], [0.03, 0.04]])}
+    from uniada_sim.metrics import Units
+
+    log_search(rec, "uniada", traces, np.zeros((8, 8, 3), np.float32), 2.0, Units(45.0, 5.0), ("steer", "acc"))
+    rec.flush()
+    rec.disconnect()
+    w = read_scalars(path, "search/uniada/weights/acc", timeline="search_step")
+    assert w == {0: 0.5, 1: 0.4, 2: 0.3, 3: 0.35}
+    me = read_scalars(path, "search/uniada/me/steer_deg", timeline="search_step")
+    assert list(me.values()) == pytest.approx([0.45, 1.35])
+    _verify(path)

@@ -1,0 +1,197 @@
+"""All rerun logging of uniada-sim, with one entity hierarchy and one blueprint.
+
+Entity paths (timeline ``step`` for rollouts and offline frames, ``search_step`` for attack searches):
+
+    world/<run>/ego                         Boxes2D: the ego in the world (top-down, metres)
+    world/<run>/ego/trajectory              LineStrips2D: the ego path so far
+    world/<run>/vehicles                    Boxes2D: the other vehicles
+    rollout/<run>/camera                    Image: the clean camera frame
+    rollout/<run>/camera/steer              Arrows2D: clean (green) and attacked (red) steering on the frame
+    rollout/<run>/perturbed                 Image: the frame the policy saw (perturbed)
+    rollout/<run>/perturbation              Image: perturbed - clean, scaled x(127 / eps) around grey
+    rollout/<run>/actions/steer_deg/{clean,attacked}   Scalars [deg]
+    rollout/<run>/actions/acc_ms2/{clean,attacked}     Scalars [m/s^2]
+    rollout/<run>/deviation/{steer_deg,acc_ms2}        Scalars: attacked - clean
+    rollout/<run>/events                    TextLog: crash, off-road, lane departure
+    search/<method>/me/{steer_deg,acc_ms2}  Scalars: clip ME during the search
+    search/<method>/weights/{steer,acc}     Scalars: AWS weights
+    search/<method>/loss                    Scalars
+    search/<method>/perturbation            Image: snapshots of tau (scaled)
+    offline/<clip>/frame                    Image
+    offline/<clip>/pred/{steer_deg,acc_ms2}/{clean,adversarial}   Scalars
+
+``<run>`` is ``seed<seed>/<condition>``: the clean and attacked episodes of one
+seed share the ``step`` timeline and sit side by side in the blueprint.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+ARROW_LEN = 0.35  # of the frame width, for full-range steering
+
+
+def add_rerun_args(p) -> None:
+    """The shared option set of every command that can log to rerun."""
+    g = p.add_argument_group("rerun")
+    g.add_argument("--rerun", action="store_true", help="log to rerun (default: save to recordings/<command>.rrd)")
+    g.add_argument("--save", type=Path, default=None, help="write the rerun log to this .rrd file")
+    g.add_argument("--spawn", action="store_true", help="open the native rerun viewer")
+    g.add_argument("--serve", action="store_true", help="serve the web viewer on localhost")
+    g.add_argument("--rerun-episodes", type=int, default=1, help="episodes to log (rollout commands)")
+
+
+def open_stream(args, app: str, runs: list[str] | None = None):
+    """A RecordingStream for the parsed options, or None without --rerun/--save/--spawn/--serve."""
+    if not (args.rerun or args.save or args.spawn or args.serve):
+        return None
+    import rerun as rr
+
+    rec = rr.RecordingStream(f"uniada-sim/{app}")
+    bp = blueprint(runs or [])
+    if args.spawn:
+        rec.spawn(default_blueprint=bp)
+    if args.serve:
+        # gRPC and web viewer bind to localhost only.
+        uri = rec.serve_grpc(default_blueprint=bp)
+        rr.serve_web_viewer(connect_to=uri, open_browser=False)
+        print(f"rerun web viewer on http://localhost:9090 (data at {uri})")
+    if args.save or not (args.spawn or args.serve):
+        path = args.save or Path("recordings") / f"{app}.rrd"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(path), default_blueprint=bp)
+        args.rrd_path = path
+    return rec
+
+
+def blueprint(runs: list[str]):
+    import rerun.blueprint as rrb
+
+    if not runs:
+        return rrb.Blueprint(rrb.Horizontal(rrb.TimeSeriesView(origin="search", name="attack search"),
+                                            rrb.Spatial2DView(origin="search", name="perturbation")))
+    cols = []
+    for run in runs:
+        cols.append(rrb.Vertical(
+            rrb.Spatial2DView(origin=f"rollout/{run}/camera", name=f"{run} camera"),
+            rrb.Spatial2DView(origin=f"rollout/{run}/perturbed", name=f"{run} perturbed"),
+            rrb.Spatial2DView(origin=f"rollout/{run}/perturbation", name=f"{run} perturbation (scaled)"),
+            rrb.TimeSeriesView(origin=f"rollout/{run}/actions", name=f"{run} actions"),
+            rrb.TextLogView(origin=f"rollout/{run}/events", name=f"{run} events"),
+        ))
+    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(rrb.Spatial2DView(origin="world", name="world (top-down, m)"),
+                                                     rrb.TimeSeriesView(origin="rollout", name="deviations")),
+                                        *cols))
+
+
+def _scaled(diff: np.ndarray, eps: float) -> np.ndarray:
+    return np.clip(127.5 + diff * (127.0 / max(eps, 1e-6)), 0, 255).astype(np.uint8)
+
+
+class RolloutLogger:
+    """``on_step`` callback for :func:`uniada_sim.rollout.run_episode` that logs one run."""
+
+    def __init__(self, rec, run: str, env, driver=None, steer_deg: float = 45.0, eps: float = 2.0,
+                 ego_position=(0.3, 0.5)):
+        self.rec, self.run, self.env, self.driver = rec, run, env.unwrapped, driver
+        self.steer_deg, self.eps, self.ego_position = steer_deg, eps, ego_position
+        self.path: list[list[float]] = []
+
+    def __call__(self, t, obs, executed, label, info) -> None:
+        import rerun as rr
+
+        rec, base = self.rec, f"rollout/{self.run}"
+        rec.set_time("step", sequence=t)
+        frame = obs["image"]
+        h, w, _ = frame.shape
+        rec.log(f"{base}/camera", rr.Image(frame))
+        pert = getattr(self.driver, "last_perturbed", None)
+        if pert is not None:
+            pert_u8 = np.clip(np.round(pert), 0, 255).astype(np.uint8)
+            rec.log(f"{base}/perturbed", rr.Image(pert_u8))
+            rec.log(f"{base}/perturbation", rr.Image(_scaled(pert.astype(np.float32) - frame, self.eps)))
+        origin = [self.ego_position[0] * w, self.ego_position[1] * h]
+        vecs = []
+        for a in (label, executed):  # steering +1 turns towards +y (down in the frame)
+            ang = float(a[1]) * math.radians(self.steer_deg)
+            vecs.append([ARROW_LEN * w * math.cos(ang), ARROW_LEN * w * math.sin(ang)])
+        rec.log(f"{base}/camera/steer", rr.Arrows2D(origins=[origin, origin], vectors=vecs,
+                                                    colors=[[0, 200, 0], [230, 30, 30]],
+                                                    labels=["clean", "attacked"]))
+        acc_scale = (self.env.acceleration_range[1] - self.env.acceleration_range[0]) / 2
+        for name, scale, col in (("steer_deg", self.steer_deg, 1), ("acc_ms2", acc_scale, 0)):
+            rec.log(f"{base}/actions/{name}/clean", rr.Scalars([float(label[col]) * scale]))
+            rec.log(f"{base}/actions/{name}/attacked", rr.Scalars([float(executed[col]) * scale]))
+            rec.log(f"{base}/deviation/{name}", rr.Scalars([float(executed[col] - label[col]) * scale]))
+        for key, text, level in (("crashed", "crash", "ERROR"), ("offroad", "off-road", "WARN"),
+                                 ("lane_departure", "lane departure", "INFO")):
+            if info.get(key):
+                rec.log(f"{base}/events", rr.TextLog(f"step {t}: {text}", level=level))
+        ego = self.env.ego
+        self.path.append([float(ego.position[0]), float(ego.position[1])])
+        rec.log(f"world/{self.run}/ego", rr.Boxes2D(centers=[ego.position], sizes=[[ego.LENGTH, ego.WIDTH]],
+                                                    colors=[[50, 200, 50]]))
+        rec.log(f"world/{self.run}/ego/trajectory", rr.LineStrips2D([self.path]))
+        others = [v for v in self.env.road.vehicles if v is not ego]
+        if others:
+            rec.log(f"world/{self.run}/vehicles", rr.Boxes2D(
+                centers=[v.position for v in others], sizes=[[v.LENGTH, v.WIDTH] for v in others],
+                colors=[[80, 160, 255]] * len(others)))
+
+
+def log_search(rec, method: str, traces: dict, tau: np.ndarray, eps: float, units, objectives) -> None:
+    """The attack search: ME per objective, AWS weights, loss, and the final perturbation."""
+    import rerun as rr
+
+    base = f"search/{method}"
+    weights, loss = traces.get("weights"), traces.get("loss")
+    for step in range(len(loss) if loss is not None else 0):
+        rec.set_time("search_step", sequence=step)
+        rec.log(f"{base}/loss", rr.Scalars([float(loss[step])]))
+        if weights is not None:
+            for k, o in enumerate(objectives):
+                rec.log(f"{base}/weights/{o}", rr.Scalars([float(weights[step][k])]))
+    if "epoch" in traces:
+        steps_per_epoch = max(1, len(loss) // max(1, int(traces["epoch"][-1]))) if loss is not None else 1
+        for e, me in zip(traces["epoch"], traces["clip_me"]):
+            rec.set_time("search_step", sequence=int(e) * steps_per_epoch - 1)
+            for k, o in enumerate(objectives):
+                name = "steer_deg" if o == "steer" else "acc_ms2"
+                rec.log(f"{base}/me/{name}", rr.Scalars([float(me[k]) * units.scale(o)]))
+    t = tau if tau.ndim == 3 else tau[0]
+    rec.log(f"{base}/perturbation", rr.Image(_scaled(t, eps)))
+
+
+def log_offline(rec, clip_name: str, frames, clean, adv, units) -> None:
+    import rerun as rr
+
+    for i in range(len(frames)):
+        rec.set_time("step", sequence=i)
+        rec.log(f"offline/{clip_name}/frame", rr.Image(np.asarray(frames[i])))
+        for name, col, scale in (("steer_deg", 1, units.steer_deg), ("acc_ms2", 0, units.acc_ms2)):
+            rec.log(f"offline/{clip_name}/pred/{name}/clean", rr.Scalars([float(clean[i, col]) * scale]))
+            rec.log(f"offline/{clip_name}/pred/{name}/adversarial", rr.Scalars([float(adv[i, col]) * scale]))
+
+
+def read_scalars(path: str | Path, entity: str, timeline: str = "step") -> dict[int, float]:
+    """{time: value} of a Scalars entity in an .rrd, read back with rerun's own reader (for tests)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[int, float] = {}
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.entity_path.lstrip("/") != entity.lstrip("/"):
+            continue
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        col = next(n for n in names if n.endswith("scalars"))
+        for t, v in zip(rb.column(names.index(timeline)).to_pylist(), rb.column(names.index(col)).to_pylist()):
+            out[int(t)] = float(v[0])
+    return out
+
+
+def entities(path: str | Path) -> set[str]:
+    from rerun.chunk import RrdReader
+
+    return {c.entity_path.lstrip("/") for c in RrdReader(str(path)).stream().to_chunks()}
