@@ -326,6 +326,7 @@ def _add_offline(sub) -> None:
     p.add_argument("--methods", default="all", help="comma list or 'all'")
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--out-dir", type=Path, default=Path("runs/offline"))
+    add_rerun_args(p)
     p.set_defaults(func=cmd_offline)
 
 
@@ -342,6 +343,26 @@ def cmd_offline(args) -> int:
     rows = evaluate_offline(agent.model, clips, methods, args.eps, args.runs, args.seed, units, args.device,
                             results_path=args.out_dir / "rows.jsonl")
     tables = summary_tables(rows, units)
+    from .offline import plot_sr_ladder, plot_traces, run_attack
+
+    plot_sr_ladder(args.out_dir / "sr_ladder.png", rows, units)
+    if "uniada" in methods:  # the AWS figure: one UniAda search on the first clip, logged to rerun if asked
+        res, _ = run_attack(agent.model, clips[0], "uniada", args.eps, args.seed, units, args.device)
+        plot_traces(args.out_dir / "aws_trace.png", res.traces, ATTACKS["uniada"].objectives, units,
+                    title=f"UniAda on {agent.name}, {clips[0].name}, eps={args.eps:g}")
+        rec = open_stream(args, "offline")
+        if rec is not None:
+            import torch
+
+            from .attacks import get_attack
+            from .viz import log_offline, log_search
+
+            log_search(rec, "uniada", res.traces, res.tau, args.eps, units, ATTACKS["uniada"].objectives)
+            att = get_attack("uniada", agent.model, eps=args.eps)
+            f, s_ = att._check_inputs(clips[0].frames, clips[0].speeds)
+            log_offline(rec, clips[0].name, clips[0].frames, att.predict(f, s_).numpy(),
+                        att.predict(f, s_, torch.as_tensor(res.tau)).numpy(), units)
+            _close_stream(rec, args)
     header = (f"Victim `{agent.name}` (weights {agent.weights_sha256[:12]}), recording `{args.recording}`, "
               f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
               f"seeds {args.seed}..{args.seed + args.runs - 1}. Steering in degrees (x{units.steer_deg:.2f} per "

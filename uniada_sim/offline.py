@@ -167,11 +167,41 @@ def write_outputs(out_dir: Path, rows: list[dict], tables: dict[str, str], heade
     os.replace(tmp, csv_path)
     md = (f"# Offline attack evaluation\n\n{header}\n\n## Mean error (mean ± std over runs)\n\n{tables['me']}\n\n"
           f"## Success rate (mean over clips and runs)\n\n{tables['sr']}\n\n"
-          f"## UniAda vs UniEqual, two-sample t-test over runs\n\n{tables['ttest']}\n")
+          f"## UniAda vs UniEqual, two-sample t-test over runs\n\n{tables['ttest']}\n\n"
+          f"![success-rate ladder](sr_ladder.png)\n\n"
+          + ("![UniAda ME and AWS weights](aws_trace.png)\n" if (out_dir / "aws_trace.png").exists() else ""))
     tmp = md_path.with_name(md_path.name + ".partial")
     tmp.write_text(md)
     os.replace(tmp, md_path)
     return [csv_path, md_path]
+
+
+def plot_sr_ladder(path: Path, rows: list[dict], units: Units) -> Path:
+    """PNG: success rate at each threshold of the ladder, per method, for steering and acceleration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax, obj, unit in ((axes[0], "steer", "deg"), (axes[1], "acc", "ms2")):
+        cols = [c for c in rows[0] if c.startswith(f"SR_{obj}@")]
+        th = [float(c.split("@")[1].replace(unit, "")) for c in cols]
+        for m in methods:
+            ax.plot(th, [100 * np.mean([r[c] for r in rows if r["method"] == m]) for c in cols], marker="o",
+                    label=m)
+        ax.set_xlabel("threshold δ (" + ("degrees" if obj == "steer" else "m/s²") + ")")
+        ax.set_ylabel("success rate (% of frames)")
+        ax.set_ylim(-2, 102)
+        ax.set_title("steering" if obj == "steer" else "acceleration")
+    axes[1].legend(fontsize=8)
+    fig.suptitle("Success-rate ladder (signed error beyond δ in the attack direction)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def plot_traces(path: Path, traces: dict[str, np.ndarray], objectives=("steer", "acc"), units: Units = Units(),
