@@ -151,6 +151,8 @@ def _add_drive(sub) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--record", type=Path, default=None, help="write the agent's clean episodes to this .h5")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
+    p.add_argument("--card", action="store_true",
+                   help="write eval.json and the model card README.md into the agent folder")
     add_rerun_args(p)
     p.set_defaults(func=cmd_drive)
 
@@ -177,12 +179,18 @@ def cmd_drive(args) -> int:
     summary = summarise(results)
     print(f"agent {agent.name} on {scenario}, {args.episodes} episodes from seed {seed}, noise ±{args.noise:g} levels")
     print(format_table(summary))
+    if args.card:
+        args.json = agent.folder / "eval.json"
     if args.json:
         tmp = args.json.with_name(args.json.name + ".partial")
         tmp.write_text(json.dumps({"agent": agent.name, "scenario": scenario, "seed": seed,
                                    "episodes": args.episodes, "noise_eps": args.noise,
                                    "summary": summary}, indent=2) + "\n")
         os.replace(tmp, args.json)
+    if args.card:
+        from .card import write_card
+
+        print(f"wrote {write_card(agent.folder, json.loads(args.json.read_text()))}")
     if args.record:
         from .env import CameraDrivingEnv
         from .recording import RecordingWriter
@@ -218,9 +226,15 @@ def _log_rollouts(args, app, agent, scenario, seed, conds) -> None:
     _close_stream(rec, args)
 
 
-def _attack_common(p) -> None:
-    p.add_argument("--agent", required=True, help="victim agent name (agents/<name>) or folder")
-    p.add_argument("--recording", type=Path, required=True, help="recording (.h5) whose frames are attacked")
+def _attack_common(p, offline: bool = False) -> None:
+    p.add_argument("--agent", required=not offline, help="victim agent name (agents/<name>) or folder")
+    p.add_argument("--recording", type=Path, required=not offline, help="recording (.h5) whose frames are attacked")
+    if offline:
+        p.add_argument("--dataset", action="append", default=[],
+                       help="PREFIX:PATH clip (carla100:, coil-h5:, udacity:, dave:, kitti:, video:, frames:, "
+                            "recording:); repeatable")
+        p.add_argument("--model", default=None,
+                       help="cilrs:CHECKPOINT | cilr:CHECKPOINT | cilrs:random (untrained) | torchscript:PATH?opts")
     p.add_argument("--eps", type=float, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
     p.add_argument("--clips", type=int, default=1, help="number of clips: clip k = episode k (default: 1)")
     p.add_argument("--clip-len", type=int, default=60, help="frames per clip from the episode start (default: 60)")
@@ -230,7 +244,7 @@ def _attack_common(p) -> None:
     p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1], help="+1 accelerate, -1 brake")
 
 
-def _load_victim(args):
+def _load_victim(args, clips: bool = True):
     from .agents import AgentError, load_agent
     from .metrics import Units
     from .offline import recording_clips
@@ -239,6 +253,11 @@ def _load_victim(args):
         agent = load_agent(args.agent, device=args.device)
     except AgentError as err:
         raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+    if not clips:
+        from .config import load_scenario
+
+        sc = load_scenario(agent.config["scenario"])
+        return agent, [], Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     try:
         clips = recording_clips(args.recording, args.clips, args.clip_len)
     except Exception as err:  # RecordingError / ValueError with the file named
@@ -322,7 +341,7 @@ def cmd_attack(args) -> int:
 
 def _add_offline(sub) -> None:
     p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
-    _attack_common(p)
+    _attack_common(p, offline=True)
     p.add_argument("--methods", default="all", help="comma list or 'all'")
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--out-dir", type=Path, default=Path("runs/offline"))
@@ -334,7 +353,30 @@ def cmd_offline(args) -> int:
     from .attacks import ATTACKS
     from .offline import evaluate_offline, summary_tables, write_outputs
 
-    agent, clips, units = _load_victim(args)
+    import time
+
+    t_start = time.perf_counter()
+    if args.model or args.dataset:
+        from .datasets import DatasetError
+        from .offline import dataset_clips, recording_clips
+        from .victims import VictimError, load_victim
+
+        if not args.model and not args.agent:
+            raise SystemExit("uniada-sim offline: --dataset needs --model (or --agent)")
+        try:
+            if args.model:
+                model, units, label = load_victim(args.model)
+            else:
+                agent_, _, units = _load_victim(argparse.Namespace(**{**vars(args), "recording": None}), clips=False)
+                model, label = agent_.model, agent_.name
+            clips = dataset_clips(args.dataset, args.clip_len) if args.dataset else \
+                recording_clips(args.recording, args.clips, args.clip_len)
+        except (DatasetError, VictimError) as err:
+            raise SystemExit(f"uniada-sim offline: {err}") from None
+        agent = type("Victim", (), {"model": model, "name": label, "weights_sha256": args.model or label})()
+        print(f"victim: {label}")
+    else:
+        agent, clips, units = _load_victim(args)
     methods = list(ATTACKS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
     bad = [m for m in methods if m not in ATTACKS]
     if bad:
@@ -363,8 +405,12 @@ def cmd_offline(args) -> int:
             log_offline(rec, clips[0].name, clips[0].frames, att.predict(f, s_).numpy(),
                         att.predict(f, s_, torch.as_tensor(res.tau)).numpy(), units)
             _close_stream(rec, args)
-    header = (f"Victim `{agent.name}` (weights {agent.weights_sha256[:12]}), recording `{args.recording}`, "
+    frames_total = sum(len(c.frames) for c in clips) * args.runs * len(methods)
+    elapsed = time.perf_counter() - t_start
+    source = ", ".join(c.source for c in clips)
+    header = (f"Victim `{agent.name}` (weights {str(agent.weights_sha256)[:12]}), data `{source}`, "
               f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
+              f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.1f} attacked frames/s over all methods and runs), "
               f"seeds {args.seed}..{args.seed + args.runs - 1}. Steering in degrees (x{units.steer_deg:.2f} per "
               f"normalised unit), acceleration in m/s² (x{units.acc_ms2:g}); km/h-style = m/s² x 3.6.")
     print(header)

@@ -30,6 +30,21 @@ class Clip:
     source: str             # where the frames came from
 
 
+def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
+    """Clips from dataset loaders (``carla100:PATH`` ...), decoded once; measurements = [speed, command]."""
+    from .datasets import load_clip
+
+    clips = []
+    for spec in specs:
+        dc = load_clip(spec)
+        n = len(dc) if clip_len is None else min(len(dc), clip_len)
+        speed = dc.labels.get("speed_ms", np.zeros(len(dc)))[:n]
+        command = dc.labels.get("command", np.full(len(dc), 2))[:n]
+        meas = np.stack([speed, command], 1).astype(np.float32)
+        clips.append(Clip(dc.name, dc.frames[:n], meas, dc.source))
+    return clips
+
+
 def recording_clips(path: str | Path, n_clips: int = 1, clip_len: int = 60, first_episode: int = 0) -> list[Clip]:
     """Clips of ``clip_len`` frames from consecutive episodes of a recording (shorter episodes give all frames)."""
     from .recording import Recording

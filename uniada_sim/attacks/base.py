@@ -3,7 +3,8 @@
 Conventions for every attack in this package:
 
 * frames: uint8 (N, H, W, 3) RGB in pixel levels; never modified.
-* speeds: (N,) in m/s (the model's measurement input; never perturbed).
+* speeds: (N,) in m/s, or (N, k) measurements with the speed first (the CoIL victims take the
+  high-level command as column 1); never perturbed.
 * eps: L-infinity bound in pixel levels out of 255, 0 < eps <= 255.
 * directions: {"steer": +1 | -1, "acc": +1 | -1}; +1 asks for a larger output
   (steer right / accelerate), -1 for a smaller one.
@@ -86,8 +87,9 @@ class Attack:
         hw = getattr(self.model, "frame_hw", None)
         if hw is not None and tuple(frames.shape[1:3]) != tuple(hw):
             raise AttackError(f"frames are {tuple(frames.shape[1:3])} (H, W) but the model expects {tuple(hw)}")
-        if speeds.shape != (frames.shape[0],):
-            raise AttackError(f"speeds have shape {tuple(speeds.shape)}: expected ({frames.shape[0]},)")
+        if speeds.ndim not in (1, 2) or speeds.shape[0] != frames.shape[0]:
+            raise AttackError(f"speeds have shape {tuple(speeds.shape)}: expected ({frames.shape[0]},) or "
+                              f"({frames.shape[0]}, k) measurements (speed first)")
         return frames.to(self.device), speeds.to(self.device)
 
     def _forward(self, x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

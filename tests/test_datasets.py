@@ -1,0 +1,200 @@
+import json
+import os
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from uniada_sim.datasets import DatasetError, load_clip
+from uniada_sim.victims import COIL_UNITS, CoILModel, VictimError, load_victim
+
+CLIPS = Path(os.environ.get("UNIADA_CLIPS", Path(__file__).resolve().parents[2] / "shared/datasets/uniada-clips"))
+
+
+def _img(h=8, w=12, value=0):
+    img = np.zeros((h, w, 3), np.uint8)
+    img[..., 0] = value          # red channel carries the frame's identity
+    img[..., 2] = 200            # blue constant: catches BGR/RGB swaps
+    return img
+
+
+def _write(path, rgb):
+    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def test_carla100_order_channels_and_labels(tmp_path):
+    for i in (2, 10, 1):  # numeric order must win over string order
+        _write(tmp_path / f"CentralRGB_{i:05d}.png", _img(value=i * 10))
+        (tmp_path / f"measurements_{i:05d}.json").write_text(json.dumps(
+            {"steer": 0.1 * i, "throttle": 0.5, "brake": 0.0, "directions": 3.0,
+             "playerMeasurements": {"forwardSpeed": float(i)}}))
+    clip = load_clip(f"carla100:{tmp_path}")
+    assert clip.frames.shape == (3, 8, 12, 3)
+    assert clip.frames[:, 0, 0, 0].tolist() == [10, 20, 100] and (clip.frames[..., 2] == 200).all()
+    np.testing.assert_allclose(clip.labels["speed_ms"], [1, 2, 10])
+    np.testing.assert_allclose(clip.labels["steering_rad"], np.radians([7, 14, 70]))
+    assert clip.labels["command"].tolist() == [3, 3, 3]
+
+
+def test_carla100_bad_inputs_name_the_file(tmp_path):
+    _write(tmp_path / "CentralRGB_00001.png", _img())
+    with pytest.raises(DatasetError, match="measurements_00001.json: missing measurements"):
+        load_clip(f"carla100:{tmp_path}")
+    (tmp_path / "measurements_00001.json").write_text("{bad")
+    with pytest.raises(DatasetError, match="measurements_00001.json: not valid JSON"):
+        load_clip(f"carla100:{tmp_path}")
+    (tmp_path / "measurements_00001.json").write_text(json.dumps({"steer": 0, "throttle": 0, "brake": 0}))
+    with pytest.raises(DatasetError, match="missing field 'directions'"):
+        load_clip(f"carla100:{tmp_path}")
+    (tmp_path / "measurements_00001.json").write_text(json.dumps({"steer": 0, "throttle": 0, "brake": 0, "directions": 2}))
+    (tmp_path / "measurements_00002.json").write_text("{}")
+    with pytest.raises(DatasetError, match="measurements_00002.json: measurements without a frame"):
+        load_clip(f"carla100:{tmp_path}")
+    (tmp_path / "measurements_00002.json").unlink()
+    (tmp_path / "CentralRGB_00003.png").write_bytes(b"not a png")
+    (tmp_path / "measurements_00003.json").write_text(json.dumps({"steer": 0, "throttle": 0, "brake": 0, "directions": 2}))
+    with pytest.raises(DatasetError, match="CentralRGB_00003.png: cannot decode image"):
+        load_clip(f"carla100:{tmp_path}")
+
+
+def test_coil_h5(tmp_path):
+    path = tmp_path / "data.h5"
+    targets = np.zeros((4, 28), np.float32)
+    targets[:, 0], targets[:, 10], targets[:, 24] = [0.1, 0.2, 0.3, 0.4], 5.0, 4
+    with h5py.File(path, "w") as f:
+        f["rgb"] = np.stack([_img(88, 200, v) for v in range(4)])
+        f["targets"] = targets
+    clip = load_clip(f"coil-h5:{path}")
+    assert clip.frames.shape == (4, 88, 200, 3) and clip.labels["command"].tolist() == [4] * 4
+    np.testing.assert_allclose(clip.labels["speed_ms"], 5.0)
+    with h5py.File(path, "w") as f:
+        f["rgb"] = np.zeros((4, 8, 8, 3), np.uint8)
+        f["targets"] = np.zeros((3, 28))
+    with pytest.raises(DatasetError, match="'targets' is \\(3, 28\\)"):
+        load_clip(f"coil-h5:{path}")
+
+
+def test_udacity_csv_and_bare_frames(tmp_path):
+    (tmp_path / "center").mkdir()
+    rows = ["index,timestamp,width,height,frame_id,filename,angle,torque,speed,lat,long,alt"]
+    for k, ts in enumerate((300, 100, 200)):
+        _write(tmp_path / "center" / f"{ts}.jpg", _img(value=ts // 2))
+        rows.append(f"{k},{ts},12,8,center_camera,center/{ts}.jpg,{0.1 * k},0,{k + 1.0},0,0,0")
+    rows.append("9,150,12,8,left_camera,left/150.jpg,0,0,0,0,0,0")  # other cameras are skipped
+    (tmp_path / "interpolated.csv").write_text("\n".join(rows))
+    clip = load_clip(f"udacity:{tmp_path}")
+    assert len(clip) == 3 and clip.names == ["100.jpg", "200.jpg", "300.jpg"]
+    np.testing.assert_allclose(clip.labels["speed_ms"], [2, 3, 1])
+    (tmp_path / "interpolated.csv").write_text("timestamp,filename\n1,x.jpg")
+    with pytest.raises(DatasetError, match="interpolated.csv: missing columns \\['angle', 'speed'\\]"):
+        load_clip(f"udacity:{tmp_path}")
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for ts in (1000, 20):
+        _write(bare / f"{ts}.jpg", _img())
+    assert load_clip(f"udacity:{bare}").names == ["20.jpg", "1000.jpg"]
+
+
+def test_dave_angles_and_attack_surface(tmp_path):
+    for i in (9, 10):
+        _write(tmp_path / f"{i}.jpg", _img(16, 16))
+    (tmp_path / "data.txt").write_text("9.jpg 10.0\n10.jpg -5.0\n")
+    (tmp_path / "coordinates.txt").write_text("0 2 2 10 2 2 10 10 10\n1 0 0 4 0 0 4 4 4\n")
+    clip = load_clip(f"dave:{tmp_path}")
+    np.testing.assert_allclose(clip.labels["steering_rad"], np.radians([10, -5]))
+    assert clip.mask.shape == (2, 16, 16) and clip.mask[0, 5, 5] == 1 and clip.mask[0, 14, 14] == 0
+    (tmp_path / "data.txt").write_text("9.jpg ten\n")
+    with pytest.raises(DatasetError, match="data.txt:1: angle 'ten' is not a number"):
+        load_clip(f"dave:{tmp_path}")
+
+
+def test_kitti_and_video_and_frames(tmp_path):
+    img_dir, oxts_dir = tmp_path / "image_02" / "data", tmp_path / "oxts" / "data"
+    img_dir.mkdir(parents=True)
+    oxts_dir.mkdir(parents=True)
+    for i in range(3):
+        _write(img_dir / f"{i:010d}.png", _img(value=i))
+        vals = np.zeros(30)
+        vals[8], vals[22] = 10.0 + i, 0.01 * i
+        (oxts_dir / f"{i:010d}.txt").write_text(" ".join(map(str, vals)))
+    clip = load_clip(f"kitti:{tmp_path}")
+    np.testing.assert_allclose(clip.labels["speed_ms"], [10, 11, 12])
+    np.testing.assert_allclose(clip.labels["yaw_rate_rads"], [0, 0.01, 0.02])
+    (oxts_dir / "0000000002.txt").unlink()
+    with pytest.raises(DatasetError, match="2 OXTS files but 3 frames"):
+        load_clip(f"kitti:{tmp_path}")
+    video = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 16))
+    for i in range(5):
+        w.write(cv2.cvtColor(_img(16, 32, 40 * i), cv2.COLOR_RGB2BGR))
+    w.release()
+    v = load_clip(f"video:{video}")
+    assert v.frames.shape == (5, 16, 32, 3) and abs(int(v.frames[4, 8, 8, 0]) - 160) < 12
+    assert v.frames[0, 8, 8, 2] > 150  # RGB order
+    assert len(load_clip(f"frames:{img_dir}")) == 3
+    with pytest.raises(DatasetError, match="expected PREFIX:PATH"):
+        load_clip(f"nope:{tmp_path}")
+
+
+@pytest.mark.skipif(not CLIPS.is_dir(), reason="real clips not available (../shared/datasets/uniada-clips)")
+def test_real_clips_load():
+    ped = load_clip(f"carla100:{CLIPS / 'carla100/pedestrian'}")
+    assert ped.frames.shape == (18, 88, 200, 3) and set(ped.labels["command"]) <= {2, 3, 4, 5}
+    assert load_clip(f"udacity:{CLIPS / 'udacity/curve1'}").frames.shape == (15, 480, 640, 3)
+    dave = load_clip(f"dave:{CLIPS / 'dave/curve1'}")
+    assert dave.frames.shape == (34, 256, 455, 3) and dave.mask is not None and dave.mask.any(axis=(1, 2)).all()
+
+
+def test_coil_checkpoint_loads_strictly(tmp_path):
+    torch.manual_seed(0)
+    model = CoILModel(speed_head=True)
+    path = tmp_path / "ckpt.pth"
+    torch.save({"state_dict": model.state_dict(), "iteration": 1}, path)
+    loaded, units, label = load_victim(f"cilrs:{path}")
+    x, meas = torch.rand(2, 88, 200, 3) * 255, torch.tensor([[5.0, 2.0], [3.0, 4.0]])
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x, meas), model.eval()(x, meas))
+    assert units == COIL_UNITS and units.thresholds()["steer"] == (3.5, 14.0, 21.0, 28.0)
+    assert [t * 3.6 for t in units.thresholds()["acc"]] == pytest.approx([4.6, 13.8, 23.0, 32.2], abs=1e-3)
+    with pytest.raises(VictimError, match="not a coiltraine CILR checkpoint: .*unexpected keys \\['speed_branch"):
+        load_victim(f"cilr:{path}")
+    with pytest.raises(VictimError, match="no such checkpoint"):
+        load_victim(f"cilrs:{tmp_path / 'missing.pth'}")
+    _, _, label = load_victim("cilrs:random")
+    assert "UNTRAINED" in label
+
+
+def test_command_selects_the_branch():
+    torch.manual_seed(0)
+    m = CoILModel().eval()
+    x = torch.rand(1, 88, 200, 3) * 255
+    with torch.no_grad():
+        outs = [m(x, torch.tensor([[5.0, c]])) for c in (2, 3, 4, 5)]
+    assert len({tuple(o.flatten().tolist()) for o in outs}) == 4
+
+
+def test_offline_mode_end_to_end_on_untrained_cilrs(tmp_path, capsys, monkeypatch):
+    from uniada_sim.attacks.uniada import UniAda
+    from uniada_sim.cli import main
+
+    clip = tmp_path / "episode"
+    clip.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        _write(clip / f"CentralRGB_{i:05d}.png", rng.integers(0, 256, (88, 200, 3), dtype=np.uint8))
+        (clip / f"measurements_{i:05d}.json").write_text(json.dumps(
+            {"steer": 0.0, "throttle": 0.5, "brake": 0.0, "directions": 2.0,
+             "playerMeasurements": {"forwardSpeed": 4.0}}))
+    orig = UniAda.__init__
+    monkeypatch.setattr(UniAda, "__init__", lambda self, *a, **kw: orig(self, *a, **{**kw, "epochs": 1}))
+    out = tmp_path / "out"
+    assert main(["offline", "--dataset", f"carla100:{clip}", "--model", "cilrs:random", "--methods",
+                 "uniada,uniequal,fgsm", "--runs", "2", "--out-dir", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "UNTRAINED" in printed and "attacked frames/s" in printed
+    report = (out / "offline_report.md").read_text()
+    assert "UNTRAINED" in report and "| episode |" in report and (out / "sr_ladder.png").is_file()
+    assert len((out / "offline_results.csv").read_text().splitlines()) == 1 + 3 * 2

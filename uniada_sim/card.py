@@ -1,0 +1,64 @@
+"""Model cards: ``agents/<name>/README.md`` written from the agent's config and its evaluation."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def _rate(s, key):
+    lo, hi = s[f"{key}_ci"]
+    return f"{100 * s[f'{key}_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def write_card(folder: str | Path, evaluation: dict) -> Path:
+    folder = Path(folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    versions = json.loads((folder / "versions.json").read_text()) if (folder / "versions.json").exists() else {}
+    tc = cfg.get("train_config", {})
+    rows = []
+    for cond, s in evaluation["summary"].items():
+        rows.append(f"| {cond} | {s['episodes']} | {_rate(s, 'crash')} | {_rate(s, 'offroad')} | "
+                    f"{_rate(s, 'failure')} | {s['mean_distance_m']:.1f} | "
+                    f"{100 * s.get('distance_vs_expert', float('nan')):.1f}% | {s['lane_departures_per_km']:.2f} |")
+    text = f"""# {folder.name}
+
+A {cfg['arch']} end-to-end driving policy for the `{cfg['scenario']}` scenario: camera frame
+(uint8 {cfg['arch_kwargs']['height']}x{cfg['arch_kwargs']['width']}x3, fed as float pixel levels 0-255;
+normalisation inside the module) and speed (m/s) -> normalised (acceleration, steering) in [-1, 1],
+mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).
+
+* Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
+* Trained by behaviour cloning from the privileged expert: {tc.get('clean_episodes')} clean and
+  {tc.get('noisy_episodes')} DART episodes (executed-action noise std {tc.get('noise_std')}, frames labelled
+  with the clean expert action), then {tc.get('dagger_iters')} DAgger rounds of {tc.get('dagger_episodes')}
+  policy-driven episodes labelled by the expert; augmentation: brightness ±{tc.get('aug_brightness')} levels,
+  contrast ±{tc.get('aug_contrast')}, uniform / sign pixel noise up to ±{tc.get('aug_noise')} levels.
+  {cfg.get('frames_trained')} frames, {cfg.get('train_seconds')} s on the CPU. Exact config: `config.json`
+  (`train_config`); reproduce with `uniada-sim train --scenario {cfg['scenario']} --arch {cfg['arch']}
+  --out agents/{folder.name}` (seed {tc.get('seed')}).
+* Library versions: `versions.json` (torch {versions.get('torch', '?')}, highway-env {versions.get('highway-env', '?')}).
+
+## Evaluation
+
+`uniada-sim drive --agent {folder.name} --episodes {evaluation['episodes']}` — seeds {evaluation['seed']}..
+{evaluation['seed'] + evaluation['episodes'] - 1} (never used in training; training seeds are < 10000),
+the expert on the same seeds, and the agent with fresh uniform noise of ±{evaluation['noise_eps']:g} pixel
+levels on every frame. Rates with 95% Wilson intervals.
+
+| condition | episodes | crash | off-road | crash or off-road | distance m | vs expert | lane departures/km |
+|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+Raw numbers: `eval.json`.
+
+## Limits
+
+Trained and evaluated only in its own scenario file; the camera is highway-env's top-down render, so
+this is a test victim for adversarial-robustness research, not a driving stack.
+"""
+    path = folder / "README.md"
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path

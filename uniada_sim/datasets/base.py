@@ -1,0 +1,76 @@
+"""Shared pieces of the dataset loaders: the clip type, the registry, image decoding, ordering."""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+
+class DatasetError(ValueError):
+    """A dataset path is missing, malformed or inconsistent; the message names the file."""
+
+
+@dataclass
+class DataClip:
+    """Frames and whatever labels the format has, in the format's own units converted to SI.
+
+    frames: uint8 (N, H, W, 3) RGB. Optional per-frame arrays (N,):
+    steering_rad (positive = right), throttle [0, 1], brake [0, 1], acceleration_ms2,
+    speed_ms, command (CARLA: 2 follow, 3 left, 4 right, 5 straight), timestamps_s.
+    mask: optional (N, H, W) attack surface (1 = may be perturbed).
+    """
+    name: str
+    source: str
+    frames: np.ndarray
+    labels: dict[str, np.ndarray] = field(default_factory=dict)
+    names: list[str] = field(default_factory=list)
+    mask: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+
+LOADERS: dict[str, Callable[[Path], DataClip]] = {}
+
+
+def register(prefix: str):
+    def deco(fn):
+        LOADERS[prefix] = fn
+        return fn
+    return deco
+
+
+def natural_key(path: Path):
+    """Numeric-aware sort key: frame_2 < frame_10 (never directory order)."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"{path}: cannot decode image (missing, truncated or not an image)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # OpenCV decodes to BGR
+
+
+def stack_frames(paths: list[Path]) -> np.ndarray:
+    frames = [read_rgb(p) for p in paths]
+    shapes = {f.shape for f in frames}
+    if len(shapes) > 1:
+        raise DatasetError(f"{paths[0].parent}: frames have different sizes {sorted(shapes)}")
+    return np.stack(frames).astype(np.uint8)
+
+
+def image_files(folder: Path, pattern: str = "*") -> list[Path]:
+    exts = {".png", ".jpg", ".jpeg", ".bmp"}
+    files = [p for p in folder.glob(pattern) if p.suffix.lower() in exts]
+    return sorted(files, key=natural_key)
+
+
+def require_dir(path: Path, what: str) -> Path:
+    if not path.is_dir():
+        raise DatasetError(f"{path}: no such folder ({what})")
+    return path

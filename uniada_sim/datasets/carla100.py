@@ -1,0 +1,52 @@
+"""Carla100 / CoIL per-episode folders: ``CentralRGB_%05d.png`` + ``measurements_%05d.json``.
+
+Labels: ``steer`` [-1, 1] (CARLA's normalised wheel; the UniAda authors report x70 as degrees),
+``throttle`` and ``brake`` [0, 1], ``directions`` (2 follow lane, 3 left, 4 right, 5 straight),
+``playerMeasurements.forwardSpeed`` in m/s.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+
+CARLA_STEER_DEG = 70.0  # degrees per unit of CARLA steer, as in the UniAda authors' code
+
+
+@register("carla100")
+def load(path: Path) -> DataClip:
+    require_dir(path, "a Carla100 episode folder")
+    images = image_files(path, "CentralRGB_*")
+    if not images:
+        raise DatasetError(f"{path}: no CentralRGB_*.png frames")
+    rows = {k: [] for k in ("steer", "throttle", "brake", "command", "speed")}
+    for img in images:
+        idx = img.stem.split("_")[-1]
+        mpath = path / f"measurements_{idx}.json"
+        if not mpath.is_file():
+            raise DatasetError(f"{mpath}: missing measurements for frame {img.name}")
+        try:
+            m = json.loads(mpath.read_text())
+        except json.JSONDecodeError as err:
+            raise DatasetError(f"{mpath}: not valid JSON: {err}") from None
+        for key in ("steer", "throttle", "brake", "directions"):
+            if key not in m:
+                raise DatasetError(f"{mpath}: missing field {key!r}")
+        rows["steer"].append(float(m["steer"]))
+        rows["throttle"].append(float(m["throttle"]))
+        rows["brake"].append(float(m["brake"]))
+        rows["command"].append(int(m["directions"]))
+        rows["speed"].append(float(m.get("playerMeasurements", {}).get("forwardSpeed", 0.0)))
+    extra = sorted(set(p.name for p in path.glob("measurements_*.json")) -
+                   {f"measurements_{p.stem.split('_')[-1]}.json" for p in images})
+    if extra:
+        raise DatasetError(f"{path / extra[0]}: measurements without a frame ({len(extra)} such files); "
+                           "frame and label counts differ")
+    labels = {"steering_rad": np.radians(np.array(rows["steer"]) * CARLA_STEER_DEG),
+              "steer_raw": np.array(rows["steer"]), "throttle": np.array(rows["throttle"]),
+              "brake": np.array(rows["brake"]), "command": np.array(rows["command"]),
+              "speed_ms": np.array(rows["speed"])}
+    return DataClip(path.name, f"carla100:{path}", stack_frames(images), labels, [p.name for p in images])

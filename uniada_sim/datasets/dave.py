@@ -1,0 +1,53 @@
+"""Dave / SullyChen driving dataset: ``<index>.jpg`` frames, ``data.txt`` (``<index>.jpg <angle>``,
+angle in degrees, positive = right) and optionally ``coordinates.txt`` (frame index then four
+billboard corners x, y: top-left, top-right, bottom-left, bottom-right) as an attack surface.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+
+
+@register("dave")
+def load(path: Path) -> DataClip:
+    require_dir(path, "a Dave clip folder")
+    files = image_files(path)
+    if not files:
+        raise DatasetError(f"{path}: no frames")
+    frames = stack_frames(files)
+    labels = {}
+    data = path / "data.txt"
+    if data.is_file():
+        angles = {}
+        for k, line in enumerate(data.read_text().splitlines(), 1):
+            parts = line.replace(",", " ").split()
+            if not parts:
+                continue
+            if len(parts) < 2:
+                raise DatasetError(f"{data}:{k}: expected '<frame>.jpg <angle degrees>', got {line!r}")
+            try:
+                angles[Path(parts[0]).name] = float(parts[1])
+            except ValueError:
+                raise DatasetError(f"{data}:{k}: angle {parts[1]!r} is not a number") from None
+        missing = [f.name for f in files if f.name not in angles]
+        if missing:
+            raise DatasetError(f"{data}: no angle for {len(missing)} frame(s), e.g. {missing[0]}")
+        labels["steering_rad"] = np.radians([angles[f.name] for f in files])
+    mask = None
+    coords = path / "coordinates.txt"
+    if coords.is_file():
+        lines = [ln.split() for ln in coords.read_text().splitlines() if ln.strip()]
+        if len(lines) != len(files):
+            raise DatasetError(f"{coords}: {len(lines)} rows but {len(files)} frames")
+        h, w = frames.shape[1:3]
+        mask = np.zeros((len(files), h, w), np.uint8)
+        for i, row in enumerate(lines):
+            if len(row) != 9:
+                raise DatasetError(f"{coords}:{i + 1}: expected index and 8 corner coordinates, got {len(row)} values")
+            pts = np.array(row[1:], dtype=np.float64).reshape(4, 2)[[0, 1, 3, 2]]  # polygon order
+            cv2.fillPoly(mask[i], [np.round(pts).astype(np.int32)], 1)
+    return DataClip(path.name, f"dave:{path}", frames, labels, [f.name for f in files], mask)

@@ -1,0 +1,25 @@
+"""The project's own recordings: ``recording:PATH`` (episode 0) or ``recording:PATH#EPISODE``."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .base import DataClip, DatasetError, register
+
+
+@register("recording")
+def load(path: Path) -> DataClip:
+    from ..recording import Recording, RecordingError
+
+    episode = 0
+    if "#" in path.name:
+        name, _, ep = path.name.partition("#")
+        path, episode = path.with_name(name), int(ep)
+    try:
+        with Recording(path) as rec:
+            ep = rec.episode(episode)
+            frames, speeds, labels = ep.frames[()], ep.speeds, ep.labels
+    except (RecordingError, IndexError) as err:
+        raise DatasetError(str(err)) from None
+    return DataClip(f"{path.stem}#{episode}", f"recording:{path}#{episode}", frames,
+                    {"speed_ms": speeds.astype(float), "label_acc": labels[:, 0], "label_steer": labels[:, 1]},
+                    [str(i) for i in range(len(frames))])

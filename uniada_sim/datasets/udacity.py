@@ -1,0 +1,50 @@
+"""Udacity self-driving challenge 2: ``interpolated.csv`` + images, or a bare folder of frames named
+by nanosecond timestamp (ordered by timestamp).
+
+``interpolated.csv`` columns: index, timestamp (ns), width, height, frame_id, filename, angle (rad),
+torque, speed (m/s), lat, long, alt. Only ``center_camera`` rows are used when frame_id is present.
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+
+REQUIRED = ("timestamp", "filename", "angle", "speed")
+
+
+@register("udacity")
+def load(path: Path) -> DataClip:
+    require_dir(path, "a Udacity clip folder")
+    table = path / "interpolated.csv"
+    if table.is_file():
+        with open(table, newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
+            if missing:
+                raise DatasetError(f"{table}: missing columns {missing}; has {reader.fieldnames}")
+            rows = [r for r in reader if r.get("frame_id", "center_camera") == "center_camera"]
+        rows.sort(key=lambda r: int(r["timestamp"]))
+        files = [path / r["filename"] for r in rows]
+        for f in files:
+            if not f.is_file():
+                raise DatasetError(f"{f}: listed in {table.name} but missing")
+        labels = {"steering_rad": -np.array([float(r["angle"]) for r in rows]),  # Udacity: positive = left
+                  "speed_ms": np.array([float(r["speed"]) for r in rows]),
+                  "timestamps_s": np.array([int(r["timestamp"]) for r in rows]) * 1e-9}
+        return DataClip(path.name, f"udacity:{path}", stack_frames(files), labels, [f.name for f in files])
+    files = image_files(path)
+    if not files:
+        raise DatasetError(f"{path}: no interpolated.csv and no image frames")
+    try:
+        stamps = np.array([int(f.stem) for f in files])
+    except ValueError:
+        raise DatasetError(f"{path}: bare Udacity frames must be named <timestamp>.jpg; found "
+                           f"{next(f.name for f in files if not f.stem.isdigit())}") from None
+    order = np.argsort(stamps, kind="stable")
+    files = [files[i] for i in order]
+    return DataClip(path.name, f"udacity:{path}", stack_frames(files), {"timestamps_s": stamps[order] * 1e-9},
+                    [f.name for f in files])

@@ -1,0 +1,38 @@
+"""Any video file OpenCV reads (``video:``) and bare folders of frames (``frames:``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+
+
+@register("video")
+def load_video(path: Path) -> DataClip:
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such video file")
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+    cap.release()
+    if not frames:
+        raise DatasetError(f"{path}: OpenCV decoded no frames (unsupported codec or not a video)")
+    labels = {"timestamps_s": np.arange(len(frames)) / fps} if fps > 0 else {}
+    return DataClip(path.stem, f"video:{path}", np.stack(frames).astype(np.uint8), labels,
+                    [str(i) for i in range(len(frames))])
+
+
+@register("frames")
+def load_frames(path: Path) -> DataClip:
+    require_dir(path, "a folder of frames")
+    files = image_files(path)
+    if not files:
+        raise DatasetError(f"{path}: no image frames")
+    return DataClip(path.name, f"frames:{path}", stack_frames(files), {}, [f.name for f in files])

@@ -1,0 +1,245 @@
+"""Victims for offline replay: coiltraine's CILRS / CILR, and any TorchScript model.
+
+Every victim is a module ``(frames float (B, H, W, 3) RGB in [0, 255], meas (B,) or (B, 2)) -> (B, 2)``
+in the project's convention (column 0 acceleration-like, column 1 steering, both normalised to
+[-1, 1]), so the attack library and the metrics apply unchanged. ``meas[:, 0]`` is the speed in m/s,
+``meas[:, 1]`` (optional) the CARLA high-level command (2 follow, 3 left, 4 right, 5 straight).
+
+CILRS / CILR follow coiltraine's ``CoILICRA`` model with the CILRS configuration (module names
+``perception`` (ResNet34, fc -> 512), ``measurements``, ``join``, ``speed_branch``,
+``branches.branched_modules.<k>``, each fully connected block as ``layers.<i>.0``), so a
+coiltraine checkpoint — a ``.pth`` dict holding ``state_dict`` — loads with ``weights_only=True``
+and strict key checking. Preprocessing as coiltraine: frames resized to 88x200 and scaled to
+[0, 1], speed divided by 12 (``SPEED_FACTOR``), the branch chosen by the command.
+Outputs: steer [-1, 1] (x70 = degrees in the UniAda authors' reporting) and
+acceleration-like ``throttle - brake`` in [-1, 1] (x46 = km/h in their reporting), see
+:data:`COIL_UNITS`. CILR is the same network without the speed-prediction head.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .metrics import Units
+
+SPEED_FACTOR = 12.0
+COIL_INPUT_HW = (88, 200)
+#: 70 deg per steer unit; 46 km/h per throttle-brake unit, i.e. 46 / 3.6 m/s^2-equivalent per unit
+COIL_UNITS = Units(steer_deg=70.0, acc_ms2=46.0 / 3.6)
+
+
+class VictimError(ValueError):
+    """A victim checkpoint or model spec is missing, malformed or does not match its architecture."""
+
+
+class _FC(nn.Module):
+    """coiltraine's FC block: Linear + Dropout (+ ReLU except after the last layer of an end block)."""
+
+    def __init__(self, neurons, dropouts, end_layer):
+        super().__init__()
+        layers = []
+        for i in range(len(neurons) - 1):
+            parts = [nn.Linear(neurons[i], neurons[i + 1]), nn.Dropout(dropouts[i])]
+            if not (end_layer and i == len(neurons) - 2):
+                parts.append(nn.ReLU(inplace=True))
+            layers.append(nn.Sequential(*parts))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x):
+        return self.layers(x)
+
+
+class _Join(nn.Module):
+    def __init__(self, after_process):
+        super().__init__()
+        self.after_process = after_process
+
+    def forward(self, x, m):
+        return self.after_process(torch.cat((x, m), 1))
+
+
+class _Branching(nn.Module):
+    def __init__(self, modules):
+        super().__init__()
+        self.branched_modules = nn.ModuleList(modules)
+
+    def forward(self, x):
+        return [b(x) for b in self.branched_modules]
+
+
+class _Block(nn.Module):
+    def __init__(self, cin, cout, stride):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.downsample = None
+        if stride != 1 or cin != cout:
+            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x):
+        idt = x if self.downsample is None else self.downsample(x)
+        return self.relu(self.bn2(self.conv2(self.relu(self.bn1(self.conv1(x))))) + idt)
+
+
+class _ResNet34(nn.Module):
+    """ResNet34 as coiltraine lays it out for 88x200 inputs (avgpool 2 -> 3 x 512 = 1536 features)."""
+
+    def __init__(self, num_classes=512, layers=(3, 4, 6, 3)):
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        cin, stages = 64, []
+        for i, (w, n) in enumerate(zip((64, 128, 256, 512), layers)):
+            blocks = []
+            for j in range(n):
+                blocks.append(_Block(cin, w, 2 if (j == 0 and i > 0) else 1))
+                cin = w
+            stages.append(nn.Sequential(*blocks))
+        self.layer1, self.layer2, self.layer3, self.layer4 = stages
+        self.avgpool = nn.AvgPool2d(2)
+        self.fc = nn.Linear(1536, num_classes)
+
+    def forward(self, x):
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.fc(self.avgpool(x).flatten(1))
+
+
+class CoILModel(nn.Module):
+    """CILRS (``speed_head=True``) or CILR, with coiltraine's module names; see the module docstring."""
+
+    def __init__(self, speed_head: bool = True, default_command: int = 2, untrained: bool = False):
+        super().__init__()
+        self.frame_hw = None  # any frame size: resized to 88x200 inside
+        self.default_command = default_command
+        self.untrained = untrained
+        self.perception = _ResNet34(512)
+        self.measurements = _FC([1, 128, 128], [0.0, 0.0], False)
+        self.join = _Join(_FC([640, 512], [0.0], False))
+        if speed_head:
+            self.speed_branch = _FC([512, 256, 256, 1], [0.0, 0.0, 0.0], True)
+        self.branches = _Branching([_FC([512, 256, 256, 3], [0.0, 0.0, 0.0], True) for _ in range(4)])
+
+    def forward_coil(self, frames: torch.Tensor, meas: torch.Tensor):
+        """(steer, throttle, brake) of the selected branch, and the predicted speed [m/s] (or None)."""
+        x = frames.permute(0, 3, 1, 2) / 255.0
+        if tuple(x.shape[-2:]) != COIL_INPUT_HW:
+            x = F.interpolate(x, size=COIL_INPUT_HW, mode="bilinear", align_corners=False)
+        meas = meas.reshape(frames.shape[0], -1)
+        speed = meas[:, :1] / SPEED_FACTOR
+        cmd = meas[:, 1].long() if meas.shape[1] > 1 else torch.full((frames.shape[0],), self.default_command)
+        idx = (cmd - 2).clamp(0, 3)
+        f = self.perception(x)
+        j = self.join(f, self.measurements(speed))
+        outs = torch.stack(self.branches(j), 1)                      # (B, 4, 3)
+        sel = outs[torch.arange(outs.shape[0]), idx]
+        pred_speed = self.speed_branch(f).squeeze(1) * SPEED_FACTOR if hasattr(self, "speed_branch") else None
+        return sel, pred_speed
+
+    def forward(self, frames, meas):
+        sel, _ = self.forward_coil(frames, meas)
+        steer, throttle, brake = sel[:, 0], sel[:, 1], sel[:, 2]
+        return torch.stack([(throttle - brake).clamp(-1, 1), steer.clamp(-1, 1)], 1)
+
+
+class TorchScriptVictim(nn.Module):
+    """Any TorchScript model plus an output mapping into (acceleration-like, steering).
+
+    ``steer_index`` / ``acc_index``: output columns; ``steer_scale`` and ``acc_scale`` divide them into
+    [-1, 1] (for example a model giving radians with a +/-0.5 rad range: steer_scale 0.5).
+    ``input_hw`` resizes frames; ``pixel_scale`` multiplies pixels (1/255 for [0, 1] models);
+    ``speed_scale`` multiplies the speed input, or ``None`` for image-only models.
+    """
+
+    def __init__(self, path: str | Path, steer_index: int = 0, acc_index: int | None = 1, steer_scale: float = 1.0,
+                 acc_scale: float = 1.0, input_hw=None, pixel_scale: float = 1 / 255, speed_scale: float | None = None,
+                 channels_first: bool = True):
+        super().__init__()
+        try:
+            self.inner = torch.jit.load(str(path), map_location="cpu")
+        except (RuntimeError, ValueError, OSError) as err:
+            raise VictimError(f"{path}: not a TorchScript archive: {err}") from None
+        self.frame_hw = None
+        self.steer_index, self.acc_index = steer_index, acc_index
+        self.steer_scale, self.acc_scale = steer_scale, acc_scale
+        self.input_hw, self.pixel_scale, self.speed_scale = input_hw, pixel_scale, speed_scale
+        self.channels_first = channels_first
+
+    def forward(self, frames, meas):
+        x = frames * self.pixel_scale
+        x = x.permute(0, 3, 1, 2)
+        if self.input_hw is not None:
+            x = F.interpolate(x, size=tuple(self.input_hw), mode="bilinear", align_corners=False)
+        if not self.channels_first:
+            x = x.permute(0, 2, 3, 1)
+        if self.speed_scale is None:
+            out = self.inner(x)
+        else:
+            out = self.inner(x, meas.reshape(frames.shape[0], -1)[:, :1] * self.speed_scale)
+        if isinstance(out, (tuple, list)):
+            out = torch.cat([o.reshape(o.shape[0], -1) for o in out], 1)
+        steer = out[:, self.steer_index] / self.steer_scale
+        acc = out[:, self.acc_index] / self.acc_scale if self.acc_index is not None else torch.zeros_like(steer)
+        return torch.stack([acc, steer], 1)
+
+
+def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
+    """``cilrs:CHECKPOINT`` | ``cilr:CHECKPOINT`` | ``cilrs:random`` | ``torchscript:PATH[?k=v&...]``.
+
+    Returns (model in eval mode, units for reporting, a label; untrained models say so).
+    """
+    kind, _, rest = spec.partition(":")
+    if kind in ("cilrs", "cilr"):
+        if rest == "random":
+            torch.manual_seed(0)
+            model = CoILModel(speed_head=kind == "cilrs", untrained=True)
+            return model.eval(), COIL_UNITS, f"{kind.upper()} (UNTRAINED, random weights: numbers mean nothing)"
+        model = CoILModel(speed_head=kind == "cilrs")
+        path = Path(rest)
+        if not path.is_file():
+            raise VictimError(f"{path}: no such checkpoint")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # unpickling is refused for anything but tensors and containers
+            raise VictimError(f"{path}: cannot load with weights_only=True: {err}") from None
+        state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
+        if not isinstance(state, dict):
+            raise VictimError(f"{path}: expected a dict holding 'state_dict'")
+        state = {k.removeprefix("module."): v for k, v in state.items()}
+        expected = model.state_dict()
+        missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+        if missing or unexpected:
+            raise VictimError(f"{path}: not a coiltraine {kind.upper()} checkpoint: missing keys {missing[:4]}, "
+                              f"unexpected keys {unexpected[:4]}")
+        for k, v in expected.items():
+            if state[k].shape != v.shape:
+                raise VictimError(f"{path}: {k} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}")
+        model.load_state_dict(state, strict=True)
+        return model.eval(), COIL_UNITS, f"{kind.upper()} {path.name}"
+    if kind == "torchscript":
+        path, _, query = rest.partition("?")
+        kw = {}
+        for item in filter(None, query.split("&")):
+            k, _, v = item.partition("=")
+            if k in ("steer_index", "acc_index"):
+                kw[k] = None if v == "none" else int(v)
+            elif k in ("steer_scale", "acc_scale", "pixel_scale"):
+                kw[k] = float(v)
+            elif k == "speed_scale":
+                kw[k] = None if v == "none" else float(v)
+            elif k == "input_hw":
+                kw[k] = tuple(int(t) for t in v.split("x"))
+            else:
+                raise VictimError(f"{spec}: unknown option {k!r}")
+        model = TorchScriptVictim(path, **kw)
+        return model.eval(), Units(steer_deg=float(kw.get("steer_scale", 1.0)) * 57.29578, acc_ms2=1.0), \
+            f"TorchScript {Path(path).name}"
+    raise VictimError(f"model {spec!r}: expected cilrs:CHECKPOINT, cilr:CHECKPOINT, cilrs:random or torchscript:PATH")
