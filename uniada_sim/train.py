@@ -42,9 +42,12 @@ class TrainConfig:
     noisy_episodes: int = 30                 # DART episodes
     noise_std: tuple = (0.3, 0.15)            # executed-action noise std, normalised (acc, steer)
     epochs: int = 12                          # epochs on the demonstrations
-    dagger_iters: int = 3                     # DAgger rounds
+    dagger_iters: int = 5                     # DAgger rounds
     dagger_episodes: int = 10                 # policy-driven episodes per round
     dagger_epochs: int = 6                    # epochs after each round (on all data)
+    dagger_noise: float = 8.0                 # uniform pixel noise [levels] the policy sees while it drives
+                                              # in the later DAgger rounds (frames are stored clean)
+    dagger_noise_from: int = 4                # first DAgger round that drives with that noise
     batch_size: int = 64
     lr: float = 1e-3                          # Adam
     lr_final: float = 1e-4                    # cosine decay target within each fit
@@ -72,7 +75,7 @@ def _record(job):
     if kind == "expert":
         ep = run_episode(env, ExpertPolicy(ExpertConfig(noise_std=tuple(payload))), seed=seed)
     else:  # DAgger: the policy drives, the expert labels
-        arch, kwargs, state = payload
+        arch, kwargs, state, noise = payload
         model = build_model(arch, **kwargs)
         model.load_state_dict(state)
         model.eval()
@@ -81,13 +84,19 @@ def _record(job):
             name = "dagger"
 
             def reset(self, env_, seed_):
+                self.rng = np.random.default_rng([seed_, 3])
                 self.expert = ExpertDriver(env_, seed=seed_)
                 self.expert.reset()
 
             @torch.no_grad()
             def act(self, obs):
+                from .perturb import apply_perturbation, uniform_noise
+
                 label = self.expert.clean_action()
-                a = model(torch.as_tensor(obs["image"], dtype=torch.float32)[None],
+                frame = obs["image"]
+                if noise > 0:
+                    frame = apply_perturbation(frame, uniform_noise(frame.shape, noise, self.rng))
+                a = model(torch.as_tensor(frame, dtype=torch.float32)[None],
                           torch.tensor([float(obs["speed"][0])]))[0].numpy()
                 return a.astype(np.float32), label
 
@@ -251,7 +260,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
                 continue
         elif stage.startswith("dagger"):
             state = {kk: v.clone() for kk, v in model.state_dict().items()}
-            jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger", (cfg.arch, arch_kwargs, state))
+            jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger",
+                     (cfg.arch, arch_kwargs, state, cfg.dagger_noise if k >= cfg.dagger_noise_from else 0.0))
                     for i in range(cfg.dagger_episodes)]
             f, s, lab, fails = collect(jobs, cfg.workers, f"{stage} rollouts")
             log(f"{stage}: policy drove {len(jobs)} episodes, {fails} failed; +{len(f)} expert-labelled frames")

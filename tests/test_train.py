@@ -1,0 +1,42 @@
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from uniada_sim import train as train_mod
+from uniada_sim.train import TrainConfig, train
+
+
+def _cfg(short_toml, out):
+    return TrainConfig(scenario=str(short_toml), arch="pilotnet", out=str(out), seed=3, clean_episodes=1,
+                       noisy_episodes=1, epochs=2, dagger_iters=1, dagger_episodes=1, dagger_epochs=1,
+                       dagger_noise_from=1, batch_size=8, workers=1)
+
+
+def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
+    a = train(_cfg(short_toml, tmp_path / "a"), log=lambda *_: None)
+    b = train(_cfg(short_toml, tmp_path / "b"), log=lambda *_: None)
+    wa, wb = load_file(str(tmp_path / "a/model.safetensors")), load_file(str(tmp_path / "b/model.safetensors"))
+    assert a["frames"] == b["frames"] > 0
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)  # same seed -> identical weights on the CPU
+    assert [r["stage"] for r in a["log"] if "epoch" in r] == ["bc", "bc", "dagger1"]
+
+    calls = {"n": 0}
+    orig = train_mod.save_checkpoint
+
+    def interrupt_after_first(*args, **kw):
+        orig(*args, **kw)
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "save_checkpoint", interrupt_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(short_toml, tmp_path / "c"), log=lambda *_: None)
+    assert (tmp_path / "c/checkpoint.pt").is_file() and not (tmp_path / "c/model.safetensors").exists()
+    lines = []
+    train(_cfg(short_toml, tmp_path / "c"), resume=True, log=lines.append)
+    assert any("resuming" in ln and "stage bc epoch 1" in ln for ln in lines)
+    wc = load_file(str(tmp_path / "c/model.safetensors"))
+    assert all(torch.equal(wa[k], wc[k]) for k in wa)  # interrupted + resumed == uninterrupted
+    ckpt = torch.load(tmp_path / "c/checkpoint.pt", weights_only=True)  # tensors and plain types only
+    assert ckpt["stage"] == "dagger1"
