@@ -148,3 +148,9 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     lines = (out / "episodes.jsonl").read_text().splitlines()
     again = compare(**kw, backend="serial", out_dir=out)
     assert key(first) == key(again) and len((out / "episodes.jsonl").read_text().splitlines()) == len(lines)
+    # a changed perturbation file invalidates its rows (and only those)
+    save_perturbation(path, np.zeros((64, 128, 3), np.float32), {"method": "uniada", "universal": True, "eps": 2.0,
+                                                                 "agent": "victim",
+                                                                 "agent_weights_sha256": agent.weights_sha256})
+    compare(**kw, backend="serial", out_dir=out)
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == len(lines) + 2

@@ -59,7 +59,7 @@ def _episode(job: dict) -> dict:
                 * units.scale(o)) for o in ("steer", "acc")}
     ladder = units.thresholds()
     return {
-        "condition": cond.name, "seed": job["seed"], "steps": ep.steps,
+        "condition": cond.name, "seed": job["seed"], "key": job["key"], "steps": ep.steps,
         "crashed": bool(ep.crashed.any()), "offroad": bool(ep.offroad.any()), "failure": bool(fail.any()),
         "time_to_failure_s": None if first is None else (first + 1) / env.policy_frequency,
         "distance_m": ep.distance, "lane_departures": int(ep.lane_departure.sum()),
@@ -102,17 +102,28 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
             out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
             allow_transfer: bool = False) -> list[dict]:
     directions = directions or {"steer": 1, "acc": 1}
+    from .agents import load_agent
+    from .artifact import file_sha256
+
+    weights = load_agent(agent).weights_sha256
+
+    def key(c: Condition) -> str:
+        """What an episode's result depends on; finished rows are reused only when it matches."""
+        pert = file_sha256(c.perturbation) if c.perturbation else None
+        return json.dumps([weights, scenario, c.mode, pert, c.eps, directions, allow_transfer], sort_keys=True)
+
     done: dict[tuple, dict] = {}
     log = out_dir / "episodes.jsonl" if out_dir else None
     if log and log.is_file():
         for line in log.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
-                done[(r["condition"], r["seed"])] = r
-    jobs = [{"agent": agent, "scenario": scenario, "condition": asdict(c), "seed": seed + i,
+                done[(r["condition"], r.get("key"), r["seed"])] = r
+    keys = {c.name: key(c) for c in conditions}
+    jobs = [{"agent": agent, "scenario": scenario, "condition": asdict(c), "seed": seed + i, "key": keys[c.name],
              "units": asdict(units), "directions": directions, "allow_transfer": allow_transfer}
-            for c in conditions for i in range(episodes) if (c.name, seed + i) not in done]
-    rows = list(done.values())
+            for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
+    rows = [r for (name, k, _), r in done.items() if keys.get(name) == k]
     if log:
         log.parent.mkdir(parents=True, exist_ok=True)
     for row in run_jobs(jobs, backend, workers):
@@ -123,6 +134,7 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
     names = [c.name for c in conditions]
     keep = {(n, seed + i) for n in names for i in range(episodes)}
     rows = [r for r in rows if (r["condition"], r["seed"]) in keep]
+    rows = list({(r["condition"], r["seed"]): r for r in rows}.values())
     return sorted(rows, key=lambda r: (names.index(r["condition"]), r["seed"]))
 
 

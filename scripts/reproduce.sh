@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The commands that produced the shipped agents, recordings, perturbations and the numbers in the
+# closing notes. Each step is resumable (rerun the script after an interruption).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+A=${AGENT:-highway-pilotnet}
+EPS=${EPS:-2}
+
+# agents (BC + DART + DAgger) and their model cards
+[ -f agents/$A/model.safetensors ] || uniada-sim train --scenario "${A%%-*}" --arch "${A##*-}" --out agents/$A
+uniada-sim drive --agent $A --episodes 50 --card
+
+# the victim's own driving, recorded losslessly (seeds 60000.., unseen in training and evaluation)
+[ -f recordings/$A.h5 ] || uniada-sim drive --agent $A --episodes 3 --seed 60000 --conditions clean \
+    --record recordings/$A.h5
+
+# universal perturbations from the first 60 frames of episode 0
+for m in uniada uniequal; do
+  [ -f perturbations/$A-$m-eps$EPS.npz ] || uniada-sim attack --agent $A --recording recordings/$A.h5 \
+      --method $m --eps $EPS --out perturbations/$A-$m-eps$EPS.npz --plot runs/attack/$A-$m-eps$EPS.png
+done
+
+# offline tables (all methods x 5 runs)
+uniada-sim offline --agent $A --recording recordings/$A.h5 --methods all --runs 5 --eps $EPS \
+    --out-dir runs/offline/$A-eps$EPS
+
+# closed loop
+uniada-sim compare --agent $A --methods uniada,uniequal,fgsm-online,noise --eps $EPS --episodes 50
