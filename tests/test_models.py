@@ -140,7 +140,8 @@ def test_dagger_relabels_policy_states_with_the_expert(saved):
 
     folder, model = saved
     state = {k: v.clone() for k, v in model.state_dict().items()}
-    frames, speeds, labels, _, _ = _record(("highway", 3, "dagger", ("pilotnet", {"height": 64, "width": 128}, state)))
+    frames, speeds, labels, _, _ = _record(("highway", 3, "dagger", ("pilotnet", {"height": 64, "width": 128}, state, 0.0),
+                                                True))
     with torch.no_grad():
         policy = model(torch.as_tensor(frames, dtype=torch.float32), torch.as_tensor(speeds)).numpy()
     assert frames.shape[0] == labels.shape[0] > 0

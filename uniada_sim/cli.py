@@ -279,6 +279,8 @@ def _add_attack(sub) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the method's epochs (UniAda family, DeepBillboard)")
     p.add_argument("--grad-space", default=None, choices=["pixel", "unit"],
                    help="UniAda family: gradients w.r.t. [0,255] (paper, default) or [0,1] images (authors' code)")
+    p.add_argument("--lr", type=float, default=None, help="UniAda family: perturbation learning rate (paper: 0.2)")
+    p.add_argument("--lr-grad", type=float, default=None, help="UniAda: AWS learning rate (paper: 0.005)")
     p.add_argument("--out", type=Path, required=True, help="artifact .npz")
     p.add_argument("--plot", type=Path, default=None, help="PNG of the ME and AWS weight traces")
     add_rerun_args(p)
@@ -299,6 +301,10 @@ def cmd_attack(args) -> int:
         kw["epochs"] = args.epochs
     if args.grad_space is not None:
         kw["grad_space"] = args.grad_space
+    if args.lr is not None:
+        kw["lr"] = args.lr
+    if args.lr_grad is not None:
+        kw["lr_grad"] = args.lr_grad
     directions = {"steer": args.steer_direction, "acc": args.acc_direction}
     try:
         result, metrics = run_attack(agent.model, clip, args.method, args.eps, args.seed, units, args.device,
@@ -461,8 +467,8 @@ def _add_compare(sub) -> None:
     p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
     p.add_argument("--agent", default=DEFAULT_AGENT, help=f"victim agent (default: {DEFAULT_AGENT})")
     p.add_argument("--scenario", default=None, help="scenario (default: the agent's own)")
-    p.add_argument("--perturbation", type=Path, default=None,
-                   help="universal artifact .npz; its method joins --methods (default: shipped or generated)")
+    p.add_argument("--perturbation", type=Path, action="append", default=[],
+                   help="universal artifact .npz (repeatable); each joins the conditions as <file stem>")
     p.add_argument("--methods", default="uniada,noise",
                    help="comma list: universal methods (uniada, uniequal, single-steer, deepbillboard, ...), "
                         "fgsm-online, pa-online, noise (= noise-uniform), noise-sign; clean is always run")
@@ -495,17 +501,14 @@ def cmd_compare(args) -> int:
     units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     conditions = [Condition("clean", "clean", None, args.eps)]
-    given = None
-    if args.perturbation is not None:
+    for path in args.perturbation:
         try:
-            given = load_perturbation(args.perturbation)
-            check_artifact(given, agent.frame_shape, None if args.allow_transfer else agent, str(args.perturbation))
+            given = load_perturbation(path)
+            check_artifact(given, agent.frame_shape, None if args.allow_transfer else agent, str(path))
         except ArtifactError as err:
             raise SystemExit(f"uniada-sim compare: {err}") from None
-        name = given.metadata.get("method", "perturbation")
-        conditions.append(Condition(f"{name}@{given.metadata['eps']:g}", "universal", str(args.perturbation),
-                                    float(given.metadata["eps"])))
-        methods = [m for m in methods if m != name]
+        name = path.stem.removeprefix(f"{agent.name}-")
+        conditions.append(Condition(name, "universal", str(path), float(given.metadata["eps"])))
     for m in methods:
         if m in ONLINE:
             if m != "clean":

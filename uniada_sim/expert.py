@@ -36,6 +36,7 @@ class ExpertConfig:
     cruise_speed: float = 25.0      # [m/s] when the lane has no speed limit
     noise_std: float | tuple[float, float] = 0.0  # executed-action noise std, normalised (acc, steer)
     noise_prob: float = 1.0         # fraction of steps with noise
+    lane_changes: bool = True       # MOBIL lane changes; False = lane keeping + IDM car following
 
 
 class ExpertDriver:
@@ -59,7 +60,7 @@ class ExpertDriver:
     def reset(self) -> None:
         ego = self.env.ego
         self.brain = IDMVehicle(self.env.road, ego.position.copy(), ego.heading, ego.speed,
-                                target_lane_index=ego.lane_index)
+                                target_lane_index=ego.lane_index, enable_lane_change=self.config.lane_changes)
         self.brain.lane_index, self.brain.lane = ego.lane_index, ego.lane
         dest = getattr(self.env, "destination", None)
         if dest:

@@ -41,8 +41,9 @@ class TrainConfig:
     clean_episodes: int = 10                  # expert episodes without noise
     noisy_episodes: int = 30                 # DART episodes
     noise_std: tuple = (0.3, 0.15)            # executed-action noise std, normalised (acc, steer)
+    expert_lane_changes: bool = True          # teacher changes lanes (MOBIL); False: lane keeping + IDM
     epochs: int = 12                          # epochs on the demonstrations
-    dagger_iters: int = 5                     # DAgger rounds
+    dagger_iters: int = 3                     # DAgger rounds
     dagger_episodes: int = 10                 # policy-driven episodes per round
     dagger_epochs: int = 6                    # epochs after each round (on all data)
     dagger_noise: float = 8.0                 # uniform pixel noise [levels] the policy sees while it drives
@@ -65,7 +66,7 @@ class TrainConfig:
 
 def _record(job):
     """Worker: one episode (expert or policy-driven with expert labels); returns arrays."""
-    scenario, seed, kind, payload = job
+    scenario, seed, kind, payload, lane_changes = job
     torch.set_num_threads(1)
     from .env import CameraDrivingEnv
     from .expert import ExpertConfig, ExpertDriver
@@ -73,7 +74,8 @@ def _record(job):
 
     env = CameraDrivingEnv(scenario)
     if kind == "expert":
-        ep = run_episode(env, ExpertPolicy(ExpertConfig(noise_std=tuple(payload))), seed=seed)
+        ep = run_episode(env, ExpertPolicy(ExpertConfig(noise_std=tuple(payload), lane_changes=lane_changes)),
+                         seed=seed)
     else:  # DAgger: the policy drives, the expert labels
         arch, kwargs, state, noise = payload
         model = build_model(arch, **kwargs)
@@ -85,7 +87,7 @@ def _record(job):
 
             def reset(self, env_, seed_):
                 self.rng = np.random.default_rng([seed_, 3])
-                self.expert = ExpertDriver(env_, seed=seed_)
+                self.expert = ExpertDriver(env_, ExpertConfig(lane_changes=lane_changes), seed=seed_)
                 self.expert.reset()
 
             @torch.no_grad()
@@ -235,8 +237,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         d = torch.load(data_path, weights_only=True)
         data = (d["frames"], d["speeds"], d["labels"])
     else:
-        jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0)) for i in range(cfg.clean_episodes)]
-        jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std))
+        lc = cfg.expert_lane_changes
+        jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0), lc) for i in range(cfg.clean_episodes)]
+        jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std), lc)
                  for i in range(cfg.noisy_episodes)]
         f, s, lab, fails = collect(jobs, cfg.workers, "demonstrations")
         log(f"demonstrations: {len(f)} frames from {len(jobs)} episodes ({fails} ended in a failure)")
@@ -261,7 +264,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         elif stage.startswith("dagger"):
             state = {kk: v.clone() for kk, v in model.state_dict().items()}
             jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger",
-                     (cfg.arch, arch_kwargs, state, cfg.dagger_noise if k >= cfg.dagger_noise_from else 0.0))
+                     (cfg.arch, arch_kwargs, state, cfg.dagger_noise if k >= cfg.dagger_noise_from else 0.0),
+                     cfg.expert_lane_changes)
                     for i in range(cfg.dagger_episodes)]
             f, s, lab, fails = collect(jobs, cfg.workers, f"{stage} rollouts")
             log(f"{stage}: policy drove {len(jobs)} episodes, {fails} failed; +{len(f)} expert-labelled frames")
