@@ -29,7 +29,9 @@ normalisation inside the module) and speed (m/s) -> normalised (acceleration, st
 mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).
 
 * Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
-* Trained by behaviour cloning from the privileged expert: {tc.get('clean_episodes')} clean and
+* Teacher: the privileged expert (`uniada_sim/expert.py`), IDM speed control, lane-following steering,
+  collision shield{'' if tc.get('expert_lane_changes', True) else ', MOBIL lane changes switched off (lane keeping + car following: what a camera-only policy can imitate reliably)'}.
+* Trained by behaviour cloning from the teacher: {tc.get('clean_episodes')} clean and
   {tc.get('noisy_episodes')} DART episodes (executed-action noise std {tc.get('noise_std')}, frames labelled
   with the clean expert action), then {tc.get('dagger_iters')} DAgger rounds of {tc.get('dagger_episodes')}
   policy-driven episodes labelled by the expert; augmentation: brightness ±{tc.get('aug_brightness')} levels,
