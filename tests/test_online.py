@@ -88,9 +88,11 @@ def test_attacked_policy_uses_the_same_apply_function(artifact):
     assert np.array_equal(pol.perturbed(obs["image"], 20.0), wrapped["image"].astype(np.float32))
     for mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online"):
         p = AttackedPolicy(agent, mode, eps=3.0)
-        p.rng = np.random.default_rng(0)
+        p.reset(type("E", (), {"frame_shape": (64, 128, 3)})(), 0)
         d = p.perturbed(obs["image"], 20.0) - obs["image"]
         assert np.abs(d).max() <= 3 and np.abs(d).max() >= 1
+        attacked, clean = p.act(obs)  # act() runs under no_grad: online attackers must still work
+        assert attacked.shape == (2,) and np.isfinite(attacked).all()
     with torch.no_grad():
         pol.reset(type("E", (), {"frame_shape": (64, 128, 3)})(), 0)
         attacked, clean = pol.act(obs)

@@ -109,7 +109,8 @@ class AttackedPolicy:
         if self.mode == "noise-sign":
             return apply_perturbation(frame, self.eps * self.rng.choice([-1.0, 1.0], frame.shape),
                                       quantize=self.quantize)
-        res = self.attack.generate(frame[None], np.array([speed], np.float32))
+        with torch.enable_grad():  # act() runs under no_grad; the online attacker needs gradients
+            res = self.attack.generate(frame[None], np.array([speed], np.float32))
         return apply_perturbation(frame, res.tau[0], quantize=self.quantize)
 
     @torch.no_grad()
