@@ -6,10 +6,11 @@ Targets: crash rate <= 2%, off-road rate 0%.
 from __future__ import annotations
 
 import argparse
-import math
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+
+from uniada_sim.stats import wilson
 
 
 def one(args):
@@ -20,14 +21,6 @@ def one(args):
     env = CameraDrivingEnv(scenario)
     ep = run_episode(env, ExpertPolicy(), seed=seed)
     return scenario, bool(ep.crashed.any()), bool(ep.offroad.any()), ep.distance, ep.goal_reached, ep.steps
-
-
-def wilson(k, n, z=1.96):
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
 
 
 def main():

@@ -13,7 +13,6 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
 from scipy import stats
 
 from uniada_sim.agents import load_agent

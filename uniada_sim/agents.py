@@ -19,7 +19,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .models import build_model
+from .atomic import write_text
+from .models import build_model, state_dict_mismatch
 
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
 
@@ -47,9 +48,7 @@ def sha256(path: Path) -> str:
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def save_agent(folder: str | Path, model: torch.nn.Module, arch: str, arch_kwargs: dict, scenario: str,
@@ -119,15 +118,9 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
         state = load_file(str(weights))
     except Exception as err:  # safetensors raises its own error types
         raise AgentError(f"{weights}: not a readable safetensors file: {err}") from None
-    expected = model.state_dict()
-    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
-    if missing or unexpected:
-        raise AgentError(f"{weights}: does not match architecture {cfg['arch']!r}: missing keys {missing[:5]}, "
-                         f"unexpected keys {unexpected[:5]}")
-    for k, v in expected.items():
-        if state[k].shape != v.shape:
-            raise AgentError(f"{weights}: tensor {k!r} has shape {tuple(state[k].shape)}, architecture "
-                             f"{cfg['arch']!r} expects {tuple(v.shape)}")
+    problem = state_dict_mismatch(model, state)
+    if problem:
+        raise AgentError(f"{weights}: does not match architecture {cfg['arch']!r}: {problem}")
     model.load_state_dict(state, strict=True)
     model.to(device).eval()
     return Agent(folder.name, folder, cfg, model)

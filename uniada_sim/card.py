@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from .atomic import write_text
 
 
 def _rate(s, key):
@@ -59,8 +60,4 @@ Raw numbers: `eval.json`.
 Trained and evaluated only in its own scenario file; the camera is highway-env's top-down render, so
 this is a test victim for adversarial-robustness research, not a driving stack.
 """
-    path = folder / "README.md"
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return write_text(folder / "README.md", text)

@@ -182,11 +182,11 @@ def cmd_drive(args) -> int:
     if args.card:
         args.json = agent.folder / "eval.json"
     if args.json:
-        tmp = args.json.with_name(args.json.name + ".partial")
-        tmp.write_text(json.dumps({"agent": agent.name, "scenario": scenario, "seed": seed,
+        from .atomic import write_text
+
+        write_text(args.json, json.dumps({"agent": agent.name, "scenario": scenario, "seed": seed,
                                    "episodes": args.episodes, "noise_eps": args.noise,
                                    "summary": summary}, indent=2) + "\n")
-        os.replace(tmp, args.json)
     if args.card:
         from .card import write_card
 
@@ -436,7 +436,7 @@ ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-onlin
 def ensure_perturbation(agent, method: str, eps: float, seed: int = 0, log=print) -> Path:
     """The shipped artifact perturbations/<agent>-<method>-eps<eps>.npz, generated on the spot if missing
     (from 60 frames of the agent's own clean driving, seed 50000)."""
-    from .artifact import file_sha256, save_perturbation
+    from .artifact import save_perturbation
     from .config import load_scenario
     from .env import CameraDrivingEnv
     from .metrics import Units

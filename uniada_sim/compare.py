@@ -9,10 +9,8 @@ output folder; a rerun reuses them (resume).
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
-import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .atomic import write_csv, write_text
 from .metrics import OBJECTIVES, Units
 from .stats import mean_ci, wilson
 
@@ -232,12 +231,7 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
 def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, md_path, png = out_dir / "episodes.csv", out_dir / "report.md", out_dir / "failure_rates.png"
-    tmp = csv_path.with_name(csv_path.name + ".partial")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, csv_path)
+    write_csv(csv_path, rows)
     plot_rates(png, summary, "Closed-loop failures, paired seeds")
     sr_keys = sorted({k for s in summary.values() for k in s["online_sr"]})
     sr = ["| condition | " + " | ".join(k.replace("online_sr_", "") for k in sr_keys) + " |",
@@ -249,7 +243,5 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str) ->
           f"test on paired failures vs clean (↑ attacked-only failures, ↓ clean-only failures).\n\n"
           f"## Online success rate (share of steps with attacked − clean action beyond the threshold; "
           f"steer in deg, acc in m/s²)\n\n" + "\n".join(sr) + f"\n\n![failure rates]({png.name})\n")
-    tmp = md_path.with_name(md_path.name + ".partial")
-    tmp.write_text(md)
-    os.replace(tmp, md_path)
+    write_text(md_path, md)
     return [md_path, csv_path, png]

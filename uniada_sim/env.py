@@ -124,8 +124,8 @@ class CameraDrivingEnv(gym.Env):
 
     def _lane_state(self) -> tuple[float, bool]:
         ego = self.ego
-        _, lateral = ego.lane.local_coordinates(ego.position)
-        width = ego.lane.width_at(ego.lane.local_coordinates(ego.position)[0])
+        longitudinal, lateral = ego.lane.local_coordinates(ego.position)
+        width = ego.lane.width_at(longitudinal)
         return float(lateral), abs(lateral) > width / 2 - ego.WIDTH / 2
 
     def _lead(self) -> tuple[float, float]:

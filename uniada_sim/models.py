@@ -99,6 +99,18 @@ class CILRS(nn.Module):
         return self.forward_all(frames, speed)[0]
 
 
+def state_dict_mismatch(model: nn.Module, state: dict) -> str | None:
+    """Why ``state`` cannot load strictly into ``model`` (keys, then shapes), or None if it can."""
+    expected = model.state_dict()
+    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+    if missing or unexpected:
+        return f"missing keys {missing[:5]}, unexpected keys {unexpected[:5]}"
+    for k, v in expected.items():
+        if state[k].shape != v.shape:
+            return f"tensor {k!r} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}"
+    return None
+
+
 ARCHS: dict[str, type[nn.Module]] = {"pilotnet": PilotNet, "cilrs": CILRS}
 
 

@@ -8,16 +8,15 @@ clips), as the paper does.
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .atomic import write_csv, write_text
 from .attacks import ATTACKS, get_attack
 from .metrics import Units, attack_metrics
 
@@ -174,20 +173,13 @@ def _p(p: float) -> str:
 def write_outputs(out_dir: Path, rows: list[dict], tables: dict[str, str], header: str) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, md_path = out_dir / "offline_results.csv", out_dir / "offline_report.md"
-    tmp = csv_path.with_name(csv_path.name + ".partial")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, csv_path)
+    write_csv(csv_path, rows)
     md = (f"# Offline attack evaluation\n\n{header}\n\n## Mean error (mean ± std over runs)\n\n{tables['me']}\n\n"
           f"## Success rate (mean over clips and runs)\n\n{tables['sr']}\n\n"
           f"## UniAda vs UniEqual, two-sample t-test over runs\n\n{tables['ttest']}\n\n"
           f"![success-rate ladder](sr_ladder.png)\n\n"
           + ("![UniAda ME and AWS weights](aws_trace.png)\n" if (out_dir / "aws_trace.png").exists() else ""))
-    tmp = md_path.with_name(md_path.name + ".partial")
-    tmp.write_text(md)
-    os.replace(tmp, md_path)
+    write_text(md_path, md)
     return [csv_path, md_path]
 
 

@@ -82,7 +82,7 @@ class AttackedPolicy:
             check_artifact(perturbation, agent.frame_shape, None if allow_transfer else agent)
             eps = float(perturbation.metadata["eps"])
         self.agent, self.mode, self.eps, self.quantize = agent, mode, float(eps), quantize
-        self.tau = None if perturbation is None else torch.as_tensor(perturbation.tau)
+        self.tau = None if perturbation is None else perturbation.tau
         self.directions = directions or {"steer": 1, "acc": 1}
         self.name = mode
         self.attack = None
@@ -103,7 +103,7 @@ class AttackedPolicy:
         if self.mode == "clean":
             return frame.astype(np.float32)
         if self.mode == "universal":
-            return apply_perturbation(frame, self.tau.numpy(), quantize=self.quantize)
+            return apply_perturbation(frame, self.tau, quantize=self.quantize)
         if self.mode == "noise-uniform":
             return apply_perturbation(frame, self.rng.uniform(-self.eps, self.eps, frame.shape), quantize=self.quantize)
         if self.mode == "noise-sign":

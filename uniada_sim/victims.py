@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .metrics import Units
+from .models import BasicBlock, state_dict_mismatch
 
 SPEED_FACTOR = 12.0
 COIL_INPUT_HW = (88, 200)
@@ -70,23 +71,6 @@ class _Branching(nn.Module):
         return [b(x) for b in self.branched_modules]
 
 
-class _Block(nn.Module):
-    def __init__(self, cin, cout, stride):
-        super().__init__()
-        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(cout)
-        self.relu = nn.ReLU(inplace=True)
-        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(cout)
-        self.downsample = None
-        if stride != 1 or cin != cout:
-            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
-
-    def forward(self, x):
-        idt = x if self.downsample is None else self.downsample(x)
-        return self.relu(self.bn2(self.conv2(self.relu(self.bn1(self.conv1(x))))) + idt)
-
-
 class _ResNet34(nn.Module):
     """ResNet34 as coiltraine lays it out for 88x200 inputs (avgpool 2 -> 3 x 512 = 1536 features)."""
 
@@ -100,7 +84,7 @@ class _ResNet34(nn.Module):
         for i, (w, n) in enumerate(zip((64, 128, 256, 512), layers)):
             blocks = []
             for j in range(n):
-                blocks.append(_Block(cin, w, 2 if (j == 0 and i > 0) else 1))
+                blocks.append(BasicBlock(cin, w, 2 if (j == 0 and i > 0) else 1))
                 cin = w
             stages.append(nn.Sequential(*blocks))
         self.layer1, self.layer2, self.layer3, self.layer4 = stages
@@ -214,14 +198,9 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
         if not isinstance(state, dict):
             raise VictimError(f"{path}: expected a dict holding 'state_dict'")
         state = {k.removeprefix("module."): v for k, v in state.items()}
-        expected = model.state_dict()
-        missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
-        if missing or unexpected:
-            raise VictimError(f"{path}: not a coiltraine {kind.upper()} checkpoint: missing keys {missing[:4]}, "
-                              f"unexpected keys {unexpected[:4]}")
-        for k, v in expected.items():
-            if state[k].shape != v.shape:
-                raise VictimError(f"{path}: {k} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}")
+        problem = state_dict_mismatch(model, state)
+        if problem:
+            raise VictimError(f"{path}: not a coiltraine {kind.upper()} checkpoint: {problem}")
         model.load_state_dict(state, strict=True)
         return model.eval(), COIL_UNITS, f"{kind.upper()} {path.name}"
     if kind == "torchscript":
