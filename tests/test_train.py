@@ -34,7 +34,9 @@ def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
         train(_cfg(short_toml, tmp_path / "c"), log=lambda *_: None)
     assert (tmp_path / "c/checkpoint.pt").is_file() and not (tmp_path / "c/model.safetensors").exists()
     lines = []
-    train(_cfg(short_toml, tmp_path / "c"), resume=True, log=lines.append)
+    c = train(_cfg(short_toml, tmp_path / "c"), resume=True, log=lines.append)
+    # the training log survives the interruption: same rows (stage, epoch, loss) as the uninterrupted run
+    assert c["log"] == a["log"]
     assert any("resuming" in ln and "stage bc epoch 1" in ln for ln in lines)
     wc = load_file(str(tmp_path / "c/model.safetensors"))
     assert all(torch.equal(wa[k], wc[k]) for k in wa)  # interrupted + resumed == uninterrupted

@@ -234,7 +234,8 @@ def _attack_common(p, offline: bool = False) -> None:
                        help="PREFIX:PATH clip (carla100:, coil-h5:, udacity:, dave:, kitti:, video:, frames:, "
                             "recording:); repeatable")
         p.add_argument("--model", default=None,
-                       help="cilrs:CHECKPOINT | cilr:CHECKPOINT | cilrs:random (untrained) | torchscript:PATH?opts")
+                       help="cilrs:CHECKPOINT | cilr:CHECKPOINT | cilrs:random (untrained) | mt:CHECKPOINT[?crop=65,25] | "
+                            "mt:random (untrained MotionTransformer) | torchscript:PATH?opts")
     p.add_argument("--eps", type=float, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
     p.add_argument("--clips", type=int, default=1, help="number of clips: clip k = episode k (default: 1)")
     p.add_argument("--clip-len", type=int, default=60, help="frames per clip from the episode start (default: 60)")
@@ -364,7 +365,7 @@ def cmd_offline(args) -> int:
     t_start = time.perf_counter()
     if args.model or args.dataset:
         from .datasets import DatasetError
-        from .offline import dataset_clips, recording_clips
+        from .offline import bind_clips, dataset_clips, recording_clips
         from .victims import VictimError, load_victim
 
         if not args.model and not args.agent:
@@ -377,7 +378,8 @@ def cmd_offline(args) -> int:
                 model, label = agent_.model, agent_.name
             clips = dataset_clips(args.dataset, args.clip_len) if args.dataset else \
                 recording_clips(args.recording, args.clips, args.clip_len)
-        except (DatasetError, VictimError) as err:
+            clips = bind_clips(model, clips)
+        except (DatasetError, VictimError, ValueError) as err:
             raise SystemExit(f"uniada-sim offline: {err}") from None
         agent = type("Victim", (), {"model": model, "name": label, "weights_sha256": args.model or label})()
         print(f"victim: {label}")

@@ -39,6 +39,10 @@ class Units:
     """Scales from normalised model outputs to reported units."""
     steer_deg: float = 45.0      # degrees per normalised steering unit
     acc_ms2: float = 5.0         # m/s^2 per normalised acceleration unit
+    #: explicit SR thresholds in reported units (deg; m/s^2) instead of the fractions of the range,
+    #: for victims whose paper ladder is not a fraction of their output scale (MotionTransformer)
+    steer_ladder: tuple | None = None
+    acc_ladder: tuple | None = None
 
     @classmethod
     def from_ranges(cls, acceleration_range, steering_range) -> "Units":
@@ -47,8 +51,8 @@ class Units:
 
     def thresholds(self) -> dict[str, tuple[float, ...]]:
         """SR thresholds in reported units: degrees for steer, m/s^2 for acc."""
-        return {"steer": tuple(round(f * self.steer_deg, 4) for f in STEER_FRACTIONS),
-                "acc": tuple(round(f * self.acc_ms2, 4) for f in ACC_FRACTIONS)}
+        return {"steer": tuple(self.steer_ladder or (round(f * self.steer_deg, 4) for f in STEER_FRACTIONS)),
+                "acc": tuple(self.acc_ladder or (round(f * self.acc_ms2, 4) for f in ACC_FRACTIONS))}
 
     def scale(self, objective: str) -> float:
         return self.steer_deg if objective == "steer" else self.acc_ms2

@@ -64,6 +64,38 @@ class BasicBlock(nn.Module):
         return self.relu(self.bn2(self.conv2(out)) + idt)
 
 
+class ResNet(nn.Module):
+    """ResNet of basic blocks in the ImageNet layout, with torchvision's parameter names (``conv1``,
+    ``bn1``, ``layer1``..``layer4``, ``fc``), so third-party checkpoints load strictly.
+
+    ResNet18: ``layers=(2, 2, 2, 2)``; ResNet34: ``(3, 4, 6, 3)``. ``pool`` replaces the global average
+    pool (coiltraine pools 2x2 on 88x200 inputs, giving ``fc_in = 1536`` features).
+    """
+
+    def __init__(self, layers=(2, 2, 2, 2), num_classes: int = 1000, pool: nn.Module | None = None,
+                 fc_in: int = 512):
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        cin, stages = 64, []
+        for i, (w, n) in enumerate(zip((64, 128, 256, 512), layers)):
+            blocks = []
+            for j in range(n):
+                blocks.append(BasicBlock(cin, w, 2 if (j == 0 and i > 0) else 1))
+                cin = w
+            stages.append(nn.Sequential(*blocks))
+        self.layer1, self.layer2, self.layer3, self.layer4 = stages
+        self.avgpool = pool if pool is not None else nn.AdaptiveAvgPool2d(1)
+        self.fc = nn.Linear(fc_in, num_classes)
+
+    def forward(self, x):
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.fc(self.avgpool(x).flatten(1))
+
+
 class CILRS(nn.Module):
     """CILRS-style (Codevilla et al. 2019): ResNet perception, speed measurement input,
     action head and a speed-prediction head (the regulariser against inertia).

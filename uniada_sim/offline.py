@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +62,15 @@ def recording_clips(path: str | Path, n_clips: int = 1, clip_len: int = 60, firs
     if not clips:
         raise ValueError(f"{path}: no frames in episodes {first_episode}..{first_episode + n_clips - 1}")
     return clips
+
+
+def bind_clips(model, clips: list[Clip]) -> list[Clip]:
+    """Victims with per-frame side inputs computed from the clean clip (MotionTransformer's optical
+    flow) build them once here; their clips get the frame index as an extra measurement column."""
+    if not hasattr(model, "bind_clips"):
+        return clips
+    metas = model.bind_clips([(c.frames, c.speeds) for c in clips])
+    return [replace(c, speeds=m) for c, m in zip(clips, metas)]
 
 
 def run_attack(model, clip: Clip, method: str, eps: float, seed: int, units: Units, device: str = "cpu",

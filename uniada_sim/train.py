@@ -233,6 +233,15 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         g.set_state(ckpt["rng"])
         torch.set_rng_state(ckpt["torch_rng"])
         log(f"resuming from {ckpt_path}: stage {ckpt['stage']} epoch {ckpt['epoch']}")
+        # the log and time of the interrupted run (checkpoints of older runs: the agent's train_log.json)
+        if "log" in ckpt:
+            log_rows = json.loads(ckpt["log"])
+        elif (out / "train_log.json").is_file():
+            log_rows = json.loads((out / "train_log.json").read_text())
+        if "elapsed_s" in ckpt:
+            t0 -= float(ckpt["elapsed_s"])
+        elif (out / "config.json").is_file():
+            t0 -= float(json.loads((out / "config.json").read_text()).get("train_seconds", 0.0))
     if ckpt is not None and data_path.is_file():
         d = torch.load(data_path, weights_only=True)
         data = (d["frames"], d["speeds"], d["labels"])
@@ -276,7 +285,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
 
         def on_epoch(epoch, opt_, loss, stage=stage):
             log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss})
-            save_checkpoint(ckpt_path, model, opt_, g, stage, epoch)
+            save_checkpoint(ckpt_path, model, opt_, g, stage, epoch,
+                            extra={"log": json.dumps(log_rows), "elapsed_s": time.time() - t0})
 
         hist = fit(model, data, epochs, cfg, g, stage, on_epoch=on_epoch, start_epoch=start, opt=opt)
         if hist:

@@ -1,4 +1,5 @@
-"""Victims for offline replay: coiltraine's CILRS / CILR, and any TorchScript model.
+"""Victims for offline replay: coiltraine's CILRS / CILR, MotionTransformer (``motion_transformer.py``)
+and any TorchScript model.
 
 Every victim is a module ``(frames float (B, H, W, 3) RGB in [0, 255], meas (B,) or (B, 2)) -> (B, 2)``
 in the project's convention (column 0 acceleration-like, column 1 steering, both normalised to
@@ -24,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .metrics import Units
-from .models import BasicBlock, state_dict_mismatch
+from .models import ResNet, state_dict_mismatch
 
 SPEED_FACTOR = 12.0
 COIL_INPUT_HW = (88, 200)
@@ -71,32 +72,6 @@ class _Branching(nn.Module):
         return [b(x) for b in self.branched_modules]
 
 
-class _ResNet34(nn.Module):
-    """ResNet34 as coiltraine lays it out for 88x200 inputs (avgpool 2 -> 3 x 512 = 1536 features)."""
-
-    def __init__(self, num_classes=512, layers=(3, 4, 6, 3)):
-        super().__init__()
-        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
-        self.relu = nn.ReLU(inplace=True)
-        self.maxpool = nn.MaxPool2d(3, 2, 1)
-        cin, stages = 64, []
-        for i, (w, n) in enumerate(zip((64, 128, 256, 512), layers)):
-            blocks = []
-            for j in range(n):
-                blocks.append(BasicBlock(cin, w, 2 if (j == 0 and i > 0) else 1))
-                cin = w
-            stages.append(nn.Sequential(*blocks))
-        self.layer1, self.layer2, self.layer3, self.layer4 = stages
-        self.avgpool = nn.AvgPool2d(2)
-        self.fc = nn.Linear(1536, num_classes)
-
-    def forward(self, x):
-        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
-        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
-        return self.fc(self.avgpool(x).flatten(1))
-
-
 class CoILModel(nn.Module):
     """CILRS (``speed_head=True``) or CILR, with coiltraine's module names; see the module docstring."""
 
@@ -105,7 +80,7 @@ class CoILModel(nn.Module):
         self.frame_hw = None  # any frame size: resized to 88x200 inside
         self.default_command = default_command
         self.untrained = untrained
-        self.perception = _ResNet34(512)
+        self.perception = ResNet((3, 4, 6, 3), 512, pool=nn.AvgPool2d(2), fc_in=1536)  # coiltraine ResNet34
         self.measurements = _FC([1, 128, 128], [0.0, 0.0], False)
         self.join = _Join(_FC([640, 512], [0.0], False))
         if speed_head:
@@ -176,7 +151,8 @@ class TorchScriptVictim(nn.Module):
 
 
 def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
-    """``cilrs:CHECKPOINT`` | ``cilr:CHECKPOINT`` | ``cilrs:random`` | ``torchscript:PATH[?k=v&...]``.
+    """``cilrs:CHECKPOINT`` | ``cilr:CHECKPOINT`` | ``cilrs:random`` | ``mt:CHECKPOINT`` | ``mt:random``
+    | ``torchscript:PATH[?k=v&...]``.
 
     Returns (model in eval mode, units for reporting, a label; untrained models say so).
     """
@@ -188,21 +164,14 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
             return model.eval(), COIL_UNITS, f"{kind.upper()} (UNTRAINED, random weights: numbers mean nothing)"
         model = CoILModel(speed_head=kind == "cilrs")
         path = Path(rest)
-        if not path.is_file():
-            raise VictimError(f"{path}: no such checkpoint")
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # unpickling is refused for anything but tensors and containers
-            raise VictimError(f"{path}: cannot load with weights_only=True: {err}") from None
-        state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
-        if not isinstance(state, dict):
-            raise VictimError(f"{path}: expected a dict holding 'state_dict'")
-        state = {k.removeprefix("module."): v for k, v in state.items()}
+        state = _load_state(path, f"coiltraine {kind.upper()}")
         problem = state_dict_mismatch(model, state)
         if problem:
             raise VictimError(f"{path}: not a coiltraine {kind.upper()} checkpoint: {problem}")
         model.load_state_dict(state, strict=True)
         return model.eval(), COIL_UNITS, f"{kind.upper()} {path.name}"
+    if kind == "mt":
+        return _load_motion_transformer(spec, rest)
     if kind == "torchscript":
         path, _, query = rest.partition("?")
         kw = {}
@@ -221,4 +190,52 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
         model = TorchScriptVictim(path, **kw)
         return model.eval(), Units(steer_deg=float(kw.get("steer_scale", 1.0)) * 57.29578, acc_ms2=1.0), \
             f"TorchScript {Path(path).name}"
-    raise VictimError(f"model {spec!r}: expected cilrs:CHECKPOINT, cilr:CHECKPOINT, cilrs:random or torchscript:PATH")
+    raise VictimError(f"model {spec!r}: expected cilrs:CHECKPOINT, cilr:CHECKPOINT, cilrs:random, "
+                      "mt:CHECKPOINT, mt:random or torchscript:PATH")
+
+
+def _load_state(path: Path, what: str) -> dict:
+    """A state dict from ``path`` (bare, or under 'state_dict' / 'model_state_dict'), never unpickled."""
+    if not path.is_file():
+        raise VictimError(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # unpickling is refused for anything but tensors and containers
+        raise VictimError(f"{path}: cannot load with weights_only=True: {err}") from None
+    if isinstance(ckpt, dict):
+        for key in ("state_dict", "model_state_dict"):
+            if isinstance(ckpt.get(key), dict):
+                ckpt = ckpt[key]
+                break
+    if not isinstance(ckpt, dict) or not all(isinstance(v, torch.Tensor) for v in ckpt.values()):
+        raise VictimError(f"{path}: expected a {what} state dict (or a dict holding 'state_dict')")
+    return {k.removeprefix("module."): v for k, v in ckpt.items()}
+
+
+def _load_motion_transformer(spec: str, rest: str):
+    """``mt:CHECKPOINT[?crop=TOP,BOTTOM]`` or ``mt:random[?crop=...]``."""
+    from .motion_transformer import CROP_ROWS, MT_UNITS, MotionTransformerVictim
+
+    path, _, query = rest.partition("?")
+    crop = CROP_ROWS
+    for item in filter(None, query.split("&")):
+        k, _, v = item.partition("=")
+        if k != "crop":
+            raise VictimError(f"{spec}: unknown option {k!r}; expected crop=TOP,BOTTOM")
+        try:
+            crop = tuple(int(t) for t in v.split(","))
+        except ValueError:
+            crop = ()
+        if len(crop) != 2 or min(crop) < 0:
+            raise VictimError(f"{spec}: crop={v!r}: expected two non-negative row counts, e.g. crop=65,25")
+    if path == "random":
+        torch.manual_seed(0)
+        victim = MotionTransformerVictim(crop=crop, untrained=True)
+        return victim.eval(), MT_UNITS, "MotionTransformer (UNTRAINED, random weights: numbers mean nothing)"
+    victim = MotionTransformerVictim(crop=crop)
+    state = _load_state(Path(path), "MotionTransformer")
+    problem = state_dict_mismatch(victim.net, state)
+    if problem:
+        raise VictimError(f"{path}: not a MotionTransformer checkpoint: {problem}")
+    victim.net.load_state_dict(state, strict=True)
+    return victim.eval(), MT_UNITS, f"MotionTransformer {Path(path).name}"

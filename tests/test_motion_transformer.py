@@ -1,0 +1,148 @@
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from uniada_sim.motion_transformer import (MT_UNITS, MotionTransformer, MotionTransformerVictim,
+                                           optical_flow_images)
+from uniada_sim.offline import Clip, bind_clips, evaluate_offline
+from uniada_sim.victims import CoILModel, VictimError, load_victim
+
+
+def _texture(h=120, w=200, seed=0):
+    rng = np.random.default_rng(seed)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (7, 7), 2)
+    return cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX)
+
+
+def _moving_clip(axis, n=3, step=3):
+    base = _texture()
+    return np.stack([np.repeat(np.roll(base, step * i, axis=axis)[..., None], 3, -1) for i in range(n)])
+
+
+@pytest.fixture(scope="module")
+def victim():
+    torch.manual_seed(0)
+    return MotionTransformerVictim(crop=(0, 0), untrained=True).eval()
+
+
+def test_published_module_names_and_shapes():
+    sd = MotionTransformer().state_dict()
+    expected = {
+        "position_encoder.conv1.weight": (64, 3, 7, 7),
+        "position_encoder.layer4.1.bn2.running_var": (512,),
+        "motion_encoder.layer2.0.downsample.0.weight": (128, 64, 1, 1),
+        "motion_encoder.fc.weight": (1000, 512),
+        "position_embedder.weight": (512, 1000),
+        "encoder_layer.self_attn_motion.in_proj_weight": (1536, 512),
+        "transformer_encoder.layers.1.linear1_m.weight": (2048, 512),
+        "transformer_encoder.layers.0.norm2_m.bias": (512,),
+        "transformer_encoder.attention_linear.weight": (512, 1024),
+        "pos_encoder.pe": (5000, 1, 512),
+        "reduce_combined.weight": (64, 512),
+        "steering_predictor.weight": (1, 64),
+        "speed_predictor.bias": (1,),
+    }
+    for k, shape in expected.items():
+        assert tuple(sd[k].shape) == shape, k
+    assert not any(k.startswith(("net.", "_")) for k in sd)
+
+
+def test_single_token_equals_the_authors_five_repeats():
+    torch.manual_seed(1)
+    net = MotionTransformer().eval()
+    x, o = torch.randn(2, 1, 3, 224, 224), torch.randn(2, 1, 3, 224, 224)
+    with torch.no_grad():
+        a1, s1 = net(x, o)
+        a5, s5 = net(x.repeat(1, 5, 1, 1, 1), o.repeat(1, 5, 1, 1, 1))
+    torch.testing.assert_close(a5[:, -1], a1[:, 0], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(s5[:, -1], s1[:, 0], atol=1e-5, rtol=1e-4)
+    # and a real sequence is not the same thing (the causal attention mixes tokens)
+    with torch.no_grad():
+        a_mix, _ = net(torch.cat([torch.randn(2, 4, 3, 224, 224), x], 1), o.repeat(1, 5, 1, 1, 1))
+    assert not torch.allclose(a_mix[:, -1], a1[:, 0], atol=1e-4)
+
+
+def test_flow_images_encode_direction_as_hue():
+    right = optical_flow_images(_moving_clip(axis=1), crop=(0, 0))
+    down = optical_flow_images(_moving_clip(axis=0), crop=(0, 0))
+    assert right.shape == (3, 224, 224, 3) and right.dtype == np.uint8
+    r, g, b = right[1].reshape(-1, 3).mean(0)
+    assert r > 5 * max(g, b)                 # flow to the right: hue 0 (red)
+    r, g, b = down[1].reshape(-1, 3).mean(0)
+    assert g > r > b                          # flow downwards: hue 90 deg (yellow-green)
+    with pytest.raises(ValueError, match="80 rows high.*crop removes 65 \\+ 25.*crop=0,0"):
+        optical_flow_images(np.zeros((2, 80, 50, 3), np.uint8))
+
+
+def test_victim_gradients_reach_pixels_and_flow_stays_fixed(victim):
+    frames = _moving_clip(axis=1, n=4)
+    (meas,) = victim.bind_clips([(frames, np.full(4, 5.0, np.float32))])
+    assert meas.shape == (4, 2) and meas[:, -1].tolist() == [0, 1, 2, 3]
+    x = torch.as_tensor(frames).float().requires_grad_(True)
+    out = victim(x, torch.as_tensor(meas))
+    assert out.shape == (4, 2) and torch.isfinite(out).all()
+    out.sum().backward()
+    assert x.grad.abs().sum() > 0
+    # the flow of frame k is bound to its index: swapping indices changes the output
+    with torch.no_grad():
+        swapped = victim(x.detach(), torch.as_tensor(meas[[1, 0, 3, 2]]))
+    assert not torch.allclose(swapped, out.detach())
+
+
+def test_victim_errors():
+    v = MotionTransformerVictim(untrained=True).eval()
+    with pytest.raises(RuntimeError, match="call bind_clips"):
+        v(torch.zeros(1, 200, 200, 3), torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="80 rows high"):
+        v.bind_clips([(np.zeros((2, 80, 100, 3), np.uint8), np.zeros(2))])
+    v.bind_clips([(np.zeros((2, 120, 100, 3), np.uint8), np.zeros(2))])
+    with pytest.raises(IndexError, match="outside the 2 bound frames"):
+        v(torch.zeros(1, 120, 100, 3), torch.tensor([[0.0, 7.0]]))
+
+
+def test_checkpoint_loading(tmp_path):
+    torch.manual_seed(2)
+    net = MotionTransformer().eval()
+    bare, wrapped = tmp_path / "opticaltransformer.tar", tmp_path / "wrapped.pth"
+    torch.save(net.state_dict(), bare)
+    torch.save({"state_dict": {f"module.{k}": v for k, v in net.state_dict().items()}, "epoch": 3}, wrapped)
+    frames = _moving_clip(axis=1, n=2)
+    outs = []
+    for path in (bare, wrapped):
+        v, units, label = load_victim(f"mt:{path}?crop=0,0")
+        assert units == MT_UNITS and "MotionTransformer" in label and "UNTRAINED" not in label
+        (meas,) = v.bind_clips([(frames, np.zeros(2, np.float32))])
+        with torch.no_grad():
+            outs.append(v(torch.as_tensor(frames).float(), torch.as_tensor(meas)))
+    torch.testing.assert_close(outs[0], outs[1])
+    coil = tmp_path / "coil.pth"
+    torch.save({"state_dict": CoILModel().state_dict()}, coil)
+    with pytest.raises(VictimError, match="not a MotionTransformer checkpoint: missing keys"):
+        load_victim(f"mt:{coil}")
+    with pytest.raises(VictimError, match="no such checkpoint"):
+        load_victim(f"mt:{tmp_path / 'none.tar'}")
+    with pytest.raises(VictimError, match="crop='x': expected two non-negative row counts"):
+        load_victim("mt:random?crop=x")
+    with pytest.raises(VictimError, match="unknown option 'size'"):
+        load_victim("mt:random?size=3")
+    assert "UNTRAINED" in load_victim("mt:random")[2]
+
+
+def test_units_follow_the_authors_reporting():
+    assert MT_UNITS.steer_deg == 70.0
+    assert MT_UNITS.thresholds()["steer"] == (3.5, 14.0, 21.0, 28.0)
+    assert [t * 3.6 for t in MT_UNITS.thresholds()["acc"]] == pytest.approx([4.6, 13.8, 23.0, 32.2], abs=1e-4)
+    # a predicted-speed change of 1 (speed unit) is 1.609344 "km/h" in the authors' tables
+    assert (1 / 15) * MT_UNITS.acc_ms2 * 3.6 == pytest.approx(1.609344)
+
+
+def test_offline_evaluation_runs_on_motion_transformer(victim, tmp_path):
+    frames = _moving_clip(axis=1, n=3)
+    clips = bind_clips(victim, [Clip("moving", frames, np.full(3, 5.0, np.float32), "test")])
+    assert clips[0].speeds.shape == (3, 2)
+    rows = evaluate_offline(victim, clips, ["fgsm"], eps=2.0, runs=1, seed=0, units=MT_UNITS, log=lambda *_: None,
+                            results_path=tmp_path / "rows.jsonl")
+    assert len(rows) == 1 and rows[0]["clip"] == "moving"
+    assert np.isfinite(rows[0]["ME_steer_deg"]) and rows[0]["ME_steer_deg"] != 0.0
+    assert (tmp_path / "rows.jsonl").read_text().count("\n") == 1
