@@ -42,3 +42,21 @@ def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     assert all(torch.equal(wa[k], wc[k]) for k in wa)  # interrupted + resumed == uninterrupted
     ckpt = torch.load(tmp_path / "c/checkpoint.pt", weights_only=True)  # tensors and plain types only
     assert ckpt["stage"] == "dagger1"
+
+
+def test_card_train_command_reproduces_the_config():
+    import shlex
+    from dataclasses import asdict, fields
+
+    from uniada_sim.card import train_command
+    from uniada_sim.cli import build_parser
+    from uniada_sim.train import _jsonable
+
+    cfg = TrainConfig(scenario="racetrack", out="agents/racetrack-pilotnet", expert_lane_changes=False,
+                      dagger_iters=7, dagger_noise_from=99, noise_std=(0.2, 0.1), lr=5e-4)
+    stored = {"scenario": cfg.scenario, "arch": cfg.arch, "train_config": _jsonable(asdict(cfg))}
+    cmd = train_command(stored, "racetrack-pilotnet")
+    assert "--dagger-iters 7" in cmd and "--expert-lane-changes false" in cmd and "--epochs" not in cmd
+    args = build_parser().parse_args(shlex.split(cmd)[1:])
+    rebuilt = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
+    assert _jsonable(asdict(rebuilt)) == stored["train_config"]

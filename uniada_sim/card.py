@@ -12,6 +12,30 @@ def _rate(s, key):
     return f"{100 * s[f'{key}_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
+def train_command(cfg: dict, folder_name: str) -> str:
+    """The ``uniada-sim train`` command line that reproduces ``cfg['train_config']`` (non-defaults only)."""
+    from dataclasses import fields
+
+    from .train import TrainConfig
+
+    tc = cfg.get("train_config", {})
+    parts = [f"uniada-sim train --scenario {cfg['scenario']} --arch {cfg['arch']} --out agents/{folder_name}"]
+    for f in fields(TrainConfig):
+        if f.name in ("scenario", "arch", "out", "workers") or f.name not in tc:
+            continue
+        default = f.default if not callable(f.default_factory) else f.default_factory()
+        value = tc[f.name]
+        if isinstance(default, tuple):
+            default = list(default)
+        if value == default:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        shown = " ".join(map(str, value)) if isinstance(value, list) else str(value).lower() \
+            if isinstance(value, bool) else str(value)
+        parts.append(f"{flag} {shown}")
+    return " ".join(parts)
+
+
 def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
@@ -38,8 +62,7 @@ mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).
   policy-driven episodes labelled by the expert; augmentation: brightness ±{tc.get('aug_brightness')} levels,
   contrast ±{tc.get('aug_contrast')}, uniform / sign pixel noise up to ±{tc.get('aug_noise')} levels.
   {cfg.get('frames_trained')} frames, {cfg.get('train_seconds')} s on the CPU. Exact config: `config.json`
-  (`train_config`); reproduce with `uniada-sim train --scenario {cfg['scenario']} --arch {cfg['arch']}
-  --out agents/{folder.name}` (seed {tc.get('seed')}).
+  (`train_config`); reproduce with `{train_command(cfg, folder.name)}` (seed {tc.get('seed')}).
 * Library versions: `versions.json` (torch {versions.get('torch', '?')}, highway-env {versions.get('highway-env', '?')}).
 
 ## Evaluation
