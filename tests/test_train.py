@@ -9,7 +9,7 @@ from uniada_sim.train import TrainConfig, train
 def _cfg(short_toml, out):
     return TrainConfig(scenario=str(short_toml), arch="pilotnet", out=str(out), seed=3, clean_episodes=1,
                        noisy_episodes=1, epochs=2, dagger_iters=1, dagger_episodes=1, dagger_epochs=1,
-                       dagger_noise_from=1, batch_size=8, workers=1)
+                       dagger_noise_from=1, final_epochs=1, batch_size=8, workers=1)
 
 
 def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
@@ -18,7 +18,7 @@ def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     wa, wb = load_file(str(tmp_path / "a/model.safetensors")), load_file(str(tmp_path / "b/model.safetensors"))
     assert a["frames"] == b["frames"] > 0
     assert all(torch.equal(wa[k], wb[k]) for k in wa)  # same seed -> identical weights on the CPU
-    assert [r["stage"] for r in a["log"] if "epoch" in r] == ["bc", "bc", "dagger1"]
+    assert [r["stage"] for r in a["log"] if "epoch" in r] == ["bc", "bc", "dagger1", "final"]
 
     calls = {"n": 0}
     orig = train_mod.save_checkpoint
@@ -41,7 +41,7 @@ def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     wc = load_file(str(tmp_path / "c/model.safetensors"))
     assert all(torch.equal(wa[k], wc[k]) for k in wa)  # interrupted + resumed == uninterrupted
     ckpt = torch.load(tmp_path / "c/checkpoint.pt", weights_only=True)  # tensors and plain types only
-    assert ckpt["stage"] == "dagger1"
+    assert ckpt["stage"] == "final"
 
 
 def test_card_train_command_reproduces_the_config():

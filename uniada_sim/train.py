@@ -49,6 +49,7 @@ class TrainConfig:
     dagger_noise: float = 8.0                 # uniform pixel noise [levels] the policy sees while it drives
                                               # in the later DAgger rounds (frames are stored clean)
     dagger_noise_from: int = 4                # first DAgger round that drives with that noise
+    final_epochs: int = 0                     # a last fit on all aggregated data after the DAgger rounds
     batch_size: int = 64
     lr: float = 1e-3                          # Adam
     lr_final: float = 1e-4                    # cosine decay target within each fit
@@ -259,6 +260,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         _save_data(data_path, data)
 
     stages = [("bc", cfg.epochs)] + [(f"dagger{k + 1}", cfg.dagger_epochs) for k in range(cfg.dagger_iters)]
+    if cfg.final_epochs > 0:
+        stages.append(("final", cfg.final_epochs))
     done_stage = ckpt["stage"] if ckpt is not None else None
     done_epoch = ckpt["epoch"] if ckpt is not None else 0
     skipping = done_stage is not None
@@ -281,6 +284,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             log_rows.append({"stage": stage, "rollout_failures": fails, "episodes": len(jobs)})
             data = tuple(torch.cat([a, b]) for a, b in zip(data, (f, s, lab)))
             _save_data(data_path, data)
+            opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        elif stage == "final":
             opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
         def on_epoch(epoch, opt_, loss, stage=stage):
