@@ -4,10 +4,10 @@ Usage:
   python benchmarks/offline_full.py [--model cilrs:random] [--dataset carla100:PATH] [--runs 5]
                                     [--probe 0.02] [--full] [--device cpu]
 
-Every method runs once with its iteration count scaled by ``--probe`` (UniAda family: epochs,
-DeepBillboard: epochs, DeepManeuver: iterations; FGSM and PA always run in full); the full
-evaluation time is the probe time x (full / probe iterations) x runs, since the search cost is
-linear in its iterations. ``--full`` runs everything for real instead (for a GPU). The architecture,
+Every iterative method runs twice, with ``--probe`` and twice ``--probe`` of its iterations
+(UniAda family: epochs, DeepBillboard: epochs, DeepManeuver: iterations); the difference gives the
+cost per iteration, the rest the fixed cost (clean predictions, final evaluation), and a full run
+is fixed + default iterations x per-iteration. FGSM and PA always run in full. ``--full`` runs everything for real instead (for a GPU). The architecture,
 not the weights, sets the cost, so the untrained ``cilrs:random`` / ``mt:random`` victims time the
 paper's CILRS / MotionTransformer exactly.
 
@@ -69,25 +69,29 @@ def main() -> None:
           f"{len(clip.frames)} frames {clip.frames.shape[1]}x{clip.frames.shape[2]}, decoded and prepared "
           f"once in {t_load:.1f} s")
 
-    total, rows = 0.0, []
+    total = 0.0
     for method in ATTACKS:
         knob = KNOB.get(method)
-        kw, scale = {}, 1.0
-        if knob is not None and not args.full:
+
+        def timed(kw, runs=1):
+            attack = get_attack(method, model, eps=args.eps, seed=0, device=args.device, **kw)
+            t = time.perf_counter()
+            for _ in range(runs):
+                attack.generate(clip.frames, clip.speeds)
+            return (time.perf_counter() - t) / runs
+
+        if knob is None or args.full:
+            per_run, what = timed({}, args.runs if args.full else 1), "full run"
+        else:  # two probes separate the fixed cost (clean predictions, final evaluation) from the per-iteration cost
             name, full = knob
-            probe = max(1, math.ceil(full * args.probe))
-            kw[name], scale = probe, full / probe
-        attack = get_attack(method, model, eps=args.eps, seed=0, device=args.device, **kw)
-        runs = args.runs if args.full else 1
-        t = time.perf_counter()
-        for r in range(runs):
-            attack.generate(clip.frames, clip.speeds)
-        measured = (time.perf_counter() - t) / runs
-        full_s = measured * scale * args.runs
-        total += full_s
-        rows.append((method, kw, measured, full_s))
-        print(f"  {method:<14} {('ran ' + str(kw)) if kw else 'full run':<22} {measured:8.2f} s/run -> "
-              f"{full_s:9.1f} s for {args.runs} full runs", flush=True)
+            n1 = max(1, math.ceil(full * args.probe))
+            t1, t2 = timed({name: n1}), timed({name: 2 * n1})
+            per_iter = max(t2 - t1, 0.0) / n1
+            per_run = max(t1 - n1 * per_iter, 0.0) + full * per_iter
+            what = f"{name} {n1}: {t1:.2f} s, {2 * n1}: {t2:.2f} s"
+        total += per_run * args.runs
+        print(f"  {method:<14} {what:<34} {per_run:8.1f} s per full run -> {per_run * args.runs:8.1f} s "
+              f"for {args.runs} runs", flush=True)
     how = "measured" if args.full else "extrapolated from the probes"
     print(f"full evaluation, all {len(ATTACKS)} methods x {args.runs} runs on one clip: {total:.0f} s "
           f"= {total / 60:.1f} min ({how}) + {t_load:.1f} s loading")
