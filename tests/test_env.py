@@ -115,3 +115,25 @@ def test_action_mapping_roundtrip_and_units():
     np.testing.assert_allclose(to_normalised(phys, acc_r, steer_r), a)
     assert steering_scale_deg(steer_r) == pytest.approx(45.0)
     assert acceleration_scale(acc_r) == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_braking_stops_the_car_unless_reverse_is_allowed(reverse):
+    over = dict(SHORT, episode={"duration": 20}, action={"reverse": reverse})
+    env = CameraDrivingEnv("highway", overrides=over)
+    env.reset(seed=0)
+    speeds, executed = [], []
+    for _ in range(40):  # full brake for 8 s from ~25 m/s
+        _, _, term, trunc, info = env.step(np.array([-1.0, 0.0]))
+        speeds.append(info["speed"])
+        executed.append(info["action_physical"][0])
+        if term or trunc:
+            break
+    if reverse:
+        assert min(speeds) < -1.0                          # highway-env drives backwards
+        assert executed[-1] == pytest.approx(-5.0)
+    else:
+        assert min(speeds) >= -1e-6 and speeds[-1] == pytest.approx(0.0, abs=1e-6)
+        assert executed[0] == pytest.approx(-5.0)          # a full brake while moving fast
+        assert executed[-1] == pytest.approx(0.0, abs=1e-6)  # at a standstill the brake does nothing
+    env.close()

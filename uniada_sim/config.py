@@ -55,6 +55,8 @@ COMMON: dict[str, dict[str, Key]] = {
     "action": {
         "acceleration_range": Key("range", "acceleration for action -1 / +1 [m/s^2]", -20, 20),
         "steering_range": Key("range", "front-wheel angle for action -1 / +1 [rad]", -math.pi / 2, math.pi / 2),
+        "reverse": Key("bool", "a brake command may drive the ego backwards (false: braking stops it at most, "
+                               "as a car without reverse gear)"),
     },
     "camera": {
         "height": Key("int", "frame height [px]", 16, 1024),

@@ -19,7 +19,7 @@ import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
 from gymnasium import spaces
 
-from .actions import to_physical
+from .actions import to_normalised, to_physical
 from .camera import check_frame, ego_view, render_size
 from .config import Scenario, load_scenario
 
@@ -94,6 +94,7 @@ class CameraDrivingEnv(gym.Env):
         self.frame_shape = (cam["height"], cam["width"], 3)
         self.acceleration_range = tuple(sc["action"]["acceleration_range"])
         self.steering_range = tuple(sc["action"]["steering_range"])
+        self.reverse = bool(sc["action"]["reverse"])
         self.policy_frequency = sc["episode"]["policy_frequency"]
         self.max_steps = int(round(sc["episode"]["duration"] * self.policy_frequency))
         self.metadata = dict(self.metadata, render_fps=self.policy_frequency)
@@ -190,8 +191,17 @@ class CameraDrivingEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action {action!r}: expected 2 finite values [acceleration, steering] in [-1, 1]")
+        a = np.clip(a, -1.0, 1.0)
+        if not self.reverse:
+            # No reverse gear: a brake command decelerates at most to a standstill within this decision
+            # (highway-env's vehicle would otherwise drive backwards, down to -40 m/s).
+            phys = to_physical(a, self.acceleration_range, self.steering_range)
+            floor = -max(float(self.ego.speed), 0.0) * self.policy_frequency  # [m/s^2]
+            if phys[0] < floor:
+                phys[0] = floor
+                a = to_normalised(phys, self.acceleration_range, self.steering_range)
         before = np.array(self.ego.position)
-        _, _, goal, _, _ = self.base.step(np.clip(a, -1.0, 1.0))
+        _, _, goal, _, _ = self.base.step(a)
         self._steps += 1
         self._distance += float(np.linalg.norm(self.ego.position - before))
         obs = self._observe()
