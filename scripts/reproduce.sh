@@ -6,8 +6,15 @@ cd "$(dirname "$0")/.."
 A=${AGENT:-highway-pilotnet}
 EPS=${EPS:-2}
 
-# agents (BC + DART + DAgger) and their model cards
-[ -f agents/$A/model.safetensors ] || uniada-sim train --scenario "${A%%-*}" --arch "${A##*-}" --out agents/$A
+# agents (BC + DART + DAgger) and their model cards; the flags are those in each card and config.json
+case $A in
+  merge-pilotnet)     EXTRA="--dagger-iters 6 --dagger-noise-from 99" ;;
+  racetrack-pilotnet) EXTRA="--dagger-iters 7 --dagger-noise-from 99" ;;
+  *)                  EXTRA="" ;;
+esac
+# shellcheck disable=SC2086
+[ -f agents/$A/model.safetensors ] || uniada-sim train --scenario "${A%%-*}" --arch "${A##*-}" --out agents/$A \
+    --expert-lane-changes false $EXTRA
 uniada-sim drive --agent $A --episodes 50 --card
 
 # the victim's own driving, recorded losslessly (seeds 60000.., unseen in training and evaluation)
@@ -18,6 +25,13 @@ uniada-sim drive --agent $A --episodes 50 --card
 for m in uniada uniequal; do
   [ -f perturbations/$A-$m-eps$EPS.npz ] || uniada-sim attack --agent $A --recording recordings/$A.h5 \
       --method $m --eps $EPS --out perturbations/$A-$m-eps$EPS.npz --plot runs/attack/$A-$m-eps$EPS.png
+done
+
+# the same in the authors' convention (gradients w.r.t. [0, 1] images; AWS active)
+for m in uniada uniequal; do
+  [ -f perturbations/$A-$m-unitspace-eps$EPS.npz ] || uniada-sim attack --agent $A --recording recordings/$A.h5 \
+      --method $m --eps $EPS --grad-space unit --lr 0.00784 --lr-grad 0.4 \
+      --out perturbations/$A-$m-unitspace-eps$EPS.npz --plot runs/attack/$A-$m-unitspace-eps$EPS.png
 done
 
 # offline tables (all methods x 5 runs)
