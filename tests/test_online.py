@@ -156,3 +156,17 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
                                                                  "agent_weights_sha256": agent.weights_sha256})
     compare(**kw, backend="serial", out_dir=out)
     assert len((out / "episodes.jsonl").read_text().splitlines()) == len(lines) + 2
+
+
+def test_resume_is_invalidated_by_an_edited_scenario_file(artifact, short_toml, tmp_path):
+    agent, _, _ = artifact
+    kw = dict(agent=str(agent.folder), scenario=str(short_toml), conditions=[Condition("clean", "clean")],
+              episodes=1, seed=3, units=Units(steer_deg=8.59, acc_ms2=5.0), backend="serial",
+              out_dir=tmp_path / "cmp")
+    compare(**kw)
+    compare(**kw)
+    log = tmp_path / "cmp/episodes.jsonl"
+    assert len(log.read_text().splitlines()) == 1          # same file: the row is reused
+    short_toml.write_text(short_toml.read_text().replace("reverse = false", "reverse = true"))
+    compare(**kw)
+    assert len(log.read_text().splitlines()) == 2          # edited file: the episode is run again

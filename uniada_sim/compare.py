@@ -104,12 +104,17 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
     from .agents import load_agent
     from .artifact import file_sha256
 
+    from .config import load_scenario
+
     weights = load_agent(agent).weights_sha256
+    # the validated scenario values, not its name: editing envs/<scenario>.toml invalidates old rows
+    scenario_values = load_scenario(scenario).values
 
     def key(c: Condition) -> str:
         """What an episode's result depends on; finished rows are reused only when it matches."""
         pert = file_sha256(c.perturbation) if c.perturbation else None
-        return json.dumps([weights, scenario, c.mode, pert, c.eps, directions, allow_transfer], sort_keys=True)
+        return json.dumps([weights, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer],
+                          sort_keys=True)
 
     done: dict[tuple, dict] = {}
     log = out_dir / "episodes.jsonl" if out_dir else None
