@@ -32,10 +32,9 @@ from uniada_sim.offline import Clip, bind_clips, dataset_clips
 from uniada_sim.victims import load_victim
 
 CLIPS = Path(os.environ.get("UNIADA_CLIPS", Path(__file__).resolve().parents[2] / "shared/datasets/uniada-clips"))
-#: the iteration knob of each method and its default (None: always run in full)
-KNOB = {"uniada": ("epochs", 250), "uniequal": ("epochs", 250), "single-steer": ("epochs", 250),
-        "single-acc": ("epochs", 250), "deepbillboard": ("epochs", 50), "deepmaneuver": ("iterations", 400),
-        "fgsm": None, "pa": None}
+#: the iteration knob of each universal method (its default is read from the attack); others run in full
+KNOB = {"uniada": "epochs", "uniequal": "epochs", "single-steer": "epochs", "single-acc": "epochs",
+        "deepbillboard": "epochs", "deepmaneuver": "iterations"}
 
 
 def main() -> None:
@@ -83,7 +82,8 @@ def main() -> None:
         if knob is None or args.full:
             per_run, what = timed({}, args.runs if args.full else 1), "full run"
         else:  # two probes separate the fixed cost (clean predictions, final evaluation) from the per-iteration cost
-            name, full = knob
+            name = knob
+            full = getattr(get_attack(method, model, eps=args.eps, device=args.device), name)
             n1 = max(1, math.ceil(full * args.probe))
             t1, t2 = timed({name: n1}), timed({name: 2 * n1})
             per_iter = max(t2 - t1, 0.0) / n1

@@ -29,10 +29,11 @@ def train_command(cfg: dict, folder_name: str) -> str:
             default = list(default)
         if value == default:
             continue
-        flag = "--" + f.name.replace("_", "-")
-        shown = " ".join(map(str, value)) if isinstance(value, list) else str(value).lower() \
-            if isinstance(value, bool) else str(value)
-        parts.append(f"{flag} {shown}")
+        if isinstance(value, list):
+            value = " ".join(map(str, value))
+        elif isinstance(value, bool):
+            value = str(value).lower()
+        parts.append(f"--{f.name.replace('_', '-')} {value}")
     return " ".join(parts)
 
 

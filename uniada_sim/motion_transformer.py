@@ -136,6 +136,7 @@ class MotionTransformer(nn.Module):
 
 
 def _crop(frames, crop):
+    """Rows ``top:H - bottom`` of a (N, H, W, 3) array or tensor; refuses a crop that leaves nothing."""
     top, bottom = crop
     h = frames.shape[1]
     if top + bottom >= h:
@@ -149,12 +150,12 @@ def optical_flow_images(frames: np.ndarray, crop=CROP_ROWS, size=INPUT_HW) -> np
     cropped = _crop(np.asarray(frames), crop)
     grey = [cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY) for f in cropped]
     out = np.empty((len(grey), *size, 3), np.uint8)
-    hsv = np.zeros((*grey[0].shape, 3), np.uint8) if grey else None
+    hsv = np.zeros((*cropped.shape[1:3], 3), np.uint8)
+    hsv[..., 1] = 255
     for i, cur in enumerate(grey):  # Farneback is one pair at a time; done once per clip
         flow = cv2.calcOpticalFlowFarneback(grey[max(i - 1, 0)], cur, None, 0.5, 3, 15, 3, 5, 1.2, 0)
         mag, ang = cv2.cartToPolar(flow[..., 0], flow[..., 1])
         hsv[..., 0] = ang * 180 / np.pi / 2
-        hsv[..., 1] = 255
         hsv[..., 2] = cv2.normalize(mag, None, 0, 255, cv2.NORM_MINMAX)
         out[i] = cv2.resize(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), size[::-1], interpolation=cv2.INTER_LINEAR)
     return out
@@ -203,11 +204,7 @@ class MotionTransformerVictim(nn.Module):
 
     def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
         """float (B, H, W, 3) [0, 255] -> normalised (B, 3, 224, 224); differentiable."""
-        top, bottom = self.crop
-        h = frames.shape[1]
-        if top + bottom >= h:
-            _crop(frames, self.crop)  # raises the explanatory error
-        x = frames[:, top:h - bottom].permute(0, 3, 1, 2) / 255.0
+        x = _crop(frames, self.crop).permute(0, 3, 1, 2) / 255.0
         x = F.interpolate(x, size=INPUT_HW, mode="bilinear", align_corners=False)
         return self._normalise(x)
 

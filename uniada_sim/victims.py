@@ -173,25 +173,35 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
     if kind == "mt":
         return _load_motion_transformer(spec, rest)
     if kind == "torchscript":
-        path, _, query = rest.partition("?")
+        path, options = _split_options(spec, rest, ("steer_index", "acc_index", "steer_scale", "acc_scale",
+                                                     "pixel_scale", "speed_scale", "input_hw"))
         kw = {}
-        for item in filter(None, query.split("&")):
-            k, _, v = item.partition("=")
+        for k, v in options.items():
             if k in ("steer_index", "acc_index"):
                 kw[k] = None if v == "none" else int(v)
             elif k in ("steer_scale", "acc_scale", "pixel_scale"):
                 kw[k] = float(v)
             elif k == "speed_scale":
                 kw[k] = None if v == "none" else float(v)
-            elif k == "input_hw":
+            else:  # input_hw
                 kw[k] = tuple(int(t) for t in v.split("x"))
-            else:
-                raise VictimError(f"{spec}: unknown option {k!r}")
         model = TorchScriptVictim(path, **kw)
         return model.eval(), Units(steer_deg=float(kw.get("steer_scale", 1.0)) * 57.29578, acc_ms2=1.0), \
             f"TorchScript {Path(path).name}"
     raise VictimError(f"model {spec!r}: expected cilrs:CHECKPOINT, cilr:CHECKPOINT, cilrs:random, "
                       "mt:CHECKPOINT, mt:random or torchscript:PATH")
+
+
+def _split_options(spec: str, rest: str, allowed, hint: str = "") -> tuple[str, dict[str, str]]:
+    """``PATH?k=v&k2=v2`` -> (PATH, {k: v}); an option outside ``allowed`` is refused."""
+    path, _, query = rest.partition("?")
+    options = {}
+    for item in filter(None, query.split("&")):
+        k, _, v = item.partition("=")
+        if k not in allowed:
+            raise VictimError(f"{spec}: unknown option {k!r}{hint}")
+        options[k] = v
+    return path, options
 
 
 def _load_state(path: Path, what: str) -> dict:
@@ -216,12 +226,10 @@ def _load_motion_transformer(spec: str, rest: str):
     """``mt:CHECKPOINT[?crop=TOP,BOTTOM]`` or ``mt:random[?crop=...]``."""
     from .motion_transformer import CROP_ROWS, MT_UNITS, MotionTransformerVictim
 
-    path, _, query = rest.partition("?")
+    path, options = _split_options(spec, rest, ("crop",), hint="; expected crop=TOP,BOTTOM")
     crop = CROP_ROWS
-    for item in filter(None, query.split("&")):
-        k, _, v = item.partition("=")
-        if k != "crop":
-            raise VictimError(f"{spec}: unknown option {k!r}; expected crop=TOP,BOTTOM")
+    if "crop" in options:
+        v = options["crop"]
         try:
             crop = tuple(int(t) for t in v.split(","))
         except ValueError:
