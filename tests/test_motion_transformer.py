@@ -146,3 +146,17 @@ def test_offline_evaluation_runs_on_motion_transformer(victim, tmp_path):
     assert len(rows) == 1 and rows[0]["clip"] == "moving"
     assert np.isfinite(rows[0]["ME_steer_deg"]) and rows[0]["ME_steer_deg"] != 0.0
     assert (tmp_path / "rows.jsonl").read_text().count("\n") == 1
+
+
+def test_offline_report_says_the_second_objective_is_speed(tmp_path, capsys):
+    from uniada_sim.cli import main
+
+    clip = tmp_path / "frames"
+    clip.mkdir()
+    for i, f in enumerate(_moving_clip(axis=1, n=3)):
+        cv2.imwrite(str(clip / f"{i}.png"), f)
+    out = tmp_path / "out"
+    assert main(["offline", "--dataset", f"frames:{clip}", "--model", "mt:random?crop=0,0", "--methods", "fgsm",
+                 "--runs", "1", "--out-dir", str(out)]) == 0
+    report = (out / "offline_report.md").read_text()
+    assert "UNTRAINED" in report and "second objective is the predicted speed" in report

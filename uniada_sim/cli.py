@@ -420,7 +420,8 @@ def cmd_offline(args) -> int:
               f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
               f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.1f} attacked frames/s over all methods and runs), "
               f"seeds {args.seed}..{args.seed + args.runs - 1}. Steering in degrees (x{units.steer_deg:.2f} per "
-              f"normalised unit), acceleration in m/s² (x{units.acc_ms2:g}); km/h-style = m/s² x 3.6.")
+              f"normalised unit), acceleration in m/s² (x{units.acc_ms2:g}); km/h-style = m/s² x 3.6."
+              + (f" {units.note}" if units.note else ""))
     print(header)
     print(tables["me"])
     print(tables["sr"])

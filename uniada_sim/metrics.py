@@ -43,6 +43,7 @@ class Units:
     #: for victims whose paper ladder is not a fraction of their output scale (MotionTransformer)
     steer_ladder: tuple | None = None
     acc_ladder: tuple | None = None
+    note: str = ""               # how to read the figures, for victims whose outputs differ from (acc, steer)
 
     @classmethod
     def from_ranges(cls, acceleration_range, steering_range) -> "Units":

@@ -55,7 +55,10 @@ MPH_TO_KMH = 1.609344         # the authors report speed errors x 1.609344 (spee
 #: The SR ladder is the paper's: 3.5 / 14 / 21 / 28 deg and 4.6 / 13.8 / 23.0 / 32.2 km/h.
 MT_UNITS = Units(steer_deg=70.0, acc_ms2=SPEED_SCALE * MPH_TO_KMH / 3.6,
                  steer_ladder=(3.5, 14.0, 21.0, 28.0),
-                 acc_ladder=tuple(round(k / 3.6, 6) for k in (4.6, 13.8, 23.0, 32.2)))
+                 acc_ladder=tuple(round(k / 3.6, 6) for k in (4.6, 13.8, 23.0, 32.2)),
+                 note="MotionTransformer: the second objective is the predicted speed, not an acceleration; "
+                      "read its km/h figures (speed change x 1.609344, the authors' convention; the m/s² "
+                      "figures are those / 3.6). Steering: angle [rad] x 70, as the authors report it.")
 
 
 class _SinusoidTable(nn.Module):
