@@ -44,6 +44,54 @@ def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     assert ckpt["stage"] == "final"
 
 
+def test_weight_average_is_shipped_and_survives_resume(short_toml, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    cfg = replace(_cfg(short_toml, tmp_path / "a"), final_epochs=0, ema=0.9)
+    train(cfg, log=lambda *_: None)
+    shipped = load_file(str(tmp_path / "a/model.safetensors"))
+    ckpt = torch.load(tmp_path / "a/checkpoint.pt", weights_only=True)
+    raw, avg = ckpt["model"], ckpt["average"]
+    # what ships is the average, not the last step's weights
+    assert all(torch.equal(shipped[k], avg[k]) for k in shipped)
+    assert any(not torch.equal(shipped[k], raw[k]) for k in shipped)
+    assert int(avg["__steps__"]) > 0
+
+    calls = {"n": 0}
+    orig = train_mod.save_checkpoint
+
+    def interrupt_after_first(*args, **kw):
+        orig(*args, **kw)
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "save_checkpoint", interrupt_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        train(replace(cfg, out=str(tmp_path / "b")), log=lambda *_: None)
+    train(replace(cfg, out=str(tmp_path / "b")), resume=True, log=lambda *_: None)
+    resumed = load_file(str(tmp_path / "b/model.safetensors"))
+    assert all(torch.equal(shipped[k], resumed[k]) for k in shipped)  # the average resumes exactly
+
+
+def test_weight_average_follows_the_weights():
+    from uniada_sim.train import WeightAverage
+
+    lin = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        lin.weight.zero_()
+    avg = WeightAverage(lin, 0.5)
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+    avg.update(lin)  # warm-up decay min(0.5, 1/10) = 0.1: 0.1 * 0 + 0.9 * 1
+    assert torch.allclose(avg.state["weight"], torch.full((1, 2), 0.9))
+    for _ in range(30):
+        avg.update(lin)
+    assert torch.allclose(avg.state["weight"], torch.ones(1, 2))
+    with pytest.raises(ValueError, match=r"ema = 1.5: expected a decay in \(0, 1\)"):
+        WeightAverage(lin, 1.5)
+
+
 def test_card_train_command_reproduces_the_config():
     import shlex
     from dataclasses import asdict, fields

@@ -50,6 +50,8 @@ class TrainConfig:
                                               # in the later DAgger rounds (frames are stored clean)
     dagger_noise_from: int = 4                # first DAgger round that drives with that noise
     final_epochs: int = 0                     # a last fit on all aggregated data after the DAgger rounds
+    ema: float = 0.0                          # decay of an exponential moving average of the weights per step
+                                              # (0: off); the average drives the DAgger rounds and is shipped
     batch_size: int = 64
     lr: float = 1e-3                          # Adam
     lr_final: float = 1e-4                    # cosine decay target within each fit
@@ -152,6 +154,38 @@ def augment(x: torch.Tensor, cfg: TrainConfig, g: torch.Generator) -> torch.Tens
 
 # -- fitting ------------------------------------------------------------------
 
+class WeightAverage:
+    """Exponential moving average of a model's parameters (buffers are copied).
+
+    A behaviour-cloned policy's output jitters from frame to frame with the
+    last minibatches' noise; in closed loop that jitter becomes steering
+    oscillation. The average over the last ~1/(1 - decay) steps is a smoother
+    function of the frame. Warm-up: the decay is min(decay, (1 + t) / (10 + t)).
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float, state: dict | None = None):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"ema = {decay}: expected a decay in (0, 1), or 0 for no weight average")
+        self.decay = decay
+        self.steps = 0
+        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if state is not None:
+            self.steps = int(state.pop("__steps__"))
+            self.state = state
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        for k, v in model.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.state[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                self.state[k].copy_(v)
+        self.steps += 1
+
+    def state_dict(self) -> dict:
+        return {**{k: v.clone() for k, v in self.state.items()}, "__steps__": torch.tensor(self.steps)}
+
 def loss_fn(model, frames, speeds, labels, cfg: TrainConfig):
     w = torch.tensor([1.0, cfg.steer_weight])
     if hasattr(model, "forward_all"):
@@ -164,7 +198,7 @@ def loss_fn(model, frames, speeds, labels, cfg: TrainConfig):
 
 
 def fit(model, data, epochs: int, cfg: TrainConfig, g: torch.Generator, desc: str, on_epoch=None,
-        start_epoch: int = 0, opt=None):
+        start_epoch: int = 0, opt=None, average: WeightAverage | None = None):
     frames, speeds, labels = data
     opt = opt or torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = frames.shape[0]
@@ -184,6 +218,8 @@ def fit(model, data, epochs: int, cfg: TrainConfig, g: torch.Generator, desc: st
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if average is not None:
+                average.update(model)
             total += act_loss.item() * len(idx)
         history.append(total / n)
         if on_epoch:
@@ -224,6 +260,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     arch_kwargs = {"height": h, "width": w}
     model = build_model(cfg.arch, **arch_kwargs)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    average = WeightAverage(model, cfg.ema) if cfg.ema != 0 else None
     t0 = time.time()
     log_rows: list[dict] = []
 
@@ -233,6 +270,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         opt.load_state_dict(ckpt["opt"])
         g.set_state(ckpt["rng"])
         torch.set_rng_state(ckpt["torch_rng"])
+        if average is not None:
+            average = WeightAverage(model, cfg.ema, state=dict(ckpt["average"]))
         log(f"resuming from {ckpt_path}: stage {ckpt['stage']} epoch {ckpt['epoch']}")
         # the log and time of the interrupted run (checkpoints of older runs: the agent's train_log.json)
         if "log" in ckpt:
@@ -274,7 +313,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             if start >= epochs:
                 continue
         elif stage.startswith("dagger"):
-            state = {kk: v.clone() for kk, v in model.state_dict().items()}
+            state = shipped_state(model, average)
             jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger",
                      (cfg.arch, arch_kwargs, state, cfg.dagger_noise if k >= cfg.dagger_noise_from else 0.0),
                      cfg.expert_lane_changes)
@@ -290,13 +329,17 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
 
         def on_epoch(epoch, opt_, loss, stage=stage):
             log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss})
-            save_checkpoint(ckpt_path, model, opt_, g, stage, epoch,
-                            extra={"log": json.dumps(log_rows), "elapsed_s": time.time() - t0})
+            extra = {"log": json.dumps(log_rows), "elapsed_s": time.time() - t0}
+            if average is not None:
+                extra["average"] = average.state_dict()
+            save_checkpoint(ckpt_path, model, opt_, g, stage, epoch, extra=extra)
 
-        hist = fit(model, data, epochs, cfg, g, stage, on_epoch=on_epoch, start_epoch=start, opt=opt)
+        hist = fit(model, data, epochs, cfg, g, stage, on_epoch=on_epoch, start_epoch=start, opt=opt,
+                   average=average)
         if hist:
             log(f"{stage}: train loss {hist[0]:.4f} -> {hist[-1]:.4f} on {len(data[0])} frames")
 
+    model.load_state_dict(shipped_state(model, average))
     model.eval()
     save_agent(out, model, cfg.arch, arch_kwargs, cfg.scenario,
                extra={"train_config": _jsonable(asdict(cfg)), "frames_trained": int(len(data[0])),
@@ -304,6 +347,13 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     (out / "versions.json").write_text(json.dumps(package_versions(), indent=2) + "\n")
     (out / "train_log.json").write_text(json.dumps(log_rows, indent=1) + "\n")
     return {"frames": int(len(data[0])), "log": log_rows}
+
+
+def shipped_state(model, average: WeightAverage | None) -> dict:
+    """The weights that drive (DAgger rollouts) and ship: the average when there is one."""
+    if average is None:
+        return {k: v.clone() for k, v in model.state_dict().items()}
+    return {k: v.clone() for k, v in average.state.items()}
 
 
 def _save_data(path: Path, data) -> None:
