@@ -74,6 +74,52 @@ def test_weight_average_is_shipped_and_survives_resume(short_toml, tmp_path, mon
     assert all(torch.equal(shipped[k], resumed[k]) for k in shipped)  # the average resumes exactly
 
 
+def test_validation_selects_the_stage_with_fewest_failures(short_toml, tmp_path, monkeypatch):
+    import json
+    from dataclasses import replace
+
+    # validation outcomes by stage: bc 2 failures, dagger1 0, final 1 -> dagger1's weights ship
+    outcomes = {"bc": 2, "dagger1": 0, "final": 1}
+    seen = []
+
+    def fake_validate(cfg, arch_kwargs, state):
+        stage = list(outcomes)[len(seen)]
+        seen.append({k: v.clone() for k, v in state.items()})
+        return outcomes[stage]
+
+    monkeypatch.setattr(train_mod, "validate", fake_validate)
+    cfg = replace(_cfg(short_toml, tmp_path / "a"), select_episodes=3)
+    lines = []
+    train(cfg, log=lines.append)
+    shipped = load_file(str(tmp_path / "a/model.safetensors"))
+    assert len(seen) == 3
+    assert all(torch.equal(shipped[k], seen[1][k]) for k in shipped)
+    assert any(not torch.equal(shipped[k], seen[2][k]) for k in shipped)
+    assert any("shipping the weights after dagger1 (0 of 3" in ln for ln in lines)
+    stored = json.loads((tmp_path / "a/config.json").read_text())
+    assert [(r["stage"], r["validation_failures"]) for r in stored["selection"]] == list(outcomes.items())
+
+    # interrupted right after bc's validation: resuming neither repeats nor skips a validation
+    seen.clear()
+    calls = {"n": 0}
+    orig = train_mod.save_checkpoint
+
+    def interrupt_after_bc_validation(*args, **kw):
+        orig(*args, **kw)
+        calls["n"] += 1
+        if calls["n"] == cfg.epochs + 1:  # two epoch checkpoints, then the one after validation
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "save_checkpoint", interrupt_after_bc_validation)
+    with pytest.raises(KeyboardInterrupt):
+        train(replace(cfg, out=str(tmp_path / "b")), log=lambda *_: None)
+    assert len(seen) == 1
+    train(replace(cfg, out=str(tmp_path / "b")), resume=True, log=lambda *_: None)
+    assert len(seen) == 3
+    resumed = load_file(str(tmp_path / "b/model.safetensors"))
+    assert all(torch.equal(shipped[k], resumed[k]) for k in shipped)
+
+
 def test_weight_average_follows_the_weights():
     from uniada_sim.train import WeightAverage
 

@@ -52,6 +52,9 @@ class TrainConfig:
     final_epochs: int = 0                     # a last fit on all aggregated data after the DAgger rounds
     ema: float = 0.0                          # decay of an exponential moving average of the weights per step
                                               # (0: off); the average drives the DAgger rounds and is shipped
+    select_episodes: int = 0                  # >0: after each stage the policy drives this many validation
+                                              # episodes; the stage with the fewest failures ships
+    select_seed: int = 50000                  # first validation seed (same seeds every stage; evaluation >= 100000)
     batch_size: int = 64
     lr: float = 1e-3                          # Adam
     lr_final: float = 1e-4                    # cosine decay target within each fit
@@ -263,6 +266,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     average = WeightAverage(model, cfg.ema) if cfg.ema != 0 else None
     t0 = time.time()
     log_rows: list[dict] = []
+    selection: list[dict] = []  # per stage: validation failures (select_episodes > 0)
+    best = None                 # the weights of the best stage so far
 
     ckpt = load_checkpoint(ckpt_path) if resume and ckpt_path.is_file() else None
     if ckpt is not None:
@@ -272,6 +277,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         torch.set_rng_state(ckpt["torch_rng"])
         if average is not None:
             average = WeightAverage(model, cfg.ema, state=dict(ckpt["average"]))
+        selection = json.loads(ckpt.get("selection", "[]"))
+        best = ckpt.get("best")
         log(f"resuming from {ckpt_path}: stage {ckpt['stage']} epoch {ckpt['epoch']}")
         # the log and time of the interrupted run (checkpoints of older runs: the agent's train_log.json)
         if "log" in ckpt:
@@ -310,8 +317,6 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         start = 0
         if skipping:
             skipping, start = False, done_epoch
-            if start >= epochs:
-                continue
         elif stage.startswith("dagger"):
             state = shipped_state(model, average)
             jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger",
@@ -327,26 +332,54 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         elif stage == "final":
             opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
-        def on_epoch(epoch, opt_, loss, stage=stage):
-            log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss})
-            extra = {"log": json.dumps(log_rows), "elapsed_s": time.time() - t0}
+        def checkpoint(epoch, opt_, stage=stage):
+            extra = {"log": json.dumps(log_rows), "elapsed_s": time.time() - t0, "selection": json.dumps(selection)}
             if average is not None:
                 extra["average"] = average.state_dict()
+            if best is not None:
+                extra["best"] = best
             save_checkpoint(ckpt_path, model, opt_, g, stage, epoch, extra=extra)
+
+        def on_epoch(epoch, opt_, loss, stage=stage):
+            log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss})
+            checkpoint(epoch, opt_)
 
         hist = fit(model, data, epochs, cfg, g, stage, on_epoch=on_epoch, start_epoch=start, opt=opt,
                    average=average)
         if hist:
             log(f"{stage}: train loss {hist[0]:.4f} -> {hist[-1]:.4f} on {len(data[0])} frames")
+        if cfg.select_episodes > 0 and stage not in {r["stage"] for r in selection}:
+            state = shipped_state(model, average)
+            fails = validate(cfg, arch_kwargs, state)
+            selection.append({"stage": stage, "validation_failures": fails, "episodes": cfg.select_episodes})
+            log(f"{stage}: validation {fails} of {cfg.select_episodes} episodes failed"
+                f" (seeds {cfg.select_seed}-{cfg.select_seed + cfg.select_episodes - 1})")
+            if fails <= min(r["validation_failures"] for r in selection):  # ties: the later stage (more data)
+                best = state
+            checkpoint(epochs, opt)
 
-    model.load_state_dict(shipped_state(model, average))
+    if best is not None:
+        chosen = min(reversed(selection), key=lambda r: r["validation_failures"])
+        log(f"shipping the weights after {chosen['stage']} ({chosen['validation_failures']} of "
+            f"{chosen['episodes']} validation episodes failed)")
+        model.load_state_dict(best)
+    else:
+        model.load_state_dict(shipped_state(model, average))
     model.eval()
     save_agent(out, model, cfg.arch, arch_kwargs, cfg.scenario,
                extra={"train_config": _jsonable(asdict(cfg)), "frames_trained": int(len(data[0])),
-                      "train_seconds": round(time.time() - t0, 1)})
+                      "train_seconds": round(time.time() - t0, 1),
+                      **({"selection": selection} if selection else {})})
     (out / "versions.json").write_text(json.dumps(package_versions(), indent=2) + "\n")
     (out / "train_log.json").write_text(json.dumps(log_rows, indent=1) + "\n")
     return {"frames": int(len(data[0])), "log": log_rows}
+
+
+def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
+    """Failures (crash or off-road) of the policy driving cfg.select_episodes validation episodes."""
+    jobs = [(cfg.scenario, cfg.select_seed + i, "dagger", (cfg.arch, arch_kwargs, state, 0.0), cfg.expert_lane_changes)
+            for i in range(cfg.select_episodes)]
+    return collect(jobs, cfg.workers, "validation")[3]
 
 
 def shipped_state(model, average: WeightAverage | None) -> dict:
