@@ -21,6 +21,21 @@ def test_expert_follows_the_racetrack_curves():
     assert np.ptp(np.unwrap(ep.poses[:, 2])) > 1.0  # it really went round a curve
 
 
+def test_softer_steering_gains_still_follow_the_curves_more_smoothly():
+    import pytest
+
+    env = CameraDrivingEnv("racetrack", overrides={"episode": {"duration": 16}})
+    stiff = run_episode(env, ExpertPolicy(ExpertConfig(lane_changes=False)), seed=3)
+    soft = run_episode(env, ExpertPolicy(ExpertConfig(lane_changes=False, heading_time=0.5, lateral_time=1.5,
+                                                      pursuit_time=0.5)), seed=3)
+    assert not soft.offroad.any() and not soft.crashed.any()
+    assert np.ptp(np.unwrap(soft.poses[:, 2])) > 1.0
+    chatter = lambda ep: np.abs(np.diff(ep.actions[:, 1])).mean()  # noqa: E731
+    assert chatter(soft) < 0.8 * chatter(stiff)  # the gains reach highway-env's steering controller
+    with pytest.raises(ValueError, match=r"ExpertConfig.heading_time = 0: expected a time > 0 \[s\]"):
+        ExpertConfig(heading_time=0)
+
+
 def test_noisy_expert_labels_frames_with_the_clean_action():
     env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 4}})
     env.reset(seed=1)

@@ -136,12 +136,12 @@ def test_agent_policy_rejects_wrong_frame_shape(saved):
 
 def test_dagger_relabels_policy_states_with_the_expert(saved):
     """In a DAgger rollout the executed action is the policy's, the label is the expert's at that state."""
-    from uniada_sim.train import _record
+    from uniada_sim.train import TrainConfig, _record, teacher_kwargs
 
     folder, model = saved
     state = {k: v.clone() for k, v in model.state_dict().items()}
     frames, speeds, labels, _, _ = _record(("highway", 3, "dagger", ("pilotnet", {"height": 64, "width": 128}, state, 0.0),
-                                                True))
+                                                teacher_kwargs(TrainConfig())))
     with torch.no_grad():
         policy = model(torch.as_tensor(frames, dtype=torch.float32), torch.as_tensor(speeds)).numpy()
     assert frames.shape[0] == labels.shape[0] > 0

@@ -56,7 +56,7 @@ mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).
 
 * Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
 * Teacher: the privileged expert (`uniada_sim/expert.py`), IDM speed control, lane-following steering,
-  collision shield{'' if tc.get('expert_lane_changes', True) else ', MOBIL lane changes switched off (lane keeping + car following: what a camera-only policy can imitate reliably)'}.
+  collision shield{'' if tc.get('expert_lane_changes', True) else ', MOBIL lane changes switched off (lane keeping + car following: what a camera-only policy can imitate reliably)'}{'' if (tc.get('expert_heading_time', 0.2), tc.get('expert_lateral_time', 0.6), tc.get('expert_pursuit_time', 0.1)) == (0.2, 0.6, 0.1) else f", softened lane-following gains (heading loop {tc['expert_heading_time']} s, lateral loop {tc['expert_lateral_time']} s, look-ahead {tc['expert_pursuit_time']} s; highway-env's 0.2 / 0.6 / 0.1 s heading loop is dead-beat at 5 Hz, and a student that estimates its heading from pixels then overshoots and chatters)"}.
 * Trained by behaviour cloning from the teacher: {tc.get('clean_episodes')} clean and
   {tc.get('noisy_episodes')} DART episodes (executed-action noise std {tc.get('noise_std')}, frames labelled
   with the clean expert action), then {tc.get('dagger_iters')} DAgger rounds of {tc.get('dagger_episodes')}

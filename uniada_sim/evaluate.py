@@ -25,7 +25,7 @@ class EpisodeResult:
 
 
 def _episode(job) -> tuple[EpisodeResult, object]:
-    condition, agent_name, scenario, seed, noise_eps, keep, lane_changes = job
+    condition, agent_name, scenario, seed, noise_eps, keep, teacher = job
     import torch
 
     torch.set_num_threads(1)
@@ -36,7 +36,7 @@ def _episode(job) -> tuple[EpisodeResult, object]:
     env = CameraDrivingEnv(scenario)
     from .expert import ExpertConfig
 
-    driver = (ExpertPolicy(ExpertConfig(lane_changes=lane_changes)) if agent_name is None
+    driver = (ExpertPolicy(ExpertConfig(**teacher)) if agent_name is None
               else AgentPolicy(load_agent(agent_name), noise_eps=noise_eps))
     ep = run_episode(env, driver, seed=seed)
     res = EpisodeResult(condition, seed, bool(ep.crashed.any()), bool(ep.offroad.any()), ep.distance,
@@ -48,15 +48,16 @@ def evaluate(agent: str, scenario: str, episodes: int, seed: int = EVAL_SEED, no
              conditions=("expert", "clean", "noise"), workers: int = 2, keep: str | None = None):
     """Run every condition on the same seeds; returns (results, kept episodes of condition ``keep``).
 
-    The expert condition uses the agent's own teacher (its ``train_config.expert_lane_changes``)."""
+    The expert condition uses the agent's own teacher (``train_config.expert_*``: lane changes, steering gains)."""
     from .agents import load_agent
+    from .train import teacher_kwargs
 
-    lane_changes = bool(load_agent(agent).config.get("train_config", {}).get("expert_lane_changes", True))
+    teacher = teacher_kwargs(load_agent(agent).config.get("train_config", {}))
     jobs = []
     for cond in conditions:
         name = None if cond == "expert" else agent
         eps = noise_eps if cond == "noise" else 0.0
-        jobs += [(cond, name, scenario, seed + i, eps, cond == keep, lane_changes) for i in range(episodes)]
+        jobs += [(cond, name, scenario, seed + i, eps, cond == keep, teacher) for i in range(episodes)]
     results, kept = [], []
     with ProcessPoolExecutor(workers) as pool:
         for res, ep in tqdm(pool.map(_episode, jobs), total=len(jobs), desc="drive", unit="episode"):

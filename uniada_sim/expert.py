@@ -37,6 +37,19 @@ class ExpertConfig:
     noise_std: float | tuple[float, float] = 0.0  # executed-action noise std, normalised (acc, steer)
     noise_prob: float = 1.0         # fraction of steps with noise
     lane_changes: bool = True       # MOBIL lane changes; False = lane keeping + IDM car following
+    # Lane-following steering gains (highway-env's defaults: TAU_HEADING 0.2, TAU_LATERAL 0.6,
+    # TAU_PURSUIT 0.1). At a 5 Hz policy a 0.2 s heading loop is dead-beat: fine for a privileged
+    # driver, but a student that estimates its heading from pixels with any error then overshoots
+    # every decision and the steering chatters. Slower loops give a label that a camera policy can
+    # follow; pursuit_time = heading_time makes the curve feed-forward exact in steady state.
+    heading_time: float = 0.2       # [s] heading controller time constant (1 / gain)
+    lateral_time: float = 0.6       # [s] lateral-offset controller time constant
+    pursuit_time: float = 0.1       # [s] how far ahead the lane heading is read (speed x this)
+
+    def __post_init__(self):
+        for name in ("heading_time", "lateral_time", "pursuit_time"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ExpertConfig.{name} = {getattr(self, name)}: expected a time > 0 [s]")
 
 
 class ExpertDriver:
@@ -62,6 +75,10 @@ class ExpertDriver:
         self.brain = IDMVehicle(self.env.road, ego.position.copy(), ego.heading, ego.speed,
                                 target_lane_index=ego.lane_index, enable_lane_change=self.config.lane_changes)
         self.brain.lane_index, self.brain.lane = ego.lane_index, ego.lane
+        cfg = self.config
+        # instance attributes shadow IDMVehicle's class constants that steering_control reads
+        self.brain.KP_HEADING, self.brain.KP_LATERAL = 1.0 / cfg.heading_time, 1.0 / cfg.lateral_time
+        self.brain.TAU_PURSUIT = cfg.pursuit_time
         dest = getattr(self.env, "destination", None)
         if dest:
             self.brain.plan_route_to(dest)

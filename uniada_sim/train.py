@@ -42,6 +42,9 @@ class TrainConfig:
     noisy_episodes: int = 30                 # DART episodes
     noise_std: tuple = (0.3, 0.15)            # executed-action noise std, normalised (acc, steer)
     expert_lane_changes: bool = True          # teacher changes lanes (MOBIL); False: lane keeping + IDM
+    expert_heading_time: float = 0.2          # [s] teacher's heading-loop time constant (highway-env: 0.2)
+    expert_lateral_time: float = 0.6          # [s] teacher's lateral-offset loop (highway-env: 0.6)
+    expert_pursuit_time: float = 0.1          # [s] teacher's heading look-ahead (highway-env: 0.1)
     epochs: int = 12                          # epochs on the demonstrations
     dagger_iters: int = 3                     # DAgger rounds
     dagger_episodes: int = 10                 # policy-driven episodes per round
@@ -72,7 +75,7 @@ class TrainConfig:
 
 def _record(job):
     """Worker: one episode (expert or policy-driven with expert labels); returns arrays."""
-    scenario, seed, kind, payload, lane_changes = job
+    scenario, seed, kind, payload, teacher = job
     torch.set_num_threads(1)
     from .env import CameraDrivingEnv
     from .expert import ExpertConfig, ExpertDriver
@@ -80,7 +83,7 @@ def _record(job):
 
     env = CameraDrivingEnv(scenario)
     if kind == "expert":
-        ep = run_episode(env, ExpertPolicy(ExpertConfig(noise_std=tuple(payload), lane_changes=lane_changes)),
+        ep = run_episode(env, ExpertPolicy(ExpertConfig(noise_std=tuple(payload), **teacher)),
                          seed=seed)
     else:  # DAgger: the policy drives, the expert labels
         arch, kwargs, state, noise = payload
@@ -93,7 +96,7 @@ def _record(job):
 
             def reset(self, env_, seed_):
                 self.rng = np.random.default_rng([seed_, 3])
-                self.expert = ExpertDriver(env_, ExpertConfig(lane_changes=lane_changes), seed=seed_)
+                self.expert = ExpertDriver(env_, ExpertConfig(**teacher), seed=seed_)
                 self.expert.reset()
 
             @torch.no_grad()
@@ -293,7 +296,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         d = torch.load(data_path, weights_only=True)
         data = (d["frames"], d["speeds"], d["labels"])
     else:
-        lc = cfg.expert_lane_changes
+        lc = teacher_kwargs(cfg)
         jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0), lc) for i in range(cfg.clean_episodes)]
         jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std), lc)
                  for i in range(cfg.noisy_episodes)]
@@ -321,7 +324,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             state = shipped_state(model, average)
             jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger",
                      (cfg.arch, arch_kwargs, state, cfg.dagger_noise if k >= cfg.dagger_noise_from else 0.0),
-                     cfg.expert_lane_changes)
+                     teacher_kwargs(cfg))
                     for i in range(cfg.dagger_episodes)]
             f, s, lab, fails = collect(jobs, cfg.workers, f"{stage} rollouts")
             log(f"{stage}: policy drove {len(jobs)} episodes, {fails} failed; +{len(f)} expert-labelled frames")
@@ -375,9 +378,18 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     return {"frames": int(len(data[0])), "log": log_rows}
 
 
+def teacher_kwargs(tc) -> dict:
+    """ExpertConfig arguments of the teacher named by a TrainConfig or an agent's stored train_config."""
+    get = tc.get if isinstance(tc, dict) else (lambda k, d: getattr(tc, k, d))
+    return {"lane_changes": bool(get("expert_lane_changes", True)),
+            "heading_time": float(get("expert_heading_time", 0.2)),
+            "lateral_time": float(get("expert_lateral_time", 0.6)),
+            "pursuit_time": float(get("expert_pursuit_time", 0.1))}
+
+
 def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
     """Failures (crash or off-road) of the policy driving cfg.select_episodes validation episodes."""
-    jobs = [(cfg.scenario, cfg.select_seed + i, "dagger", (cfg.arch, arch_kwargs, state, 0.0), cfg.expert_lane_changes)
+    jobs = [(cfg.scenario, cfg.select_seed + i, "dagger", (cfg.arch, arch_kwargs, state, 0.0), teacher_kwargs(cfg))
             for i in range(cfg.select_episodes)]
     return collect(jobs, cfg.workers, "validation")[3]
 
