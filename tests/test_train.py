@@ -120,6 +120,16 @@ def test_validation_selects_the_stage_with_fewest_failures(short_toml, tmp_path,
     assert all(torch.equal(shipped[k], resumed[k]) for k in shipped)
 
 
+def test_a_policy_that_stands_still_for_5_s_has_stalled():
+    import numpy as np
+
+    from uniada_sim.train import stalled
+
+    assert stalled(np.r_[np.full(10, 8.0), np.zeros(25)])            # brakes for a curve, never drives on
+    assert not stalled(np.r_[np.zeros(24), [1.0], np.zeros(24)])      # stops shorter than 5 s, twice
+    assert not stalled(np.full(200, 0.6))                             # slow is not stalled
+
+
 def test_weight_average_follows_the_weights():
     from uniada_sim.train import WeightAverage
 

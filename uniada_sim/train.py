@@ -56,7 +56,8 @@ class TrainConfig:
     ema: float = 0.0                          # decay of an exponential moving average of the weights per step
                                               # (0: off); the average drives the DAgger rounds and is shipped
     select_episodes: int = 0                  # >0: after each stage the policy drives this many validation
-                                              # episodes; the stage with the fewest failures ships
+                                              # episodes; the stage with the fewest failures (crash, off-road,
+                                              # 5 s standstill) ships
     select_seed: int = 50000                  # first validation seed (same seeds every stage; evaluation >= 100000)
     batch_size: int = 64
     lr: float = 1e-3                          # Adam
@@ -355,7 +356,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             state = shipped_state(model, average)
             fails = validate(cfg, arch_kwargs, state)
             selection.append({"stage": stage, "validation_failures": fails, "episodes": cfg.select_episodes})
-            log(f"{stage}: validation {fails} of {cfg.select_episodes} episodes failed"
+            log(f"{stage}: validation {fails} of {cfg.select_episodes} episodes failed (crash, off-road or stall)"
                 f" (seeds {cfg.select_seed}-{cfg.select_seed + cfg.select_episodes - 1})")
             if fails <= min(r["validation_failures"] for r in selection):  # ties: the later stage (more data)
                 best = state
@@ -387,11 +388,33 @@ def teacher_kwargs(tc) -> dict:
             "pursuit_time": float(get("expert_pursuit_time", 0.1))}
 
 
+STALL_DECISIONS = 25   # a policy that stands still (< 0.5 m/s) for this many decisions (5 s at 5 Hz) has stalled
+
+
+def stalled(speeds: np.ndarray, decisions: int = STALL_DECISIONS) -> bool:
+    """True if ``speeds`` [m/s] stays below 0.5 m/s for ``decisions`` consecutive entries."""
+    run = 0
+    for v in np.asarray(speeds):
+        run = run + 1 if v < 0.5 else 0
+        if run >= decisions:
+            return True
+    return False
+
+
 def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
-    """Failures (crash or off-road) of the policy driving cfg.select_episodes validation episodes."""
+    """Validation episodes (of cfg.select_episodes) that crashed, left the road or stalled.
+
+    Stalls count: a behaviour-cloned policy that brakes for a curve and then never
+    drives on (speed input, "inertia") crashes nowhere and still fails its task.
+    """
     jobs = [(cfg.scenario, cfg.select_seed + i, "dagger", (cfg.arch, arch_kwargs, state, 0.0), teacher_kwargs(cfg))
             for i in range(cfg.select_episodes)]
-    return collect(jobs, cfg.workers, "validation")[3]
+    bad = 0
+    with ProcessPoolExecutor(cfg.workers) as pool:
+        for _, speeds, _, crash, off in tqdm(pool.map(_record, jobs), total=len(jobs), desc="validation",
+                                             unit="episode"):
+            bad += bool(crash or off or stalled(speeds))
+    return bad
 
 
 def shipped_state(model, average: WeightAverage | None) -> dict:
