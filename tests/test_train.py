@@ -12,6 +12,20 @@ def _cfg(short_toml, out):
                        dagger_noise_from=1, final_epochs=1, batch_size=8, workers=1)
 
 
+def _interrupt_at_checkpoint(monkeypatch, n: int) -> None:
+    """Make the n-th checkpoint save raise KeyboardInterrupt right after it is written."""
+    calls = {"n": 0}
+    orig = train_mod.save_checkpoint
+
+    def save_then_interrupt(*args, **kw):
+        orig(*args, **kw)
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "save_checkpoint", save_then_interrupt)
+
+
 def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     a = train(_cfg(short_toml, tmp_path / "a"), log=lambda *_: None)
     b = train(_cfg(short_toml, tmp_path / "b"), log=lambda *_: None)
@@ -20,16 +34,7 @@ def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)  # same seed -> identical weights on the CPU
     assert [r["stage"] for r in a["log"] if "epoch" in r] == ["bc", "bc", "dagger1", "final"]
 
-    calls = {"n": 0}
-    orig = train_mod.save_checkpoint
-
-    def interrupt_after_first(*args, **kw):
-        orig(*args, **kw)
-        calls["n"] += 1
-        if calls["n"] == 1:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(train_mod, "save_checkpoint", interrupt_after_first)
+    _interrupt_at_checkpoint(monkeypatch, 1)
     with pytest.raises(KeyboardInterrupt):
         train(_cfg(short_toml, tmp_path / "c"), log=lambda *_: None)
     assert (tmp_path / "c/checkpoint.pt").is_file() and not (tmp_path / "c/model.safetensors").exists()
@@ -57,16 +62,7 @@ def test_weight_average_is_shipped_and_survives_resume(short_toml, tmp_path, mon
     assert any(not torch.equal(shipped[k], raw[k]) for k in shipped)
     assert int(avg["__steps__"]) > 0
 
-    calls = {"n": 0}
-    orig = train_mod.save_checkpoint
-
-    def interrupt_after_first(*args, **kw):
-        orig(*args, **kw)
-        calls["n"] += 1
-        if calls["n"] == 1:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(train_mod, "save_checkpoint", interrupt_after_first)
+    _interrupt_at_checkpoint(monkeypatch, 1)
     with pytest.raises(KeyboardInterrupt):
         train(replace(cfg, out=str(tmp_path / "b")), log=lambda *_: None)
     train(replace(cfg, out=str(tmp_path / "b")), resume=True, log=lambda *_: None)
@@ -101,16 +97,7 @@ def test_validation_selects_the_stage_with_fewest_failures(short_toml, tmp_path,
 
     # interrupted right after bc's validation: resuming neither repeats nor skips a validation
     seen.clear()
-    calls = {"n": 0}
-    orig = train_mod.save_checkpoint
-
-    def interrupt_after_bc_validation(*args, **kw):
-        orig(*args, **kw)
-        calls["n"] += 1
-        if calls["n"] == cfg.epochs + 1:  # two epoch checkpoints, then the one after validation
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(train_mod, "save_checkpoint", interrupt_after_bc_validation)
+    _interrupt_at_checkpoint(monkeypatch, cfg.epochs + 1)  # two epoch checkpoints, then bc's validation
     with pytest.raises(KeyboardInterrupt):
         train(replace(cfg, out=str(tmp_path / "b")), log=lambda *_: None)
     assert len(seen) == 1

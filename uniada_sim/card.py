@@ -41,6 +41,8 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
     versions = json.loads((folder / "versions.json").read_text()) if (folder / "versions.json").exists() else {}
+    from .train import chosen_stage, teacher_kwargs
+
     tc = cfg.get("train_config", {})
     rows = []
     for cond, s in evaluation["summary"].items():
@@ -56,11 +58,11 @@ mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).
 
 * Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
 * Teacher: the privileged expert (`uniada_sim/expert.py`), IDM speed control, lane-following steering,
-  collision shield{'' if tc.get('expert_lane_changes', True) else ', MOBIL lane changes switched off (lane keeping + car following: what a camera-only policy can imitate reliably)'}{'' if (tc.get('expert_heading_time', 0.2), tc.get('expert_lateral_time', 0.6), tc.get('expert_pursuit_time', 0.1)) == (0.2, 0.6, 0.1) else f", softened lane-following gains (heading loop {tc['expert_heading_time']} s, lateral loop {tc['expert_lateral_time']} s, look-ahead {tc['expert_pursuit_time']} s; highway-env's 0.2 / 0.6 / 0.1 s heading loop is dead-beat at 5 Hz, and a student that estimates its heading from pixels then overshoots and chatters)"}.
+  collision shield{'' if tc.get('expert_lane_changes', True) else ', MOBIL lane changes switched off (lane keeping + car following: what a camera-only policy can imitate reliably)'}{'' if teacher_kwargs(tc) == teacher_kwargs({'expert_lane_changes': tc.get('expert_lane_changes', True)}) else f", softened lane-following gains (heading loop {tc['expert_heading_time']} s, lateral loop {tc['expert_lateral_time']} s, look-ahead {tc['expert_pursuit_time']} s; highway-env's 0.2 / 0.6 / 0.1 s heading loop is dead-beat at 5 Hz, and a student that estimates its heading from pixels then overshoots and chatters)"}.
 * Trained by behaviour cloning from the teacher: {tc.get('clean_episodes')} clean and
   {tc.get('noisy_episodes')} DART episodes (executed-action noise std {tc.get('noise_std')}, frames labelled
   with the clean expert action), then {tc.get('dagger_iters')} DAgger rounds of {tc.get('dagger_episodes')}
-  policy-driven episodes labelled by the expert{f", then {tc['final_epochs']} epochs on all aggregated frames" if tc.get('final_epochs') else ''}{f"; shipped: the weights after {min(reversed(cfg['selection']), key=lambda r: r['validation_failures'])['stage']}, the stage whose policy failed least often in {tc['select_episodes']} validation episodes (seeds {tc['select_seed']}+; per stage: {', '.join(str(r['stage']) + ' ' + str(r['validation_failures']) for r in cfg['selection'])})" if cfg.get('selection') else ''}{f"; the shipped weights are the moving average of the trained weights (decay {tc['ema']} per step)" if tc.get('ema') else ''}; augmentation: brightness ±{tc.get('aug_brightness')} levels,
+  policy-driven episodes labelled by the expert{f", then {tc['final_epochs']} epochs on all aggregated frames" if tc.get('final_epochs') else ''}{f"; shipped: the weights after {chosen_stage(cfg['selection'])['stage']}, the stage whose policy failed least often in {tc['select_episodes']} validation episodes (seeds {tc['select_seed']}+; per stage: {', '.join(str(r['stage']) + ' ' + str(r['validation_failures']) for r in cfg['selection'])})" if cfg.get('selection') else ''}{f"; the shipped weights are the moving average of the trained weights (decay {tc['ema']} per step)" if tc.get('ema') else ''}; augmentation: brightness ±{tc.get('aug_brightness')} levels,
   contrast ±{tc.get('aug_contrast')}, uniform / sign pixel noise up to ±{tc.get('aug_noise')} levels.
   {cfg.get('frames_trained')} frames, {cfg.get('train_seconds')} s on the CPU. Exact config: `config.json`
   (`train_config`); reproduce with `{train_command(cfg, folder.name)}` (seed {tc.get('seed')}).

@@ -358,12 +358,12 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             selection.append({"stage": stage, "validation_failures": fails, "episodes": cfg.select_episodes})
             log(f"{stage}: validation {fails} of {cfg.select_episodes} episodes failed (crash, off-road or stall)"
                 f" (seeds {cfg.select_seed}-{cfg.select_seed + cfg.select_episodes - 1})")
-            if fails <= min(r["validation_failures"] for r in selection):  # ties: the later stage (more data)
+            if chosen_stage(selection)["stage"] == stage:
                 best = state
             checkpoint(epochs, opt)
 
     if best is not None:
-        chosen = min(reversed(selection), key=lambda r: r["validation_failures"])
+        chosen = chosen_stage(selection)
         log(f"shipping the weights after {chosen['stage']} ({chosen['validation_failures']} of "
             f"{chosen['episodes']} validation episodes failed)")
         model.load_state_dict(best)
@@ -380,12 +380,16 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
 
 
 def teacher_kwargs(tc) -> dict:
-    """ExpertConfig arguments of the teacher named by a TrainConfig or an agent's stored train_config."""
-    get = tc.get if isinstance(tc, dict) else (lambda k, d: getattr(tc, k, d))
-    return {"lane_changes": bool(get("expert_lane_changes", True)),
-            "heading_time": float(get("expert_heading_time", 0.2)),
-            "lateral_time": float(get("expert_lateral_time", 0.6)),
-            "pursuit_time": float(get("expert_pursuit_time", 0.1))}
+    """ExpertConfig arguments of the teacher named by a TrainConfig or an agent's stored train_config
+    (keys an older agent lacks take TrainConfig's defaults)."""
+    get = (lambda k: tc.get(k, getattr(TrainConfig, k))) if isinstance(tc, dict) else (lambda k: getattr(tc, k))
+    return {"lane_changes": bool(get("expert_lane_changes")), "heading_time": float(get("expert_heading_time")),
+            "lateral_time": float(get("expert_lateral_time")), "pursuit_time": float(get("expert_pursuit_time"))}
+
+
+def chosen_stage(selection: list[dict]) -> dict:
+    """The validated stage that ships: fewest failures, ties to the later stage (more data)."""
+    return min(reversed(selection), key=lambda r: r["validation_failures"])
 
 
 STALL_DECISIONS = 25   # a policy that stands still (< 0.5 m/s) for this many decisions (5 s at 5 Hz) has stalled
@@ -393,12 +397,8 @@ STALL_DECISIONS = 25   # a policy that stands still (< 0.5 m/s) for this many de
 
 def stalled(speeds: np.ndarray, decisions: int = STALL_DECISIONS) -> bool:
     """True if ``speeds`` [m/s] stays below 0.5 m/s for ``decisions`` consecutive entries."""
-    run = 0
-    for v in np.asarray(speeds):
-        run = run + 1 if v < 0.5 else 0
-        if run >= decisions:
-            return True
-    return False
+    slow = np.asarray(speeds) < 0.5
+    return slow.size >= decisions and np.convolve(slow, np.ones(decisions, dtype=int), "valid").max() >= decisions
 
 
 def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
