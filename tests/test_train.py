@@ -151,3 +151,23 @@ def test_card_train_command_reproduces_the_config():
     args = build_parser().parse_args(shlex.split(cmd)[1:])
     rebuilt = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
     assert _jsonable(asdict(rebuilt)) == stored["train_config"]
+
+
+def test_teacher_options_reach_the_expert_and_the_card():
+    from dataclasses import asdict
+
+    from uniada_sim.card import teacher_description
+    from uniada_sim.expert import ExpertConfig
+    from uniada_sim.train import _jsonable, teacher_kwargs
+
+    # An agent trained before these options existed stored none of them: its teacher is the default one.
+    old = {"expert_lane_changes": True, "expert_heading_time": 0.2}
+    assert ExpertConfig(**teacher_kwargs(old)) == ExpertConfig()
+    assert teacher_description(old) == ""
+    cfg = TrainConfig(expert_lane_changes=False, expert_curve_decel=1.5, expert_leader_range=60.0,
+                      expert_max_lateral_acc=2.5)
+    teacher = ExpertConfig(**teacher_kwargs(_jsonable(asdict(cfg))))
+    assert (teacher.curve_decel, teacher.leader_range, teacher.max_lateral_acc, teacher.lane_changes) == (1.5, 60.0, 2.5, False)
+    text = teacher_description(_jsonable(asdict(cfg)))
+    assert "MOBIL lane changes switched off" in text and "1.5 m/s^2 braking" in text
+    assert "up to 60 m" in text and "2.5 m/s^2 lateral" in text and "softened" not in text

@@ -37,11 +37,36 @@ def train_command(cfg: dict, folder_name: str) -> str:
     return " ".join(parts)
 
 
+def teacher_description(tc: dict) -> str:
+    """What the card says about the teacher beyond its defaults ('' for an all-default teacher)."""
+    from .train import teacher_kwargs
+
+    k, d = teacher_kwargs(tc), teacher_kwargs({})
+    out = []
+    if not k["lane_changes"]:
+        out.append("MOBIL lane changes switched off (lane keeping + car following: what a camera-only policy "
+                   "can imitate reliably)")
+    if (k["heading_time"], k["lateral_time"], k["pursuit_time"]) != (d["heading_time"], d["lateral_time"], d["pursuit_time"]):
+        out.append(f"softened lane-following gains (heading loop {k['heading_time']} s, lateral loop "
+                   f"{k['lateral_time']} s, look-ahead {k['pursuit_time']} s; highway-env's 0.2 / 0.6 / 0.1 s "
+                   "heading loop is dead-beat at 5 Hz, and a student that estimates its heading from pixels then "
+                   "overshoots and chatters)")
+    if k["max_lateral_acc"] != d["max_lateral_acc"]:
+        out.append(f"curve speed limit at {k['max_lateral_acc']} m/s^2 lateral acceleration")
+    if k["curve_decel"] > 0:
+        out.append(f"curves planned for along the road ({k['curve_decel']} m/s^2 braking, so the teacher slows "
+                   "down early and gently instead of braking hard as a curve comes within 30 m)")
+    if k["leader_range"] > 0:
+        out.append(f"IDM leader searched along the road up to {k['leader_range']:g} m (highway-env's looks only "
+                   "at the current lane segment and brakes hard at a boundary the camera cannot see)")
+    return "".join(", " + o for o in out)
+
+
 def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
     versions = json.loads((folder / "versions.json").read_text()) if (folder / "versions.json").exists() else {}
-    from .train import chosen_stage, teacher_kwargs
+    from .train import chosen_stage
 
     tc = cfg.get("train_config", {})
     rows = []
@@ -58,7 +83,7 @@ mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).
 
 * Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
 * Teacher: the privileged expert (`uniada_sim/expert.py`), IDM speed control, lane-following steering,
-  collision shield{'' if tc.get('expert_lane_changes', True) else ', MOBIL lane changes switched off (lane keeping + car following: what a camera-only policy can imitate reliably)'}{'' if teacher_kwargs(tc) == teacher_kwargs({'expert_lane_changes': tc.get('expert_lane_changes', True)}) else f", softened lane-following gains (heading loop {tc['expert_heading_time']} s, lateral loop {tc['expert_lateral_time']} s, look-ahead {tc['expert_pursuit_time']} s; highway-env's 0.2 / 0.6 / 0.1 s heading loop is dead-beat at 5 Hz, and a student that estimates its heading from pixels then overshoots and chatters)"}.
+  collision shield{teacher_description(tc)}.
 * Trained by behaviour cloning from the teacher: {tc.get('clean_episodes')} clean and
   {tc.get('noisy_episodes')} DART episodes (executed-action noise std {tc.get('noise_std')}, frames labelled
   with the clean expert action), then {tc.get('dagger_iters')} DAgger rounds of {tc.get('dagger_episodes')}

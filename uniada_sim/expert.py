@@ -45,11 +45,32 @@ class ExpertConfig:
     heading_time: float = 0.2       # [s] heading controller time constant (1 / gain)
     lateral_time: float = 0.6       # [s] lateral-offset controller time constant
     pursuit_time: float = 0.1       # [s] how far ahead the lane heading is read (speed x this)
+    # Curve anticipation. 0 (the default, what every agent before it was taught with): the speed
+    # limit is the tightest curve within 30 m, so a sharp curve entering that window drops the IDM
+    # target at once and the teacher brakes hard (-5 m/s^2) for a decision or two -- a one-frame
+    # event a camera student imitates badly (it brakes too late, or stops for good). > 0: the
+    # limit at every point up to curve_lookahead ahead is relaxed by braking at curve_decel, so the
+    # teacher slows down early and gently, and its braking follows from what the camera sees.
+    curve_decel: float = 0.0        # [m/s^2] planned braking towards a curve; 0 = react at 30 m
+    curve_lookahead: float = 60.0   # [m] how far ahead curves are planned for (with curve_decel > 0)
+    # IDM's leader. 0 (default): highway-env's, a vehicle on the ego's current lane segment only, so a
+    # slow car a few metres into the next segment is invisible until the ego crosses the (unseen)
+    # segment boundary, and the label jumps to -5 m/s^2 there. > 0: the nearest vehicle in the ego's
+    # lane along the road ahead, across segments, up to this distance.
+    leader_range: float = 0.0       # [m] along-road leader search for IDM; 0 = highway-env's
 
     def __post_init__(self):
         for name in ("heading_time", "lateral_time", "pursuit_time"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExpertConfig.{name} = {getattr(self, name)}: expected a time > 0 [s]")
+        if not self.curve_decel >= 0:
+            raise ValueError(f"ExpertConfig.curve_decel = {self.curve_decel}: expected a deceleration >= 0 [m/s^2]"
+                             " (0 = no planned braking)")
+        if not self.leader_range >= 0:
+            raise ValueError(f"ExpertConfig.leader_range = {self.leader_range}: expected a distance >= 0 [m]"
+                             " (0 = highway-env's same-segment leader)")
+        if not self.curve_lookahead > 0:
+            raise ValueError(f"ExpertConfig.curve_lookahead = {self.curve_lookahead}: expected a distance > 0 [m]")
 
 
 class ExpertDriver:
@@ -95,15 +116,85 @@ class ExpertDriver:
         b.timer += 1.0 / self.env.policy_frequency
 
     def _curve_speed(self) -> float:
-        """Highest speed [m/s] at which the curvature ahead stays under max_lateral_acc."""
-        b = self.brain
-        lane = self.env.road.network.get_lane(b.target_lane_index)
-        s = lane.local_coordinates(b.position)[0]
-        worst = 0.0
-        for ds in (0.0, 5.0, 10.0, 20.0, 30.0):
-            h0, h1 = lane.heading_at(s + ds), lane.heading_at(s + ds + 2.0)
-            worst = max(worst, abs(math.remainder(h1 - h0, 2 * math.pi)) / 2.0)
-        return math.sqrt(self.config.max_lateral_acc / worst) if worst > 1e-4 else math.inf
+        """Highest speed [m/s] at which the curvature ahead stays under max_lateral_acc.
+
+        With ``curve_decel`` > 0 the look-ahead follows the road into the next lanes (the
+        default reads only the current lane, extrapolated), and a curve ``ds`` metres ahead
+        that allows ``v_c`` allows ``sqrt(v_c^2 + 2 curve_decel ds)`` here: the speed from
+        which braking at curve_decel reaches v_c at the curve.
+        """
+        b, cfg = self.brain, self.config
+        if cfg.curve_decel > 0:
+            ds = np.arange(0.0, cfg.curve_lookahead + 1e-9, 2.5)
+            h0, h1 = self._headings_ahead(ds), self._headings_ahead(ds + 2.0)
+        else:
+            lane = self.env.road.network.get_lane(b.target_lane_index)
+            s = lane.local_coordinates(b.position)[0]
+            ds = np.array([0.0, 5.0, 10.0, 20.0, 30.0])
+            h0 = np.array([lane.heading_at(s + d) for d in ds])
+            h1 = np.array([lane.heading_at(s + d + 2.0) for d in ds])
+        curv = np.abs(np.remainder(h1 - h0 + math.pi, 2 * math.pi) - math.pi) / 2.0
+        v_curve = np.full(ds.shape, math.inf)
+        bent = curv > 1e-4
+        v_curve[bent] = np.sqrt(cfg.max_lateral_acc / curv[bent])
+        if cfg.curve_decel > 0:
+            v_curve = np.sqrt(v_curve ** 2 + 2.0 * cfg.curve_decel * ds)
+        return float(v_curve.min())
+
+    def _lanes_ahead(self, reach: float):
+        """(lane, start) along the road from the brain's target lane, until ``reach`` [m] is covered.
+
+        ``start`` [m] is the along-road distance from the ego to the lane's origin (<= 0 for the
+        first lane). The walk follows highway-env's own next-lane rule (route, else same lane id).
+        """
+        b, network = self.brain, self.env.road.network
+        index = b.target_lane_index
+        lane = network.get_lane(index)
+        start = -lane.local_coordinates(b.position)[0]
+        route = list(b.route) if b.route else None  # next_lane pops from the route it is given
+        for _ in range(16):  # lanes are tens of metres long; a bound, not a search depth
+            yield lane, start
+            start += lane.length
+            nxt = network.next_lane(index, route=route, position=lane.position(lane.length, 0.0))
+            if start > reach or nxt == index:
+                return
+            index, lane = nxt, network.get_lane(nxt)
+
+    def _headings_ahead(self, ds: np.ndarray) -> np.ndarray:
+        """Lane heading [rad] at each distance ``ds`` [m] ahead along the road."""
+        lanes = list(self._lanes_ahead(float(np.max(ds))))
+        starts = np.array([start for _, start in lanes])
+        which = np.clip(np.searchsorted(starts, ds, side="right") - 1, 0, len(lanes) - 1)
+        return np.array([lanes[k][0].heading_at(d - lanes[k][1]) for k, d in zip(which, ds)])
+
+    def _leader(self):
+        """(vehicle, along-road centre distance [m]) of the nearest vehicle ahead in the ego's lane
+        within ``leader_range``, or (None, inf)."""
+        ego = self.env.ego
+        best, best_d = None, math.inf
+        for lane, start in self._lanes_ahead(self.config.leader_range):
+            for v in self.env.road.vehicles:
+                if v is ego:
+                    continue
+                s_v, lat_v = lane.local_coordinates(v.position)
+                if not lane.on_lane(v.position, s_v, lat_v, margin=1):
+                    continue
+                d = start + s_v
+                if 0 < d < min(best_d, self.config.leader_range + 1e-9):
+                    best, best_d = v, d
+        return best, best_d
+
+    def _idm_along_road(self) -> float:
+        """IDM acceleration [m/s^2] of the brain with the along-road leader (highway-env's formula)."""
+        b, ego = self.brain, self.env.ego
+        v0 = b.target_speed
+        if ego.lane is not None and ego.lane.speed_limit is not None:
+            v0 = min(v0, ego.lane.speed_limit)
+        acc = b.COMFORT_ACC_MAX * (1 - (max(ego.speed, 0.0) / max(abs(v0), 1e-2)) ** b.DELTA)
+        leader, d = self._leader()
+        if leader is not None:
+            acc -= b.COMFORT_ACC_MAX * (b.desired_gap(ego, leader) / max(d, 1e-2)) ** 2
+        return float(np.clip(acc, -b.ACC_MAX, b.ACC_MAX))
 
     def _shield(self) -> float:
         """Braking [m/s^2] (<= 0) needed to avoid an extrapolated conflict, 0 if none."""
@@ -181,7 +272,7 @@ class ExpertDriver:
             b.act()
         finally:
             road.vehicles[i] = ego
-        acc = float(b.action["acceleration"])
+        acc = float(b.action["acceleration"]) if self.config.leader_range <= 0 else self._idm_along_road()
         shield = self._shield()
         if shield < 0:
             acc = min(acc, shield)

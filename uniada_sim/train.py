@@ -45,6 +45,9 @@ class TrainConfig:
     expert_heading_time: float = 0.2          # [s] teacher's heading-loop time constant (highway-env: 0.2)
     expert_lateral_time: float = 0.6          # [s] teacher's lateral-offset loop (highway-env: 0.6)
     expert_pursuit_time: float = 0.1          # [s] teacher's heading look-ahead (highway-env: 0.1)
+    expert_max_lateral_acc: float = 3.0       # [m/s^2] teacher's curve speed limit
+    expert_curve_decel: float = 0.0           # [m/s^2] teacher brakes this early for curves (0: reacts at 30 m)
+    expert_leader_range: float = 0.0          # [m] teacher's IDM leader searched along the road (0: same segment)
     epochs: int = 12                          # epochs on the demonstrations
     dagger_iters: int = 3                     # DAgger rounds
     dagger_episodes: int = 10                 # policy-driven episodes per round
@@ -384,7 +387,9 @@ def teacher_kwargs(tc) -> dict:
     (keys an older agent lacks take TrainConfig's defaults)."""
     get = (lambda k: tc.get(k, getattr(TrainConfig, k))) if isinstance(tc, dict) else (lambda k: getattr(tc, k))
     return {"lane_changes": bool(get("expert_lane_changes")), "heading_time": float(get("expert_heading_time")),
-            "lateral_time": float(get("expert_lateral_time")), "pursuit_time": float(get("expert_pursuit_time"))}
+            "lateral_time": float(get("expert_lateral_time")), "pursuit_time": float(get("expert_pursuit_time")),
+            "max_lateral_acc": float(get("expert_max_lateral_acc")), "curve_decel": float(get("expert_curve_decel")),
+            "leader_range": float(get("expert_leader_range"))}
 
 
 def chosen_stage(selection: list[dict]) -> dict:
