@@ -147,3 +147,29 @@ def test_dagger_relabels_policy_states_with_the_expert(saved):
     assert frames.shape[0] == labels.shape[0] > 0
     assert np.abs(labels - policy).max() > 0.05  # labels are not the policy's own actions
     assert np.abs(labels).max() <= 1.0
+
+
+def test_pilotnet_speed_encoder_bypasses_the_dropout(tmp_path):
+    from uniada_sim.models import PilotNet
+    from uniada_sim.train import train
+
+    torch.manual_seed(0)
+    x, _ = _batch(2)
+    slow, fast = torch.zeros(2), torch.full((2,), 20.0)
+    plain = PilotNet(dropout=1.0).train()  # the original layout drops the speed with the image features
+    torch.testing.assert_close(plain(x, slow), plain(x, fast))
+    coded = PilotNet(dropout=1.0, speed_features=8).train()
+    assert (coded(x, slow) - coded(x, fast)).abs().max() > 1e-4
+    coded.eval()
+    torch.testing.assert_close(coded(x[:1], slow[:1]), coded(x, slow)[:1])  # still batch independent
+    folder = save_agent(tmp_path / "a", coded, "pilotnet", {"height": 64, "width": 128, "speed_features": 8}, "racetrack")
+    torch.testing.assert_close(load_agent(folder).model(x, fast), coded(x, fast))
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["arch_kwargs"].pop("speed_features")
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(AgentError, match="unexpected keys \\['speed_encoder"):
+        load_agent(folder)
+    with pytest.raises(ValueError, match="speed_features = -1: expected 0"):
+        PilotNet(speed_features=-1)
+    with pytest.raises(ValueError, match="speed_features = 8 applies to arch 'pilotnet' only"):
+        train(TrainConfig(arch="cilrs", speed_features=8, out=str(tmp_path / "c")))

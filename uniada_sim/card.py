@@ -74,12 +74,16 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
         rows.append(f"| {cond} | {s['episodes']} | {_rate(s, 'crash')} | {_rate(s, 'offroad')} | "
                     f"{_rate(s, 'failure')} | {s['mean_distance_m']:.1f} | "
                     f"{100 * s.get('distance_vs_expert', float('nan')):.1f}% | {s['lane_departures_per_km']:.2f} |")
+    k = cfg["arch_kwargs"].get("speed_features", 0)
+    speed_note = (f" The speed enters through a two-layer encoder ({k} features) that joins the image features"
+                  " after the dropout (in the original layout the dropout also zeroes the speed input, and the"
+                  " policy learns its acceleration from the picture alone)." if k else "")
     text = f"""# {folder.name}
 
 A {cfg['arch']} end-to-end driving policy for the `{cfg['scenario']}` scenario: camera frame
 (uint8 {cfg['arch_kwargs']['height']}x{cfg['arch_kwargs']['width']}x3, fed as float pixel levels 0-255;
 normalisation inside the module) and speed (m/s) -> normalised (acceleration, steering) in [-1, 1],
-mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).
+mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).{speed_note}
 
 * Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
 * Teacher: the privileged expert (`uniada_sim/expert.py`), IDM speed control, lane-following steering,

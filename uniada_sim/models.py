@@ -15,13 +15,24 @@ import torch
 from torch import nn
 
 SPEED_SCALE = 30.0  # [m/s] speed input divided by this
+SPEED_EMBED_SCALE = 10.0  # [m/s] speed divided by this before PilotNet's speed encoder (speed_features > 0)
 
 
 class PilotNet(nn.Module):
-    """DAVE-2 / PilotNet (Bojarski et al. 2016): five convolutions, four dense layers, speed input."""
+    """DAVE-2 / PilotNet (Bojarski et al. 2016): five convolutions, four dense layers, speed input.
 
-    def __init__(self, height: int = 64, width: int = 128, dropout: float = 0.2):
+    ``speed_features`` = 0 (the original layout): the speed is one more input of the first dense
+    layer, behind the same dropout as the image features, so training zeroes it in a fifth of the
+    samples and the policy learns to predict acceleration from the picture alone; its speed then
+    drifts (it crawls, or stops in a curve). ``speed_features`` = k > 0: a two-layer encoder maps the
+    speed to k features that join the image features after the dropout.
+    """
+
+    def __init__(self, height: int = 64, width: int = 128, dropout: float = 0.2, speed_features: int = 0):
         super().__init__()
+        if speed_features < 0:
+            raise ValueError(f"PilotNet speed_features = {speed_features}: expected 0 (speed as one input) "
+                             "or a number of features > 0")
         self.frame_hw = (height, width)
         self.features = nn.Sequential(
             nn.Conv2d(3, 24, 5, stride=2), nn.ELU(),
@@ -33,15 +44,22 @@ class PilotNet(nn.Module):
         )
         with torch.no_grad():
             n = self.features(torch.zeros(1, 3, height, width)).shape[1]
+        self.speed_encoder = None
+        if speed_features:
+            self.speed_encoder = nn.Sequential(nn.Linear(1, speed_features), nn.ELU(),
+                                               nn.Linear(speed_features, speed_features), nn.ELU())
         self.head = nn.Sequential(
-            nn.Dropout(dropout), nn.Linear(n + 1, 100), nn.ELU(),
+            nn.Dropout(dropout), nn.Linear(n + max(speed_features, 1), 100), nn.ELU(),
             nn.Linear(100, 50), nn.ELU(), nn.Linear(50, 10), nn.ELU(), nn.Linear(10, 2), nn.Tanh(),
         )
 
     def forward(self, frames: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
         x = frames.permute(0, 3, 1, 2) / 127.5 - 1.0
         f = self.features(x)
-        return self.head(torch.cat([f, (speed.reshape(-1, 1) / SPEED_SCALE)], dim=1))
+        if self.speed_encoder is None:
+            return self.head(torch.cat([f, (speed.reshape(-1, 1) / SPEED_SCALE)], dim=1))
+        v = self.speed_encoder(speed.reshape(-1, 1) / SPEED_EMBED_SCALE)
+        return self.head[1:](torch.cat([self.head[0](f), v], dim=1))
 
 
 class BasicBlock(nn.Module):

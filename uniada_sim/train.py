@@ -35,6 +35,8 @@ from .models import build_model
 class TrainConfig:
     scenario: str = "highway"                 # envs/<scenario>.toml
     arch: str = "pilotnet"                    # pilotnet | cilrs
+    speed_features: int = 0                   # pilotnet: >0 encodes the speed into this many features after
+                                              # the dropout (0: the original single, dropped-out input)
     out: str = "agents/highway-pilotnet"      # agent folder
     seed: int = 0                             # torch seed; demonstration seeds start at data_seed
     data_seed: int = 0                        # episode seeds for demonstrations (evaluation uses >= 100000)
@@ -268,6 +270,11 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     env = CameraDrivingEnv(cfg.scenario)
     h, w, _ = env.frame_shape
     arch_kwargs = {"height": h, "width": w}
+    if cfg.speed_features:
+        if cfg.arch != "pilotnet":
+            raise ValueError(f"TrainConfig.speed_features = {cfg.speed_features} applies to arch 'pilotnet' only "
+                             f"(got {cfg.arch!r}; CILRS has its own speed branch)")
+        arch_kwargs["speed_features"] = cfg.speed_features
     model = build_model(cfg.arch, **arch_kwargs)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     average = WeightAverage(model, cfg.ema) if cfg.ema != 0 else None
