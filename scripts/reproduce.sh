@@ -9,7 +9,10 @@ EPS=${EPS:-2}
 # agents (BC + DART + DAgger) and their model cards; the flags are those in each card and config.json
 case $A in
   merge-pilotnet)     EXTRA="--dagger-iters 6 --dagger-noise-from 99" ;;
-  racetrack-pilotnet) EXTRA="--dagger-iters 7 --dagger-noise-from 99" ;;
+  racetrack-pilotnet) EXTRA="--speed-features 32 --expert-heading-time 0.5 --expert-lateral-time 1.5
+                       --expert-pursuit-time 0.5 --expert-max-lateral-acc 2.5 --expert-curve-decel 1.5
+                       --expert-leader-range 60 --clean-episodes 20 --noisy-episodes 60 --dagger-iters 5
+                       --dagger-episodes 15 --dagger-noise-from 99 --ema 0.999 --select-episodes 30" ;;
   *)                  EXTRA="" ;;
 esac
 # shellcheck disable=SC2086
