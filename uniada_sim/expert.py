@@ -46,11 +46,11 @@ class ExpertConfig:
     lateral_time: float = 0.6       # [s] lateral-offset controller time constant
     pursuit_time: float = 0.1       # [s] how far ahead the lane heading is read (speed x this)
     # Curve anticipation. 0 (the default, what every agent before it was taught with): the speed
-    # limit is the tightest curve within 30 m, so a sharp curve entering that window drops the IDM
-    # target at once and the teacher brakes hard (-5 m/s^2) for a decision or two -- a one-frame
-    # event a camera student imitates badly (it brakes too late, or stops for good). > 0: the
-    # limit at every point up to curve_lookahead ahead is relaxed by braking at curve_decel, so the
-    # teacher slows down early and gently, and its braking follows from what the camera sees.
+    # limit is the tightest curve within 30 m of the current lane segment, extrapolated, so a curve
+    # in the next segment is seen only once the ego is on it and the IDM target drops at once -- a
+    # braking step a camera student imitates badly. > 0: the road is followed into the next
+    # segments up to curve_lookahead and each curve's limit is relaxed by braking at curve_decel,
+    # so the teacher slows down early and gently, as the camera sees the curve coming.
     curve_decel: float = 0.0        # [m/s^2] planned braking towards a curve; 0 = react at 30 m
     curve_lookahead: float = 60.0   # [m] how far ahead curves are planned for (with curve_decel > 0)
     # IDM's leader. 0 (default): highway-env's, a vehicle on the ego's current lane segment only, so a
