@@ -126,7 +126,7 @@ class ExpertDriver:
         b, cfg = self.brain, self.config
         if cfg.curve_decel > 0:
             ds = np.arange(0.0, cfg.curve_lookahead + 1e-9, 2.5)
-            h0, h1 = self._headings_ahead(ds), self._headings_ahead(ds + 2.0)
+            h0, h1 = np.split(self._headings_ahead(np.concatenate([ds, ds + 2.0])), 2)
         else:
             lane = self.env.road.network.get_lane(b.target_lane_index)
             s = lane.local_coordinates(b.position)[0]
@@ -161,7 +161,7 @@ class ExpertDriver:
             index, lane = nxt, network.get_lane(nxt)
 
     def _headings_ahead(self, ds: np.ndarray) -> np.ndarray:
-        """Lane heading [rad] at each distance ``ds`` [m] ahead along the road."""
+        """Lane heading [rad] at each distance ``ds`` [m] ahead along the road (any order)."""
         lanes = list(self._lanes_ahead(float(np.max(ds))))
         starts = np.array([start for _, start in lanes])
         which = np.clip(np.searchsorted(starts, ds, side="right") - 1, 0, len(lanes) - 1)

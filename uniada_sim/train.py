@@ -21,7 +21,7 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -121,14 +121,19 @@ def _record(job):
     return ep.frames, ep.speeds, ep.labels, bool(ep.crashed.any()), bool(ep.offroad.any())
 
 
+def episodes(jobs, workers: int, desc: str):
+    """Run ``_record`` jobs in a process pool with a progress bar; yields each episode's arrays in order."""
+    with ProcessPoolExecutor(workers) as pool:
+        yield from tqdm(pool.map(_record, jobs), total=len(jobs), desc=desc, unit="episode")
+
+
 def collect(jobs, workers: int, desc: str):
     frames, speeds, labels, fails = [], [], [], 0
-    with ProcessPoolExecutor(workers) as pool:
-        for f, s, lab, crash, off in tqdm(pool.map(_record, jobs), total=len(jobs), desc=desc, unit="episode"):
-            frames.append(f)
-            speeds.append(s)
-            labels.append(lab)
-            fails += crash or off
+    for f, s, lab, crash, off in episodes(jobs, workers, desc):
+        frames.append(f)
+        speeds.append(s)
+        labels.append(lab)
+        fails += crash or off
     return (torch.from_numpy(np.concatenate(frames)), torch.from_numpy(np.concatenate(speeds)),
             torch.from_numpy(np.concatenate(labels)), fails)
 
@@ -307,9 +312,9 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         d = torch.load(data_path, weights_only=True)
         data = (d["frames"], d["speeds"], d["labels"])
     else:
-        lc = teacher_kwargs(cfg)
-        jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0), lc) for i in range(cfg.clean_episodes)]
-        jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std), lc)
+        teacher = teacher_kwargs(cfg)
+        jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0), teacher) for i in range(cfg.clean_episodes)]
+        jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std), teacher)
                  for i in range(cfg.noisy_episodes)]
         f, s, lab, fails = collect(jobs, cfg.workers, "demonstrations")
         log(f"demonstrations: {len(f)} frames from {len(jobs)} episodes ({fails} ended in a failure)")
@@ -393,10 +398,9 @@ def teacher_kwargs(tc) -> dict:
     """ExpertConfig arguments of the teacher named by a TrainConfig or an agent's stored train_config
     (keys an older agent lacks take TrainConfig's defaults)."""
     get = (lambda k: tc.get(k, getattr(TrainConfig, k))) if isinstance(tc, dict) else (lambda k: getattr(tc, k))
-    return {"lane_changes": bool(get("expert_lane_changes")), "heading_time": float(get("expert_heading_time")),
-            "lateral_time": float(get("expert_lateral_time")), "pursuit_time": float(get("expert_pursuit_time")),
-            "max_lateral_acc": float(get("expert_max_lateral_acc")), "curve_decel": float(get("expert_curve_decel")),
-            "leader_range": float(get("expert_leader_range"))}
+    # TrainConfig.expert_<name> is ExpertConfig.<name>, with the default's type
+    return {f.name[len("expert_"):]: type(f.default)(get(f.name)) for f in fields(TrainConfig)
+            if f.name.startswith("expert_")}
 
 
 def chosen_stage(selection: list[dict]) -> dict:
@@ -421,12 +425,8 @@ def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
     """
     jobs = [(cfg.scenario, cfg.select_seed + i, "dagger", (cfg.arch, arch_kwargs, state, 0.0), teacher_kwargs(cfg))
             for i in range(cfg.select_episodes)]
-    bad = 0
-    with ProcessPoolExecutor(cfg.workers) as pool:
-        for _, speeds, _, crash, off in tqdm(pool.map(_record, jobs), total=len(jobs), desc="validation",
-                                             unit="episode"):
-            bad += bool(crash or off or stalled(speeds))
-    return bad
+    return sum(bool(crash or off or stalled(speeds))
+               for _, speeds, _, crash, off in episodes(jobs, cfg.workers, "validation"))
 
 
 def shipped_state(model, average: WeightAverage | None) -> dict:
