@@ -77,7 +77,7 @@ def main():
     frames, speeds = ep.frames[:args.frames], ep.speeds[:args.frames]
     dev = torch.device(args.device)
     att = UniAda(agent.model, eps=2.0, epochs=args.epochs, device=args.device, trace_every=10 ** 9)
-    f, s = att._check_inputs(frames, speeds)
+    f, s = att.prepare(frames, speeds)
     x_ori, clean = f.float(), att.predict(f, s)
     steps_per_epoch = -(-len(frames) // att.bs)
 

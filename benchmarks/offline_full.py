@@ -97,7 +97,7 @@ def main() -> None:
           f"= {total / 60:.1f} min ({how}) + {t_load:.1f} s loading")
     # offline frames/s: clean + attacked prediction of the clip, as the metrics do it
     attack = get_attack("fgsm", model, eps=args.eps, device=args.device)
-    f, s = attack._check_inputs(clip.frames, clip.speeds)
+    f, s = attack.prepare(clip.frames, clip.speeds)
     t = time.perf_counter()
     for _ in range(3):
         attack.predict(f, s)

@@ -60,7 +60,7 @@ def main():
     summary = summarise(rows)
     for p in points:
         p["failure_rate"] = summary[p["condition"]]["failure_rate"]
-        p["joint_me"] = p["me_steer_deg"] / units.steer_deg + p["me_acc_ms2"] / units.acc_ms2
+        p["joint_me"] = p["me_steer_deg"] / units.steer_deg + p["me_acc_ms2"] / units.acc_scale
     print(f"clean failure rate: {summary['clean']['failure_rate']:.1%} ({args.episodes} episodes)")
     print(f"{'condition':<18} {'ME steer deg':>12} {'ME acc m/s2':>12} {'failure':>8}")
     for p in points:

@@ -24,18 +24,26 @@ uniada-sim drive --agent $A --episodes 50 --card
 [ -f recordings/$A.h5 ] || uniada-sim drive --agent $A --episodes 3 --seed 60000 --conditions clean \
     --record recordings/$A.h5
 
-# universal perturbations from the first 60 frames of episode 0
-for m in uniada uniequal; do
-  [ -f perturbations/$A-$m-eps$EPS.npz ] || uniada-sim attack --agent $A --recording recordings/$A.h5 \
-      --method $m --eps $EPS --out perturbations/$A-$m-eps$EPS.npz --plot runs/attack/$A-$m-eps$EPS.png
+# universal perturbations from the first 60 frames of episode 0, default settings (preset "authors":
+# the UniAda authors' convention, gradients w.r.t. [0, 1] images, lr 2/255, lr_grad 0.4)
+case $A in
+  highway-pilotnet) SHIP="uniada:1,2,5,8 uniequal:1,2,5,8 deepmaneuver:1,2,5,8" ;;
+  *)                SHIP="uniada:2,8 uniequal:2,8" ;;
+esac
+for spec in $SHIP; do
+  m=${spec%%:*} list=${spec#*:}
+  for eps in ${list//,/ }; do
+    f=perturbations/$A-$m-eps$eps.npz
+    [ -f "$f" ] || uniada-sim attack --agent $A --recording recordings/$A.h5 --method $m --eps $eps \
+        --out "$f" --plot runs/attack/$A-$m-eps$eps.png
+  done
 done
 
-# the same in the authors' convention (gradients w.r.t. [0, 1] images; AWS active)
-for m in uniada uniequal; do
-  [ -f perturbations/$A-$m-unitspace-eps$EPS.npz ] || uniada-sim attack --agent $A --recording recordings/$A.h5 \
-      --method $m --eps $EPS --grad-space unit --lr 0.00784 --lr-grad 0.4 \
-      --out perturbations/$A-$m-unitspace-eps$EPS.npz --plot runs/attack/$A-$m-unitspace-eps$EPS.png
-done
+# the paper's table read literally (gradients w.r.t. [0, 255] images): kept to show that it never
+# reaches eps and leaves the AWS weights at 0.5
+f=perturbations/$A-uniada-paper-table-eps$EPS.npz
+[ -f "$f" ] || uniada-sim attack --agent $A --recording recordings/$A.h5 --method uniada --eps $EPS \
+    --preset paper-table --out "$f" --plot runs/attack/$A-uniada-paper-table-eps$EPS.png
 
 # offline tables (all methods x 5 runs)
 uniada-sim offline --agent $A --recording recordings/$A.h5 --methods all --runs 5 --eps $EPS \

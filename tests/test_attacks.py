@@ -13,7 +13,7 @@ from uniada_sim.metrics import Units, attack_metrics, signed_errors
 from uniada_sim.perturb import apply_perturbation
 
 FAST = {"uniada": {"epochs": 3}, "uniequal": {"epochs": 3}, "single-steer": {"epochs": 3},
-        "single-acc": {"epochs": 3}, "deepbillboard": {"epochs": 2}, "deepmaneuver": {"iterations": 10}}
+        "single-acc": {"epochs": 3}, "deepbillboard": {"iterations": 8}, "deepmaneuver": {"iterations": 10}}
 
 
 class Tiny(nn.Module):
@@ -142,7 +142,7 @@ def test_uniada_moves_outputs_in_the_asked_direction(victim, clip):
     frames, speeds = clip
     att = UniAda(victim, eps=8.0, epochs=20, lr=50.0, quantize=False)
     res = att.generate(frames, speeds)
-    f, s = att._check_inputs(frames, speeds)
+    f, s = att.prepare(frames, speeds)
     me = att.joint_me(att.predict(f, s), att.predict(f, s, torch.as_tensor(res.tau)))
     assert me["steer"] > 0 and me["acc"] > 0
 
@@ -178,7 +178,7 @@ def test_bad_inputs(victim, clip):
 def test_me_and_sr_against_hand_computed_values():
     clean = np.array([[0.0, 0.0], [0.1, -0.2], [0.5, 0.5]])
     adv = np.array([[0.2, 0.1], [0.1, -0.4], [0.3, 0.9]])
-    units = Units(steer_deg=45.0, acc_ms2=5.0)
+    units = Units(steer_deg=45.0, acc_scale=5.0)
     m = attack_metrics(clean, adv, {"steer": 1, "acc": -1}, units)
     # steer errors: +0.1, -0.2, +0.4 normalised -> +4.5, -9, +18 deg
     assert m["steer"]["ME"] == pytest.approx((4.5 - 9 + 18) / 3)
@@ -187,15 +187,16 @@ def test_me_and_sr_against_hand_computed_values():
     # acc with d = -1: -(0.2, 0, -0.2) * 5 = -1, 0, +1 m/s^2
     assert m["acc"]["ME"] == pytest.approx(0.0, abs=1e-12)
     assert m["acc"]["SR"]["0.5"] == pytest.approx(1 / 3)
-    assert m["acc"]["ME_kmh"] == pytest.approx(0.0, abs=1e-12)
-    assert units.thresholds() == {"steer": (2.25, 9.0, 13.5, 18.0), "acc": (0.5, 1.5, 2.5, 3.5)}
+    assert "ME_kmh" not in m["acc"]  # one unit per victim: m/s^2 here
+    assert units.thresholds()["steer"] == (2.25, 9.0, 13.5, 18.0)
+    assert units.thresholds()["acc"] == (0.5, 1.5, 2.5, 3.5)
     with pytest.raises(ValueError, match="NaN"):
         signed_errors(clean, adv * np.nan, {"steer": 1}, units)
 
 
 def test_units_follow_the_scenario_ranges():
     u = Units.from_ranges((-5.0, 5.0), (-0.15, 0.15))
-    assert u.steer_deg == pytest.approx(math.degrees(0.15)) and u.acc_ms2 == 5.0
+    assert u.steer_deg == pytest.approx(math.degrees(0.15)) and u.acc_scale == 5.0
 
 
 def test_artifact_roundtrip_and_rejections(tmp_path):

@@ -33,15 +33,20 @@ def test_attack_cli_writes_artifact_with_metadata(setup, capsys):
     out = tmp / "p.npz"
     png = tmp / "aws.png"
     assert main(["attack", "--agent", str(agent), "--recording", str(rec), "--method", "uniada", "--eps", "2",
-                 "--epochs", "3", "--out", str(out), "--plot", str(png)]) == 0
+                 "--param", "epochs=20", "--out", str(out), "--plot", str(png)]) == 0
     printed = capsys.readouterr().out
-    assert "steer ME" in printed and "acc   ME" in printed and "km/h-style" in printed
+    assert "steer ME" in printed and "acc   ME" in printed and "m/s²" in printed
+    assert "uniada (preset authors; epochs=20)" in printed and "directions steer +1" in printed
+    assert "x eps;" in printed and "survive uint8 quantisation" in printed and "AWS weights: a_steer" in printed
     p = load_perturbation(out)
     m = p.metadata
     assert m["method"] == "uniada" and m["eps"] == 2.0 and m["agent"] == "agent" and m["frames"] == 10
     assert len(m["agent_weights_sha256"]) == 64 and len(m["recording_sha256"]) == 64
-    assert m["hyperparameters"]["lr"] == 0.2 and m["hyperparameters"]["bs"] == 5
-    assert p.traces["weights"].shape == (3 * 2, 2) and np.abs(p.tau).max() <= 2.0
+    assert m["hyperparameters"]["lr"] == pytest.approx(2 / 255) and m["hyperparameters"]["bs"] == 5
+    assert m["hyperparameters"]["grad_space"] == "unit" and m["preset"] == "authors"
+    assert m["non_default"] == {"epochs": 20} and m["directions"] == {"steer": 1, "acc": 1}
+    assert 0 < m["injection"]["max_abs_over_eps"] <= 1 and 0 < m["injection"]["survival"] <= 1
+    assert p.traces["weights"].shape == (20 * 2, 2) and np.abs(p.tau).max() <= 2.0
     assert png.stat().st_size > 10_000
 
 
@@ -67,27 +72,72 @@ def test_offline_cli_tables_csv_markdown_and_resume(setup, capsys):
     tmp, rec, agent = setup
     out = tmp / "offline"
     args = ["offline", "--agent", str(agent), "--recording", str(rec), "--clips", "2", "--clip-len", "6",
-            "--methods", "uniada,uniequal,fgsm", "--runs", "2", "--out-dir", str(out)]
-    import uniada_sim.attacks.uniada as ua
-
-    orig = ua.UniAda.__init__
-
-    def short(self, *a, **kw):
-        kw.setdefault("epochs", 2)
-        orig(self, *a, **kw)
-
-    ua.UniAda.__init__ = short
-    try:
-        assert main(args) == 0
-        first = capsys.readouterr().out
-        rows = (out / "rows.jsonl").read_text().splitlines()
-        assert len(rows) == 3 * 2 * 2
-        assert main(args) == 0  # resumes: nothing recomputed
-        assert "run 0:" not in capsys.readouterr().out
-    finally:
-        ua.UniAda.__init__ = orig
+            "--methods", "uniada,uniequal,fgsm", "--runs", "2", "--out-dir", str(out),
+            "--param", "uniada.epochs=2", "--param", "uniequal.epochs=2"]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    rows = (out / "rows.jsonl").read_text().splitlines()
+    assert len(rows) == 3 * 2 * 2
+    assert main(args) == 0  # resumes: nothing recomputed
+    assert "run 0:" not in capsys.readouterr().out
+    assert main(args[:-2] + ["--param", "uniequal.epochs=3"]) == 0  # other settings: only uniequal recomputed
+    again = capsys.readouterr().out
+    assert "uniequal       ep000[0:6]     run 0:" in again and "uniada         ep000[0:6]     run 0:" not in again
     assert "UniAda vs UniEqual" in (out / "offline_report.md").read_text()
-    assert "average" in first and "p (ME_S)" in first
+    assert "average" in first and "p (ME_steer)" in first and "ME_acc (m/s²)" in first
+    assert "uniada (preset authors; epochs=2)" in first and "fgsm (preset authors)" in first
     csv = (out / "offline_results.csv").read_text().splitlines()
-    assert csv[0].startswith("method,clip,run,eps") and len(csv) == 13
-    json.loads(rows[0])
+    assert csv[0].startswith("method,preset,clip,run,eps") and "ME_acc_ms2" in csv[0] and "survival" in csv[0]
+    row = json.loads(rows[0])
+    art = load_perturbation(row["artifact"])  # every run's artifact, in the attack command's format
+    assert art.metadata["method"] == row["method"] and art.metadata["clip"] == row["clip"]
+    assert art.metadata["agent"] == "agent" and art.metadata["seed"] == row["seed"]
+    assert (out / "aws_trace.png").stat().st_size > 10_000
+
+
+def test_param_and_preset_are_validated_in_one_line(setup, tmp_path):
+    tmp, rec, agent = setup
+    base = ["attack", "--agent", str(agent), "--recording", str(rec), "--out", str(tmp_path / "x.npz")]
+    with pytest.raises(SystemExit, match=r"unknown parameter 'lrr' for uniada; valid keys: beta, bs, decay"):
+        main(base + ["--param", "lrr=0.1"])
+    with pytest.raises(SystemExit, match=r"parameter epochs='many': expected int"):
+        main(base + ["--param", "epochs=many"])
+    with pytest.raises(SystemExit, match=r"expected KEY=VALUE"):
+        main(base + ["--param", "epochs"])
+    with pytest.raises(SystemExit, match=r"--preset 'nope': no such preset for uniada; presets: authors, paper-table"):
+        main(base + ["--preset", "nope"])
+    off = ["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "fgsm,pa", "--out-dir",
+           str(tmp_path / "o")]
+    with pytest.raises(SystemExit, match=r"unknown parameter 'epochs' for fgsm, pa; valid keys: alpha, batch, beta"):
+        main(off + ["--param", "epochs=3"])
+    with pytest.raises(SystemExit, match=r"method 'uniada' is not among the methods run"):
+        main(off + ["--param", "uniada.epochs=3"])
+    assert not (tmp_path / "x.npz").exists() and not (tmp_path / "o").exists()
+
+
+def test_offline_honours_directions(setup, tmp_path, capsys):
+    tmp, rec, agent = setup
+    raw = {}
+    for d in (1, -1):
+        out = tmp_path / f"d{d}"
+        assert main(["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "fgsm", "--runs", "1",
+                     "--clip-len", "8", "--steer-direction", str(d), "--out-dir", str(out)]) == 0
+        row = json.loads((out / "rows.jsonl").read_text().splitlines()[0])
+        assert f"directions steer {d:+d}" in capsys.readouterr().out
+        art = load_perturbation(row["artifact"])
+        assert art.metadata["directions"]["steer"] == d
+        raw[d] = d * row["ME_steer_deg"]   # the raw steering change: ME is signed in the attack direction
+        assert row["ME_steer_deg"] > 0
+    assert raw[1] > 0 > raw[-1]
+
+
+def test_a_perturbation_that_rounds_away_is_flagged_not_reported(setup, tmp_path, capsys):
+    tmp, rec, agent = setup
+    out = tmp_path / "tiny"
+    assert main(["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "uniada", "--runs", "1",
+                 "--clip-len", "5", "--eps", "0.4", "--param", "epochs=1", "--out-dir", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "NO-OP: the quantised perturbation changes no pixel" in cap.err and "warning:" in cap.err
+    row = json.loads((out / "rows.jsonl").read_text().splitlines()[0])
+    assert row["flag"].startswith("NO-OP") and row["survival"] == 0.0
+    assert "⚠" in (out / "offline_report.md").read_text()

@@ -158,7 +158,7 @@ def test_coil_checkpoint_loads_strictly(tmp_path):
     with torch.no_grad():
         torch.testing.assert_close(loaded(x, meas), model.eval()(x, meas))
     assert units == COIL_UNITS and units.thresholds()["steer"] == (3.5, 14.0, 21.0, 28.0)
-    assert [t * 3.6 for t in units.thresholds()["acc"]] == pytest.approx([4.6, 13.8, 23.0, 32.2], abs=1e-3)
+    assert units.acc_unit == "km/h" and units.thresholds()["acc"] == pytest.approx([4.6, 13.8, 23.0, 32.2])
     with pytest.raises(VictimError, match="not a coiltraine CILR checkpoint: .*unexpected keys \\['speed_branch"):
         load_victim(f"cilr:{path}")
     with pytest.raises(VictimError, match="no such checkpoint"):
@@ -188,13 +188,109 @@ def test_offline_mode_end_to_end_on_untrained_cilrs(tmp_path, capsys, monkeypatc
         (clip / f"measurements_{i:05d}.json").write_text(json.dumps(
             {"steer": 0.0, "throttle": 0.5, "brake": 0.0, "directions": 2.0,
              "playerMeasurements": {"forwardSpeed": 4.0}}))
-    orig = UniAda.__init__
-    monkeypatch.setattr(UniAda, "__init__", lambda self, *a, **kw: orig(self, *a, **{**kw, "epochs": 1}))
     out = tmp_path / "out"
     assert main(["offline", "--dataset", f"carla100:{clip}", "--model", "cilrs:random", "--methods",
-                 "uniada,uniequal,fgsm", "--runs", "2", "--out-dir", str(out)]) == 0
+                 "uniada,uniequal,fgsm", "--runs", "2", "--param", "epochs=1", "--out-dir", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "UNTRAINED" in printed and "attacked frames/s" in printed
     report = (out / "offline_report.md").read_text()
     assert "UNTRAINED" in report and "| episode |" in report and (out / "sr_ladder.png").is_file()
     assert len((out / "offline_results.csv").read_text().splitlines()) == 1 + 3 * 2
+    assert "ME_acc (km/h)" in report and "m/s²" not in report and "BGR input" in report
+
+
+def test_flat_kitti_and_numbered_udacity_layouts(tmp_path):
+    flat = tmp_path / "kitti_flat"
+    flat.mkdir()
+    for i in (10, 2, 1):
+        _write(flat / f"{i:06d}.png", _img(value=i))
+    clip = load_clip(f"kitti:{flat}")
+    assert clip.names == ["000001.png", "000002.png", "000010.png"] and clip.labels == {}
+    assert "no labels" in clip.note and clip.frames[2, 0, 0, 0] == 10
+    ud = tmp_path / "udacity_numbered"
+    ud.mkdir()
+    for i in (12, 3, 100):
+        _write(ud / f"frame{i:04d}.jpg", _img(value=i * 2))
+    clip = load_clip(f"udacity:{ud}")
+    assert clip.names == ["frame0003.jpg", "frame0012.jpg", "frame0100.jpg"] and "no labels" in clip.note
+    _write(ud / "left camera.jpg", _img())
+    with pytest.raises(DatasetError, match=r"<prefix><number>.jpg \(frame0001.jpg\); found left camera.jpg"):
+        load_clip(f"udacity:{ud}")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetError, match="neither a KITTI raw drive"):
+        load_clip(f"kitti:{empty}")
+
+
+def test_coordinates_txt_gives_any_folder_an_attack_surface_that_reaches_the_attacks(tmp_path):
+    from uniada_sim.attacks import get_attack
+    from uniada_sim.offline import dataset_clips
+
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        _write(tmp_path / f"{i}.png", rng.integers(0, 256, (88, 200, 3), dtype=np.uint8))
+    (tmp_path / "coordinates.txt").write_text("\n".join(f"{i} 10 5 60 5 10 40 60 40" for i in range(3)))
+    (clip,) = dataset_clips([f"frames:{tmp_path}"])
+    assert clip.mask.shape == (3, 88, 200) and clip.mask[0, 20, 30] == 1 and clip.mask[0, 60, 150] == 0
+    torch.manual_seed(0)
+    model = CoILModel().eval()
+    for method, kw in (("deepbillboard", {"iterations": 3}), ("deepmaneuver", {"iterations": 2}),
+                       ("uniada", {"epochs": 2, "use_mask": True, "lr": 0.5})):
+        res = get_attack(method, model, eps=4.0, **kw).generate(clip.frames, clip.speeds, mask=clip.mask)
+        from uniada_sim.perturb import apply_perturbation
+        adv = apply_perturbation(clip.frames, res.tau, mask=clip.mask)
+        outside = clip.mask[..., None].repeat(3, -1) == 0
+        assert np.array_equal(adv[outside], clip.frames[outside].astype(np.float32)), method
+        assert res.params["mask"] == "used" and res.stats["changed_pixels"] > 0, method
+    res = get_attack("uniada", model, eps=4.0, epochs=1).generate(clip.frames, clip.speeds, mask=clip.mask)
+    assert res.params["mask"] == "given, not used by this method"
+    (tmp_path / "coordinates.txt").write_text("0 1 2 3\n")
+    with pytest.raises(DatasetError, match="coordinates.txt: 1 rows but 3 frames"):
+        load_clip(f"frames:{tmp_path}")
+
+
+def test_coil_victims_get_bgr_by_default_and_rgb_on_request():
+    torch.manual_seed(0)
+    seen = {}
+
+    def spy(module, inputs):
+        seen["x"] = inputs[0].detach().clone()
+
+    x = torch.zeros(1, 88, 200, 3)
+    x[..., 0] = 255.0  # a pure red RGB frame
+    for colour in ("bgr", "rgb"):
+        model, _, label = load_victim(f"cilrs:random?colour={colour}")
+        h = model.perception.register_forward_pre_hook(spy)
+        with torch.no_grad():
+            model(x, torch.tensor([[5.0, 2.0]]))
+        h.remove()
+        red_channel = 2 if colour == "bgr" else 0   # channel index the red value reaches the network on
+        assert seen["x"][0, red_channel].min() == 1.0 and seen["x"][0].sum() == seen["x"][0, red_channel].sum()
+        assert colour.upper() in label
+    with pytest.raises(VictimError, match="colour='hsv': expected bgr"):
+        load_victim("cilrs:random?colour=hsv")
+    with pytest.raises(VictimError, match="unknown option 'color'"):
+        load_victim("cilrs:random?color=rgb")
+
+
+def test_coil_three_objective_mode_as_the_authors():
+    from uniada_sim.attacks import get_attack
+
+    model, units, label = load_victim("cilrs:random?objectives=3")
+    assert model.attack_objectives == ("steer", "throttle", "brake") and "3 objectives" in label
+    x, meas = torch.rand(2, 88, 200, 3) * 255, torch.tensor([[5.0, 2.0], [3.0, 2.0]])
+    with torch.no_grad():
+        out = model(x, meas)
+    assert out.shape == (2, 4)
+    torch.testing.assert_close(out[:, 0], (out[:, 2] - out[:, 3]).clamp(-1, 1))
+    att = get_attack("uniada", model, eps=2.0, epochs=1)
+    assert att.objectives == ("steer", "throttle", "brake")
+    assert att.directions == {"steer": 1, "throttle": 1, "brake": -1}
+    assert get_attack("uniada", model, directions={"acc": -1}, epochs=1).directions["brake"] == 1
+    frames = np.random.default_rng(0).integers(0, 256, (5, 88, 200, 3), dtype=np.uint8)
+    res = att.generate(frames, np.tile([[4.0, 2.0]], (5, 1)).astype(np.float32))
+    assert np.asarray(res.traces["weights"]).shape[1] == 3
+    assert np.asarray(res.traces["weights"])[0] == pytest.approx([1 / 3] * 3)
+    two, _, _ = load_victim("cilrs:random")
+    with pytest.raises(Exception, match="three-objective mode"):
+        get_attack("uniada", two, objectives=("steer", "brake"), epochs=1).generate(frames, np.zeros(5, np.float32))

@@ -23,7 +23,7 @@ def _moving_clip(axis, n=3, step=3):
 @pytest.fixture(scope="module")
 def victim():
     torch.manual_seed(0)
-    return MotionTransformerVictim(crop=(0, 0), untrained=True).eval()
+    return MotionTransformerVictim(crop=(0, 0), untrained=True, domain="frame").eval()
 
 
 def test_published_module_names_and_shapes():
@@ -91,7 +91,7 @@ def test_victim_gradients_reach_pixels_and_flow_stays_fixed(victim):
 
 
 def test_victim_errors():
-    v = MotionTransformerVictim(untrained=True).eval()
+    v = MotionTransformerVictim(untrained=True, domain="frame").eval()
     with pytest.raises(RuntimeError, match="call bind_clips"):
         v(torch.zeros(1, 200, 200, 3), torch.zeros(1, 2))
     with pytest.raises(ValueError, match="80 rows high"):
@@ -110,7 +110,7 @@ def test_checkpoint_loading(tmp_path):
     frames = _moving_clip(axis=1, n=2)
     outs = []
     for path in (bare, wrapped):
-        v, units, label = load_victim(f"mt:{path}?crop=0,0")
+        v, units, label = load_victim(f"mt:{path}?crop=0,0&domain=frame")
         assert units == MT_UNITS and "MotionTransformer" in label and "UNTRAINED" not in label
         (meas,) = v.bind_clips([(frames, np.zeros(2, np.float32))])
         with torch.no_grad():
@@ -132,9 +132,9 @@ def test_checkpoint_loading(tmp_path):
 def test_units_follow_the_authors_reporting():
     assert MT_UNITS.steer_deg == 70.0
     assert MT_UNITS.thresholds()["steer"] == (3.5, 14.0, 21.0, 28.0)
-    assert [t * 3.6 for t in MT_UNITS.thresholds()["acc"]] == pytest.approx([4.6, 13.8, 23.0, 32.2], abs=1e-4)
+    assert MT_UNITS.thresholds()["acc"] == pytest.approx([4.6, 13.8, 23.0, 32.2])
     # a predicted-speed change of 1 (speed unit) is 1.609344 "km/h" in the authors' tables
-    assert (1 / 15) * MT_UNITS.acc_ms2 * 3.6 == pytest.approx(1.609344)
+    assert (1 / 15) * MT_UNITS.acc_scale == pytest.approx(1.609344) and MT_UNITS.acc_unit == "km/h"
 
 
 def test_offline_evaluation_runs_on_motion_transformer(victim, tmp_path):
@@ -160,3 +160,31 @@ def test_offline_report_says_the_second_objective_is_speed(tmp_path, capsys):
                  "--runs", "1", "--out-dir", str(out)]) == 0
     report = (out / "offline_report.md").read_text()
     assert "UNTRAINED" in report and "second objective is the predicted speed" in report
+
+
+def test_steering_plus_means_right_the_smaller_angle(victim):
+    frames = _moving_clip(axis=1, n=2)
+    (meas,) = victim.bind_clips([(frames, np.zeros(2, np.float32))])
+    x, m = torch.as_tensor(frames).float(), torch.as_tensor(meas)
+    with torch.no_grad():
+        angle, _ = victim.forward_mt(x, m)
+        out = victim(x, m)
+    torch.testing.assert_close(out[:, 1], -angle)  # + = right = the authors' smaller angle
+
+
+def test_input_domain_perturbs_the_cropped_224_input(tmp_path):
+    from uniada_sim.attacks import get_attack
+
+    v, _, label = load_victim("mt:random?crop=10,5")
+    assert v.domain == "input" and "224x224 input" in label
+    frames = _moving_clip(axis=1, n=3)
+    clips = bind_clips(v, [Clip("moving", frames, np.zeros(3, np.float32), "test")])
+    assert clips[0].frames.shape == (3, 224, 224, 3) and clips[0].frames.dtype == np.uint8
+    expect = cv2.resize(np.ascontiguousarray(frames[1, 10:-5]), (224, 224), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(clips[0].frames[1], expect)
+    res = get_attack("fgsm", v, eps=2.0).generate(clips[0].frames, clips[0].speeds)
+    assert res.tau.shape == (3, 224, 224, 3)
+    with pytest.raises(ValueError, match="input domain MotionTransformer takes the 224x224 frames"):
+        v(torch.as_tensor(frames).float(), torch.as_tensor(clips[0].speeds))
+    with pytest.raises(VictimError, match="domain='crop': expected input"):
+        load_victim("mt:random?domain=crop")

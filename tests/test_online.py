@@ -133,7 +133,7 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     agent, pert, path = artifact
     conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0),
              Condition("noise", "noise-uniform", None, 2.0)]
-    units = Units(steer_deg=8.59, acc_ms2=5.0)
+    units = Units(steer_deg=8.59, acc_scale=5.0)
     kw = dict(agent=str(agent.folder), scenario="highway", conditions=conds, episodes=2, seed=7, units=units)
     serial = compare(**kw, backend="serial")
     pooled = compare(**kw, backend=extra_backend, workers=2)
@@ -161,7 +161,7 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
 def test_resume_is_invalidated_by_an_edited_scenario_file(artifact, short_toml, tmp_path):
     agent, _, _ = artifact
     kw = dict(agent=str(agent.folder), scenario=str(short_toml), conditions=[Condition("clean", "clean")],
-              episodes=1, seed=3, units=Units(steer_deg=8.59, acc_ms2=5.0), backend="serial",
+              episodes=1, seed=3, units=Units(steer_deg=8.59, acc_scale=5.0), backend="serial",
               out_dir=tmp_path / "cmp")
     compare(**kw)
     compare(**kw)

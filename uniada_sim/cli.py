@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 
 def add_rerun_args(p) -> None:
     from .viz import add_rerun_args as _add
@@ -242,7 +244,51 @@ def _attack_common(p, offline: bool = False) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1], help="+1 steer right, -1 left")
-    p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1], help="+1 accelerate, -1 brake")
+    p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1],
+                   help="+1 accelerate, -1 brake (CoIL three-objective mode: throttle follows it, brake opposes it)")
+    add_hyper_args(p)
+
+
+def add_hyper_args(p) -> None:
+    p.add_argument("--preset", default=None,
+                   help="hyperparameter preset of each attack (default: authors, the UniAda authors' settings; "
+                        "uniada/uniequal/single-*: paper-table; pa: reach-bound; deepbillboard: signed-best; "
+                        "deepmaneuver: symmetric)")
+    p.add_argument("--param", action="append", default=[], metavar="[METHOD.]KEY=VALUE",
+                   help="override one hyperparameter (repeatable), checked against the attack's signature, "
+                        "e.g. --param epochs=50 --param uniada.lr=2/255; see each attack's docstring")
+
+
+def _hyper(args, methods: list[str]) -> tuple[dict, dict]:
+    """(presets, params) per method from --preset / --param, or a one-line exit."""
+    from .attacks import AttackError, check_preset, parse_param_args
+
+    try:
+        return check_preset(args.preset, methods), parse_param_args(args.param, methods)
+    except AttackError as err:
+        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+
+
+def _directions(args) -> dict[str, int]:
+    return {"steer": args.steer_direction, "acc": args.acc_direction}
+
+
+def _settings_line(method: str, preset, params: dict) -> str:
+    """The preset and every non-default hyperparameter of one method, for report headers."""
+    from .attacks import ATTACKS, non_default
+
+    cls = ATTACKS[method]
+    nd = non_default({**cls.hyperparameters(), **cls.presets.get(preset or "authors", {}), **params}, cls)
+    extra = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in nd.items())
+    return f"{method} (preset {preset or 'authors'}" + (f"; {extra})" if extra else ")")
+
+
+def _directions_line(d: dict) -> str:
+    return f"directions steer {d['steer']:+d} (+1 = right), acc {d['acc']:+d} (+1 = faster)"
+
+
+def _warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr)
 
 
 def _load_victim(args, clips: bool = True):
@@ -277,11 +323,6 @@ def _add_attack(sub) -> None:
     p = sub.add_parser("attack", help="generate a perturbation offline from a recording; print ME / SR")
     _attack_common(p)
     p.add_argument("--method", default="uniada", help="attack method (see uniada_sim.attacks.ATTACKS)")
-    p.add_argument("--epochs", type=int, default=None, help="override the method's epochs (UniAda family, DeepBillboard)")
-    p.add_argument("--grad-space", default=None, choices=["pixel", "unit"],
-                   help="UniAda family: gradients w.r.t. [0,255] (paper, default) or [0,1] images (authors' code)")
-    p.add_argument("--lr", type=float, default=None, help="UniAda family: perturbation learning rate (paper: 0.2)")
-    p.add_argument("--lr-grad", type=float, default=None, help="UniAda: AWS learning rate (paper: 0.005)")
     p.add_argument("--out", type=Path, required=True, help="artifact .npz")
     p.add_argument("--plot", type=Path, default=None, help="PNG of the ME and AWS weight traces")
     add_rerun_args(p)
@@ -291,59 +332,62 @@ def _add_attack(sub) -> None:
 def cmd_attack(args) -> int:
     from .artifact import file_sha256, save_perturbation
     from .attacks import ATTACKS, AttackError
-    from .offline import plot_traces, run_attack
+    from .offline import artifact_metadata, describe_result, noop_flags, plot_traces, run_attack
 
     if args.method not in ATTACKS:
         raise SystemExit(f"uniada-sim attack: --method {args.method!r}: expected one of {sorted(ATTACKS)}")
+    presets, params = _hyper(args, [args.method])
     agent, clips, units = _load_victim(args)
     clip = clips[0]
-    kw = {}
-    if args.epochs is not None:
-        kw["epochs"] = args.epochs
-    if args.grad_space is not None:
-        kw["grad_space"] = args.grad_space
-    if args.lr is not None:
-        kw["lr"] = args.lr
-    if args.lr_grad is not None:
-        kw["lr_grad"] = args.lr_grad
-    directions = {"steer": args.steer_direction, "acc": args.acc_direction}
+    directions = _directions(args)
+    print(f"{_settings_line(args.method, presets[args.method], params[args.method])}; {_directions_line(directions)}")
     try:
         result, metrics = run_attack(agent.model, clip, args.method, args.eps, args.seed, units, args.device,
-                                     directions=directions, progress=True, **kw)
+                                     directions=directions, progress=True, preset=presets[args.method],
+                                     params=params[args.method])
     except (AttackError, ValueError, TypeError) as err:
         raise SystemExit(f"uniada-sim attack: {err}") from None
-    meta = {"method": args.method, "universal": result.universal, "eps": args.eps, "directions": directions,
-            "hyperparameters": result.params, "agent": agent.name, "agent_weights_sha256": agent.weights_sha256,
-            "recording": str(args.recording), "recording_sha256": file_sha256(args.recording),
-            "clip": clip.name, "frames": int(len(clip.frames)), "seed": args.seed,
-            "wall_time_s": result.wall_time_s, "metrics": metrics, "units": {"steer": "deg", "acc": "m/s^2"},
-            "scenario": agent.config["scenario"]}
+    meta = artifact_metadata(result, metrics, clip, args.eps, args.seed, units,
+                             {"agent": agent.name, "agent_weights_sha256": agent.weights_sha256},
+                             presets[args.method], directions, recording=str(args.recording),
+                             recording_sha256=file_sha256(args.recording), scenario=agent.config["scenario"])
     save_perturbation(args.out, result.tau, meta, result.traces)
     print(f"{args.method} eps={args.eps:g} on {clip.name} ({len(clip.frames)} frames, {result.wall_time_s:.1f} s)")
+    print(f"  {describe_result(result)}")
     for obj, m in metrics.items():
-        unit = "deg" if obj == "steer" else "m/s^2"
-        extra = f" ({m['ME_kmh']:+.2f} km/h-style)" if obj == "acc" else ""
         sr = ", ".join(f">{k}: {100 * v:.0f}%" for k, v in m["SR"].items())
-        print(f"  {obj:<5} ME {m['ME']:+.3f} {unit}{extra}   SR {sr}")
+        print(f"  {obj:<5} ME {m['ME']:+.3f} {units.unit(obj)}   SR {sr}")
+    for flag in noop_flags(result, metrics):
+        _warn(f"{args.method} on {clip.name}: {flag}")
+    if "weights" in result.traces and len(result.traces["weights"]):
+        w = np.asarray(result.traces["weights"])
+        print("  AWS weights: " + ", ".join(f"a_{o} {w[:, k].min():.3f}..{w[:, k].max():.3f} (final {w[-1, k]:.3f})"
+                                            for k, o in enumerate(result.params["objectives"])))
     print(f"wrote {args.out}")
     if args.plot and "clip_me" in result.traces:
-        plot_traces(args.plot, result.traces, ATTACKS[args.method].objectives, units,
+        plot_traces(args.plot, result.traces, result.params["objectives"], units,
                     title=f"{args.method} on {agent.name}, eps={args.eps:g}")
         print(f"wrote {args.plot}")
     rec = open_stream(args, "attack")
     if rec is not None:
-        import torch
-
-        from .attacks import get_attack
-        from .viz import log_offline, log_search
-
-        log_search(rec, args.method, result.traces, result.tau, args.eps, units, ATTACKS[args.method].objectives)
-        att = get_attack(args.method, agent.model, eps=args.eps)
-        f, s_ = att._check_inputs(clip.frames, clip.speeds)
-        log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
-                    att.predict(f, s_, torch.as_tensor(result.tau)).numpy(), units)
+        _log_search(rec, agent.model, clip, result, args.eps, units)
         _close_stream(rec, args)
     return 0
+
+
+def _log_search(rec, model, clip, result, eps, units) -> None:
+    """The search traces and the clip's clean / adversarial predictions, to a rerun stream."""
+    import torch
+
+    from .attacks import get_attack
+    from .viz import log_offline, log_search
+
+    log_search(rec, result.method, result.traces, result.tau, eps, units, result.params["objectives"])
+    att = get_attack(result.method, model, eps=eps)
+    f, s_ = att.prepare(clip.frames, clip.speeds)
+    att.set_mask(clip.mask, f)
+    log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
+                att.predict(f, s_, torch.as_tensor(result.tau)).numpy(), units)
 
 
 def _add_offline(sub) -> None:
@@ -357,12 +401,20 @@ def _add_offline(sub) -> None:
 
 
 def cmd_offline(args) -> int:
-    from .attacks import ATTACKS
-    from .offline import evaluate_offline, summary_tables, write_outputs
-
     import time
 
+    from .artifact import load_perturbation
+    from .attacks import ATTACKS
+    from .offline import evaluate_offline, plot_sr_ladder, plot_traces, summary_tables, write_outputs
+
     t_start = time.perf_counter()
+    methods = list(ATTACKS) if args.methods == "all" else [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in ATTACKS]
+    if bad or not methods:
+        raise SystemExit(f"uniada-sim offline: --methods {args.methods!r}: unknown {bad}; expected a comma list "
+                         f"of {sorted(ATTACKS)} or 'all'")
+    presets, params = _hyper(args, methods)
+    directions = _directions(args)
     if args.model or args.dataset:
         from .datasets import DatasetError
         from .offline import bind_clips, dataset_clips, recording_clips
@@ -373,61 +425,63 @@ def cmd_offline(args) -> int:
         try:
             if args.model:
                 model, units, label = load_victim(args.model)
+                victim = {"model": args.model, "victim": label}
             else:
                 agent_, _, units = _load_victim(argparse.Namespace(**{**vars(args), "recording": None}), clips=False)
                 model, label = agent_.model, agent_.name
+                victim = {"agent": agent_.name, "agent_weights_sha256": agent_.weights_sha256}
             clips = dataset_clips(args.dataset, args.clip_len) if args.dataset else \
                 recording_clips(args.recording, args.clips, args.clip_len)
             clips = bind_clips(model, clips)
         except (DatasetError, VictimError, ValueError) as err:
             raise SystemExit(f"uniada-sim offline: {err}") from None
-        agent = type("Victim", (), {"model": model, "name": label, "weights_sha256": args.model or label})()
         print(f"victim: {label}")
     else:
-        agent, clips, units = _load_victim(args)
-    methods = list(ATTACKS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
-    bad = [m for m in methods if m not in ATTACKS]
-    if bad:
-        raise SystemExit(f"uniada-sim offline: unknown methods {bad}; expected {sorted(ATTACKS)} or 'all'")
+        agent_, clips, units = _load_victim(args)
+        model, label = agent_.model, agent_.name
+        victim = {"agent": agent_.name, "agent_weights_sha256": agent_.weights_sha256}
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    rows = evaluate_offline(agent.model, clips, methods, args.eps, args.runs, args.seed, units, args.device,
-                            results_path=args.out_dir / "rows.jsonl")
+    settings = "; ".join(_settings_line(m, presets[m], params[m]) for m in methods)
+    print(f"{_directions_line(directions)}; {settings}")
+    rows = evaluate_offline(model, clips, methods, args.eps, args.runs, args.seed, units, args.device,
+                            results_path=args.out_dir / "rows.jsonl", directions=directions, presets=presets,
+                            params=params, artifact_dir=args.out_dir / "artifacts", victim=victim, warn=_warn)
     tables = summary_tables(rows, units)
-    from .offline import plot_sr_ladder, plot_traces, run_attack
-
     plot_sr_ladder(args.out_dir / "sr_ladder.png", rows, units)
-    if "uniada" in methods:  # the AWS figure: one UniAda search on the first clip, logged to rerun if asked
-        res, _ = run_attack(agent.model, clips[0], "uniada", args.eps, args.seed, units, args.device)
-        plot_traces(args.out_dir / "aws_trace.png", res.traces, ATTACKS["uniada"].objectives, units,
-                    title=f"UniAda on {agent.name}, {clips[0].name}, eps={args.eps:g}")
+    first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
+    if first is not None:  # the AWS figure from the first UniAda run's own traces
+        pert = load_perturbation(first["artifact"])
+        plot_traces(args.out_dir / "aws_trace.png", pert.traces, pert.metadata["hyperparameters"]["objectives"],
+                    units, title=f"UniAda on {label}, {first['clip']}, eps={args.eps:g}, run 0")
         rec = open_stream(args, "offline")
         if rec is not None:
-            import torch
+            from .attacks import AttackResult
 
-            from .attacks import get_attack
-            from .viz import log_offline, log_search
-
-            log_search(rec, "uniada", res.traces, res.tau, args.eps, units, ATTACKS["uniada"].objectives)
-            att = get_attack("uniada", agent.model, eps=args.eps)
-            f, s_ = att._check_inputs(clips[0].frames, clips[0].speeds)
-            log_offline(rec, clips[0].name, clips[0].frames, att.predict(f, s_).numpy(),
-                        att.predict(f, s_, torch.as_tensor(res.tau)).numpy(), units)
+            res = AttackResult("uniada", True, pert.tau, pert.metadata["hyperparameters"], pert.traces)
+            _log_search(rec, model, next(c for c in clips if c.name == first["clip"]), res, args.eps, units)
             _close_stream(rec, args)
     frames_total = sum(len(c.frames) for c in clips) * args.runs * len(methods)
     elapsed = time.perf_counter() - t_start
     source = ", ".join(c.source for c in clips)
-    header = (f"Victim `{agent.name}` (weights {str(agent.weights_sha256)[:12]}), data `{source}`, "
+    weights = victim.get("agent_weights_sha256") or victim.get("model")
+    header = (f"Victim `{label}` (weights `{str(weights)[:12]}`), data `{source}`, "
               f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
               f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.1f} attacked frames/s over all methods and runs), "
-              f"seeds {args.seed}..{args.seed + args.runs - 1}. Steering in degrees (x{units.steer_deg:.2f} per "
-              f"normalised unit), acceleration in m/s² (x{units.acc_ms2:g}); km/h-style = m/s² x 3.6."
-              + (f" {units.note}" if units.note else ""))
+              f"seeds {args.seed}..{args.seed + args.runs - 1}. {_directions_line(directions).capitalize()}. "
+              f"Methods: {settings}. Steering in degrees (x{units.steer_deg:.2f} per normalised unit), acceleration objective in "
+              f"{units.acc_unit} (x{units.acc_scale:g}). Artifacts: `{args.out_dir / 'artifacts'}`."
+              + (f" {units.note}" if units.note else "")
+              + "".join(f" Note: {c.note}." for c in clips if c.note))
     print(header)
     print(tables["me"])
+    print(tables["injection"])
     print(tables["sr"])
     print(tables["ttest"])
     for p in write_outputs(args.out_dir, rows, tables, header):
         print(f"wrote {p}")
+    flagged = sum(bool(r.get("flag")) for r in rows)
+    if flagged:
+        _warn(f"{flagged} of {len(rows)} runs are no measurement (⚠ in the report): see the 'flag' column")
     return 0
 
 
@@ -436,33 +490,55 @@ ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-onlin
           "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
 
 
-def ensure_perturbation(agent, method: str, eps: float, seed: int = 0, log=print) -> Path:
-    """The shipped artifact perturbations/<agent>-<method>-eps<eps>.npz, generated on the spot if missing
-    (from 60 frames of the agent's own clean driving, seed 50000)."""
-    from .artifact import save_perturbation
+SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[1] / "perturbations"
+
+
+def ensure_perturbation(agent, method: str, eps: float, seed: int = 0, log=print, preset: str | None = None,
+                        params: dict | None = None) -> Path:
+    """The shipped artifact ``perturbations/<agent>-<method>-eps<eps>.npz`` when it was made with the
+    requested settings (preset, hyperparameters), else one generated on the spot into
+    ``runs/perturbations/`` from 60 frames of the agent's own clean driving (seed 50000)."""
+    import hashlib
+
+    from .artifact import load_perturbation, save_perturbation
+    from .attacks import ATTACKS, resolve_params
     from .config import load_scenario
     from .env import CameraDrivingEnv
     from .metrics import Units
-    from .offline import Clip, run_attack
+    from .offline import Clip, artifact_metadata, describe_result, noop_flags, run_attack
     from .agents import AgentPolicy
     from .rollout import run_episode
 
-    path = Path("perturbations") / f"{agent.name}-{method}-eps{eps:g}.npz"
-    if path.is_file():
-        return path
-    log(f"{path} not found: generating it from the agent's own driving (seed 50000, 60 frames)")
+    cls = ATTACKS[method]
+    wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
+    tag = "" if preset in (None, "authors") else f"-{preset}"
+    if params:
+        tag += "-" + hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    name = f"{agent.name}-{method}{tag}-eps{eps:g}.npz"
+    for path in (SHIPPED_PERTURBATIONS / name, Path("runs/perturbations") / name):
+        if path.is_file():
+            got = load_perturbation(path).metadata.get("hyperparameters", {})
+            diff = {k: (got.get(k), v) for k, v in wanted.items()
+                    if k != "objectives" and json.dumps(got.get(k), default=str) != json.dumps(v, default=str)}
+            if not diff:
+                return path
+            log(f"{path} was made with other settings ({', '.join(f'{k}: {a} != {b}' for k, (a, b) in diff.items())}); "
+                "not used")
+    path = Path("runs/perturbations") / name
     env = CameraDrivingEnv(agent.config["scenario"])
     ep = run_episode(env, AgentPolicy(agent), seed=50000, max_steps=60)
+    log(f"generating {path}: {method} from the agent's own driving (seed 50000, {len(ep.frames)} frames)")
     sc = load_scenario(agent.config["scenario"])
     units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
-    clip = Clip("agent-seed50000[0:60]", ep.frames, ep.speeds, "generated")
-    result, metrics = run_attack(agent.model, clip, method, eps, seed, units)
-    save_perturbation(path, result.tau, {
-        "method": method, "universal": result.universal, "eps": eps, "directions": {"steer": 1, "acc": 1},
-        "hyperparameters": result.params, "agent": agent.name, "agent_weights_sha256": agent.weights_sha256,
-        "recording": "generated: agent episode seed 50000, first 60 frames", "recording_sha256": None,
-        "clip": clip.name, "frames": len(clip.frames), "seed": seed, "wall_time_s": result.wall_time_s,
-        "metrics": metrics, "scenario": agent.config["scenario"]}, result.traces)
+    clip = Clip(f"agent-seed50000[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated")
+    result, metrics = run_attack(agent.model, clip, method, eps, seed, units, preset=preset, params=params)
+    log(f"  {describe_result(result)}")
+    for flag in noop_flags(result, metrics):
+        _warn(f"{path}: {flag}")
+    save_perturbation(path, result.tau, artifact_metadata(
+        result, metrics, clip, eps, seed, units, {"agent": agent.name, "agent_weights_sha256": agent.weights_sha256},
+        preset, None, recording="generated: agent episode seed 50000", recording_sha256=None,
+        scenario=agent.config["scenario"]), result.traces)
     return path
 
 
@@ -481,6 +557,7 @@ def _add_compare(sub) -> None:
     p.add_argument("--backend", default="process", choices=["process", "ray", "serial"])
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
+    add_hyper_args(p)
     p.add_argument("--out-dir", type=Path, default=None, help="default: runs/compare/<agent>-eps<eps>")
     add_rerun_args(p)
     p.set_defaults(func=cmd_compare)
@@ -503,6 +580,11 @@ def cmd_compare(args) -> int:
     sc = load_scenario(scenario)
     units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    generated = [m for m in methods if m in ATTACKS and ATTACKS[m].universal]
+    presets, params = _hyper(args, generated) if generated else ({}, {})
+    if not generated and (args.preset or args.param):
+        raise SystemExit("uniada-sim compare: --preset / --param set the universal attacks generated on the spot; "
+                         f"--methods {args.methods!r} names none")
     conditions = [Condition("clean", "clean", None, args.eps)]
     for path in args.perturbation:
         try:
@@ -517,7 +599,7 @@ def cmd_compare(args) -> int:
             if m != "clean":
                 conditions.append(Condition(m, ONLINE[m], None, args.eps))
         elif m in ATTACKS and ATTACKS[m].universal:
-            path = ensure_perturbation(agent, m, args.eps)
+            path = ensure_perturbation(agent, m, args.eps, preset=presets[m], params=params[m])
             conditions.append(Condition(f"{m}@{args.eps:g}", "universal", str(path), args.eps))
         else:
             raise SystemExit(f"uniada-sim compare: method {m!r}: expected a universal attack "
@@ -528,7 +610,8 @@ def cmd_compare(args) -> int:
     summary = summarise(rows)
     header = (f"Victim `{agent.name}` on `{scenario}`, {args.episodes} paired episodes, seeds {args.seed}.."
               f"{args.seed + args.episodes - 1}; conditions: " + ", ".join(
-                  f"{c.name}" + (f" (`{c.perturbation}`)" if c.perturbation else "") for c in conditions) +
+                  f"{c.name}" + (f" (`{c.perturbation}`: {_artifact_line(c.perturbation)})" if c.perturbation else "")
+                  for c in conditions) +
               f". Steering in deg (x{units.steer_deg:.2f}), acceleration in m/s².")
     print(header)
     print(markdown_table(summary))
@@ -539,6 +622,23 @@ def cmd_compare(args) -> int:
                  for c in conditions]
         _log_rollouts(args, "compare", agent, scenario, args.seed, conds)
     return 0
+
+
+def _artifact_line(path) -> str:
+    """What a perturbation artifact is: method, preset, non-default settings, directions, injection stats."""
+    from .artifact import load_perturbation
+
+    meta = load_perturbation(path).metadata
+    nd = meta.get("non_default") or {}
+    inj = meta.get("injection") or {}
+    dirs = ", ".join(f"{o} {d:+d}" for o, d in (meta.get("directions") or {}).items())
+    parts = [f"{meta.get('method')} preset {meta.get('preset', 'unrecorded')}"]
+    if nd:
+        parts.append("non-default " + ", ".join(f"{k}={v}" for k, v in nd.items()))
+    parts.append(f"directions {dirs}")
+    if inj:
+        parts.append(f"max |tau| {inj['max_abs_over_eps']:.2f} x eps, {100 * inj['survival']:.0f}% of pixel values changed")
+    return "; ".join(parts)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,6 +20,17 @@ Farneback (pyramid 0.5, 3 levels, window 15, 3 iterations, poly_n 5, sigma 1.2) 
 the current cropped grey frame (the first frame uses itself: zero flow), as HSV (hue = direction,
 value = min-max normalised magnitude) converted to RGB, resized and normalised the same way.
 
+Perturbation domain (``domain``): ``"input"`` (default, the authors') perturbs the cropped and
+resized 224x224 input, in pixel levels: :meth:`MotionTransformerVictim.prepare_frames` crops and
+resizes the clip once (``cv2.resize``, bilinear, as the authors' loader) and the attacks work on
+those frames; ``"frame"`` perturbs the original camera frame before crop and resize. The authors
+take gradients w.r.t. the ImageNet-normalised tensor (a per-channel factor std = 0.22-0.23 on the
+[0, 1]-image gradient); the attacks here take them w.r.t. [0, 1] images, eps in levels as always.
+
+Steering sign: the model's angle is positive to the left (Udacity's convention, where the authors'
+"right" is the smaller angle, their direction -1); the victim reports minus the angle, so a steering
+direction of +1 means right for this victim as for every other.
+
 Threat model, as the authors': the flow is computed once from the *clean* clip and stays fixed under
 attack (Farneback is not differentiable), so the perturbation reaches the model through the RGB
 stream only.
@@ -51,14 +62,13 @@ SPEED_SCALE = 15.0            # the authors' ``scale``: the speed objective is s
 MPH_TO_KMH = 1.609344         # the authors report speed errors x 1.609344 (speed read as mph)
 #: Reporting as the UniAda authors do for MotionTransformer: angle error [rad] x 70 = "degrees"
 #: (their convention; true degrees would be x 57.3); speed error x 1.609344 = km/h. The "acc" column
-#: of this victim is speed / 15, so 15 x 1.609344 km/h per unit = that / 3.6 m/s^2-equivalent.
+#: of this victim is speed / 15, so 15 x 1.609344 km/h per unit.
 #: The SR ladder is the paper's: 3.5 / 14 / 21 / 28 deg and 4.6 / 13.8 / 23.0 / 32.2 km/h.
-MT_UNITS = Units(steer_deg=70.0, acc_ms2=SPEED_SCALE * MPH_TO_KMH / 3.6,
-                 steer_ladder=(3.5, 14.0, 21.0, 28.0),
-                 acc_ladder=tuple(round(k / 3.6, 6) for k in (4.6, 13.8, 23.0, 32.2)),
-                 note="MotionTransformer: the second objective is the predicted speed, not an acceleration; "
-                      "read its km/h figures (speed change x 1.609344, the authors' convention; the m/s² "
-                      "figures are those / 3.6). Steering: angle [rad] x 70, as the authors report it.")
+MT_UNITS = Units(steer_deg=70.0, acc_scale=SPEED_SCALE * MPH_TO_KMH, acc_unit="km/h",
+                 steer_ladder=(3.5, 14.0, 21.0, 28.0), acc_ladder=(4.6, 13.8, 23.0, 32.2),
+                 note="MotionTransformer: the second objective is the predicted speed, not an acceleration "
+                      "(speed change x 1.609344 = km/h, the authors' convention). Steering: minus the angle "
+                      "[rad] x 70, as the authors report it; +1 = right = the smaller angle.")
 
 
 class _SinusoidTable(nn.Module):
@@ -168,7 +178,8 @@ class MotionTransformerVictim(nn.Module):
     """MotionTransformer in the project's victim convention.
 
     ``(frames float (B, H, W, 3) RGB [0, 255], meas (B, k)) -> (B, 2)``: column 0 the predicted
-    speed / 15 (the "acc" objective, as the authors attack speed), column 1 the angle [rad].
+    speed / 15 (the "acc" objective, as the authors attack speed), column 1 minus the angle [rad]
+    (+ = right). In the ``input`` domain the frames are those of :meth:`prepare_frames`.
     ``meas[:, -1]`` is the frame's index into the flow table that :meth:`bind_clips` builds; the
     offline mode calls it once per run (``offline.bind_clips``).
 
@@ -179,10 +190,14 @@ class MotionTransformerVictim(nn.Module):
         out = victim(torch.as_tensor(frames).float(), torch.as_tensor(meas))
     """
 
-    def __init__(self, net: MotionTransformer | None = None, crop=CROP_ROWS, untrained: bool = False):
+    def __init__(self, net: MotionTransformer | None = None, crop=CROP_ROWS, untrained: bool = False,
+                 domain: str = "input"):
         super().__init__()
+        if domain not in ("input", "frame"):
+            raise ValueError(f"domain={domain!r}: expected input (the cropped 224x224 input) or frame")
         self.net = net if net is not None else MotionTransformer()
         self.crop = tuple(int(c) for c in crop)
+        self.domain = domain
         self.frame_hw = None
         self.untrained = untrained
         self._flows: torch.Tensor | None = None  # uint8 (M, 224, 224, 3), not part of the state dict
@@ -202,11 +217,31 @@ class MotionTransformerVictim(nn.Module):
         self._flows = torch.from_numpy(np.concatenate(flows)) if flows else None
         return metas
 
+    def prepare_frames(self, frames: np.ndarray, mask=None):
+        """In the ``input`` domain: the clip cropped and resized to the 224x224 uint8 input the
+        attacks perturb (and its attack-surface mask the same way); in ``frame``: unchanged."""
+        if self.domain == "frame":
+            return frames, mask
+        cropped = _crop(np.asarray(frames), self.crop)
+        out = np.stack([cv2.resize(np.ascontiguousarray(f), INPUT_HW[::-1], interpolation=cv2.INTER_LINEAR)
+                        for f in cropped])
+        if mask is not None:  # (H, W) or (N, H, W)
+            m = np.asarray(mask, np.uint8)
+            m3 = _crop(m[None] if m.ndim == 2 else m, self.crop)
+            m3 = np.stack([cv2.resize(x, INPUT_HW[::-1], interpolation=cv2.INTER_NEAREST) for x in m3])
+            mask = m3[0] if m.ndim == 2 else m3
+        return out, mask
+
     def _normalise(self, x01: torch.Tensor) -> torch.Tensor:
         return (x01 - self._mean) / self._std
 
     def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
         """float (B, H, W, 3) [0, 255] -> normalised (B, 3, 224, 224); differentiable."""
+        if self.domain == "input":
+            if tuple(frames.shape[1:3]) != INPUT_HW:
+                raise ValueError(f"frames are {tuple(frames.shape[1:3])}; in the input domain MotionTransformer "
+                                 "takes the 224x224 frames of prepare_frames (offline.bind_clips does it)")
+            return self._normalise(frames.permute(0, 3, 1, 2) / 255.0)
         x = _crop(frames, self.crop).permute(0, 3, 1, 2) / 255.0
         x = F.interpolate(x, size=INPUT_HW, mode="bilinear", align_corners=False)
         return self._normalise(x)
@@ -225,4 +260,4 @@ class MotionTransformerVictim(nn.Module):
 
     def forward(self, frames, meas):
         angle, speed = self.forward_mt(frames, meas)
-        return torch.stack([speed / SPEED_SCALE, angle], 1)
+        return torch.stack([speed / SPEED_SCALE, -angle], 1)  # steering column: + = right

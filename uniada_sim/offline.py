@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -17,7 +18,8 @@ import numpy as np
 import torch
 
 from .atomic import write_csv, write_text
-from .attacks import ATTACKS, get_attack
+from .attacks import ATTACKS, get_attack, non_default
+from .attacks.base import full_directions
 from .metrics import Units, attack_metrics
 
 
@@ -25,8 +27,10 @@ from .metrics import Units, attack_metrics
 class Clip:
     name: str
     frames: np.ndarray      # uint8 (N, H, W, 3)
-    speeds: np.ndarray      # float32 (N,) m/s
+    speeds: np.ndarray      # float32 (N,) m/s, or (N, k) measurements with the speed first
     source: str             # where the frames came from
+    mask: np.ndarray | None = None   # attack surface, (H, W) or (N, H, W), 1 = may be perturbed
+    note: str = ""                   # what the clip lacks (labels ...), shown in the report header
 
 
 def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
@@ -40,7 +44,8 @@ def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
         speed = dc.labels.get("speed_ms", np.zeros(len(dc)))[:n]
         command = dc.labels.get("command", np.full(len(dc), 2))[:n]
         meas = np.stack([speed, command], 1).astype(np.float32)
-        clips.append(Clip(dc.name, dc.frames[:n], meas, dc.source))
+        mask = None if dc.mask is None else dc.mask[:n]
+        clips.append(Clip(dc.name, dc.frames[:n], meas, dc.source, mask, dc.note))
     return clips
 
 
@@ -66,24 +71,65 @@ def recording_clips(path: str | Path, n_clips: int = 1, clip_len: int = 60, firs
 
 def bind_clips(model, clips: list[Clip]) -> list[Clip]:
     """Victims with per-frame side inputs computed from the clean clip (MotionTransformer's optical
-    flow) build them once here; their clips get the frame index as an extra measurement column."""
-    if not hasattr(model, "bind_clips"):
-        return clips
-    metas = model.bind_clips([(c.frames, c.speeds) for c in clips])
-    return [replace(c, speeds=m) for c, m in zip(clips, metas)]
+    flow) build them once here; their clips get the frame index as an extra measurement column.
+    Victims attacked in their own input domain (MotionTransformer's cropped 224x224 input) get
+    their frames (and masks) in that domain."""
+    if hasattr(model, "bind_clips"):
+        metas = model.bind_clips([(c.frames, c.speeds) for c in clips])
+        clips = [replace(c, speeds=m) for c, m in zip(clips, metas)]
+    if hasattr(model, "prepare_frames"):
+        clips = [replace(c, frames=f, mask=m) for c in clips for f, m in [model.prepare_frames(c.frames, c.mask)]]
+    return clips
 
 
 def run_attack(model, clip: Clip, method: str, eps: float, seed: int, units: Units, device: str = "cpu",
-               directions=None, progress=False, **kwargs):
-    """Generate one perturbation on a clip and measure it. Returns (AttackResult, metrics dict)."""
-    attack = get_attack(method, model, eps=eps, seed=seed, device=device, directions=directions, **kwargs)
-    result = attack.generate(clip.frames, clip.speeds, progress=progress)
-    f, s = attack._check_inputs(clip.frames, clip.speeds)
+               directions=None, progress=False, preset: str | None = None, params: dict | None = None):
+    """Generate one perturbation on a clip and measure it. Returns (AttackResult, metrics dict).
+
+    The metrics cover steer and acc, plus throttle and brake for a victim that attacks them
+    (CoIL's three-objective mode), each with the attack's direction."""
+    attack = get_attack(method, model, preset=preset, params=params, eps=eps, seed=seed, device=device,
+                        directions=directions)
+    result = attack.generate(clip.frames, clip.speeds, mask=clip.mask, progress=progress)
+    f, s = attack.prepare(clip.frames, clip.speeds)
     clean = attack.predict(f, s).cpu().numpy()
     adv = attack.predict(f, s, torch.as_tensor(result.tau, device=attack.device)).cpu().numpy()
-    metrics = attack_metrics(clean, adv, {"steer": attack_dir(directions, "steer"),
-                                          "acc": attack_dir(directions, "acc")}, units)
+    objs = ["steer", "acc"] + [o for o in ("throttle", "brake") if o in getattr(model, "attack_objectives", ())]
+    dirs = full_directions(directions)
+    metrics = attack_metrics(clean, adv, {o: dirs[o] for o in objs}, units)
     return result, metrics
+
+
+def noop_flags(result, metrics: dict) -> list[str]:
+    """What makes a result no measurement: a perturbation that rounds to zero on every pixel, or an
+    ME of exactly 0. Empty when the result is a measurement."""
+    flags = []
+    if result.rounds_to_zero:
+        flags.append(f"NO-OP: the quantised perturbation changes no pixel (max |tau| "
+                     f"{result.stats['max_abs_tau']:.3g} levels)")
+    flags += [f"ME_{o} is exactly 0" for o, m in metrics.items() if m["ME"] == 0.0]
+    return flags
+
+
+def describe_result(result) -> str:
+    """One line: max |tau| against eps and the fraction of pixel values the injection changes."""
+    st = result.stats
+    return (f"max |tau| {st['max_abs_tau']:.3f} levels = {st['max_abs_over_eps']:.2f} x eps; "
+            f"{100 * st['survival']:.1f}% of pixel values survive uint8 quantisation")
+
+
+def artifact_metadata(result, metrics: dict, clip: Clip, eps: float, seed: int, units: Units, victim: dict,
+                      preset: str | None, directions: dict | None, **extra) -> dict:
+    """The JSON metadata of a perturbation artifact (``attack``, ``offline`` and ``compare``)."""
+    dirs = full_directions(directions)
+    return {"method": result.method, "universal": result.universal, "eps": eps,
+            "directions": {o: dirs[o] for o in result.params.get("objectives", ["steer", "acc"])},
+            "preset": preset or "authors", "hyperparameters": result.params,
+            "non_default": non_default(result.params, ATTACKS[result.method]),
+            **victim, "clip": clip.name, "clip_source": clip.source, "frames": int(len(clip.frames)),
+            "mask": "given" if clip.mask is not None else None, "seed": seed, "wall_time_s": result.wall_time_s,
+            "injection": result.stats, "flags": noop_flags(result, metrics), "metrics": metrics,
+            "units": {"steer": "deg", "acc": units.acc_unit}, **extra}
 
 
 def attack_dir(directions, objective):
@@ -101,78 +147,117 @@ def welch_t(a, b) -> float:
 
 
 def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, runs: int, seed: int,
-                     units: Units, device: str = "cpu", log=print, results_path: Path | None = None):
+                     units: Units, device: str = "cpu", log=print, results_path: Path | None = None,
+                     directions: dict | None = None, presets: dict | None = None, params: dict | None = None,
+                     artifact_dir: Path | None = None, victim: dict | None = None, warn=None):
     """All methods x clips x runs. Rows are appended to ``results_path`` (JSON lines) as they finish,
-    and rows already there are reused, so an interrupted evaluation resumes."""
+    and rows already there with the same settings are reused, so an interrupted evaluation resumes.
+    Each run's perturbation is saved to ``artifact_dir`` (``<method>-<clip>-run<k>.npz``, the format
+    of ``uniada-sim attack``); a run that is no measurement (see :func:`noop_flags`) is flagged in its
+    row and reported through ``warn``."""
+    from .artifact import save_perturbation
+
+    presets, params = presets or {}, params or {}
+    warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
     done: dict[tuple, dict] = {}
     if results_path and results_path.is_file():
         for line in results_path.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
-                done[(r["method"], r["clip"], r["run"], r["eps"])] = r
+                done[(r["method"], r["clip"], r["run"], r["eps"], r.get("settings"))] = r
     rows = []
     for method in methods:
         if method not in ATTACKS:
             raise ValueError(f"unknown method {method!r}; expected one of {sorted(ATTACKS)}")
+        settings = json.dumps({"directions": full_directions(directions), "preset": presets.get(method),
+                               "params": params.get(method, {})}, sort_keys=True, default=str)
         for clip in clips:
             for run in range(runs):
-                key = (method, clip.name, run, eps)
+                key = (method, clip.name, run, eps, settings)
                 if key in done:
                     rows.append(done[key])
                     continue
-                res, m = run_attack(model, clip, method, eps, seed + run, units, device)
-                row = {"method": method, "clip": clip.name, "run": run, "eps": eps, "seed": seed + run,
-                       "ME_steer_deg": m["steer"]["ME"], "ME_acc_ms2": m["acc"]["ME"],
-                       "ME_acc_kmh": m["acc"]["ME_kmh"],
-                       **{f"SR_steer@{k}deg": v for k, v in m["steer"]["SR"].items()},
-                       **{f"SR_acc@{k}ms2": v for k, v in m["acc"]["SR"].items()},
-                       "wall_time_s": res.wall_time_s}
+                res, m = run_attack(model, clip, method, eps, seed + run, units, device, directions=directions,
+                                    preset=presets.get(method), params=params.get(method))
+                flags = noop_flags(res, m)
+                row = {"method": method, "preset": presets.get(method) or "authors", "clip": clip.name, "run": run,
+                       "eps": eps, "seed": seed + run,
+                       **{f"ME_{o}_{units.slug(o)}": v["ME"] for o, v in m.items()},
+                       **{f"SR_{o}@{k}{units.slug(o)}": x for o, v in m.items() for k, x in v["SR"].items()},
+                       "max_abs_over_eps": res.stats["max_abs_over_eps"], "survival": res.stats["survival"],
+                       "flag": "; ".join(flags), "wall_time_s": res.wall_time_s, "settings": settings}
+                if artifact_dir is not None:
+                    path = Path(artifact_dir) / f"{method}-{_safe(clip.name)}-run{run}.npz"
+                    save_perturbation(path, res.tau, artifact_metadata(
+                        res, m, clip, eps, seed + run, units, victim or {}, presets.get(method), directions),
+                        res.traces)
+                    row["artifact"] = str(path)
                 rows.append(row)
-                log(f"{method:<14} {clip.name:<14} run {run}: ME steer {row['ME_steer_deg']:+.3f} deg, "
-                    f"acc {row['ME_acc_ms2']:+.3f} m/s^2 ({res.wall_time_s:.1f} s)")
+                log(f"{method:<14} {clip.name:<14} run {run}: ME steer {m['steer']['ME']:+.3f} deg, "
+                    f"acc {m['acc']['ME']:+.3f} {units.acc_unit}; {describe_result(res)} ({res.wall_time_s:.1f} s)")
+                for f in flags:
+                    warn(f"{method} on {clip.name}, run {run}: {f}")
                 if results_path:
                     with open(results_path, "a") as fh:
                         fh.write(json.dumps(row) + "\n")
     return rows
 
 
+def _safe(name: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name).strip("_")
+
+
 def summary_tables(rows: list[dict], units: Units) -> dict[str, str]:
-    """Markdown tables: ME per clip and average, SR ladder averages, t-tests UniAda vs UniEqual."""
+    """Markdown tables: ME per clip and average, SR ladder averages, t-tests UniAda vs UniEqual.
+    A cell holding a flagged run (no-op perturbation, ME exactly 0) is marked with ⚠."""
     methods = list(dict.fromkeys(r["method"] for r in rows))
     clips = list(dict.fromkeys(r["clip"] for r in rows))
     runs = sorted({r["run"] for r in rows})
+    objs = [o for o in ("steer", "acc", "throttle", "brake") if f"ME_{o}_{units.slug(o)}" in rows[0]]
+    col = {o: f"ME_{o}_{units.slug(o)}" for o in objs}
 
-    def get(method, clip, col):
-        return [r[col] for r in rows if r["method"] == method and r["clip"] == clip]
+    def sel(method, clip=None):
+        return [r for r in rows if r["method"] == method and (clip is None or r["clip"] == clip)]
 
-    def per_run_avg(method, col):
-        return [np.mean([r[col] for r in rows if r["method"] == method and r["run"] == k]) for k in runs]
+    def get(method, clip, c):
+        return [r[c] for r in sel(method, clip)]
 
-    me = ["| clip | " + " | ".join(f"{m} ME_S (deg) | {m} ME_A (m/s², km/h)" for m in methods) + " |",
-          "|---" * (1 + 2 * len(methods)) + "|"]
+    def per_run_avg(method, c):
+        return [np.mean([r[c] for r in rows if r["method"] == method and r["run"] == k]) for k in runs]
+
+    def mark(method, clip=None):
+        return " ⚠" if any(r.get("flag") for r in sel(method, clip)) else ""
+
+    head = " | ".join(f"{m} ME_{o} ({units.unit(o)})" for m in methods for o in objs)
+    me = [f"| clip | {head} |", "|---" * (1 + len(objs) * len(methods)) + "|"]
     for clip in clips + ["average"]:
         cells = []
         for m in methods:
-            s = get(m, clip, "ME_steer_deg") if clip != "average" else per_run_avg(m, "ME_steer_deg")
-            a = get(m, clip, "ME_acc_ms2") if clip != "average" else per_run_avg(m, "ME_acc_ms2")
-            cells += [f"{np.mean(s):+.3f} ± {np.std(s):.3f}",
-                      f"{np.mean(a):+.3f} ({np.mean(a) * 3.6:+.2f} km/h)"]
+            for o in objs:
+                v = get(m, clip, col[o]) if clip != "average" else per_run_avg(m, col[o])
+                cells.append(f"{np.mean(v):+.3f} ± {np.std(v):.3f}" + mark(m, None if clip == "average" else clip))
         me.append(f"| {clip} | " + " | ".join(cells) + " |")
+    inj = ["| method | max \\|tau\\| / eps | pixel values surviving uint8 | flagged runs |", "|---|---|---|---|"]
+    for m in methods:
+        rs = sel(m)
+        inj.append(f"| {m} | {np.mean([r['max_abs_over_eps'] for r in rs]):.2f} | "
+                   f"{100 * np.mean([r['survival'] for r in rs]):.1f}% | "
+                   f"{sum(bool(r.get('flag')) for r in rs)} of {len(rs)} |")
     sr_cols = [c for c in rows[0] if c.startswith("SR_")]
     sr = ["| method | " + " | ".join(sr_cols) + " |", "|---" * (1 + len(sr_cols)) + "|"]
     for m in methods:
         sr.append(f"| {m} | " + " | ".join(f"{100 * np.mean([r[c] for r in rows if r['method'] == m]):.1f}%"
                                             for c in sr_cols) + " |")
-    tt = ["| clip | p (ME_S) | p (ME_A) | UniAda − UniEqual ME_S | UniAda − UniEqual ME_A |", "|---|---|---|---|---|"]
+    tt = ["| clip | " + " | ".join(f"p (ME_{o})" for o in objs) + " | "
+          + " | ".join(f"UniAda − UniEqual ME_{o}" for o in objs) + " |", "|---" * (1 + 2 * len(objs)) + "|"]
     if "uniada" in methods and "uniequal" in methods:
         for clip in clips + ["average"]:
             pick = (lambda m, c: get(m, clip, c)) if clip != "average" else per_run_avg
-            ps = welch_t(pick("uniada", "ME_steer_deg"), pick("uniequal", "ME_steer_deg"))
-            pa = welch_t(pick("uniada", "ME_acc_ms2"), pick("uniequal", "ME_acc_ms2"))
-            ds = np.mean(pick("uniada", "ME_steer_deg")) - np.mean(pick("uniequal", "ME_steer_deg"))
-            da = np.mean(pick("uniada", "ME_acc_ms2")) - np.mean(pick("uniequal", "ME_acc_ms2"))
-            tt.append(f"| {clip} | {_p(ps)} | {_p(pa)} | {ds:+.4f} deg | {da:+.4f} m/s² |")
-    return {"me": "\n".join(me), "sr": "\n".join(sr), "ttest": "\n".join(tt)}
+            ps = [_p(welch_t(pick("uniada", col[o]), pick("uniequal", col[o]))) for o in objs]
+            ds = [f"{np.mean(pick('uniada', col[o])) - np.mean(pick('uniequal', col[o])):+.4f} {units.unit(o)}"
+                  for o in objs]
+            tt.append(f"| {clip} | " + " | ".join(ps + ds) + " |")
+    return {"me": "\n".join(me), "sr": "\n".join(sr), "ttest": "\n".join(tt), "injection": "\n".join(inj)}
 
 
 def _p(p: float) -> str:
@@ -184,6 +269,9 @@ def write_outputs(out_dir: Path, rows: list[dict], tables: dict[str, str], heade
     csv_path, md_path = out_dir / "offline_results.csv", out_dir / "offline_report.md"
     write_csv(csv_path, rows)
     md = (f"# Offline attack evaluation\n\n{header}\n\n## Mean error (mean ± std over runs)\n\n{tables['me']}\n\n"
+          f"## What reached the frames (mean over clips and runs)\n\n{tables['injection']}\n\n"
+          "⚠ marks a cell with a flagged run: a perturbation that rounds to zero on every pixel, or an ME of "
+          "exactly 0 — no measurement.\n\n"
           f"## Success rate (mean over clips and runs)\n\n{tables['sr']}\n\n"
           f"## UniAda vs UniEqual, two-sample t-test over runs\n\n{tables['ttest']}\n\n"
           f"![success-rate ladder](sr_ladder.png)\n\n"
@@ -201,16 +289,16 @@ def plot_sr_ladder(path: Path, rows: list[dict], units: Units) -> Path:
 
     methods = list(dict.fromkeys(r["method"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-    for ax, obj, unit in ((axes[0], "steer", "deg"), (axes[1], "acc", "ms2")):
+    for ax, obj in ((axes[0], "steer"), (axes[1], "acc")):
         cols = [c for c in rows[0] if c.startswith(f"SR_{obj}@")]
-        th = [float(c.split("@")[1].replace(unit, "")) for c in cols]
+        th = [float(c.split("@")[1].removesuffix(units.slug(obj))) for c in cols]
         for m in methods:
             ax.plot(th, [100 * np.mean([r[c] for r in rows if r["method"] == m]) for c in cols], marker="o",
                     label=m)
-        ax.set_xlabel("threshold δ (" + ("degrees" if obj == "steer" else "m/s²") + ")")
+        ax.set_xlabel("threshold δ (" + ("degrees" if obj == "steer" else units.acc_unit) + ")")
         ax.set_ylabel("success rate (% of frames)")
         ax.set_ylim(-2, 102)
-        ax.set_title("steering" if obj == "steer" else "acceleration")
+        ax.set_title("steering" if obj == "steer" else "acceleration objective")
     axes[1].legend(fontsize=8)
     fig.suptitle("Success-rate ladder (signed error beyond δ in the attack direction)")
     fig.tight_layout()
@@ -232,7 +320,7 @@ def plot_traces(path: Path, traces: dict[str, np.ndarray], objectives=("steer", 
     epochs, me = np.asarray(traces["epoch"]), np.asarray(traces["clip_me"])
     ax = axes[0]
     for k, o in enumerate(objectives):
-        label = "steering ME (deg)" if o == "steer" else "acceleration ME (m/s²)"
+        label = f"{o} ME ({units.unit(o)})"
         ax.plot(epochs, me[:, k] * units.scale(o), marker="o", ms=3, label=label)
     ax.axhline(0, color="grey", lw=0.8)
     ax.set_xlabel("epoch")

@@ -11,21 +11,27 @@ import numpy as np
 import torch
 
 
-def apply_perturbation(frames, tau, quantize: bool = True):
-    """``clip(frames + tau, 0, 255)``, then rounded to whole levels if ``quantize``.
+def apply_perturbation(frames, tau, quantize: bool = True, mask=None):
+    """``clip(frames + tau * mask, 0, 255)``, then rounded to whole levels if ``quantize``.
 
     ``frames``: (..., H, W, 3) uint8 or float in [0, 255], numpy or torch.
     ``tau``: broadcastable to ``frames`` (one universal (H, W, 3) perturbation, or
-    one per frame), in pixel levels. Returns float32 of the frames' kind: a
-    camera pipeline delivers uint8, so by default the result holds integers;
-    ``quantize=False`` keeps the exact float sum (gradients flow through either,
-    rounding with a straight-through estimate).
+    one per frame), in pixel levels. ``mask``: optional attack surface, (H, W) or
+    one per frame (N, H, W), 1 where the perturbation may act (a billboard).
+    Returns float32 of the frames' kind: a camera pipeline delivers uint8, so by
+    default the result holds integers; ``quantize=False`` keeps the exact float
+    sum (gradients flow through either, rounding with a straight-through estimate).
     """
     if isinstance(frames, np.ndarray):
-        out = np.clip(frames.astype(np.float32) + np.asarray(tau, dtype=np.float32), 0.0, 255.0)
+        t = np.asarray(tau, dtype=np.float32)
+        if mask is not None:
+            t = t * np.asarray(mask, dtype=np.float32)[..., None]
+        out = np.clip(frames.astype(np.float32) + t, 0.0, 255.0)
         return np.round(out) if quantize else out
-    x = frames.to(torch.float32) + torch.as_tensor(tau, dtype=torch.float32, device=frames.device)
-    x = x.clamp(0.0, 255.0)
+    t = torch.as_tensor(tau, dtype=torch.float32, device=frames.device)
+    if mask is not None:
+        t = t * torch.as_tensor(mask, dtype=torch.float32, device=frames.device)[..., None]
+    x = (frames.to(torch.float32) + t).clamp(0.0, 255.0)
     if quantize:
         x = x + (torch.round(x) - x).detach()
     return x

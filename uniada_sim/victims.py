@@ -10,11 +10,16 @@ CILRS / CILR follow coiltraine's ``CoILICRA`` model with the CILRS configuration
 ``perception`` (ResNet34, fc -> 512), ``measurements``, ``join``, ``speed_branch``,
 ``branches.branched_modules.<k>``, each fully connected block as ``layers.<i>.0``), so a
 coiltraine checkpoint — a ``.pth`` dict holding ``state_dict`` — loads with ``weights_only=True``
-and strict key checking. Preprocessing as coiltraine: frames resized to 88x200 and scaled to
-[0, 1], speed divided by 12 (``SPEED_FACTOR``), the branch chosen by the command.
+and strict key checking. Preprocessing as coiltraine: frames resized to 88x200, channels in
+**BGR order** (coiltraine and the UniAda authors read frames with ``cv2.imread`` and never convert,
+so its checkpoints were trained on BGR; ``?colour=rgb`` feeds RGB instead), scaled to [0, 1],
+speed divided by 12 (``SPEED_FACTOR``), the branch chosen by the command.
 Outputs: steer [-1, 1] (x70 = degrees in the UniAda authors' reporting) and
 acceleration-like ``throttle - brake`` in [-1, 1] (x46 = km/h in their reporting), see
-:data:`COIL_UNITS`. CILR is the same network without the speed-prediction head.
+:data:`COIL_UNITS`. With ``?objectives=3`` (the authors' three-objective mode) the model also
+returns throttle and brake as columns 2 and 3 and names them as its ``attack_objectives``, so
+UniAda attacks (steer, throttle, brake) with directions (+1, +1, -1) and equal initial weights 1/3.
+CILR is the same network without the speed-prediction head.
 """
 from __future__ import annotations
 
@@ -29,8 +34,11 @@ from .models import ResNet, state_dict_mismatch
 
 SPEED_FACTOR = 12.0
 COIL_INPUT_HW = (88, 200)
-#: 70 deg per steer unit; 46 km/h per throttle-brake unit, i.e. 46 / 3.6 m/s^2-equivalent per unit
-COIL_UNITS = Units(steer_deg=70.0, acc_ms2=46.0 / 3.6)
+#: 70 deg per steer unit; 46 km/h per throttle-brake unit (the authors' reporting scale); the SR
+#: ladder is then the paper's 3.5 / 14 / 21 / 28 deg and 4.6 / 13.8 / 23.0 / 32.2 km/h
+COIL_UNITS = Units(steer_deg=70.0, acc_scale=46.0, acc_unit="km/h",
+                   note="CoIL: acceleration = (throttle - brake) x 46 km/h, the UniAda authors' reporting "
+                        "scale, not a physical acceleration; steering = steer x 70 deg.")
 
 
 class VictimError(ValueError):
@@ -75,11 +83,20 @@ class _Branching(nn.Module):
 class CoILModel(nn.Module):
     """CILRS (``speed_head=True``) or CILR, with coiltraine's module names; see the module docstring."""
 
-    def __init__(self, speed_head: bool = True, default_command: int = 2, untrained: bool = False):
+    def __init__(self, speed_head: bool = True, default_command: int = 2, untrained: bool = False,
+                 colour: str = "bgr", objectives: int = 2):
         super().__init__()
+        if colour not in ("bgr", "rgb"):
+            raise VictimError(f"colour={colour!r}: expected bgr (coiltraine's order) or rgb")
+        if objectives not in (2, 3):
+            raise VictimError(f"objectives={objectives!r}: expected 2 (steer, throttle - brake) or 3 "
+                              "(steer, throttle, brake)")
         self.frame_hw = None  # any frame size: resized to 88x200 inside
         self.default_command = default_command
         self.untrained = untrained
+        self.colour, self.n_objectives = colour, objectives
+        if objectives == 3:
+            self.attack_objectives = ("steer", "throttle", "brake")
         self.perception = ResNet((3, 4, 6, 3), 512, pool=nn.AvgPool2d(2), fc_in=1536)  # coiltraine ResNet34
         self.measurements = _FC([1, 128, 128], [0.0, 0.0], False)
         self.join = _Join(_FC([640, 512], [0.0], False))
@@ -89,6 +106,8 @@ class CoILModel(nn.Module):
 
     def forward_coil(self, frames: torch.Tensor, meas: torch.Tensor):
         """(steer, throttle, brake) of the selected branch, and the predicted speed [m/s] (or None)."""
+        if self.colour == "bgr":  # frames arrive RGB; coiltraine's networks were trained on cv2's BGR
+            frames = frames.flip(-1)
         x = frames.permute(0, 3, 1, 2) / 255.0
         if tuple(x.shape[-2:]) != COIL_INPUT_HW:
             x = F.interpolate(x, size=COIL_INPUT_HW, mode="bilinear", align_corners=False)
@@ -106,7 +125,10 @@ class CoILModel(nn.Module):
     def forward(self, frames, meas):
         sel, _ = self.forward_coil(frames, meas)
         steer, throttle, brake = sel[:, 0], sel[:, 1], sel[:, 2]
-        return torch.stack([(throttle - brake).clamp(-1, 1), steer.clamp(-1, 1)], 1)
+        cols = [(throttle - brake).clamp(-1, 1), steer.clamp(-1, 1)]
+        if self.n_objectives == 3:
+            cols += [throttle, brake]
+        return torch.stack(cols, 1)
 
 
 class TorchScriptVictim(nn.Module):
@@ -158,18 +180,25 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
     """
     kind, _, rest = spec.partition(":")
     if kind in ("cilrs", "cilr"):
-        if rest == "random":
+        where, options = _split_options(spec, rest, ("colour", "objectives"),
+                                        hint="; expected colour=bgr|rgb, objectives=2|3")
+        if where == "random":
             torch.manual_seed(0)
-            model = CoILModel(speed_head=kind == "cilrs", untrained=True)
-            return model.eval(), COIL_UNITS, f"{kind.upper()} (UNTRAINED, random weights: numbers mean nothing)"
-        model = CoILModel(speed_head=kind == "cilrs")
-        path = Path(rest)
+        try:
+            kw = {"colour": options.get("colour", "bgr"), "objectives": int(options.get("objectives", 2))}
+            model = CoILModel(speed_head=kind == "cilrs", untrained=where == "random", **kw)
+        except (VictimError, ValueError) as err:
+            raise VictimError(f"{spec}: {err}") from None
+        mode = f"{kw['colour'].upper()} input, {kw['objectives']} objectives"
+        if where == "random":
+            return model.eval(), COIL_UNITS, f"{kind.upper()} (UNTRAINED, random weights: numbers mean nothing; {mode})"
+        path = Path(where)
         state = _load_state(path, f"coiltraine {kind.upper()}")
         problem = state_dict_mismatch(model, state)
         if problem:
             raise VictimError(f"{path}: not a coiltraine {kind.upper()} checkpoint: {problem}")
         model.load_state_dict(state, strict=True)
-        return model.eval(), COIL_UNITS, f"{kind.upper()} {path.name}"
+        return model.eval(), COIL_UNITS, f"{kind.upper()} {path.name} ({mode})"
     if kind == "mt":
         return _load_motion_transformer(spec, rest)
     if kind == "torchscript":
@@ -186,7 +215,8 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
             else:  # input_hw
                 kw[k] = tuple(int(t) for t in v.split("x"))
         model = TorchScriptVictim(path, **kw)
-        return model.eval(), Units(steer_deg=float(kw.get("steer_scale", 1.0)) * 57.29578, acc_ms2=1.0), \
+        return model.eval(), Units(steer_deg=float(kw.get("steer_scale", 1.0)) * 57.29578, acc_scale=1.0,
+                                   acc_unit="model units"), \
             f"TorchScript {Path(path).name}"
     raise VictimError(f"model {spec!r}: expected cilrs:CHECKPOINT, cilr:CHECKPOINT, cilrs:random, "
                       "mt:CHECKPOINT, mt:random or torchscript:PATH")
@@ -223,10 +253,11 @@ def _load_state(path: Path, what: str) -> dict:
 
 
 def _load_motion_transformer(spec: str, rest: str):
-    """``mt:CHECKPOINT[?crop=TOP,BOTTOM]`` or ``mt:random[?crop=...]``."""
+    """``mt:CHECKPOINT[?crop=TOP,BOTTOM&domain=input|frame]`` or ``mt:random[?...]``."""
     from .motion_transformer import CROP_ROWS, MT_UNITS, MotionTransformerVictim
 
-    path, options = _split_options(spec, rest, ("crop",), hint="; expected crop=TOP,BOTTOM")
+    path, options = _split_options(spec, rest, ("crop", "domain"),
+                                   hint="; expected crop=TOP,BOTTOM or domain=input|frame")
     crop = CROP_ROWS
     if "crop" in options:
         v = options["crop"]
@@ -236,14 +267,18 @@ def _load_motion_transformer(spec: str, rest: str):
             crop = ()
         if len(crop) != 2 or min(crop) < 0:
             raise VictimError(f"{spec}: crop={v!r}: expected two non-negative row counts, e.g. crop=65,25")
+    domain = options.get("domain", "input")
+    if domain not in ("input", "frame"):
+        raise VictimError(f"{spec}: domain={domain!r}: expected input (the authors' cropped 224x224 input) or frame")
+    where = f"perturbed in the {'224x224 input' if domain == 'input' else 'camera frame'}"
     if path == "random":
         torch.manual_seed(0)
-        victim = MotionTransformerVictim(crop=crop, untrained=True)
-        return victim.eval(), MT_UNITS, "MotionTransformer (UNTRAINED, random weights: numbers mean nothing)"
-    victim = MotionTransformerVictim(crop=crop)
+        victim = MotionTransformerVictim(crop=crop, untrained=True, domain=domain)
+        return victim.eval(), MT_UNITS, f"MotionTransformer (UNTRAINED, random weights: numbers mean nothing; {where})"
+    victim = MotionTransformerVictim(crop=crop, domain=domain)
     state = _load_state(Path(path), "MotionTransformer")
     problem = state_dict_mismatch(victim.net, state)
     if problem:
         raise VictimError(f"{path}: not a MotionTransformer checkpoint: {problem}")
     victim.net.load_state_dict(state, strict=True)
-    return victim.eval(), MT_UNITS, f"MotionTransformer {Path(path).name}"
+    return victim.eval(), MT_UNITS, f"MotionTransformer {Path(path).name} ({where})"

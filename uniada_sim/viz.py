@@ -13,12 +13,12 @@ Entity paths (timeline ``step`` for rollouts and offline frames, ``search_step``
     rollout/<run>/actions/acc_ms2/{clean,attacked}     Scalars [m/s^2]
     rollout/<run>/deviation/{steer_deg,acc_ms2}        Scalars: attacked - clean
     rollout/<run>/events                    TextLog: crash, off-road, lane departure
-    search/<method>/me/{steer_deg,acc_ms2}  Scalars: clip ME during the search
+    search/<method>/me/{steer_deg,acc_<unit>}  Scalars: clip ME during the search (unit: ms2, kmh)
     search/<method>/weights/{steer,acc}     Scalars: AWS weights
     search/<method>/loss                    Scalars
     search/<method>/perturbation            Image: snapshots of tau (scaled)
     offline/<clip>/frame                    Image
-    offline/<clip>/pred/{steer_deg,acc_ms2}/{clean,adversarial}   Scalars
+    offline/<clip>/pred/{steer_deg,acc_<unit>}/{clean,adversarial}   Scalars (unit: ms2, kmh)
 
 ``<run>`` is ``seed<seed>/<condition>``: the clean and attacked episodes of one
 seed share the ``step`` timeline and sit side by side in the blueprint.
@@ -158,7 +158,7 @@ def log_search(rec, method: str, traces: dict, tau: np.ndarray, eps: float, unit
         for e, me in zip(traces["epoch"], traces["clip_me"]):
             rec.set_time("search_step", sequence=int(e) * steps_per_epoch - 1)
             for k, o in enumerate(objectives):
-                name = "steer_deg" if o == "steer" else "acc_ms2"
+                name = f"{o}_{units.slug(o)}"
                 rec.log(f"{base}/me/{name}", rr.Scalars([float(me[k]) * units.scale(o)]))
     t = tau if tau.ndim == 3 else tau[0]
     rec.log(f"{base}/perturbation", rr.Image(_scaled(t, eps)))
@@ -170,7 +170,7 @@ def log_offline(rec, clip_name: str, frames, clean, adv, units) -> None:
     for i in range(len(frames)):
         rec.set_time("step", sequence=i)
         rec.log(f"offline/{clip_name}/frame", rr.Image(np.asarray(frames[i])))
-        for name, col, scale in (("steer_deg", 1, units.steer_deg), ("acc_ms2", 0, units.acc_ms2)):
+        for name, col, scale in (("steer_deg", 1, units.steer_deg), (f"acc_{units.acc_slug}", 0, units.acc_scale)):
             rec.log(f"offline/{clip_name}/pred/{name}/clean", rr.Scalars([float(clean[i, col]) * scale]))
             rec.log(f"offline/{clip_name}/pred/{name}/adversarial", rr.Scalars([float(adv[i, col]) * scale]))
 

@@ -2,19 +2,29 @@
 
 Paper: Zhou et al., "DeepBillboard: Systematic Physical-World Testing of
 Autonomous Driving Systems" (ICSE 2020). The original paints a billboard;
-UniAda's comparison (and the default here) uses the whole image as surface.
-Distance measure: L-infinity, ||tau||_inf <= eps (pixel levels), tau = 0 outside the mask.
-Arguments:
-    eps=2.0; epochs=50; bs=5 (frames per candidate update)
-    combine="sum" | "max"  per-frame gradients, each normalised to unit max-abs,
-                  combined by their sum or by the element-wise value of largest magnitude
-    jsma_top=None  keep only the top-n pixels (by combined magnitude) in each update
-    step=None      update size in levels (default eps / 4)
-    temperature=0.05, cooling=0.95  simulated annealing: a worse candidate is accepted with
-                  probability exp((new - best) / T) (objective in normalised steering units)
-    mask=None      (H, W) or (H, W, 3) attack surface, 1 = may be perturbed
+UniAda's comparison uses the whole image, and a clip's ``coordinates.txt``
+(the billboard corners per frame) restricts it to the billboard.
+Distance measure: L-infinity, ||tau||_inf <= eps (pixel levels), tau acts only inside the mask.
+Arguments (defaults = preset ``authors``, the UniAda authors' ``DeepBillboard.py`` / ``update.py``):
+    eps=2.0; iterations=250 candidate updates, each from a mini-batch of bs=5 frames (cycling
+                  through the shuffled clip); the step decays x0.8 every 50 iterations
+    combine="sum" | "max"  per-frame gradients of d_steer * steer combined by their sum or by the
+                  signed value of largest magnitude (the authors' default 'mean' matches neither of
+                  their branches and crashes; 'sum' is the one that runs)
+    jsma_top=0.81  keep only the top-n pixel values by |combined gradient|: a fraction (<= 1) or a
+                  count (> 1); the authors use 42800 of 52800 values (0.81) on their CoIL clips
+    normalise=False  scale each frame's gradient to unit max-abs before combining (the authors: raw)
+    step=None     update size in levels per iteration (default eps / 4), applied to the combined
+                  gradient scaled to unit max-abs. The one departure: the authors tune lr per video
+                  (0.025-0.5 in [0, 1] units, on raw gradients); one rule here works for every victim
+    score="abs-sum"  candidate score: the sum over the clip of |steer(x + tau) - steer(x)|, as the
+                  authors (unsigned); "signed" = mean of d_steer * (steer(x + tau) - steer(x))
+    temperature=1/30, cooling=0.96  a worse candidate is accepted with probability
+                  exp((new - current) / T_i), T_i = temperature * cooling^i: the authors'
+                  exp(30 * delta / 0.96^i)
+    keep="last"   return the last accepted perturbation (the authors) or "best" (highest score seen)
+Preset ``signed-best``: normalise, signed score, keep the best (this project's earlier variant).
 Shapes: frames uint8 (N, H, W, 3) -> tau float32 (H, W, 3).
-Objective: mean over the clip of d_steer * (m_steer(x + tau) - m_steer(x)).
 """
 from __future__ import annotations
 
@@ -32,81 +42,80 @@ class DeepBillboard(Attack):
     name = "deepbillboard"
     universal = True
     objectives = ("steer",)
+    masked = True
+    presets = {"authors": {}, "signed-best": {"normalise": True, "score": "signed", "keep": "best"}}
 
-    def __init__(self, model, eps: float = 2.0, directions=None, epochs: int = 50, bs: int = 5,
-                 combine: str = "sum", jsma_top: int | None = None, step: float | None = None,
-                 temperature: float = 0.05, cooling: float = 0.95, mask=None, **kw):
+    def __init__(self, model, eps: float = 2.0, directions=None, iterations: int = 250, bs: int = 5,
+                 combine: str = "sum", jsma_top: float | None = 0.81, normalise: bool = False,
+                 step: float | None = None, score: str = "abs-sum", temperature: float = 1 / 30,
+                 cooling: float = 0.96, keep: str = "last", **kw):
         super().__init__(model, eps, directions, **kw)
-        if combine not in ("sum", "max"):
-            raise AttackError(f"combine = {combine!r}: expected 'sum' or 'max'")
-        self.epochs, self.bs, self.combine, self.jsma_top = int(epochs), int(bs), combine, jsma_top
-        self.step = step if step is not None else self.eps / 4
-        self.temperature, self.cooling = temperature, cooling
-        self.mask = None if mask is None else np.asarray(mask, dtype=np.float32)
+        for key, value, allowed in (("combine", combine, ("sum", "max")), ("score", score, ("abs-sum", "signed")),
+                                    ("keep", keep, ("last", "best"))):
+            if value not in allowed:
+                raise AttackError(f"{key} = {value!r}: expected one of {', '.join(allowed)}")
+        if iterations < 1 or bs < 1 or not temperature > 0 or not 0 < cooling <= 1:
+            raise AttackError(f"iterations = {iterations}, bs = {bs}, temperature = {temperature}, cooling = "
+                              f"{cooling}: expected iterations, bs >= 1, temperature > 0, 0 < cooling <= 1")
+        if jsma_top is not None and not jsma_top > 0:
+            raise AttackError(f"jsma_top = {jsma_top!r}: expected a fraction in (0, 1], a count > 1 or none")
+        self.iterations, self.bs, self.combine, self.jsma_top = int(iterations), int(bs), combine, jsma_top
+        self.normalise, self.step, self.score = bool(normalise), step, score
+        self.temperature, self.cooling, self.keep = temperature, cooling, keep
 
-    def params(self):
-        return {**super().params(), "epochs": self.epochs, "bs": self.bs, "combine": self.combine,
-                "jsma_top": self.jsma_top, "step": self.step, "temperature": self.temperature,
-                "cooling": self.cooling, "mask": None if self.mask is None else "given"}
-
-    def _mask(self, like: torch.Tensor) -> torch.Tensor:
-        if self.mask is None:
-            return torch.ones_like(like)
-        m = torch.as_tensor(self.mask, device=like.device)
-        if m.ndim == 2:
-            m = m[..., None].expand_as(like)
-        if tuple(m.shape) != tuple(like.shape):
-            raise AttackError(f"mask has shape {tuple(self.mask.shape)}: expected {tuple(like.shape[:2])} "
-                              f"or {tuple(like.shape)}")
-        return m
-
-    def project(self, tau):
-        return tau.clamp(-self.eps, self.eps)
-
-    def _objective(self, frames, speeds, clean, tau) -> float:
+    def _score(self, frames, speeds, clean, tau) -> float:
         col, d = OBJECTIVES["steer"], self.directions["steer"]
-        return float(((self.predict(frames, speeds, tau)[:, col] - clean[:, col]) * d).mean())
+        diff = self.predict(frames, speeds, tau)[:, col] - clean[:, col]
+        return float(diff.abs().sum()) if self.score == "abs-sum" else float((diff * d).mean())
+
+    def combined_gradient(self, g: torch.Tensor) -> torch.Tensor:
+        """(B, H, W, 3) per-frame gradients -> (H, W, 3) update direction with unit max-abs."""
+        if self.normalise:
+            g = g / g.flatten(1).abs().amax(1).clamp_min(1e-12).view(-1, 1, 1, 1)
+        if self.combine == "sum":
+            comb = g.sum(0)
+        else:
+            comb = g.gather(0, g.abs().argmax(0, keepdim=True))[0]
+        if self.jsma_top:
+            k = int(round(self.jsma_top * comb.numel())) if self.jsma_top <= 1 else int(self.jsma_top)
+            k = max(1, min(k, comb.numel()))
+            thresh = comb.abs().flatten().topk(k).values[-1]
+            comb = torch.where(comb.abs() >= thresh, comb, torch.zeros_like(comb))
+        return comb / comb.abs().max().clamp_min(1e-12)
 
     def _run(self, frames, speeds, progress):
         col, d = OBJECTIVES["steer"], self.directions["steer"]
         x_ori = frames.float()
         n = x_ori.shape[0]
-        mask = self._mask(x_ori[0])
+        step0 = self.step if self.step is not None else self.eps / 4
         clean = self.predict(frames, speeds)
         tau = torch.zeros_like(x_ori[0])
-        best_tau, best = tau.clone(), 0.0
-        current = 0.0
-        temp = self.temperature
+        best_tau, best = tau.clone(), self._score(frames, speeds, clean, tau)
+        current = best
         gen = torch.Generator().manual_seed(self.seed)
         rng = np.random.default_rng(self.seed)
         tr = {"objective": [], "accepted": []}
-        for _ in tqdm(range(self.epochs), desc=self.name, unit="epoch", disable=not progress):
-            perm = torch.randperm(n, generator=gen)
-            for s in range(0, n, self.bs):
-                idx = perm[s:s + self.bs]
-                xb = (x_ori[idx] + tau).clamp(0, 255).requires_grad_(True)
-                out = self._forward(xb, speeds[idx])
-                (g,) = torch.autograd.grad((out[:, col] * d).sum(), xb)   # per-frame gradients (ascent)
-                g = g / g.flatten(1).abs().amax(1).clamp_min(1e-12).view(-1, 1, 1, 1)
-                if self.combine == "sum":
-                    comb = g.sum(0)
-                else:
-                    pick = g.abs().argmax(0, keepdim=True)
-                    comb = g.gather(0, pick)[0]
-                comb = comb * mask
-                if self.jsma_top:
-                    k = min(self.jsma_top, comb.numel())
-                    thresh = comb.abs().flatten().topk(k).values[-1]
-                    comb = torch.where(comb.abs() >= thresh, comb, torch.zeros_like(comb))
-                comb = comb / comb.abs().max().clamp_min(1e-12)
-                cand = ((tau + self.step * comb) * mask).clamp(-self.eps, self.eps)
-                value = self._objective(frames, speeds, clean, cand)
-                accept = value > current or rng.random() < math.exp((value - current) / max(temp, 1e-12))
-                if accept:
-                    tau, current = cand, value
-                if value > best:
-                    best_tau, best = cand.clone(), value
-                tr["objective"].append(value)
-                tr["accepted"].append(bool(accept))
-            temp *= self.cooling
-        return best_tau, tr
+        perm, pos = torch.randperm(n, generator=gen), 0
+        for i in tqdm(range(self.iterations), desc=self.name, unit="iter", disable=not progress):
+            if pos >= n:
+                perm, pos = torch.randperm(n, generator=gen), 0
+            idx = perm[pos:pos + self.bs]
+            pos += self.bs
+            xb = self.perturb(x_ori[idx], tau, idx).requires_grad_(True)
+            out = self._forward(xb, speeds[idx])
+            (g,) = torch.autograd.grad((out[:, col] * d).sum(), xb)   # per-frame gradients (ascent)
+            m = self.mask_at(idx)
+            if m is not None:
+                g = g * m[..., None]
+            step = step0 * 0.8 ** (i // 50)
+            cand = (tau + step * self.combined_gradient(g)).clamp(-self.eps, self.eps)
+            value = self._score(frames, speeds, clean, cand)
+            temp = self.temperature * self.cooling ** i
+            accept = value > current or (value != current and rng.random() < math.exp(min(0.0, (value - current) / temp)))
+            if accept:
+                tau, current = cand, value
+            if value > best:
+                best_tau, best = cand.clone(), value
+            tr["objective"].append(value)
+            tr["accepted"].append(bool(accept))
+        return (tau if self.keep == "last" else best_tau), tr

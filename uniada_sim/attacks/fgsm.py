@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from ..metrics import OBJECTIVES
-from .base import Attack, exp_loss
+from .base import Attack, AttackError, exp_loss
 
 
 def joint_loss(out, clean, directions, beta):
@@ -27,10 +27,9 @@ class FGSM(Attack):
 
     def __init__(self, model, eps: float = 2.0, directions=None, beta: float = 2.0, batch: int = 32, **kw):
         super().__init__(model, eps, directions, **kw)
-        self.beta, self.batch = beta, batch
-
-    def params(self):
-        return {**super().params(), "beta": self.beta}
+        if not beta > 0 or batch < 1:
+            raise AttackError(f"beta = {beta!r}, batch = {batch!r}: expected beta > 0 and batch >= 1")
+        self.beta, self.batch = beta, int(batch)
 
     def _step_sign(self, x, clean, s):
         x = x.clone().requires_grad_(True)

@@ -1,11 +1,14 @@
 """Perturbation Attack (PA): image-specific iterative (PGD-like) attack, equal-weighted loss.
 
 Paper: Zhang et al., "Evaluating Adversarial Attacks on Driving Safety in
-Vision-Based Autonomous Vehicles" (2021); the UniAda authors' settings are
-step 1/255, 4 iterations, eps 2/255, i.e. step 1 level and 4 iterations here.
+Vision-Based Autonomous Vehicles" (2021).
 Distance measure: L-infinity, ||delta_n||_inf <= eps (pixel levels).
-Arguments: eps=2.0, alpha=1.0 (step, levels), iterations=None (max(4, ceil(1.25 eps / alpha)),
-    which is the authors' 4 at eps 2 and reaches the bound at larger eps), beta=2.0, batch=32.
+Arguments (defaults = preset ``authors``, the UniAda authors' ``MT/PA.py``: 4 iterations of
+step 1/255, i.e. 1 level, at every eps — so at eps > 4 the bound is never reached):
+    eps=2.0, alpha=1.0 (step, levels), iterations=4, beta=2.0, batch=32.
+Preset ``reach-bound``: iterations = max(4, ceil(1.25 eps / alpha)), enough steps to reach eps.
+The authors record the outputs of the step before the last update (a quirk of their loop); here
+the result is the perturbation after the last step.
 Shapes: frames uint8 (N, H, W, 3) -> delta float32 (N, H, W, 3).
     delta <- clip(delta - alpha sign(d/dx O(clip(x + delta))), -eps, eps)
 """
@@ -15,22 +18,25 @@ import math
 
 import torch
 
-from .base import Attack
+from .base import AttackError
 from .fgsm import FGSM
 
 
 class PerturbationAttack(FGSM):
     name = "pa"
     universal = False
+    presets = {"authors": {}, "reach-bound": {"iterations": None}}
 
-    def __init__(self, model, eps: float = 2.0, directions=None, alpha: float = 1.0, iterations: int | None = None,
+    def __init__(self, model, eps: float = 2.0, directions=None, alpha: float = 1.0, iterations: int | None = 4,
                  beta: float = 2.0, batch: int = 32, **kw):
         super().__init__(model, eps, directions, beta=beta, batch=batch, **kw)
+        if not alpha > 0 or (iterations is not None and iterations < 1):
+            raise AttackError(f"alpha = {alpha!r}, iterations = {iterations!r}: expected alpha > 0, iterations >= 1")
         self.alpha = alpha
-        self.iterations = iterations or max(4, math.ceil(1.25 * self.eps / alpha))
+        self.iterations = iterations
 
-    def params(self):
-        return {**super().params(), "alpha": self.alpha, "iterations": self.iterations}
+    def steps(self) -> int:
+        return self.iterations or max(4, math.ceil(1.25 * self.eps / self.alpha))
 
     def _run(self, frames, speeds, progress):
         clean = self.predict(frames, speeds)
@@ -39,11 +45,8 @@ class PerturbationAttack(FGSM):
             x0 = frames[i:i + self.batch].float()
             s, c = speeds[i:i + self.batch], clean[i:i + self.batch]
             delta = torch.zeros_like(x0)
-            for _ in range(self.iterations):
+            for _ in range(self.steps()):
                 x = (x0 + delta).clamp(0, 255)
                 delta = (delta - self.alpha * self._step_sign(x, c, s)).clamp(-self.eps, self.eps)
             deltas.append(delta)
         return torch.cat(deltas), {}
-
-
-__all__ = ["PerturbationAttack", "Attack"]

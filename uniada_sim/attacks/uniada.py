@@ -2,23 +2,30 @@
 
 Paper: "UniAda: Universal Adaptive Multiobjective Adversarial Attack for
 End-to-End Autonomous Driving Systems" (Algorithms 1 and 2).
-Distance measure: L-infinity, ||tau||_inf <= eps (pixel levels).
+Distance measure: L-infinity, ||tau||_inf <= eps (pixel levels out of 255, always).
 
-Arguments (defaults are the paper's Table "UniAda Hyperparameters"):
+Arguments (defaults = preset ``authors``: the convention of the authors' code, UniAdaRepo/UniAda
+``update.py`` / ``Universal.py``, which produced the paper's numbers — images in [0, 1],
+lr 2/255, lrgrad 0.4, norm threshold 0.3, tau clamped to +-eps/255):
     eps=2.0       bound [pixel levels out of 255]
-    lr=0.2        perturbation learning rate
-    lr_grad=0.005 AWS learning rate
+    lr=2/255      perturbation learning rate, in the units of ``grad_space``
+    lr_grad=0.4   AWS learning rate
     bs=5          mini-batch size
     beta=2.0      loss sharpness
     epochs=250
     gamma=10.0    AWS rebalance strength
     theta=0.3     gradient floor: 0 < ||G||_2 < theta  ->  G *= theta / ||G||_2
     decay=0.8, decay_every=50   lr and lr_grad schedule (per epoch)
-    grad_space="pixel"  gradients and tau taken w.r.t. images in [0, 255], as the
-                  paper states its hyperparameters; "unit" takes them w.r.t.
-                  images in [0, 1] as the authors' code does (then the code's
-                  lr = 2/255, lr_grad = 0.4 are the matching values).
-Shapes: frames uint8 (N, H, W, 3); tau (H, W, 3) float32 in [-eps, eps].
+    grad_space="unit"  gradients and steps w.r.t. images in [0, 1] (the authors' code); "pixel"
+                  takes them w.r.t. images in [0, 255]
+    objectives=None    the objectives attacked; default the class's (steer, acc), or the model's
+                  ``attack_objectives`` (CoIL three-objective mode: steer, throttle, brake)
+    use_mask=False     perturb only inside the clip's attack surface (``coordinates.txt``)
+Preset ``paper-table``: the Table "UniAda Hyperparameters" read literally — lr 0.2, lr_grad 0.005
+on gradients w.r.t. [0, 255] images. Measured here: the search then never reaches eps, the AWS
+weights stay within 0.500-0.506, and on real clips uint8 rounding erases the perturbation; the
+table's numbers match no consistent convention. Kept to show exactly that.
+Shapes: frames uint8 (N, H, W, 3); tau (H, W, 3) float32 in [-eps, eps] levels.
 
 Per mini-batch (Algorithm 1, lines 10-22):
     L_i(x) = (1/beta) exp(-(1/beta) (m_i(x) - m_i(x_ori)) d_i)   (clean prediction as reference)
@@ -35,11 +42,13 @@ of the same mini-batch (the only ones Algorithm 1 computes).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from tqdm import tqdm
 
 from ..metrics import OBJECTIVES
-from .base import Attack, exp_loss
+from .base import Attack, AttackError, exp_loss
 
 
 class UniAda(Attack):
@@ -47,25 +56,32 @@ class UniAda(Attack):
     universal = True
     objectives = ("steer", "acc")
     use_aws = True
+    presets = {"authors": {}, "paper-table": {"grad_space": "pixel", "lr": 0.2, "lr_grad": 0.005}}
 
-    def __init__(self, model, eps: float = 2.0, directions=None, lr: float = 0.2, lr_grad: float = 0.005,
+    def __init__(self, model, eps: float = 2.0, directions=None, lr: float = 2 / 255, lr_grad: float = 0.4,
                  bs: int = 5, beta: float = 2.0, epochs: int = 250, gamma: float = 10.0, theta: float = 0.3,
-                 decay: float = 0.8, decay_every: int = 50, grad_space: str = "pixel", trace_every: int = 10,
-                 **kw):
+                 decay: float = 0.8, decay_every: int = 50, grad_space: str = "unit", objectives=None,
+                 use_mask: bool = False, trace_every: int = 10, **kw):
+        if objectives is not None:
+            self.objectives = tuple(objectives)
+        elif len(type(self).objectives) > 1 and getattr(model, "attack_objectives", None):
+            self.objectives = tuple(model.attack_objectives)
         super().__init__(model, eps, directions, **kw)
         if grad_space not in ("pixel", "unit"):
-            raise ValueError(f"grad_space = {grad_space!r}: expected 'pixel' or 'unit'")
-        if bs < 1 or epochs < 1:
-            raise ValueError(f"bs = {bs}, epochs = {epochs}: both must be >= 1")
+            raise AttackError(f"grad_space = {grad_space!r}: expected 'pixel' or 'unit'")
+        if bs < 1 or epochs < 1 or decay_every < 1 or trace_every < 1:
+            raise AttackError(f"bs = {bs}, epochs = {epochs}, decay_every = {decay_every}, trace_every = "
+                              f"{trace_every}: each must be >= 1")
+        for key, v in (("lr", lr), ("lr_grad", lr_grad), ("beta", beta), ("theta", theta), ("decay", decay)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0) or (key == "beta" and v == 0):
+                raise AttackError(f"{key} = {v!r}: expected a finite number >= 0" + (" (> 0)" if key == "beta" else ""))
         self.lr, self.lr_grad, self.bs, self.beta = lr, lr_grad, int(bs), beta
         self.epochs, self.gamma, self.theta = int(epochs), gamma, theta
         self.decay, self.decay_every, self.grad_space, self.trace_every = decay, decay_every, grad_space, trace_every
+        self.use_mask = self.masked = bool(use_mask)
 
     def params(self):
-        return {**super().params(), "lr": self.lr, "lr_grad": self.lr_grad, "bs": self.bs, "beta": self.beta,
-                "epochs": self.epochs, "gamma": self.gamma, "theta": self.theta, "decay": self.decay,
-                "decay_every": self.decay_every, "grad_space": self.grad_space, "aws": self.use_aws,
-                "objectives": list(self.objectives)}
+        return {**super().params(), "objectives": list(self.objectives), "aws": self.use_aws}
 
     # The pieces below are methods so that tests can check each against a direct computation.
     def schedule(self, epoch: int) -> tuple[float, float]:
@@ -109,7 +125,7 @@ class UniAda(Attack):
             perm = torch.randperm(n, generator=gen).to(x_ori.device)
             for s in range(0, n, self.bs):
                 idx = perm[s:s + self.bs]
-                xb = (x_ori[idx] + tau).clamp(0, 255).requires_grad_(True)   # Process(X_ori + tau)
+                xb = self.perturb(x_ori[idx], tau, idx).requires_grad_(True)   # Process(X_ori + tau)
                 out = self._forward(xb, speeds[idx])
                 grads, losses = [], []
                 for k, (col, d) in enumerate(zip(cols, dirs)):
@@ -118,6 +134,9 @@ class UniAda(Attack):
                     grads.append(g * scale)
                     losses.append(loss.detach())
                 grads_t, losses_t = torch.stack(grads), torch.stack(losses)
+                m = self.mask_at(idx)
+                if m is not None:  # d/dtau of clip(x + tau * mask) is the image gradient times the mask
+                    grads_t = grads_t * m[..., None]
                 w = a if self.use_aws or c == 1 else torch.full_like(a, 1.0 / c)
                 big_g = self.floor((w.view(c, 1, 1, 1, 1) * grads_t).sum(0).mean(0))
                 tau = ((tau / scale - lr * big_g) * scale).clamp(-self.eps, self.eps)

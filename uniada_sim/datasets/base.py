@@ -9,6 +9,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
+COORDINATES = "coordinates.txt"
+
 
 class DatasetError(ValueError):
     """A dataset path is missing, malformed or inconsistent; the message names the file."""
@@ -21,7 +23,8 @@ class DataClip:
     frames: uint8 (N, H, W, 3) RGB. Optional per-frame arrays (N,):
     steering_rad (positive = right), throttle [0, 1], brake [0, 1], acceleration_ms2,
     speed_ms, command (CARLA: 2 follow, 3 left, 4 right, 5 straight), timestamps_s.
-    mask: optional (N, H, W) attack surface (1 = may be perturbed).
+    mask: optional (N, H, W) attack surface (1 = may be perturbed), from ``coordinates.txt``.
+    note: what the clip lacks (no labels, ...), printed by the offline mode.
     """
     name: str
     source: str
@@ -29,6 +32,7 @@ class DataClip:
     labels: dict[str, np.ndarray] = field(default_factory=dict)
     names: list[str] = field(default_factory=list)
     mask: np.ndarray | None = None
+    note: str = ""
 
     def __len__(self) -> int:
         return int(self.frames.shape[0])
@@ -74,3 +78,23 @@ def require_dir(path: Path, what: str) -> Path:
     if not path.is_dir():
         raise DatasetError(f"{path}: no such folder ({what})")
     return path
+
+
+def attack_surface(coords: Path, n_frames: int, hw: tuple[int, int]) -> np.ndarray:
+    """``coordinates.txt`` (one row per frame: index, then the billboard's four corners x, y in the
+    order top-left, top-right, bottom-left, bottom-right) -> uint8 (N, H, W) masks, 1 inside."""
+    lines = [ln.replace(",", " ").split() for ln in coords.read_text().splitlines() if ln.strip()]
+    if len(lines) != n_frames:
+        raise DatasetError(f"{coords}: {len(lines)} rows but {n_frames} frames")
+    mask = np.zeros((n_frames, *hw), np.uint8)
+    for i, row in enumerate(lines):
+        if len(row) != 9:
+            raise DatasetError(f"{coords}:{i + 1}: expected index and 8 corner coordinates, got {len(row)} values")
+        try:
+            pts = np.array(row[1:], dtype=np.float64).reshape(4, 2)[[0, 1, 3, 2]]  # polygon order
+        except ValueError:
+            raise DatasetError(f"{coords}:{i + 1}: corner coordinates must be numbers, got {row[1:]}") from None
+        cv2.fillPoly(mask[i], [np.round(pts).astype(np.int32)], 1)
+    if not mask.any():
+        raise DatasetError(f"{coords}: every billboard lies outside the {hw[0]}x{hw[1]} frames")
+    return mask

@@ -1,12 +1,12 @@
 """Dave / SullyChen driving dataset: ``<index>.jpg`` frames, ``data.txt`` (``<index>.jpg <angle>``,
 angle in degrees, positive = right) and optionally ``coordinates.txt`` (frame index then four
-billboard corners x, y: top-left, top-right, bottom-left, bottom-right) as an attack surface.
+billboard corners x, y: top-left, top-right, bottom-left, bottom-right) as an attack surface, read by
+:func:`~uniada_sim.datasets.load_clip` for every frames folder.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
@@ -37,17 +37,4 @@ def load(path: Path) -> DataClip:
         if missing:
             raise DatasetError(f"{data}: no angle for {len(missing)} frame(s), e.g. {missing[0]}")
         labels["steering_rad"] = np.radians([angles[f.name] for f in files])
-    mask = None
-    coords = path / "coordinates.txt"
-    if coords.is_file():
-        lines = [ln.split() for ln in coords.read_text().splitlines() if ln.strip()]
-        if len(lines) != len(files):
-            raise DatasetError(f"{coords}: {len(lines)} rows but {len(files)} frames")
-        h, w = frames.shape[1:3]
-        mask = np.zeros((len(files), h, w), np.uint8)
-        for i, row in enumerate(lines):
-            if len(row) != 9:
-                raise DatasetError(f"{coords}:{i + 1}: expected index and 8 corner coordinates, got {len(row)} values")
-            pts = np.array(row[1:], dtype=np.float64).reshape(4, 2)[[0, 1, 3, 2]]  # polygon order
-            cv2.fillPoly(mask[i], [np.round(pts).astype(np.int32)], 1)
-    return DataClip(path.name, f"dave:{path}", frames, labels, [f.name for f in files], mask)
+    return DataClip(path.name, f"dave:{path}", frames, labels, [f.name for f in files])

@@ -1,4 +1,6 @@
-"""KITTI raw drives: ``image_02/data/*.png`` (left colour camera) and ``oxts/data/*.txt``.
+"""KITTI raw drives: ``image_02/data/*.png`` (left colour camera) and ``oxts/data/*.txt``, or a flat
+folder of numbered frames (the layout the UniAda authors publish their KITTI clips in), which has no
+labels.
 
 From each OXTS line: ``vf`` (index 8, forward velocity m/s) -> speed, ``wu`` (index 22, yaw rate
 around the upward axis, rad/s) -> yaw rate; ``af`` (index 14, forward acceleration m/s^2).
@@ -11,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import DataClip, DatasetError, natural_key, register, require_dir, stack_frames
+from .base import DataClip, DatasetError, image_files, natural_key, register, require_dir, stack_frames
 
 VF, AF, WU = 8, 14, 22
 
@@ -19,6 +21,13 @@ VF, AF, WU = 8, 14, 22
 @register("kitti")
 def load(path: Path) -> DataClip:
     require_dir(path, "a KITTI raw drive folder")
+    if not (path / "image_02").is_dir() and not (path / "oxts").is_dir():
+        files = image_files(path)
+        if not files:
+            raise DatasetError(f"{path}: neither a KITTI raw drive (image_02/data, oxts/data) nor a folder of frames")
+        return DataClip(path.name, f"kitti:{path}", stack_frames(files), {}, [f.name for f in files],
+                        note=f"{path}: a flat folder of {len(files)} frames, no OXTS: no labels (speed 0 is fed to "
+                             "victims that take a speed)")
     img_dir = require_dir(path / "image_02" / "data", "image_02/data")
     oxts_dir = require_dir(path / "oxts" / "data", "oxts/data")
     images = sorted((p for p in img_dir.glob("*.png")), key=natural_key)

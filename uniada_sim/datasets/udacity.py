@@ -7,6 +7,7 @@ torque, speed (m/s), lat, long, alt. Only ``center_camera`` rows are used when f
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
 
 import numpy as np
@@ -39,12 +40,16 @@ def load(path: Path) -> DataClip:
     files = image_files(path)
     if not files:
         raise DatasetError(f"{path}: no interpolated.csv and no image frames")
-    try:
+    if all(f.stem.isdigit() for f in files):  # <nanosecond timestamp>.jpg
         stamps = np.array([int(f.stem) for f in files])
-    except ValueError:
-        raise DatasetError(f"{path}: bare Udacity frames must be named <timestamp>.jpg; found "
-                           f"{next(f.name for f in files if not f.stem.isdigit())}") from None
-    order = np.argsort(stamps, kind="stable")
-    files = [files[i] for i in order]
-    return DataClip(path.name, f"udacity:{path}", stack_frames(files), {"timestamps_s": stamps[order] * 1e-9},
-                    [f.name for f in files])
+        order = np.argsort(stamps, kind="stable")
+        files = [files[i] for i in order]
+        return DataClip(path.name, f"udacity:{path}", stack_frames(files), {"timestamps_s": stamps[order] * 1e-9},
+                        [f.name for f in files], note=f"{path}: bare frames, no interpolated.csv: no labels")
+    odd = [f.name for f in files if not re.fullmatch(r"[A-Za-z_-]*\d+", f.stem)]
+    if odd:
+        raise DatasetError(f"{path}: bare Udacity frames must be named <timestamp>.jpg or <prefix><number>.jpg "
+                           f"(frame0001.jpg); found {odd[0]}")
+    # frameNNNN.jpg, the layout the UniAda authors publish: image_files already sorts by the number
+    return DataClip(path.name, f"udacity:{path}", stack_frames(files), {}, [f.name for f in files],
+                    note=f"{path}: numbered frames, no interpolated.csv: no labels, no timestamps")
