@@ -5,7 +5,7 @@ Usage:
                                     [--probe 0.02] [--full] [--device cpu]
 
 Every iterative method runs twice, with ``--probe`` and twice ``--probe`` of its iterations
-(UniAda family: epochs, DeepBillboard: epochs, DeepManeuver: iterations); the difference gives the
+(UniAda family: epochs, DeepBillboard: iterations, DeepManeuver: iterations); the difference gives the
 cost per iteration, the rest the fixed cost (clean predictions, final evaluation), and a full run
 is fixed + default iterations x per-iteration. FGSM and PA always run in full. ``--full`` runs everything for real instead (for a GPU). The architecture,
 not the weights, sets the cost, so the untrained ``cilrs:random`` / ``mt:random`` victims time the
@@ -34,7 +34,7 @@ from uniada_sim.victims import load_victim
 CLIPS = Path(os.environ.get("UNIADA_CLIPS", Path(__file__).resolve().parents[2] / "shared/datasets/uniada-clips"))
 #: the iteration knob of each universal method (its default is read from the attack); others run in full
 KNOB = {"uniada": "epochs", "uniequal": "epochs", "single-steer": "epochs", "single-acc": "epochs",
-        "deepbillboard": "epochs", "deepmaneuver": "iterations"}
+        "deepbillboard": "iterations", "deepmaneuver": "iterations"}
 
 
 def main() -> None:

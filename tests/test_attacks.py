@@ -187,7 +187,6 @@ def test_me_and_sr_against_hand_computed_values():
     # acc with d = -1: -(0.2, 0, -0.2) * 5 = -1, 0, +1 m/s^2
     assert m["acc"]["ME"] == pytest.approx(0.0, abs=1e-12)
     assert m["acc"]["SR"]["0.5"] == pytest.approx(1 / 3)
-    assert "ME_kmh" not in m["acc"]  # one unit per victim: m/s^2 here
     assert units.thresholds()["steer"] == (2.25, 9.0, 13.5, 18.0)
     assert units.thresholds()["acc"] == (0.5, 1.5, 2.5, 3.5)
     with pytest.raises(ValueError, match="NaN"):

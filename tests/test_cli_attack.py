@@ -112,6 +112,14 @@ def test_param_and_preset_are_validated_in_one_line(setup, tmp_path):
         main(off + ["--param", "epochs=3"])
     with pytest.raises(SystemExit, match=r"method 'uniada' is not among the methods run"):
         main(off + ["--param", "uniada.epochs=3"])
+    with pytest.raises(SystemExit, match=r"parameter epochs=none: expected int"):
+        main(base + ["--param", "epochs=none"])
+    with pytest.raises(SystemExit, match=r"parameter lr='1/0': expected float"):
+        main(base + ["--param", "lr=1/0"])
+    with pytest.raises(SystemExit, match=r"--eps nan: expected pixel levels out of 255"):
+        main(base + ["--eps", "nan"])
+    with pytest.raises(SystemExit, match=r"uniada-sim offline: bs = 0"):
+        main(off[:6] + ["uniada", "--out-dir", str(tmp_path / "o2"), "--param", "bs=0"])
     assert not (tmp_path / "x.npz").exists() and not (tmp_path / "o").exists()
 
 

@@ -287,6 +287,11 @@ def _directions_line(d: dict) -> str:
     return f"directions steer {d['steer']:+d} (+1 = right), acc {d['acc']:+d} (+1 = faster)"
 
 
+def _check_eps(args) -> None:
+    if not 0 < args.eps <= 255:  # also refuses nan
+        raise SystemExit(f"uniada-sim {args.command}: --eps {args.eps}: expected pixel levels out of 255 in (0, 255]")
+
+
 def _warn(msg: str) -> None:
     print(f"warning: {msg}", file=sys.stderr)
 
@@ -336,6 +341,7 @@ def cmd_attack(args) -> int:
 
     if args.method not in ATTACKS:
         raise SystemExit(f"uniada-sim attack: --method {args.method!r}: expected one of {sorted(ATTACKS)}")
+    _check_eps(args)
     presets, params = _hyper(args, [args.method])
     agent, clips, units = _load_victim(args)
     clip = clips[0]
@@ -383,7 +389,9 @@ def _log_search(rec, model, clip, result, eps, units) -> None:
     from .viz import log_offline, log_search
 
     log_search(rec, result.method, result.traces, result.tau, eps, units, result.params["objectives"])
-    att = get_attack(result.method, model, eps=eps)
+    device = next(model.parameters()).device
+    att = get_attack(result.method, model, eps=eps, device=str(device),
+                     params={"use_mask": True} if result.params.get("use_mask") else None)
     f, s_ = att.prepare(clip.frames, clip.speeds)
     att.set_mask(clip.mask, f)
     log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
@@ -404,7 +412,7 @@ def cmd_offline(args) -> int:
     import time
 
     from .artifact import load_perturbation
-    from .attacks import ATTACKS
+    from .attacks import ATTACKS, AttackError
     from .offline import evaluate_offline, plot_sr_ladder, plot_traces, summary_tables, write_outputs
 
     t_start = time.perf_counter()
@@ -413,6 +421,7 @@ def cmd_offline(args) -> int:
     if bad or not methods:
         raise SystemExit(f"uniada-sim offline: --methods {args.methods!r}: unknown {bad}; expected a comma list "
                          f"of {sorted(ATTACKS)} or 'all'")
+    _check_eps(args)
     presets, params = _hyper(args, methods)
     directions = _directions(args)
     if args.model or args.dataset:
@@ -443,9 +452,13 @@ def cmd_offline(args) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     settings = "; ".join(_settings_line(m, presets[m], params[m]) for m in methods)
     print(f"{_directions_line(directions)}; {settings}")
-    rows = evaluate_offline(model, clips, methods, args.eps, args.runs, args.seed, units, args.device,
-                            results_path=args.out_dir / "rows.jsonl", directions=directions, presets=presets,
-                            params=params, artifact_dir=args.out_dir / "artifacts", victim=victim, warn=_warn)
+    try:
+        rows = evaluate_offline(model.to(args.device), clips, methods, args.eps, args.runs, args.seed, units,
+                                args.device, results_path=args.out_dir / "rows.jsonl", directions=directions,
+                                presets=presets, params=params, artifact_dir=args.out_dir / "artifacts",
+                                victim=victim, warn=_warn)
+    except (AttackError, ValueError, TypeError) as err:
+        raise SystemExit(f"uniada-sim offline: {err}") from None
     tables = summary_tables(rows, units)
     plot_sr_ladder(args.out_dir / "sr_ladder.png", rows, units)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
@@ -566,7 +579,7 @@ def _add_compare(sub) -> None:
 def cmd_compare(args) -> int:
     from .agents import AgentError, load_agent
     from .artifact import ArtifactError, load_perturbation
-    from .attacks import ATTACKS
+    from .attacks import ATTACKS, AttackError
     from .compare import Condition, compare, markdown_table, summarise, write_report
     from .config import load_scenario
     from .metrics import Units
@@ -580,6 +593,7 @@ def cmd_compare(args) -> int:
     sc = load_scenario(scenario)
     units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    _check_eps(args)
     generated = [m for m in methods if m in ATTACKS and ATTACKS[m].universal]
     presets, params = _hyper(args, generated) if generated else ({}, {})
     if not generated and (args.preset or args.param):
@@ -599,7 +613,10 @@ def cmd_compare(args) -> int:
             if m != "clean":
                 conditions.append(Condition(m, ONLINE[m], None, args.eps))
         elif m in ATTACKS and ATTACKS[m].universal:
-            path = ensure_perturbation(agent, m, args.eps, preset=presets[m], params=params[m])
+            try:
+                path = ensure_perturbation(agent, m, args.eps, preset=presets[m], params=params[m])
+            except (AttackError, ValueError, TypeError) as err:
+                raise SystemExit(f"uniada-sim compare: {err}") from None
             conditions.append(Condition(f"{m}@{args.eps:g}", "universal", str(path), args.eps))
         else:
             raise SystemExit(f"uniada-sim compare: method {m!r}: expected a universal attack "

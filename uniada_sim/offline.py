@@ -8,6 +8,7 @@ clips), as the paper does.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import sys
@@ -107,7 +108,8 @@ def noop_flags(result, metrics: dict) -> list[str]:
     if result.rounds_to_zero:
         flags.append(f"NO-OP: the quantised perturbation changes no pixel (max |tau| "
                      f"{result.stats['max_abs_tau']:.3g} levels)")
-    flags += [f"ME_{o} is exactly 0" for o, m in metrics.items() if m["ME"] == 0.0]
+    attacked = result.params.get("objectives", list(metrics))
+    flags += [f"ME_{o} is exactly 0" for o, m in metrics.items() if m["ME"] == 0.0 and o in attacked]
     return flags
 
 
@@ -164,7 +166,7 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
         for line in results_path.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
-                done[(r["method"], r["clip"], r["run"], r["eps"], r.get("settings"))] = r
+                done[r.get("key")] = r
     rows = []
     for method in methods:
         if method not in ATTACKS:
@@ -173,7 +175,9 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
                                "params": params.get(method, {})}, sort_keys=True, default=str)
         for clip in clips:
             for run in range(runs):
-                key = (method, clip.name, run, eps, settings)
+                # everything the row depends on: an edited setting, seed, victim or clip recomputes it
+                key = hashlib.sha256(json.dumps([method, clip.name, clip.source, len(clip.frames), run, seed + run,
+                                                 eps, settings, victim or {}], default=str).encode()).hexdigest()[:16]
                 if key in done:
                     rows.append(done[key])
                     continue
@@ -185,9 +189,9 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
                        **{f"ME_{o}_{units.slug(o)}": v["ME"] for o, v in m.items()},
                        **{f"SR_{o}@{k}{units.slug(o)}": x for o, v in m.items() for k, x in v["SR"].items()},
                        "max_abs_over_eps": res.stats["max_abs_over_eps"], "survival": res.stats["survival"],
-                       "flag": "; ".join(flags), "wall_time_s": res.wall_time_s, "settings": settings}
+                       "flag": "; ".join(flags), "wall_time_s": res.wall_time_s, "settings": settings, "key": key}
                 if artifact_dir is not None:
-                    path = Path(artifact_dir) / f"{method}-{_safe(clip.name)}-run{run}.npz"
+                    path = Path(artifact_dir) / f"{method}-{_safe(clip.name)}-eps{eps:g}-run{run}-{key[:8]}.npz"
                     save_perturbation(path, res.tau, artifact_metadata(
                         res, m, clip, eps, seed + run, units, victim or {}, presets.get(method), directions),
                         res.traces)

@@ -200,15 +200,20 @@ class Attack:
     def injection_stats(self, frames: torch.Tensor, tau: torch.Tensor) -> dict[str, float]:
         """How much of tau reaches a uint8 camera frame: max |tau| / eps and the fraction of the clip's
         pixel values that ``apply_perturbation`` (quantised) changes."""
-        changed = 0
+        changed = acting = 0
         for i in range(0, frames.shape[0], self.batch_eval):
             f = frames[i:i + self.batch_eval]
             t = tau if tau.ndim == 3 else tau[i:i + self.batch_eval]
-            adv = apply_perturbation(f, t, quantize=True, mask=self.mask_at(slice(i, i + self.batch_eval)))
+            m = self.mask_at(slice(i, i + self.batch_eval))
+            adv = apply_perturbation(f, t, quantize=True, mask=m)
             changed += int((adv != f.float()).sum())
+            t = t * (m[..., None] if m is not None else 1.0)
+            acting += int((t.expand_as(f) != 0).sum())
         peak = float(tau.abs().max()) if tau.numel() else 0.0
+        # survival: of the pixel values the perturbation acts on (non-zero, inside the surface), the
+        # fraction that a uint8 frame still shows changed
         return {"max_abs_tau": peak, "max_abs_over_eps": peak / self.eps,
-                "survival": changed / frames.numel(), "changed_pixels": changed}
+                "survival": changed / acting if acting else 0.0, "changed_pixels": changed}
 
     # -- API -------------------------------------------------------------------
     def generate(self, frames, speeds, mask=None, progress: bool = False) -> AttackResult:
@@ -246,6 +251,8 @@ def parse_value(cls: type[Attack], key: str, text: str):
         raise AttackError(f"{cls.name}: unknown parameter {key!r}; valid keys: {', '.join(sorted(hp))}")
     default, t = hp[key], text.strip()
     if t.lower() == "none":
+        if default is not None and key not in NONE_ALLOWED:
+            raise AttackError(f"{cls.name}: parameter {key}=none: expected {type(default).__name__}")
         return None
     if key == "objectives":  # steer,acc or steer+throttle+brake
         objs = tuple(o for o in t.replace("+", ",").split(",") if o)
@@ -267,18 +274,20 @@ def parse_value(cls: type[Attack], key: str, text: str):
                 v = float(num) / float(den)
             else:
                 v = float(t)
-            if not math.isfinite(v):
+            if not math.isfinite(v) or (key in INT_OR_NONE and not v.is_integer()):
                 raise ValueError
-            return int(v) if default is None and v.is_integer() and key in INT_OR_NONE else v
+            return int(v) if key in INT_OR_NONE else v
         return t
-    except ValueError:
-        kind = "true/false" if isinstance(default, bool) else type(default).__name__ if default is not None \
-            else "a number or none"
+    except (ValueError, ZeroDivisionError):
+        kind = "true/false" if isinstance(default, bool) else "an integer" + (" or none" if default is None else "") \
+            if key in INT_OR_NONE else type(default).__name__ if default is not None else "a number or none"
         raise AttackError(f"{cls.name}: parameter {key}={text!r}: expected {kind}") from None
 
 
 #: hyperparameters whose default is None and whose values are counts
 INT_OR_NONE = ("iterations", "bs")
+#: hyperparameters with a non-None default that also take none (PA: iterations none = reach the bound)
+NONE_ALLOWED = ("iterations",)
 
 
 def resolve_params(cls: type[Attack], preset: str | None = None, overrides: dict[str, Any] | None = None) -> dict:
@@ -299,5 +308,7 @@ def resolve_params(cls: type[Attack], preset: str | None = None, overrides: dict
 def non_default(params: dict[str, Any], cls: type[Attack]) -> dict[str, Any]:
     """The hyperparameters in ``params`` that differ from ``cls``'s defaults (for report headers)."""
     hp = cls.hyperparameters()
-    return {k: params[k] for k in hp if k in params and _plain(params[k]) != _plain(hp[k])
-            and not (k == "objectives" and hp[k] is None)}
+    out = {k: params[k] for k in hp if k in params and _plain(params[k]) != _plain(hp[k])}
+    if out.get("objectives") is not None and list(out["objectives"]) == list(cls.objectives):
+        del out["objectives"]  # None resolved to the class's own objectives
+    return out
