@@ -56,7 +56,8 @@ def loop_steps(att, x_ori, speeds, clean, bs, steps):
         g_t = torch.stack([torch.stack(g) for g in grads])
         l_t = torch.stack([torch.stack(v) for v in losses])
         big = att.floor((a.view(2, 1, 1, 1, 1) * g_t).sum(0).mean(0))
-        tau = (tau - att.lr * big).clamp(-att.eps, att.eps)
+        scale = 255.0 if att.grad_space == "unit" else 1.0   # the same update as UniAda._run
+        tau = ((tau / scale - att.lr * big * scale) * scale).clamp(-att.eps, att.eps)
         a = att.aws_update(a, g_t, l_t, l0, att.lr_grad)
     return (time.perf_counter() - t) / steps
 
@@ -99,7 +100,8 @@ def main():
     res = UniAda(agent.model, eps=2.0, epochs=args.epochs, device=args.device).generate(frames, speeds)
     wall = time.perf_counter() - t
     print(f"full search: {args.epochs} epochs x {steps_per_epoch} steps on {len(frames)} frames: {wall:.1f} s "
-          f"(max |tau| {np.abs(res.tau).max():.3f} levels)")
+          f"(default settings, preset authors: max |tau| {res.stats['max_abs_over_eps']:.2f} x eps, "
+          f"{100 * res.stats['survival']:.0f}% of pixel values survive uint8 rounding)")
 
 
 if __name__ == "__main__":

@@ -39,8 +39,8 @@ for spec in $SHIP; do
   done
 done
 
-# the paper's table read literally (gradients w.r.t. [0, 255] images): kept to show that it never
-# reaches eps and leaves the AWS weights at 0.5
+# the paper's table read literally (gradients w.r.t. [0, 255] images), kept for comparison: its AWS
+# weights stay at 0.5 and most of it rounds away (CHANGELOG.md)
 f=perturbations/$A-uniada-paper-table-eps$EPS.npz
 [ -f "$f" ] || uniada-sim attack --agent $A --recording recordings/$A.h5 --method uniada --eps $EPS \
     --preset paper-table --out "$f" --plot runs/attack/$A-uniada-paper-table-eps$EPS.png

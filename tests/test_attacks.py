@@ -213,3 +213,46 @@ def test_artifact_roundtrip_and_rejections(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(ArtifactError, match="unreadable"):
         load_perturbation(tmp_path / "junk.npz")
+
+
+def test_defaults_are_the_authors_convention_and_paper_table_is_a_preset(victim, clip):
+    frames, speeds = clip
+    assert ATTACKS["uniada"].hyperparameters()["lr"] == pytest.approx(2 / 255)
+    att = get_attack("uniada", victim, eps=4.0, epochs=4)
+    assert (att.grad_space, att.lr_grad, att.theta) == ("unit", 0.4, 0.3)
+    table = get_attack("uniada", victim, eps=4.0, preset="paper-table", epochs=4)
+    assert (table.grad_space, table.lr, table.lr_grad) == ("pixel", 0.2, 0.005)
+    unit, pixel = att.generate(frames, speeds), table.generate(frames, speeds)
+    # the same search: [0, 1] gradients are 255x larger, so the authors' steps move tau much further
+    assert unit.stats["max_abs_tau"] > 5 * pixel.stats["max_abs_tau"]
+    w = np.asarray(unit.traces["weights"])
+    assert np.abs(w - 0.5).max() > 0.05 and np.abs(np.asarray(pixel.traces["weights"]) - 0.5).max() < 0.01
+    with pytest.raises(AttackError, match="unknown preset 'nope'; its presets: authors, paper-table"):
+        get_attack("uniada", victim, preset="nope")
+    with pytest.raises(AttackError, match="unknown parameter 'epoch'"):
+        get_attack("uniada", victim, epoch=3)
+
+
+def test_injection_stats_count_what_survives_uint8_rounding(victim, clip):
+    frames, speeds = clip
+    att = get_attack("fgsm", victim, eps=2.0)
+    f, _ = att.prepare(frames, speeds)
+    tiny = att.injection_stats(f, torch.full((16, 32, 3), 0.3))
+    assert tiny["changed_pixels"] == 0 and tiny["survival"] == 0.0 and tiny["max_abs_over_eps"] == pytest.approx(0.15)
+    half = att.injection_stats(f, torch.full((16, 32, 3), 0.6))
+    # +0.6 rounds up every value but those already at 255 (clipped: the all-white frame and a few others)
+    assert half["survival"] == pytest.approx((frames < 255).mean()) and 0.9 < half["survival"] < 11 / 12
+
+
+def test_authors_baselines_pa_four_steps_deepmaneuver_one_sided(victim, clip):
+    frames, speeds = clip
+    pa = get_attack("pa", victim, eps=8.0).generate(frames, speeds)
+    assert np.abs(pa.tau).max() <= 4.0 + 1e-6                   # 4 steps of 1 level at every eps
+    reach = get_attack("pa", victim, eps=8.0, preset="reach-bound").generate(frames, speeds)
+    assert np.abs(reach.tau).max() == pytest.approx(8.0)
+    dm = get_attack("deepmaneuver", victim, eps=3.0, iterations=5).generate(frames, speeds)
+    assert dm.tau.min() >= 0.0 and dm.tau.max() == pytest.approx(3.0)
+    sym = get_attack("deepmaneuver", victim, eps=3.0, iterations=5, preset="symmetric").generate(frames, speeds)
+    assert sym.tau.min() < 0.0
+    db = get_attack("deepbillboard", victim, eps=3.0, iterations=6, keep="best")
+    assert db.params()["keep"] == "best" and db.params()["score"] == "abs-sum"
