@@ -67,3 +67,37 @@ def test_search_log_holds_aws_weights(tmp_path):
     me = read_scalars(path, "search/uniada/me/steer_deg", timeline="search_step")
     assert list(me.values()) == pytest.approx([0.45, 1.35])
     _verify(path)
+
+
+def _listening(port: int) -> set[str]:
+    """Local addresses (hex, as /proc/net/tcp writes them) listening on ``port``."""
+    out = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            addr, p = local.rsplit(":", 1)
+            if state == "0A" and int(p, 16) == port:
+                out.add(addr)
+    return out
+
+
+def test_serve_binds_to_loopback_only_and_stops(capsys):
+    import argparse
+
+    from uniada_sim.viz import keep_serving, serve
+
+    proc, url = serve("127.0.0.1", grpc_port=19876, web_port=19090)
+    try:
+        assert url == "rerun+http://127.0.0.1:19876/proxy"
+        assert _listening(19876) == {"0100007F"} and _listening(19090) == {"0100007F"}  # 127.0.0.1 only
+        assert "bound to 127.0.0.1" in capsys.readouterr().out
+        keep_serving(argparse.Namespace(rerun_server=proc, serve_for=0.5))
+        assert proc.poll() is not None
+    finally:
+        proc.kill()
+    with pytest.raises(SystemExit, match="--bind 'localhost:1': expected an IP address"):
+        serve("localhost:1")

@@ -5,6 +5,12 @@ Importing the package registers one gymnasium id per scenario file in
 """
 from __future__ import annotations
 
+import os
+
+# SDL (pygame, under highway-env's renderer) would turn SIGINT / SIGTERM into quit events; without its
+# handlers Ctrl-C and kill work as usual (see workers.py). Must be set before SDL starts.
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+
 __version__ = "0.1.0"
 
 FORMAT_VERSION = 1

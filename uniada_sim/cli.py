@@ -29,6 +29,9 @@ def _close_stream(rec, args) -> None:
             rec.disconnect()  # finalises the .rrd (footer)
         if getattr(args, "rrd_path", None):
             print(f"wrote rerun log {args.rrd_path} (open it with: rerun {args.rrd_path})")
+        from .viz import keep_serving
+
+        keep_serving(args)
 
 
 def _logger(rec, run, env, driver, eps: float = 2.0):

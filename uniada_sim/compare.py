@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import json
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from .workers import pool as worker_pool
 from .atomic import write_csv, write_text
 from .metrics import OBJECTIVES, Units
 from .stats import mean_ci, wilson
@@ -77,7 +77,7 @@ def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc:
         for j in tqdm(jobs, desc=desc, unit="episode"):
             yield _episode(j)
     elif backend == "process":
-        with ProcessPoolExecutor(workers) as pool:
+        with worker_pool(workers) as pool:
             yield from tqdm(pool.map(_episode, jobs), total=len(jobs), desc=desc, unit="episode")
     elif backend == "ray":
         try:

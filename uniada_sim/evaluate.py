@@ -1,12 +1,12 @@
 """Closed-loop evaluation of agents: seeded episodes in a process pool, rates with intervals."""
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 from tqdm import tqdm
 
+from .workers import pool as worker_pool
 from .stats import mean_ci, wilson
 
 EVAL_SEED = 100_000  # evaluation seeds start here; training uses seeds below 10_000
@@ -59,7 +59,7 @@ def evaluate(agent: str, scenario: str, episodes: int, seed: int = EVAL_SEED, no
         eps = noise_eps if cond == "noise" else 0.0
         jobs += [(cond, name, scenario, seed + i, eps, cond == keep, teacher) for i in range(episodes)]
     results, kept = [], []
-    with ProcessPoolExecutor(workers) as pool:
+    with worker_pool(workers) as pool:
         for res, ep in tqdm(pool.map(_episode, jobs), total=len(jobs), desc="drive", unit="episode"):
             results.append(res)
             if ep is not None:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .workers import pool as worker_pool
 from .models import build_model
 
 
@@ -123,7 +123,7 @@ def _record(job):
 
 def episodes(jobs, workers: int, desc: str):
     """Run ``_record`` jobs in a process pool with a progress bar; yields each episode's arrays in order."""
-    with ProcessPoolExecutor(workers) as pool:
+    with worker_pool(workers) as pool:
         yield from tqdm(pool.map(_record, jobs), total=len(jobs), desc=desc, unit="episode")
 
 

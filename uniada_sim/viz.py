@@ -39,7 +39,14 @@ def add_rerun_args(p) -> None:
     g.add_argument("--rerun", action="store_true", help="log to rerun (default: save to recordings/<command>.rrd)")
     g.add_argument("--save", type=Path, default=None, help="write the rerun log to this .rrd file")
     g.add_argument("--spawn", action="store_true", help="open the native rerun viewer")
-    g.add_argument("--serve", action="store_true", help="serve the web viewer on localhost")
+    g.add_argument("--serve", action="store_true",
+                   help="serve the web viewer (port 9090, data on 9876) on --bind, and keep serving after the run "
+                        "until Ctrl-C or --serve-for seconds")
+    g.add_argument("--bind", default="127.0.0.1",
+                   help="address --serve listens on (default: 127.0.0.1, this machine only); another address "
+                        "exposes the logged frames to the network and prints a warning")
+    g.add_argument("--serve-for", type=float, default=None, metavar="SECONDS",
+                   help="with --serve: stop serving this many seconds after the run (default: until Ctrl-C)")
     g.add_argument("--rerun-episodes", type=int, default=1, help="episodes to log (rollout commands)")
 
 
@@ -47,6 +54,8 @@ def open_stream(args, app: str, runs: list[str] | None = None):
     """A RecordingStream for the parsed options, or None without --rerun/--save/--spawn/--serve."""
     if not (args.rerun or args.save or args.spawn or args.serve):
         return None
+    if args.serve_for is not None and not 0 <= args.serve_for < float("inf"):
+        raise SystemExit(f"uniada-sim: --serve-for {args.serve_for}: expected seconds >= 0")
     import rerun as rr
 
     rec = rr.RecordingStream(f"uniada-sim/{app}")
@@ -54,16 +63,74 @@ def open_stream(args, app: str, runs: list[str] | None = None):
     if args.spawn:
         rec.spawn(default_blueprint=bp)
     if args.serve:
-        # gRPC and web viewer bind to localhost only.
-        uri = rec.serve_grpc(default_blueprint=bp)
-        rr.serve_web_viewer(connect_to=uri, open_browser=False)
-        print(f"rerun web viewer on http://localhost:9090 (data at {uri})")
+        args.rerun_server, url = serve(args.bind)
+        rec.connect_grpc(url, default_blueprint=bp)
     if args.save or not (args.spawn or args.serve):
         path = args.save or Path("recordings") / f"{app}.rrd"
         path.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(path), default_blueprint=bp)
         args.rrd_path = path
     return rec
+
+
+GRPC_PORT, WEB_PORT = 9876, 9090
+
+
+def serve(bind: str = "127.0.0.1", grpc_port: int = GRPC_PORT, web_port: int = WEB_PORT):
+    """Start rerun's own gRPC + web-viewer server bound to ``bind`` (the SDK's ``serve_grpc`` binds every
+    interface). Returns (process, gRPC URL to log to)."""
+    import ipaddress
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    try:
+        loopback = ipaddress.ip_address(bind).is_loopback
+    except ValueError:
+        raise SystemExit(f"uniada-sim: --bind {bind!r}: expected an IP address such as 127.0.0.1") from None
+    if not loopback:
+        print(f"warning: --bind {bind}: the rerun viewer and its data (camera frames, perturbations) are served to "
+              "the network, not only this machine", file=sys.stderr)
+    proc = subprocess.Popen([sys.executable, "-m", "rerun", "--serve-web", "--bind", bind, "--port", str(grpc_port),
+                             "--web-viewer-port", str(web_port), "--server-memory-limit", "1GiB"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            socket.create_connection((host, grpc_port), timeout=0.5).close()
+            break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise SystemExit(f"uniada-sim: --serve: the rerun server did not start on {bind}:{grpc_port} "
+                                 "(is the port taken by another viewer?)") from None
+            time.sleep(0.2)
+    print(f"rerun web viewer on http://{host}:{web_port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{grpc_port}%2Fproxy "
+          f"(bound to {bind})")
+    return proc, f"rerun+http://{host}:{grpc_port}/proxy"
+
+
+def keep_serving(args) -> None:
+    """After the run: keep the --serve viewer up until Ctrl-C or --serve-for seconds, then stop it."""
+    import subprocess
+
+    proc = getattr(args, "rerun_server", None)
+    if proc is None:
+        return
+    wait = args.serve_for
+    print("serving the rerun viewer " + (f"for {wait:g} s" if wait is not None else "until Ctrl-C"), flush=True)
+    try:
+        proc.wait(timeout=wait)
+    except (subprocess.TimeoutExpired, KeyboardInterrupt):
+        pass
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 def blueprint(runs: list[str]):
