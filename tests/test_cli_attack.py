@@ -95,7 +95,7 @@ def test_offline_cli_tables_csv_markdown_and_resume(setup, capsys):
     assert (out / "aws_trace.png").stat().st_size > 10_000
 
 
-def test_param_and_preset_are_validated_in_one_line(setup, tmp_path):
+def test_param_and_preset_are_validated_in_one_line(setup, tmp_path, capsys):
     tmp, rec, agent = setup
     base = ["attack", "--agent", str(agent), "--recording", str(rec), "--out", str(tmp_path / "x.npz")]
     with pytest.raises(SystemExit, match=r"unknown parameter 'lrr' for uniada; valid keys: beta, bs, decay"):
@@ -116,8 +116,12 @@ def test_param_and_preset_are_validated_in_one_line(setup, tmp_path):
         main(base + ["--param", "epochs=none"])
     with pytest.raises(SystemExit, match=r"parameter lr='1/0': expected float"):
         main(base + ["--param", "lr=1/0"])
-    with pytest.raises(SystemExit, match=r"--eps nan: expected pixel levels out of 255"):
-        main(base + ["--eps", "nan"])
+    for flag, value in (("--eps", "nan"), ("--eps", "300"), ("--eps", "0")):
+        with pytest.raises(SystemExit):
+            main(base + [flag, value])
+        assert f"argument --eps: '{value}': expected pixel levels out of 255 in (0, 255]" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="no data: give --agent with --recording"):
+        main(["offline", "--methods", "fgsm"])
     with pytest.raises(SystemExit, match=r"uniada-sim offline: bs = 0"):
         main(off[:6] + ["uniada", "--out-dir", str(tmp_path / "o2"), "--param", "bs=0"])
     assert not (tmp_path / "x.npz").exists() and not (tmp_path / "o").exists()

@@ -113,3 +113,45 @@ def test_cli_record_rejects_bad_scenario(short_toml, tmp_path):
     bad.write_text(short_toml.read_text().replace("scaling = ", "zoom = "))
     with pytest.raises(SystemExit, match=r"bad.toml: \[camera\] unknown key 'zoom'"):
         main(["record", "--scenario", str(bad), "--out", str(tmp_path / "x.h5")])
+
+
+def test_a_finished_recording_is_never_replaced_without_overwrite(short_env, tmp_path):
+    path = tmp_path / "rec.h5"
+    ep = run_episode(short_env, ExpertPolicy(), seed=0)
+    with RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape) as w:
+        w.write(ep)
+        w.write(ep)
+    before = path.read_bytes()
+    with pytest.raises(RecordingError, match="exists; --resume adds the missing episodes, --overwrite replaces it"):
+        RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape)
+    assert path.read_bytes() == before
+    with RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape, overwrite=True) as w:
+        w.write(ep)
+    with Recording(path) as rec:
+        assert len(rec) == 1
+
+
+def test_resume_after_a_hard_kill_keeps_the_partial_and_drops_a_torn_episode(short_env, tmp_path):
+    import h5py
+
+    path = tmp_path / "rec.h5"
+    ep = run_episode(short_env, ExpertPolicy(), seed=0)
+    w = RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape)
+    w.write(ep)
+    w.write(ep)
+    torn = w.file["episodes"].create_group("000002")          # killed inside the third write
+    torn.create_dataset("frames", data=ep.frames)
+    w.file.close()                                             # no rename: what SIGKILL leaves behind
+    partial = path.with_name("rec.h5.partial")
+    assert partial.exists() and not path.exists()
+    with pytest.raises(RecordingError, match="rec.h5.partial: exists; --resume"):
+        RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape)
+    w = RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape, resume=True)
+    assert w.episodes_written == 2                              # both finished episodes kept, torn one dropped
+    w.write(ep)
+    w.close()
+    with Recording(path) as rec:
+        assert len(rec) == 3 and rec.complete
+    assert not partial.exists()
+    with h5py.File(path, "r") as f:
+        assert sorted(f["episodes"]) == ["000000", "000001", "000002"]

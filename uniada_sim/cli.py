@@ -10,6 +10,39 @@ from pathlib import Path
 import numpy as np
 
 
+def count(text: str) -> int:
+    """argparse type: a whole number >= 1 (episodes, runs, clips, frames, workers)."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1")
+    return v
+
+
+def levels(text: str) -> float:
+    """argparse type: an L-inf bound or noise amplitude in pixel levels out of 255, in (0, 255]."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0 < v <= 255:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"{text!r}: expected pixel levels out of 255 in (0, 255]")
+    return v
+
+
+def non_negative(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0 <= v < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number >= 0")
+    return v
+
+
 def add_rerun_args(p) -> None:
     from .viz import add_rerun_args as _add
 
@@ -58,14 +91,16 @@ def _add_record(sub) -> None:
     p = sub.add_parser("record", help="drive episodes and write a lossless HDF5 recording")
     p.add_argument("--scenario", default="highway", help="scenario name (envs/<name>.toml) or path to a .toml file (default: highway)")
     p.add_argument("--driver", default="expert", choices=["expert"], help="who drives (default: expert)")
-    p.add_argument("--episodes", type=int, default=1, help="number of episodes (default: 1)")
+    p.add_argument("--episodes", type=count, default=1, help="number of episodes (default: 1)")
     p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i (default: 0)")
-    p.add_argument("--noise-std", type=float, default=0.0,
+    p.add_argument("--noise-std", type=non_negative, default=0.0,
                    help="std of Gaussian noise on the executed normalised action; frames stay labelled "
                         "with the clean expert action (default: 0)")
     p.add_argument("--out", type=Path, default=None,
                    help="output .h5 (default: recordings/<scenario>-<driver>.h5)")
-    p.add_argument("--resume", action="store_true", help="append the missing episodes to an interrupted --out")
+    p.add_argument("--resume", action="store_true",
+                   help="append the missing episodes to an interrupted --out (after Ctrl-C or a hard kill)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out (default: refuse)")
     add_rerun_args(p)
     p.set_defaults(func=cmd_record)
 
@@ -77,14 +112,16 @@ def cmd_record(args) -> int:
     from .recording import RecordingWriter
     from .rollout import ExpertPolicy, run_episode
 
-    if args.episodes < 1:
-        raise SystemExit("record: --episodes must be at least 1")
-    if args.noise_std < 0:
-        raise SystemExit("record: --noise-std must be >= 0")
     out = args.out or Path("recordings") / f"{Path(args.scenario).stem}-{args.driver}.h5"
     env = make_env(args.scenario)
     driver = ExpertPolicy(ExpertConfig(noise_std=args.noise_std))
-    writer = RecordingWriter(out, env.scenario, args.seed, driver.name, env.frame_shape, resume=args.resume)
+    from .recording import RecordingError
+
+    try:
+        writer = RecordingWriter(out, env.scenario, args.seed, driver.name, env.frame_shape, resume=args.resume,
+                                 overwrite=args.overwrite)
+    except RecordingError as err:
+        raise SystemExit(f"uniada-sim record: {err}") from None
     start = writer.episodes_written
     summaries = []
     rec = open_stream(args, "record", [f"seed{args.seed + i}/{driver.name}" for i in
@@ -148,13 +185,15 @@ def _add_drive(sub) -> None:
     p = sub.add_parser("drive", help="drive an agent closed-loop and report crash / off-road rates")
     p.add_argument("--agent", required=True, help="agent name (agents/<name>) or folder")
     p.add_argument("--scenario", default=None, help="scenario (default: the agent's own)")
-    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--episodes", type=count, default=50, help="episodes per condition (default: 50)")
     p.add_argument("--seed", type=int, default=None, help="first episode seed (default: 100000, unseen in training)")
-    p.add_argument("--noise", type=float, default=8.0, help="uniform noise amplitude for the 'noise' condition [pixel levels]")
+    p.add_argument("--noise", type=levels, default=8.0,
+                   help="uniform noise amplitude for the 'noise' condition [pixel levels] (default: 8)")
     p.add_argument("--conditions", default="expert,clean,noise",
                    help="comma list of expert (same seeds), clean, noise (default: all three)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
     p.add_argument("--record", type=Path, default=None, help="write the agent's clean episodes to this .h5")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --record file (default: refuse)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
     p.add_argument("--card", action="store_true",
                    help="write eval.json and the model card README.md into the agent folder")
@@ -178,6 +217,8 @@ def cmd_drive(args) -> int:
                          "expert, clean, noise")
     if args.record is not None and "clean" not in conditions:
         raise SystemExit("uniada-sim drive: --record needs the 'clean' condition")
+    if args.record is not None and args.record.exists() and not args.overwrite:
+        raise SystemExit(f"uniada-sim drive: --record {args.record}: exists; --overwrite replaces it")
     seed = EVAL_SEED if args.seed is None else args.seed
     results, kept = evaluate(str(agent.folder), scenario, args.episodes, seed, args.noise, conditions,
                              args.workers, keep="clean" if args.record else None)
@@ -203,7 +244,7 @@ def cmd_drive(args) -> int:
         env = CameraDrivingEnv(scenario)
         kept.sort(key=lambda e: e.seed)
         with RecordingWriter(args.record, env.scenario, seed, f"agent:{agent.name}", env.frame_shape,
-                             extra_attrs={"agent_weights_sha256": agent.weights_sha256}) as w:
+                             overwrite=args.overwrite, extra_attrs={"agent_weights_sha256": agent.weights_sha256}) as w:
             for ep in kept:
                 w.write(ep)
         print(f"wrote {args.record} ({len(kept)} episodes of the agent driving)")
@@ -241,9 +282,9 @@ def _attack_common(p, offline: bool = False) -> None:
         p.add_argument("--model", default=None,
                        help="cilrs:CHECKPOINT | cilr:CHECKPOINT | cilrs:random (untrained) | mt:CHECKPOINT[?crop=65,25] | "
                             "mt:random (untrained MotionTransformer) | torchscript:PATH?opts")
-    p.add_argument("--eps", type=float, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
-    p.add_argument("--clips", type=int, default=1, help="number of clips: clip k = episode k (default: 1)")
-    p.add_argument("--clip-len", type=int, default=60, help="frames per clip from the episode start (default: 60)")
+    p.add_argument("--eps", type=levels, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
+    p.add_argument("--clips", type=count, default=1, help="number of clips: clip k = episode k (default: 1)")
+    p.add_argument("--clip-len", type=count, default=60, help="frames per clip from the episode start (default: 60)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1], help="+1 steer right, -1 left")
@@ -288,11 +329,6 @@ def _settings_line(method: str, preset, params: dict) -> str:
 
 def _directions_line(d: dict) -> str:
     return f"directions steer {d['steer']:+d} (+1 = right), acc {d['acc']:+d} (+1 = faster)"
-
-
-def _check_eps(args) -> None:
-    if not 0 < args.eps <= 255:  # also refuses nan
-        raise SystemExit(f"uniada-sim {args.command}: --eps {args.eps}: expected pixel levels out of 255 in (0, 255]")
 
 
 def _warn(msg: str) -> None:
@@ -344,7 +380,6 @@ def cmd_attack(args) -> int:
 
     if args.method not in ATTACKS:
         raise SystemExit(f"uniada-sim attack: --method {args.method!r}: expected one of {sorted(ATTACKS)}")
-    _check_eps(args)
     presets, params = _hyper(args, [args.method])
     agent, clips, units = _load_victim(args)
     clip = clips[0]
@@ -405,7 +440,7 @@ def _add_offline(sub) -> None:
     p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
     _attack_common(p, offline=True)
     p.add_argument("--methods", default="all", help="comma list or 'all'")
-    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--runs", type=count, default=5, help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
     p.add_argument("--out-dir", type=Path, default=Path("runs/offline"))
     add_rerun_args(p)
     p.set_defaults(func=cmd_offline)
@@ -424,9 +459,11 @@ def cmd_offline(args) -> int:
     if bad or not methods:
         raise SystemExit(f"uniada-sim offline: --methods {args.methods!r}: unknown {bad}; expected a comma list "
                          f"of {sorted(ATTACKS)} or 'all'")
-    _check_eps(args)
     presets, params = _hyper(args, methods)
     directions = _directions(args)
+    if not (args.model or args.dataset) and not (args.agent and args.recording):
+        raise SystemExit("uniada-sim offline: no data: give --agent with --recording, or --dataset PREFIX:PATH "
+                         "with --model (or --agent)")
     if args.model or args.dataset:
         from .datasets import DatasetError
         from .offline import bind_clips, dataset_clips, recording_clips
@@ -567,11 +604,12 @@ def _add_compare(sub) -> None:
     p.add_argument("--methods", default="uniada,noise",
                    help="comma list: universal methods (uniada, uniequal, single-steer, deepbillboard, ...), "
                         "fgsm-online, pa-online, noise (= noise-uniform), noise-sign; clean is always run")
-    p.add_argument("--eps", type=float, default=2.0, help="eps for online attackers, noise and generated artifacts [levels]")
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--eps", type=levels, default=2.0,
+                   help="eps for online attackers, noise and generated artifacts [pixel levels] (default: 2)")
+    p.add_argument("--episodes", type=count, default=20, help="paired episodes per condition (default: 20)")
     p.add_argument("--seed", type=int, default=100_000)
     p.add_argument("--backend", default="process", choices=["process", "ray", "serial"])
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
     add_hyper_args(p)
     p.add_argument("--out-dir", type=Path, default=None, help="default: runs/compare/<agent>-eps<eps>")
@@ -596,7 +634,6 @@ def cmd_compare(args) -> int:
     sc = load_scenario(scenario)
     units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    _check_eps(args)
     generated = [m for m in methods if m in ATTACKS and ATTACKS[m].universal]
     presets, params = _hyper(args, generated) if generated else ({}, {})
     if not generated and (args.preset or args.param):

@@ -4,7 +4,9 @@ Writing goes to ``<out>.partial`` and is renamed to ``<out>`` when the file is
 closed, so a reader never sees a half-written file under the final name. Each
 episode is written and flushed as soon as it ends: an interrupted run leaves a
 valid recording of its completed episodes (attribute ``complete`` = False)
-that :class:`RecordingWriter` can resume.
+that :class:`RecordingWriter` can resume — after Ctrl-C (the file under its final
+name) and after a hard kill (the ``.partial``, whose torn last episode is dropped).
+An existing recording or ``.partial`` is never replaced without ``overwrite``.
 """
 from __future__ import annotations
 
@@ -57,13 +59,14 @@ class RecordingWriter:
 
     Example::
 
-        with RecordingWriter("recordings/x.h5", scenario, seed=0, driver="expert") as w:
+        with RecordingWriter("recordings/x.h5", env.scenario, seed=0, driver="expert",
+                             frame_shape=env.frame_shape) as w:
             w.write(episode)
     """
 
     def __init__(self, path: str | Path, scenario, seed: int, driver: str,
                  frame_shape: tuple[int, int, int], resume: bool = False,
-                 extra_attrs: dict[str, Any] | None = None):
+                 extra_attrs: dict[str, Any] | None = None, overwrite: bool = False):
         self.path = Path(path)
         self.tmp = self.path.with_name(self.path.name + ".partial")
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -74,18 +77,26 @@ class RecordingWriter:
             "versions": json.dumps(package_versions()), "complete": False,
             **(extra_attrs or {}),
         }
-        if resume and self.path.exists():
-            rec = Recording(self.path)  # validates
-            for key in ("scenario_toml", "seed", "driver"):
-                if rec.attrs[key] != attrs[key]:
-                    raise RecordingError(
-                        f"{self.path}: cannot resume: attribute {key!r} is {rec.attrs[key]!r} in the file "
-                        f"but {attrs[key]!r} in this run")
+        source = (self.tmp if self.tmp.exists() else self.path if self.path.exists() else None) if resume else None
+        if source is not None:
+            _drop_torn_episode(source)
+            rec = Recording(source)  # validates
+            theirs = rec.attrs
             rec.close()
-            os.replace(self.path, self.tmp)
+            for key in ("scenario_toml", "seed", "driver"):
+                if theirs[key] != attrs[key]:
+                    raise RecordingError(
+                        f"{source}: cannot resume: attribute {key!r} is {theirs[key]!r} in the file "
+                        f"but {attrs[key]!r} in this run")
+            if source != self.tmp:
+                os.replace(self.path, self.tmp)
             self.file = h5py.File(self.tmp, "a")
             self.file.attrs["complete"] = False
         else:
+            for existing in (self.path, self.tmp):
+                if existing.exists() and not resume and not overwrite:
+                    raise RecordingError(f"{existing}: exists; --resume adds the missing episodes, --overwrite "
+                                         "replaces it")
             if self.tmp.exists():
                 self.tmp.unlink()
             self.file = h5py.File(self.tmp, "w")
@@ -124,6 +135,24 @@ class RecordingWriter:
     def __exit__(self, exc_type, exc, tb):
         self.close(complete=exc_type is None)
         return False
+
+
+def _drop_torn_episode(path: Path) -> None:
+    """Delete the last episode group of a recording if a hard kill left it half-written."""
+    try:
+        f = h5py.File(path, "a")
+    except OSError as err:
+        raise RecordingError(f"{path}: cannot resume from a corrupted file ({err}); --overwrite starts afresh") from None
+    with f:
+        eps = f.get("episodes")
+        if eps is None or not len(eps):
+            return
+        last = sorted(eps)[-1]
+        g = eps[last]
+        lengths = {g[d].shape[0] for d in EPISODE_DATASETS if d in g}
+        if any(d not in g for d in EPISODE_DATASETS) or len(lengths) != 1 or "seed" not in g.attrs \
+                or "goal_reached" not in g.attrs:
+            del eps[last]
 
 
 @dataclass

@@ -45,9 +45,9 @@ def add_rerun_args(p) -> None:
     g.add_argument("--bind", default="127.0.0.1",
                    help="address --serve listens on (default: 127.0.0.1, this machine only); another address "
                         "exposes the logged frames to the network and prints a warning")
-    g.add_argument("--serve-for", type=float, default=None, metavar="SECONDS",
+    g.add_argument("--serve-for", type=float, default=None, metavar="SECONDS",  # checked in open_stream
                    help="with --serve: stop serving this many seconds after the run (default: until Ctrl-C)")
-    g.add_argument("--rerun-episodes", type=int, default=1, help="episodes to log (rollout commands)")
+    g.add_argument("--rerun-episodes", type=int, default=1, help="episodes to log (rollout commands; default: 1)")
 
 
 def open_stream(args, app: str, runs: list[str] | None = None):
@@ -56,6 +56,8 @@ def open_stream(args, app: str, runs: list[str] | None = None):
         return None
     if args.serve_for is not None and not 0 <= args.serve_for < float("inf"):
         raise SystemExit(f"uniada-sim: --serve-for {args.serve_for}: expected seconds >= 0")
+    if args.rerun_episodes < 1:
+        raise SystemExit(f"uniada-sim: --rerun-episodes {args.rerun_episodes}: expected a whole number >= 1")
     import rerun as rr
 
     rec = rr.RecordingStream(f"uniada-sim/{app}")
