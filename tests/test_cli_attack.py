@@ -153,3 +153,33 @@ def test_a_perturbation_that_rounds_away_is_flagged_not_reported(setup, tmp_path
     row = json.loads((out / "rows.jsonl").read_text().splitlines()[0])
     assert row["flag"].startswith("NO-OP") and row["survival"] == 0.0
     assert "⚠" in (out / "offline_report.md").read_text()
+
+
+def test_jsonl_logs_survive_a_torn_line_and_folders_have_one_owner(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from uniada_sim.atomic import LockError, OutputLock, append_jsonl, read_jsonl
+
+    log = tmp_path / "rows.jsonl"
+    append_jsonl(log, {"a": 1})
+    append_jsonl(log, {"a": 2})
+    with open(log, "a") as fh:
+        fh.write('{"a": 3, "b":')                       # killed in the middle of an append
+    assert read_jsonl(log) == [{"a": 1}, {"a": 2}]
+    append_jsonl(log, {"a": 4})
+    assert read_jsonl(log) == [{"a": 1}, {"a": 2}, {"a": 4}]
+    log.write_text('{"a": 1}\nnot json\n{"a": 2}\n')
+    with pytest.raises(ValueError, match="rows.jsonl:2: not a JSON row"):
+        read_jsonl(log)
+    with OutputLock(tmp_path):
+        with pytest.raises(LockError, match=f"in use by another run \\(PID {os.getpid()}\\)"):
+            with OutputLock(tmp_path):
+                pass
+    assert not (tmp_path / ".lock").exists()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    import socket
+    (tmp_path / ".lock").write_text(f"{socket.gethostname()} {dead.stdout.strip()}\n")   # a killed owner
+    with OutputLock(tmp_path):                           # stale: taken over
+        assert (tmp_path / ".lock").read_text().split()[1] == str(os.getpid())

@@ -1,8 +1,11 @@
-"""Atomic writes: to ``<name>.partial`` first, then renamed, so a reader never sees half a file."""
+"""Nothing lost: atomic writes (to ``<name>.partial`` first, then renamed, so a reader never sees half a
+file), append-only JSON-lines logs that survive a kill, and one run per output folder."""
 from __future__ import annotations
 
 import csv
+import json
 import os
+import socket
 from pathlib import Path
 
 
@@ -23,3 +26,84 @@ def write_csv(path: str | Path, rows: list[dict]) -> Path:
         w.writerows(rows)
     os.replace(tmp, path)
     return path
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    """The rows of a JSON-lines log that a run appends to. A torn last line (the run was killed in the
+    middle of an append) is dropped and cut from the file, so the next append starts a clean line; a
+    bad line elsewhere is an error naming it."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    data = path.read_bytes()
+    lines = data.splitlines(keepends=True)
+    rows, good = [], 0
+    for k, line in enumerate(lines):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                if k != len(lines) - 1:
+                    raise ValueError(f"{path}:{k + 1}: not a JSON row; the file was edited or damaged "
+                                     "(remove the line or the file to recompute)") from None
+                break
+        good += len(line)
+    if good < len(data):
+        with open(path, "r+b") as fh:
+            fh.truncate(good)
+    elif data and not data.endswith(b"\n"):
+        with open(path, "ab") as fh:
+            fh.write(b"\n")
+    return rows
+
+
+def append_jsonl(path: str | Path, row: dict) -> None:
+    """Append one row and flush it to disk before the run moves on."""
+    with open(path, "a") as fh:
+        fh.write(json.dumps(row) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+class LockError(RuntimeError):
+    """Another live run owns the output folder."""
+
+
+class OutputLock:
+    """One run per output folder: ``<folder>/.lock`` holds the owner's host and PID. A lock whose
+    process is gone (killed) is stale and taken over."""
+
+    def __init__(self, folder: str | Path):
+        self.path = Path(folder) / ".lock"
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        me = f"{socket.gethostname()} {os.getpid()}\n"
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                host, _, pid = self.path.read_text().strip().partition(" ")
+                if host == socket.gethostname() and pid.isdigit() and _alive(int(pid)):
+                    raise LockError(f"{self.path.parent}: in use by another run (PID {pid}); wait for it or "
+                                    "choose another output folder") from None
+                self.path.unlink(missing_ok=True)  # stale: its owner is gone
+                continue
+            with os.fdopen(fd, "w") as fh:
+                fh.write(me)
+            return self
+        raise LockError(f"{self.path}: could not take the lock")
+
+    def __exit__(self, *exc):
+        self.path.unlink(missing_ok=True)
+        return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

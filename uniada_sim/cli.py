@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import read_jsonl
+
 
 def count(text: str) -> int:
     """argparse type: a whole number >= 1 (episodes, runs, clips, frames, workers)."""
@@ -492,13 +494,21 @@ def cmd_offline(args) -> int:
     args.out_dir.mkdir(parents=True, exist_ok=True)
     settings = "; ".join(_settings_line(m, presets[m], params[m]) for m in methods)
     print(f"{_directions_line(directions)}; {settings}")
+    from .atomic import LockError, OutputLock
+
     try:
-        rows = evaluate_offline(model.to(args.device), clips, methods, args.eps, args.runs, args.seed, units,
-                                args.device, results_path=args.out_dir / "rows.jsonl", directions=directions,
-                                presets=presets, params=params, artifact_dir=args.out_dir / "artifacts",
-                                victim=victim, warn=_warn)
-    except (AttackError, ValueError, TypeError) as err:
+        with OutputLock(args.out_dir):
+            rows = evaluate_offline(model.to(args.device), clips, methods, args.eps, args.runs, args.seed, units,
+                                    args.device, results_path=args.out_dir / "rows.jsonl", directions=directions,
+                                    presets=presets, params=params, artifact_dir=args.out_dir / "artifacts",
+                                    victim=victim, warn=_warn)
+    except (AttackError, LockError, ValueError, TypeError) as err:
         raise SystemExit(f"uniada-sim offline: {err}") from None
+    except KeyboardInterrupt:
+        n = len(read_jsonl(args.out_dir / "rows.jsonl"))
+        print(f"interrupted: {args.out_dir / 'rows.jsonl'} keeps {n} finished runs; rerun the same command to "
+              "resume", file=sys.stderr)
+        return 130
     tables = summary_tables(rows, units)
     plot_sr_ladder(args.out_dir / "sr_ladder.png", rows, units)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
@@ -662,8 +672,19 @@ def cmd_compare(args) -> int:
             raise SystemExit(f"uniada-sim compare: method {m!r}: expected a universal attack "
                              f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
     out_dir = args.out_dir or Path("runs/compare") / f"{agent.name}-{scenario}-eps{args.eps:g}"
-    rows = compare(str(agent.folder), scenario, conditions, args.episodes, args.seed, units, out_dir,
-                   args.backend, args.workers, allow_transfer=args.allow_transfer)
+    from .atomic import LockError, OutputLock
+
+    try:
+        with OutputLock(out_dir):
+            rows = compare(str(agent.folder), scenario, conditions, args.episodes, args.seed, units, out_dir,
+                           args.backend, args.workers, allow_transfer=args.allow_transfer)
+    except LockError as err:
+        raise SystemExit(f"uniada-sim compare: {err}") from None
+    except KeyboardInterrupt:
+        n = len(read_jsonl(out_dir / "episodes.jsonl"))
+        print(f"interrupted: {out_dir / 'episodes.jsonl'} keeps {n} finished episodes; rerun the same command "
+              "to resume", file=sys.stderr)
+        return 130
     summary = summarise(rows)
     header = (f"Victim `{agent.name}` on `{scenario}`, {args.episodes} paired episodes, seeds {args.seed}.."
               f"{args.seed + args.episodes - 1}; conditions: " + ", ".join(

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .workers import pool as worker_pool
-from .atomic import write_csv, write_text
+from .atomic import append_jsonl, read_jsonl, write_csv, write_text
 from .metrics import OBJECTIVES, Units
 from .stats import mean_ci, wilson
 
@@ -118,11 +118,8 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
 
     done: dict[tuple, dict] = {}
     log = out_dir / "episodes.jsonl" if out_dir else None
-    if log and log.is_file():
-        for line in log.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                done[(r["condition"], r.get("key"), r["seed"])] = r
+    for r in read_jsonl(log) if log else []:
+        done[(r["condition"], r.get("key"), r["seed"])] = r
     keys = {c.name: key(c) for c in conditions}
     jobs = [{"agent": agent, "scenario": scenario, "condition": asdict(c), "seed": seed + i, "key": keys[c.name],
              "units": asdict(units), "directions": directions, "allow_transfer": allow_transfer}
@@ -133,8 +130,7 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
     for row in run_jobs(jobs, backend, workers):
         rows.append(row)
         if log:
-            with open(log, "a") as fh:
-                fh.write(json.dumps(row) + "\n")
+            append_jsonl(log, row)
     names = [c.name for c in conditions]
     keep = {(n, seed + i) for n in names for i in range(episodes)}
     rows = [r for r in rows if (r["condition"], r["seed"]) in keep]

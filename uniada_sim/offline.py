@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic import write_csv, write_text
+from .atomic import append_jsonl, read_jsonl, write_csv, write_text
 from .attacks import ATTACKS, get_attack, non_default
 from .attacks.base import full_directions
 from .metrics import Units, attack_metrics
@@ -162,11 +162,8 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
     presets, params = presets or {}, params or {}
     warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
     done: dict[tuple, dict] = {}
-    if results_path and results_path.is_file():
-        for line in results_path.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                done[r.get("key")] = r
+    for r in read_jsonl(results_path) if results_path else []:
+        done[r.get("key")] = r
     rows = []
     for method in methods:
         if method not in ATTACKS:
@@ -202,8 +199,7 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
                 for f in flags:
                     warn(f"{method} on {clip.name}, run {run}: {f}")
                 if results_path:
-                    with open(results_path, "a") as fh:
-                        fh.write(json.dumps(row) + "\n")
+                    append_jsonl(results_path, row)
     return rows
 
 
