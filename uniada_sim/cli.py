@@ -78,6 +78,16 @@ def _logger(rec, run, env, driver, eps: float = 2.0):
                          tuple(base.scenario["camera"]["ego_position"]))
 
 
+def _scenario(scenario: str, command: str):
+    """The validated scenario, or a one-line exit naming the file and field."""
+    from .config import ScenarioError, load_scenario
+
+    try:
+        return load_scenario(scenario)
+    except ScenarioError as err:
+        raise SystemExit(f"uniada-sim {command}: {err}") from None
+
+
 def make_env(scenario: str):
     """The camera env for a scenario name (``envs/<name>.toml``) or a path to a ``.toml`` file."""
     from .config import ScenarioError
@@ -150,6 +160,24 @@ def cmd_record(args) -> int:
     return 0
 
 
+def _field_help(cls) -> dict[str, str]:
+    """{field: its comment} from a dataclass's source (continuation comment lines joined)."""
+    import inspect
+    import re
+
+    out, last = {}, None
+    for line in inspect.getsource(cls).splitlines():
+        m = re.match(r"\s+(\w+): [^#]*?(?:#\s*(.*))?$", line)
+        if m and not line.strip().startswith("#"):
+            last = m.group(1)
+            out[last] = (m.group(2) or "").strip()
+        elif last and re.match(r"\s+#\s*(.*)$", line):
+            out[last] += " " + line.strip().lstrip("#").strip()
+        elif line.strip().startswith("def "):
+            break
+    return out
+
+
 def _add_train(sub) -> None:
     from dataclasses import fields
 
@@ -157,16 +185,19 @@ def _add_train(sub) -> None:
 
     p = sub.add_parser("train", help="behaviour cloning + DART + DAgger; writes an agent folder")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true", help="replace a trained agent already in --out")
+    helps = _field_help(TrainConfig)
     for f in fields(TrainConfig):
         default = f.default if not callable(f.default_factory) else f.default_factory()
         flag = "--" + f.name.replace("_", "-")
+        text = f"{helps.get(f.name, '')} (default: {default})".strip()
         if isinstance(default, bool):
-            p.add_argument(flag, type=lambda v: v.lower() in ("1", "true", "yes"), default=default)
+            p.add_argument(flag, type=lambda v: v.lower() in ("1", "true", "yes"), default=default, help=text)
         elif isinstance(default, (list, tuple)):
             kind = float if f.name == "noise_std" else str
-            p.add_argument(flag, type=kind, nargs="+", default=default)
+            p.add_argument(flag, type=kind, nargs="+", default=default, help=text)
         else:
-            p.add_argument(flag, type=type(default), default=default, help=f"(default: {default})")
+            p.add_argument(flag, type=type(default), default=default, help=text)
     p.set_defaults(func=cmd_train)
 
 
@@ -178,6 +209,12 @@ def cmd_train(args) -> int:
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
     if cfg.out == TrainConfig.out and (cfg.scenario, cfg.arch) != ("highway", "pilotnet"):
         cfg.out = f"agents/{cfg.scenario}-{cfg.arch}"
+    problems = cfg.problems()
+    if problems:
+        raise SystemExit(f"uniada-sim train: {problems[0]}" + (f" (and {len(problems) - 1} more)" if problems[1:] else ""))
+    if (Path(cfg.out) / "model.safetensors").is_file() and not (args.resume or args.overwrite):
+        raise SystemExit(f"uniada-sim train: {cfg.out} already holds a trained agent; --overwrite replaces it, "
+                         "--out names another folder")
     result = train(cfg, resume=args.resume)
     print(f"trained {cfg.arch} on {result['frames']} frames -> {cfg.out}")
     return 0
@@ -212,6 +249,7 @@ def cmd_drive(args) -> int:
     except AgentError as err:
         raise SystemExit(f"uniada-sim drive: {err}") from None
     scenario = args.scenario or agent.config["scenario"]
+    _scenario(scenario, "drive")  # validated here, not inside a worker
     conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
     bad = set(conditions) - {"expert", "clean", "noise"}
     if bad or not conditions:
@@ -529,7 +567,7 @@ def cmd_offline(args) -> int:
     weights = victim.get("agent_weights_sha256") or victim.get("model")
     header = (f"Victim `{label}` (weights `{str(weights)[:12]}`), data `{source}`, "
               f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
-              f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.1f} attacked frames/s over all methods and runs), "
+              f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.3g} attacked frames/s over all methods and runs), "
               f"seeds {args.seed}..{args.seed + args.runs - 1}. {_directions_line(directions).capitalize()}. "
               f"Methods: {settings}. Steering in degrees (x{units.steer_deg:.2f} per normalised unit), acceleration objective in "
               f"{units.acc_unit} (x{units.acc_scale:g}). Artifacts: `{args.out_dir / 'artifacts'}`."
@@ -641,7 +679,7 @@ def cmd_compare(args) -> int:
     except AgentError as err:
         raise SystemExit(f"uniada-sim compare: {err}") from None
     scenario = args.scenario or agent.config["scenario"]
-    sc = load_scenario(scenario)
+    sc = _scenario(scenario, "compare")
     units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     generated = [m for m in methods if m in ATTACKS and ATTACKS[m].universal]

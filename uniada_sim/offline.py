@@ -257,6 +257,8 @@ def summary_tables(rows: list[dict], units: Units) -> dict[str, str]:
             ds = [f"{np.mean(pick('uniada', col[o])) - np.mean(pick('uniequal', col[o])):+.4f} {units.unit(o)}"
                   for o in objs]
             tt.append(f"| {clip} | " + " | ".join(ps + ds) + " |")
+    else:
+        tt.append("| (not run: needs both uniada and uniequal) |" + " |" * (2 * len(objs)))
     return {"me": "\n".join(me), "sr": "\n".join(sr), "ttest": "\n".join(tt), "injection": "\n".join(inj)}
 
 

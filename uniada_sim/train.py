@@ -76,6 +76,46 @@ class TrainConfig:
     workers: int = 2                          # processes for demonstrations and DAgger rollouts
     recordings: list = field(default_factory=list)  # extra recordings to train on (paths)
 
+    def problems(self) -> list[str]:
+        """What is wrong with this config, one line each (empty when it can train), checked before any
+        demonstration is collected: counts, rates, the architecture and every extra recording."""
+        import math
+
+        out = []
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or f.name in ("seed", "data_seed", "select_seed"):
+                continue
+            if isinstance(v, (int, float)) and (not math.isfinite(v) or v < 0):
+                out.append(f"--{f.name.replace('_', '-')} {v}: expected a finite number >= 0")
+        for name in ("batch_size", "workers", "epochs"):
+            if getattr(self, name) < 1:
+                out.append(f"--{name.replace('_', '-')} {getattr(self, name)}: expected a whole number >= 1")
+        if self.arch not in ("pilotnet", "cilrs"):
+            out.append(f"--arch {self.arch!r}: expected pilotnet or cilrs")
+        if not 0 <= self.ema < 1:
+            out.append(f"--ema {self.ema}: expected a decay in [0, 1)")
+        if len(self.noise_std) != 2 or any(not 0 <= float(x) < float("inf") for x in self.noise_std):
+            out.append(f"--noise-std {' '.join(map(str, self.noise_std))}: expected two stds >= 0 (acc, steer)")
+        if self.recordings:
+            from .config import ScenarioError, load_scenario
+            from .recording import Recording, RecordingError
+
+            try:
+                cam = load_scenario(self.scenario)["camera"]
+                shape = (cam["height"], cam["width"], 3)
+            except (ScenarioError, KeyError) as err:
+                return out + [f"--scenario {self.scenario}: {err}"]
+            for p in self.recordings:
+                try:
+                    with Recording(p) as rec:
+                        if tuple(rec.frame_shape) != shape:
+                            out.append(f"--recordings {p}: frames {tuple(rec.frame_shape)}, the {self.scenario} "
+                                       f"camera renders {shape}")
+                except RecordingError as err:
+                    out.append(f"--recordings: {err}")
+        return out
+
 
 # -- data ---------------------------------------------------------------------
 
