@@ -771,7 +771,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    if argv is not None:  # called from Python (tests): errors propagate
+        return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print(f"uniada-sim {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # a bug, not bad input: one line, the traceback in a file
+        import tempfile
+        import traceback
+
+        fd, path = tempfile.mkstemp(prefix=f"uniada-sim-{args.command}-", suffix=".log")
+        with os.fdopen(fd, "w") as fh:
+            traceback.print_exc(file=fh)
+        print(f"uniada-sim {args.command}: internal error: {type(err).__name__}: {err} (traceback in {path})",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

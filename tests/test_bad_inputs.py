@@ -1,0 +1,86 @@
+"""Bad input through the real command line: a non-zero exit, one line naming the flag, file or field
+and what is expected, no traceback, and nothing already on disk changed."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+AGENT = str(ROOT / "agents" / "highway-pilotnet")
+BAD_TOML = "[episode]\nduration = 'long'\n"
+
+# (arguments, expected text in the last stderr line); {tmp} is a scratch folder, {bad} a broken scenario
+CASES = [
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz", "--eps", "300"],
+     "argument --eps: '300': expected pixel levels out of 255 in (0, 255]"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz", "--eps", "nan"],
+     "argument --eps: 'nan': expected pixel levels"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz", "--param", "lrr=1"],
+     "unknown parameter 'lrr' for uniada; valid keys: beta, bs, decay"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz", "--param", "lr=fast"],
+     "parameter lr='fast': expected float"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz", "--preset", "nope"],
+     "--preset 'nope': no such preset for uniada"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz"],
+     "r.h5: no such recording file"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz", "--method", "nope"],
+     "--method 'nope': expected one of"),
+    (["offline", "--methods", "fgsm"], "no data: give --agent with --recording"),
+    (["offline", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--runs", "0"], "argument --runs: '0': expected a whole"),
+    (["offline", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--clip-len", "-3"], "argument --clip-len: '-3'"),
+    (["offline", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--methods", "nope"], "--methods 'nope': unknown"),
+    (["offline", "--dataset", "kitti:{tmp}/none", "--model", "cilrs:random"], "none: no such folder"),
+    (["offline", "--dataset", "nope:{tmp}", "--model", "cilrs:random"], "expected PREFIX:PATH with PREFIX one of"),
+    (["offline", "--dataset", "frames:{tmp}", "--model", "cilrs:{tmp}/no.pth"], "no.pth: no such checkpoint"),
+    (["offline", "--dataset", "frames:{tmp}", "--model", "mt:random?domain=crop"], "domain='crop': expected input"),
+    (["offline", "--dataset", "frames:{tmp}", "--model", "cilrs:random?colour=hsv"], "colour='hsv': expected bgr"),
+    (["offline", "--dataset", "frames:{tmp}", "--model", "nope:x"], "model 'nope:x': expected cilrs:CHECKPOINT"),
+    (["drive", "--agent", AGENT, "--noise", "nan"], "argument --noise: 'nan': expected pixel levels"),
+    (["drive", "--agent", AGENT, "--episodes", "0"], "argument --episodes: '0': expected a whole number >= 1"),
+    (["drive", "--agent", AGENT, "--workers", "0"], "argument --workers: '0'"),
+    (["drive", "--agent", "{tmp}/no-agent"], "no-agent"),
+    (["drive", "--agent", AGENT, "--scenario", "{bad}"], "bad.toml:"),
+    (["drive", "--agent", AGENT, "--conditions", "clean,nope"], "--conditions 'clean,nope': expected"),
+    (["drive", "--agent", AGENT, "--record", "{tmp}/kept.h5"], "kept.h5: exists; --overwrite replaces it"),
+    (["compare", "--eps", "300"], "argument --eps: '300': expected pixel levels"),
+    (["compare", "--episodes", "-1"], "argument --episodes: '-1'"),
+    (["compare", "--scenario", "{bad}"], "bad.toml:"),
+    (["compare", "--methods", "nope"], "method 'nope': expected a universal attack"),
+    (["compare", "--perturbation", "{tmp}/none.npz"], "none.npz: no such perturbation file"),
+    (["compare", "--methods", "noise", "--param", "epochs=3"], "--preset / --param set the universal attacks"),
+    (["record", "--noise-std", "nan"], "argument --noise-std: 'nan': expected a finite number >= 0"),
+    (["record", "--episodes", "0"], "argument --episodes: '0'"),
+    (["record", "--out", "{tmp}/kept.h5"], "kept.h5: exists; --resume adds the missing episodes"),
+    (["record", "--scenario", "{bad}"], "bad.toml:"),
+    (["train", "--epochs", "-1", "--out", "{tmp}/agent"], "--epochs -1: expected a finite number >= 0"),
+    (["train", "--arch", "resnet", "--out", "{tmp}/agent"], "--arch 'resnet': expected pilotnet or cilrs"),
+    (["train", "--recordings", "{bad}", "--out", "{tmp}/agent"], "--recordings: "),
+    (["train", "--out", AGENT], "already holds a trained agent; --overwrite replaces it"),
+]
+
+
+@pytest.fixture(scope="module")
+def scratch(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bad")
+    (tmp / "bad.toml").write_text(BAD_TOML)
+    (tmp / "kept.h5").write_bytes(b"a finished recording")   # must never change
+    return tmp
+
+
+@pytest.mark.parametrize("argv,expected", CASES, ids=[" ".join(c[0][:1] + c[0][-2:]) for c in CASES])
+def test_bad_input_gets_one_line_and_changes_nothing(argv, expected, scratch):
+    argv = [a.format(tmp=scratch, bad=scratch / "bad.toml") for a in argv]
+    expected = expected.format(tmp=scratch)
+    before = {p.name: p.read_bytes() for p in scratch.iterdir() if p.is_file()}
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.run([sys.executable, "-m", "uniada_sim.cli", *argv], cwd=scratch, capture_output=True,
+                          text=True, timeout=120, env=env)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and "XDG_RUNTIME_DIR" not in ln]
+    assert proc.returncode != 0, proc.stdout
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert lines and expected in lines[-1], proc.stderr
+    assert len([ln for ln in lines if not ln.startswith("usage:") and not ln.startswith("  ")]) == 1, proc.stderr
+    after = {p.name: p.read_bytes() for p in scratch.iterdir() if p.is_file()}
+    assert after == before
