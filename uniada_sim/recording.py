@@ -103,6 +103,7 @@ class RecordingWriter:
             for k, v in attrs.items():
                 self.file.attrs[k] = v
             self.file.create_group("episodes")
+            self.file.flush()  # a consistent file on disk from the start: a kill before episode 1 leaves it valid
         self.frame_shape = tuple(int(x) for x in frame_shape)
 
     @property
