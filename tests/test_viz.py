@@ -88,7 +88,9 @@ def _listening(port: int) -> set[str]:
 def test_serve_binds_to_loopback_only_and_stops(capsys):
     import argparse
 
-    from uniada_sim.viz import keep_serving, serve
+    import time
+
+    from uniada_sim.viz import keep_serving, serve, stop_server
 
     proc, url = serve("127.0.0.1", grpc_port=19876, web_port=19090)
     try:
@@ -97,7 +99,9 @@ def test_serve_binds_to_loopback_only_and_stops(capsys):
         assert "bound to 127.0.0.1" in capsys.readouterr().out
         keep_serving(argparse.Namespace(rerun_server=proc, serve_for=0.5))
         assert proc.poll() is not None
+        time.sleep(0.5)
+        assert _listening(19876) == set() and _listening(19090) == set()   # the viewer binary is gone too
     finally:
-        proc.kill()
+        stop_server(proc)
     with pytest.raises(SystemExit, match="--bind 'localhost:1': expected an IP address"):
         serve("localhost:1")

@@ -60,7 +60,7 @@ def open_stream(args, app: str, runs: list[str] | None = None):
         raise SystemExit(f"uniada-sim: --rerun-episodes {args.rerun_episodes}: expected a whole number >= 1")
     import rerun as rr
 
-    rec = rr.RecordingStream(f"uniada-sim/{app}")
+    rec = rr.RecordingStream(f"uniada-sim-{app}")  # an entry name: rerun 0.41 refuses "/"
     bp = blueprint(runs or [])
     if args.spawn:
         rec.spawn(default_blueprint=bp)
@@ -105,7 +105,7 @@ def serve(bind: str = "127.0.0.1", grpc_port: int = GRPC_PORT, web_port: int = W
             break
         except OSError:
             if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
+                stop_server(proc)
                 raise SystemExit(f"uniada-sim: --serve: the rerun server did not start on {bind}:{grpc_port} "
                                  "(is the port taken by another viewer?)") from None
             time.sleep(0.2)
@@ -128,11 +128,30 @@ def keep_serving(args) -> None:
     except (subprocess.TimeoutExpired, KeyboardInterrupt):
         pass
     finally:
-        proc.terminate()
+        stop_server(proc)
+
+
+def stop_server(proc) -> None:
+    """Stop the server's whole process group: ``python -m rerun`` runs the viewer binary as a child."""
+    import os
+    import signal
+    import subprocess
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
         try:
             proc.wait(timeout=5)
+            os.killpg(proc.pid, 0)  # still a member alive?
+        except ProcessLookupError:
+            return
         except subprocess.TimeoutExpired:
-            proc.kill()
+            pass
+        import time
+
+        time.sleep(0.5)
 
 
 def blueprint(runs: list[str]):
