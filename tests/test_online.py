@@ -170,3 +170,20 @@ def test_resume_is_invalidated_by_an_edited_scenario_file(artifact, short_toml, 
     short_toml.write_text(short_toml.read_text().replace("reverse = false", "reverse = true"))
     compare(**kw)
     assert len(log.read_text().splitlines()) == 2          # edited file: the episode is run again
+
+
+def test_an_artifact_without_a_victim_fingerprint_is_not_any_victim(tmp_path):
+    from uniada_sim.agents import load_agent
+    from uniada_sim.artifact import ArtifactError, load_perturbation, save_perturbation
+    from uniada_sim.online import check_artifact
+
+    agent = load_agent("highway-pilotnet")
+    tau = np.zeros(agent.frame_shape, np.float32)
+    path = save_perturbation(tmp_path / "p.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0,
+                                                       "model": "cilrs:random"})
+    with pytest.raises(ArtifactError, match="records no victim fingerprint .* made for cilrs:random"):
+        check_artifact(load_perturbation(path), agent.frame_shape, agent)
+    check_artifact(load_perturbation(path), agent.frame_shape, None)   # --allow-transfer
+    bad = save_perturbation(tmp_path / "b.npz", tau, {"method": "uniada", "universal": True, "eps": "2"})
+    with pytest.raises(ArtifactError, match="metadata field 'eps' is '2': expected pixel levels"):
+        load_perturbation(bad)

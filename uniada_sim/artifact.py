@@ -86,6 +86,11 @@ def load_perturbation(path: str | Path) -> Perturbation:
     if meta.get("format") != ARTIFACT_FORMAT or meta.get("format_version") != ARTIFACT_VERSION:
         raise ArtifactError(f"{path}: metadata format {meta.get('format')!r} v{meta.get('format_version')!r}, "
                             f"expected {ARTIFACT_FORMAT!r} v{ARTIFACT_VERSION}")
+    for key, kinds, what in (("method", (str,), "a method name"), ("universal", (bool,), "true or false"),
+                             ("eps", (int, float), "pixel levels in (0, 255]")):
+        v = meta.get(key)
+        if not isinstance(v, kinds) or (key == "eps" and (isinstance(v, bool) or not 0 < v <= 255)):
+            raise ArtifactError(f"{path}: metadata field {key!r} is {v!r}: expected {what}")
     if tau.dtype != np.float32 or tau.ndim not in (3, 4) or tau.shape[-1] != 3:
         raise ArtifactError(f"{path}: tau is {tau.dtype} {tau.shape}: expected float32 (H, W, 3) or (N, H, W, 3)")
     eps = float(meta.get("eps", 0))

@@ -34,7 +34,11 @@ def check_artifact(pert: Perturbation, frame_shape, agent=None, where: str = "pe
                             f"frame {tuple(frame_shape)}")
     if agent is not None:
         want = pert.metadata.get("agent_weights_sha256")
-        if want and want != agent.weights_sha256:
+        if not want:
+            raise ArtifactError(f"{where}: records no victim fingerprint (agent_weights_sha256; made for "
+                                f"{pert.metadata.get('model') or pert.metadata.get('agent') or 'an unknown victim'}), so "
+                                f"it is not known to fit {agent.name!r}; pass --allow-transfer to inject it anyway")
+        if want != agent.weights_sha256:
             raise ArtifactError(f"{where}: made for victim {pert.metadata.get('agent')!r} (weights "
                                 f"{want[:12]}…), not for {agent.name!r} (weights {agent.weights_sha256[:12]}…); "
                                 "pass allow_transfer=True to measure transfer on purpose")
