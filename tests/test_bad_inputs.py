@@ -84,3 +84,65 @@ def test_bad_input_gets_one_line_and_changes_nothing(argv, expected, scratch):
     assert len([ln for ln in lines if not ln.startswith("usage:") and not ln.startswith("  ")]) == 1, proc.stderr
     after = {p.name: p.read_bytes() for p in scratch.iterdir() if p.is_file()}
     assert after == before
+
+
+# -- property-based: every numeric option type accepts exactly its range, with one clear message ------
+import argparse  # noqa: E402
+import math  # noqa: E402
+
+from hypothesis import given, strategies as st  # noqa: E402
+
+from uniada_sim.attacks import ATTACKS, AttackError, parse_value  # noqa: E402
+from uniada_sim.cli import count, levels, non_negative  # noqa: E402
+
+NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10 ** 6, 10 ** 6),
+                    st.text(max_size=8))
+
+
+def _accepts(fn, text):
+    try:
+        return True, fn(text)
+    except argparse.ArgumentTypeError as err:
+        assert repr(text) in str(err) and "expected" in str(err)
+        return False, None
+
+
+@given(NUMBERS)
+def test_levels_accepts_exactly_0_to_255(value):
+    ok, v = _accepts(levels, str(value))
+    try:
+        x = float(str(value))
+    except ValueError:
+        x = math.nan
+    assert ok == (0 < x <= 255)
+    if ok:
+        assert v == x
+
+
+@given(NUMBERS)
+def test_count_accepts_exactly_whole_numbers_from_1(value):
+    ok, v = _accepts(count, str(value))
+    text = str(value)
+    assert ok == (text.strip().lstrip("+-").isdigit() and int(text) >= 1)
+
+
+@given(NUMBERS)
+def test_non_negative_accepts_exactly_finite_numbers_from_0(value):
+    ok, _ = _accepts(non_negative, str(value))
+    try:
+        x = float(str(value))
+    except ValueError:
+        x = math.nan
+    assert ok == (0 <= x < math.inf)
+
+
+@given(st.sampled_from(sorted(ATTACKS)), st.data())
+def test_every_hyperparameter_parses_its_type_or_names_it(method, data):
+    cls = ATTACKS[method]
+    key = data.draw(st.sampled_from(sorted(cls.hyperparameters())))
+    text = data.draw(st.one_of(st.floats(allow_nan=True).map(str), st.integers(-5, 500).map(str),
+                               st.sampled_from(["none", "true", "x", "2/255", "1/0", "sum", "steer,acc"])))
+    try:
+        parse_value(cls, key, text)
+    except AttackError as err:
+        assert f"{method}: parameter {key}=" in str(err) and "expected" in str(err)
