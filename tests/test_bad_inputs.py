@@ -32,6 +32,8 @@ CASES = [
     (["offline", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--clip-len", "-3"], "argument --clip-len: '-3'"),
     (["offline", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--methods", "nope"], "--methods 'nope': unknown"),
     (["offline", "--dataset", "kitti:{tmp}/none", "--model", "cilrs:random"], "none: no such folder"),
+    (["offline", "--agent", AGENT, "--dataset", "frames:{tmp}", "--methods", "fgsm", "--out-dir", "{tmp}/o"],
+     "frames are (88, 200) (H, W) but the model expects (64, 128)"),
     (["offline", "--dataset", "nope:{tmp}", "--model", "cilrs:random"], "expected PREFIX:PATH with PREFIX one of"),
     (["offline", "--dataset", "frames:{tmp}", "--model", "cilrs:{tmp}/no.pth"], "no.pth: no such checkpoint"),
     (["offline", "--dataset", "frames:{tmp}", "--model", "mt:random?domain=crop"], "domain='crop': expected input"),
@@ -66,6 +68,10 @@ def scratch(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bad")
     (tmp / "bad.toml").write_text(BAD_TOML)
     (tmp / "kept.h5").write_bytes(b"a finished recording")   # must never change
+    import cv2
+    import numpy as np
+
+    cv2.imwrite(str(tmp / "frame0.png"), np.zeros((88, 200, 3), np.uint8))  # a frame of the wrong size
     return tmp
 
 

@@ -80,16 +80,17 @@ def test_offline_and_compare_resume_without_redoing_finished_work(short):
             "--runs", 2]
     _run(base + ["--out-dir", tmp / "off-full"], tmp)
     want = [json.loads(x) for x in (tmp / "off-full" / "rows.jsonl").read_text().splitlines()]
-    cut = tmp / "off-cut"
-    _killed(base + ["--out-dir", cut], tmp, signal.SIGKILL, 5.0)
-    kept = len((cut / "rows.jsonl").read_text().splitlines()) if (cut / "rows.jsonl").exists() else 0
-    proc = _run(base + ["--out-dir", cut], tmp)
-    got = [json.loads(x) for x in (cut / "rows.jsonl").read_text().splitlines()]
-    assert proc.stdout.count(" run ") == len(want) - kept          # finished runs are not redone
     key = lambda r: (r["method"], r["clip"], r["run"])  # noqa: E731
-    assert sorted(map(key, got)) == sorted(map(key, want))        # no duplicates, nothing missing
-    for a, b in zip(sorted(got, key=key), sorted(want, key=key)):
-        assert a["ME_steer_deg"] == b["ME_steer_deg"] and a["ME_acc_ms2"] == b["ME_acc_ms2"]
+    for sig in (signal.SIGINT, signal.SIGKILL):
+        cut = tmp / f"off-{sig.name}"
+        _killed(base + ["--out-dir", cut], tmp, sig, 5.0)
+        kept = len((cut / "rows.jsonl").read_text().splitlines()) if (cut / "rows.jsonl").exists() else 0
+        proc = _run(base + ["--out-dir", cut], tmp)
+        got = [json.loads(x) for x in (cut / "rows.jsonl").read_text().splitlines()]
+        assert proc.stdout.count(" run ") == len(want) - kept      # finished runs are not redone
+        assert sorted(map(key, got)) == sorted(map(key, want))    # no duplicates, nothing missing
+        for a, b in zip(sorted(got, key=key), sorted(want, key=key)):
+            assert a["ME_steer_deg"] == b["ME_steer_deg"] and a["ME_acc_ms2"] == b["ME_acc_ms2"]
 
     cmp = ["compare", "--agent", agent, "--scenario", scenario, "--methods", "noise", "--episodes", 6,
            "--workers", 1]

@@ -488,6 +488,7 @@ def _add_offline(sub) -> None:
 
 def cmd_offline(args) -> int:
     import time
+    from dataclasses import replace
 
     from .artifact import load_perturbation
     from .attacks import ATTACKS, AttackError
@@ -521,6 +522,8 @@ def cmd_offline(args) -> int:
                 victim = {"agent": agent_.name, "agent_weights_sha256": agent_.weights_sha256}
             clips = dataset_clips(args.dataset, args.clip_len) if args.dataset else \
                 recording_clips(args.recording, args.clips, args.clip_len)
+            if not args.model and args.dataset:  # an agent takes the speed only, not [speed, command]
+                clips = [replace(c, speeds=c.speeds[:, 0].copy()) for c in clips]
             clips = bind_clips(model, clips)
         except (DatasetError, VictimError, ValueError) as err:
             raise SystemExit(f"uniada-sim offline: {err}") from None

@@ -46,7 +46,8 @@ def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
         command = dc.labels.get("command", np.full(len(dc), 2))[:n]
         meas = np.stack([speed, command], 1).astype(np.float32)
         mask = None if dc.mask is None else dc.mask[:n]
-        clips.append(Clip(dc.name, dc.frames[:n], meas, dc.source, mask, dc.note))
+        note = dc.note or ("" if "speed_ms" in dc.labels else f"{dc.source}: no speed labels, 0 m/s is fed to the victim")
+        clips.append(Clip(dc.name, dc.frames[:n], meas, dc.source, mask, note))
     return clips
 
 
