@@ -30,6 +30,8 @@ def test_shipped_scenarios_load():
      r"acceleration_range = \[1.0, 5.0\]: expected \[low, high\] with low < 0 < high"),
     ('base = "highway-v0"', 'base = "highway-v9"', r"\[scenario\] base = 'highway-v9': expected one of"),
     ("policy_frequency = 5 ", "policy_frequency = 30 ", r"policy_frequency = 30: expected at most simulation_frequency"),
+    ("policy_frequency = 5 ", "policy_frequency = 4 ",
+     r"simulation_frequency = 15 is not a multiple of policy_frequency = 4"),
     ("[camera]", "[kamera]", r"unknown section \[kamera\]"),
     ("scaling = 2.0 ", "", r"\[camera\] missing key 'scaling'"),
 ])

@@ -189,6 +189,12 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
         raise ScenarioError(
             f"{path}: [episode] policy_frequency = {ep['policy_frequency']}: expected at most "
             f"simulation_frequency = {ep['simulation_frequency']}")
+    if ep["simulation_frequency"] % ep["policy_frequency"]:
+        # highway-env runs int(simulation / policy) physics steps per decision: the policy would run at
+        # another rate than the file says
+        raise ScenarioError(
+            f"{path}: [episode] simulation_frequency = {ep['simulation_frequency']} is not a multiple of "
+            f"policy_frequency = {ep['policy_frequency']}: expected a whole number of physics steps per decision")
     return Scenario(name or path.stem, path, text, values)
 
 
