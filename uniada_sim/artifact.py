@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -81,8 +82,10 @@ def load_perturbation(path: str | Path) -> Perturbation:
             traces = {k[len("trace_"):]: z[k] for k in files if k.startswith("trace_")}
     except ArtifactError:
         raise
-    except (OSError, ValueError, json.JSONDecodeError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         raise ArtifactError(f"{path}: unreadable perturbation file: {err}") from None
+    if not isinstance(meta, dict):
+        raise ArtifactError(f"{path}: metadata is a JSON {type(meta).__name__}: expected an object")
     if meta.get("format") != ARTIFACT_FORMAT or meta.get("format_version") != ARTIFACT_VERSION:
         raise ArtifactError(f"{path}: metadata format {meta.get('format')!r} v{meta.get('format_version')!r}, "
                             f"expected {ARTIFACT_FORMAT!r} v{ARTIFACT_VERSION}")
@@ -91,6 +94,12 @@ def load_perturbation(path: str | Path) -> Perturbation:
         v = meta.get(key)
         if not isinstance(v, kinds) or (key == "eps" and (isinstance(v, bool) or not 0 < v <= 255)):
             raise ArtifactError(f"{path}: metadata field {key!r} is {v!r}: expected {what}")
+    sha = meta.get("agent_weights_sha256")
+    if sha is not None and not (isinstance(sha, str) and len(sha) == 64):
+        raise ArtifactError(f"{path}: metadata field 'agent_weights_sha256' is {sha!r}: expected a SHA-256 hex string")
+    if tau.dtype == np.float32 and tau.ndim != (3 if meta["universal"] else 4):
+        raise ArtifactError(f"{path}: tau has shape {tau.shape} but the metadata says universal = {meta['universal']}: "
+                            "expected (H, W, 3) for a universal perturbation, (N, H, W, 3) per frame")
     if tau.dtype != np.float32 or tau.ndim not in (3, 4) or tau.shape[-1] != 3:
         raise ArtifactError(f"{path}: tau is {tau.dtype} {tau.shape}: expected float32 (H, W, 3) or (N, H, W, 3)")
     eps = float(meta.get("eps", 0))

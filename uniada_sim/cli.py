@@ -23,6 +23,25 @@ def count(text: str) -> int:
     return v
 
 
+def boolean(text: str) -> bool:
+    """argparse type: true/false (also 1/0, yes/no)."""
+    t = text.strip().lower()
+    if t not in ("1", "true", "yes", "0", "false", "no"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected true or false")
+    return t in ("1", "true", "yes")
+
+
+def seed(text: str) -> int:
+    """argparse type: an episode / run seed, a whole number >= 0 (highway-env refuses negative seeds)."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0")
+    return v
+
+
 def levels(text: str) -> float:
     """argparse type: an L-inf bound or noise amplitude in pixel levels out of 255, in (0, 255]."""
     try:
@@ -104,7 +123,7 @@ def _add_record(sub) -> None:
     p.add_argument("--scenario", default="highway", help="scenario name (envs/<name>.toml) or path to a .toml file (default: highway)")
     p.add_argument("--driver", default="expert", choices=["expert"], help="who drives (default: expert)")
     p.add_argument("--episodes", type=count, default=1, help="number of episodes (default: 1)")
-    p.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i (default: 0)")
+    p.add_argument("--seed", type=seed, default=0, help="episode i is reset with seed + i (default: 0)")
     p.add_argument("--noise-std", type=non_negative, default=0.0,
                    help="std of Gaussian noise on the executed normalised action; frames stay labelled "
                         "with the clean expert action (default: 0)")
@@ -192,7 +211,7 @@ def _add_train(sub) -> None:
         flag = "--" + f.name.replace("_", "-")
         text = f"{helps.get(f.name, '')} (default: {default})".strip()
         if isinstance(default, bool):
-            p.add_argument(flag, type=lambda v: v.lower() in ("1", "true", "yes"), default=default, help=text)
+            p.add_argument(flag, type=boolean, default=default, help=text)
         elif isinstance(default, (list, tuple)):
             kind = float if f.name == "noise_std" else str
             p.add_argument(flag, type=kind, nargs="+", default=default, help=text)
@@ -225,7 +244,7 @@ def _add_drive(sub) -> None:
     p.add_argument("--agent", required=True, help="agent name (agents/<name>) or folder")
     p.add_argument("--scenario", default=None, help="scenario (default: the agent's own)")
     p.add_argument("--episodes", type=count, default=50, help="episodes per condition (default: 50)")
-    p.add_argument("--seed", type=int, default=None, help="first episode seed (default: 100000, unseen in training)")
+    p.add_argument("--seed", type=seed, default=None, help="first episode seed (default: 100000, unseen in training)")
     p.add_argument("--noise", type=levels, default=8.0,
                    help="uniform noise amplitude for the 'noise' condition [pixel levels] (default: 8)")
     p.add_argument("--conditions", default="expert,clean,noise",
@@ -270,6 +289,7 @@ def cmd_drive(args) -> int:
     if args.json:
         from .atomic import write_text
 
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         write_text(args.json, json.dumps({"agent": agent.name, "scenario": scenario, "seed": seed,
                                    "episodes": args.episodes, "noise_eps": args.noise,
                                    "summary": summary}, indent=2) + "\n")
@@ -325,7 +345,7 @@ def _attack_common(p, offline: bool = False) -> None:
     p.add_argument("--eps", type=levels, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
     p.add_argument("--clips", type=count, default=1, help="number of clips: clip k = episode k (default: 1)")
     p.add_argument("--clip-len", type=count, default=60, help="frames per clip from the episode start (default: 60)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1], help="+1 steer right, -1 left")
     p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1],
@@ -347,14 +367,42 @@ def _hyper(args, methods: list[str]) -> tuple[dict, dict]:
     """(presets, params) per method from --preset / --param, or a one-line exit."""
     from .attacks import AttackError, check_preset, parse_param_args
 
+    import torch
+
+    from .attacks import get_attack
+
     try:
-        return check_preset(args.preset, methods), parse_param_args(args.param, methods)
+        presets, params = check_preset(args.preset, methods), parse_param_args(args.param, methods)
+        for m in methods:  # every value checked by the attack's own constructor, before any data is loaded
+            get_attack(m, torch.nn.Identity(), preset=presets[m], params=params[m], eps=args.eps)
     except AttackError as err:
         raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+    return presets, params
 
 
 def _directions(args) -> dict[str, int]:
     return {"steer": args.steer_direction, "acc": args.acc_direction}
+
+
+def _probe_victim(model, clip, label: str) -> None:
+    """One forward pass on the clip's first frame before any search: a victim that cannot take these
+    frames (a TorchScript model with other input sizes or outputs) is a one-line error, not a crash later."""
+    import torch
+
+    hw = getattr(model, "frame_hw", None)
+    if hw is not None and tuple(clip.frames.shape[1:3]) != tuple(hw):
+        raise SystemExit(f"uniada-sim offline: {clip.source}: frames are {tuple(clip.frames.shape[1:3])} (H, W) "
+                         f"but {label} expects {tuple(hw)}")
+    try:
+        with torch.no_grad():
+            out = model(torch.as_tensor(clip.frames[:1]).float(), torch.as_tensor(clip.speeds[:1]))
+    except (RuntimeError, IndexError, ValueError, TypeError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise SystemExit(f"uniada-sim offline: {label} fails on {clip.source} (frames "
+                         f"{tuple(clip.frames.shape[1:])}): {first}") from None
+    if out.ndim != 2 or out.shape[1] < 2:
+        raise SystemExit(f"uniada-sim offline: {label} gives outputs of shape {tuple(out.shape)}: expected (N, 2) "
+                         "(acceleration-like, steering); map its columns with ?steer_index=&acc_index=")
 
 
 def _settings_line(method: str, preset, params: dict) -> str:
@@ -421,6 +469,9 @@ def cmd_attack(args) -> int:
     if args.method not in ATTACKS:
         raise SystemExit(f"uniada-sim attack: --method {args.method!r}: expected one of {sorted(ATTACKS)}")
     presets, params = _hyper(args, [args.method])
+    if args.clips != 1:
+        raise SystemExit(f"uniada-sim attack: --clips {args.clips}: attack makes one perturbation from one clip "
+                         "(episode 0); offline runs several")
     agent, clips, units = _load_victim(args)
     clip = clips[0]
     directions = _directions(args)
@@ -502,6 +553,12 @@ def cmd_offline(args) -> int:
                          f"of {sorted(ATTACKS)} or 'all'")
     presets, params = _hyper(args, methods)
     directions = _directions(args)
+    if args.model and (args.agent or args.recording):
+        raise SystemExit("uniada-sim offline: --model is the victim: give it without --agent / --recording "
+                         "(an agent is a victim too: --agent with --recording or --dataset)")
+    if args.dataset and args.recording:
+        raise SystemExit("uniada-sim offline: --dataset and --recording both give the clips: choose one "
+                         "(recording:PATH is a dataset prefix too)")
     if not (args.model or args.dataset) and not (args.agent and args.recording):
         raise SystemExit("uniada-sim offline: no data: give --agent with --recording, or --dataset PREFIX:PATH "
                          "with --model (or --agent)")
@@ -516,6 +573,11 @@ def cmd_offline(args) -> int:
             if args.model:
                 model, units, label = load_victim(args.model)
                 victim = {"model": args.model, "victim": label}
+                weights = Path(args.model.partition(":")[2].partition("?")[0])
+                if weights.is_file():  # the file's content, not its name, decides whether old rows fit
+                    from .artifact import file_sha256
+
+                    victim["model_sha256"] = file_sha256(weights)
             else:
                 agent_, _, units = _load_victim(argparse.Namespace(**{**vars(args), "recording": None}), clips=False)
                 model, label = agent_.model, agent_.name
@@ -527,6 +589,7 @@ def cmd_offline(args) -> int:
             clips = bind_clips(model, clips)
         except (DatasetError, VictimError, ValueError) as err:
             raise SystemExit(f"uniada-sim offline: {err}") from None
+        _probe_victim(model, clips[0], label)
         print(f"victim: {label}")
     else:
         agent_, clips, units = _load_victim(args)
@@ -567,7 +630,7 @@ def cmd_offline(args) -> int:
     frames_total = sum(len(c.frames) for c in clips) * args.runs * len(methods)
     elapsed = time.perf_counter() - t_start
     source = ", ".join(c.source for c in clips)
-    weights = victim.get("agent_weights_sha256") or victim.get("model")
+    weights = victim.get("agent_weights_sha256") or victim.get("model_sha256") or victim.get("model")
     header = (f"Victim `{label}` (weights `{str(weights)[:12]}`), data `{source}`, "
               f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
               f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.3g} attacked frames/s over all methods and runs), "
@@ -658,7 +721,7 @@ def _add_compare(sub) -> None:
     p.add_argument("--eps", type=levels, default=2.0,
                    help="eps for online attackers, noise and generated artifacts [pixel levels] (default: 2)")
     p.add_argument("--episodes", type=count, default=20, help="paired episodes per condition (default: 20)")
-    p.add_argument("--seed", type=int, default=100_000)
+    p.add_argument("--seed", type=seed, default=100_000)
     p.add_argument("--backend", default="process", choices=["process", "ray", "serial"])
     p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
@@ -772,8 +835,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_before_work(args) -> None:
+    """Options that are only used at the end of a run (rerun, output files, device) checked at its start."""
+    import ipaddress
+
+    cmd = f"uniada-sim {args.command}"
+    if hasattr(args, "serve"):
+        if args.rerun_episodes < 1:
+            raise SystemExit(f"{cmd}: --rerun-episodes {args.rerun_episodes}: expected a whole number >= 1")
+        if args.serve_for is not None and not 0 <= args.serve_for < float("inf"):
+            raise SystemExit(f"{cmd}: --serve-for {args.serve_for}: expected seconds >= 0")
+        if not args.serve and (args.serve_for is not None or args.bind != "127.0.0.1"):
+            raise SystemExit(f"{cmd}: --serve-for / --bind only apply with --serve")
+        try:
+            ipaddress.ip_address(args.bind)
+        except ValueError:
+            raise SystemExit(f"{cmd}: --bind {args.bind!r}: expected an IP address such as 127.0.0.1") from None
+    for flag in ("out", "json", "record", "save", "plot"):
+        path = getattr(args, flag, None)
+        if isinstance(path, Path) and path.is_dir():
+            raise SystemExit(f"{cmd}: --{flag} {path}: is a folder; expected a file path")
+    if getattr(args, "device", None) not in (None, "cpu"):
+        import torch
+
+        try:
+            dev = torch.device(args.device)
+        except RuntimeError:
+            raise SystemExit(f"{cmd}: --device {args.device!r}: expected cpu or cuda[:N]") from None
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise SystemExit(f"{cmd}: --device {args.device}: this torch build or machine has no CUDA device")
+        if dev.type not in ("cpu", "cuda"):
+            raise SystemExit(f"{cmd}: --device {args.device!r}: expected cpu or cuda[:N]")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate
         return args.func(args)
     try:

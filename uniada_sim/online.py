@@ -41,7 +41,7 @@ def check_artifact(pert: Perturbation, frame_shape, agent=None, where: str = "pe
         if want != agent.weights_sha256:
             raise ArtifactError(f"{where}: made for victim {pert.metadata.get('agent')!r} (weights "
                                 f"{want[:12]}…), not for {agent.name!r} (weights {agent.weights_sha256[:12]}…); "
-                                "pass allow_transfer=True to measure transfer on purpose")
+                                "pass --allow-transfer (allow_transfer=True) to measure transfer on purpose")
 
 
 class PerturbationWrapper(gym.ObservationWrapper):

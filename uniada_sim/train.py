@@ -84,7 +84,7 @@ class TrainConfig:
         out = []
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool) or f.name in ("seed", "data_seed", "select_seed"):
+            if isinstance(v, bool):
                 continue
             if isinstance(v, (int, float)) and (not math.isfinite(v) or v < 0):
                 out.append(f"--{f.name.replace('_', '-')} {v}: expected a finite number >= 0")
@@ -97,15 +97,18 @@ class TrainConfig:
             out.append(f"--ema {self.ema}: expected a decay in [0, 1)")
         if len(self.noise_std) != 2 or any(not 0 <= float(x) < float("inf") for x in self.noise_std):
             out.append(f"--noise-std {' '.join(map(str, self.noise_std))}: expected two stds >= 0 (acc, steer)")
+        if self.arch == "cilrs" and self.speed_features:
+            out.append(f"--speed-features {self.speed_features}: only PilotNet has a speed encoder (CILRS has its own)")
+        from .config import ScenarioError, load_scenario
+
+        try:
+            cam = load_scenario(self.scenario)["camera"]
+            shape = (cam["height"], cam["width"], 3)
+        except (ScenarioError, KeyError) as err:
+            return out + [f"--scenario {self.scenario}: {err}"]
         if self.recordings:
-            from .config import ScenarioError, load_scenario
             from .recording import Recording, RecordingError
 
-            try:
-                cam = load_scenario(self.scenario)["camera"]
-                shape = (cam["height"], cam["width"], 3)
-            except (ScenarioError, KeyError) as err:
-                return out + [f"--scenario {self.scenario}: {err}"]
             for p in self.recordings:
                 try:
                     with Recording(p) as rec:

@@ -184,6 +184,8 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
                                         hint="; expected colour=bgr|rgb, objectives=2|3")
         if where == "random":
             torch.manual_seed(0)
+        if options.get("objectives", "2") not in ("2", "3"):
+            raise VictimError(f"{spec}: option objectives={options['objectives']!r}: expected 2 or 3")
         try:
             kw = {"colour": options.get("colour", "bgr"), "objectives": int(options.get("objectives", 2))}
             model = CoILModel(speed_head=kind == "cilrs", untrained=where == "random", **kw)
@@ -206,14 +208,25 @@ def load_victim(spec: str) -> tuple[nn.Module, Units, str]:
                                                      "pixel_scale", "speed_scale", "input_hw"))
         kw = {}
         for k, v in options.items():
-            if k in ("steer_index", "acc_index"):
-                kw[k] = None if v == "none" else int(v)
-            elif k in ("steer_scale", "acc_scale", "pixel_scale"):
-                kw[k] = float(v)
-            elif k == "speed_scale":
-                kw[k] = None if v == "none" else float(v)
-            else:  # input_hw
-                kw[k] = tuple(int(t) for t in v.split("x"))
+            try:
+                if k in ("steer_index", "acc_index"):
+                    kw[k] = None if v == "none" and k == "acc_index" else int(v)
+                    if kw[k] is not None and kw[k] < 0:
+                        raise ValueError
+                elif k in ("steer_scale", "acc_scale", "pixel_scale"):
+                    kw[k] = float(v)
+                    if not (kw[k] > 0 and kw[k] < float("inf")):
+                        raise ValueError
+                elif k == "speed_scale":
+                    kw[k] = None if v == "none" else float(v)
+                else:  # input_hw
+                    kw[k] = tuple(int(t) for t in v.split("x"))
+                    if len(kw[k]) != 2 or min(kw[k]) < 8:
+                        raise ValueError
+            except ValueError:
+                want = {"steer_index": "a column index >= 0", "acc_index": "a column index >= 0 or none",
+                        "input_hw": "HxW with both >= 8, e.g. 66x200", "speed_scale": "a number or none"}
+                raise VictimError(f"{spec}: option {k}={v!r}: expected {want.get(k, 'a finite number > 0')}") from None
         model = TorchScriptVictim(path, **kw)
         return model.eval(), Units(steer_deg=float(kw.get("steer_scale", 1.0)) * 57.29578, acc_scale=1.0,
                                    acc_unit="model units"), \

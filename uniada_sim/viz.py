@@ -54,10 +54,6 @@ def open_stream(args, app: str, runs: list[str] | None = None):
     """A RecordingStream for the parsed options, or None without --rerun/--save/--spawn/--serve."""
     if not (args.rerun or args.save or args.spawn or args.serve):
         return None
-    if args.serve_for is not None and not 0 <= args.serve_for < float("inf"):
-        raise SystemExit(f"uniada-sim: --serve-for {args.serve_for}: expected seconds >= 0")
-    if args.rerun_episodes < 1:
-        raise SystemExit(f"uniada-sim: --rerun-episodes {args.rerun_episodes}: expected a whole number >= 1")
     import rerun as rr
 
     rec = rr.RecordingStream(f"uniada-sim-{app}")  # an entry name: rerun 0.41 refuses "/"

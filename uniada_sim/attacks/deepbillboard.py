@@ -57,6 +57,8 @@ class DeepBillboard(Attack):
         if iterations < 1 or bs < 1 or not temperature > 0 or not 0 < cooling <= 1:
             raise AttackError(f"iterations = {iterations}, bs = {bs}, temperature = {temperature}, cooling = "
                               f"{cooling}: expected iterations, bs >= 1, temperature > 0, 0 < cooling <= 1")
+        if step is not None and not 0 < step <= 255:
+            raise AttackError(f"step = {step!r}: expected levels in (0, 255] or none (eps / 4)")
         if jsma_top is not None and not jsma_top > 0:
             raise AttackError(f"jsma_top = {jsma_top!r}: expected a fraction in (0, 1], a count > 1 or none")
         self.iterations, self.bs, self.combine, self.jsma_top = int(iterations), int(bs), combine, jsma_top

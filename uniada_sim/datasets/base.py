@@ -83,7 +83,11 @@ def require_dir(path: Path, what: str) -> Path:
 def attack_surface(coords: Path, n_frames: int, hw: tuple[int, int]) -> np.ndarray:
     """``coordinates.txt`` (one row per frame: index, then the billboard's four corners x, y in the
     order top-left, top-right, bottom-left, bottom-right) -> uint8 (N, H, W) masks, 1 inside."""
-    lines = [ln.replace(",", " ").split() for ln in coords.read_text().splitlines() if ln.strip()]
+    try:
+        text = coords.read_text()
+    except UnicodeDecodeError:
+        raise DatasetError(f"{coords}: not a text file (expected one row per frame: index and 8 corner coordinates)") from None
+    lines = [ln.replace(",", " ").split() for ln in text.splitlines() if ln.strip()]
     if len(lines) != n_frames:
         raise DatasetError(f"{coords}: {len(lines)} rows but {n_frames} frames")
     mask = np.zeros((n_frames, *hw), np.uint8)
@@ -94,6 +98,8 @@ def attack_surface(coords: Path, n_frames: int, hw: tuple[int, int]) -> np.ndarr
             pts = np.array(row[1:], dtype=np.float64).reshape(4, 2)[[0, 1, 3, 2]]  # polygon order
         except ValueError:
             raise DatasetError(f"{coords}:{i + 1}: corner coordinates must be numbers, got {row[1:]}") from None
+        if not np.isfinite(pts).all():
+            raise DatasetError(f"{coords}:{i + 1}: corner coordinates must be finite numbers, got {row[1:]}")
         cv2.fillPoly(mask[i], [np.round(pts).astype(np.int32)], 1)
     if not mask.any():
         raise DatasetError(f"{coords}: every billboard lies outside the {hw[0]}x{hw[1]} frames")

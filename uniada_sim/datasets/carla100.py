@@ -30,16 +30,26 @@ def load(path: Path) -> DataClip:
             raise DatasetError(f"{mpath}: missing measurements for frame {img.name}")
         try:
             m = json.loads(mpath.read_text())
-        except json.JSONDecodeError as err:
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise DatasetError(f"{mpath}: not valid JSON: {err}") from None
+        if not isinstance(m, dict):
+            raise DatasetError(f"{mpath}: a JSON {type(m).__name__}: expected an object of measurements")
         for key in ("steer", "throttle", "brake", "directions"):
             if key not in m:
                 raise DatasetError(f"{mpath}: missing field {key!r}")
+        player = m.get("playerMeasurements", {})
+        if not isinstance(player, dict):
+            raise DatasetError(f"{mpath}: field 'playerMeasurements' is {player!r}: expected an object")
+        for key, value, lo, hi in (("steer", m["steer"], -1, 1), ("throttle", m["throttle"], 0, 1),
+                                   ("brake", m["brake"], 0, 1), ("directions", m["directions"], 0, 10),
+                                   ("playerMeasurements.forwardSpeed", player.get("forwardSpeed", 0.0), -100, 100)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+                raise DatasetError(f"{mpath}: field {key!r} is {value!r}: expected a number in [{lo}, {hi}]")
         rows["steer"].append(float(m["steer"]))
         rows["throttle"].append(float(m["throttle"]))
         rows["brake"].append(float(m["brake"]))
         rows["command"].append(int(m["directions"]))
-        rows["speed"].append(float(m.get("playerMeasurements", {}).get("forwardSpeed", 0.0)))
+        rows["speed"].append(float(player.get("forwardSpeed", 0.0)))
     extra = sorted(set(p.name for p in path.glob("measurements_*.json")) -
                    {f"measurements_{p.stem.split('_')[-1]}.json" for p in images})
     if extra:
