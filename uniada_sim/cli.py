@@ -12,15 +12,28 @@ import numpy as np
 from .atomic import read_jsonl
 
 
-def count(text: str) -> int:
-    """argparse type: a whole number >= 1 (episodes, runs, clips, frames, workers)."""
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1")
-    return v
+def _checked(kind, ok, expected: str):
+    """An argparse type: ``kind(text)`` that satisfies ``ok``, else one line naming the value."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            v = None
+        if v is None or not ok(v):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}")
+        return v
+    parse.__name__ = expected
+    return parse
+
+
+#: a whole number >= 1 (episodes, runs, clips, frames, workers)
+count = _checked(int, lambda v: v >= 1, "a whole number >= 1")
+#: an episode / run seed (highway-env refuses negative seeds)
+seed = _checked(int, lambda v: v >= 0, "a whole number >= 0")
+#: an L-inf bound or noise amplitude in pixel levels out of 255 (refuses nan)
+levels = _checked(float, lambda v: 0 < v <= 255, "pixel levels out of 255 in (0, 255]")
+#: a finite number >= 0
+non_negative = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
 
 
 def boolean(text: str) -> bool:
@@ -29,39 +42,6 @@ def boolean(text: str) -> bool:
     if t not in ("1", "true", "yes", "0", "false", "no"):
         raise argparse.ArgumentTypeError(f"{text!r}: expected true or false")
     return t in ("1", "true", "yes")
-
-
-def seed(text: str) -> int:
-    """argparse type: an episode / run seed, a whole number >= 0 (highway-env refuses negative seeds)."""
-    try:
-        v = int(text)
-    except ValueError:
-        v = -1
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 0")
-    return v
-
-
-def levels(text: str) -> float:
-    """argparse type: an L-inf bound or noise amplitude in pixel levels out of 255, in (0, 255]."""
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not 0 < v <= 255:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"{text!r}: expected pixel levels out of 255 in (0, 255]")
-    return v
-
-
-def non_negative(text: str) -> float:
-    """argparse type: a finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        v = float("nan")
-    if not 0 <= v < float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number >= 0")
-    return v
 
 
 def add_rerun_args(p) -> None:
