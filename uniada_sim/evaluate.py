@@ -91,6 +91,12 @@ def summarise(results: list[EpisodeResult]) -> dict[str, dict]:
     return out
 
 
+def _vs_expert(s: dict) -> str:
+    """The distance against the expert's, or "n/a" without an expert condition (never a bare nan)."""
+    v = s.get("distance_vs_expert")
+    return "n/a" if v is None or v != v else f"{v:.1%}"
+
+
 def format_table(summary: dict[str, dict]) -> str:
     head = (f"{'condition':<10} {'n':>4} {'crash':>7} {'95% CI':>15} {'offroad':>8} {'95% CI':>15} "
             f"{'fail':>6} {'95% CI':>15} {'dist m':>8} {'vs expert':>9} {'LD/km':>6}")
@@ -100,5 +106,5 @@ def format_table(summary: dict[str, dict]) -> str:
         lines.append(f"{cond:<10} {s['episodes']:>4} {s['crash_rate']:>7.1%} {ci(s['crash_ci']):>15} "
                      f"{s['offroad_rate']:>8.1%} {ci(s['offroad_ci']):>15} {s['failure_rate']:>6.1%} "
                      f"{ci(s['failure_ci']):>15} {s['mean_distance_m']:>8.1f} "
-                     f"{s.get('distance_vs_expert', float('nan')):>9.1%} {s['lane_departures_per_km']:>6.2f}")
+                     f"{_vs_expert(s):>9} {s['lane_departures_per_km']:>6.2f}")
     return "\n".join(lines)
