@@ -137,3 +137,22 @@ def test_braking_stops_the_car_unless_reverse_is_allowed(reverse):
         assert executed[0] == pytest.approx(-5.0)          # a full brake while moving fast
         assert executed[-1] == pytest.approx(0.0, abs=1e-6)  # at a standstill the brake does nothing
     env.close()
+
+
+def test_gymnasium_api_render_is_the_camera_frame_and_info_keys_match():
+    import gymnasium as gym
+
+    env = gym.make("uniada_sim/highway-v0", render_mode="rgb_array")
+    assert env.spec.max_episode_steps == 200                       # 40 s x 5 Hz
+    obs, info = env.reset(seed=0)
+    assert np.array_equal(env.render(), obs["image"])              # what RecordVideo records: the policy's view
+    obs, _, _, _, step_info = env.step([0.0, 0.0])
+    assert set(info) == set(step_info) and not info["goal_reached"]
+    assert np.array_equal(env.render(), obs["image"])
+    top = gym.make("uniada_sim/highway-v0", render_mode="rgb_array_topdown")
+    top.reset(seed=0)
+    assert top.render().shape[0] == top.render().shape[1] > obs["image"].shape[0]
+    with pytest.raises(ValueError, match="render_mode='human': expected None, 'rgb_array'"):
+        CameraDrivingEnv("highway", render_mode="human")
+    env.close()
+    top.close()

@@ -1,7 +1,8 @@
 """uniada-sim: closed-loop test bed for universal adversarial attacks on E2E driving policies.
 
 Importing the package registers one gymnasium id per scenario file in
-``envs/``: ``uniada_sim/<scenario>-v0`` (idempotent).
+``envs/`` (or the folder ``UNIADA_SIM_ENVS`` names): ``uniada_sim/<scenario>-v0``
+(idempotent), with ``max_episode_steps`` = duration x policy frequency.
 """
 from __future__ import annotations
 
@@ -10,6 +11,18 @@ import os
 # SDL (pygame, under highway-env's renderer) would turn SIGINT / SIGTERM into quit events; without its
 # handlers Ctrl-C and kill work as usual (see workers.py). Must be set before SDL starts.
 os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+if not os.environ.get("XDG_RUNTIME_DIR"):
+    # SDL prints "error: XDG_RUNTIME_DIR is invalid or not set" on every start without one; a private
+    # (0700) folder of this user's is what it asks for
+    import tempfile
+
+    _xdg = os.path.join(tempfile.gettempdir(), f"uniada-sim-runtime-{os.getuid()}")
+    try:
+        os.makedirs(_xdg, mode=0o700, exist_ok=True)
+        if os.stat(_xdg).st_uid == os.getuid():
+            os.environ["XDG_RUNTIME_DIR"] = _xdg
+    except OSError:
+        pass
 
 __version__ = "0.1.0"
 
@@ -24,13 +37,19 @@ def register_envs() -> list[str]:
     """Register every scenario in ``envs/``; returns the ids. Safe to call repeatedly."""
     from gymnasium.envs.registration import register, registry
 
-    from .config import scenario_names
+    from .config import ScenarioError, load_scenario, scenario_names
 
     ids = []
     for name in scenario_names():
         eid = env_id(name)
         if eid not in registry:
-            register(id=eid, entry_point="uniada_sim.env:CameraDrivingEnv", kwargs={"scenario": name})
+            try:  # truncation at the scenario's duration, stated in the spec too
+                ep = load_scenario(name)["episode"]
+                steps = int(round(ep["duration"] * ep["policy_frequency"]))
+            except ScenarioError:  # a broken file must not break the import: gym.make reports it
+                steps = None
+            register(id=eid, entry_point="uniada_sim.env:CameraDrivingEnv", kwargs={"scenario": name},
+                     max_episode_steps=steps)
         ids.append(eid)
     return ids
 

@@ -78,15 +78,18 @@ class CameraDrivingEnv(gym.Env):
     truncates after ``duration`` seconds.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+    #: "rgb_array": the camera frame the policy sees (so gymnasium's RecordVideo records it);
+    #: "rgb_array_topdown": highway-env's square top-down render the camera is cut from
+    metadata = {"render_modes": ["rgb_array", "rgb_array_topdown"], "render_fps": 5}
 
     def __init__(self, scenario: str | Scenario = "highway", render_mode: str | None = None,
                  overrides: dict[str, dict[str, Any]] | None = None):
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario, overrides)
         if isinstance(scenario, Scenario) and overrides:
             raise ValueError("overrides apply to a scenario name, not to a loaded Scenario")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode={render_mode!r}: expected None or 'rgb_array'")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode={render_mode!r}: expected None, 'rgb_array' (the camera frame) or "
+                             "'rgb_array_topdown'")
         self.render_mode = render_mode
         sc = self.scenario
         self.base_id = sc["scenario"]["base"]
@@ -106,6 +109,7 @@ class CameraDrivingEnv(gym.Env):
         self.base = _base_class(self.base_id)(config=highway_config(sc), render_mode="rgb_array")
         self.destination: str | None = None
         self._square: np.ndarray | None = None
+        self._image: np.ndarray | None = None
 
     # -- helpers -------------------------------------------------------------
     @property
@@ -145,6 +149,7 @@ class CameraDrivingEnv(gym.Env):
         cam = self.scenario["camera"]
         image = check_frame(ego_view(self._square, self.ego.heading, cam["height"], cam["width"],
                                      cam["ego_position"]))
+        self._image = image
         return {"image": image, "speed": np.array([np.clip(self.ego.speed, -MAX_SPEED, MAX_SPEED)],
                                                   dtype=np.float32)}
 
@@ -185,7 +190,11 @@ class CameraDrivingEnv(gym.Env):
         self._distance = 0.0
         self._over_marking = self._lane_state()[1]
         obs = self._observe()
-        return obs, self._info()
+        info = self._info()
+        # the same keys as step's: no action yet, so the executed action is zero and no goal is reached
+        info["action_physical"] = to_physical(np.zeros(2), self.acceleration_range, self.steering_range)
+        info["goal_reached"] = False
+        return obs, info
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -216,6 +225,8 @@ class CameraDrivingEnv(gym.Env):
 
     def render(self):
         if self.render_mode == "rgb_array":
+            return None if self._image is None else self._image.copy()
+        if self.render_mode == "rgb_array_topdown":
             return None if self._square is None else self._square.copy()
         return None
 
