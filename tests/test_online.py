@@ -187,3 +187,24 @@ def test_an_artifact_without_a_victim_fingerprint_is_not_any_victim(tmp_path):
     bad = save_perturbation(tmp_path / "b.npz", tau, {"method": "uniada", "universal": True, "eps": "2"})
     with pytest.raises(ArtifactError, match="metadata field 'eps' is '2': expected pixel levels"):
         load_perturbation(bad)
+
+
+def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_plainly():
+    import math
+
+    from scipy import stats
+
+    from uniada_sim.compare import _ci, verdicts
+    from uniada_sim.stats import mean_ci
+
+    m, lo, hi = mean_ci([1.0, 2.0, 3.0])
+    assert m == 2.0 and hi - m == pytest.approx(stats.t.ppf(0.975, 2) * 1.0 / math.sqrt(3))
+    one = mean_ci([34.6])
+    assert one[0] == 34.6 and math.isnan(one[1]) and _ci(one) == "34.60 (n = 1, no interval)"
+    base = {"episodes": 20, "failure_rate": 0.0, "online_me_steer_deg": (0.0, 0.0, 0.0),
+            "online_me_acc_ms2": (0.0, 0.0, 0.0)}
+    attacked = {**base, "failure_rate": 0.05, "online_me_acc_ms2": (0.46, 0.3, 0.6),
+                "mcnemar": {"p": 1.0, "attacked_only": 1, "clean_only": 0}}
+    (line,) = verdicts({"clean": base, "uniada@2": attacked})
+    assert line.startswith("uniada@2: 5% failures vs 0% clean (20 paired episodes), not significant (McNemar p = 1;")
+    assert "acceleration by +0.46 m/s²" in line

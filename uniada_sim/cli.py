@@ -715,7 +715,7 @@ def cmd_compare(args) -> int:
     from .agents import AgentError, load_agent
     from .artifact import ArtifactError, load_perturbation
     from .attacks import ATTACKS, AttackError
-    from .compare import Condition, compare, markdown_table, summarise, write_report
+    from .compare import Condition, compare, markdown_table, summarise, verdicts, write_report
     from .config import load_scenario
     from .metrics import Units
     from .online import check_artifact
@@ -776,8 +776,12 @@ def cmd_compare(args) -> int:
                   for c in conditions) +
               f". Steering in deg (x{units.steer_deg:.2f}), acceleration in m/s².")
     print(header)
+    for v in verdicts(summary):
+        print(v)
     print(markdown_table(summary))
-    for p in write_report(out_dir, rows, summary, header):
+    title = (f"{agent.name} on {Path(scenario).stem}: closed-loop failures\n{args.episodes} paired seeds, "
+             f"eps = {args.eps:g} levels (online attackers, noise)")
+    for p in write_report(out_dir, rows, summary, header, title):
         print(f"wrote {p}")
     if args.rerun or args.save or args.spawn or args.serve:
         conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.perturbation else None, c.eps)

@@ -182,7 +182,26 @@ def _ci(v, pct=False):
     m, lo, hi = v
     if math.isnan(m):
         return "—"
+    if math.isnan(lo):
+        return f"{m:.2f} (n = 1, no interval)"
     return f"{100 * m:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]" if pct else f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def verdicts(summary: dict[str, dict], reference: str = "clean") -> list[str]:
+    """One plain sentence per attacked condition: failures vs clean, significance, what it shifted."""
+    ref = summary.get(reference)
+    out = []
+    for cond, s in summary.items():
+        if cond == reference or ref is None:
+            continue
+        mc = s.get("mcnemar") or {"p": math.nan, "attacked_only": 0, "clean_only": 0}
+        sig = "significant" if mc["p"] < 0.05 else "not significant"
+        steer, acc = s["online_me_steer_deg"][0], s["online_me_acc_ms2"][0]
+        out.append(f"{cond}: {100 * s['failure_rate']:.0f}% failures vs {100 * ref['failure_rate']:.0f}% clean "
+                   f"({s['episodes']} paired episodes), {sig} (McNemar p = {mc['p']:.3g}; {mc['attacked_only']} "
+                   f"attacked-only, {mc['clean_only']} clean-only failures); it shifted steering by {steer:+.2f}° "
+                   f"and acceleration by {acc:+.2f} m/s² on average.")
+    return out
 
 
 def markdown_table(summary: dict[str, dict]) -> str:
@@ -217,11 +236,13 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
         hi = np.array([summary[c][f"{k}_ci"][1] for c in conds])
         ax.bar(x + (j - 1) * w, 100 * rates, w, yerr=[100 * (rates - lo), 100 * (hi - rates)], capsize=3,
                label=label)
-    ax.set_xticks(x, conds, rotation=15)
+    labels = [c + (f"\nMcNemar p = {summary[c]['mcnemar']['p']:.2g}" if summary[c].get("mcnemar") else "")
+              for c in conds]
+    ax.set_xticks(x, labels, rotation=0, fontsize=8)
     ax.set_ylabel("episodes with the event (%)\n95% Wilson interval")
     ax.set_ylim(0, 100)
-    ax.set_title(title)
-    ax.legend()
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -229,18 +250,20 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
     return path
 
 
-def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str) -> list[Path]:
+def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
+                 title: str = "Closed-loop failures, paired seeds") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, md_path, png = out_dir / "episodes.csv", out_dir / "report.md", out_dir / "failure_rates.png"
     write_csv(csv_path, rows)
-    plot_rates(png, summary, "Closed-loop failures, paired seeds")
+    plot_rates(png, summary, title)
     sr_keys = sorted({k for s in summary.values() for k in s["online_sr"]})
     sr = ["| condition | " + " | ".join(k.replace("online_sr_", "") for k in sr_keys) + " |",
           "|" + "---|" * (len(sr_keys) + 1)]
     for c, s in summary.items():
         sr.append(f"| {c} | " + " | ".join(f"{100 * s['online_sr'][k]:.1f}%" for k in sr_keys) + " |")
-    md = (f"# Closed-loop attack comparison\n\n{header}\n\n{markdown_table(summary)}\n\n"
-          f"Rates: 95% Wilson intervals. Means: normal 95% intervals over episodes. McNemar: exact two-sided "
+    md = (f"# Closed-loop attack comparison\n\n{header}\n\n"
+          + "".join(f"- {v}\n" for v in verdicts(summary)) + f"\n{markdown_table(summary)}\n\n"
+          f"Rates: 95% Wilson intervals. Means: Student-t 95% intervals over episodes. McNemar: exact two-sided "
           f"test on paired failures vs clean (↑ attacked-only failures, ↓ clean-only failures).\n\n"
           f"## Online success rate (share of steps with attacked − clean action beyond the threshold; "
           f"steer in deg, acc in m/s²)\n\n" + "\n".join(sr) + f"\n\n![failure rates]({png.name})\n")

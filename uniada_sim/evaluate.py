@@ -80,7 +80,7 @@ def summarise(results: list[EpisodeResult]) -> dict[str, dict]:
             "crash_rate": crash / n, "crash_ci": wilson(crash, n),
             "offroad_rate": off / n, "offroad_ci": wilson(off, n),
             "failure_rate": fail / n, "failure_ci": wilson(fail, n),
-            "mean_distance_m": d[0], "distance_ci": (d[1], d[2]),
+            "mean_distance_m": d[0], "distance_ci": (d[1], d[2]) if n > 1 else None,  # no interval from one
             "lane_departures_per_km": 1000 * sum(r.lane_departures for r in rows)
             / max(sum(r.distance for r in rows), 1e-9),
             "goal_rate": float(np.mean([r.goal_reached for r in rows])),

@@ -1,4 +1,4 @@
-"""Small statistics helpers: Wilson intervals for rates, t intervals for means."""
+"""Small statistics helpers: Wilson intervals for rates, Student-t intervals for means."""
 from __future__ import annotations
 
 import math
@@ -17,13 +17,16 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-def mean_ci(x, z: float = 1.96) -> tuple[float, float, float]:
-    """(mean, low, high) with a normal-approximation 95% interval."""
+def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high) with a Student-t interval (right at the small n of closed-loop runs); one value
+    has no interval: (mean, nan, nan)."""
+    from scipy import stats
+
     x = np.asarray(x, dtype=np.float64)
     if x.size == 0:
         return (math.nan, math.nan, math.nan)
     m = float(x.mean())
     if x.size == 1:
-        return (m, m, m)
-    h = z * float(x.std(ddof=1)) / math.sqrt(x.size)
+        return (m, math.nan, math.nan)
+    h = float(stats.t.ppf(0.5 + level / 2, x.size - 1)) * float(x.std(ddof=1)) / math.sqrt(x.size)
     return (m, m - h, m + h)
