@@ -177,7 +177,6 @@ def test_command_selects_the_branch():
 
 
 def test_offline_mode_end_to_end_on_untrained_cilrs(tmp_path, capsys, monkeypatch):
-    from uniada_sim.attacks.uniada import UniAda
     from uniada_sim.cli import main
 
     clip = tmp_path / "episode"

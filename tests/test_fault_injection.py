@@ -1,7 +1,6 @@
 """Kill `record`, `offline` and `compare` part-way (SIGINT and SIGKILL), resume, and compare with an
 uninterrupted run: the same result, no duplicates, nothing finished recomputed."""
 import json
-import os
 import signal
 import subprocess
 import sys

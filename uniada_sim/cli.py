@@ -180,7 +180,7 @@ def _field_help(cls) -> dict[str, str]:
 def _add_train(sub) -> None:
     from dataclasses import fields
 
-    from .train import TrainConfig
+    from .train_config import TrainConfig
 
     p = sub.add_parser("train", help="behaviour cloning + DART + DAgger; writes an agent folder")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
@@ -203,7 +203,8 @@ def _add_train(sub) -> None:
 def cmd_train(args) -> int:
     from dataclasses import fields
 
-    from .train import TrainConfig, train
+    from .train import train
+    from .train_config import TrainConfig
 
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
     if cfg.out == TrainConfig.out and (cfg.scenario, cfg.arch) != ("highway", "pilotnet"):
@@ -716,7 +717,6 @@ def cmd_compare(args) -> int:
     from .artifact import ArtifactError, load_perturbation
     from .attacks import ATTACKS, AttackError
     from .compare import Condition, compare, markdown_table, summarise, verdicts, write_report
-    from .config import load_scenario
     from .metrics import Units
     from .online import check_artifact
 
