@@ -78,8 +78,9 @@ def test_offline_cli_tables_csv_markdown_and_resume(setup, capsys):
     first = capsys.readouterr().out
     rows = (out / "rows.jsonl").read_text().splitlines()
     assert len(rows) == 3 * 2 * 2
-    assert main(args) == 0  # resumes: nothing recomputed
-    assert "run 0:" not in capsys.readouterr().out
+    assert main(args) == 0  # resumes: nothing recomputed, and it says so
+    second = capsys.readouterr().out
+    assert "run 0:" not in second and "reused 12 of 12 runs from" in second
     assert main(args[:-2] + ["--param", "uniequal.epochs=3"]) == 0  # other settings: only uniequal recomputed
     again = capsys.readouterr().out
     assert "uniequal       ep000[0:6]     run 0:" in again and "uniada         ep000[0:6]     run 0:" not in again

@@ -52,6 +52,25 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def code_fingerprint() -> str:
+    """SHA-256 (16 hex) of the package version and every source file of ``uniada_sim``: part of the reuse
+    keys of resumable results, so rows made by other code are recomputed, not silently reused."""
+    global _CODE
+    if _CODE is None:
+        from . import __version__
+
+        h = hashlib.sha256(__version__.encode())
+        root = Path(__file__).resolve().parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+        _CODE = h.hexdigest()[:16]
+    return _CODE
+
+
+_CODE: str | None = None
+
+
 def save_perturbation(path: str | Path, tau: np.ndarray, metadata: dict[str, Any],
                       traces: dict[str, np.ndarray] | None = None) -> Path:
     path = Path(path)

@@ -102,7 +102,7 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
             allow_transfer: bool = False) -> list[dict]:
     directions = directions or {"steer": 1, "acc": 1}
     from .agents import load_agent
-    from .artifact import file_sha256
+    from .artifact import code_fingerprint, file_sha256
 
     from .config import load_scenario
 
@@ -113,8 +113,8 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
     def key(c: Condition) -> str:
         """What an episode's result depends on; finished rows are reused only when it matches."""
         pert = file_sha256(c.perturbation) if c.perturbation else None
-        return json.dumps([weights, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer],
-                          sort_keys=True)
+        return json.dumps([weights, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer,
+                           code_fingerprint()], sort_keys=True)
 
     done: dict[tuple, dict] = {}
     log = out_dir / "episodes.jsonl" if out_dir else None
@@ -124,7 +124,10 @@ def compare(agent: str, scenario: str, conditions: list[Condition], episodes: in
     jobs = [{"agent": agent, "scenario": scenario, "condition": asdict(c), "seed": seed + i, "key": keys[c.name],
              "units": asdict(units), "directions": directions, "allow_transfer": allow_transfer}
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
-    rows = [r for (name, k, _), r in done.items() if keys.get(name) == k]
+    rows = [r for (name, k, seed_), r in done.items() if keys.get(name) == k and seed <= seed_ < seed + episodes]
+    if log and done:
+        print(f"reused {len(rows)} of {len(conditions) * episodes} episodes from {log} (same settings, victim, "
+              f"scenario and code); {len(done) - len(rows)} other rows there were made otherwise and are not used")
     if log:
         log.parent.mkdir(parents=True, exist_ok=True)
     for row in run_jobs(jobs, backend, workers):

@@ -158,14 +158,14 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
     Each run's perturbation is saved to ``artifact_dir`` (``<method>-<clip>-run<k>.npz``, the format
     of ``uniada-sim attack``); a run that is no measurement (see :func:`noop_flags`) is flagged in its
     row and reported through ``warn``."""
-    from .artifact import save_perturbation
+    from .artifact import code_fingerprint, save_perturbation
 
     presets, params = presets or {}, params or {}
     warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
     done: dict[tuple, dict] = {}
     for r in read_jsonl(results_path) if results_path else []:
         done[r.get("key")] = r
-    rows = []
+    rows, reused = [], 0
     for method in methods:
         if method not in ATTACKS:
             raise ValueError(f"unknown method {method!r}; expected one of {sorted(ATTACKS)}")
@@ -175,9 +175,11 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
             for run in range(runs):
                 # everything the row depends on: an edited setting, seed, victim or clip recomputes it
                 key = hashlib.sha256(json.dumps([method, clip.name, clip.source, len(clip.frames), run, seed + run,
-                                                 eps, settings, victim or {}], default=str).encode()).hexdigest()[:16]
+                                                 eps, settings, victim or {}, code_fingerprint()],
+                                                default=str).encode()).hexdigest()[:16]
                 if key in done:
                     rows.append(done[key])
+                    reused += 1
                     continue
                 res, m = run_attack(model, clip, method, eps, seed + run, units, device, directions=directions,
                                     preset=presets.get(method), params=params.get(method))
@@ -201,6 +203,8 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
                     warn(f"{method} on {clip.name}, run {run}: {f}")
                 if results_path:
                     append_jsonl(results_path, row)
+    if done:
+        log(f"reused {reused} of {len(rows)} runs from {results_path} (same settings, victim, clip and code)")
     return rows
 
 
