@@ -707,7 +707,7 @@ def _add_compare(sub) -> None:
     p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
     add_hyper_args(p)
-    p.add_argument("--out-dir", type=Path, default=None, help="default: runs/compare/<agent>-eps<eps>")
+    p.add_argument("--out-dir", type=Path, default=None, help="default: runs/compare/<agent>-<scenario>-eps<eps>-<digest of the conditions>")
     add_rerun_args(p)
     p.set_defaults(func=cmd_compare)
 
@@ -755,7 +755,14 @@ def cmd_compare(args) -> int:
         else:
             raise SystemExit(f"uniada-sim compare: method {m!r}: expected a universal attack "
                              f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
-    out_dir = args.out_dir or Path("runs/compare") / f"{agent.name}-{scenario}-eps{args.eps:g}"
+    if args.out_dir is None:  # one folder per set of conditions: another comparison never overwrites this report
+        import hashlib
+
+        what = json.dumps([(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) for c in conditions])
+        digest = hashlib.sha256(what.encode()).hexdigest()[:8]
+        out_dir = Path("runs/compare") / f"{agent.name}-{Path(scenario).stem}-eps{args.eps:g}-{digest}"
+    else:
+        out_dir = args.out_dir
     from .atomic import LockError, OutputLock
 
     try:
