@@ -208,3 +208,48 @@ def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_p
     (line,) = verdicts({"clean": base, "uniada@2": attacked})
     assert line.startswith("uniada@2: 5% failures vs 0% clean (20 paired episodes), not significant (McNemar p = 1;")
     assert "acceleration by +0.46 m/s²" in line
+
+
+def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):
+    """A head and a worker node started with `ray start` on this machine, reached through RAY_ADDRESS."""
+    pytest.importorskip("ray", reason="ray is an optional extra: pip install -e '.[ray]'")
+    import json
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    ray_cli = shutil.which("ray") or os.path.join(os.path.dirname(sys.executable), "ray")
+    agent, _, path = artifact
+    port = 6391
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}  # ray's own temp folder: socket paths must stay short
+    common = ["--num-cpus", "1", "--disable-usage-stats"]
+    try:
+        subprocess.run([ray_cli, "start", "--head", "--port", str(port), "--include-dashboard", "false", *common],
+                       check=True, capture_output=True, env=env, timeout=120)
+        subprocess.run([ray_cli, "start", "--address", f"127.0.0.1:{port}", *common],
+                       check=True, capture_output=True, env=env, timeout=120)
+        script = f"""
+import json, ray
+from uniada_sim.compare import Condition, compare
+from uniada_sim.metrics import Units
+ray.init()
+nodes = [n for n in ray.nodes() if n["Alive"]]
+conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", {str(path)!r}, 2.0)]
+rows = compare(agent={str(agent.folder)!r}, scenario="highway", conditions=conds, episodes=2, seed=7,
+               units=Units(steer_deg=8.59, acc_scale=5.0), backend="ray", workers=2)
+print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6))
+                                              for r in rows]}}))
+"""
+        out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600,
+                             env={**env, "RAY_ADDRESS": f"127.0.0.1:{port}"})
+        assert out.returncode == 0, out.stderr[-2000:]
+        got = json.loads(out.stdout.strip().splitlines()[-1])
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, env=env, timeout=120)
+    conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0)]
+    local = compare(agent=str(agent.folder), scenario="highway", conditions=conds, episodes=2, seed=7,
+                    units=Units(steer_deg=8.59, acc_scale=5.0), backend="serial")
+    assert got["nodes"] == 2
+    assert [tuple(r) for r in got["rows"]] == [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6))
+                                              for r in local]
