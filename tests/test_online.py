@@ -139,7 +139,10 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     pooled = compare(**kw, backend=extra_backend, workers=2)
     key = lambda rows: [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6), r["failure"],  # noqa: E731
                          round(r["online_me_steer_deg"], 6)) for r in rows]
-    assert key(serial) == key(pooled)
+    if extra_backend == "process":
+        assert key(serial) == key(pooled)
+    else:  # Ray starts its workers with OMP_NUM_THREADS=1: torch picks other kernels, floats differ in the 6th digit
+        _same_rows(serial, pooled)
     assert [r["seed"] for r in serial if r["condition"] == "clean"] == [7, 8]
     assert [r["seed"] for r in serial if r["condition"] == "noise"] == [7, 8]
     clean = [r for r in serial if r["condition"] == "clean"]
@@ -251,5 +254,15 @@ print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["
     local = compare(agent=str(agent.folder), scenario="highway", conditions=conds, episodes=2, seed=7,
                     units=Units(steer_deg=8.59, acc_scale=5.0), backend="serial")
     assert got["nodes"] == 2
-    assert [tuple(r) for r in got["rows"]] == [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6))
-                                              for r in local]
+    _same_rows(local, [dict(zip(("condition", "seed", "steps", "distance_m"), r)) for r in got["rows"]])
+
+
+def _same_rows(a, b):
+    """The same episodes (condition, seed, steps, failure) with distances within 1 mm and online errors
+    within 1e-4: a Ray worker's torch kernels differ from the parent's in the last float digits."""
+    assert [(r["condition"], r["seed"], r["steps"]) for r in a] == [(r["condition"], r["seed"], r["steps"]) for r in b]
+    for x, y in zip(a, b):
+        assert x["distance_m"] == pytest.approx(y["distance_m"], abs=1e-3)
+        for k in ("failure", "online_me_steer_deg"):
+            if k in x and k in y:
+                assert x[k] == pytest.approx(y[k], abs=1e-4)
