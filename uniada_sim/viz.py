@@ -128,26 +128,22 @@ def keep_serving(args) -> None:
 
 
 def stop_server(proc) -> None:
-    """Stop the server's whole process group: ``python -m rerun`` runs the viewer binary as a child."""
+    """Stop the server's whole process group: ``python -m rerun`` runs the viewer binary as a child.
+    SIGTERM first; whatever of the group is left after 5 s gets SIGKILL."""
     import os
     import signal
     import subprocess
 
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
         try:
             proc.wait(timeout=5)
-            os.killpg(proc.pid, 0)  # still a member alive?
-        except ProcessLookupError:
-            return
         except subprocess.TimeoutExpired:
             pass
-        import time
-
-        time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGKILL)  # raises when the whole group is already gone
+    except ProcessLookupError:
+        pass
+    proc.wait()
 
 
 def blueprint(runs: list[str]):
