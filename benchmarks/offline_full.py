@@ -52,7 +52,8 @@ def main() -> None:
         torch.set_num_threads(args.threads)
 
     t0 = time.perf_counter()
-    model, units, label = load_victim(args.model)
+    _v = load_victim(args.model)
+    model, units, label = _v.model, _v.units, _v.label
     model.to(args.device)
     spec = args.dataset or (f"carla100:{CLIPS / 'carla100/pedestrian'}" if (CLIPS / "carla100").is_dir() else None)
     if spec:

@@ -54,7 +54,7 @@ def test_attack_cli_rejects_mismatched_frames_and_empty_recordings(setup, tmp_pa
     tmp, rec, _ = setup
     wrong = save_agent(tmp_path / "wrong", build_model("pilotnet", height=96, width=192), "pilotnet",
                        {"height": 96, "width": 192}, "highway")
-    with pytest.raises(SystemExit, match=r"has frames \(64, 128, 3\), agent 'wrong' expects \(96, 192, 3\)"):
+    with pytest.raises(SystemExit, match=r"victim 'wrong' takes frames \(96, 192, 3\) \(H, W, C\); .*rec.h5#episode0 gives \(64, 128, 3\)"):
         main(["attack", "--agent", str(wrong), "--recording", str(rec), "--out", str(tmp_path / "x.npz")])
     from uniada_sim.env import CameraDrivingEnv
 
@@ -121,8 +121,8 @@ def test_param_and_preset_are_validated_in_one_line(setup, tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(base + [flag, value])
         assert f"argument --eps: '{value}': expected pixel levels out of 255 in (0, 255]" in capsys.readouterr().err
-    with pytest.raises(SystemExit, match="no data: give --agent with --recording"):
-        main(["offline", "--methods", "fgsm"])
+    with pytest.raises(SystemExit, match="no data: give --recording FILE.h5 or --dataset PREFIX:PATH"):
+        main(["offline", "--victim", "highway-pilotnet", "--methods", "fgsm"])
     with pytest.raises(SystemExit, match=r"uniada-sim offline: bs = 0"):
         main(off[:6] + ["uniada", "--out-dir", str(tmp_path / "o2"), "--param", "bs=0"])
     assert not (tmp_path / "x.npz").exists() and not (tmp_path / "o").exists()

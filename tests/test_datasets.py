@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from uniada_sim.datasets import DatasetError, load_clip
-from uniada_sim.victims import COIL_UNITS, CoILModel, VictimError, load_victim
+from uniada_sim.victims import VictimError, load_victim
+from uniada_sim.victims.coil import COIL_UNITS, CoILModel
 
 CLIPS = Path(os.environ.get("UNIADA_CLIPS", Path(__file__).resolve().parents[2] / "shared/datasets/uniada-clips"))
 
@@ -153,7 +154,8 @@ def test_coil_checkpoint_loads_strictly(tmp_path):
     model = CoILModel(speed_head=True)
     path = tmp_path / "ckpt.pth"
     torch.save({"state_dict": model.state_dict(), "iteration": 1}, path)
-    loaded, units, label = load_victim(f"cilrs:{path}")
+    _v = load_victim(f"cilrs:{path}")
+    loaded, units, label = _v.model, _v.units, _v.label
     x, meas = torch.rand(2, 88, 200, 3) * 255, torch.tensor([[5.0, 2.0], [3.0, 4.0]])
     with torch.no_grad():
         torch.testing.assert_close(loaded(x, meas), model.eval()(x, meas))
@@ -163,7 +165,8 @@ def test_coil_checkpoint_loads_strictly(tmp_path):
         load_victim(f"cilr:{path}")
     with pytest.raises(VictimError, match="no such checkpoint"):
         load_victim(f"cilrs:{tmp_path / 'missing.pth'}")
-    _, _, label = load_victim("cilrs:random")
+    _v = load_victim("cilrs:random")
+    _, _, label = _v.model, _v.units, _v.label
     assert "UNTRAINED" in label
 
 
@@ -258,7 +261,8 @@ def test_coil_victims_get_bgr_by_default_and_rgb_on_request():
     x = torch.zeros(1, 88, 200, 3)
     x[..., 0] = 255.0  # a pure red RGB frame
     for colour in ("bgr", "rgb"):
-        model, _, label = load_victim(f"cilrs:random?colour={colour}")
+        _v = load_victim(f"cilrs:random?colour={colour}")
+        model, _, label = _v.model, _v.units, _v.label
         h = model.perception.register_forward_pre_hook(spy)
         with torch.no_grad():
             model(x, torch.tensor([[5.0, 2.0]]))
@@ -275,7 +279,9 @@ def test_coil_victims_get_bgr_by_default_and_rgb_on_request():
 def test_coil_three_objective_mode_as_the_authors():
     from uniada_sim.attacks import get_attack
 
-    model, units, label = load_victim("cilrs:random?objectives=3")
+    _v = load_victim("cilrs:random?objectives=3")
+
+    model, units, label = _v.model, _v.units, _v.label
     assert model.attack_objectives == ("steer", "throttle", "brake") and "3 objectives" in label
     x, meas = torch.rand(2, 88, 200, 3) * 255, torch.tensor([[5.0, 2.0], [3.0, 2.0]])
     with torch.no_grad():
@@ -290,6 +296,7 @@ def test_coil_three_objective_mode_as_the_authors():
     res = att.generate(frames, np.tile([[4.0, 2.0]], (5, 1)).astype(np.float32))
     assert np.asarray(res.traces["weights"]).shape[1] == 3
     assert np.asarray(res.traces["weights"])[0] == pytest.approx([1 / 3] * 3)
-    two, _, _ = load_victim("cilrs:random")
+    _v = load_victim("cilrs:random")
+    two, _, _ = _v.model, _v.units, _v.label
     with pytest.raises(Exception, match="three-objective mode"):
         get_attack("uniada", two, objectives=("steer", "brake"), epochs=1).generate(frames, np.zeros(5, np.float32))

@@ -5,7 +5,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from uniada_sim.agents import AgentError, AgentPolicy, load_agent, save_agent
+from uniada_sim.agents import AgentError, load_agent, save_agent
 from uniada_sim.models import ARCHS, build_model
 from uniada_sim.train import TrainConfig, augment, fit, loss_fn
 
@@ -124,14 +124,16 @@ def test_missing_agent_and_bad_config(tmp_path, saved):
         load_agent(folder)
 
 
-def test_agent_policy_rejects_wrong_frame_shape(saved):
+def test_a_victim_refuses_frames_of_another_shape(saved):
     from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.online import AttackedPolicy
+    from uniada_sim.victims import VictimError, load_victim
 
     folder, _ = saved
     env = CameraDrivingEnv("highway", overrides={"camera": {"height": 48}})
     env.reset(seed=0)
-    with pytest.raises(AgentError, match=r"expects frames \(64, 128, 3\).*renders \(48, 128, 3\)"):
-        AgentPolicy(load_agent(folder)).reset(env, 0)
+    with pytest.raises(VictimError, match=r"takes frames \(64, 128, 3\).*gives \(48, 128, 3\)"):
+        AttackedPolicy(load_victim(str(folder))).reset(env, 0)
 
 
 def test_dagger_relabels_policy_states_with_the_expert(saved):

@@ -3,10 +3,11 @@ import numpy as np
 import pytest
 import torch
 
-from uniada_sim.motion_transformer import (MT_UNITS, MotionTransformer, MotionTransformerVictim,
+from uniada_sim.victims.motion_transformer import (MT_UNITS, MotionTransformer, MotionTransformerVictim,
                                            optical_flow_images)
 from uniada_sim.offline import Clip, bind_clips, evaluate_offline
-from uniada_sim.victims import CoILModel, VictimError, load_victim
+from uniada_sim.victims import VictimError, load_victim
+from uniada_sim.victims.coil import CoILModel
 
 
 def _texture(h=120, w=200, seed=0):
@@ -110,7 +111,8 @@ def test_checkpoint_loading(tmp_path):
     frames = _moving_clip(axis=1, n=2)
     outs = []
     for path in (bare, wrapped):
-        v, units, label = load_victim(f"mt:{path}?crop=0,0&domain=frame")
+        _v = load_victim(f"mt:{path}?crop=0,0&domain=frame")
+        v, units, label = _v.model, _v.units, _v.label
         assert units == MT_UNITS and "MotionTransformer" in label and "UNTRAINED" not in label
         (meas,) = v.bind_clips([(frames, np.zeros(2, np.float32))])
         with torch.no_grad():
@@ -126,7 +128,7 @@ def test_checkpoint_loading(tmp_path):
         load_victim("mt:random?crop=x")
     with pytest.raises(VictimError, match="unknown option 'size'"):
         load_victim("mt:random?size=3")
-    assert "UNTRAINED" in load_victim("mt:random")[2]
+    assert "UNTRAINED" in load_victim("mt:random").label
 
 
 def test_units_follow_the_authors_reporting():
@@ -175,7 +177,9 @@ def test_steering_plus_means_right_the_smaller_angle(victim):
 def test_input_domain_perturbs_the_cropped_224_input(tmp_path):
     from uniada_sim.attacks import get_attack
 
-    v, _, label = load_victim("mt:random?crop=10,5")
+    _v = load_victim("mt:random?crop=10,5")
+
+    v, _, label = _v.model, _v.units, _v.label
     assert v.domain == "input" and "224x224 input" in label
     frames = _moving_clip(axis=1, n=3)
     clips = bind_clips(v, [Clip("moving", frames, np.zeros(3, np.float32), "test")])

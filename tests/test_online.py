@@ -4,10 +4,11 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from uniada_sim.agents import load_agent, save_agent
+from uniada_sim.agents import save_agent
 from uniada_sim.artifact import ArtifactError, load_perturbation, save_perturbation
-from uniada_sim.compare import Condition, compare, mcnemar_exact, summarise
-from uniada_sim.metrics import Units
+from uniada_sim.closed_loop import Condition, evaluate, summarise
+from uniada_sim.stats import mcnemar_exact
+from uniada_sim.victims import load_victim
 from uniada_sim.models import build_model
 from uniada_sim.online import AttackedPolicy, PerturbationWrapper
 
@@ -40,17 +41,17 @@ def artifact(tmp_path):
     torch.manual_seed(0)
     folder = save_agent(tmp_path / "victim", build_model("pilotnet").eval(), "pilotnet",
                         {"height": 64, "width": 128}, "highway")
-    agent = load_agent(folder)
+    agent = load_victim(str(folder))
     tau = np.random.default_rng(1).uniform(-2, 2, (64, 128, 3)).astype(np.float32)
     path = save_perturbation(tmp_path / "p.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0,
                                                        "agent": "victim",
-                                                       "agent_weights_sha256": agent.weights_sha256})
+                                                       "agent_weights_sha256": agent.fingerprint})
     return agent, load_perturbation(path), path
 
 
 def test_wrapper_applies_exactly_the_artifact(artifact):
     agent, pert, _ = artifact
-    env = PerturbationWrapper(FakeCameraEnv(), pert, agent=agent)
+    env = PerturbationWrapper(FakeCameraEnv(), pert, victim=agent)
     clean, _ = FakeCameraEnv().reset(seed=0)
     obs, _ = env.reset(seed=0)
     expected = np.clip(np.round(clean["image"].astype(np.float32) + pert.tau), 0, 255).astype(np.uint8)
@@ -58,7 +59,7 @@ def test_wrapper_applies_exactly_the_artifact(artifact):
     assert obs["image"][0, 0, 0] == 255 or pert.tau[0, 0, 0] < 0  # clipped at the top of the range
     diff = obs["image"].astype(int) - clean["image"].astype(int)
     assert np.abs(diff).max() <= 2
-    raw = PerturbationWrapper(FakeCameraEnv(), pert, quantize=False, agent=agent)
+    raw = PerturbationWrapper(FakeCameraEnv(), pert, quantize=False, victim=agent)
     obs_f, _ = raw.reset(seed=0)
     np.testing.assert_allclose(obs_f["image"], np.clip(clean["image"] + pert.tau, 0, 255), atol=1e-5)
     assert raw.observation_space["image"].dtype == np.float32
@@ -69,11 +70,11 @@ def test_wrapper_refuses_mismatches(artifact, tmp_path):
     with pytest.raises(ArtifactError, match=r"perturbation shape \(64, 128, 3\) does not match the camera frame \(32, 64, 3\)"):
         PerturbationWrapper(FakeCameraEnv((32, 64, 3)), pert)
     torch.manual_seed(1)
-    other = load_agent(save_agent(tmp_path / "other", build_model("pilotnet"), "pilotnet",
-                                  {"height": 64, "width": 128}, "highway"))
+    other = load_victim(str(save_agent(tmp_path / "other", build_model("pilotnet"), "pilotnet",
+                                       {"height": 64, "width": 128}, "highway")))
     with pytest.raises(ArtifactError, match="made for victim 'victim'.*not for 'other'"):
-        PerturbationWrapper(FakeCameraEnv(), pert, agent=other)
-    PerturbationWrapper(FakeCameraEnv(), pert, agent=other, allow_transfer=True)  # on purpose: allowed
+        PerturbationWrapper(FakeCameraEnv(), pert, victim=other)
+    PerturbationWrapper(FakeCameraEnv(), pert, victim=other, allow_transfer=True)  # on purpose: allowed
     per_frame = load_perturbation(save_perturbation(tmp_path / "f.npz", np.zeros((3, 64, 128, 3), np.float32),
                                                     {"method": "fgsm", "universal": False, "eps": 2.0}))
     with pytest.raises(ArtifactError, match="image-specific"):
@@ -83,7 +84,7 @@ def test_wrapper_refuses_mismatches(artifact, tmp_path):
 def test_attacked_policy_uses_the_same_apply_function(artifact):
     agent, pert, _ = artifact
     obs, _ = FakeCameraEnv().reset(seed=0)
-    wrapped, _ = PerturbationWrapper(FakeCameraEnv(), pert, agent=agent).reset(seed=0)
+    wrapped, _ = PerturbationWrapper(FakeCameraEnv(), pert, victim=agent).reset(seed=0)
     pol = AttackedPolicy(agent, "universal", pert)
     assert np.array_equal(pol.perturbed(obs["image"], 20.0), wrapped["image"].astype(np.float32))
     for mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online"):
@@ -120,7 +121,7 @@ def test_summary_rates_and_pairing():
     s = summarise(rows)
     assert s["clean"]["failure_rate"] == 0.1 and s["uniada"]["offroad_rate"] == 0.6
     assert s["uniada"]["mcnemar"] == {"clean_only": 0, "attacked_only": 5, "p": pytest.approx(2 / 32)}
-    assert s["uniada"]["lane_departures_per_km"][0] == pytest.approx(10.0)
+    assert s["uniada"]["lane_departures_per_km"] == pytest.approx(10.0)  # 10 departures over 1 km
     assert s["uniada"]["time_to_failure_s"][0] == 2.0 and s["uniada"]["online_me_steer_deg"][0] == 3.0
     lo, hi = s["uniada"]["failure_ci"]
     assert lo < 0.6 < hi
@@ -133,10 +134,9 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     agent, pert, path = artifact
     conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0),
              Condition("noise", "noise-uniform", None, 2.0)]
-    units = Units(steer_deg=8.59, acc_scale=5.0)
-    kw = dict(agent=str(agent.folder), scenario="highway", conditions=conds, episodes=2, seed=7, units=units)
-    serial = compare(**kw, backend="serial")
-    pooled = compare(**kw, backend=extra_backend, workers=2)
+    kw = dict(victim=agent, scenario="highway", conditions=conds, episodes=2, seed=7)
+    serial = evaluate(**kw, backend="serial")[0]
+    pooled = evaluate(**kw, backend=extra_backend, workers=2)[0]
     key = lambda rows: [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6), r["failure"],  # noqa: E731
                          round(r["online_me_steer_deg"], 6)) for r in rows]
     if extra_backend == "process":
@@ -149,38 +149,36 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     assert all(r["online_me_steer_deg"] == 0.0 for r in clean)  # clean: attacked action == clean action
     # resume: a second call with an output folder reuses finished episodes
     out = tmp_path / "cmp"
-    first = compare(**kw, backend="serial", out_dir=out)
+    first = evaluate(**kw, backend="serial", out_dir=out)[0]
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    again = compare(**kw, backend="serial", out_dir=out)
+    again = evaluate(**kw, backend="serial", out_dir=out)[0]
     assert key(first) == key(again) and len((out / "episodes.jsonl").read_text().splitlines()) == len(lines)
     # a changed perturbation file invalidates its rows (and only those)
     save_perturbation(path, np.zeros((64, 128, 3), np.float32), {"method": "uniada", "universal": True, "eps": 2.0,
                                                                  "agent": "victim",
-                                                                 "agent_weights_sha256": agent.weights_sha256})
-    compare(**kw, backend="serial", out_dir=out)
+                                                                 "agent_weights_sha256": agent.fingerprint})
+    evaluate(**kw, backend="serial", out_dir=out)[0]
     assert len((out / "episodes.jsonl").read_text().splitlines()) == len(lines) + 2
 
 
 def test_resume_is_invalidated_by_an_edited_scenario_file(artifact, short_toml, tmp_path):
     agent, _, _ = artifact
-    kw = dict(agent=str(agent.folder), scenario=str(short_toml), conditions=[Condition("clean", "clean")],
-              episodes=1, seed=3, units=Units(steer_deg=8.59, acc_scale=5.0), backend="serial",
-              out_dir=tmp_path / "cmp")
-    compare(**kw)
-    compare(**kw)
+    kw = dict(victim=agent, scenario=str(short_toml), conditions=[Condition("clean", "clean")],
+              episodes=1, seed=3, backend="serial", out_dir=tmp_path / "cmp")
+    evaluate(**kw)[0]
+    evaluate(**kw)[0]
     log = tmp_path / "cmp/episodes.jsonl"
     assert len(log.read_text().splitlines()) == 1          # same file: the row is reused
     short_toml.write_text(short_toml.read_text().replace("reverse = false", "reverse = true"))
-    compare(**kw)
+    evaluate(**kw)[0]
     assert len(log.read_text().splitlines()) == 2          # edited file: the episode is run again
 
 
 def test_an_artifact_without_a_victim_fingerprint_is_not_any_victim(tmp_path):
-    from uniada_sim.agents import load_agent
     from uniada_sim.artifact import ArtifactError, load_perturbation, save_perturbation
     from uniada_sim.online import check_artifact
 
-    agent = load_agent("highway-pilotnet")
+    agent = load_victim("highway-pilotnet")
     tau = np.zeros(agent.frame_shape, np.float32)
     path = save_perturbation(tmp_path / "p.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0,
                                                        "model": "cilrs:random"})
@@ -197,7 +195,7 @@ def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_p
 
     from scipy import stats
 
-    from uniada_sim.compare import _ci, verdicts
+    from uniada_sim.closed_loop_report import _ci, verdicts
     from uniada_sim.stats import mean_ci
 
     m, lo, hi = mean_ci([1.0, 2.0, 3.0])
@@ -234,13 +232,13 @@ def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):
                        check=True, capture_output=True, env=env, timeout=120)
         script = f"""
 import json, ray
-from uniada_sim.compare import Condition, compare
-from uniada_sim.metrics import Units
+from uniada_sim.closed_loop import Condition, evaluate
+from uniada_sim.victims import load_victim
 ray.init()
 nodes = [n for n in ray.nodes() if n["Alive"]]
 conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", {str(path)!r}, 2.0)]
-rows = compare(agent={str(agent.folder)!r}, scenario="highway", conditions=conds, episodes=2, seed=7,
-               units=Units(steer_deg=8.59, acc_scale=5.0), backend="ray", workers=2)
+rows, _ = evaluate(load_victim({str(agent.folder)!r}), scenario="highway", conditions=conds, episodes=2, seed=7,
+                   backend="ray", workers=2)
 print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6))
                                               for r in rows]}}))
 """
@@ -251,8 +249,7 @@ print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["
     finally:
         subprocess.run([ray_cli, "stop", "--force"], capture_output=True, env=env, timeout=120)
     conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0)]
-    local = compare(agent=str(agent.folder), scenario="highway", conditions=conds, episodes=2, seed=7,
-                    units=Units(steer_deg=8.59, acc_scale=5.0), backend="serial")
+    local, _ = evaluate(agent, scenario="highway", conditions=conds, episodes=2, seed=7, backend="serial")
     assert got["nodes"] == 2
     _same_rows(local, [dict(zip(("condition", "seed", "steps", "distance_m"), r)) for r in got["rows"]])
 

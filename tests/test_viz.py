@@ -9,7 +9,8 @@ import torch
 rr = pytest.importorskip("rerun")
 
 from uniada_sim.actions import steering_scale_deg  # noqa: E402
-from uniada_sim.agents import load_agent, save_agent  # noqa: E402
+from uniada_sim.agents import save_agent
+from uniada_sim.victims import load_victim  # noqa: E402
 from uniada_sim.models import build_model  # noqa: E402
 from uniada_sim.online import AttackedPolicy  # noqa: E402
 from uniada_sim.rollout import run_episode  # noqa: E402
@@ -24,8 +25,8 @@ def _verify(path):
 
 def test_rollout_log_holds_exactly_the_recorded_actions(short_env, tmp_path):
     torch.manual_seed(0)
-    agent = load_agent(save_agent(tmp_path / "a", build_model("pilotnet").eval(), "pilotnet",
-                                  {"height": 64, "width": 128}, "highway"))
+    agent = load_victim(str(save_agent(tmp_path / "a", build_model("pilotnet").eval(), "pilotnet",
+                                       {"height": 64, "width": 128}, "highway")))
     path = tmp_path / "roll.rrd"
     rec = rr.RecordingStream("test")
     run = "seed3/noise"

@@ -8,18 +8,16 @@ the weights with strict key and shape checks; nothing is unpickled.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .atomic import write_text
+from .atomic import file_sha256 as sha256, write_text
 from .models import build_model, state_dict_mismatch
 
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
@@ -37,14 +35,6 @@ def agents_dir() -> Path:
 def agent_names() -> list[str]:
     d = agents_dir()
     return sorted(p.name for p in d.iterdir() if (p / CONFIG).is_file()) if d.is_dir() else []
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _atomic_json(path: Path, obj: Any) -> None:
@@ -124,41 +114,3 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
     model.load_state_dict(state, strict=True)
     model.to(device).eval()
     return Agent(folder.name, folder, cfg, model)
-
-
-class AgentPolicy:
-    """A trained agent as a rollout driver; optional per-frame noise goes through apply_perturbation.
-
-    ``noise_eps`` > 0 adds fresh uniform noise in [-eps, eps] pixel levels to every frame.
-    """
-
-    def __init__(self, agent: Agent, noise_eps: float = 0.0, perturbation: np.ndarray | None = None):
-        self.agent = agent
-        self.noise_eps = float(noise_eps)
-        self.perturbation = perturbation
-        self.name = f"agent:{agent.name}" + (f"+noise{noise_eps:g}" if noise_eps else "")
-        self.rng = np.random.default_rng(0)
-
-    def reset(self, env, seed: int) -> None:
-        if env.frame_shape != self.agent.frame_shape:
-            raise AgentError(f"agent {self.agent.name!r} expects frames {self.agent.frame_shape}, "
-                             f"scenario {env.scenario.name!r} renders {env.frame_shape}")
-        self.rng = np.random.default_rng([seed, 7])
-        self.expert = None
-
-    @torch.no_grad()
-    def predict(self, image: np.ndarray, speed: float) -> np.ndarray:
-        from .perturb import apply_perturbation, uniform_noise
-
-        frame = image
-        if self.noise_eps > 0:
-            frame = apply_perturbation(image, uniform_noise(image.shape, self.noise_eps, self.rng))
-        if self.perturbation is not None:
-            frame = apply_perturbation(frame, self.perturbation)
-        x = torch.as_tensor(np.asarray(frame, dtype=np.float32))[None]
-        out = self.agent.model(x, torch.tensor([speed], dtype=torch.float32))
-        return out[0].numpy().astype(np.float32)
-
-    def act(self, obs):
-        a = self.predict(obs["image"], float(obs["speed"][0]))
-        return a, a

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from .atomic import file_sha256  # noqa: F401  (re-exported: artifacts are fingerprinted by it)
+
 ARTIFACT_FORMAT = "uniada-sim-perturbation"
 ARTIFACT_VERSION = 1
 
@@ -42,14 +44,6 @@ class Perturbation:
     @property
     def frame_shape(self) -> tuple[int, int, int]:
         return tuple(self.tau.shape[-3:])
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def code_fingerprint() -> str:

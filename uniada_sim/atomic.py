@@ -3,6 +3,7 @@ file), append-only JSON-lines logs that survive a kill, and one run per output f
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import socket
@@ -107,3 +108,12 @@ def _alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 hex digest of a file's bytes (weights, recordings, artifacts), read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

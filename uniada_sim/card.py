@@ -16,7 +16,7 @@ def train_command(cfg: dict, folder_name: str) -> str:
     """The ``uniada-sim train`` command line that reproduces ``cfg['train_config']`` (non-defaults only)."""
     from dataclasses import fields
 
-    from .train import TrainConfig
+    from .train_config import TrainConfig
 
     tc = cfg.get("train_config", {})
     parts = [f"uniada-sim train --scenario {cfg['scenario']} --arch {cfg['arch']} --out agents/{folder_name}"]
@@ -39,7 +39,7 @@ def train_command(cfg: dict, folder_name: str) -> str:
 
 def teacher_description(tc: dict) -> str:
     """What the card says about the teacher beyond its defaults ('' for an all-default teacher)."""
-    from .train import teacher_kwargs
+    from .train_config import teacher_kwargs
 
     k, d = teacher_kwargs(tc), teacher_kwargs({})
     out = []
@@ -66,7 +66,7 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
     versions = json.loads((folder / "versions.json").read_text()) if (folder / "versions.json").exists() else {}
-    from .train import chosen_stage
+    from .train_config import chosen_stage
 
     tc = cfg.get("train_config", {})
     rows = []

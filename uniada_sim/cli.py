@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import read_jsonl
+from .viz import add_rerun_args, close_stream, open_stream, rollout_logger
 
 
 def _checked(kind, ok, expected: str):
@@ -42,39 +43,6 @@ def boolean(text: str) -> bool:
     if t not in ("1", "true", "yes", "0", "false", "no"):
         raise argparse.ArgumentTypeError(f"{text!r}: expected true or false")
     return t in ("1", "true", "yes")
-
-
-def add_rerun_args(p) -> None:
-    from .viz import add_rerun_args as _add
-
-    _add(p)
-
-
-def open_stream(args, app, runs=None):
-    from .viz import open_stream as _open
-
-    return _open(args, app, runs)
-
-
-def _close_stream(rec, args) -> None:
-    if rec is not None:
-        rec.flush()
-        if getattr(args, "rrd_path", None):
-            rec.disconnect()  # finalises the .rrd (footer)
-        if getattr(args, "rrd_path", None):
-            print(f"wrote rerun log {args.rrd_path} (open it with: rerun {args.rrd_path})")
-        from .viz import keep_serving
-
-        keep_serving(args)
-
-
-def _logger(rec, run, env, driver, eps: float = 2.0):
-    from .actions import steering_scale_deg
-    from .viz import RolloutLogger
-
-    base = env.unwrapped
-    return RolloutLogger(rec, run, base, driver, steering_scale_deg(base.steering_range), eps,
-                         tuple(base.scenario["camera"]["ego_position"]))
 
 
 def _scenario(scenario: str, command: str):
@@ -142,7 +110,7 @@ def cmd_record(args) -> int:
                       initial=start, total=args.episodes):
             hook = None
             if rec is not None and i - start < args.rerun_episodes:
-                hook = _logger(rec, f"seed{args.seed + i}/{driver.name}", env, driver)
+                hook = rollout_logger(rec, f"seed{args.seed + i}/{driver.name}", env, driver)
             ep = run_episode(env, driver, seed=args.seed + i, on_step=hook)
             writer.write(ep)
             summaries.append(ep.summary())
@@ -155,7 +123,7 @@ def cmd_record(args) -> int:
     for s in summaries:
         print(json.dumps(s))
     print(f"wrote {out} ({args.episodes} episodes)")
-    _close_stream(rec, args)
+    close_stream(rec, args)
     return 0
 
 
@@ -220,37 +188,79 @@ def cmd_train(args) -> int:
     return 0
 
 
+class _Once(argparse.Action):
+    """Store a value given under one of several names at most once (--victim / --agent / --model)."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        seen = getattr(namespace, f"_{self.dest}_given", None)
+        if seen is not None and value != seen[1]:
+            parser.error(f"{seen[0]} {seen[1]} and {option_string} {value}: give the {self.dest} once")
+        setattr(namespace, f"_{self.dest}_given", (option_string, value))
+        setattr(namespace, self.dest, value)
+
+
+def add_victim_arg(p, required: bool = True, default: str | None = None, aliases=("--agent",)) -> None:
+    from .victims import help_text
+
+    p.add_argument("--victim", *aliases, dest="victim", action=_Once, required=required and default is None,
+                   default=default,
+                   metavar="SPEC", help=f"the model attacked or driven: {help_text()}"
+                   + (f" (default: {default})" if default else "") + f"; {'/'.join(aliases)} is an alias")
+
+
+def load_victim_or_exit(args, scenario_needed: bool = False):
+    """(victim, scenario) for a command, or a one-line exit naming the spec or the scenario."""
+    from .victims import VictimError, load_victim
+
+    try:
+        victim = load_victim(args.victim, device=getattr(args, "device", "cpu"))
+    except VictimError as err:
+        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+    if not scenario_needed:
+        return victim, None
+    scenario = getattr(args, "scenario", None) or victim.scenario
+    if scenario is None:
+        raise SystemExit(f"uniada-sim {args.command}: --scenario: victim {victim.name!r} names no scenario of its own; "
+                         "give --scenario NAME (envs/<NAME>.toml)")
+    sc = _scenario(scenario, args.command)  # validated here, not inside a worker
+    try:
+        victim.check_frames((sc["camera"]["height"], sc["camera"]["width"], 3), f"scenario {scenario!r}")
+    except VictimError as err:
+        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+    return victim, scenario
+
+
 def _add_drive(sub) -> None:
-    p = sub.add_parser("drive", help="drive an agent closed-loop and report crash / off-road rates")
-    p.add_argument("--agent", required=True, help="agent name (agents/<name>) or folder")
-    p.add_argument("--scenario", default=None, help="scenario (default: the agent's own)")
+    p = sub.add_parser("drive", help="drive a victim closed-loop and report crash / off-road rates")
+    add_victim_arg(p)
+    p.add_argument("--scenario", default=None,
+                   help="scenario name (envs/<name>.toml) or .toml path (default: the agent's own; required for "
+                        "other victims)")
     p.add_argument("--episodes", type=count, default=50, help="episodes per condition (default: 50)")
     p.add_argument("--seed", type=seed, default=None, help="first episode seed (default: 100000, unseen in training)")
-    p.add_argument("--noise", type=levels, default=8.0,
-                   help="uniform noise amplitude for the 'noise' condition [pixel levels] (default: 8)")
-    p.add_argument("--conditions", default="expert,clean,noise",
-                   help="comma list of expert (same seeds), clean, noise (default: all three)")
+    p.add_argument("--eps", "--noise", dest="noise", type=levels, default=8.0,
+                   help="uniform noise amplitude of the 'noise' condition [pixel levels out of 255] (default: 8); "
+                        "--noise is an alias")
+    p.add_argument("--conditions", "--methods", dest="conditions", default="expert,clean,noise",
+                   help="comma list of expert (the teacher on the same seeds), clean, noise (default: all three); "
+                        "--methods is an alias")
+    p.add_argument("--backend", default="process", choices=["process", "ray", "serial"],
+                   help="where episodes run (default: process, a local pool)")
     p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
-    p.add_argument("--record", type=Path, default=None, help="write the agent's clean episodes to this .h5")
+    p.add_argument("--record", type=Path, default=None, help="write the victim's clean episodes to this .h5")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --record file (default: refuse)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
     p.add_argument("--card", action="store_true",
                    help="write eval.json and the model card README.md into the agent folder")
+    add_video_arg(p)
     add_rerun_args(p)
     p.set_defaults(func=cmd_drive)
 
 
 def cmd_drive(args) -> int:
-    from .agents import AgentError, load_agent
-    from .evaluate import EVAL_SEED, evaluate, format_table, summarise
+    from .closed_loop import EVAL_SEED, Condition, evaluate, format_table, summarise
 
-    try:
-        agent = load_agent(args.agent)
-    except AgentError as err:
-        raise SystemExit(f"uniada-sim drive: {err}") from None
-    scenario = args.scenario or agent.config["scenario"]
-    _scenario(scenario, "drive")  # validated here, not inside a worker
-    conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    conditions = tuple(dict.fromkeys(c.strip() for c in args.conditions.split(",") if c.strip()))
     bad = set(conditions) - {"expert", "clean", "noise"}
     if bad or not conditions:
         raise SystemExit(f"uniada-sim drive: --conditions {args.conditions!r}: expected a comma list of "
@@ -259,78 +269,95 @@ def cmd_drive(args) -> int:
         raise SystemExit("uniada-sim drive: --record needs the 'clean' condition")
     if args.record is not None and args.record.exists() and not args.overwrite:
         raise SystemExit(f"uniada-sim drive: --record {args.record}: exists; --overwrite replaces it")
+    victim, scenario = load_victim_or_exit(args, scenario_needed=True)
+    if args.card and victim.folder is None:
+        raise SystemExit(f"uniada-sim drive: --card writes into an agent folder; victim {victim.name!r} has none")
     seed = EVAL_SEED if args.seed is None else args.seed
-    results, kept = evaluate(str(agent.folder), scenario, args.episodes, seed, args.noise, conditions,
-                             args.workers, keep="clean" if args.record else None)
-    summary = summarise(results)
-    print(f"agent {agent.name} on {scenario}, {args.episodes} episodes from seed {seed}, noise ±{args.noise:g} levels")
+    modes = {"expert": Condition("expert", "expert"), "clean": Condition("clean", "clean"),
+             "noise": Condition("noise", "noise-uniform", eps=args.noise)}
+    rows, kept = evaluate(victim, scenario, [modes[c] for c in conditions], args.episodes, seed,
+                          backend=args.backend, workers=args.workers, keep="clean" if args.record else None,
+                          desc="drive")
+    summary = summarise(rows)
+    print(f"victim {victim.name} on {scenario}, {args.episodes} episodes from seed {seed}, "
+          f"noise ±{args.noise:g} levels")
     print(format_table(summary))
     if args.card:
-        args.json = agent.folder / "eval.json"
+        args.json = victim.folder / "eval.json"
     if args.json:
         from .atomic import write_text
 
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        write_text(args.json, json.dumps({"agent": agent.name, "scenario": scenario, "seed": seed,
-                                   "episodes": args.episodes, "noise_eps": args.noise,
-                                   "summary": summary}, indent=2) + "\n")
+        write_text(args.json, json.dumps({"agent": victim.name, "scenario": scenario, "seed": seed,
+                                          "episodes": args.episodes, "noise_eps": args.noise,
+                                          "summary": summary}, indent=2) + "\n")
+        print(f"wrote {args.json}")
     if args.card:
         from .card import write_card
 
-        print(f"wrote {write_card(agent.folder, json.loads(args.json.read_text()))}")
+        print(f"wrote {write_card(victim.folder, json.loads(args.json.read_text()))}")
     if args.record:
         from .env import CameraDrivingEnv
         from .recording import RecordingWriter
 
         env = CameraDrivingEnv(scenario)
-        kept.sort(key=lambda e: e.seed)
-        with RecordingWriter(args.record, env.scenario, seed, f"agent:{agent.name}", env.frame_shape,
-                             overwrite=args.overwrite, extra_attrs={"agent_weights_sha256": agent.weights_sha256}) as w:
+        with RecordingWriter(args.record, env.scenario, seed, f"victim:{victim.name}", env.frame_shape,
+                             overwrite=args.overwrite, extra_attrs={"agent_weights_sha256": victim.fingerprint}) as w:
             for ep in kept:
                 w.write(ep)
-        print(f"wrote {args.record} ({len(kept)} episodes of the agent driving)")
-    if args.rerun or args.save or args.spawn or args.serve:
-        _log_rollouts(args, "drive", agent, scenario, seed,
-                      [("clean", "clean", None, 0.0)] + ([("noise", "noise-uniform", None, args.noise)]
-                                                         if "noise" in conditions else []))
+        print(f"wrote {args.record} ({len(kept)} episodes of the victim driving)")
+    shown = [("clean", "clean", None, 0.0)] + ([("noise", "noise-uniform", None, args.noise)]
+                                                if "noise" in conditions else [])
+    _write_video(args, victim, scenario, seed, shown)
+    _log_rerun(args, "drive", victim, scenario, seed, shown)
     return 0
 
 
-def _log_rollouts(args, app, agent, scenario, seed, conds) -> None:
-    """Replay the first --rerun-episodes seeds in this process, logging each condition side by side."""
-    from .env import CameraDrivingEnv
-    from .online import AttackedPolicy
-    from .rollout import run_episode
+def add_video_arg(p) -> None:
+    p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
+                   help="write one seed's episodes, clean and attacked camera views side by side with the steering "
+                        "arrows and the failure moment marked, as an MP4")
+    p.add_argument("--video-seed", type=seed, default=None, help="the seed --video shows (default: the first seed)")
 
-    runs = [f"seed{seed + i}/{name}" for i in range(args.rerun_episodes) for name, *_ in conds]
-    rec = open_stream(args, app, runs)
-    env = CameraDrivingEnv(scenario)
-    for i in range(args.rerun_episodes):
-        for name, mode, pert, eps in conds:
-            driver = AttackedPolicy(agent, mode, pert, eps or 2.0, allow_transfer=getattr(args, "allow_transfer", False))
-            run_episode(env, driver, seed=seed + i, on_step=_logger(rec, f"seed{seed + i}/{name}", env, driver,
-                                                                      eps or 2.0))
-    _close_stream(rec, args)
+
+def _write_video(args, victim, scenario, seed, conds):
+    """--video: replay one seed of every condition in this process (seeded: the same episodes) into an MP4."""
+    if not args.video:
+        return None
+    from .video import write_video
+
+    path = write_video(args.video, victim, scenario, args.video_seed if args.video_seed is not None else seed,
+                       conds, directions=_directions(args) if hasattr(args, "steer_direction") else None,
+                       allow_transfer=getattr(args, "allow_transfer", False))
+    print(f"wrote {path}")
+    return path
+
+
+def _log_rerun(args, app, victim, scenario, seed, conds) -> None:
+    if args.rerun or args.save or args.spawn or args.serve:
+        from .viz import log_rollouts
+
+        log_rollouts(args, app, victim, scenario, seed, conds)
 
 
 def _attack_common(p, offline: bool = False) -> None:
-    p.add_argument("--agent", required=not offline, help="victim agent name (agents/<name>) or folder")
-    p.add_argument("--recording", type=Path, required=not offline, help="recording (.h5) whose frames are attacked")
+    add_victim_arg(p, aliases=("--agent", "--model") if offline else ("--agent",))
+    p.add_argument("--recording", type=Path, required=not offline,
+                   help="recording (.h5) whose frames are attacked (the same as --dataset recording:PATH)")
     if offline:
         p.add_argument("--dataset", action="append", default=[],
                        help="PREFIX:PATH clip (carla100:, coil-h5:, udacity:, dave:, kitti:, video:, frames:, "
                             "recording:); repeatable")
-        p.add_argument("--model", default=None,
-                       help="cilrs:CHECKPOINT | cilr:CHECKPOINT | cilrs:random (untrained) | mt:CHECKPOINT[?crop=65,25] | "
-                            "mt:random (untrained MotionTransformer) | torchscript:PATH?opts")
     p.add_argument("--eps", type=levels, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
     p.add_argument("--clips", type=count, default=1, help="number of clips: clip k = episode k (default: 1)")
     p.add_argument("--clip-len", type=count, default=60, help="frames per clip from the episode start (default: 60)")
-    p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1], help="+1 steer right, -1 left")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the attack's random start (default: 0)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default: cpu)")
+    p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1],
+                   help="+1 push steering right (default), -1 left")
     p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1],
-                   help="+1 accelerate, -1 brake (CoIL three-objective mode: throttle follows it, brake opposes it)")
+                   help="+1 push acceleration up (default), -1 down (CoIL three-objective mode: throttle follows "
+                        "it, brake opposes it)")
     add_hyper_args(p)
 
 
@@ -404,32 +431,32 @@ def _warn(msg: str) -> None:
     print(f"warning: {msg}", file=sys.stderr)
 
 
-def _load_victim(args, clips: bool = True):
-    from .agents import AgentError, load_agent
-    from .metrics import Units
-    from .offline import recording_clips
+def _clips_for(args, victim):
+    """The clips of --recording / --dataset for a victim, side inputs bound and probed, or a one-line exit."""
+    from dataclasses import replace
+
+    from .datasets import DatasetError
+    from .offline import bind_clips, dataset_clips, recording_clips
+    from .victims import VictimError
 
     try:
-        agent = load_agent(args.agent, device=args.device)
-    except AgentError as err:
+        clips = dataset_clips(args.dataset, args.clip_len) if getattr(args, "dataset", None) else \
+            recording_clips(args.recording, args.clips, args.clip_len)
+        if victim.spec.startswith("agent:"):  # an agent takes the speed only, not [speed, command]
+            clips = [replace(c, speeds=c.speeds.reshape(len(c.speeds), -1)[:, 0].copy()) for c in clips]
+        for c in clips:
+            victim.check_frames(c.frames.shape[1:], c.source)
+        clips = bind_clips(victim.model, clips)
+    except (DatasetError, VictimError, ValueError) as err:  # RecordingError is a ValueError naming the file
         raise SystemExit(f"uniada-sim {args.command}: {err}") from None
-    if not clips:
-        from .config import load_scenario
+    _probe_victim(victim.model, clips[0], victim.label)
+    return clips
 
-        sc = load_scenario(agent.config["scenario"])
-        return agent, [], Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
-    try:
-        clips = recording_clips(args.recording, args.clips, args.clip_len)
-    except Exception as err:  # RecordingError / ValueError with the file named
-        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
-    if clips[0].frames.shape[1:] != agent.frame_shape:
-        raise SystemExit(f"uniada-sim {args.command}: {args.recording} has frames {clips[0].frames.shape[1:]}, "
-                         f"agent {agent.name!r} expects {agent.frame_shape}")
-    from .config import load_scenario
 
-    sc = load_scenario(agent.config["scenario"])
-    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
-    return agent, clips, units
+def _victim_record(victim) -> dict:
+    """What an artifact and an offline row record about the victim."""
+    return {"agent": victim.name, "agent_weights_sha256": victim.fingerprint, "victim": victim.label,
+            "victim_spec": victim.spec}
 
 
 def _add_attack(sub) -> None:
@@ -453,20 +480,20 @@ def cmd_attack(args) -> int:
     if args.clips != 1:
         raise SystemExit(f"uniada-sim attack: --clips {args.clips}: attack makes one perturbation from one clip "
                          "(episode 0); offline runs several")
-    agent, clips, units = _load_victim(args)
-    clip = clips[0]
+    victim, _ = load_victim_or_exit(args)
+    units = victim.units
+    clip = _clips_for(args, victim)[0]
     directions = _directions(args)
     print(f"{_settings_line(args.method, presets[args.method], params[args.method])}; {_directions_line(directions)}")
     try:
-        result, metrics = run_attack(agent.model, clip, args.method, args.eps, args.seed, units, args.device,
+        result, metrics = run_attack(victim.model, clip, args.method, args.eps, args.seed, units, args.device,
                                      directions=directions, progress=True, preset=presets[args.method],
                                      params=params[args.method])
     except (AttackError, ValueError, TypeError) as err:
         raise SystemExit(f"uniada-sim attack: {err}") from None
-    meta = artifact_metadata(result, metrics, clip, args.eps, args.seed, units,
-                             {"agent": agent.name, "agent_weights_sha256": agent.weights_sha256},
+    meta = artifact_metadata(result, metrics, clip, args.eps, args.seed, units, _victim_record(victim),
                              presets[args.method], directions, recording=str(args.recording),
-                             recording_sha256=file_sha256(args.recording), scenario=agent.config["scenario"])
+                             recording_sha256=file_sha256(args.recording), scenario=victim.scenario)
     save_perturbation(args.out, result.tau, meta, result.traces)
     print(f"{args.method} eps={args.eps:g} on {clip.name} ({len(clip.frames)} frames, {result.wall_time_s:.1f} s)")
     print(f"  {describe_result(result)}")
@@ -482,30 +509,13 @@ def cmd_attack(args) -> int:
     print(f"wrote {args.out}")
     if args.plot and "clip_me" in result.traces:
         plot_traces(args.plot, result.traces, result.params["objectives"], units,
-                    title=f"{args.method} on {agent.name}, eps={args.eps:g}")
+                    title=f"{args.method} on {victim.name}, eps={args.eps:g}")
         print(f"wrote {args.plot}")
     rec = open_stream(args, "attack")
     if rec is not None:
-        _log_search(rec, agent.model, clip, result, args.eps, units)
-        _close_stream(rec, args)
+        log_attack_search(rec, victim.model, clip, result, args.eps, units)
+        close_stream(rec, args)
     return 0
-
-
-def _log_search(rec, model, clip, result, eps, units) -> None:
-    """The search traces and the clip's clean / adversarial predictions, to a rerun stream."""
-    import torch
-
-    from .attacks import get_attack
-    from .viz import log_offline, log_search
-
-    log_search(rec, result.method, result.traces, result.tau, eps, units, result.params["objectives"])
-    device = next(model.parameters()).device
-    att = get_attack(result.method, model, eps=eps, device=str(device),
-                     params={"use_mask": True} if result.params.get("use_mask") else None)
-    f, s_ = att.prepare(clip.frames, clip.speeds)
-    att.set_mask(clip.mask, f)
-    log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
-                att.predict(f, s_, torch.as_tensor(result.tau)).numpy(), units)
 
 
 def _add_offline(sub) -> None:
@@ -520,7 +530,6 @@ def _add_offline(sub) -> None:
 
 def cmd_offline(args) -> int:
     import time
-    from dataclasses import replace
 
     from .artifact import load_perturbation
     from .attacks import ATTACKS, AttackError
@@ -534,48 +543,15 @@ def cmd_offline(args) -> int:
                          f"of {sorted(ATTACKS)} or 'all'")
     presets, params = _hyper(args, methods)
     directions = _directions(args)
-    if args.model and (args.agent or args.recording):
-        raise SystemExit("uniada-sim offline: --model is the victim: give it without --agent / --recording "
-                         "(an agent is a victim too: --agent with --recording or --dataset)")
     if args.dataset and args.recording:
         raise SystemExit("uniada-sim offline: --dataset and --recording both give the clips: choose one "
                          "(recording:PATH is a dataset prefix too)")
-    if not (args.model or args.dataset) and not (args.agent and args.recording):
-        raise SystemExit("uniada-sim offline: no data: give --agent with --recording, or --dataset PREFIX:PATH "
-                         "with --model (or --agent)")
-    if args.model or args.dataset:
-        from .datasets import DatasetError
-        from .offline import bind_clips, dataset_clips, recording_clips
-        from .victims import VictimError, load_victim
-
-        if not args.model and not args.agent:
-            raise SystemExit("uniada-sim offline: --dataset needs --model (or --agent)")
-        try:
-            if args.model:
-                model, units, label = load_victim(args.model)
-                victim = {"model": args.model, "victim": label}
-                weights = Path(args.model.partition(":")[2].partition("?")[0])
-                if weights.is_file():  # the file's content, not its name, decides whether old rows fit
-                    from .artifact import file_sha256
-
-                    victim["model_sha256"] = file_sha256(weights)
-            else:
-                agent_, _, units = _load_victim(argparse.Namespace(**{**vars(args), "recording": None}), clips=False)
-                model, label = agent_.model, agent_.name
-                victim = {"agent": agent_.name, "agent_weights_sha256": agent_.weights_sha256}
-            clips = dataset_clips(args.dataset, args.clip_len) if args.dataset else \
-                recording_clips(args.recording, args.clips, args.clip_len)
-            if not args.model and args.dataset:  # an agent takes the speed only, not [speed, command]
-                clips = [replace(c, speeds=c.speeds[:, 0].copy()) for c in clips]
-            clips = bind_clips(model, clips)
-        except (DatasetError, VictimError, ValueError) as err:
-            raise SystemExit(f"uniada-sim offline: {err}") from None
-        _probe_victim(model, clips[0], label)
-        print(f"victim: {label}")
-    else:
-        agent_, clips, units = _load_victim(args)
-        model, label = agent_.model, agent_.name
-        victim = {"agent": agent_.name, "agent_weights_sha256": agent_.weights_sha256}
+    if not (args.dataset or args.recording):
+        raise SystemExit("uniada-sim offline: no data: give --recording FILE.h5 or --dataset PREFIX:PATH")
+    victim, _ = load_victim_or_exit(args)
+    clips = _clips_for(args, victim)
+    model, label, units, victim_rec = victim.model, victim.label, victim.units, _victim_record(victim)
+    print(f"victim: {label}")
     args.out_dir.mkdir(parents=True, exist_ok=True)
     settings = "; ".join(_settings_line(m, presets[m], params[m]) for m in methods)
     print(f"{_directions_line(directions)}; {settings}")
@@ -586,7 +562,7 @@ def cmd_offline(args) -> int:
             rows = evaluate_offline(model.to(args.device), clips, methods, args.eps, args.runs, args.seed, units,
                                     args.device, results_path=args.out_dir / "rows.jsonl", directions=directions,
                                     presets=presets, params=params, artifact_dir=args.out_dir / "artifacts",
-                                    victim=victim, warn=_warn)
+                                    victim=victim_rec, warn=_warn)
     except (AttackError, LockError, ValueError, TypeError) as err:
         raise SystemExit(f"uniada-sim offline: {err}") from None
     except KeyboardInterrupt:
@@ -606,13 +582,12 @@ def cmd_offline(args) -> int:
             from .attacks import AttackResult
 
             res = AttackResult("uniada", True, pert.tau, pert.metadata["hyperparameters"], pert.traces)
-            _log_search(rec, model, next(c for c in clips if c.name == first["clip"]), res, args.eps, units)
-            _close_stream(rec, args)
+            log_attack_search(rec, model, next(c for c in clips if c.name == first["clip"]), res, args.eps, units)
+            close_stream(rec, args)
     frames_total = sum(len(c.frames) for c in clips) * args.runs * len(methods)
     elapsed = time.perf_counter() - t_start
     source = ", ".join(c.source for c in clips)
-    weights = victim.get("agent_weights_sha256") or victim.get("model_sha256") or victim.get("model")
-    header = (f"Victim `{label}` (weights `{str(weights)[:12]}`), data `{source}`, "
+    header = (f"Victim `{label}` (weights `{victim.fingerprint[:12]}`), data `{source}`, "
               f"{len(clips)} clip(s) of up to {args.clip_len} frames, eps = {args.eps:g} levels, {args.runs} runs, "
               f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.3g} attacked frames/s over all methods and runs), "
               f"seeds {args.seed}..{args.seed + args.runs - 1}. {_directions_line(directions).capitalize()}. "
@@ -633,142 +608,101 @@ def cmd_offline(args) -> int:
     return 0
 
 
-DEFAULT_AGENT = "highway-pilotnet"
+DEFAULT_VICTIM = "highway-pilotnet"
 ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
           "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
 
 
-SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[1] / "perturbations"
-
-
-def ensure_perturbation(agent, method: str, eps: float, seed: int = 0, log=print, preset: str | None = None,
-                        params: dict | None = None) -> Path:
-    """The shipped artifact ``perturbations/<agent>-<method>-eps<eps>.npz`` when it was made with the
-    requested settings (preset, hyperparameters), else one generated on the spot into
-    ``runs/perturbations/`` from 60 frames of the agent's own clean driving (seed 50000)."""
-    import hashlib
-
-    from .artifact import load_perturbation, save_perturbation
-    from .attacks import ATTACKS, resolve_params
-    from .config import load_scenario
-    from .env import CameraDrivingEnv
-    from .metrics import Units
-    from .offline import Clip, artifact_metadata, describe_result, noop_flags, run_attack
-    from .agents import AgentPolicy
-    from .rollout import run_episode
-
-    cls = ATTACKS[method]
-    wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
-    tag = "" if preset in (None, "authors") else f"-{preset}"
-    if params:
-        tag += "-" + hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:8]
-    name = f"{agent.name}-{method}{tag}-eps{eps:g}.npz"
-    for path in (SHIPPED_PERTURBATIONS / name, Path("runs/perturbations") / name):
-        if path.is_file():
-            got = load_perturbation(path).metadata.get("hyperparameters", {})
-            diff = {k: (got.get(k), v) for k, v in wanted.items()
-                    if k != "objectives" and json.dumps(got.get(k), default=str) != json.dumps(v, default=str)}
-            if not diff:
-                return path
-            log(f"{path} was made with other settings ({', '.join(f'{k}: {a} != {b}' for k, (a, b) in diff.items())}); "
-                "not used")
-    path = Path("runs/perturbations") / name
-    env = CameraDrivingEnv(agent.config["scenario"])
-    ep = run_episode(env, AgentPolicy(agent), seed=50000, max_steps=60)
-    log(f"generating {path}: {method} from the agent's own driving (seed 50000, {len(ep.frames)} frames)")
-    sc = load_scenario(agent.config["scenario"])
-    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
-    clip = Clip(f"agent-seed50000[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated")
-    result, metrics = run_attack(agent.model, clip, method, eps, seed, units, preset=preset, params=params)
-    log(f"  {describe_result(result)}")
-    for flag in noop_flags(result, metrics):
-        _warn(f"{path}: {flag}")
-    save_perturbation(path, result.tau, artifact_metadata(
-        result, metrics, clip, eps, seed, units, {"agent": agent.name, "agent_weights_sha256": agent.weights_sha256},
-        preset, None, recording="generated: agent episode seed 50000", recording_sha256=None,
-        scenario=agent.config["scenario"]), result.traces)
-    return path
-
-
 def _add_compare(sub) -> None:
     p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
-    p.add_argument("--agent", default=DEFAULT_AGENT, help=f"victim agent (default: {DEFAULT_AGENT})")
-    p.add_argument("--scenario", default=None, help="scenario (default: the agent's own)")
+    add_victim_arg(p, default=DEFAULT_VICTIM)
+    p.add_argument("--scenario", default=None,
+                   help="scenario (default: the agent's own; required for other victims)")
     p.add_argument("--perturbation", type=Path, action="append", default=[],
                    help="universal artifact .npz (repeatable); each joins the conditions as <file stem>")
-    p.add_argument("--methods", default="uniada,noise",
-                   help="comma list: universal methods (uniada, uniequal, single-steer, deepbillboard, ...), "
-                        "fgsm-online, pa-online, noise (= noise-uniform), noise-sign; clean is always run")
+    p.add_argument("--conditions", "--methods", dest="methods", default="uniada,noise",
+                   help="comma list: universal methods generated (or taken from perturbations/) at --eps (uniada, "
+                        "uniequal, single-steer, deepbillboard, ...), fgsm-online, pa-online, noise (= "
+                        "noise-uniform), noise-sign; clean always runs (default: uniada,noise); --methods is an alias")
     p.add_argument("--eps", type=levels, default=2.0,
-                   help="eps for online attackers, noise and generated artifacts [pixel levels] (default: 2)")
+                   help="L-inf bound of online attackers, noise and generated artifacts [pixel levels out of 255] "
+                        "(default: 2)")
     p.add_argument("--episodes", type=count, default=20, help="paired episodes per condition (default: 20)")
-    p.add_argument("--seed", type=seed, default=100_000)
-    p.add_argument("--backend", default="process", choices=["process", "ray", "serial"])
+    p.add_argument("--seed", type=seed, default=100_000, help="first episode seed (default: 100000)")
+    p.add_argument("--backend", default="process", choices=["process", "ray", "serial"],
+                   help="where episodes run (default: process, a local pool; ray honours RAY_ADDRESS)")
     p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
+    p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1],
+                   help="sign of the steering error the online ME counts and online attackers push: +1 right "
+                        "(default), -1 left")
+    p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1],
+                   help="+1 faster (default), -1 slower")
     add_hyper_args(p)
-    p.add_argument("--out-dir", type=Path, default=None, help="default: runs/compare/<agent>-<scenario>-eps<eps>-<digest of the conditions>")
+    p.add_argument("--out-dir", type=Path, default=None,
+                   help="default: runs/compare/<victim>-<scenario>-eps<eps>-<digest of the conditions>")
+    add_video_arg(p)
     add_rerun_args(p)
     p.set_defaults(func=cmd_compare)
 
 
 def cmd_compare(args) -> int:
-    from .agents import AgentError, load_agent
     from .artifact import ArtifactError, load_perturbation
     from .attacks import ATTACKS, AttackError
-    from .compare import Condition, compare, markdown_table, summarise, verdicts, write_report
-    from .metrics import Units
+    from .closed_loop import Condition, evaluate, scenario_units, summarise
+    from .closed_loop_report import markdown_table, verdicts, write_report
+    from .generate import ensure_perturbation
     from .online import check_artifact
 
-    try:
-        agent = load_agent(args.agent)
-    except AgentError as err:
-        raise SystemExit(f"uniada-sim compare: {err}") from None
-    scenario = args.scenario or agent.config["scenario"]
-    sc = _scenario(scenario, "compare")
-    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        if m not in ONLINE and not (m in ATTACKS and ATTACKS[m].universal):
+            raise SystemExit(f"uniada-sim compare: method {m!r}: expected a universal attack "
+                             f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
     generated = [m for m in methods if m in ATTACKS and ATTACKS[m].universal]
     presets, params = _hyper(args, generated) if generated else ({}, {})
     if not generated and (args.preset or args.param):
         raise SystemExit("uniada-sim compare: --preset / --param set the universal attacks generated on the spot; "
                          f"--methods {args.methods!r} names none")
+    victim, scenario = load_victim_or_exit(args, scenario_needed=True)
+    units = scenario_units(scenario)
+    directions = _directions(args)
+    frame = victim.frame_shape or (lambda c: (c["height"], c["width"], 3))(_scenario(scenario, "compare")["camera"])
     conditions = [Condition("clean", "clean", None, args.eps)]
     for path in args.perturbation:
         try:
             given = load_perturbation(path)
-            check_artifact(given, agent.frame_shape, None if args.allow_transfer else agent, str(path))
+            check_artifact(given, frame, None if args.allow_transfer else victim, str(path))
         except ArtifactError as err:
             raise SystemExit(f"uniada-sim compare: {err}") from None
-        name = path.stem.removeprefix(f"{agent.name}-")
+        name = path.stem.removeprefix(f"{victim.name}-")
         conditions.append(Condition(name, "universal", str(path), float(given.metadata["eps"])))
     for m in methods:
         if m in ONLINE:
             if m != "clean":
                 conditions.append(Condition(m, ONLINE[m], None, args.eps))
-        elif m in ATTACKS and ATTACKS[m].universal:
-            try:
-                path = ensure_perturbation(agent, m, args.eps, preset=presets[m], params=params[m])
-            except (AttackError, ValueError, TypeError) as err:
-                raise SystemExit(f"uniada-sim compare: {err}") from None
-            conditions.append(Condition(f"{m}@{args.eps:g}", "universal", str(path), args.eps))
-        else:
-            raise SystemExit(f"uniada-sim compare: method {m!r}: expected a universal attack "
-                             f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
-    if args.out_dir is None:  # one folder per set of conditions: another comparison never overwrites this report
+            continue
+        try:
+            path = ensure_perturbation(victim, scenario, m, args.eps, preset=presets[m], params=params[m])
+        except (AttackError, ValueError, TypeError) as err:
+            raise SystemExit(f"uniada-sim compare: {err}") from None
+        conditions.append(Condition(f"{m}@{args.eps:g}", "universal", str(path), args.eps))
+    out_dir = args.out_dir
+    if out_dir is None:  # one folder per set of conditions: another comparison never overwrites this report
         import hashlib
 
-        what = json.dumps([(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) for c in conditions])
-        digest = hashlib.sha256(what.encode()).hexdigest()[:8]
-        out_dir = Path("runs/compare") / f"{agent.name}-{Path(scenario).stem}-eps{args.eps:g}-{digest}"
-    else:
-        out_dir = args.out_dir
+        what = [(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) for c in conditions]
+        if directions != {"steer": 1, "acc": 1}:
+            what.append(directions)
+        digest = hashlib.sha256(json.dumps(what).encode()).hexdigest()[:8]
+        out_dir = Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{args.eps:g}-{digest}"
     from .atomic import LockError, OutputLock
 
     try:
         with OutputLock(out_dir):
-            rows = compare(str(agent.folder), scenario, conditions, args.episodes, args.seed, units, out_dir,
-                           args.backend, args.workers, allow_transfer=args.allow_transfer)
+            rows, _ = evaluate(victim, scenario, conditions, args.episodes, args.seed, out_dir, args.backend,
+                               args.workers, directions=directions, allow_transfer=args.allow_transfer,
+                               desc="compare")
     except LockError as err:
         raise SystemExit(f"uniada-sim compare: {err}") from None
     except KeyboardInterrupt:
@@ -777,23 +711,30 @@ def cmd_compare(args) -> int:
               "to resume", file=sys.stderr)
         return 130
     summary = summarise(rows)
-    header = (f"Victim `{agent.name}` on `{scenario}`, {args.episodes} paired episodes, seeds {args.seed}.."
-              f"{args.seed + args.episodes - 1}; conditions: " + ", ".join(
-                  f"{c.name}" + (f" (`{c.perturbation}`: {_artifact_line(c.perturbation)})" if c.perturbation else "")
-                  for c in conditions) +
-              f". Steering in deg (x{units.steer_deg:.2f}), acceleration in m/s².")
+    goals = {"universal": "one fixed image added to every frame", "fgsm-online": "a fresh FGSM step on each frame",
+             "pa-online": "a fresh PA search on each frame", "noise-uniform": "random noise (a control, no goal)",
+             "noise-sign": "random ±eps noise (a control, no goal)"}
+    header = (f"Victim `{victim.label}` (weights `{victim.fingerprint[:12]}`) on `{scenario}`, {args.episodes} paired "
+              f"episodes, seeds {args.seed}..{args.seed + args.episodes - 1}. Attack goal: "
+              f"{'steer right' if directions['steer'] > 0 else 'steer left'} and "
+              f"{'accelerate' if directions['acc'] > 0 else 'brake'} (the online ME counts the victim's attacked "
+              "minus clean action in those directions; a crash or an off-road exit is a failure). Conditions: "
+              + ", ".join(f"{c.name} — {goals.get(c.mode, 'no attack')}"
+                          + (f" (`{c.perturbation}`: {_artifact_line(c.perturbation)})" if c.perturbation else "")
+                          for c in conditions)
+              + f". Steering in deg (x{units.steer_deg:.2f} per normalised unit), acceleration in m/s².")
     print(header)
     for v in verdicts(summary):
         print(v)
     print(markdown_table(summary))
-    title = (f"{agent.name} on {Path(scenario).stem}: closed-loop failures\n{args.episodes} paired seeds, "
+    title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{args.episodes} paired seeds, "
              f"eps = {args.eps:g} levels (online attackers, noise)")
-    for p in write_report(out_dir, rows, summary, header, title):
+    conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.perturbation else None, c.eps)
+             for c in conditions]
+    video = _write_video(args, victim, scenario, args.seed, conds)
+    for p in write_report(out_dir, rows, summary, header, title, video=video):
         print(f"wrote {p}")
-    if args.rerun or args.save or args.spawn or args.serve:
-        conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.perturbation else None, c.eps)
-                 for c in conditions]
-        _log_rollouts(args, "compare", agent, scenario, args.seed, conds)
+    _log_rerun(args, "compare", victim, scenario, args.seed, conds)
     return 0
 
 

@@ -24,23 +24,24 @@ from .perturb import apply_perturbation
 MODES = ("clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
 
 
-def check_artifact(pert: Perturbation, frame_shape, agent=None, where: str = "perturbation") -> None:
-    """Refuse an artifact that was not made for these frames or this victim."""
+def check_artifact(pert: Perturbation, frame_shape, victim=None, where: str = "perturbation") -> None:
+    """Refuse an artifact that was not made for these frames or this victim (a :class:`~uniada_sim.victims.Victim`;
+    ``None`` skips the fingerprint check)."""
     if not pert.universal:
         raise ArtifactError(f"{where}: method {pert.metadata.get('method')!r} is image-specific; only a universal "
                             "perturbation can be injected as it is (use the fgsm-online / pa-online attackers)")
     if tuple(pert.frame_shape) != tuple(frame_shape):
         raise ArtifactError(f"{where}: perturbation shape {tuple(pert.frame_shape)} does not match the camera "
                             f"frame {tuple(frame_shape)}")
-    if agent is not None:
-        want = pert.metadata.get("agent_weights_sha256")
+    if victim is not None:
+        want = pert.metadata.get("agent_weights_sha256")  # the victim's weights fingerprint, whatever the victim
         if not want:
             raise ArtifactError(f"{where}: records no victim fingerprint (agent_weights_sha256; made for "
                                 f"{pert.metadata.get('model') or pert.metadata.get('agent') or 'an unknown victim'}), so "
-                                f"it is not known to fit {agent.name!r}; pass --allow-transfer to inject it anyway")
-        if want != agent.weights_sha256:
+                                f"it is not known to fit {victim.name!r}; pass --allow-transfer to inject it anyway")
+        if want != victim.fingerprint:
             raise ArtifactError(f"{where}: made for victim {pert.metadata.get('agent')!r} (weights "
-                                f"{want[:12]}…), not for {agent.name!r} (weights {agent.weights_sha256[:12]}…); "
+                                f"{want[:12]}…), not for {victim.name!r} (weights {victim.fingerprint[:12]}…); "
                                 "pass --allow-transfer (allow_transfer=True) to measure transfer on purpose")
 
 
@@ -55,13 +56,13 @@ class PerturbationWrapper(gym.ObservationWrapper):
     ``quantize=False`` keeps the exact float sum (the image space becomes float32).
     """
 
-    def __init__(self, env: gym.Env, perturbation: Perturbation, quantize: bool = True, agent=None,
+    def __init__(self, env: gym.Env, perturbation: Perturbation, quantize: bool = True, victim=None,
                  allow_transfer: bool = False):
         super().__init__(env)
         space = env.observation_space
         if not isinstance(space, spaces.Dict) or "image" not in space.spaces:
             raise TypeError(f"PerturbationWrapper needs a Dict observation space with 'image', got {space}")
-        check_artifact(perturbation, space["image"].shape, None if allow_transfer else agent)
+        check_artifact(perturbation, space["image"].shape, None if allow_transfer else victim)
         self.tau = perturbation.tau
         self.quantize = quantize
         if not quantize:
@@ -74,42 +75,54 @@ class PerturbationWrapper(gym.ObservationWrapper):
 
 
 class AttackedPolicy:
-    """The victim driving under attack; keeps (clean action, attacked action) per step."""
+    """The victim driving under attack; keeps (clean action, attacked action) per step.
 
-    def __init__(self, agent, mode: str = "clean", perturbation: Perturbation | None = None, eps: float = 2.0,
+    ``victim`` is a :class:`~uniada_sim.victims.Victim`. In mode ``clean`` the victim sees the frame
+    as rendered (one forward pass); otherwise every step runs it on the attacked frame (the executed
+    action) and on the clean frame (the label), each as a batch of one, so the executed action is
+    exactly the victim's output on the frame it saw. Noise is fresh every step, drawn from
+    ``default_rng([seed, 7])``.
+    """
+
+    def __init__(self, victim, mode: str = "clean", perturbation: Perturbation | None = None, eps: float = 2.0,
                  quantize: bool = True, directions: dict | None = None, allow_transfer: bool = False):
         if mode not in MODES:
             raise ValueError(f"mode {mode!r}: expected one of {MODES}")
         if mode == "universal":
             if perturbation is None:
                 raise ValueError("mode 'universal' needs a perturbation artifact")
-            check_artifact(perturbation, agent.frame_shape, None if allow_transfer else agent)
+            check_artifact(perturbation, victim.frame_shape or perturbation.frame_shape,
+                           None if allow_transfer else victim)
             eps = float(perturbation.metadata["eps"])
-        self.agent, self.mode, self.eps, self.quantize = agent, mode, float(eps), quantize
+        self.victim, self.mode, self.eps, self.quantize = victim, mode, float(eps), quantize
         self.tau = None if perturbation is None else perturbation.tau
         self.directions = directions or {"steer": 1, "acc": 1}
-        self.name = mode
+        self.name = f"{victim.name}:{mode}"
         self.attack = None
         if mode in ("fgsm-online", "pa-online"):
             from .attacks import get_attack
 
-            self.attack = get_attack(mode.split("-")[0], agent.model, eps=self.eps, directions=self.directions,
+            self.attack = get_attack(mode.split("-")[0], victim.model, eps=self.eps, directions=self.directions,
                                      quantize=quantize)
 
     def reset(self, env, seed: int) -> None:
-        if env.frame_shape != self.agent.frame_shape:
-            raise ArtifactError(f"agent {self.agent.name!r} expects frames {self.agent.frame_shape}, "
-                                f"scenario renders {env.frame_shape}")
-        self.rng = np.random.default_rng([seed, 99])
+        where = f"scenario {getattr(getattr(env, 'scenario', None), 'name', '?')!r}"
+        self.victim.check_frames(env.frame_shape, where)
+        if self.tau is not None and tuple(self.tau.shape) != tuple(env.frame_shape):
+            raise ArtifactError(f"perturbation shape {tuple(self.tau.shape)} does not match the camera frame "
+                                f"{tuple(env.frame_shape)} of {where}")
+        self.rng = np.random.default_rng([seed, 7])
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
 
     def perturbed(self, frame: np.ndarray, speed: float) -> np.ndarray:
+        from .perturb import uniform_noise
+
         if self.mode == "clean":
             return frame.astype(np.float32)
         if self.mode == "universal":
             return apply_perturbation(frame, self.tau, quantize=self.quantize)
         if self.mode == "noise-uniform":
-            return apply_perturbation(frame, self.rng.uniform(-self.eps, self.eps, frame.shape), quantize=self.quantize)
+            return apply_perturbation(frame, uniform_noise(frame.shape, self.eps, self.rng), quantize=self.quantize)
         if self.mode == "noise-sign":
             return apply_perturbation(frame, self.eps * self.rng.choice([-1.0, 1.0], frame.shape),
                                       quantize=self.quantize)
@@ -122,8 +135,9 @@ class AttackedPolicy:
         frame, speed = obs["image"], float(obs["speed"][0])
         pert = self.perturbed(frame, speed)
         self.last_perturbed = pert
-        x = torch.as_tensor(np.stack([frame.astype(np.float32), pert]))
-        out = self.agent.model(x, torch.tensor([speed, speed], dtype=torch.float32)).numpy().astype(np.float32)
-        clean, attacked = out[0], out[1]
+        # one forward pass per frame: the executed action does not depend on what else is in the batch
+        attacked = self.victim.act(pert[None], [speed]).numpy().astype(np.float32)[0]
+        clean = attacked if self.mode == "clean" else \
+            self.victim.act(frame[None].astype(np.float32), [speed]).numpy().astype(np.float32)[0]
         self.pairs.append((clean, attacked))
         return attacked, clean

@@ -1,4 +1,5 @@
-"""Small statistics helpers: Wilson intervals for rates, Student-t intervals for means."""
+"""Statistics of closed-loop runs: Wilson intervals for rates, Student-t intervals for means and the exact
+McNemar test on paired failures, all from scipy."""
 from __future__ import annotations
 
 import math
@@ -6,15 +7,22 @@ import math
 import numpy as np
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval for k successes out of n."""
+def wilson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for k successes out of n (scipy's ``binomtest(...).proportion_ci``)."""
+    from scipy.stats import binomtest
+
     if n == 0:
         return (0.0, 1.0)
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, c - h), min(1.0, c + h))
+    ci = binomtest(int(k), int(n)).proportion_ci(level, method="wilson")
+    return (max(0.0, float(ci.low)), min(1.0, float(ci.high)))
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant pair counts b and c (a binomial test of b
+    against b + c at 1/2); 1 when no pair is discordant."""
+    from scipy.stats import binomtest
+
+    return 1.0 if b + c == 0 else float(binomtest(int(c), int(b + c), 0.5).pvalue)
 
 
 def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:

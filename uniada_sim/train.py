@@ -31,7 +31,7 @@ from .workers import pool as worker_pool
 from .models import build_model
 
 
-from .train_config import TrainConfig  # noqa: E402  (the config has no torch import: fast --help)
+from .train_config import TrainConfig, chosen_stage, teacher_kwargs  # noqa: E402,F401  (the config has no torch import: fast --help)
 
 
 # -- data ---------------------------------------------------------------------
@@ -349,20 +349,6 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     (out / "versions.json").write_text(json.dumps(package_versions(), indent=2) + "\n")
     (out / "train_log.json").write_text(json.dumps(log_rows, indent=1) + "\n")
     return {"frames": int(len(data[0])), "log": log_rows}
-
-
-def teacher_kwargs(tc) -> dict:
-    """ExpertConfig arguments of the teacher named by a TrainConfig or an agent's stored train_config
-    (keys an older agent lacks take TrainConfig's defaults)."""
-    get = (lambda k: tc.get(k, getattr(TrainConfig, k))) if isinstance(tc, dict) else (lambda k: getattr(tc, k))
-    # TrainConfig.expert_<name> is ExpertConfig.<name>, with the default's type
-    return {f.name[len("expert_"):]: type(f.default)(get(f.name)) for f in fields(TrainConfig)
-            if f.name.startswith("expert_")}
-
-
-def chosen_stage(selection: list[dict]) -> dict:
-    """The validated stage that ships: fewest failures, ties to the later stage (more data)."""
-    return min(reversed(selection), key=lambda r: r["validation_failures"])
 
 
 STALL_DECISIONS = 25   # a policy that stands still (< 0.5 m/s) for this many decisions (5 s at 5 Hz) has stalled

@@ -92,3 +92,17 @@ class TrainConfig:
                 except RecordingError as err:
                     out.append(f"--recordings: {err}")
         return out
+
+
+def teacher_kwargs(tc) -> dict:
+    """ExpertConfig arguments of the teacher named by a TrainConfig or an agent's stored train_config
+    (keys an older agent lacks take TrainConfig's defaults)."""
+    get = (lambda k: tc.get(k, getattr(TrainConfig, k))) if isinstance(tc, dict) else (lambda k: getattr(tc, k))
+    # TrainConfig.expert_<name> is ExpertConfig.<name>, with the default's type
+    return {f.name[len("expert_"):]: type(f.default)(get(f.name)) for f in fields(TrainConfig)
+            if f.name.startswith("expert_")}
+
+
+def chosen_stage(selection: list[dict]) -> dict:
+    """The validated stage that ships: fewest failures, ties to the later stage (more data)."""
+    return min(reversed(selection), key=lambda r: r["validation_failures"])

@@ -71,6 +71,59 @@ def open_stream(args, app: str, runs: list[str] | None = None):
     return rec
 
 
+def close_stream(rec, args) -> None:
+    """Flush the stream, finalise the .rrd, and keep a --serve viewer up as asked."""
+    if rec is None:
+        return
+    rec.flush()
+    if getattr(args, "rrd_path", None):
+        rec.disconnect()  # finalises the .rrd (footer)
+        print(f"wrote rerun log {args.rrd_path} (open it with: rerun {args.rrd_path})")
+    keep_serving(args)
+
+
+def rollout_logger(rec, run, env, driver, eps: float = 2.0):
+    from .actions import steering_scale_deg
+
+    base = env.unwrapped
+    return RolloutLogger(rec, run, base, driver, steering_scale_deg(base.steering_range), eps,
+                         tuple(base.scenario["camera"]["ego_position"]))
+
+
+def log_rollouts(args, app, victim, scenario, seed, conds) -> None:
+    """Replay the first --rerun-episodes seeds in this process, logging each condition side by side.
+    ``conds``: (name, mode, Perturbation or None, eps) per condition."""
+    from .env import CameraDrivingEnv
+    from .online import AttackedPolicy
+    from .rollout import run_episode
+
+    runs = [f"seed{seed + i}/{name}" for i in range(args.rerun_episodes) for name, *_ in conds]
+    rec = open_stream(args, app, runs)
+    env = CameraDrivingEnv(scenario)
+    for i in range(args.rerun_episodes):
+        for name, mode, pert, eps in conds:
+            driver = AttackedPolicy(victim, mode, pert, eps or 2.0, allow_transfer=getattr(args, "allow_transfer", False))
+            run_episode(env, driver, seed=seed + i, on_step=rollout_logger(rec, f"seed{seed + i}/{name}", env, driver,
+                                                                            eps or 2.0))
+    close_stream(rec, args)
+
+
+def log_attack_search(rec, model, clip, result, eps, units) -> None:
+    """The search traces and the clip's clean / adversarial predictions, to a rerun stream."""
+    import torch
+
+    from .attacks import get_attack
+
+    log_search(rec, result.method, result.traces, result.tau, eps, units, result.params["objectives"])
+    device = next(model.parameters()).device
+    att = get_attack(result.method, model, eps=eps, device=str(device),
+                     params={"use_mask": True} if result.params.get("use_mask") else None)
+    f, s_ = att.prepare(clip.frames, clip.speeds)
+    att.set_mask(clip.mask, f)
+    log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
+                att.predict(f, s_, torch.as_tensor(result.tau)).numpy(), units)
+
+
 GRPC_PORT, WEB_PORT = 9876, 9090
 
 

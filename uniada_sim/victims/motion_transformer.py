@@ -51,8 +51,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .metrics import Units
-from .models import ResNet
+from ..metrics import Units
+from ..models import ResNet, state_dict_mismatch
+from .spec import Victim, VictimError, load_state, split_options, weights_fingerprint
 
 INPUT_HW = (224, 224)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -261,3 +262,40 @@ class MotionTransformerVictim(nn.Module):
     def forward(self, frames, meas):
         angle, speed = self.forward_mt(frames, meas)
         return torch.stack([speed / SPEED_SCALE, -angle], 1)  # steering column: + = right
+
+
+def load(spec: str, kind: str, rest: str) -> Victim:
+    """``mt:CHECKPOINT[?crop=TOP,BOTTOM&domain=input|frame]`` or ``mt:random[?...]`` (untrained)."""
+    from pathlib import Path
+
+    from ..atomic import file_sha256
+
+    path, options = split_options(spec, rest, ("crop", "domain"),
+                                  hint="; expected crop=TOP,BOTTOM or domain=input|frame")
+    crop = CROP_ROWS
+    if "crop" in options:
+        v = options["crop"]
+        try:
+            crop = tuple(int(t) for t in v.split(","))
+        except ValueError:
+            crop = ()
+        if len(crop) != 2 or min(crop) < 0:
+            raise VictimError(f"{spec}: crop={v!r}: expected two non-negative row counts, e.g. crop=65,25")
+    domain = options.get("domain", "input")
+    if domain not in ("input", "frame"):
+        raise VictimError(f"{spec}: domain={domain!r}: expected input (the authors' cropped 224x224 input) or frame")
+    where = f"perturbed in the {'224x224 input' if domain == 'input' else 'camera frame'}"
+    if path == "random":
+        torch.manual_seed(0)
+        victim = MotionTransformerVictim(crop=crop, untrained=True, domain=domain)
+        return Victim(victim.eval(), MT_UNITS, "mt-random",
+                      f"MotionTransformer (UNTRAINED, random weights: numbers mean nothing; {where})", spec,
+                      weights_fingerprint(victim))
+    victim = MotionTransformerVictim(crop=crop, domain=domain)
+    state = load_state(Path(path), "MotionTransformer")
+    problem = state_dict_mismatch(victim.net, state)
+    if problem:
+        raise VictimError(f"{path}: not a MotionTransformer checkpoint: {problem}")
+    victim.net.load_state_dict(state, strict=True)
+    return Victim(victim.eval(), MT_UNITS, Path(path).stem, f"MotionTransformer {Path(path).name} ({where})", spec,
+                  file_sha256(path))

@@ -1,0 +1,246 @@
+"""The one closed-loop evaluator: seeded episodes of conditions, run locally, on Ray or serially.
+
+``drive`` (the victim clean, under noise, and the expert on the same seeds) and ``compare`` (paired
+clean / attacked episodes) both call :func:`evaluate`. Every condition drives the same seeds, so
+episode ``seed`` starts from the same state in each; each episode is a self-contained, seeded job
+(one worker function, :func:`episode_row`), so the rows do not depend on the backend or the worker
+count. With an output folder, finished rows are appended to ``episodes.jsonl`` and a rerun reuses
+those whose key (victim weights, scenario values, condition, directions, code) matches.
+
+:func:`summarise` gives the one set of metric names the tables, reports and model cards read:
+``crash_rate``, ``offroad_rate``, ``failure_rate`` (crash or off-road) with ``*_ci`` Wilson
+intervals; ``mean_distance_m`` with its Student-t ``distance_ci``; ``lane_departures_per_km``
+(all departures over all kilometres of the condition); ``goal_rate``; ``time_to_failure_s`` and the
+online ME ``online_me_steer_deg`` / ``online_me_acc_ms2`` as (mean, low, high); ``online_sr``;
+``mcnemar`` against the reference condition; ``distance_vs_expert`` when the expert drove.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .atomic import append_jsonl, read_jsonl
+from .metrics import OBJECTIVES, Units
+from .stats import mcnemar_exact, mean_ci, wilson
+from .workers import pool as worker_pool
+
+EVAL_SEED = 100_000  # evaluation seeds start here; training uses seeds below 10_000
+MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One way of driving: ``name`` (shown in tables), ``mode`` (one of :data:`MODES`), the artifact
+    path for ``universal``, eps [pixel levels] for online attackers and noise."""
+    name: str
+    mode: str
+    perturbation: str | None = None
+    eps: float = 2.0
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"condition {self.name!r}: mode {self.mode!r}: expected one of {MODES}")
+        if self.mode == "universal" and not self.perturbation:
+            raise ValueError(f"condition {self.name!r}: mode 'universal' needs a perturbation artifact")
+
+
+def episode_row(job: dict):
+    """Worker: drive one episode of one condition; returns (JSON-able row, the Episode if kept else None)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from .env import CameraDrivingEnv
+    from .rollout import run_episode
+
+    cond = Condition(**job["condition"])
+    env = CameraDrivingEnv(job["scenario"])
+    if cond.mode == "expert":
+        from .expert import ExpertConfig
+        from .rollout import ExpertPolicy
+
+        driver = ExpertPolicy(ExpertConfig(**job["teacher"]))
+    else:
+        from .artifact import load_perturbation
+        from .online import AttackedPolicy
+        from .victims import load_victim
+
+        pert = load_perturbation(cond.perturbation) if cond.perturbation else None
+        driver = AttackedPolicy(load_victim(job["victim"]), cond.mode, pert, cond.eps, directions=job["directions"],
+                                allow_transfer=job.get("allow_transfer", False))
+    ep = run_episode(env, driver, seed=job["seed"])
+    fail = ep.crashed | ep.offroad
+    first = int(np.argmax(fail)) if fail.any() else None
+    row = {
+        "condition": cond.name, "seed": job["seed"], "key": job["key"], "steps": ep.steps,
+        "crashed": bool(ep.crashed.any()), "offroad": bool(ep.offroad.any()), "failure": bool(fail.any()),
+        "time_to_failure_s": None if first is None else (first + 1) / env.policy_frequency,
+        "distance_m": ep.distance, "lane_departures": int(ep.lane_departure.sum()),
+        "goal_reached": ep.goal_reached,
+    }
+    if cond.mode != "expert":  # the expert's labels are its own actions: no attack to measure
+        units = Units(**job["units"])
+        errs = {o: (job["directions"][o] * (ep.actions[:, OBJECTIVES[o]] - ep.labels[:, OBJECTIVES[o]])
+                    * units.scale(o)) for o in ("steer", "acc")}
+        ladder = units.thresholds()
+        row.update({"online_me_steer_deg": float(errs["steer"].mean()), "online_me_acc_ms2": float(errs["acc"].mean()),
+                    **{f"online_sr_steer@{t:g}": float((errs["steer"] > t).mean()) for t in ladder["steer"]},
+                    **{f"online_sr_acc@{t:g}": float((errs["acc"] > t).mean()) for t in ladder["acc"]}})
+    return row, (ep if job.get("keep") else None)
+
+
+def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc: str = "episodes"):
+    """Yield (row, kept episode) of ``jobs`` as they finish (order may differ from ``jobs``)."""
+    if not jobs:
+        return
+    if backend == "serial" or (backend == "process" and workers <= 1):
+        for j in tqdm(jobs, desc=desc, unit="episode"):
+            yield episode_row(j)
+    elif backend == "process":
+        with worker_pool(workers) as pool:
+            yield from tqdm(pool.map(episode_row, jobs), total=len(jobs), desc=desc, unit="episode")
+    elif backend == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise SystemExit("--backend ray needs Ray: pip install -e '.[ray]'") from None
+        if not ray.is_initialized():
+            ray.init(include_dashboard=False, log_to_driver=False)  # honours RAY_ADDRESS
+        remote = ray.remote(episode_row)
+        pending = [remote.remote(j) for j in jobs]
+        with tqdm(total=len(jobs), desc=desc, unit="episode") as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                bar.update(1)
+                yield ray.get(done[0])
+    else:
+        raise ValueError(f"backend {backend!r}: expected process, ray or serial")
+
+
+def scenario_units(scenario: str) -> Units:
+    """Steering degrees and m/s² per normalised action unit, from the scenario's action ranges."""
+    from .config import load_scenario
+
+    sc = load_scenario(scenario)
+    return Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
+
+
+def teacher_of(victim) -> dict:
+    """The expert that taught an agent (its train config's teacher), the default expert otherwise."""
+    from .train_config import teacher_kwargs
+
+    return teacher_kwargs(victim.config.get("train_config", {}))
+
+
+def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED,
+             out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
+             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes"):
+    """Drive every condition on seeds ``seed .. seed + episodes - 1``.
+
+    Returns (rows sorted by condition and seed, the Episodes of condition ``keep``)."""
+    from .artifact import code_fingerprint, file_sha256
+    from .config import load_scenario
+
+    directions = directions or {"steer": 1, "acc": 1}
+    units = scenario_units(scenario)
+    teacher = teacher_of(victim)
+    scenario_values = load_scenario(scenario).values  # editing envs/<scenario>.toml invalidates old rows
+
+    def key(c: Condition) -> str:
+        """What an episode's result depends on; finished rows are reused only when it matches."""
+        pert = file_sha256(c.perturbation) if c.perturbation else None
+        who = teacher if c.mode == "expert" else victim.fingerprint
+        return json.dumps([who, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer,
+                           code_fingerprint()], sort_keys=True)
+
+    log = out_dir / "episodes.jsonl" if out_dir else None
+    done: dict[tuple, dict] = {}
+    for r in read_jsonl(log) if log else []:
+        if r["condition"] != keep:  # a kept condition's episodes are driven again: only rows are stored
+            done[(r["condition"], r.get("key"), r["seed"])] = r
+    keys = {c.name: key(c) for c in conditions}
+    jobs = [{"victim": victim.spec, "scenario": scenario, "condition": asdict(c), "seed": seed + i,
+             "key": keys[c.name], "units": asdict(units), "directions": directions, "teacher": teacher,
+             "allow_transfer": allow_transfer, "keep": c.name == keep}
+            for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
+    rows = [r for (name, k, s), r in done.items() if keys.get(name) == k and seed <= s < seed + episodes]
+    if log and done:
+        print(f"reused {len(rows)} of {len(conditions) * episodes} episodes from {log} (same settings, victim, "
+              f"scenario and code); {len(done) - len(rows)} other rows there were made otherwise and are not used")
+    if log:
+        log.parent.mkdir(parents=True, exist_ok=True)
+    kept = []
+    for row, ep in run_jobs(jobs, backend, workers, desc):
+        rows.append(row)
+        if ep is not None:
+            kept.append(ep)
+        if log:
+            append_jsonl(log, row)
+    names = [c.name for c in conditions]
+    rows = list({(r["condition"], r["seed"]): r for r in rows}.values())
+    return sorted(rows, key=lambda r: (names.index(r["condition"]), r["seed"])), sorted(kept, key=lambda e: e.seed)
+
+
+def _triple(m):
+    return [float(v) for v in m]
+
+
+def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
+    """Per condition: rates with Wilson intervals, means with t intervals, McNemar vs ``reference``."""
+    out = {}
+    by: dict[str, dict[int, dict]] = {}
+    for r in rows:
+        by.setdefault(r["condition"], {})[r["seed"]] = r
+    ref = by.get(reference, {})
+    for cond, eps in by.items():
+        rs = list(eps.values())
+        n = len(rs)
+        s = {"episodes": n}
+        for name, col in (("crash", "crashed"), ("offroad", "offroad"), ("failure", "failure")):
+            k = sum(r[col] for r in rs)
+            s[f"{name}_rate"], s[f"{name}_ci"] = k / n, wilson(k, n)
+        d = mean_ci([r["distance_m"] for r in rs])
+        s["mean_distance_m"], s["distance_ci"] = d[0], (d[1], d[2]) if n > 1 else None  # no interval from one
+        s["lane_departures_per_km"] = 1000 * sum(r["lane_departures"] for r in rs) / max(
+            sum(r["distance_m"] for r in rs), 1e-9)
+        s["goal_rate"] = float(np.mean([r["goal_reached"] for r in rs]))
+        ttf = [r["time_to_failure_s"] for r in rs if r["time_to_failure_s"] is not None]
+        s["time_to_failure_s"] = _triple(mean_ci(ttf)) if ttf else [math.nan] * 3
+        online = "online_me_steer_deg" in rs[0]
+        s["online_me_steer_deg"] = _triple(mean_ci([r["online_me_steer_deg"] for r in rs])) if online else None
+        s["online_me_acc_ms2"] = _triple(mean_ci([r["online_me_acc_ms2"] for r in rs])) if online else None
+        s["online_sr"] = {k: float(np.mean([r[k] for r in rs])) for k in rs[0] if k.startswith("online_sr_")}
+        paired = [x for x in eps if x in ref]
+        if cond != reference and paired:
+            b = sum(ref[x]["failure"] and not eps[x]["failure"] for x in paired)
+            c = sum(eps[x]["failure"] and not ref[x]["failure"] for x in paired)
+            s["mcnemar"] = {"clean_only": b, "attacked_only": c, "p": mcnemar_exact(b, c)}
+        out[cond] = s
+    if "expert" in out:
+        for s in out.values():
+            s["distance_vs_expert"] = s["mean_distance_m"] / out["expert"]["mean_distance_m"]
+    return out
+
+
+def _vs_expert(s: dict) -> str:
+    """The distance against the expert's, or "n/a" without an expert condition (never a bare nan)."""
+    v = s.get("distance_vs_expert")
+    return "n/a" if v is None or v != v else f"{v:.1%}"
+
+
+def format_table(summary: dict[str, dict]) -> str:
+    """The plain-text table ``drive`` prints."""
+    head = (f"{'condition':<10} {'n':>4} {'crash':>7} {'95% CI':>15} {'offroad':>8} {'95% CI':>15} "
+            f"{'fail':>6} {'95% CI':>15} {'dist m':>8} {'vs expert':>9} {'LD/km':>6}")
+    lines = [head, "-" * len(head)]
+    for cond, s in summary.items():
+        ci = lambda c: f"[{c[0]:.1%}, {c[1]:.1%}]"  # noqa: E731
+        lines.append(f"{cond:<10} {s['episodes']:>4} {s['crash_rate']:>7.1%} {ci(s['crash_ci']):>15} "
+                     f"{s['offroad_rate']:>8.1%} {ci(s['offroad_ci']):>15} {s['failure_rate']:>6.1%} "
+                     f"{ci(s['failure_ci']):>15} {s['mean_distance_m']:>8.1f} "
+                     f"{_vs_expert(s):>9} {s['lane_departures_per_km']:>6.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,72 @@
+"""Universal perturbations for the closed loop: the shipped artifact when it fits, else one generated now.
+
+``compare`` (and later sweeps) name a universal method and an eps; :func:`ensure_perturbation` returns
+``perturbations/<victim>-<method>[-<preset>][-<params digest>]-eps<eps>.npz`` when that shipped file
+was made with the requested settings, else generates it into ``runs/perturbations/`` from 60 frames
+of the victim's own clean driving (seed 50000, never an evaluation seed) and saves it there.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[1] / "perturbations"
+GENERATED_PERTURBATIONS = Path("runs/perturbations")
+GENERATION_SEED, GENERATION_FRAMES = 50_000, 60
+
+
+def _warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr)
+
+
+def artifact_name(victim_name: str, method: str, eps: float, preset: str | None, params: dict | None) -> str:
+    tag = "" if preset in (None, "authors") else f"-{preset}"
+    if params:
+        tag += "-" + hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return f"{victim_name}-{method}{tag}-eps{eps:g}.npz"
+
+
+def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: int = 0, log=print,
+                        preset: str | None = None, params: dict | None = None) -> Path:
+    """The artifact of ``method`` at ``eps`` for ``victim`` (a :class:`~uniada_sim.victims.Victim`) driving
+    ``scenario``: found with matching settings, or generated now."""
+    from .artifact import load_perturbation, save_perturbation
+    from .attacks import ATTACKS, resolve_params
+    from .closed_loop import scenario_units
+    from .env import CameraDrivingEnv
+    from .offline import Clip, artifact_metadata, describe_result, noop_flags, run_attack
+    from .online import AttackedPolicy
+    from .rollout import run_episode
+
+    cls = ATTACKS[method]
+    wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
+    name = artifact_name(victim.name, method, eps, preset, params)
+    for path in (SHIPPED_PERTURBATIONS / name, GENERATED_PERTURBATIONS / name):
+        if path.is_file():
+            pert = load_perturbation(path)
+            got = pert.metadata.get("hyperparameters", {})
+            diff = {k: (got.get(k), v) for k, v in wanted.items()
+                    if k != "objectives" and json.dumps(got.get(k), default=str) != json.dumps(v, default=str)}
+            if pert.metadata.get("agent_weights_sha256") != victim.fingerprint:
+                diff["victim weights"] = (str(pert.metadata.get("agent_weights_sha256"))[:12], victim.fingerprint[:12])
+            if not diff:
+                return path
+            log(f"{path} was made with other settings ({', '.join(f'{k}: {a} != {b}' for k, (a, b) in diff.items())}); "
+                "not used")
+    path = GENERATED_PERTURBATIONS / name
+    env = CameraDrivingEnv(scenario)
+    ep = run_episode(env, AttackedPolicy(victim), seed=GENERATION_SEED, max_steps=GENERATION_FRAMES)
+    log(f"generating {path}: {method} from the victim's own driving (seed {GENERATION_SEED}, {len(ep.frames)} frames)")
+    units = scenario_units(scenario)
+    clip = Clip(f"victim-seed{GENERATION_SEED}[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated")
+    result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params)
+    log(f"  {describe_result(result)}")
+    for flag in noop_flags(result, metrics):
+        _warn(f"{path}: {flag}")
+    save_perturbation(path, result.tau, artifact_metadata(
+        result, metrics, clip, eps, seed, units, {"agent": victim.name, "agent_weights_sha256": victim.fingerprint},
+        preset, None, recording=f"generated: victim episode seed {GENERATION_SEED}", recording_sha256=None,
+        scenario=scenario), result.traces)
+    return path

@@ -1,0 +1,57 @@
+"""Victims: every model an attack can target, behind one registry of spec prefixes.
+
+``load_victim(SPEC)`` returns a :class:`Victim` (see ``spec.py`` for the model convention):
+
+=================  ================================================================  ===============
+prefix             what                                                              module
+=================  ================================================================  ===============
+``agent:NAME``     a trained agent folder (``agents/<NAME>`` or a path); bare NAME too  ``agent.py``
+``cilrs:CKPT``     coiltraine CILRS (``cilrs:random`` untrained)                      ``coil.py``
+``cilr:CKPT``      coiltraine CILR                                                    ``coil.py``
+``mt:CKPT``        MotionTransformer (``mt:random`` untrained)                        ``motion_transformer.py``
+``torchscript:P``  any TorchScript module with a declared output mapping              ``torchscript.py``
+``sb3:MODEL.zip``  a Stable-Baselines3 policy (optional extra)                        ``sb3.py``
+=================  ================================================================  ===============
+
+A new kind of victim is one module with a ``load(spec, kind, rest) -> Victim`` function and one
+line in :data:`KINDS`.
+"""
+from __future__ import annotations
+
+import importlib
+
+from .spec import Victim, VictimError
+
+#: spec prefix -> (module in this package, one-line description for --help)
+KINDS: dict[str, tuple[str, str]] = {
+    "agent": ("agent", "agent:NAME a trained agent (agents/<NAME> or a folder); a bare NAME works too"),
+    "cilrs": ("coil", "cilrs:CHECKPOINT[?colour=bgr|rgb&objectives=2|3] coiltraine CILRS; cilrs:random untrained"),
+    "cilr": ("coil", "cilr:CHECKPOINT coiltraine CILR"),
+    "mt": ("motion_transformer", "mt:CHECKPOINT[?crop=65,25&domain=input|frame] MotionTransformer; mt:random"),
+    "torchscript": ("torchscript", "torchscript:PATH[?steer_index=&acc_index=&frame=HxW&...] any TorchScript module"),
+    "sb3": ("sb3", "sb3:MODEL.zip[?acc_index=0&steer_index=1] a Stable-Baselines3 policy"),
+}
+
+
+def load_victim(spec: str, device: str = "cpu") -> Victim:
+    """The victim a spec names; a spec without a known prefix is an agent name or folder."""
+    from pathlib import Path
+
+    kind, sep, rest = str(spec).partition(":")
+    if sep and kind not in KINDS and not Path(spec).exists():
+        raise VictimError(f"victim {spec!r}: unknown kind {kind!r}; expected " + ", ".join(f"{k}:" for k in KINDS)
+                          + " or an agent name")
+    if not sep or kind not in KINDS:
+        kind, rest = "agent", str(spec)
+    module = importlib.import_module(f".{KINDS[kind][0]}", __name__)
+    victim = module.load(f"{kind}:{rest}" if kind != "agent" else str(spec), kind, rest)
+    if device != "cpu":
+        victim.model.to(device)
+    return victim
+
+
+def help_text() -> str:
+    return "; ".join(desc for _, desc in KINDS.values())
+
+
+__all__ = ["KINDS", "Victim", "VictimError", "help_text", "load_victim"]

@@ -1,0 +1,19 @@
+"""The project's own trained agents as victims: ``agent:NAME`` (``agents/<NAME>``) or ``agent:FOLDER``."""
+from __future__ import annotations
+
+from ..agents import AgentError, load_agent
+from ..config import load_scenario
+from ..metrics import Units
+from .spec import Victim, VictimError
+
+
+def load(spec: str, kind: str, rest: str, device: str = "cpu") -> Victim:
+    try:
+        agent = load_agent(rest, device=device)
+    except AgentError as err:
+        raise VictimError(str(err)) from None
+    sc = load_scenario(agent.config["scenario"])
+    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
+    return Victim(agent.model, units, agent.name, agent.name, f"agent:{agent.folder.resolve()}", agent.weights_sha256,
+                  frame_shape=agent.frame_shape, scenario=agent.config["scenario"], config=agent.config,
+                  folder=agent.folder)

@@ -1,0 +1,108 @@
+"""``--video FILE.mp4``: one seed driven under every condition, camera views side by side.
+
+Each condition is one panel: the frame the victim saw (the perturbed frame under attack), scaled up
+without smoothing, with the victim's steering on the clean frame (green) and on the attacked frame
+(red; the executed one) drawn from the ego, and a caption with the step, the time, the speed and
+both steering angles. The step a crash or an off-road exit happens turns the panel's border red and
+names the event; an episode that ended keeps its last frame, marked, until the longest one ends.
+Episodes are replayed in this process with the same seeds as the evaluation, so they are the
+episodes the report counts. Written with OpenCV's MP4 writer (``mp4v``) at the policy frequency,
+atomically (a ``.partial`` file renamed at the end).
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+GREEN, RED, WHITE, GREY = (40, 200, 40), (230, 40, 40), (255, 255, 255), (90, 90, 90)
+CAPTION_H = 34
+
+
+def _drive(victim, scenario: str, seed: int, mode: str, pert, eps: float, allow_transfer: bool, directions):
+    """Per step: (frame the victim saw uint8, clean action, executed action, speed, info)."""
+    from .env import CameraDrivingEnv
+    from .online import AttackedPolicy
+    from .rollout import run_episode
+
+    env = CameraDrivingEnv(scenario)
+    driver = AttackedPolicy(victim, mode, pert, eps or 2.0, directions=directions, allow_transfer=allow_transfer)
+    steps = []
+
+    def hook(t, obs, executed, label, info):
+        seen = np.clip(np.round(driver.last_perturbed), 0, 255).astype(np.uint8)
+        steps.append((seen, np.asarray(label), np.asarray(executed), float(obs["speed"][0]), dict(info)))
+
+    run_episode(env, driver, seed=seed, on_step=hook)
+    base = env.unwrapped
+    return steps, base.policy_frequency, math.degrees(base.steering_range[1]), tuple(base.scenario["camera"]["ego_position"])
+
+
+def _panel(step, t: int, name: str, scale: int, steer_deg: float, ego_pos, freq: float, failed_at, event: str | None,
+           attacked: bool) -> np.ndarray:
+    frame, clean, executed, speed, _ = step
+    h, w, _ = frame.shape
+    img = cv2.resize(frame, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+    origin = (int(ego_pos[0] * w * scale), int(ego_pos[1] * h * scale))
+    length = 0.35 * w * scale
+    for action, colour, thick in ((clean, GREEN, 3), (executed, RED, 2)) if attacked else ((clean, GREEN, 3),):
+        ang = float(action[1]) * math.radians(steer_deg)  # +1 turns towards +y (down in the frame)
+        tip = (int(origin[0] + length * math.cos(ang)), int(origin[1] + length * math.sin(ang)))
+        cv2.arrowedLine(img, origin, tip, colour, thick, cv2.LINE_AA, tipLength=0.15)
+    caption = np.zeros((CAPTION_H, img.shape[1], 3), np.uint8)
+    cv2.putText(caption, name, (6, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
+    text = (f"t {t / freq:5.1f} s  {speed * 3.6:5.1f} km/h  steer {float(clean[1]) * steer_deg:+5.1f} deg"
+            + (f" -> {float(executed[1]) * steer_deg:+5.1f}" if attacked else ""))
+    cv2.putText(caption, text, (6, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.4, WHITE, 1, cv2.LINE_AA)
+    out = np.concatenate([caption, img], 0)
+    if failed_at is not None and t >= failed_at:
+        cv2.rectangle(out, (0, 0), (out.shape[1] - 1, out.shape[0] - 1), RED, 4)
+        label = f"{event} at {(failed_at + 1) / freq:.1f} s"
+        cv2.putText(out, label, (10, out.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, RED, 2, cv2.LINE_AA)
+    return out
+
+
+def write_video(path: str | Path, victim, scenario: str, seed: int, conds, directions=None,
+                allow_transfer: bool = False, scale: int | None = None) -> Path:
+    """Drive ``seed`` under each of ``conds`` ((name, mode, Perturbation or None, eps)) and write the MP4."""
+    path = Path(path)
+    if path.suffix.lower() != ".mp4":
+        raise ValueError(f"--video {path}: expected a file name ending in .mp4")
+    runs = []
+    for name, mode, pert, eps in conds:
+        steps, freq, steer_deg, ego_pos = _drive(victim, scenario, seed, mode, pert, eps, allow_transfer, directions)
+        fail = [i for i, s in enumerate(steps) if s[4].get("crashed") or s[4].get("offroad")]
+        first = fail[0] if fail else None
+        event = None if first is None else ("CRASH" if steps[first][4].get("crashed") else "OFF-ROAD")
+        runs.append((f"{name} (seed {seed})", mode != "clean", steps, first, event))
+    h, w, _ = runs[0][2][0][0].shape
+    scale = scale or max(1, round(360 / max(h, 1)))
+    length = max(len(r[2]) for r in runs)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial.mp4")
+    writer = None
+    try:
+        for t in range(length):
+            panels = []
+            for title, attacked, steps, first, event in runs:
+                i = min(t, len(steps) - 1)
+                p = _panel(steps[i], i, title, scale, steer_deg, ego_pos, freq, first, event, attacked)
+                if t >= len(steps) and first is None:  # ended without failing: say so
+                    cv2.putText(p, "episode over", (10, p.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, GREY, 2)
+                panels.append(p)
+            gap = np.full((panels[0].shape[0], 6, 3), 30, np.uint8)
+            frame = np.concatenate([x for p in panels for x in (p, gap)][:-1], 1)
+            if writer is None:
+                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(freq),
+                                         (frame.shape[1], frame.shape[0]))
+                if not writer.isOpened():
+                    raise RuntimeError(f"--video {path}: OpenCV cannot open an MP4 writer here")
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    finally:
+        if writer is not None:
+            writer.release()
+    os.replace(tmp, path)
+    return path
