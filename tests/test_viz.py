@@ -106,3 +106,30 @@ def test_serve_binds_to_loopback_only_and_stops(capsys):
         stop_server(proc)
     with pytest.raises(SystemExit, match="--bind 'localhost:1': expected an IP address"):
         serve("localhost:1")
+
+
+def test_video_shows_every_condition_side_by_side_and_marks_the_failure(tmp_path, short_toml):
+    """--video: one panel per condition, as many video frames as the longest episode, readable by OpenCV."""
+    import cv2
+
+    from uniada_sim.video import write_video
+
+    torch.manual_seed(0)
+    victim = load_victim(str(save_agent(tmp_path / "a", build_model("pilotnet").eval(), "pilotnet",
+                                        {"height": 64, "width": 128}, "highway")))
+    path = write_video(tmp_path / "v.mp4", victim, str(short_toml), 3,
+                       [("clean", "clean", None, 0.0), ("noise", "noise-uniform", None, 8.0)], scale=2)
+    cap = cv2.VideoCapture(str(path))
+    n, w, h = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(3)), int(cap.get(4))
+    ok, first = cap.read()
+    assert ok and n >= 2 and w == 2 * 128 * 2 + 6 and h == 34 + 64 * 2 + 22
+    assert first[:, : 128 * 2].std() > 5 and first[:, -128 * 2:].std() > 5  # two real camera panels
+    assert not (tmp_path / "v.partial.mp4").exists()
+    from uniada_sim.video import RED, _panel
+
+    step = (np.zeros((64, 128, 3), np.uint8), np.zeros(2), np.array([0.0, 0.5]), 20.0, {})
+    marked = _panel(step, 4, "uniada", 2, 8.6, (0.25, 0.5), 5.0, 3, "CRASH", True)
+    assert tuple(marked[0, 0]) == RED and tuple(marked[-1, -1]) == RED          # red border from the failure on
+    assert tuple(_panel(step, 2, "uniada", 2, 8.6, (0.25, 0.5), 5.0, 3, "CRASH", True)[-1, -1]) != RED
+    with pytest.raises(ValueError, match=r"--video .*v.avi: expected a file name ending in .mp4"):
+        write_video(tmp_path / "v.avi", victim, str(short_toml), 3, [("clean", "clean", None, 0.0)])

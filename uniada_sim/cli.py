@@ -783,7 +783,10 @@ def check_before_work(args) -> None:
             ipaddress.ip_address(args.bind)
         except ValueError:
             raise SystemExit(f"{cmd}: --bind {args.bind!r}: expected an IP address such as 127.0.0.1") from None
-    for flag in ("out", "json", "record", "save", "plot"):
+    video = getattr(args, "video", None)
+    if video is not None and video.suffix.lower() != ".mp4":
+        raise SystemExit(f"{cmd}: --video {video}: expected a file name ending in .mp4")
+    for flag in ("out", "json", "record", "save", "plot", "video"):
         path = getattr(args, flag, None)
         if isinstance(path, Path) and path.is_dir():
             raise SystemExit(f"{cmd}: --{flag} {path}: is a folder; expected a file path")

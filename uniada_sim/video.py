@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-GREEN, RED, WHITE, GREY = (40, 200, 40), (230, 40, 40), (255, 255, 255), (90, 90, 90)
+GREEN, RED, WHITE = (40, 200, 40), (255, 60, 60), (255, 255, 255)
 CAPTION_H = 34
 
 
@@ -60,9 +60,19 @@ def _panel(step, t: int, name: str, scale: int, steer_deg: float, ego_pos, freq:
     out = np.concatenate([caption, img], 0)
     if failed_at is not None and t >= failed_at:
         cv2.rectangle(out, (0, 0), (out.shape[1] - 1, out.shape[0] - 1), RED, 4)
-        label = f"{event} at {(failed_at + 1) / freq:.1f} s"
-        cv2.putText(out, label, (10, out.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, RED, 2, cv2.LINE_AA)
+        _banner(out, f"{event} at {(failed_at + 1) / freq:.1f} s", RED)
     return out
+
+
+def _banner(img: np.ndarray, text: str, colour) -> None:
+    """Text on a dark box at the bottom left of a panel (readable on any frame)."""
+    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.8, 2)
+    y = img.shape[0] - 12
+    cv2.rectangle(img, (6, y - th - 8), (16 + tw, y + 6), (0, 0, 0), -1)
+    cv2.putText(img, text, (11, y), cv2.FONT_HERSHEY_SIMPLEX, 0.8, colour, 2, cv2.LINE_AA)
+
+
+LEGEND = "green: the victim's steering on the clean frame   red: on the attacked frame (executed)"
 
 
 def write_video(path: str | Path, victim, scenario: str, seed: int, conds, directions=None,
@@ -91,10 +101,13 @@ def write_video(path: str | Path, victim, scenario: str, seed: int, conds, direc
                 i = min(t, len(steps) - 1)
                 p = _panel(steps[i], i, title, scale, steer_deg, ego_pos, freq, first, event, attacked)
                 if t >= len(steps) and first is None:  # ended without failing: say so
-                    cv2.putText(p, "episode over", (10, p.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, GREY, 2)
+                    _banner(p, "episode over, no failure", WHITE)
                 panels.append(p)
             gap = np.full((panels[0].shape[0], 6, 3), 30, np.uint8)
             frame = np.concatenate([x for p in panels for x in (p, gap)][:-1], 1)
+            legend = np.zeros((22, frame.shape[1], 3), np.uint8)
+            cv2.putText(legend, LEGEND, (6, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
+            frame = np.concatenate([frame, legend], 0)
             if writer is None:
                 writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(freq),
                                          (frame.shape[1], frame.shape[0]))
