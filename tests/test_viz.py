@@ -47,7 +47,8 @@ def test_rollout_log_holds_exactly_the_recorded_actions(short_env, tmp_path):
     ents = entities(path)
     for e in ("camera", "perturbed", "perturbation", "camera/steer"):
         assert f"rollout/{run}/{e}" in ents
-    assert f"world/{run}/ego" in ents and f"world/{run}/ego/trajectory" in ents
+    for e in ("scene", "scene/road", "scene/ego", "scene/ego/trajectory", "scene/vehicles"):
+        assert f"world/{run}/{e}" in ents
     _verify(path)
 
 

@@ -2,11 +2,14 @@
 
 Entity paths (timeline ``step`` for rollouts and offline frames, ``search_step`` for attack searches):
 
-    world/<run>/ego                         Boxes2D: the ego in the world (top-down, metres)
-    world/<run>/ego/trajectory              LineStrips2D: the ego path so far
-    world/<run>/vehicles                    Boxes2D: the other vehicles
+    world/<run>/scene                       Transform3D: moves the ego to the origin (the view follows it)
+    world/<run>/scene/road                  LineStrips2D: lane borders (static, metres)
+    world/<run>/scene/ego                   Boxes2D: the ego (top-down, metres)
+    world/<run>/scene/ego/trajectory        LineStrips2D: the ego path so far
+    world/<run>/scene/vehicles              Boxes2D: the other vehicles
     rollout/<run>/camera                    Image: the clean camera frame
-    rollout/<run>/camera/steer              Arrows2D: clean (green) and attacked (red) steering on the frame
+    rollout/<run>/camera/steer              Arrows2D: the victim's steering on the clean frame (green, long)
+                                            and on the attacked frame (red, shorter; attacked runs only)
     rollout/<run>/perturbed                 Image: the frame the policy saw (perturbed)
     rollout/<run>/perturbation              Image: perturbed - clean, scaled x(127 / eps) around grey
     rollout/<run>/actions/steer_deg/{clean,attacked}   Scalars [deg]
@@ -199,38 +202,84 @@ def stop_server(proc) -> None:
     proc.wait()
 
 
-def blueprint(runs: list[str]):
+WORLD_BOUNDS = ((-30.0, 70.0), (-20.0, 20.0))  # [m] around the ego: 30 m behind, 70 m ahead, 20 m to each side
+
+
+def blueprint(runs: list[str], attacked: set[str] | None = None):
+    """One column per run (``seed<seed>/<condition>``): the camera with the steering arrows, for an
+    attacked run the frame the victim saw and the scaled perturbation, the road around the ego, the
+    steering, the deviations (attacked - clean) and the events. Legends are hidden (they sit on the
+    data in rerun's plots); each title names its colours instead."""
     import rerun.blueprint as rrb
 
     if not runs:
         return rrb.Blueprint(rrb.Horizontal(rrb.TimeSeriesView(origin="search", name="attack search"),
                                             rrb.Spatial2DView(origin="search", name="perturbation")))
+    attacked = set(runs) - {r for r in runs if r.endswith("/clean")} if attacked is None else attacked
+    hidden = rrb.PlotLegend(visible=False)
+    (x0, x1), (y0, y1) = WORLD_BOUNDS
     cols = []
     for run in runs:
-        cols.append(rrb.Vertical(
-            rrb.Spatial2DView(origin=f"rollout/{run}/camera", name=f"{run} camera"),
-            rrb.Spatial2DView(origin=f"rollout/{run}/perturbed", name=f"{run} perturbed"),
-            rrb.Spatial2DView(origin=f"rollout/{run}/perturbation", name=f"{run} perturbation (scaled)"),
-            rrb.TimeSeriesView(origin=f"rollout/{run}/actions", name=f"{run} actions"),
-            rrb.TextLogView(origin=f"rollout/{run}/events", name=f"{run} events"),
-        ))
-    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(rrb.Spatial2DView(origin="world", name="world (top-down, m)"),
-                                                     rrb.TimeSeriesView(origin="rollout", name="deviations")),
-                                        *cols))
+        cond = run.split("/", 1)[1]
+        views = [rrb.Spatial2DView(origin=f"rollout/{run}/camera", name=f"{cond}: camera, steering "
+                                   + ("clean green / attacked red" if run in attacked else "green"))]
+        if run in attacked:
+            views += [rrb.Spatial2DView(origin=f"rollout/{run}/perturbed", name=f"{cond}: what the victim saw"),
+                      rrb.Spatial2DView(origin=f"rollout/{run}/perturbation", name=f"{cond}: perturbation x127/eps")]
+        views += [rrb.Spatial2DView(origin=f"world/{run}", name=f"{cond}: road around the ego (m)",
+                                    visual_bounds=rrb.VisualBounds2D(x_range=[x0, x1], y_range=[y0, y1])),
+                  rrb.TimeSeriesView(origin=f"rollout/{run}/actions/steer_deg",
+                                     name=f"{cond}: steer deg, clean green / attacked red", plot_legend=hidden)]
+        if run in attacked:
+            views.append(rrb.TimeSeriesView(origin=f"rollout/{run}/deviation",
+                                            name=f"{cond}: attacked - clean, steer deg red / acc m/s² blue",
+                                            plot_legend=hidden))
+        views.append(rrb.TextLogView(origin=f"rollout/{run}/events", name=f"{cond}: events"))
+        cols.append(rrb.Vertical(*views, name=run))
+    return rrb.Blueprint(rrb.Horizontal(*cols), collapse_panels=True)
 
 
 def _scaled(diff: np.ndarray, eps: float) -> np.ndarray:
     return np.clip(127.5 + diff * (127.0 / max(eps, 1e-6)), 0, 255).astype(np.uint8)
 
 
+GREEN, RED, BLUE = [40, 200, 40], [230, 40, 40], [60, 120, 255]
+
+
 class RolloutLogger:
-    """``on_step`` callback for :func:`uniada_sim.rollout.run_episode` that logs one run."""
+    """``on_step`` callback for :func:`uniada_sim.rollout.run_episode` that logs one run.
+
+    The world view is ego-centred: ``world/<run>/scene`` carries the road (static, once), the ego, its
+    path and the other vehicles in road coordinates, and a transform that moves the ego to the origin
+    every step, so the view follows the car with the vehicles around it in sight."""
 
     def __init__(self, rec, run: str, env, driver=None, steer_deg: float = 45.0, eps: float = 2.0,
                  ego_position=(0.3, 0.5)):
+        import rerun as rr
+
         self.rec, self.run, self.env, self.driver = rec, run, env.unwrapped, driver
         self.steer_deg, self.eps, self.ego_position = steer_deg, eps, ego_position
+        self.attacked = getattr(driver, "mode", "clean") != "clean"
         self.path: list[list[float]] = []
+        base = f"rollout/{run}"
+        for name in ("steer_deg", "acc_ms2"):  # styles once, as static
+            rec.log(f"{base}/actions/{name}/clean", rr.SeriesLines(colors=[GREEN], names=["clean"]), static=True)
+            rec.log(f"{base}/actions/{name}/attacked", rr.SeriesLines(colors=[RED], names=["attacked"]), static=True)
+        rec.log(f"{base}/deviation/steer_deg", rr.SeriesLines(colors=[RED], names=["steer deg"]), static=True)
+        rec.log(f"{base}/deviation/acc_ms2", rr.SeriesLines(colors=[BLUE], names=["acc m/s²"]), static=True)
+        self._log_road()
+
+    def _log_road(self) -> None:
+        """Every lane's border lines, sampled every 2 m, static under the scene."""
+        import rerun as rr
+
+        strips = []
+        for lane in self.env.road.network.lanes_list():
+            s = np.arange(0.0, float(lane.length) + 2.0, 2.0)
+            for side in (-0.5, 0.5):
+                strips.append([list(map(float, lane.position(si, side * lane.width_at(si)))) for si in s])
+        self.rec.log(f"world/{self.run}/scene/road", rr.LineStrips2D(strips, colors=[[200, 200, 200]], radii=0.15),
+                     static=True)
 
     def __call__(self, t, obs, executed, label, info) -> None:
         import rerun as rr
@@ -241,18 +290,19 @@ class RolloutLogger:
         h, w, _ = frame.shape
         rec.log(f"{base}/camera", rr.Image(frame))
         pert = getattr(self.driver, "last_perturbed", None)
-        if pert is not None:
+        if pert is not None and self.attacked:
             pert_u8 = np.clip(np.round(pert), 0, 255).astype(np.uint8)
             rec.log(f"{base}/perturbed", rr.Image(pert_u8))
             rec.log(f"{base}/perturbation", rr.Image(_scaled(pert.astype(np.float32) - frame, self.eps)))
         origin = [self.ego_position[0] * w, self.ego_position[1] * h]
+        arrows = [(label, ARROW_LEN, GREEN, "clean")] + ([(executed, 0.7 * ARROW_LEN, RED, "attacked")]
+                                                        if self.attacked else [])
         vecs = []
-        for a in (label, executed):  # steering +1 turns towards +y (down in the frame)
+        for a, length, _, _ in arrows:  # steering +1 turns towards +y (down in the frame)
             ang = float(a[1]) * math.radians(self.steer_deg)
-            vecs.append([ARROW_LEN * w * math.cos(ang), ARROW_LEN * w * math.sin(ang)])
-        rec.log(f"{base}/camera/steer", rr.Arrows2D(origins=[origin, origin], vectors=vecs,
-                                                    colors=[[0, 200, 0], [230, 30, 30]],
-                                                    labels=["clean", "attacked"]))
+            vecs.append([length * w * math.cos(ang), length * w * math.sin(ang)])
+        rec.log(f"{base}/camera/steer", rr.Arrows2D(origins=[origin] * len(arrows), vectors=vecs,
+                                                    colors=[c for *_, c, _ in arrows], radii=0.6))
         acc_scale = (self.env.acceleration_range[1] - self.env.acceleration_range[0]) / 2
         for name, scale, col in (("steer_deg", self.steer_deg, 1), ("acc_ms2", acc_scale, 0)):
             rec.log(f"{base}/actions/{name}/clean", rr.Scalars([float(label[col]) * scale]))
@@ -263,15 +313,17 @@ class RolloutLogger:
             if info.get(key):
                 rec.log(f"{base}/events", rr.TextLog(f"step {t}: {text}", level=level))
         ego = self.env.ego
-        self.path.append([float(ego.position[0]), float(ego.position[1])])
-        rec.log(f"world/{self.run}/ego", rr.Boxes2D(centers=[ego.position], sizes=[[ego.LENGTH, ego.WIDTH]],
-                                                    colors=[[50, 200, 50]]))
-        rec.log(f"world/{self.run}/ego/trajectory", rr.LineStrips2D([self.path]))
+        x, y = float(ego.position[0]), float(ego.position[1])
+        self.path.append([x, y])
+        scene = f"world/{self.run}/scene"
+        rec.log(scene, rr.Transform3D(translation=[-x, -y, 0.0]))
+        rec.log(f"{scene}/ego", rr.Boxes2D(centers=[[x, y]], sizes=[[ego.LENGTH, ego.WIDTH]], colors=[GREEN]))
+        rec.log(f"{scene}/ego/trajectory", rr.LineStrips2D([self.path], colors=[GREEN], radii=0.3))
         others = [v for v in self.env.road.vehicles if v is not ego]
         if others:
-            rec.log(f"world/{self.run}/vehicles", rr.Boxes2D(
+            rec.log(f"{scene}/vehicles", rr.Boxes2D(
                 centers=[v.position for v in others], sizes=[[v.LENGTH, v.WIDTH] for v in others],
-                colors=[[80, 160, 255]] * len(others)))
+                colors=[BLUE] * len(others)))
 
 
 def log_search(rec, method: str, traces: dict, tau: np.ndarray, eps: float, units, objectives) -> None:
@@ -318,7 +370,9 @@ def read_scalars(path: str | Path, entity: str, timeline: str = "step") -> dict[
             continue
         rb = chunk.to_record_batch()
         names = rb.schema.names
-        col = next(n for n in names if n.endswith("scalars"))
+        col = next((n for n in names if n.endswith("scalars")), None)
+        if col is None or timeline not in names:  # a static style chunk (SeriesLines)
+            continue
         for t, v in zip(rb.column(names.index(timeline)).to_pylist(), rb.column(names.index(col)).to_pylist()):
             out[int(t)] = float(v[0])
     return out
