@@ -462,9 +462,11 @@ def _victim_record(victim) -> dict:
 def _add_attack(sub) -> None:
     p = sub.add_parser("attack", help="generate a perturbation offline from a recording; print ME / SR")
     _attack_common(p)
-    p.add_argument("--method", default="uniada", help="attack method (see uniada_sim.attacks.ATTACKS)")
-    p.add_argument("--out", type=Path, required=True, help="artifact .npz")
-    p.add_argument("--plot", type=Path, default=None, help="PNG of the ME and AWS weight traces")
+    p.add_argument("--method", "--methods", dest="method", default="uniada",
+                   help="the attack: uniada, uniequal, single-steer, single-acc, deepbillboard, deepmaneuver, pa, "
+                        "fgsm, ... (uniada_sim.attacks.ATTACKS; default: uniada); --methods is an alias")
+    p.add_argument("--out", type=Path, required=True, help="the artifact .npz to write")
+    p.add_argument("--plot", type=Path, default=None, help="also write a PNG of the ME and AWS weight traces")
     add_rerun_args(p)
     p.set_defaults(func=cmd_attack)
 
@@ -521,9 +523,11 @@ def cmd_attack(args) -> int:
 def _add_offline(sub) -> None:
     p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
     _attack_common(p, offline=True)
-    p.add_argument("--methods", default="all", help="comma list or 'all'")
+    p.add_argument("--methods", "--method", dest="methods", default="all",
+                   help="comma list of attacks (uniada_sim.attacks.ATTACKS) or 'all' (default: all); --method is an alias")
     p.add_argument("--runs", type=count, default=5, help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
-    p.add_argument("--out-dir", type=Path, default=Path("runs/offline"))
+    p.add_argument("--out-dir", type=Path, default=Path("runs/offline"),
+                   help="tables, figures, rows.jsonl (resume) and artifacts/ (default: runs/offline)")
     add_rerun_args(p)
     p.set_defaults(func=cmd_offline)
 
