@@ -15,11 +15,11 @@ import time
 
 import torch
 
-from uniada_sim.agents import load_agent
+from uniada_sim.policies.agents import load_agent
 from uniada_sim.attacks.base import exp_loss
 from uniada_sim.attacks.uniada import UniAda
-from uniada_sim.env import CameraDrivingEnv
-from uniada_sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 
 def bare_steps(model, x_ori, speeds, clean, bs, steps, c=2):

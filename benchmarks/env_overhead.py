@@ -12,7 +12,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-from uniada_sim.env import CameraDrivingEnv, highway_config
+from uniada_sim.sim.env import CameraDrivingEnv, highway_config
 
 
 def run(env, steps, seed, render):

@@ -15,8 +15,8 @@ from uniada_sim.stats import wilson
 
 def one(args):
     scenario, seed = args
-    from uniada_sim.env import CameraDrivingEnv
-    from uniada_sim.rollout import ExpertPolicy, run_episode
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
     env = CameraDrivingEnv(scenario)
     ep = run_episode(env, ExpertPolicy(), seed=seed)

@@ -13,10 +13,10 @@ import time
 import numpy as np
 import torch
 
-from uniada_sim.agents import load_agent
-from uniada_sim.env import CameraDrivingEnv
-from uniada_sim.models import build_model
-from uniada_sim.train import TrainConfig, augment, loss_fn
+from uniada_sim.policies.agents import load_agent
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.policies.models import build_model
+from uniada_sim.policies.train import TrainConfig, augment, loss_fn
 
 
 def main():

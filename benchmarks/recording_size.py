@@ -11,9 +11,9 @@ import tempfile
 
 import numpy as np
 
-from uniada_sim.env import CameraDrivingEnv
-from uniada_sim.recording import Recording, RecordingWriter
-from uniada_sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.storage.recording import Recording, RecordingWriter
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 
 def main():

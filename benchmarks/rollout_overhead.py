@@ -15,14 +15,12 @@ from pathlib import Path
 
 import torch
 
-from uniada_sim.agents import load_agent
-from uniada_sim.artifact import load_perturbation
-from uniada_sim.compare import Condition, compare
-from uniada_sim.config import load_scenario
-from uniada_sim.env import CameraDrivingEnv
-from uniada_sim.metrics import Units
-from uniada_sim.online import AttackedPolicy
-from uniada_sim.rollout import run_episode
+from uniada_sim.victims import load_victim
+from uniada_sim.storage.artifact import load_perturbation
+from uniada_sim.evaluation.closed_loop import Condition, evaluate
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.evaluation.online import AttackedPolicy
+from uniada_sim.sim.rollout import run_episode
 
 
 class Replay:
@@ -48,9 +46,9 @@ def main():
     ap.add_argument("--episodes", type=int, default=4)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    agent = load_agent(args.agent)
+    agent = load_victim(args.agent)
     pert = load_perturbation(args.perturbation)
-    env = CameraDrivingEnv(agent.config["scenario"])
+    env = CameraDrivingEnv(agent.scenario)
     t_att = t_bare = 0.0
     steps = 0
     for i in range(args.episodes):
@@ -65,24 +63,21 @@ def main():
     print(f"1. attacked driving {1000 * t_att / steps:.2f} ms/step vs bare env {1000 * t_bare / steps:.2f} ms/step: "
           f"ratio {t_att / t_bare:.3f} (target <= 1.10)")
 
-    sc = load_scenario(agent.config["scenario"])
-    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
     conds = [Condition("uniada", "universal", str(args.perturbation), 2.0)]
     n = 2 * args.episodes
-    kw = dict(agent=str(agent.folder), scenario=agent.config["scenario"], conditions=conds, episodes=n,
-              seed=300, units=units)
+    kw = dict(victim=agent, scenario=agent.scenario, conditions=conds, episodes=n, seed=300)
     t = time.perf_counter()
-    compare(**kw, backend="process", workers=1)
+    evaluate(**kw, backend="process", workers=1)
     t1 = time.perf_counter() - t
     t = time.perf_counter()
-    compare(**kw, backend="process", workers=2)
+    evaluate(**kw, backend="process", workers=2)
     t2 = time.perf_counter() - t
     print(f"2. {n} episodes: 1 worker {n / t1:.2f} episodes/s, 2 workers {n / t2:.2f} episodes/s: "
           f"speedup {t1 / t2:.2f}x (target >= 1.7)")
 
     import rerun as rr
 
-    from uniada_sim.actions import steering_scale_deg
+    from uniada_sim.sim.actions import steering_scale_deg
     from uniada_sim.viz import RolloutLogger
 
     t_off = t_on = 0.0

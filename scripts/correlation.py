@@ -15,12 +15,10 @@ from pathlib import Path
 
 from scipy import stats
 
-from uniada_sim.agents import load_agent
-from uniada_sim.artifact import file_sha256, load_perturbation, save_perturbation
-from uniada_sim.compare import Condition, compare, summarise
-from uniada_sim.config import load_scenario
-from uniada_sim.metrics import Units
-from uniada_sim.offline import recording_clips, run_attack
+from uniada_sim.victims import load_victim
+from uniada_sim.storage.artifact import file_sha256, load_perturbation, save_perturbation
+from uniada_sim.evaluation.closed_loop import Condition, evaluate, summarise
+from uniada_sim.evaluation.offline import recording_clips, run_attack
 
 
 def main():
@@ -34,9 +32,8 @@ def main():
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("runs/correlation"))
     args = ap.parse_args()
-    agent = load_agent(args.agent)
-    sc = load_scenario(agent.config["scenario"])
-    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
+    agent = load_victim(args.agent)
+    units = agent.units
     clip = recording_clips(args.recording, 1, 60)[0]
     points, conds = [], [Condition("clean", "clean")]
     for m in args.methods.split(","):
@@ -46,17 +43,16 @@ def main():
                 res, met = run_attack(agent.model, clip, m, eps, 0, units)
                 save_perturbation(path, res.tau, {
                     "method": m, "universal": True, "eps": eps, "directions": {"steer": 1, "acc": 1},
-                    "hyperparameters": res.params, "agent": agent.name, "agent_weights_sha256": agent.weights_sha256,
+                    "hyperparameters": res.params, "agent": agent.name, "agent_weights_sha256": agent.fingerprint,
                     "recording": str(args.recording), "recording_sha256": file_sha256(args.recording),
                     "clip": clip.name, "frames": len(clip.frames), "seed": 0, "wall_time_s": res.wall_time_s,
-                    "metrics": met, "scenario": agent.config["scenario"]}, res.traces)
+                    "metrics": met, "scenario": agent.scenario}, res.traces)
             met = load_perturbation(path).metadata["metrics"]
             name = f"{m}@{eps:g}"
             conds.append(Condition(name, "universal", str(path), eps))
             points.append({"condition": name, "method": m, "eps": eps, "me_steer_deg": met["steer"]["ME"],
                            "me_acc_ms2": met["acc"]["ME"]})
-    rows = compare(str(agent.folder), agent.config["scenario"], conds, args.episodes, args.seed, units, args.out,
-                   "process", args.workers)
+    rows, _ = evaluate(agent, agent.scenario, conds, args.episodes, args.seed, args.out, "process", args.workers)
     summary = summarise(rows)
     for p in points:
         p["failure_rate"] = summary[p["condition"]]["failure_rate"]

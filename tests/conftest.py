@@ -10,7 +10,7 @@ SHORT = {"episode": {"duration": 2}, "traffic": {"vehicles_count": 5}}
 
 @pytest.fixture
 def short_env():
-    from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.sim.env import CameraDrivingEnv
 
     env = CameraDrivingEnv("highway", overrides=SHORT)
     yield env
@@ -19,7 +19,7 @@ def short_env():
 
 @pytest.fixture
 def short_toml(tmp_path):
-    from uniada_sim.config import envs_dir
+    from uniada_sim.sim.config import envs_dir
 
     text = (envs_dir() / "highway.toml").read_text()
     text = text.replace("duration = 40 ", "duration = 2 ").replace("vehicles_count = 20", "vehicles_count = 5")

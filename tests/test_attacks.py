@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from uniada_sim.artifact import ArtifactError, load_perturbation, save_perturbation
+from uniada_sim.storage.artifact import ArtifactError, load_perturbation, save_perturbation
 from uniada_sim.attacks import ATTACKS, AttackError, get_attack
 from uniada_sim.attacks.base import exp_loss
 from uniada_sim.attacks.uniada import UniAda

@@ -129,7 +129,7 @@ import math  # noqa: E402
 from hypothesis import given, strategies as st  # noqa: E402
 
 from uniada_sim.attacks import ATTACKS, AttackError, parse_value  # noqa: E402
-from uniada_sim.cli import count, levels, non_negative  # noqa: E402
+from uniada_sim.cli_options import count, levels, non_negative  # noqa: E402
 
 NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10 ** 6, 10 ** 6),
                     st.text(max_size=8))

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from uniada_sim.camera import BlackFrameError, check_frame, ego_view, render_size
+from uniada_sim.sim.camera import BlackFrameError, check_frame, ego_view, render_size
 
 
 def _square_with_marker(heading, s=101, dist=20):

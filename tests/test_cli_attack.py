@@ -4,17 +4,17 @@ import numpy as np
 import pytest
 import torch
 
-from uniada_sim.agents import save_agent
-from uniada_sim.artifact import load_perturbation
+from uniada_sim.policies.agents import save_agent
+from uniada_sim.storage.artifact import load_perturbation
 from uniada_sim.cli import main
-from uniada_sim.models import build_model
-from uniada_sim.recording import RecordingWriter
-from uniada_sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.policies.models import build_model
+from uniada_sim.storage.recording import RecordingWriter
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.sim.env import CameraDrivingEnv
 
     tmp = tmp_path_factory.mktemp("attack")
     env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 2}, "traffic": {"vehicles_count": 5}})
@@ -56,7 +56,7 @@ def test_attack_cli_rejects_mismatched_frames_and_empty_recordings(setup, tmp_pa
                        {"height": 96, "width": 192}, "highway")
     with pytest.raises(SystemExit, match=r"victim 'wrong' takes frames \(96, 192, 3\) \(H, W, C\); .*rec.h5#episode0 gives \(64, 128, 3\)"):
         main(["attack", "--agent", str(wrong), "--recording", str(rec), "--out", str(tmp_path / "x.npz")])
-    from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.sim.env import CameraDrivingEnv
 
     env = CameraDrivingEnv("highway")
     empty = tmp_path / "empty.h5"

@@ -2,7 +2,7 @@ import re
 
 import pytest
 
-from uniada_sim.config import ScenarioError, envs_dir, load_scenario, parse_scenario, scenario_names
+from uniada_sim.sim.config import ScenarioError, envs_dir, load_scenario, parse_scenario, scenario_names
 
 
 def _text(**replace):

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from uniada_sim.artifact import load_perturbation
+from uniada_sim.storage.artifact import load_perturbation
 from uniada_sim.cli import main
-from uniada_sim.recording import RecordingWriter
-from uniada_sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.storage.recording import RecordingWriter
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device (torch.cuda.is_available() "
                                                                         "is False): --device cuda is untested here")
@@ -14,7 +14,7 @@ pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA d
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.sim.env import CameraDrivingEnv
 
     tmp = tmp_path_factory.mktemp("cuda")
     env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 2}, "traffic": {"vehicles_count": 5}})

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from uniada_sim.datasets import DatasetError, load_clip
+from uniada_sim.storage.datasets import DatasetError, load_clip
 from uniada_sim.victims import VictimError, load_victim
 from uniada_sim.victims.coil import COIL_UNITS, CoILModel
 
@@ -226,7 +226,7 @@ def test_flat_kitti_and_numbered_udacity_layouts(tmp_path):
 
 def test_coordinates_txt_gives_any_folder_an_attack_surface_that_reaches_the_attacks(tmp_path):
     from uniada_sim.attacks import get_attack
-    from uniada_sim.offline import dataset_clips
+    from uniada_sim.evaluation.offline import dataset_clips
 
     rng = np.random.default_rng(0)
     for i in range(3):

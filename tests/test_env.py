@@ -6,9 +6,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import uniada_sim
-from uniada_sim.actions import acceleration_scale, steering_scale_deg, to_normalised, to_physical
-from uniada_sim.camera import BlackFrameError
-from uniada_sim.env import CameraDrivingEnv
+from uniada_sim.sim.actions import acceleration_scale, steering_scale_deg, to_normalised, to_physical
+from uniada_sim.sim.camera import BlackFrameError
+from uniada_sim.sim.env import CameraDrivingEnv
 
 from .conftest import SHORT
 

@@ -1,8 +1,8 @@
 import numpy as np
 
-from uniada_sim.env import CameraDrivingEnv
-from uniada_sim.expert import ExpertConfig, ExpertDriver
-from uniada_sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.sim.expert import ExpertConfig, ExpertDriver
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 
 def test_expert_drives_highway_without_incident():

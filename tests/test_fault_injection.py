@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uniada_sim.recording import Recording
+from uniada_sim.storage.recording import Recording
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -5,9 +5,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from uniada_sim.agents import AgentError, load_agent, save_agent
-from uniada_sim.models import ARCHS, build_model
-from uniada_sim.train import TrainConfig, augment, fit, loss_fn
+from uniada_sim.policies.agents import AgentError, load_agent, save_agent
+from uniada_sim.policies.models import ARCHS, build_model
+from uniada_sim.policies.train import TrainConfig, augment, fit, loss_fn
 
 
 def _batch(b=4, seed=0):
@@ -108,7 +108,7 @@ def test_wrong_architecture_is_rejected(saved):
     cilrs = build_model("cilrs")
     save_file({k: v.contiguous() for k, v in cilrs.state_dict().items()}, str(folder / "model.safetensors"))
     cfg = json.loads((folder / "config.json").read_text())
-    from uniada_sim.agents import sha256
+    from uniada_sim.policies.agents import sha256
     cfg["weights_sha256"] = sha256(folder / "model.safetensors")
     (folder / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(AgentError, match="does not match architecture 'pilotnet': missing keys"):
@@ -125,8 +125,8 @@ def test_missing_agent_and_bad_config(tmp_path, saved):
 
 
 def test_a_victim_refuses_frames_of_another_shape(saved):
-    from uniada_sim.env import CameraDrivingEnv
-    from uniada_sim.online import AttackedPolicy
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.evaluation.online import AttackedPolicy
     from uniada_sim.victims import VictimError, load_victim
 
     folder, _ = saved
@@ -138,7 +138,7 @@ def test_a_victim_refuses_frames_of_another_shape(saved):
 
 def test_dagger_relabels_policy_states_with_the_expert(saved):
     """In a DAgger rollout the executed action is the policy's, the label is the expert's at that state."""
-    from uniada_sim.train import TrainConfig, _record, teacher_kwargs
+    from uniada_sim.policies.train import TrainConfig, _record, teacher_kwargs
 
     folder, model = saved
     state = {k: v.clone() for k, v in model.state_dict().items()}
@@ -152,8 +152,8 @@ def test_dagger_relabels_policy_states_with_the_expert(saved):
 
 
 def test_pilotnet_speed_encoder_bypasses_the_dropout(tmp_path):
-    from uniada_sim.models import PilotNet
-    from uniada_sim.train import train
+    from uniada_sim.policies.models import PilotNet
+    from uniada_sim.policies.train import train
 
     torch.manual_seed(0)
     x, _ = _batch(2)

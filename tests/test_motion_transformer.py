@@ -5,7 +5,7 @@ import torch
 
 from uniada_sim.victims.motion_transformer import (MT_UNITS, MotionTransformer, MotionTransformerVictim,
                                            optical_flow_images)
-from uniada_sim.offline import Clip, bind_clips, evaluate_offline
+from uniada_sim.evaluation.offline import Clip, bind_clips, evaluate_offline
 from uniada_sim.victims import VictimError, load_victim
 from uniada_sim.victims.coil import CoILModel
 

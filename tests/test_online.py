@@ -4,13 +4,13 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from uniada_sim.agents import save_agent
-from uniada_sim.artifact import ArtifactError, load_perturbation, save_perturbation
-from uniada_sim.closed_loop import Condition, evaluate, summarise
+from uniada_sim.policies.agents import save_agent
+from uniada_sim.storage.artifact import ArtifactError, load_perturbation, save_perturbation
+from uniada_sim.evaluation.closed_loop import Condition, evaluate, summarise
 from uniada_sim.stats import mcnemar_exact
 from uniada_sim.victims import load_victim
-from uniada_sim.models import build_model
-from uniada_sim.online import AttackedPolicy, PerturbationWrapper
+from uniada_sim.policies.models import build_model
+from uniada_sim.evaluation.online import AttackedPolicy, PerturbationWrapper
 
 
 class FakeCameraEnv(gym.Env):
@@ -175,8 +175,8 @@ def test_resume_is_invalidated_by_an_edited_scenario_file(artifact, short_toml, 
 
 
 def test_an_artifact_without_a_victim_fingerprint_is_not_any_victim(tmp_path):
-    from uniada_sim.artifact import ArtifactError, load_perturbation, save_perturbation
-    from uniada_sim.online import check_artifact
+    from uniada_sim.storage.artifact import ArtifactError, load_perturbation, save_perturbation
+    from uniada_sim.evaluation.online import check_artifact
 
     agent = load_victim("highway-pilotnet")
     tau = np.zeros(agent.frame_shape, np.float32)
@@ -195,7 +195,7 @@ def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_p
 
     from scipy import stats
 
-    from uniada_sim.closed_loop_report import _ci, verdicts
+    from uniada_sim.evaluation.report import _ci, verdicts
     from uniada_sim.stats import mean_ci
 
     m, lo, hi = mean_ci([1.0, 2.0, 3.0])
@@ -232,7 +232,7 @@ def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):
                        check=True, capture_output=True, env=env, timeout=120)
         script = f"""
 import json, ray
-from uniada_sim.closed_loop import Condition, evaluate
+from uniada_sim.evaluation.closed_loop import Condition, evaluate
 from uniada_sim.victims import load_victim
 ray.init()
 nodes = [n for n in ray.nodes() if n["Alive"]]

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from uniada_sim.artifact import file_sha256, load_perturbation
+from uniada_sim.storage.artifact import file_sha256, load_perturbation
 from uniada_sim.cli import main
 from uniada_sim.victims import VictimError, load_victim
 
@@ -88,7 +88,7 @@ def test_torchscript_options_are_checked_in_one_line(scripted, short_toml):
 @pytest.fixture
 def sb3_zip(tmp_path, short_toml):
     sb3 = pytest.importorskip("stable_baselines3", reason="Stable-Baselines3 is an optional extra: .[sb3]")
-    from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.sim.env import CameraDrivingEnv
 
     env = CameraDrivingEnv(str(short_toml))
     model = sb3.PPO("MultiInputPolicy", env, n_steps=8, batch_size=8, n_epochs=1, seed=0,
@@ -105,7 +105,7 @@ def test_a_stable_baselines3_policy_is_loaded_without_unpickling_and_matches_its
 
     import cloudpickle
 
-    from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.sim.env import CameraDrivingEnv
 
     model, path = sb3_zip
 
@@ -138,7 +138,7 @@ def test_a_stable_baselines3_policy_drives_and_is_attacked_in_the_loop(sb3_zip, 
 
 def test_a_stable_baselines3_zip_with_python_objects_in_its_kwargs_is_refused(tmp_path, short_toml):
     sb3 = pytest.importorskip("stable_baselines3", reason="Stable-Baselines3 is an optional extra: .[sb3]")
-    from uniada_sim.env import CameraDrivingEnv
+    from uniada_sim.sim.env import CameraDrivingEnv
 
     model = sb3.PPO("MultiInputPolicy", CameraDrivingEnv(str(short_toml)), n_steps=8, batch_size=8, seed=0,
                     policy_kwargs={"net_arch": [8], "activation_fn": nn.ReLU}, device="cpu")

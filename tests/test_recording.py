@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from uniada_sim.cli import main
-from uniada_sim.recording import Recording, RecordingError, RecordingWriter
-from uniada_sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.storage.recording import Recording, RecordingError, RecordingWriter
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 
 @pytest.fixture

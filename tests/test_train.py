@@ -2,8 +2,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from uniada_sim import train as train_mod
-from uniada_sim.train import TrainConfig, train
+from uniada_sim.policies import train as train_mod
+from uniada_sim.policies.train import TrainConfig, train
 
 
 def _cfg(short_toml, out):
@@ -110,7 +110,7 @@ def test_validation_selects_the_stage_with_fewest_failures(short_toml, tmp_path,
 def test_a_policy_that_stands_still_for_5_s_has_stalled():
     import numpy as np
 
-    from uniada_sim.train import stalled
+    from uniada_sim.policies.train import stalled
 
     assert stalled(np.r_[np.full(10, 8.0), np.zeros(25)])            # brakes for a curve, never drives on
     assert not stalled(np.r_[np.zeros(24), [1.0], np.zeros(24)])      # stops shorter than 5 s, twice
@@ -118,7 +118,7 @@ def test_a_policy_that_stands_still_for_5_s_has_stalled():
 
 
 def test_weight_average_follows_the_weights():
-    from uniada_sim.train import WeightAverage
+    from uniada_sim.policies.train import WeightAverage
 
     lin = torch.nn.Linear(2, 1)
     with torch.no_grad():
@@ -139,9 +139,9 @@ def test_card_train_command_reproduces_the_config():
     import shlex
     from dataclasses import asdict, fields
 
-    from uniada_sim.card import train_command
+    from uniada_sim.policies.card import train_command
     from uniada_sim.cli import build_parser
-    from uniada_sim.train import _jsonable
+    from uniada_sim.policies.train import _jsonable
 
     cfg = TrainConfig(scenario="racetrack", out="agents/racetrack-pilotnet", expert_lane_changes=False,
                       dagger_iters=7, dagger_noise_from=99, noise_std=(0.2, 0.1), lr=5e-4)
@@ -156,9 +156,9 @@ def test_card_train_command_reproduces_the_config():
 def test_teacher_options_reach_the_expert_and_the_card():
     from dataclasses import asdict
 
-    from uniada_sim.card import teacher_description
-    from uniada_sim.expert import ExpertConfig
-    from uniada_sim.train import _jsonable, teacher_kwargs
+    from uniada_sim.policies.card import teacher_description
+    from uniada_sim.sim.expert import ExpertConfig
+    from uniada_sim.policies.train import _jsonable, teacher_kwargs
 
     # An agent trained before these options existed stored none of them: its teacher is the default one.
     old = {"expert_lane_changes": True, "expert_heading_time": 0.2}

@@ -8,12 +8,12 @@ import torch
 
 rr = pytest.importorskip("rerun")
 
-from uniada_sim.actions import steering_scale_deg  # noqa: E402
-from uniada_sim.agents import save_agent
+from uniada_sim.sim.actions import steering_scale_deg  # noqa: E402
+from uniada_sim.policies.agents import save_agent
 from uniada_sim.victims import load_victim  # noqa: E402
-from uniada_sim.models import build_model  # noqa: E402
-from uniada_sim.online import AttackedPolicy  # noqa: E402
-from uniada_sim.rollout import run_episode  # noqa: E402
+from uniada_sim.policies.models import build_model  # noqa: E402
+from uniada_sim.evaluation.online import AttackedPolicy  # noqa: E402
+from uniada_sim.sim.rollout import run_episode  # noqa: E402
 from uniada_sim.viz import RolloutLogger, blueprint, entities, log_search, read_scalars  # noqa: E402
 
 

@@ -37,7 +37,7 @@ def register_envs() -> list[str]:
     """Register every scenario in ``envs/``; returns the ids. Safe to call repeatedly."""
     from gymnasium.envs.registration import register, registry
 
-    from .config import ScenarioError, load_scenario, scenario_names
+    from uniada_sim.sim.config import ScenarioError, load_scenario, scenario_names
 
     ids = []
     for name in scenario_names():
@@ -48,7 +48,7 @@ def register_envs() -> list[str]:
                 steps = int(round(ep["duration"] * ep["policy_frequency"]))
             except ScenarioError:  # a broken file must not break the import: gym.make reports it
                 steps = None
-            register(id=eid, entry_point="uniada_sim.env:CameraDrivingEnv", kwargs={"scenario": name},
+            register(id=eid, entry_point="uniada_sim.sim.env:CameraDrivingEnv", kwargs={"scenario": name},
                      max_episode_steps=steps)
         ids.append(eid)
     return ids

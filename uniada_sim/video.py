@@ -24,9 +24,9 @@ CAPTION_H = 34
 
 def _drive(victim, scenario: str, seed: int, mode: str, pert, eps: float, allow_transfer: bool, directions):
     """Per step: (frame the victim saw uint8, clean action, executed action, speed, info)."""
-    from .env import CameraDrivingEnv
-    from .online import AttackedPolicy
-    from .rollout import run_episode
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.rollout import run_episode
 
     env = CameraDrivingEnv(scenario)
     driver = AttackedPolicy(victim, mode, pert, eps or 2.0, directions=directions, allow_transfer=allow_transfer)

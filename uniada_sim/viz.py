@@ -86,7 +86,7 @@ def close_stream(rec, args) -> None:
 
 
 def rollout_logger(rec, run, env, driver, eps: float = 2.0):
-    from .actions import steering_scale_deg
+    from uniada_sim.sim.actions import steering_scale_deg
 
     base = env.unwrapped
     return RolloutLogger(rec, run, base, driver, steering_scale_deg(base.steering_range), eps,
@@ -96,9 +96,9 @@ def rollout_logger(rec, run, env, driver, eps: float = 2.0):
 def log_rollouts(args, app, victim, scenario, seed, conds) -> None:
     """Replay the first --rerun-episodes seeds in this process, logging each condition side by side.
     ``conds``: (name, mode, Perturbation or None, eps) per condition."""
-    from .env import CameraDrivingEnv
-    from .online import AttackedPolicy
-    from .rollout import run_episode
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.rollout import run_episode
 
     runs = [f"seed{seed + i}/{name}" for i in range(args.rerun_episodes) for name, *_ in conds]
     rec = open_stream(args, app, runs)
@@ -115,7 +115,7 @@ def log_attack_search(rec, model, clip, result, eps, units) -> None:
     """The search traces and the clip's clean / adversarial predictions, to a rerun stream."""
     import torch
 
-    from .attacks import get_attack
+    from uniada_sim.attacks import get_attack
 
     log_search(rec, result.method, result.traces, result.tau, eps, units, result.params["objectives"])
     device = next(model.parameters()).device
@@ -247,7 +247,7 @@ GREEN, RED, BLUE = [40, 200, 40], [230, 40, 40], [60, 120, 255]
 
 
 class RolloutLogger:
-    """``on_step`` callback for :func:`uniada_sim.rollout.run_episode` that logs one run.
+    """``on_step`` callback for :func:`uniada_sim.sim.rollout.run_episode` that logs one run.
 
     The world view is ego-centred: ``world/<run>/scene`` carries the road (static, once), the ego, its
     path and the other vehicles in road coordinates, and a transform that moves the ego to the origin

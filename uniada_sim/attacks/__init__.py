@@ -16,12 +16,12 @@ uniada_sim.attacks.base.AttackError: fgsm: unknown parameter 'lr'; valid keys: b
 """
 from __future__ import annotations
 
-from .base import COMMON, Attack, AttackError, AttackResult, non_default, parse_value, resolve_params
-from .deepbillboard import DeepBillboard
-from .deepmaneuver import DeepManeuver
-from .fgsm import FGSM
-from .pa import PerturbationAttack
-from .uniada import UniAda, UniAdaAcc, UniAdaSteer, UniEqual
+from uniada_sim.attacks.base import COMMON, Attack, AttackError, AttackResult, non_default, parse_value, resolve_params
+from uniada_sim.attacks.deepbillboard import DeepBillboard
+from uniada_sim.attacks.deepmaneuver import DeepManeuver
+from uniada_sim.attacks.fgsm import FGSM
+from uniada_sim.attacks.pa import PerturbationAttack
+from uniada_sim.attacks.uniada import UniAda, UniAdaAcc, UniAdaSteer, UniEqual
 
 ATTACKS: dict[str, type[Attack]] = {cls.name: cls for cls in (
     UniAda, UniEqual, UniAdaSteer, UniAdaAcc, FGSM, PerturbationAttack, DeepBillboard, DeepManeuver)}

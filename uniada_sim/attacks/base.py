@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..metrics import OBJECTIVES
-from ..perturb import apply_perturbation
+from uniada_sim.metrics import OBJECTIVES
+from uniada_sim.perturb import apply_perturbation
 
 #: keyword arguments every attack takes; the rest of a signature is its hyperparameters
 COMMON = ("eps", "directions", "seed", "device", "batch_eval", "quantize")

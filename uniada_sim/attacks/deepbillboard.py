@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..metrics import OBJECTIVES
-from .base import Attack, AttackError
+from uniada_sim.metrics import OBJECTIVES
+from uniada_sim.attacks.base import Attack, AttackError
 
 
 class DeepBillboard(Attack):

@@ -25,8 +25,8 @@ from __future__ import annotations
 import torch
 from tqdm import tqdm
 
-from ..metrics import OBJECTIVES
-from .base import Attack, AttackError
+from uniada_sim.metrics import OBJECTIVES
+from uniada_sim.attacks.base import Attack, AttackError
 
 
 class DeepManeuver(Attack):

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from ..metrics import OBJECTIVES
-from .base import Attack, AttackError, exp_loss
+from uniada_sim.metrics import OBJECTIVES
+from uniada_sim.attacks.base import Attack, AttackError, exp_loss
 
 
 def joint_loss(out, clean, directions, beta):

@@ -18,8 +18,8 @@ import math
 
 import torch
 
-from .base import AttackError
-from .fgsm import FGSM
+from uniada_sim.attacks.base import AttackError
+from uniada_sim.attacks.fgsm import FGSM
 
 
 class PerturbationAttack(FGSM):

@@ -47,8 +47,8 @@ import math
 import torch
 from tqdm import tqdm
 
-from ..metrics import OBJECTIVES
-from .base import Attack, AttackError, exp_loss
+from uniada_sim.metrics import OBJECTIVES
+from uniada_sim.attacks.base import Attack, AttackError, exp_loss
 
 
 class UniAda(Attack):

@@ -14,22 +14,22 @@ prefix             what                                                         
 =================  ================================================================  ===============
 
 A new kind of victim is one module with a ``load(spec, kind, rest) -> Victim`` function and one
-line in :data:`KINDS`.
+line in :data:`KINDS` (README, "Extending").
 """
 from __future__ import annotations
 
 import importlib
 
-from .spec import Victim, VictimError
+from uniada_sim.victims.spec import Victim, VictimError
 
-#: spec prefix -> (module in this package, one-line description for --help)
+#: spec prefix -> (module with ``load(spec, kind, rest) -> Victim``, one-line description for --help)
 KINDS: dict[str, tuple[str, str]] = {
-    "agent": ("agent", "agent:NAME a trained agent (agents/<NAME> or a folder); a bare NAME works too"),
-    "cilrs": ("coil", "cilrs:CHECKPOINT[?colour=bgr|rgb&objectives=2|3] coiltraine CILRS; cilrs:random untrained"),
-    "cilr": ("coil", "cilr:CHECKPOINT coiltraine CILR"),
-    "mt": ("motion_transformer", "mt:CHECKPOINT[?crop=65,25&domain=input|frame] MotionTransformer; mt:random"),
-    "torchscript": ("torchscript", "torchscript:PATH[?steer_index=&acc_index=&frame=HxW&...] any TorchScript module"),
-    "sb3": ("sb3", "sb3:MODEL.zip[?acc_index=0&steer_index=1] a Stable-Baselines3 policy"),
+    "agent": ("uniada_sim.victims.agent", "agent:NAME a trained agent (agents/<NAME> or a folder); a bare NAME works too"),
+    "cilrs": ("uniada_sim.victims.coil", "cilrs:CHECKPOINT[?colour=bgr|rgb&objectives=2|3] coiltraine CILRS; cilrs:random untrained"),
+    "cilr": ("uniada_sim.victims.coil", "cilr:CHECKPOINT coiltraine CILR"),
+    "mt": ("uniada_sim.victims.motion_transformer", "mt:CHECKPOINT[?crop=65,25&domain=input|frame] MotionTransformer; mt:random"),
+    "torchscript": ("uniada_sim.victims.torchscript", "torchscript:PATH[?steer_index=&acc_index=&frame=HxW&...] any TorchScript module"),
+    "sb3": ("uniada_sim.victims.sb3", "sb3:MODEL.zip[?acc_index=0&steer_index=1] a Stable-Baselines3 policy"),
 }
 
 
@@ -43,7 +43,7 @@ def load_victim(spec: str, device: str = "cpu") -> Victim:
                           + " or an agent name")
     if not sep or kind not in KINDS:
         kind, rest = "agent", str(spec)
-    module = importlib.import_module(f".{KINDS[kind][0]}", __name__)
+    module = importlib.import_module(KINDS[kind][0])
     victim = module.load(f"{kind}:{rest}" if kind != "agent" else str(spec), kind, rest)
     if device != "cpu":
         victim.model.to(device)

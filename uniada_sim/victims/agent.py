@@ -1,10 +1,10 @@
 """The project's own trained agents as victims: ``agent:NAME`` (``agents/<NAME>``) or ``agent:FOLDER``."""
 from __future__ import annotations
 
-from ..agents import AgentError, load_agent
-from ..config import load_scenario
-from ..metrics import Units
-from .spec import Victim, VictimError
+from uniada_sim.policies.agents import AgentError, load_agent
+from uniada_sim.sim.config import load_scenario
+from uniada_sim.metrics import Units
+from uniada_sim.victims.spec import Victim, VictimError
 
 
 def load(spec: str, kind: str, rest: str, device: str = "cpu") -> Victim:

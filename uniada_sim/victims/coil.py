@@ -28,9 +28,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..metrics import Units
-from ..models import ResNet, state_dict_mismatch
-from .spec import Victim, VictimError, load_state, split_options, weights_fingerprint
+from uniada_sim.metrics import Units
+from uniada_sim.policies.models import ResNet, state_dict_mismatch
+from uniada_sim.victims.spec import Victim, VictimError, load_state, split_options, weights_fingerprint
 
 SPEED_FACTOR = 12.0
 COIL_INPUT_HW = (88, 200)
@@ -129,7 +129,7 @@ class CoILModel(nn.Module):
 
 def load(spec: str, kind: str, rest: str) -> Victim:
     """``cilrs:CHECKPOINT[?colour=bgr|rgb&objectives=2|3]``, ``cilr:...`` or ``cilrs:random`` (untrained)."""
-    from ..atomic import file_sha256
+    from uniada_sim.atomic import file_sha256
 
     where, options = split_options(spec, rest, ("colour", "objectives"),
                                    hint="; expected colour=bgr|rgb, objectives=2|3")

@@ -51,9 +51,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..metrics import Units
-from ..models import ResNet, state_dict_mismatch
-from .spec import Victim, VictimError, load_state, split_options, weights_fingerprint
+from uniada_sim.metrics import Units
+from uniada_sim.policies.models import ResNet, state_dict_mismatch
+from uniada_sim.victims.spec import Victim, VictimError, load_state, split_options, weights_fingerprint
 
 INPUT_HW = (224, 224)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -268,7 +268,7 @@ def load(spec: str, kind: str, rest: str) -> Victim:
     """``mt:CHECKPOINT[?crop=TOP,BOTTOM&domain=input|frame]`` or ``mt:random[?...]`` (untrained)."""
     from pathlib import Path
 
-    from ..atomic import file_sha256
+    from uniada_sim.atomic import file_sha256
 
     path, options = split_options(spec, rest, ("crop", "domain"),
                                   hint="; expected crop=TOP,BOTTOM or domain=input|frame")

@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..metrics import Units
-from .spec import Victim, VictimError, split_options
+from uniada_sim.metrics import Units
+from uniada_sim.victims.spec import Victim, VictimError, split_options
 
 _BOX = re.compile(r"Box\(([^,]+), ([^,]+), \(([\d, ]+)\), (\w+)\)")
 
@@ -66,7 +66,7 @@ class SB3Victim(nn.Module):
 
 
 def load(spec: str, kind: str, rest: str) -> Victim:
-    from ..atomic import file_sha256
+    from uniada_sim.atomic import file_sha256
 
     path, options = split_options(spec, rest, ("acc_index", "steer_index"))
     where = Path(path)

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import torch
 
-from ..metrics import Units
+from uniada_sim.metrics import Units
 
 
 class VictimError(ValueError):
@@ -52,6 +52,25 @@ class Victim:
         if self.frame_shape is not None and tuple(shape) != tuple(self.frame_shape):
             raise VictimError(f"victim {self.name!r} takes frames {tuple(self.frame_shape)} (H, W, C); "
                               f"{where} gives {tuple(shape)}")
+
+    def probe(self, frames, speeds, where: str) -> None:
+        """One forward pass on the first frame before any long work: a victim that cannot take these
+        frames (a TorchScript model with other input sizes or outputs) is a one-line error, not a crash later."""
+        import torch
+
+        hw = getattr(self.model, "frame_hw", None)
+        if hw is not None and tuple(frames.shape[1:3]) != tuple(hw):
+            raise VictimError(f"{where}: frames are {tuple(frames.shape[1:3])} (H, W) but {self.label} expects "
+                              f"{tuple(hw)}")
+        try:
+            with torch.no_grad():
+                out = self.model(torch.as_tensor(frames[:1]).float(), torch.as_tensor(speeds[:1]))
+        except (RuntimeError, IndexError, ValueError, TypeError) as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise VictimError(f"{self.label} fails on {where} (frames {tuple(frames.shape[1:])}): {first}") from None
+        if out.ndim != 2 or out.shape[1] < 2:
+            raise VictimError(f"{self.label} gives outputs of shape {tuple(out.shape)}: expected (N, 2) "
+                              "(acceleration-like, steering); map its columns with ?steer_index=&acc_index=")
 
     def act(self, frames, speeds) -> "torch.Tensor":
         """Normalised (acc, steer) of a batch of float frames (B, H, W, 3) and speeds (B,) [m/s]."""

@@ -16,8 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..metrics import Units
-from .spec import Victim, VictimError, parse_hw, split_options
+from uniada_sim.metrics import Units
+from uniada_sim.victims.spec import Victim, VictimError, parse_hw, split_options
 
 OPTIONS = ("steer_index", "acc_index", "steer_scale", "acc_scale", "pixel_scale", "speed_scale", "input_hw",
            "channels_last", "frame")
@@ -65,7 +65,7 @@ class TorchScriptVictim(nn.Module):
 
 
 def load(spec: str, kind: str, rest: str) -> Victim:
-    from ..atomic import file_sha256
+    from uniada_sim.atomic import file_sha256
 
     path, options = split_options(spec, rest, OPTIONS)
     kw, frame = {}, None

@@ -94,7 +94,7 @@ TRAFFIC: dict[str, dict[str, Key]] = {
 def envs_dir() -> Path:
     """Folder holding the scenario files: ``$UNIADA_SIM_ENVS`` or the repository's ``envs/``."""
     env = os.environ.get("UNIADA_SIM_ENVS")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / "envs"
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "envs"
 
 
 def scenario_names() -> list[str]:

@@ -1,7 +1,7 @@
 """Dave / SullyChen driving dataset: ``<index>.jpg`` frames, ``data.txt`` (``<index>.jpg <angle>``,
 angle in degrees, positive = right) and optionally ``coordinates.txt`` (frame index then four
 billboard corners x, y: top-left, top-right, bottom-left, bottom-right) as an attack surface, read by
-:func:`~uniada_sim.datasets.load_clip` for every frames folder.
+:func:`~uniada_sim.storage.datasets.load_clip` for every frames folder.
 """
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
 
 
 @register("dave")

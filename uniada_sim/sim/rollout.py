@@ -6,7 +6,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .expert import ExpertConfig, ExpertDriver
+from uniada_sim.sim.expert import ExpertConfig, ExpertDriver
 
 
 class Driver(Protocol):

@@ -20,18 +20,18 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from .workers import pool as worker_pool
-from .models import build_model
+from uniada_sim.workers import pool as worker_pool
+from uniada_sim.policies.models import build_model
 
 
-from .train_config import TrainConfig, chosen_stage, teacher_kwargs  # noqa: E402,F401  (the config has no torch import: fast --help)
+from uniada_sim.policies.train_config import TrainConfig, chosen_stage, teacher_kwargs  # noqa: E402,F401  (the config has no torch import: fast --help)
 
 
 # -- data ---------------------------------------------------------------------
@@ -40,9 +40,9 @@ def _record(job):
     """Worker: one episode (expert or policy-driven with expert labels); returns arrays."""
     scenario, seed, kind, payload, teacher = job
     torch.set_num_threads(1)
-    from .env import CameraDrivingEnv
-    from .expert import ExpertConfig, ExpertDriver
-    from .rollout import ExpertPolicy, run_episode
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.expert import ExpertConfig, ExpertDriver
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
     env = CameraDrivingEnv(scenario)
     if kind == "expert":
@@ -64,7 +64,7 @@ def _record(job):
 
             @torch.no_grad()
             def act(self, obs):
-                from .perturb import apply_perturbation, uniform_noise
+                from uniada_sim.perturb import apply_perturbation, uniform_noise
 
                 label = self.expert.clean_action()
                 frame = obs["image"]
@@ -96,7 +96,7 @@ def collect(jobs, workers: int, desc: str):
 
 
 def load_recordings(paths):
-    from .recording import Recording
+    from uniada_sim.storage.recording import Recording
 
     frames, speeds, labels = [], [], []
     for p in paths:
@@ -218,9 +218,9 @@ def load_checkpoint(path: Path):
 # -- the run ------------------------------------------------------------------
 
 def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
-    from .agents import save_agent
-    from .env import CameraDrivingEnv
-    from .recording import package_versions
+    from uniada_sim.policies.agents import save_agent
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.storage.recording import package_versions
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

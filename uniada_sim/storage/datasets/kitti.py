@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import DataClip, DatasetError, image_files, natural_key, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, natural_key, register, require_dir, stack_frames
 
 VF, AF, WU = 8, 14, 22
 

@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[1] / "perturbations"
+SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
 GENERATION_SEED, GENERATION_FRAMES = 50_000, 60
 
@@ -32,13 +32,13 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
                         preset: str | None = None, params: dict | None = None) -> Path:
     """The artifact of ``method`` at ``eps`` for ``victim`` (a :class:`~uniada_sim.victims.Victim`) driving
     ``scenario``: found with matching settings, or generated now."""
-    from .artifact import load_perturbation, save_perturbation
-    from .attacks import ATTACKS, resolve_params
-    from .closed_loop import scenario_units
-    from .env import CameraDrivingEnv
-    from .offline import Clip, artifact_metadata, describe_result, noop_flags, run_attack
-    from .online import AttackedPolicy
-    from .rollout import run_episode
+    from uniada_sim.storage.artifact import load_perturbation, save_perturbation
+    from uniada_sim.attacks import ATTACKS, resolve_params
+    from uniada_sim.evaluation.closed_loop import scenario_units
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.evaluation.offline import Clip, artifact_metadata, describe_result, noop_flags, run_attack
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.rollout import run_episode
 
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}

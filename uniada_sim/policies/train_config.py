@@ -73,7 +73,7 @@ class TrainConfig:
             out.append(f"--noise-std {' '.join(map(str, self.noise_std))}: expected two stds >= 0 (acc, steer)")
         if self.arch == "cilrs" and self.speed_features:
             out.append(f"--speed-features {self.speed_features}: only PilotNet has a speed encoder (CILRS has its own)")
-        from .config import ScenarioError, load_scenario
+        from uniada_sim.sim.config import ScenarioError, load_scenario
 
         try:
             cam = load_scenario(self.scenario)["camera"]
@@ -81,7 +81,7 @@ class TrainConfig:
         except (ScenarioError, KeyError) as err:
             return out + [f"--scenario {self.scenario}: {err}"]
         if self.recordings:
-            from .recording import Recording, RecordingError
+            from uniada_sim.storage.recording import Recording, RecordingError
 
             for p in self.recordings:
                 try:

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .atomic import append_jsonl, read_jsonl
-from .metrics import OBJECTIVES, Units
-from .stats import mcnemar_exact, mean_ci, wilson
-from .workers import pool as worker_pool
+from uniada_sim.atomic import append_jsonl, read_jsonl
+from uniada_sim.metrics import OBJECTIVES, Units
+from uniada_sim.stats import mcnemar_exact, mean_ci, wilson
+from uniada_sim.workers import pool as worker_pool
 
 EVAL_SEED = 100_000  # evaluation seeds start here; training uses seeds below 10_000
 MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
@@ -54,20 +54,20 @@ def episode_row(job: dict):
     import torch
 
     torch.set_num_threads(1)
-    from .env import CameraDrivingEnv
-    from .rollout import run_episode
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import run_episode
 
     cond = Condition(**job["condition"])
     env = CameraDrivingEnv(job["scenario"])
     if cond.mode == "expert":
-        from .expert import ExpertConfig
-        from .rollout import ExpertPolicy
+        from uniada_sim.sim.expert import ExpertConfig
+        from uniada_sim.sim.rollout import ExpertPolicy
 
         driver = ExpertPolicy(ExpertConfig(**job["teacher"]))
     else:
-        from .artifact import load_perturbation
-        from .online import AttackedPolicy
-        from .victims import load_victim
+        from uniada_sim.storage.artifact import load_perturbation
+        from uniada_sim.evaluation.online import AttackedPolicy
+        from uniada_sim.victims import load_victim
 
         pert = load_perturbation(cond.perturbation) if cond.perturbation else None
         driver = AttackedPolicy(load_victim(job["victim"]), cond.mode, pert, cond.eps, directions=job["directions"],
@@ -123,7 +123,7 @@ def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc:
 
 def scenario_units(scenario: str) -> Units:
     """Steering degrees and m/s² per normalised action unit, from the scenario's action ranges."""
-    from .config import load_scenario
+    from uniada_sim.sim.config import load_scenario
 
     sc = load_scenario(scenario)
     return Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
@@ -131,7 +131,7 @@ def scenario_units(scenario: str) -> Units:
 
 def teacher_of(victim) -> dict:
     """The expert that taught an agent (its train config's teacher), the default expert otherwise."""
-    from .train_config import teacher_kwargs
+    from uniada_sim.policies.train_config import teacher_kwargs
 
     return teacher_kwargs(victim.config.get("train_config", {}))
 
@@ -142,8 +142,8 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     """Drive every condition on seeds ``seed .. seed + episodes - 1``.
 
     Returns (rows sorted by condition and seed, the Episodes of condition ``keep``)."""
-    from .artifact import code_fingerprint, file_sha256
-    from .config import load_scenario
+    from uniada_sim.storage.artifact import code_fingerprint, file_sha256
+    from uniada_sim.sim.config import load_scenario
 
     directions = directions or {"steer": 1, "acc": 1}
     units = scenario_units(scenario)

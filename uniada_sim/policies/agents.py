@@ -17,8 +17,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from .atomic import file_sha256 as sha256, write_text
-from .models import build_model, state_dict_mismatch
+from uniada_sim.atomic import file_sha256 as sha256, write_text
+from uniada_sim.policies.models import build_model, state_dict_mismatch
 
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
 
@@ -29,7 +29,7 @@ class AgentError(ValueError):
 
 def agents_dir() -> Path:
     env = os.environ.get("UNIADA_SIM_AGENTS")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / "agents"
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "agents"
 
 
 def agent_names() -> list[str]:

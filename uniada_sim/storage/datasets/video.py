@@ -6,7 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
 
 
 @register("video")

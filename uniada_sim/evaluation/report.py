@@ -1,6 +1,6 @@
 """The closed-loop comparison's report: verdicts, the Markdown table, the failure-rate figure.
 
-It reads :func:`uniada_sim.closed_loop.summarise`'s metric names only.
+It reads :func:`uniada_sim.evaluation.closed_loop.summarise`'s metric names only.
 """
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_csv, write_text
+from uniada_sim.atomic import write_csv, write_text
 
 
 def _ci(v, pct=False):

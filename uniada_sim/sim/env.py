@@ -19,9 +19,9 @@ import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
 from gymnasium import spaces
 
-from .actions import to_normalised, to_physical
-from .camera import check_frame, ego_view, render_size
-from .config import Scenario, load_scenario
+from uniada_sim.sim.actions import to_normalised, to_physical
+from uniada_sim.sim.camera import check_frame, ego_view, render_size
+from uniada_sim.sim.config import Scenario, load_scenario
 
 MAX_SPEED = 40.0  # [m/s], highway-env's Vehicle.MAX_SPEED
 
@@ -72,7 +72,7 @@ class CameraDrivingEnv(gym.Env):
 
     Observation: ``{"image": uint8 (H, W, 3), "speed": float32 (1,) [m/s]}``.
     Action: ``[acceleration, steering]`` in [-1, 1], mapped linearly to the
-    scenario's ranges (see :mod:`uniada_sim.actions`).
+    scenario's ranges (see :mod:`uniada_sim.sim.actions`).
     Terminates on a crash, on the scenario's own goal (merge passed,
     intersection exited) and, if ``offroad_terminal``, on leaving every lane;
     truncates after ``duration`` seconds.

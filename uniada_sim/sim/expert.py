@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 
-from .actions import to_normalised
+from uniada_sim.sim.actions import to_normalised
 
 
 @dataclass
@@ -74,7 +74,7 @@ class ExpertConfig:
 
 
 class ExpertDriver:
-    """Drive a :class:`~uniada_sim.env.CameraDrivingEnv` with privileged state.
+    """Drive a :class:`~uniada_sim.sim.env.CameraDrivingEnv` with privileged state.
 
     Example::
 

@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from .artifact import ArtifactError, Perturbation
-from .perturb import apply_perturbation
+from uniada_sim.storage.artifact import ArtifactError, Perturbation
+from uniada_sim.perturb import apply_perturbation
 
 MODES = ("clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
 
@@ -100,7 +100,7 @@ class AttackedPolicy:
         self.name = f"{victim.name}:{mode}"
         self.attack = None
         if mode in ("fgsm-online", "pa-online"):
-            from .attacks import get_attack
+            from uniada_sim.attacks import get_attack
 
             self.attack = get_attack(mode.split("-")[0], victim.model, eps=self.eps, directions=self.directions,
                                      quantize=quantize)
@@ -115,7 +115,7 @@ class AttackedPolicy:
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
 
     def perturbed(self, frame: np.ndarray, speed: float) -> np.ndarray:
-        from .perturb import uniform_noise
+        from uniada_sim.perturb import uniform_noise
 
         if self.mode == "clean":
             return frame.astype(np.float32)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .atomic import file_sha256  # noqa: F401  (re-exported: artifacts are fingerprinted by it)
+from uniada_sim.atomic import file_sha256  # noqa: F401  (re-exported: artifacts are fingerprinted by it)
 
 ARTIFACT_FORMAT = "uniada-sim-perturbation"
 ARTIFACT_VERSION = 1
@@ -51,10 +51,10 @@ def code_fingerprint() -> str:
     keys of resumable results, so rows made by other code are recomputed, not silently reused."""
     global _CODE
     if _CODE is None:
-        from . import __version__
+        from uniada_sim import __version__
 
         h = hashlib.sha256(__version__.encode())
-        root = Path(__file__).resolve().parent
+        root = Path(__file__).resolve().parents[1]  # the uniada_sim package
         for f in sorted(root.rglob("*.py")):
             h.update(str(f.relative_to(root)).encode())
             h.update(f.read_bytes())

@@ -11,8 +11,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .base import DataClip, DatasetError, register
-from .carla100 import CARLA_STEER_DEG
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, register
+from uniada_sim.storage.datasets.carla100 import CARLA_STEER_DEG
 
 COLUMNS = {"steer_raw": 0, "throttle": 1, "brake": 2, "speed_ms": 10, "command": 24}
 

@@ -21,8 +21,8 @@ from typing import Any, Iterator
 import h5py
 import numpy as np
 
-from . import FORMAT_VERSION
-from .rollout import Episode
+from uniada_sim import FORMAT_VERSION
+from uniada_sim.sim.rollout import Episode
 
 FORMAT_NAME = "uniada-sim-recording"
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .atomic import write_text
+from uniada_sim.atomic import write_text
 
 
 def _rate(s, key):
@@ -16,7 +16,7 @@ def train_command(cfg: dict, folder_name: str) -> str:
     """The ``uniada-sim train`` command line that reproduces ``cfg['train_config']`` (non-defaults only)."""
     from dataclasses import fields
 
-    from .train_config import TrainConfig
+    from uniada_sim.policies.train_config import TrainConfig
 
     tc = cfg.get("train_config", {})
     parts = [f"uniada-sim train --scenario {cfg['scenario']} --arch {cfg['arch']} --out agents/{folder_name}"]
@@ -39,7 +39,7 @@ def train_command(cfg: dict, folder_name: str) -> str:
 
 def teacher_description(tc: dict) -> str:
     """What the card says about the teacher beyond its defaults ('' for an all-default teacher)."""
-    from .train_config import teacher_kwargs
+    from uniada_sim.policies.train_config import teacher_kwargs
 
     k, d = teacher_kwargs(tc), teacher_kwargs({})
     out = []
@@ -66,7 +66,7 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
     versions = json.loads((folder / "versions.json").read_text()) if (folder / "versions.json").exists() else {}
-    from .train_config import chosen_stage
+    from uniada_sim.policies.train_config import chosen_stage
 
     tc = cfg.get("train_config", {})
     rows = []
@@ -86,7 +86,7 @@ normalisation inside the module) and speed (m/s) -> normalised (acceleration, st
 mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).{speed_note}
 
 * Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
-* Teacher: the privileged expert (`uniada_sim/expert.py`), IDM speed control, lane-following steering,
+* Teacher: the privileged expert (`uniada_sim/sim/expert.py`), IDM speed control, lane-following steering,
   collision shield{teacher_description(tc)}.
 * Trained by behaviour cloning from the teacher: {tc.get('clean_episodes')} clean and
   {tc.get('noisy_episodes')} DART episodes (executed-action noise std {tc.get('noise_std')}, frames labelled

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from . import carla100, coil_h5, dave, kitti, recording, udacity, video  # noqa: F401  (register)
-from .base import COORDINATES, LOADERS, DataClip, DatasetError, attack_surface
+from uniada_sim.storage.datasets import carla100, coil_h5, dave, kitti, recording, udacity, video  # noqa: F401  (register)
+from uniada_sim.storage.datasets.base import COORDINATES, LOADERS, DataClip, DatasetError, attack_surface
 
 
 def load_clip(spec: str) -> DataClip:

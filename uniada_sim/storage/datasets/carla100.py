@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
 
 CARLA_STEER_DEG = 70.0  # degrees per unit of CARLA steer, as in the UniAda authors' code
 

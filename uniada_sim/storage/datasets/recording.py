@@ -3,12 +3,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .base import DataClip, DatasetError, register
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, register
 
 
 @register("recording")
 def load(path: Path) -> DataClip:
-    from ..recording import Recording, RecordingError
+    from uniada_sim.storage.recording import Recording, RecordingError
 
     episode = 0
     if "#" in path.name:

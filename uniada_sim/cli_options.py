@@ -1,0 +1,285 @@
+"""The command line's vocabulary: argument types that refuse bad values in one line, the option groups
+shared by several subcommands, and the parser of every subcommand (built from the registries and
+the config dataclasses, so every flag carries its default and its unit). No torch import: ``--help``
+stays fast.
+
+One name per idea across subcommands; older spellings stay as aliases: ``--victim`` (``--agent``,
+``--model``), ``--eps`` (``--noise`` on drive), ``--conditions`` (``--methods`` on drive and compare),
+``--methods`` (``--method``).
+"""
+from __future__ import annotations
+
+import argparse
+import inspect
+import os
+import re
+from dataclasses import fields
+from pathlib import Path
+
+from uniada_sim.viz import add_rerun_args
+
+
+def _checked(kind, ok, expected: str):
+    """An argparse type: ``kind(text)`` that satisfies ``ok``, else one line naming the value."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            v = None
+        if v is None or not ok(v):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}")
+        return v
+    parse.__name__ = expected
+    return parse
+
+
+#: a whole number >= 1 (episodes, runs, clips, frames, workers)
+count = _checked(int, lambda v: v >= 1, "a whole number >= 1")
+#: an episode / run seed (highway-env refuses negative seeds)
+seed = _checked(int, lambda v: v >= 0, "a whole number >= 0")
+#: an L-inf bound or noise amplitude in pixel levels out of 255 (refuses nan)
+levels = _checked(float, lambda v: 0 < v <= 255, "pixel levels out of 255 in (0, 255]")
+#: a finite number >= 0
+non_negative = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
+
+
+def boolean(text: str) -> bool:
+    """argparse type: true/false (also 1/0, yes/no)."""
+    t = text.strip().lower()
+    if t not in ("1", "true", "yes", "0", "false", "no"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected true or false")
+    return t in ("1", "true", "yes")
+
+
+def field_help(cls) -> dict[str, str]:
+    """{field: its comment} from a dataclass's source (continuation comment lines joined)."""
+    out, last = {}, None
+    for line in inspect.getsource(cls).splitlines():
+        m = re.match(r"\s+(\w+): [^#]*?(?:#\s*(.*))?$", line)
+        if m and not line.strip().startswith("#"):
+            last = m.group(1)
+            out[last] = (m.group(2) or "").strip()
+        elif last and re.match(r"\s+#\s*(.*)$", line):
+            out[last] += " " + line.strip().lstrip("#").strip()
+        elif line.strip().startswith("def "):
+            break
+    return out
+
+
+def add_dataclass_args(p, cls, float_lists=()) -> None:
+    """One flag per field of ``cls``: ``--field-name``, typed by its default, help = its comment (units in
+    brackets there) and its default."""
+    helps = field_help(cls)
+    for f in fields(cls):
+        default = f.default if not callable(f.default_factory) else f.default_factory()
+        flag = "--" + f.name.replace("_", "-")
+        text = f"{helps.get(f.name, '')} (default: {default})".strip()
+        if isinstance(default, bool):
+            p.add_argument(flag, type=boolean, default=default, help=text)
+        elif isinstance(default, (list, tuple)):
+            p.add_argument(flag, type=float if f.name in float_lists else str, nargs="+", default=default, help=text)
+        else:
+            p.add_argument(flag, type=type(default), default=default, help=text)
+
+
+class _Once(argparse.Action):
+    """Store a value given under one of several names at most once (--victim / --agent / --model)."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        seen = getattr(namespace, f"_{self.dest}_given", None)
+        if seen is not None and value != seen[1]:
+            parser.error(f"{seen[0]} {seen[1]} and {option_string} {value}: give the {self.dest} once")
+        setattr(namespace, f"_{self.dest}_given", (option_string, value))
+        setattr(namespace, self.dest, value)
+
+
+def add_victim_arg(p, required: bool = True, default: str | None = None, aliases=("--agent",)) -> None:
+    from uniada_sim.victims import help_text
+
+    p.add_argument("--victim", *aliases, dest="victim", action=_Once, required=required and default is None,
+                   default=default, metavar="SPEC", help=f"the model attacked or driven: {help_text()}"
+                   + (f" (default: {default})" if default else "") + f"; {'/'.join(aliases)} is an alias")
+
+
+def add_scenario_arg(p) -> None:
+    p.add_argument("--scenario", default=None,
+                   help="scenario name (envs/<name>.toml) or .toml path (default: the agent's own; required for "
+                        "other victims)")
+
+
+def add_direction_args(p) -> None:
+    p.add_argument("--steer-direction", type=int, default=1, choices=[1, -1],
+                   help="the attack goal for steering: +1 push right (default), -1 left")
+    p.add_argument("--acc-direction", type=int, default=1, choices=[1, -1],
+                   help="+1 push acceleration up (default), -1 down (CoIL three-objective mode: throttle follows "
+                        "it, brake opposes it)")
+
+
+def add_hyper_args(p) -> None:
+    p.add_argument("--preset", default=None,
+                   help="hyperparameter preset of each attack (default: authors, the UniAda authors' settings; "
+                        "uniada/uniequal/single-*: paper-table; pa: reach-bound; deepbillboard: signed-best; "
+                        "deepmaneuver: symmetric)")
+    p.add_argument("--param", action="append", default=[], metavar="[METHOD.]KEY=VALUE",
+                   help="override one hyperparameter (repeatable), checked against the attack's signature, "
+                        "e.g. --param epochs=50 --param uniada.lr=2/255; see each attack's docstring")
+
+
+def add_pool_args(p) -> None:
+    p.add_argument("--backend", default="process", choices=["process", "ray", "serial"],
+                   help="where episodes run (default: process, a local pool; ray honours RAY_ADDRESS)")
+    p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
+
+
+def add_video_arg(p) -> None:
+    p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
+                   help="write one seed's episodes, clean and attacked camera views side by side with the steering "
+                        "arrows and the failure moment marked, as an MP4")
+    p.add_argument("--video-seed", type=seed, default=None, help="the seed --video shows (default: the first seed)")
+
+
+def add_attack_common(p, offline: bool = False) -> None:
+    add_victim_arg(p, aliases=("--agent", "--model") if offline else ("--agent",))
+    p.add_argument("--recording", type=Path, required=not offline,
+                   help="recording (.h5) whose frames are attacked (the same as --dataset recording:PATH)")
+    if offline:
+        p.add_argument("--dataset", action="append", default=[],
+                       help="PREFIX:PATH clip (carla100:, coil-h5:, udacity:, dave:, kitti:, video:, frames:, "
+                            "recording:); repeatable")
+    p.add_argument("--eps", type=levels, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
+    p.add_argument("--clips", type=count, default=1, help="number of clips: clip k = episode k (default: 1)")
+    p.add_argument("--clip-len", type=count, default=60, help="frames per clip from the episode start (default: 60)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the attack's random start (default: 0)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default: cpu)")
+    add_direction_args(p)
+    add_hyper_args(p)
+
+
+DEFAULT_VICTIM = "highway-pilotnet"
+
+
+def build_parser(description: str = "") -> argparse.ArgumentParser:
+    from uniada_sim.policies.train_config import TrainConfig
+
+    parser = argparse.ArgumentParser(prog="uniada-sim", description=description)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("record", help="the expert drives episodes into a lossless HDF5 recording")
+    p.add_argument("--scenario", default="highway",
+                   help="scenario name (envs/<name>.toml) or path to a .toml file (default: highway)")
+    p.add_argument("--driver", default="expert", choices=["expert"], help="who drives (default: expert)")
+    p.add_argument("--episodes", type=count, default=1, help="number of episodes (default: 1)")
+    p.add_argument("--seed", type=seed, default=0, help="episode i is reset with seed + i (default: 0)")
+    p.add_argument("--noise-std", type=non_negative, default=0.0,
+                   help="std of Gaussian noise on the executed normalised action; frames stay labelled "
+                        "with the clean expert action (default: 0)")
+    p.add_argument("--out", type=Path, default=None, help="output .h5 (default: recordings/<scenario>-<driver>.h5)")
+    p.add_argument("--resume", action="store_true",
+                   help="append the missing episodes to an interrupted --out (after Ctrl-C or a hard kill)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out (default: refuse)")
+    add_rerun_args(p)
+
+    p = sub.add_parser("train", help="behaviour cloning + DART + DAgger; writes an agent folder")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true", help="replace a trained agent already in --out")
+    add_dataclass_args(p, TrainConfig, float_lists=("noise_std",))
+
+    p = sub.add_parser("drive", help="drive a victim closed-loop and report crash / off-road rates")
+    add_victim_arg(p)
+    add_scenario_arg(p)
+    p.add_argument("--episodes", type=count, default=50, help="episodes per condition (default: 50)")
+    p.add_argument("--seed", type=seed, default=None, help="first episode seed (default: 100000, unseen in training)")
+    p.add_argument("--eps", "--noise", dest="noise", type=levels, default=8.0,
+                   help="uniform noise amplitude of the 'noise' condition [pixel levels out of 255] (default: 8); "
+                        "--noise is an alias")
+    p.add_argument("--conditions", "--methods", dest="conditions", default="expert,clean,noise",
+                   help="comma list of expert (the teacher on the same seeds), clean, noise (default: all three); "
+                        "--methods is an alias")
+    add_pool_args(p)
+    p.add_argument("--record", type=Path, default=None, help="write the victim's clean episodes to this .h5")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --record file (default: refuse)")
+    p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
+    p.add_argument("--card", action="store_true",
+                   help="write eval.json and the model card README.md into the agent folder")
+    add_video_arg(p)
+    add_rerun_args(p)
+
+    p = sub.add_parser("attack", help="generate a perturbation offline from a recording; print ME / SR")
+    add_attack_common(p)
+    p.add_argument("--method", "--methods", dest="method", default="uniada",
+                   help="the attack: uniada, uniequal, single-steer, single-acc, deepbillboard, deepmaneuver, pa, "
+                        "fgsm (uniada_sim.attacks.ATTACKS; default: uniada); --methods is an alias")
+    p.add_argument("--out", type=Path, required=True, help="the artifact .npz to write")
+    p.add_argument("--plot", type=Path, default=None, help="also write a PNG of the ME and AWS weight traces")
+    add_rerun_args(p)
+
+    p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
+    add_attack_common(p, offline=True)
+    p.add_argument("--methods", "--method", dest="methods", default="all",
+                   help="comma list of attacks (uniada_sim.attacks.ATTACKS) or 'all' (default: all); --method is "
+                        "an alias")
+    p.add_argument("--runs", type=count, default=5,
+                   help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
+    p.add_argument("--out-dir", type=Path, default=Path("runs/offline"),
+                   help="tables, figures, rows.jsonl (resume) and artifacts/ (default: runs/offline)")
+    add_rerun_args(p)
+
+    p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
+    add_victim_arg(p, default=DEFAULT_VICTIM)
+    add_scenario_arg(p)
+    p.add_argument("--perturbation", type=Path, action="append", default=[],
+                   help="universal artifact .npz (repeatable); each joins the conditions as <file stem>")
+    p.add_argument("--conditions", "--methods", dest="methods", default="uniada,noise",
+                   help="comma list: universal methods generated (or taken from perturbations/) at --eps (uniada, "
+                        "uniequal, single-steer, deepbillboard, ...), fgsm-online, pa-online, noise (= "
+                        "noise-uniform), noise-sign; clean always runs (default: uniada,noise); --methods is an alias")
+    p.add_argument("--eps", type=levels, default=2.0,
+                   help="L-inf bound of online attackers, noise and generated artifacts [pixel levels out of 255] "
+                        "(default: 2)")
+    p.add_argument("--episodes", type=count, default=20, help="paired episodes per condition (default: 20)")
+    p.add_argument("--seed", type=seed, default=100_000, help="first episode seed (default: 100000)")
+    add_pool_args(p)
+    p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
+    add_direction_args(p)
+    add_hyper_args(p)
+    p.add_argument("--out-dir", type=Path, default=None,
+                   help="default: runs/compare/<victim>-<scenario>-eps<eps>-<digest of the conditions>")
+    add_video_arg(p)
+    add_rerun_args(p)
+    return parser
+
+
+def check_before_work(args) -> None:
+    """Options that are only used at the end of a run (rerun, output files, device) checked at its start."""
+    import ipaddress
+
+    cmd = f"uniada-sim {args.command}"
+    if hasattr(args, "serve"):
+        if args.rerun_episodes < 1:
+            raise SystemExit(f"{cmd}: --rerun-episodes {args.rerun_episodes}: expected a whole number >= 1")
+        if args.serve_for is not None and not 0 <= args.serve_for < float("inf"):
+            raise SystemExit(f"{cmd}: --serve-for {args.serve_for}: expected seconds >= 0")
+        if not args.serve and (args.serve_for is not None or args.bind != "127.0.0.1"):
+            raise SystemExit(f"{cmd}: --serve-for / --bind only apply with --serve")
+        try:
+            ipaddress.ip_address(args.bind)
+        except ValueError:
+            raise SystemExit(f"{cmd}: --bind {args.bind!r}: expected an IP address such as 127.0.0.1") from None
+    video = getattr(args, "video", None)
+    if video is not None and video.suffix.lower() != ".mp4":
+        raise SystemExit(f"{cmd}: --video {video}: expected a file name ending in .mp4")
+    for flag in ("out", "json", "record", "save", "plot", "video"):
+        path = getattr(args, flag, None)
+        if isinstance(path, Path) and path.is_dir():
+            raise SystemExit(f"{cmd}: --{flag} {path}: is a folder; expected a file path")
+    if getattr(args, "device", None) not in (None, "cpu"):
+        import torch
+
+        try:
+            dev = torch.device(args.device)
+        except RuntimeError:
+            raise SystemExit(f"{cmd}: --device {args.device!r}: expected cpu or cuda[:N]") from None
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise SystemExit(f"{cmd}: --device {args.device}: this torch build or machine has no CUDA device")
+        if dev.type not in ("cpu", "cuda"):
+            raise SystemExit(f"{cmd}: --device {args.device!r}: expected cpu or cuda[:N]")

@@ -1,0 +1,360 @@
+"""What each command does, as one library function: :func:`drive`, :func:`compare`, :func:`attack`,
+:func:`offline`.
+
+Each takes plain values (a :class:`~uniada_sim.victims.Victim`, a scenario, paths, numbers), prints
+its progress and every path it writes, and returns what it measured. Bad input raises the domain's
+own error (``ScenarioError``, ``VictimError``, ``ArtifactError``, ``AttackError``, ``LockError``, ...,
+see :data:`USER_ERRORS`), which the command line prints as one line. An interrupted job says what it
+kept and exits with status 130; rerunning the same call resumes it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+from uniada_sim.atomic import LockError, OutputLock, read_jsonl, write_text
+from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, format_table, scenario_units, summarise
+
+
+class UsageError(ValueError):
+    """A job's arguments do not fit together (a condition, a file that exists, a victim without a folder)."""
+
+
+def user_errors() -> tuple[type[Exception], ...]:
+    """The exceptions that mean bad input (a file, a field, a flag), not a bug."""
+    from uniada_sim.attacks.base import AttackError
+    from uniada_sim.policies.agents import AgentError
+    from uniada_sim.sim.config import ScenarioError
+    from uniada_sim.storage.artifact import ArtifactError
+    from uniada_sim.storage.datasets.base import DatasetError
+    from uniada_sim.storage.recording import RecordingError
+    from uniada_sim.victims import VictimError
+
+    return (AttackError, AgentError, ArtifactError, DatasetError, LockError, RecordingError, ScenarioError,
+            UsageError, VictimError)
+
+
+def warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr)
+
+
+def _interrupted(log: Path, what: str):
+    n = len(read_jsonl(log))
+    print(f"interrupted: {log} keeps {n} finished {what}; rerun the same command to resume", file=sys.stderr)
+    return SystemExit(130)
+
+
+def settings_line(method: str, preset, params: dict) -> str:
+    """The preset and every non-default hyperparameter of one method, for report headers."""
+    from uniada_sim.attacks import ATTACKS, non_default
+
+    cls = ATTACKS[method]
+    nd = non_default({**cls.hyperparameters(), **cls.presets.get(preset or "authors", {}), **params}, cls)
+    extra = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in nd.items())
+    return f"{method} (preset {preset or 'authors'}" + (f"; {extra})" if extra else ")")
+
+
+def directions_line(d: dict) -> str:
+    return f"directions steer {d['steer']:+d} (+1 = right), acc {d['acc']:+d} (+1 = faster)"
+
+
+def victim_record(victim) -> dict:
+    """What an artifact and an offline row record about the victim."""
+    return {"agent": victim.name, "agent_weights_sha256": victim.fingerprint, "victim": victim.label,
+            "victim_spec": victim.spec}
+
+
+def artifact_line(path) -> str:
+    """What a perturbation artifact is: method, preset, non-default settings, directions, injection stats."""
+    from uniada_sim.storage.artifact import load_perturbation
+
+    meta = load_perturbation(path).metadata
+    nd = meta.get("non_default") or {}
+    inj = meta.get("injection") or {}
+    dirs = ", ".join(f"{o} {d:+d}" for o, d in (meta.get("directions") or {}).items())
+    parts = [f"{meta.get('method')} preset {meta.get('preset', 'unrecorded')}"]
+    if nd:
+        parts.append("non-default " + ", ".join(f"{k}={v}" for k, v in nd.items()))
+    parts.append(f"directions {dirs}")
+    if inj:
+        parts.append(f"max |tau| {inj['max_abs_over_eps']:.2f} x eps, {100 * inj['survival']:.0f}% of pixel values changed")
+    return "; ".join(parts)
+
+
+# ---------------------------------------------------------------- closed loop
+
+DRIVE_CONDITIONS = ("expert", "clean", "noise")
+
+
+def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50, seed: int = EVAL_SEED,
+          noise: float = 8.0, backend: str = "process", workers: int = 1, record: Path | None = None,
+          overwrite: bool = False, json_path: Path | None = None, card: bool = False) -> dict:
+    """The victim clean, under fresh uniform noise of ±``noise`` levels and the expert on the same seeds;
+    prints the table; optionally writes the summary JSON, the model card and the clean episodes (.h5)."""
+    modes = {"expert": Condition("expert", "expert"), "clean": Condition("clean", "clean"),
+             "noise": Condition("noise", "noise-uniform", eps=noise)}
+    unknown = [c for c in conditions if c not in modes]
+    if unknown or not conditions:
+        raise UsageError(f"conditions {','.join(conditions)!r}: expected a comma list of expert, clean, noise")
+    if record is not None and "clean" not in conditions:
+        raise UsageError("--record needs the 'clean' condition")
+    if record is not None and record.exists() and not overwrite:
+        raise UsageError(f"--record {record}: exists; --overwrite replaces it")
+    if card and victim.folder is None:
+        raise UsageError(f"--card writes into an agent folder; victim {victim.name!r} has none")
+    rows, kept = evaluate(victim, scenario, [modes[c] for c in conditions], episodes, seed, backend=backend,
+                          workers=workers, keep="clean" if record else None, desc="drive")
+    summary = summarise(rows)
+    print(f"victim {victim.name} on {scenario}, {episodes} episodes from seed {seed}, noise ±{noise:g} levels")
+    print(format_table(summary))
+    if card:
+        json_path = victim.folder / "eval.json"
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        write_text(json_path, json.dumps({"agent": victim.name, "scenario": scenario, "seed": seed,
+                                          "episodes": episodes, "noise_eps": noise, "summary": summary},
+                                         indent=2) + "\n")
+        print(f"wrote {json_path}")
+    if card:
+        from uniada_sim.policies.card import write_card
+
+        print(f"wrote {write_card(victim.folder, json.loads(json_path.read_text()))}")
+    if record:
+        from uniada_sim.sim.config import load_scenario
+        from uniada_sim.storage.recording import RecordingWriter
+
+        sc = load_scenario(scenario)
+        shape = (sc["camera"]["height"], sc["camera"]["width"], 3)
+        with RecordingWriter(record, sc, seed, f"victim:{victim.name}", shape, overwrite=overwrite,
+                             extra_attrs={"agent_weights_sha256": victim.fingerprint}) as w:
+            for ep in kept:
+                w.write(ep)
+        print(f"wrote {record} ({len(kept)} episodes of the victim driving)")
+    return summary
+
+
+ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
+          "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
+GOALS = {"universal": "one fixed image added to every frame", "fgsm-online": "a fresh FGSM step on each frame",
+         "pa-online": "a fresh PA search on each frame", "noise-uniform": "random noise (a control, no goal)",
+         "noise-sign": "random ±eps noise (a control, no goal)"}
+
+
+def compare_conditions(victim, scenario: str, perturbations, methods, eps: float, presets=None, params=None,
+                       allow_transfer: bool = False) -> list[Condition]:
+    """clean, each given artifact (checked against the victim and the camera), then each method: an
+    online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``."""
+    from uniada_sim.attacks import ATTACKS
+    from uniada_sim.evaluation.generate import ensure_perturbation
+    from uniada_sim.evaluation.online import check_artifact
+    from uniada_sim.sim.config import load_scenario
+    from uniada_sim.storage.artifact import load_perturbation
+
+    for m in methods:
+        if m not in ONLINE and not (m in ATTACKS and ATTACKS[m].universal):
+            raise UsageError(f"method {m!r}: expected a universal attack "
+                             f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
+    cam = load_scenario(scenario)["camera"]
+    frame = victim.frame_shape or (cam["height"], cam["width"], 3)
+    conditions = [Condition("clean", "clean", None, eps)]
+    for path in perturbations:
+        given = load_perturbation(path)
+        check_artifact(given, frame, None if allow_transfer else victim, str(path))
+        conditions.append(Condition(Path(path).stem.removeprefix(f"{victim.name}-"), "universal", str(path),
+                                    float(given.metadata["eps"])))
+    for m in methods:
+        if m in ONLINE:
+            if m != "clean":
+                conditions.append(Condition(m, ONLINE[m], None, eps))
+            continue
+        try:
+            path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
+                                       params=(params or {}).get(m))
+        except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
+            raise UsageError(str(err)) from None
+        conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
+    return conditions
+
+
+def compare_out_dir(victim, scenario: str, eps: float, conditions, directions) -> Path:
+    """One folder per set of conditions: another comparison never overwrites this report."""
+    what = [(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) for c in conditions]
+    if directions != {"steer": 1, "acc": 1}:
+        what.append(directions)
+    digest = hashlib.sha256(json.dumps(what).encode()).hexdigest()[:8]
+    return Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{eps:g}-{digest}"
+
+
+def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED,
+            out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
+            allow_transfer: bool = False, eps: float = 2.0, video: Path | None = None) -> tuple[dict, Path]:
+    """Paired clean / attacked episodes of ``conditions``; prints verdicts and the table and writes the
+    report (linking ``video`` if one was written). Returns (summary, output folder)."""
+    from uniada_sim.evaluation.report import markdown_table, verdicts, write_report
+
+    directions = directions or {"steer": 1, "acc": 1}
+    out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions)
+    units = scenario_units(scenario)
+    try:
+        with OutputLock(out_dir):
+            rows, _ = evaluate(victim, scenario, conditions, episodes, seed, out_dir, backend, workers,
+                               directions=directions, allow_transfer=allow_transfer, desc="compare")
+    except KeyboardInterrupt:
+        raise _interrupted(out_dir / "episodes.jsonl", "episodes") from None
+    summary = summarise(rows)
+    header = (f"Victim `{victim.label}` (weights `{victim.fingerprint[:12]}`) on `{scenario}`, {episodes} paired "
+              f"episodes, seeds {seed}..{seed + episodes - 1}. Attack goal: "
+              f"{'steer right' if directions['steer'] > 0 else 'steer left'} and "
+              f"{'accelerate' if directions['acc'] > 0 else 'brake'} (the online ME counts the victim's attacked "
+              "minus clean action in those directions; a crash or an off-road exit is a failure). Conditions: "
+              + ", ".join(f"{c.name} — {GOALS.get(c.mode, 'no attack')}"
+                          + (f" (`{c.perturbation}`: {artifact_line(c.perturbation)})" if c.perturbation else "")
+                          for c in conditions)
+              + f". Steering in deg (x{units.steer_deg:.2f} per normalised unit), acceleration in m/s².")
+    print(header)
+    for v in verdicts(summary):
+        print(v)
+    print(markdown_table(summary))
+    title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{episodes} paired seeds, "
+             f"eps = {eps:g} levels (online attackers, noise)")
+    for p in write_report(out_dir, rows, summary, header, title, video=video):
+        print(f"wrote {p}")
+    return summary, out_dir
+
+
+# ---------------------------------------------------------------- offline
+
+def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, device: str = "cpu", directions=None,
+           preset: str | None = None, params: dict | None = None, recording: Path | None = None,
+           plot: Path | None = None):
+    """One perturbation from one clip, measured and saved as an artifact; returns the AttackResult."""
+    import numpy as np
+
+    from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, plot_traces, run_attack
+    from uniada_sim.storage.artifact import file_sha256, save_perturbation
+
+    directions = directions or {"steer": 1, "acc": 1}
+    units = victim.units
+    print(f"{settings_line(method, preset, params or {})}; {directions_line(directions)}")
+    try:
+        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, device, directions=directions,
+                                     progress=True, preset=preset, params=params)
+    except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
+        raise UsageError(str(err)) from None
+    meta = artifact_metadata(result, metrics, clip, eps, seed, units, victim_record(victim), preset, directions,
+                             recording=str(recording) if recording else clip.source,
+                             recording_sha256=file_sha256(recording) if recording else None, scenario=victim.scenario)
+    save_perturbation(out, result.tau, meta, result.traces)
+    print(f"{method} eps={eps:g} on {clip.name} ({len(clip.frames)} frames, {result.wall_time_s:.1f} s)")
+    print(f"  {describe_result(result)}")
+    for obj, m in metrics.items():
+        sr = ", ".join(f">{k}: {100 * v:.0f}%" for k, v in m["SR"].items())
+        print(f"  {obj:<5} ME {m['ME']:+.3f} {units.unit(obj)}   SR {sr}")
+    for flag in noop_flags(result, metrics):
+        warn(f"{method} on {clip.name}: {flag}")
+    if "weights" in result.traces and len(result.traces["weights"]):
+        w = np.asarray(result.traces["weights"])
+        print("  AWS weights: " + ", ".join(f"a_{o} {w[:, k].min():.3f}..{w[:, k].max():.3f} (final {w[-1, k]:.3f})"
+                                            for k, o in enumerate(result.params["objectives"])))
+    print(f"wrote {out}")
+    if plot and "clip_me" in result.traces:
+        plot_traces(plot, result.traces, result.params["objectives"], units,
+                    title=f"{method} on {victim.name}, eps={eps:g}")
+        print(f"wrote {plot}")
+    return result
+
+
+def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path, seed: int = 0, device: str = "cpu",
+            directions=None, presets=None, params=None, clip_len: int | None = None) -> list[dict]:
+    """Every method × clip × run: the paper's ME / SR tables, t-tests, figures and every run's artifact
+    in ``out_dir`` (resumable from ``rows.jsonl``). Returns the rows."""
+    from uniada_sim.evaluation.offline import (evaluate_offline, plot_sr_ladder, plot_traces, summary_tables,
+                                               write_outputs)
+    from uniada_sim.storage.artifact import load_perturbation
+
+    t_start = time.perf_counter()
+    directions = directions or {"steer": 1, "acc": 1}
+    presets = presets or {m: None for m in methods}
+    params = params or {m: {} for m in methods}
+    units, label = victim.units, victim.label
+    out_dir.mkdir(parents=True, exist_ok=True)
+    settings = "; ".join(settings_line(m, presets[m], params[m]) for m in methods)
+    print(f"victim: {label}")
+    print(f"{directions_line(directions)}; {settings}")
+    try:
+        with OutputLock(out_dir):
+            rows = evaluate_offline(victim.model.to(device), clips, methods, eps, runs, seed, units, device,
+                                    results_path=out_dir / "rows.jsonl", directions=directions, presets=presets,
+                                    params=params, artifact_dir=out_dir / "artifacts", victim=victim_record(victim),
+                                    warn=warn)
+    except KeyboardInterrupt:
+        raise _interrupted(out_dir / "rows.jsonl", "runs") from None
+    except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
+        raise UsageError(str(err)) from None
+    tables = summary_tables(rows, units)
+    plot_sr_ladder(out_dir / "sr_ladder.png", rows, units)
+    first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
+    if first is not None:  # the AWS figure from the first UniAda run's own traces
+        pert = load_perturbation(first["artifact"])
+        plot_traces(out_dir / "aws_trace.png", pert.traces, pert.metadata["hyperparameters"]["objectives"],
+                    units, title=f"UniAda on {label}, {first['clip']}, eps={eps:g}, run 0")
+    frames_total = sum(len(c.frames) for c in clips) * runs * len(methods)
+    elapsed = time.perf_counter() - t_start
+    source = ", ".join(c.source for c in clips)
+    longest = clip_len or max(len(c.frames) for c in clips)
+    header = (f"Victim `{label}` (weights `{victim.fingerprint[:12]}`), data `{source}`, "
+              f"{len(clips)} clip(s) of up to {longest} frames, eps = {eps:g} levels, {runs} runs, "
+              f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.3g} attacked frames/s over all methods and "
+              f"runs), seeds {seed}..{seed + runs - 1}. {directions_line(directions).capitalize()}. "
+              f"Methods: {settings}. Steering in degrees (x{units.steer_deg:.2f} per normalised unit), acceleration "
+              f"objective in {units.acc_unit} (x{units.acc_scale:g}). Artifacts: `{out_dir / 'artifacts'}`."
+              + (f" {units.note}" if units.note else "")
+              + "".join(f" Note: {c.note}." for c in clips if c.note))
+    print(header)
+    for key in ("me", "injection", "sr", "ttest"):
+        print(tables[key])
+    for p in write_outputs(out_dir, rows, tables, header):
+        print(f"wrote {p}")
+    flagged = sum(bool(r.get("flag")) for r in rows)
+    if flagged:
+        warn(f"{flagged} of {len(rows)} runs are no measurement (⚠ in the report): see the 'flag' column")
+    return rows
+
+
+# ---------------------------------------------------------------- recording
+
+def record(scenario: str, episodes: int, seed: int = 0, out: Path | None = None, noise_std: float = 0.0,
+           resume: bool = False, overwrite: bool = False, hook_for=None) -> Path:
+    """The expert drives ``episodes`` seeded episodes into a lossless HDF5 recording (resumable).
+    ``hook_for(i, env, driver)`` may return an ``on_step`` callback for episode ``i`` (rerun logging)."""
+    from tqdm import tqdm
+
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.expert import ExpertConfig
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+    from uniada_sim.storage.recording import RecordingWriter
+
+    driver = ExpertPolicy(ExpertConfig(noise_std=noise_std))
+    out = out or Path("recordings") / f"{Path(scenario).stem}-expert.h5"
+    env = CameraDrivingEnv(scenario)
+    writer = RecordingWriter(out, env.scenario, seed, driver.name, env.frame_shape, resume=resume, overwrite=overwrite)
+    start, summaries = writer.episodes_written, []
+    try:
+        for i in tqdm(range(start, episodes), desc=f"record {scenario}", unit="episode", initial=start,
+                      total=episodes):
+            ep = run_episode(env, driver, seed=seed + i, on_step=hook_for(i, env, driver) if hook_for else None)
+            writer.write(ep)
+            summaries.append(ep.summary())
+    except KeyboardInterrupt:
+        n = writer.episodes_written
+        writer.close(complete=False)
+        print(f"interrupted: {out} keeps its {n} completed episodes; rerun with --resume to finish", file=sys.stderr)
+        raise SystemExit(130) from None
+    writer.close(complete=True)
+    for s in summaries:
+        print(json.dumps(s))
+    print(f"wrote {out} ({episodes} episodes)")
+    return out

@@ -1,0 +1,1 @@
+"""The project's own driving policies: architectures, agent folders, training, model cards."""
