@@ -194,7 +194,7 @@ def cmd_offline(args) -> int:
     victim, _ = _victim(args)
     clips = _clips(args, victim)
     rows = jobs.offline(victim, clips, methods, args.eps, args.runs, args.out_dir, args.seed, args.device,
-                        _directions(args), presets, params, args.clip_len)
+                        _directions(args), presets, params)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 

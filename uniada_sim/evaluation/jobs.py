@@ -268,7 +268,7 @@ def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, devi
 
 
 def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path, seed: int = 0, device: str = "cpu",
-            directions=None, presets=None, params=None, clip_len: int | None = None) -> list[dict]:
+            directions=None, presets=None, params=None) -> list[dict]:
     """Every method × clip × run: the paper's ME / SR tables, t-tests, figures and every run's artifact
     in ``out_dir`` (resumable from ``rows.jsonl``). Returns the rows."""
     from uniada_sim.evaluation.offline import (evaluate_offline, plot_sr_ladder, plot_traces, summary_tables,
@@ -304,7 +304,7 @@ def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path, seed: 
     frames_total = sum(len(c.frames) for c in clips) * runs * len(methods)
     elapsed = time.perf_counter() - t_start
     source = ", ".join(c.source for c in clips)
-    longest = clip_len or max(len(c.frames) for c in clips)
+    longest = max(len(c.frames) for c in clips)
     header = (f"Victim `{label}` (weights `{victim.fingerprint[:12]}`), data `{source}`, "
               f"{len(clips)} clip(s) of up to {longest} frames, eps = {eps:g} levels, {runs} runs, "
               f"{elapsed:.1f} s wall ({frames_total / max(elapsed, 1e-9):.3g} attacked frames/s over all methods and "

@@ -1,0 +1,113 @@
+"""The README's "Extending" recipes, each run through the real command with a toy extension.
+
+Each extension is one new file plus at most one registry line: here the file is the test's own code
+and the registry line is a ``monkeypatch.setitem`` on the same registry the package reads.
+"""
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from uniada_sim.cli import main
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+    from uniada_sim.storage.recording import RecordingWriter
+
+    tmp = tmp_path_factory.mktemp("extending")
+    env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 2}, "traffic": {"vehicles_count": 5}})
+    path = tmp / "rec.h5"
+    with RecordingWriter(path, env.scenario, 0, "expert", env.frame_shape) as w:
+        w.write(run_episode(env, ExpertPolicy(), seed=0))
+    return path
+
+
+def test_a_toy_attack_is_one_class_and_one_registry_entry(recording, tmp_path, monkeypatch):
+    from uniada_sim.attacks import ATTACKS
+    from uniada_sim.attacks.base import Attack
+    from uniada_sim.storage.artifact import load_perturbation
+
+    class ShiftRight(Attack):
+        """Toy: a universal, constant +eps image (paper: none; distance L-inf; arguments: eps)."""
+        name = "shift-right"
+        universal = True
+
+        def _run(self, frames, speeds, progress):
+            return torch.full(frames.shape[1:], float(self.eps)), {}
+
+    monkeypatch.setitem(ATTACKS, "shift-right", ShiftRight)          # the registry line
+    out = tmp_path / "toy.npz"
+    assert main(["attack", "--victim", "highway-pilotnet", "--recording", str(recording), "--method", "shift-right",
+                 "--eps", "3", "--clip-len", "8", "--out", str(out)]) == 0
+    pert = load_perturbation(out)
+    assert pert.universal and np.allclose(pert.tau, 3.0) and pert.metadata["method"] == "shift-right"
+    assert pert.metadata["injection"]["max_abs_over_eps"] == pytest.approx(1.0)
+
+
+def test_a_toy_victim_is_one_module_and_one_registry_entry(tmp_path, monkeypatch, short_toml):
+    module = tmp_path / "toy_victim.py"
+    module.write_text('''
+import torch
+from uniada_sim.metrics import Units
+from uniada_sim.victims.spec import Victim, weights_fingerprint
+
+
+class KeepLane(torch.nn.Module):
+    """Steers towards the brighter half of the frame, never accelerates."""
+    def forward(self, frames, meas):
+        top, bottom = frames[:, : frames.shape[1] // 2].mean((1, 2, 3)), frames[:, frames.shape[1] // 2:].mean((1, 2, 3))
+        return torch.stack([torch.zeros_like(top), torch.tanh((bottom - top) / 50.0)], 1)
+
+
+def load(spec, kind, rest):
+    model = KeepLane()
+    return Victim(model.eval(), Units(), "keep-lane", "toy keep-lane victim", spec, weights_fingerprint(model)
+                  if list(model.state_dict()) else "0" * 64, frame_shape=(64, 128, 3))
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from uniada_sim.victims import KINDS
+
+    monkeypatch.setitem(KINDS, "toy", ("toy_victim", "toy:ANY a toy victim"))    # the registry line
+    out = tmp_path / "d.json"
+    assert main(["drive", "--victim", "toy:x", "--scenario", str(short_toml), "--episodes", "1", "--workers", "1",
+                 "--conditions", "clean", "--backend", "serial", "--json", str(out)]) == 0
+    summary = json.loads(out.read_text())["summary"]["clean"]
+    assert summary["episodes"] == 1 and summary["mean_distance_m"] > 0
+    sys.modules.pop("toy_victim", None)
+
+
+def test_a_toy_dataset_format_is_one_loader_and_one_registry_entry(tmp_path, monkeypatch):
+    from uniada_sim.storage.datasets.base import LOADERS, DataClip
+
+    folder = tmp_path / "clip"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    np.save(folder / "frames.npy", rng.integers(0, 256, (6, 88, 200, 3), dtype=np.uint8))
+
+    def load_npy(path):
+        frames = np.load(path / "frames.npy")
+        return DataClip(name=path.name, source=f"npy:{path}", frames=frames, note="toy format, no labels")
+
+    monkeypatch.setitem(LOADERS, "npy", load_npy)                      # the registry line
+    out_dir = tmp_path / "off"
+    assert main(["offline", "--dataset", f"npy:{folder}", "--victim", "cilrs:random", "--methods", "fgsm",
+                 "--runs", "1", "--out-dir", str(out_dir)]) == 0
+    (row,) = [json.loads(x) for x in (out_dir / "rows.jsonl").read_text().splitlines()]
+    assert row["method"] == "fgsm" and row["clip"] == "clip" and row["max_abs_over_eps"] == pytest.approx(1.0)
+    assert "up to 6 frames" in (out_dir / "offline_report.md").read_text()
+
+
+def test_a_toy_scenario_is_one_toml_file(tmp_path, short_toml):
+    toy = tmp_path / "two-lanes.toml"
+    toy.write_text(short_toml.read_text().replace("lanes_count = 3", "lanes_count = 2"))
+    out = tmp_path / "two.h5"
+    assert main(["record", "--scenario", str(toy), "--episodes", "1", "--out", str(out)]) == 0
+    from uniada_sim.storage.recording import Recording
+
+    rec = Recording(out)
+    assert len(rec) == 1 and rec.complete and "lanes_count = 2" in rec.attrs["scenario_toml"]
