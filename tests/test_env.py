@@ -1,4 +1,5 @@
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -15,9 +16,20 @@ from .conftest import SHORT
 IDS = [eid for eid in gym.registry if eid.startswith("uniada_sim/")]
 
 
-def test_registry_holds_every_scenario_and_is_idempotent():
+def test_registry_holds_every_scenario_and_is_idempotent(tmp_path, monkeypatch):
+    from gymnasium.envs.registration import registry
+
     assert {uniada_sim.env_id(s) for s in ("highway", "merge", "intersection", "racetrack")} <= set(IDS)
-    assert uniada_sim.register_envs() == uniada_sim.register_envs()
+    before = set(registry)
+    assert sorted(uniada_sim.register_envs()) == sorted(IDS) and set(registry) == before  # again: nothing new
+    from uniada_sim.sim.config import envs_dir
+
+    toml = (Path(envs_dir()) / "highway.toml").read_text()
+    (tmp_path / "short-highway.toml").write_text(toml.replace("duration = 40 ", "duration = 3 "))
+    monkeypatch.setenv("UNIADA_SIM_ENVS", str(tmp_path))        # another folder of scenario files
+    (new,) = uniada_sim.register_envs()
+    assert new == "uniada_sim/short-highway-v0" and registry[new].max_episode_steps == 15
+    registry.pop(new)
 
 
 @pytest.mark.parametrize("eid", IDS)

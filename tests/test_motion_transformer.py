@@ -131,12 +131,28 @@ def test_checkpoint_loading(tmp_path):
     assert "UNTRAINED" in load_victim("mt:random").label
 
 
-def test_units_follow_the_authors_reporting():
-    assert MT_UNITS.steer_deg == 70.0
-    assert MT_UNITS.thresholds()["steer"] == (3.5, 14.0, 21.0, 28.0)
-    assert MT_UNITS.thresholds()["acc"] == pytest.approx([4.6, 13.8, 23.0, 32.2])
-    # a predicted-speed change of 1 (speed unit) is 1.609344 "km/h" in the authors' tables
-    assert (1 / 15) * MT_UNITS.acc_scale == pytest.approx(1.609344) and MT_UNITS.acc_unit == "km/h"
+def test_reported_me_is_the_model_output_change_in_the_authors_units(victim):
+    """The ME an attack reports equals the victim's own output change on the attacked clip, x70 for the
+    angle (deg) and x acc_scale for the speed column (a predicted-speed change of 1/15 reads 1.609344
+    km/h, the authors' mph -> km/h), and the SR ladder is the paper's."""
+    import torch
+
+    from uniada_sim.evaluation.offline import run_attack
+
+    frames = _moving_clip(axis=1, n=3)
+    (clip,) = bind_clips(victim, [Clip("moving", frames, np.full(3, 5.0, np.float32), "test")])
+    result, metrics = run_attack(victim, clip, "fgsm", 2.0, 0, MT_UNITS)
+    x = torch.as_tensor(clip.frames).float()
+    s = torch.as_tensor(clip.speeds)
+    with torch.no_grad():
+        clean = victim(x, s).numpy()
+        adv = victim(torch.as_tensor(np.clip(np.round(clip.frames + result.tau), 0, 255)).float(), s).numpy()
+    assert metrics["steer"]["ME"] == pytest.approx(70.0 * (adv[:, 1] - clean[:, 1]).mean(), rel=1e-4, abs=1e-6)
+    assert metrics["acc"]["ME"] == pytest.approx(MT_UNITS.acc_scale * (adv[:, 0] - clean[:, 0]).mean(), rel=1e-4,
+                                                 abs=1e-6)
+    assert MT_UNITS.acc_scale / 15 == pytest.approx(1.609344) and MT_UNITS.acc_unit == "km/h"
+    assert list(metrics["steer"]["SR"]) == ["3.5", "14", "21", "28"]            # deg, the paper's ladder
+    assert list(metrics["acc"]["SR"]) == ["4.6", "13.8", "23", "32.2"]           # km/h
 
 
 def test_offline_evaluation_runs_on_motion_transformer(victim, tmp_path):

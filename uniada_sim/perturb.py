@@ -21,6 +21,13 @@ def apply_perturbation(frames, tau, quantize: bool = True, mask=None):
     Returns float32 of the frames' kind: a camera pipeline delivers uint8, so by
     default the result holds integers; ``quantize=False`` keeps the exact float
     sum (gradients flow through either, rounding with a straight-through estimate).
+
+    >>> import numpy as np
+    >>> apply_perturbation(np.array([[[0, 128, 255]]], np.uint8), np.array([-1.4, 0.6, 2.0]))
+    array([[[  0., 129., 255.]]], dtype=float32)
+    >>> apply_perturbation(np.zeros((2, 2, 3), np.uint8), 3.0, mask=np.array([[1, 0], [0, 0]]))[..., 0]
+    array([[3., 0.],
+           [0., 0.]], dtype=float32)
     """
     if isinstance(frames, np.ndarray):
         t = np.asarray(tau, dtype=np.float32)

@@ -1,13 +1,15 @@
 """CameraDrivingEnv: a gymnasium env over highway-env with an ego camera frame.
 
-Example::
-
-    import gymnasium as gym, uniada_sim
-    env = gym.make("uniada_sim/highway-v0")
-    obs, info = env.reset(seed=0)
-    obs["image"].shape, obs["speed"]        # (64, 128, 3) uint8, [m/s]
-    obs, r, terminated, truncated, info = env.step([0.0, 0.0])
-    info["crashed"], info["offroad"], info["lane_departure"], info["ttc"]
+>>> import gymnasium as gym, uniada_sim
+>>> env = gym.make("uniada_sim/highway-v0")
+>>> obs, info = env.reset(seed=0)
+>>> obs["image"].shape, obs["image"].dtype, obs["speed"].shape        # speed in m/s
+((64, 128, 3), dtype('uint8'), (1,))
+>>> obs, r, terminated, truncated, info = env.step([0.0, 0.0])
+>>> [k in info for k in ("crashed", "offroad", "lane_departure", "ttc")]
+[True, True, True, True]
+>>> env.spec.max_episode_steps       # 40 s at 5 Hz
+200
 """
 from __future__ import annotations
 

@@ -76,13 +76,14 @@ class ExpertConfig:
 class ExpertDriver:
     """Drive a :class:`~uniada_sim.sim.env.CameraDrivingEnv` with privileged state.
 
-    Example::
-
-        env = gym.make("uniada_sim/highway-v0").unwrapped
-        expert = ExpertDriver(env, seed=0)
-        obs, info = env.reset(seed=0); expert.reset()
-        clean, executed = expert.act()
-        env.step(executed)
+    >>> import gymnasium as gym, uniada_sim
+    >>> env = gym.make("uniada_sim/highway-v0").unwrapped
+    >>> expert = ExpertDriver(env, seed=0)
+    >>> obs, info = env.reset(seed=0); expert.reset()
+    >>> clean, executed = expert.act()           # normalised (acceleration, steering)
+    >>> clean.shape, bool(abs(clean).max() <= 1), bool((clean == executed).all())   # no noise: executed = label
+    ((2,), True, True)
+    >>> _ = env.step(executed)
     """
 
     def __init__(self, env, config: ExpertConfig | None = None, seed: int | None = None):

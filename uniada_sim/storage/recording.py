@@ -57,11 +57,16 @@ def package_versions() -> dict[str, str]:
 class RecordingWriter:
     """Append episodes to a recording; use as a context manager.
 
-    Example::
-
-        with RecordingWriter("recordings/x.h5", env.scenario, seed=0, driver="expert",
-                             frame_shape=env.frame_shape) as w:
-            w.write(episode)
+    >>> import pathlib, tempfile
+    >>> from uniada_sim.sim.env import CameraDrivingEnv
+    >>> from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+    >>> env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 1}})
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "x.h5"
+    >>> with RecordingWriter(path, env.scenario, seed=0, driver="expert", frame_shape=env.frame_shape) as w:
+    ...     w.write(run_episode(env, ExpertPolicy(), seed=0))
+    >>> with Recording(path) as rec:
+    ...     len(rec), rec.episode(0).frames.shape
+    (1, (5, 64, 128, 3))
     """
 
     def __init__(self, path: str | Path, scenario, seed: int, driver: str,
@@ -179,11 +184,8 @@ class RecordedEpisode:
 class Recording:
     """Read a recording lazily, validating its schema and version on open.
 
-    Example::
-
-        rec = Recording("recordings/highway-expert.h5")
-        for frames, speeds, labels in rec.iter_batches(64):  # never all frames at once
-            ...
+    ``rec.iter_batches(64)`` yields ``(frames, speeds, labels)`` 64 frames at a time, never all at once
+    (see :class:`RecordingWriter` for an example).
     """
 
     def __init__(self, path: str | Path):

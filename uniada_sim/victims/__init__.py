@@ -13,6 +13,13 @@ prefix             what                                                         
 ``sb3:MODEL.zip``  a Stable-Baselines3 policy (optional extra)                        ``sb3.py``
 =================  ================================================================  ===============
 
+>>> from uniada_sim.victims import load_victim
+>>> v = load_victim("highway-pilotnet")            # the same as "agent:highway-pilotnet"
+>>> v.name, v.frame_shape, v.scenario, v.fingerprint[:12]
+('highway-pilotnet', (64, 128, 3), 'highway', '4ad5a5eef1df')
+>>> v.act([[[[0.0] * 3] * 128] * 64], [20.0]).shape        # (acc, steer), normalised
+torch.Size([1, 2])
+
 A new kind of victim is one module with a ``load(spec, kind, rest) -> Victim`` function and one
 line in :data:`KINDS` (README, "Extending").
 """
