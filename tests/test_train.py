@@ -1,3 +1,6 @@
+import json
+from pathlib import Path
+
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -137,19 +140,22 @@ def test_weight_average_follows_the_weights():
 
 def test_card_train_command_reproduces_the_config():
     import shlex
-    from dataclasses import asdict, fields
+    from dataclasses import asdict
 
     from uniada_sim.policies.card import train_command
     from uniada_sim.cli import build_parser
     from uniada_sim.policies.train import _jsonable
 
-    cfg = TrainConfig(scenario="racetrack", out="agents/racetrack-pilotnet", expert_lane_changes=False,
+    from uniada_sim.cli_options import TRAIN_SKIP, dataclass_from_args
+    from uniada_sim.sim.expert_config import ExpertConfig
+
+    cfg = TrainConfig(scenario="racetrack", out="agents/racetrack-pilotnet", expert=ExpertConfig(lane_changes=False),
                       dagger_iters=7, dagger_noise_from=99, noise_std=(0.2, 0.1), lr=5e-4)
     stored = {"scenario": cfg.scenario, "arch": cfg.arch, "train_config": _jsonable(asdict(cfg))}
     cmd = train_command(stored, "racetrack-pilotnet")
     assert "--dagger-iters 7" in cmd and "--expert-lane-changes false" in cmd and "--epochs" not in cmd
     args = build_parser().parse_args(shlex.split(cmd)[1:])
-    rebuilt = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
+    rebuilt = dataclass_from_args(TrainConfig, args, TRAIN_SKIP)
     assert _jsonable(asdict(rebuilt)) == stored["train_config"]
 
 
@@ -164,10 +170,17 @@ def test_teacher_options_reach_the_expert_and_the_card():
     old = {"expert_lane_changes": True, "expert_heading_time": 0.2}
     assert ExpertConfig(**teacher_kwargs(old)) == ExpertConfig()
     assert teacher_description(old) == ""
-    cfg = TrainConfig(expert_lane_changes=False, expert_curve_decel=1.5, expert_leader_range=60.0,
-                      expert_max_lateral_acc=2.5)
+    cfg = TrainConfig(expert=ExpertConfig(lane_changes=False, curve_decel=1.5, leader_range=60.0, max_lateral_acc=2.5))
     teacher = ExpertConfig(**teacher_kwargs(_jsonable(asdict(cfg))))
     assert (teacher.curve_decel, teacher.leader_range, teacher.max_lateral_acc, teacher.lane_changes) == (1.5, 60.0, 2.5, False)
     text = teacher_description(_jsonable(asdict(cfg)))
     assert "MOBIL lane changes switched off" in text and "1.5 m/s^2 braking" in text
     assert "up to 60 m" in text and "2.5 m/s^2 lateral" in text and "softened" not in text
+    # the shipped agents stored the flat expert_<field> keys: they still give their teacher and config
+    from uniada_sim.policies.train_config import train_config_from
+
+    stored = json.loads((Path("agents") / "racetrack-pilotnet" / "config.json").read_text())["train_config"]
+    assert any(k.startswith("expert_") for k in stored) and "expert" not in stored
+    old_cfg = train_config_from(stored)
+    assert asdict(old_cfg.expert) == {**asdict(ExpertConfig()), **teacher_kwargs(stored)}
+    assert old_cfg.expert.lane_changes == stored["expert_lane_changes"]

@@ -119,12 +119,14 @@ def cmd_record(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from dataclasses import fields
-
+    from uniada_sim.cli_options import TRAIN_SKIP, dataclass_from_args
     from uniada_sim.policies.train import train
     from uniada_sim.policies.train_config import TrainConfig
 
-    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
+    try:
+        cfg = dataclass_from_args(TrainConfig, args, TRAIN_SKIP)
+    except ValueError as err:  # ExpertConfig checks its times and distances
+        raise SystemExit(f"uniada-sim train: {err}") from None
     if cfg.out == TrainConfig.out and (cfg.scenario, cfg.arch) != ("highway", "pilotnet"):
         cfg.out = f"agents/{cfg.scenario}-{cfg.arch}"
     problems = cfg.problems()

@@ -52,34 +52,68 @@ def boolean(text: str) -> bool:
 
 
 def field_help(cls) -> dict[str, str]:
-    """{field: its comment} from a dataclass's source (continuation comment lines joined)."""
-    out, last = {}, None
+    """{field: its comment} from a dataclass's source. Comment lines indented deeper than the fields
+    continue the comment above them; comment lines at the fields' indentation are block comments and
+    belong to no flag."""
+    out, last, indent = {}, None, None
     for line in inspect.getsource(cls).splitlines():
-        m = re.match(r"\s+(\w+): [^#]*?(?:#\s*(.*))?$", line)
+        m = re.match(r"(\s+)(\w+): [^#]*?(?:#\s*(.*))?$", line)
         if m and not line.strip().startswith("#"):
-            last = m.group(1)
-            out[last] = (m.group(2) or "").strip()
-        elif last and re.match(r"\s+#\s*(.*)$", line):
-            out[last] += " " + line.strip().lstrip("#").strip()
+            last, indent = m.group(2), len(m.group(1))
+            out[last] = (m.group(3) or "").strip()
+        elif last and re.match(r"\s+#", line):
+            if len(line) - len(line.lstrip()) > indent:
+                out[last] += " " + line.strip().lstrip("#").strip()
+            else:
+                last = None
         elif line.strip().startswith("def "):
             break
     return out
 
 
-def add_dataclass_args(p, cls, float_lists=()) -> None:
+def _default(f):
+    return f.default if not callable(f.default_factory) else f.default_factory()
+
+
+def add_dataclass_args(p, cls, float_lists=(), skip=(), prefix: str = "") -> None:
     """One flag per field of ``cls``: ``--field-name``, typed by its default, help = its comment (units in
-    brackets there) and its default."""
+    brackets there) and its default. A nested dataclass field gives ``--<field>-<inner field>`` flags;
+    ``skip`` names fields (``"expert.noise_std"``) that get no flag."""
+    from dataclasses import is_dataclass
+
     helps = field_help(cls)
     for f in fields(cls):
-        default = f.default if not callable(f.default_factory) else f.default_factory()
-        flag = "--" + f.name.replace("_", "-")
+        default = _default(f)
+        if prefix and f"{prefix[:-1]}.{f.name}" in skip:
+            continue
+        if is_dataclass(default):
+            add_dataclass_args(p, type(default), float_lists, skip, prefix=f"{prefix}{f.name}_")
+            continue
+        flag = "--" + (prefix + f.name).replace("_", "-")
         text = f"{helps.get(f.name, '')} (default: {default})".strip()
+        dest = prefix + f.name
         if isinstance(default, bool):
-            p.add_argument(flag, type=boolean, default=default, help=text)
+            p.add_argument(flag, dest=dest, type=boolean, default=default, help=text)
         elif isinstance(default, (list, tuple)):
-            p.add_argument(flag, type=float if f.name in float_lists else str, nargs="+", default=default, help=text)
+            p.add_argument(flag, dest=dest, type=float if f.name in float_lists else str, nargs="+", default=default,
+                           help=text)
         else:
-            p.add_argument(flag, type=type(default), default=default, help=text)
+            p.add_argument(flag, dest=dest, type=type(default), default=default, help=text)
+
+
+def dataclass_from_args(cls, args, skip=(), prefix: str = ""):
+    """The instance of ``cls`` the flags of :func:`add_dataclass_args` describe (skipped fields: defaults)."""
+    from dataclasses import is_dataclass
+
+    kw = {}
+    for f in fields(cls):
+        default = _default(f)
+        if is_dataclass(default):
+            kw[f.name] = dataclass_from_args(type(default), args, skip, prefix=f"{prefix}{f.name}_")
+        elif hasattr(args, prefix + f.name):
+            value = getattr(args, prefix + f.name)
+            kw[f.name] = tuple(value) if isinstance(default, tuple) else value
+    return cls(**kw)
 
 
 class _Once(argparse.Action):
@@ -156,6 +190,7 @@ def add_attack_common(p, offline: bool = False) -> None:
 
 
 DEFAULT_VICTIM = "highway-pilotnet"
+TRAIN_SKIP = ("expert.noise_std", "expert.noise_prob")  # DART sets the teacher's noise per episode
 
 
 def build_parser(description: str = "") -> argparse.ArgumentParser:
@@ -182,7 +217,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="behaviour cloning + DART + DAgger; writes an agent folder")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true", help="replace a trained agent already in --out")
-    add_dataclass_args(p, TrainConfig, float_lists=("noise_std",))
+    add_dataclass_args(p, TrainConfig, float_lists=("noise_std",), skip=TRAIN_SKIP)
 
     p = sub.add_parser("drive", help="drive a victim closed-loop and report crash / off-road rates")
     add_victim_arg(p)

@@ -18,22 +18,30 @@ def train_command(cfg: dict, folder_name: str) -> str:
 
     from uniada_sim.policies.train_config import TrainConfig
 
+    from uniada_sim.policies.train_config import TEACHER_FIXED, teacher_kwargs
+
     tc = cfg.get("train_config", {})
     parts = [f"uniada-sim train --scenario {cfg['scenario']} --arch {cfg['arch']} --out agents/{folder_name}"]
-    for f in fields(TrainConfig):
-        if f.name in ("scenario", "arch", "out", "workers") or f.name not in tc:
+    given = {k: v for k, v in tc.items() if k != "expert" and not k.startswith("expert_")}
+    given.update({f"expert_{k}": v for k, v in teacher_kwargs(tc).items()})  # nested or old flat keys
+    defaults = {f.name: f.default if not callable(f.default_factory) else f.default_factory()
+                for f in fields(TrainConfig) if f.name != "expert"}
+    from uniada_sim.sim.expert_config import ExpertConfig
+
+    defaults.update({f"expert_{f.name}": f.default for f in fields(ExpertConfig) if f.name not in TEACHER_FIXED})
+    for name, default in defaults.items():
+        if name in ("scenario", "arch", "out", "workers") or name not in given:
             continue
-        default = f.default if not callable(f.default_factory) else f.default_factory()
-        value = tc[f.name]
+        value = given[name]
         if isinstance(default, tuple):
             default = list(default)
         if value == default:
             continue
-        if isinstance(value, list):
+        if isinstance(value, (list, tuple)):
             value = " ".join(map(str, value))
         elif isinstance(value, bool):
             value = str(value).lower()
-        parts.append(f"--{f.name.replace('_', '-')} {value}")
+        parts.append(f"--{name.replace('_', '-')} {value}")
     return " ".join(parts)
 
 

@@ -2,7 +2,12 @@
 flag's help). Kept apart from ``train.py`` so that building the command line needs no torch."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
+
+from uniada_sim.sim.expert_config import ExpertConfig
+
+#: ExpertConfig fields training sets itself (DART's executed-action noise), not flags of ``train``
+TEACHER_FIXED = ("noise_std", "noise_prob")
 
 
 @dataclass
@@ -17,13 +22,8 @@ class TrainConfig:
     clean_episodes: int = 10                  # expert episodes without noise
     noisy_episodes: int = 30                 # DART episodes
     noise_std: tuple = (0.3, 0.15)            # executed-action noise std, normalised (acc, steer)
-    expert_lane_changes: bool = True          # teacher changes lanes (MOBIL); False: lane keeping + IDM
-    expert_heading_time: float = 0.2          # [s] teacher's heading-loop time constant (highway-env: 0.2)
-    expert_lateral_time: float = 0.6          # [s] teacher's lateral-offset loop (highway-env: 0.6)
-    expert_pursuit_time: float = 0.1          # [s] teacher's heading look-ahead (highway-env: 0.1)
-    expert_max_lateral_acc: float = 3.0       # [m/s^2] teacher's curve speed limit
-    expert_curve_decel: float = 0.0           # [m/s^2] teacher brakes this early for curves (0: reacts at 30 m)
-    expert_leader_range: float = 0.0          # [m] teacher's IDM leader searched along the road (0: same segment)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)  # the teacher: flags --expert-<field>
+                                              # (sim/expert_config.py; its noise is DART's, set per episode)
     epochs: int = 12                          # epochs on the demonstrations
     dagger_iters: int = 3                     # DAgger rounds
     dagger_episodes: int = 10                 # policy-driven episodes per round
@@ -58,7 +58,7 @@ class TrainConfig:
         out = []
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool):
+            if isinstance(v, (bool, ExpertConfig)):
                 continue
             if isinstance(v, (int, float)) and (not math.isfinite(v) or v < 0):
                 out.append(f"--{f.name.replace('_', '-')} {v}: expected a finite number >= 0")
@@ -95,12 +95,24 @@ class TrainConfig:
 
 
 def teacher_kwargs(tc) -> dict:
-    """ExpertConfig arguments of the teacher named by a TrainConfig or an agent's stored train_config
-    (keys an older agent lacks take TrainConfig's defaults)."""
-    get = (lambda k: tc.get(k, getattr(TrainConfig, k))) if isinstance(tc, dict) else (lambda k: getattr(tc, k))
-    # TrainConfig.expert_<name> is ExpertConfig.<name>, with the default's type
-    return {f.name[len("expert_"):]: type(f.default)(get(f.name)) for f in fields(TrainConfig)
-            if f.name.startswith("expert_")}
+    """ExpertConfig arguments of the teacher of a TrainConfig or of an agent's stored ``train_config``:
+    nested under ``expert`` (this version) or as the flat ``expert_<field>`` keys older agents stored;
+    a key an agent lacks takes the default."""
+    if isinstance(tc, TrainConfig):
+        given = asdict(tc.expert)
+    else:
+        given = dict(tc.get("expert") or {})
+        given.update({k[len("expert_"):]: v for k, v in tc.items() if k.startswith("expert_")})
+    default = asdict(ExpertConfig())
+    return {k: type(d)(given.get(k, d)) if not isinstance(d, tuple) else tuple(given.get(k, d))
+            for k, d in default.items() if k not in TEACHER_FIXED}
+
+
+def train_config_from(stored: dict) -> "TrainConfig":
+    """A TrainConfig from an agent's stored ``train_config`` (nested or the old flat teacher keys)."""
+    names = {f.name for f in fields(TrainConfig)} - {"expert"}
+    kw = {k: (tuple(v) if k == "noise_std" else v) for k, v in stored.items() if k in names}
+    return TrainConfig(**kw, expert=ExpertConfig(**teacher_kwargs(stored)))
 
 
 def chosen_stage(selection: list[dict]) -> dict:

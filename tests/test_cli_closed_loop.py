@@ -1,0 +1,76 @@
+"""drive, compare and the model card through the command line, on a small agent and a short scenario."""
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from uniada_sim.cli import main
+from uniada_sim.policies.agents import save_agent
+from uniada_sim.policies.models import build_model
+from uniada_sim.storage.artifact import save_perturbation
+from uniada_sim.storage.recording import Recording
+
+
+@pytest.fixture
+def agent(tmp_path):
+    torch.manual_seed(0)
+    folder = save_agent(tmp_path / "tiny", build_model("pilotnet").eval(), "pilotnet", {"height": 64, "width": 128},
+                        "highway", extra={"train_config": {"clean_episodes": 1, "noisy_episodes": 0}})
+    return folder
+
+
+def test_drive_writes_the_summary_the_card_and_the_recording_of_the_same_episodes(agent, short_toml, tmp_path,
+                                                                                  capsys):
+    rec = tmp_path / "clean.h5"
+    assert main(["drive", "--victim", str(agent), "--scenario", str(short_toml), "--episodes", "2", "--seed", "5",
+                 "--workers", "1", "--backend", "serial", "--card", "--record", str(rec)]) == 0
+    out = capsys.readouterr().out
+    assert "victim tiny on" in out and f"wrote {agent / 'eval.json'}" in out and f"wrote {rec}" in out
+    ev = json.loads((agent / "eval.json").read_text())
+    assert (ev["episodes"], ev["seed"], ev["noise_eps"]) == (2, 5, 8.0)
+    s = ev["summary"]
+    assert list(s) == ["expert", "clean", "noise"] and s["expert"]["distance_vs_expert"] == 1.0
+    for cond in s.values():
+        lo, hi = cond["failure_ci"]
+        assert 0 <= lo <= cond["failure_rate"] <= hi <= 1 and cond["episodes"] == 2
+    with Recording(rec) as r:
+        assert len(r) == 2 and r.attrs["agent_weights_sha256"] == json.loads((agent / "config.json").read_text())[
+            "weights_sha256"]
+        distances = [r.episode(i).distance for i in range(2)]
+    assert np.mean(distances) == pytest.approx(s["clean"]["mean_distance_m"])  # the recorded episodes are the rows
+    card = (agent / "README.md").read_text()
+    assert "| clean | 2 |" in card and "seeds 5.." in card and "uniada-sim drive --agent tiny --episodes 2" in card
+
+
+def test_compare_reports_verdicts_reuses_rows_and_drives_the_clean_episodes_drive_drives(agent, short_toml,
+                                                                                          tmp_path, capsys):
+    from uniada_sim.victims import load_victim
+
+    victim = load_victim(str(agent))
+    tau = np.random.default_rng(0).choice([-4.0, 4.0], (64, 128, 3)).astype(np.float32)
+    pert = save_perturbation(tmp_path / "tiny-sign.npz", tau, {"method": "uniada", "universal": True, "eps": 4.0,
+                                                               "agent": "tiny",
+                                                               "agent_weights_sha256": victim.fingerprint})
+    out = tmp_path / "cmp"
+    argv = ["compare", "--victim", str(agent), "--scenario", str(short_toml), "--perturbation", str(pert),
+            "--conditions", "noise", "--eps", "4", "--episodes", "2", "--seed", "5", "--workers", "1",
+            "--backend", "serial", "--out-dir", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "Attack goal: steer right and accelerate" in text
+    assert "sign: " in text and "noise: " in text and "paired episodes" in text        # one verdict each
+    rows = list(csv.DictReader(open(out / "episodes.csv")))
+    assert [(r["condition"], int(r["seed"])) for r in rows] == [(c, s) for c in ("clean", "sign", "noise")
+                                                                for s in (5, 6)]
+    report = (out / "report.md").read_text()
+    assert "| clean | 2 |" in report and "![failure rates](failure_rates.png)" in report
+    assert main(argv) == 0
+    assert "reused 6 of 6 episodes" in capsys.readouterr().out
+    assert main(["drive", "--victim", str(agent), "--scenario", str(short_toml), "--episodes", "2", "--seed", "5",
+                 "--conditions", "clean", "--workers", "1", "--backend", "serial",
+                 "--json", str(tmp_path / "d.json")]) == 0
+    drive = json.loads((tmp_path / "d.json").read_text())["summary"]["clean"]
+    clean = [float(r["distance_m"]) for r in rows if r["condition"] == "clean"]
+    assert drive["mean_distance_m"] == pytest.approx(np.mean(clean), abs=1e-9)   # one evaluator, same episodes
