@@ -238,13 +238,13 @@ def test_coordinates_txt_gives_any_folder_an_attack_surface_that_reaches_the_att
     model = CoILModel().eval()
     for method, kw in (("deepbillboard", {"iterations": 3}), ("deepmaneuver", {"iterations": 2}),
                        ("uniada", {"epochs": 2, "use_mask": True, "lr": 0.5})):
-        res = get_attack(method, model, eps=4.0, **kw).generate(clip.frames, clip.speeds, mask=clip.mask)
+        res = get_attack(method, model, eps=4.0, **kw).generate(clip.frames, clip.measurements(model), mask=clip.mask)
         from uniada_sim.perturb import apply_perturbation
         adv = apply_perturbation(clip.frames, res.tau, mask=clip.mask)
         outside = clip.mask[..., None].repeat(3, -1) == 0
         assert np.array_equal(adv[outside], clip.frames[outside].astype(np.float32)), method
         assert res.params["mask"] == "used" and res.stats["changed_pixels"] > 0, method
-    res = get_attack("uniada", model, eps=4.0, epochs=1).generate(clip.frames, clip.speeds, mask=clip.mask)
+    res = get_attack("uniada", model, eps=4.0, epochs=1).generate(clip.frames, clip.measurements(model), mask=clip.mask)
     assert res.params["mask"] == "given, not used by this method"
     (tmp_path / "coordinates.txt").write_text("0 1 2 3\n")
     with pytest.raises(DatasetError, match="coordinates.txt: 1 rows but 3 frames"):
@@ -300,3 +300,17 @@ def test_coil_three_objective_mode_as_the_authors():
     two, _, _ = _v.model, _v.units, _v.label
     with pytest.raises(Exception, match="three-objective mode"):
         get_attack("uniada", two, objectives=("steer", "brake"), epochs=1).generate(frames, np.zeros(5, np.float32))
+
+
+def test_side_inputs_travel_in_the_clip_and_reach_only_the_victims_that_take_them(tmp_path):
+    from uniada_sim.evaluation.offline import dataset_clips
+    from uniada_sim.policies.models import build_model
+
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        _write(tmp_path / f"{i}.png", rng.integers(0, 256, (64, 128, 3), dtype=np.uint8))
+    (clip,) = dataset_clips([f"frames:{tmp_path}"])
+    assert clip.speeds.shape == (4,) and clip.side["command"].tolist() == [2, 2, 2, 2]   # follow lane: no labels
+    coil = clip.measurements(CoILModel())
+    assert coil.shape == (4, 2) and coil[:, 1].tolist() == [2, 2, 2, 2]                 # speed, command
+    assert clip.measurements(build_model("pilotnet")).shape == (4,)                      # the speed only

@@ -143,7 +143,7 @@ def test_reported_me_is_the_model_output_change_in_the_authors_units(victim):
     (clip,) = bind_clips(victim, [Clip("moving", frames, np.full(3, 5.0, np.float32), "test")])
     result, metrics = run_attack(victim, clip, "fgsm", 2.0, 0, MT_UNITS)
     x = torch.as_tensor(clip.frames).float()
-    s = torch.as_tensor(clip.speeds)
+    s = torch.as_tensor(clip.measurements(victim))
     with torch.no_grad():
         clean = victim(x, s).numpy()
         adv = victim(torch.as_tensor(np.clip(np.round(clip.frames + result.tau), 0, 255)).float(), s).numpy()
@@ -158,7 +158,8 @@ def test_reported_me_is_the_model_output_change_in_the_authors_units(victim):
 def test_offline_evaluation_runs_on_motion_transformer(victim, tmp_path):
     frames = _moving_clip(axis=1, n=3)
     clips = bind_clips(victim, [Clip("moving", frames, np.full(3, 5.0, np.float32), "test")])
-    assert clips[0].speeds.shape == (3, 2)
+    assert clips[0].speeds.shape == (3,) and clips[0].side["frame_index"].tolist() == [0, 1, 2]
+    assert clips[0].measurements(victim).shape == (3, 2)            # speed, then the frame index
     rows = evaluate_offline(victim, clips, ["fgsm"], eps=2.0, runs=1, seed=0, units=MT_UNITS, log=lambda *_: None,
                             results_path=tmp_path / "rows.jsonl")
     assert len(rows) == 1 and rows[0]["clip"] == "moving"
@@ -202,9 +203,9 @@ def test_input_domain_perturbs_the_cropped_224_input(tmp_path):
     assert clips[0].frames.shape == (3, 224, 224, 3) and clips[0].frames.dtype == np.uint8
     expect = cv2.resize(np.ascontiguousarray(frames[1, 10:-5]), (224, 224), interpolation=cv2.INTER_LINEAR)
     np.testing.assert_array_equal(clips[0].frames[1], expect)
-    res = get_attack("fgsm", v, eps=2.0).generate(clips[0].frames, clips[0].speeds)
+    res = get_attack("fgsm", v, eps=2.0).generate(clips[0].frames, clips[0].measurements(v))
     assert res.tau.shape == (3, 224, 224, 3)
     with pytest.raises(ValueError, match="input domain MotionTransformer takes the 224x224 frames"):
-        v(torch.as_tensor(frames).float(), torch.as_tensor(clips[0].speeds))
+        v(torch.as_tensor(frames).float(), torch.as_tensor(clips[0].measurements(v)))
     with pytest.raises(VictimError, match="domain='crop': expected input"):
         load_victim("mt:random?domain=crop")

@@ -66,8 +66,6 @@ def _hyper(args, methods: list[str]) -> tuple[dict, dict]:
 
 def _clips(args, victim):
     """The clips of --recording / --dataset for a victim, side inputs bound, probed with one forward pass."""
-    from dataclasses import replace
-
     from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
 
     try:
@@ -75,12 +73,10 @@ def _clips(args, victim):
             recording_clips(args.recording, args.clips, args.clip_len)
     except ValueError as err:  # a loader's message names the file and what it expected
         raise SystemExit(f"uniada-sim {args.command}: {err}") from None
-    if victim.spec.startswith("agent:"):  # an agent takes the speed only, not [speed, command]
-        clips = [replace(c, speeds=c.speeds.reshape(len(c.speeds), -1)[:, 0].copy()) for c in clips]
     for c in clips:
         victim.check_frames(c.frames.shape[1:], c.source)
     clips = bind_clips(victim.model, clips)
-    victim.probe(clips[0].frames, clips[0].speeds, clips[0].source)
+    victim.probe(clips[0].frames, clips[0].measurements(victim.model), clips[0].source)
     return clips
 
 

@@ -121,7 +121,7 @@ def log_attack_search(rec, model, clip, result, eps, units) -> None:
     device = next(model.parameters()).device
     att = get_attack(result.method, model, eps=eps, device=str(device),
                      params={"use_mask": True} if result.params.get("use_mask") else None)
-    f, s_ = att.prepare(clip.frames, clip.speeds)
+    f, s_ = att.prepare(clip.frames, clip.measurements(model))
     att.set_mask(clip.mask, f)
     log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
                 att.predict(f, s_, torch.as_tensor(result.tau)).numpy(), units)

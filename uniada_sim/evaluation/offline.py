@@ -12,7 +12,7 @@ import hashlib
 import json
 import math
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,14 +28,25 @@ from uniada_sim.metrics import Units, attack_metrics
 class Clip:
     name: str
     frames: np.ndarray      # uint8 (N, H, W, 3)
-    speeds: np.ndarray      # float32 (N,) m/s, or (N, k) measurements with the speed first
+    speeds: np.ndarray      # float32 (N,) [m/s]
     source: str             # where the frames came from
     mask: np.ndarray | None = None   # attack surface, (H, W) or (N, H, W), 1 = may be perturbed
     note: str = ""                   # what the clip lacks (labels ...), shown in the report header
+    #: per-frame side inputs (N,) a victim may take besides the speed: "command" (CARLA's high-level
+    #: command, from the dataset), "frame_index" (MotionTransformer's index into its flow table, bound)
+    side: dict = field(default_factory=dict)
+
+    def measurements(self, model) -> np.ndarray:
+        """What ``model`` takes besides the frames: the speed, then the side inputs it names in
+        ``model.side_inputs`` that this clip has, as columns (the speed alone for most victims)."""
+        keys = [k for k in getattr(model, "side_inputs", ()) if k in self.side]
+        if not keys:
+            return np.asarray(self.speeds, np.float32)
+        return np.column_stack([self.speeds, *[self.side[k] for k in keys]]).astype(np.float32)
 
 
 def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
-    """Clips from dataset loaders (``carla100:PATH`` ...), decoded once; measurements = [speed, command]."""
+    """Clips from dataset loaders (``carla100:PATH`` ...), decoded once; the command as a side input."""
     from uniada_sim.storage.datasets import load_clip
 
     clips = []
@@ -44,10 +55,10 @@ def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
         n = len(dc) if clip_len is None else min(len(dc), clip_len)
         speed = dc.labels.get("speed_ms", np.zeros(len(dc)))[:n]
         command = dc.labels.get("command", np.full(len(dc), 2))[:n]
-        meas = np.stack([speed, command], 1).astype(np.float32)
         mask = None if dc.mask is None else dc.mask[:n]
         note = dc.note or ("" if "speed_ms" in dc.labels else f"{dc.source}: no speed labels, 0 m/s is fed to the victim")
-        clips.append(Clip(dc.name, dc.frames[:n], meas, dc.source, mask, note))
+        clips.append(Clip(dc.name, dc.frames[:n], np.asarray(speed, np.float32), dc.source, mask, note,
+                          side={"command": np.asarray(command, np.float32)}))
     return clips
 
 
@@ -78,7 +89,7 @@ def bind_clips(model, clips: list[Clip]) -> list[Clip]:
     their frames (and masks) in that domain."""
     if hasattr(model, "bind_clips"):
         metas = model.bind_clips([(c.frames, c.speeds) for c in clips])
-        clips = [replace(c, speeds=m) for c, m in zip(clips, metas)]
+        clips = [replace(c, side={**c.side, "frame_index": m[:, -1].copy()}) for c, m in zip(clips, metas)]
     if hasattr(model, "prepare_frames"):
         clips = [replace(c, frames=f, mask=m) for c in clips for f, m in [model.prepare_frames(c.frames, c.mask)]]
     return clips
@@ -92,8 +103,9 @@ def run_attack(model, clip: Clip, method: str, eps: float, seed: int, units: Uni
     (CoIL's three-objective mode), each with the attack's direction."""
     attack = get_attack(method, model, preset=preset, params=params, eps=eps, seed=seed, device=device,
                         directions=directions)
-    result = attack.generate(clip.frames, clip.speeds, mask=clip.mask, progress=progress)
-    f, s = attack.prepare(clip.frames, clip.speeds)
+    meas = clip.measurements(model)
+    result = attack.generate(clip.frames, meas, mask=clip.mask, progress=progress)
+    f, s = attack.prepare(clip.frames, meas)
     clean = attack.predict(f, s).cpu().numpy()
     adv = attack.predict(f, s, torch.as_tensor(result.tau, device=attack.device)).cpu().numpy()
     objs = ["steer", "acc"] + [o for o in ("throttle", "brake") if o in getattr(model, "attack_objectives", ())]

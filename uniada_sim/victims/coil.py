@@ -88,6 +88,7 @@ class CoILModel(nn.Module):
             raise VictimError(f"objectives={objectives!r}: expected 2 (steer, throttle - brake) or 3 "
                               "(steer, throttle, brake)")
         self.frame_hw = None  # any frame size: resized to 88x200 inside
+        self.side_inputs = ("command",)  # meas[:, 1] when the clip has it (offline.Clip.measurements)
         self.default_command = default_command
         self.untrained = untrained
         self.colour, self.n_objectives = colour, objectives

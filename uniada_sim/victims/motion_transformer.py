@@ -200,6 +200,7 @@ class MotionTransformerVictim(nn.Module):
         self.crop = tuple(int(c) for c in crop)
         self.domain = domain
         self.frame_hw = None
+        self.side_inputs = ("frame_index",)  # meas[:, -1], bound by offline.bind_clips
         self.untrained = untrained
         self._flows: torch.Tensor | None = None  # uint8 (M, 224, 224, 3), not part of the state dict
         self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
