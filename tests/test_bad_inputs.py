@@ -182,3 +182,17 @@ def test_every_hyperparameter_parses_its_type_or_names_it(method, data):
         parse_value(cls, key, text)
     except AttackError as err:
         assert f"{method}: parameter {key}=" in str(err) and "expected" in str(err)
+
+
+def test_help_lists_match_the_registries():
+    from uniada_sim.attacks import ATTACKS
+    from uniada_sim.cli_options import ATTACK_NAMES, UNIVERSAL_ATTACK_NAMES
+    from uniada_sim.evaluation.jobs import ONLINE
+
+    assert sorted(ATTACK_NAMES) == sorted(ATTACKS)
+    assert sorted(UNIVERSAL_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.universal)
+    out = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "compare", "--help"], capture_output=True,
+                         text=True, timeout=60).stdout
+    text = "".join(out.split())  # argparse wraps lines, also at hyphens
+    for name in [*UNIVERSAL_ATTACK_NAMES, *ONLINE]:
+        assert name in text, name

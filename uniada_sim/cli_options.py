@@ -177,9 +177,10 @@ def add_attack_common(p, offline: bool = False) -> None:
     p.add_argument("--recording", type=Path, required=not offline,
                    help="recording (.h5) whose frames are attacked (the same as --dataset recording:PATH)")
     if offline:
+        from uniada_sim.storage.datasets import LOADERS
+
         p.add_argument("--dataset", action="append", default=[],
-                       help="PREFIX:PATH clip (carla100:, coil-h5:, udacity:, dave:, kitti:, video:, frames:, "
-                            "recording:); repeatable")
+                       help=f"PREFIX:PATH clip ({', '.join(f'{k}:' for k in LOADERS)}); repeatable")
     p.add_argument("--eps", type=levels, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
     p.add_argument("--clips", type=count, default=1, help="number of clips: clip k = episode k (default: 1)")
     p.add_argument("--clip-len", type=count, default=60, help="frames per clip from the episode start (default: 60)")
@@ -190,6 +191,10 @@ def add_attack_common(p, offline: bool = False) -> None:
 
 
 DEFAULT_VICTIM = "highway-pilotnet"
+#: the attack registry's names, written out because building --help must not import torch (which the
+#: registry's classes do); tests/test_bad_inputs.py checks it against ``attacks.ATTACKS``
+ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "fgsm", "pa", "deepbillboard", "deepmaneuver")
+UNIVERSAL_ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "deepbillboard", "deepmaneuver")
 TRAIN_SKIP = ("expert.noise_std", "expert.noise_prob")  # DART sets the teacher's noise per episode
 
 
@@ -242,8 +247,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p = sub.add_parser("attack", help="generate a perturbation offline from a recording; print ME / SR")
     add_attack_common(p)
     p.add_argument("--method", "--methods", dest="method", default="uniada",
-                   help="the attack: uniada, uniequal, single-steer, single-acc, deepbillboard, deepmaneuver, pa, "
-                        "fgsm (uniada_sim.attacks.ATTACKS; default: uniada); --methods is an alias")
+                   help=f"the attack: {', '.join(ATTACK_NAMES)} (default: uniada); --methods is an alias")
     p.add_argument("--out", type=Path, required=True, help="the artifact .npz to write")
     p.add_argument("--plot", type=Path, default=None, help="also write a PNG of the ME and AWS weight traces")
     add_rerun_args(p)
@@ -251,8 +255,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
     add_attack_common(p, offline=True)
     p.add_argument("--methods", "--method", dest="methods", default="all",
-                   help="comma list of attacks (uniada_sim.attacks.ATTACKS) or 'all' (default: all); --method is "
-                        "an alias")
+                   help=f"comma list of {', '.join(ATTACK_NAMES)}, or 'all' (default: all); --method is an alias")
     p.add_argument("--runs", type=count, default=5,
                    help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
     p.add_argument("--out-dir", type=Path, default=Path("runs/offline"),
@@ -265,9 +268,10 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--perturbation", type=Path, action="append", default=[],
                    help="universal artifact .npz (repeatable); each joins the conditions as <file stem>")
     p.add_argument("--conditions", "--methods", dest="methods", default="uniada,noise",
-                   help="comma list: universal methods generated (or taken from perturbations/) at --eps (uniada, "
-                        "uniequal, single-steer, deepbillboard, ...), fgsm-online, pa-online, noise (= "
-                        "noise-uniform), noise-sign; clean always runs (default: uniada,noise); --methods is an alias")
+                   help=f"comma list: universal methods generated (or taken from perturbations/) at --eps "
+                        f"({', '.join(UNIVERSAL_ATTACK_NAMES)}), online attackers fgsm-online, pa-online, and the "
+                        "controls noise (= noise-uniform), noise-sign; clean always runs (default: uniada,noise); "
+                        "--methods is an alias")
     p.add_argument("--eps", type=levels, default=2.0,
                    help="L-inf bound of online attackers, noise and generated artifacts [pixel levels out of 255] "
                         "(default: 2)")
