@@ -26,3 +26,18 @@ def short_toml(tmp_path):
     path = tmp_path / "short.toml"
     path.write_text(text)
     return path
+
+
+@pytest.fixture(scope="session")
+def short_recording(tmp_path_factory):
+    """A lossless recording of the expert driving episodes 0 and 1 of a 2 s highway with 5 vehicles."""
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+    from uniada_sim.storage.recording import RecordingWriter
+
+    env = CameraDrivingEnv("highway", overrides=SHORT)
+    path = tmp_path_factory.mktemp("recording") / "rec.h5"
+    with RecordingWriter(path, env.scenario, 0, "expert", env.frame_shape) as w:
+        for s in (0, 1):
+            w.write(run_episode(env, ExpertPolicy(), seed=s))
+    return path

@@ -9,19 +9,12 @@ from uniada_sim.storage.artifact import load_perturbation
 from uniada_sim.cli import main
 from uniada_sim.policies.models import build_model
 from uniada_sim.storage.recording import RecordingWriter
-from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    from uniada_sim.sim.env import CameraDrivingEnv
-
+def setup(tmp_path_factory, short_recording):
     tmp = tmp_path_factory.mktemp("attack")
-    env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 2}, "traffic": {"vehicles_count": 5}})
-    rec = tmp / "rec.h5"
-    with RecordingWriter(rec, env.scenario, 0, "expert", env.frame_shape) as w:
-        for s in (0, 1):
-            w.write(run_episode(env, ExpertPolicy(), seed=s))
+    rec = short_recording
     torch.manual_seed(0)
     agent = save_agent(tmp / "agent", build_model("pilotnet").eval(), "pilotnet", {"height": 64, "width": 128},
                        "highway")

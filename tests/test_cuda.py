@@ -5,23 +5,14 @@ import torch
 
 from uniada_sim.storage.artifact import load_perturbation
 from uniada_sim.cli import main
-from uniada_sim.storage.recording import RecordingWriter
-from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device (torch.cuda.is_available() "
                                                                         "is False): --device cuda is untested here")
 
 
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    from uniada_sim.sim.env import CameraDrivingEnv
-
-    tmp = tmp_path_factory.mktemp("cuda")
-    env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 2}, "traffic": {"vehicles_count": 5}})
-    path = tmp / "rec.h5"
-    with RecordingWriter(path, env.scenario, 0, "expert", env.frame_shape) as w:
-        w.write(run_episode(env, ExpertPolicy(), seed=0))
-    return tmp, path
+@pytest.fixture
+def recording(short_recording, tmp_path):
+    return tmp_path, short_recording
 
 
 @pytest.mark.parametrize("method", ["fgsm", "uniada"])

@@ -13,18 +13,9 @@ import torch
 from uniada_sim.cli import main
 
 
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
-    from uniada_sim.storage.recording import RecordingWriter
-
-    tmp = tmp_path_factory.mktemp("extending")
-    env = CameraDrivingEnv("highway", overrides={"episode": {"duration": 2}, "traffic": {"vehicles_count": 5}})
-    path = tmp / "rec.h5"
-    with RecordingWriter(path, env.scenario, 0, "expert", env.frame_shape) as w:
-        w.write(run_episode(env, ExpertPolicy(), seed=0))
-    return path
+@pytest.fixture
+def recording(short_recording):
+    return short_recording
 
 
 def test_a_toy_attack_is_one_class_and_one_registry_entry(recording, tmp_path, monkeypatch):
