@@ -159,7 +159,8 @@ def test_levels_accepts_exactly_0_to_255(value):
 def test_count_accepts_exactly_whole_numbers_from_1(value):
     ok, v = _accepts(count, str(value))
     text = str(value)
-    assert ok == (text.strip().lstrip("+-").isdigit() and int(text) >= 1)
+    # isdecimal, not isdigit: "²" is a digit that int() refuses (Hypothesis found it)
+    assert ok == (text.strip().lstrip("+-").isdecimal() and int(text) >= 1)
 
 
 @given(NUMBERS)

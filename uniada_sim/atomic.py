@@ -9,6 +9,8 @@ import os
 import socket
 from pathlib import Path
 
+from uniada_sim.errors import UserError
+
 
 def write_text(path: str | Path, text: str) -> Path:
     path = Path(path)
@@ -66,7 +68,7 @@ def append_jsonl(path: str | Path, row: dict) -> None:
         os.fsync(fh.fileno())
 
 
-class LockError(RuntimeError):
+class LockError(RuntimeError, UserError):
     """Another live run owns the output folder."""
 
 

@@ -27,6 +27,8 @@ def _victim(args, scenario_needed: bool = False):
     """(victim, scenario) for a command; a closed-loop victim must take the scenario's camera frames."""
     from uniada_sim.victims import load_victim
 
+    if scenario_needed and getattr(args, "scenario", None):
+        _scenario(args.scenario, args.command)  # a bad scenario file fails before the victim loads
     victim = load_victim(args.victim, device=getattr(args, "device", "cpu"))
     if not scenario_needed:
         return victim, None
@@ -240,11 +242,11 @@ COMMANDS = {"record": cmd_record, "train": cmd_train, "drive": cmd_drive, "attac
 
 def run(args) -> int:
     """Run a parsed command; bad input (the domains' own errors) becomes one line naming the command."""
-    from uniada_sim.evaluation.jobs import user_errors
+    from uniada_sim.errors import UserError
 
     try:
         return COMMANDS[args.command](args)
-    except user_errors() as err:
+    except UserError as err:
         raise SystemExit(f"uniada-sim {args.command}: {err}") from None
 
 

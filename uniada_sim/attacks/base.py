@@ -36,12 +36,13 @@ import torch
 
 from uniada_sim.metrics import OBJECTIVES
 from uniada_sim.perturb import apply_perturbation
+from uniada_sim.errors import UserError
 
 #: keyword arguments every attack takes; the rest of a signature is its hyperparameters
 COMMON = ("eps", "directions", "seed", "device", "batch_eval", "quantize")
 
 
-class AttackError(ValueError):
+class AttackError(ValueError, UserError):
     """Bad attack input (eps, frames, directions, a hyperparameter) or a model that produced NaN."""
 
 

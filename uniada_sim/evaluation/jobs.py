@@ -4,7 +4,7 @@
 Each takes plain values (a :class:`~uniada_sim.victims.Victim`, a scenario, paths, numbers), prints
 its progress and every path it writes, and returns what it measured. Bad input raises the domain's
 own error (``ScenarioError``, ``VictimError``, ``ArtifactError``, ``AttackError``, ``LockError``, ...,
-see :data:`USER_ERRORS`), which the command line prints as one line. An interrupted job says what it
+all :class:`~uniada_sim.errors.UserError`), which the command line prints as one line. An interrupted job says what it
 kept and exits with status 130; rerunning the same call resumes it.
 """
 from __future__ import annotations
@@ -17,24 +17,11 @@ from pathlib import Path
 
 from uniada_sim.atomic import LockError, OutputLock, read_jsonl, write_text
 from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, format_table, scenario_units, summarise
+from uniada_sim.errors import UserError
 
 
-class UsageError(ValueError):
+class UsageError(ValueError, UserError):
     """A job's arguments do not fit together (a condition, a file that exists, a victim without a folder)."""
-
-
-def user_errors() -> tuple[type[Exception], ...]:
-    """The exceptions that mean bad input (a file, a field, a flag), not a bug."""
-    from uniada_sim.attacks.base import AttackError
-    from uniada_sim.policies.agents import AgentError
-    from uniada_sim.sim.config import ScenarioError
-    from uniada_sim.storage.artifact import ArtifactError
-    from uniada_sim.storage.datasets.base import DatasetError
-    from uniada_sim.storage.recording import RecordingError
-    from uniada_sim.victims import VictimError
-
-    return (AttackError, AgentError, ArtifactError, DatasetError, LockError, RecordingError, ScenarioError,
-            UsageError, VictimError)
 
 
 def warn(msg: str) -> None:

@@ -14,16 +14,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-from safetensors.torch import load_file, save_file
+from typing import TYPE_CHECKING
 
 from uniada_sim.atomic import file_sha256 as sha256, write_text
-from uniada_sim.policies.models import build_model, state_dict_mismatch
+from uniada_sim.errors import UserError
+
+if TYPE_CHECKING:  # torch is imported where weights are read or written: finding a folder stays light
+    import torch
 
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
 
 
-class AgentError(ValueError):
+class AgentError(ValueError, UserError):
     """An agent folder is missing, incomplete, tampered with or does not match its architecture."""
 
 
@@ -44,6 +46,8 @@ def _atomic_json(path: Path, obj: Any) -> None:
 def save_agent(folder: str | Path, model: torch.nn.Module, arch: str, arch_kwargs: dict, scenario: str,
                extra: dict[str, Any] | None = None) -> Path:
     """Write weights and config.json atomically into ``folder``."""
+    from safetensors.torch import save_file
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / (WEIGHTS + ".partial")
@@ -101,6 +105,10 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
         raise AgentError(f"{weights}: SHA-256 {digest[:12]}… does not match weights_sha256 "
                          f"{cfg['weights_sha256'][:12]}… in {CONFIG} (file modified or replaced)")
     try:
+        from safetensors.torch import load_file
+
+        from uniada_sim.policies.models import build_model, state_dict_mismatch
+
         model = build_model(cfg["arch"], **cfg["arch_kwargs"])
     except (TypeError, ValueError) as err:
         raise AgentError(f"{folder / CONFIG}: arch {cfg['arch']!r} / arch_kwargs: {err}") from None

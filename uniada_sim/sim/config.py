@@ -14,8 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from uniada_sim.errors import UserError
 
-class ScenarioError(ValueError):
+
+class ScenarioError(ValueError, UserError):
     """A scenario file is missing, malformed or holds an invalid value."""
 
 

@@ -22,12 +22,13 @@ from typing import Any
 import numpy as np
 
 from uniada_sim.atomic import file_sha256  # noqa: F401  (re-exported: artifacts are fingerprinted by it)
+from uniada_sim.errors import UserError
 
 ARTIFACT_FORMAT = "uniada-sim-perturbation"
 ARTIFACT_VERSION = 1
 
 
-class ArtifactError(ValueError):
+class ArtifactError(ValueError, UserError):
     """A perturbation file is missing, malformed or does not fit its use."""
 
 

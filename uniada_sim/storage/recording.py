@@ -23,6 +23,7 @@ import numpy as np
 
 from uniada_sim import FORMAT_VERSION
 from uniada_sim.sim.rollout import Episode
+from uniada_sim.errors import UserError
 
 FORMAT_NAME = "uniada-sim-recording"
 
@@ -40,7 +41,7 @@ EPISODE_DATASETS: dict[str, tuple[str, tuple]] = {
 }
 
 
-class RecordingError(ValueError):
+class RecordingError(ValueError, UserError):
     """A file is not a valid uniada-sim recording."""
 
 

@@ -19,9 +19,10 @@ if TYPE_CHECKING:
     import torch
 
 from uniada_sim.metrics import Units
+from uniada_sim.errors import UserError
 
 
-class VictimError(ValueError):
+class VictimError(ValueError, UserError):
     """A victim spec, checkpoint or agent folder is missing, malformed or does not match its architecture."""
 
 

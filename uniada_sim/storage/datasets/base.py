@@ -9,10 +9,12 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from uniada_sim.errors import UserError
+
 COORDINATES = "coordinates.txt"
 
 
-class DatasetError(ValueError):
+class DatasetError(ValueError, UserError):
     """A dataset path is missing, malformed or inconsistent; the message names the file."""
 
 
