@@ -22,7 +22,7 @@ class ExpertConfig:
     heading_time: float = 0.2       # [s] heading controller time constant (1 / gain)
     lateral_time: float = 0.6       # [s] lateral-offset controller time constant
     pursuit_time: float = 0.1       # [s] how far ahead the lane heading is read (speed x this)
-    # Curve anticipation. 0 (the default, what every agent before it was taught with): the speed
+    # Curve anticipation. 0 (the default): the speed
     # limit is the tightest curve within 30 m of the current lane segment, extrapolated, so a curve
     # in the next segment is seen only once the ego is on it and the IDM target drops at once -- a
     # braking step a camera student imitates badly. > 0: the road is followed into the next
