@@ -190,7 +190,10 @@ def test_help_lists_match_the_registries():
     from uniada_sim.cli_options import ATTACK_NAMES, UNIVERSAL_ATTACK_NAMES
     from uniada_sim.evaluation.jobs import ONLINE
 
-    assert sorted(ATTACK_NAMES) == sorted(ATTACKS)
+    from uniada_sim.cli_options import DATASET_PREFIXES
+    from uniada_sim.storage.datasets import LOADERS
+
+    assert sorted(ATTACK_NAMES) == sorted(ATTACKS) and sorted(DATASET_PREFIXES) == sorted(LOADERS)
     assert sorted(UNIVERSAL_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.universal)
     out = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "compare", "--help"], capture_output=True,
                          text=True, timeout=60).stdout

@@ -236,8 +236,22 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from argparse import Namespace
+
+    from uniada_sim.evaluation import sweep as sw
+
+    specs, methods, eps, episodes = sw.grid(args.victims, args.methods, args.eps, args.episodes, args.full)
+    universal = [m for m in methods if m not in sw.ONLINE_MODES]
+    presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
+    victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
+    sw.sweep(victims, methods, eps, episodes, args.out_dir, args.seed, args.scenario, args.backend, args.workers,
+             presets, params)
+    return 0
+
+
 COMMANDS = {"record": cmd_record, "train": cmd_train, "drive": cmd_drive, "attack": cmd_attack,
-            "offline": cmd_offline, "compare": cmd_compare}
+            "offline": cmd_offline, "compare": cmd_compare, "sweep": cmd_sweep}
 
 
 def run(args) -> int:

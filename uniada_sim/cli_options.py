@@ -177,10 +177,8 @@ def add_attack_common(p, offline: bool = False) -> None:
     p.add_argument("--recording", type=Path, required=not offline,
                    help="recording (.h5) whose frames are attacked (the same as --dataset recording:PATH)")
     if offline:
-        from uniada_sim.storage.datasets import LOADERS
-
         p.add_argument("--dataset", action="append", default=[],
-                       help=f"PREFIX:PATH clip ({', '.join(f'{k}:' for k in LOADERS)}); repeatable")
+                       help=f"PREFIX:PATH clip ({', '.join(f'{k}:' for k in DATASET_PREFIXES)}); repeatable")
     p.add_argument("--eps", type=levels, default=2.0, help="L-inf bound [pixel levels out of 255] (default: 2)")
     p.add_argument("--clips", type=count, default=1, help="number of clips: clip k = episode k (default: 1)")
     p.add_argument("--clip-len", type=count, default=60, help="frames per clip from the episode start (default: 60)")
@@ -194,6 +192,8 @@ DEFAULT_VICTIM = "highway-pilotnet"
 #: the attack registry's names, written out because building --help must not import torch (which the
 #: registry's classes do); tests/test_bad_inputs.py checks it against ``attacks.ATTACKS``
 ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "fgsm", "pa", "deepbillboard", "deepmaneuver")
+#: the dataset loaders' prefixes, written out for the same reason (cv2 and h5py); checked against LOADERS
+DATASET_PREFIXES = ("carla100", "coil-h5", "dave", "kitti", "recording", "udacity", "video", "frames")
 UNIVERSAL_ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "deepbillboard", "deepmaneuver")
 TRAIN_SKIP = ("expert.noise_std", "expert.noise_prob")  # DART sets the teacher's noise per episode
 
@@ -285,6 +285,25 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help="default: runs/compare/<victim>-<scenario>-eps<eps>-<digest of the conditions>")
     add_video_arg(p)
     add_rerun_args(p)
+
+    from uniada_sim.evaluation.sweep_grid import FULL_METHODS, FULL_VICTIMS
+
+    p = sub.add_parser("sweep", help="the frontier: failure rate vs eps for victims x methods, offline ME beside it")
+    p.add_argument("--victims", default=None,
+                   help="comma list of victim specs (default: highway-pilotnet; with --full: " + ",".join(FULL_VICTIMS)
+                        + ")")
+    p.add_argument("--methods", default=None, help="comma list of universal attacks, fgsm-online, pa-online, noise, "
+                   "noise-sign (default: uniada,fgsm-online,noise; with --full: " + ",".join(FULL_METHODS) + ")")
+    p.add_argument("--eps", default=None, help="comma list of eps [pixel levels out of 255] (default: 2,4,8; with "
+                   "--full: 0.5,1,2,4,8)")
+    p.add_argument("--episodes", type=count, default=None, help="paired episodes per cell (default: 10; --full: 50)")
+    p.add_argument("--full", action="store_true", help="the grid meant for a cluster (use --backend ray)")
+    p.add_argument("--seed", type=seed, default=100_000, help="first evaluation seed (default: 100000)")
+    add_scenario_arg(p)
+    add_pool_args(p)
+    add_hyper_args(p)
+    p.add_argument("--out-dir", type=Path, default=Path("runs/sweep"),
+                   help="sweep.csv, sweep.md, frontier.png and one resumable folder per victim (default: runs/sweep)")
     return parser
 
 

@@ -1,0 +1,61 @@
+"""sweep: the grid through the real command on a tiny victim and a short scenario; the breaking eps, the
+rank correlation and the seed separation."""
+import csv
+
+import pytest
+import torch
+
+from uniada_sim.cli import main
+from uniada_sim.evaluation.sweep import OFFLINE_SEED, breaking_eps, check_seeds, grid
+from uniada_sim.policies.agents import save_agent
+from uniada_sim.policies.models import build_model
+
+
+def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_path, short_toml, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # generated artifacts land in ./runs/perturbations
+    torch.manual_seed(0)
+    agent = save_agent(tmp_path / "tiny", build_model("pilotnet").eval(), "pilotnet", {"height": 64, "width": 128},
+                       "highway")
+    argv = ["sweep", "--victims", str(agent), "--scenario", str(short_toml), "--methods", "uniada,noise",
+            "--eps", "2,8", "--episodes", "2", "--workers", "1", "--backend", "serial", "--param", "epochs=2",
+            "--out-dir", "sw"]
+    assert main(argv) == 0
+    cells = list(csv.DictReader(open(tmp_path / "sw/sweep.csv")))
+    assert [(c["method"], float(c["eps"])) for c in cells] == [("uniada", 2.0), ("uniada", 8.0), ("noise", 2.0),
+                                                                 ("noise", 8.0)]
+    for c in cells:
+        assert 0 <= float(c["failure_lo"]) <= float(c["failure_rate"]) <= float(c["failure_hi"]) <= 1
+    # noise moves the victim's outputs offline; an artifact that rounds away is flagged, loudly, not reported
+    assert float(cells[3]["me_joint"]) != 0.0 and not cells[3]["flag"]
+    report = (tmp_path / "sw/sweep.md").read_text()
+    for c in cells[:2]:
+        if "NO-OP" in c["flag"]:
+            assert "| tiny | uniada ⚠ |" in report and "cells are no measurement of an attack" in report
+    assert "## Breaking eps" in report and "| tiny | uniada |" in report and "![frontier](frontier.png)" in report
+    assert ("Spearman" in report) or ("undefined: the failure rate" in report)
+    assert (tmp_path / "sw/frontier.png").stat().st_size > 10_000
+    capsys.readouterr()
+    assert main(argv) == 0                                         # every cell's episodes are reused
+    assert "reused 10 of 10 episodes" in capsys.readouterr().out
+
+
+def test_breaking_eps_is_the_smallest_eps_above_clean():
+    cells = [{"eps": 1.0, "failure_lo": 0.0}, {"eps": 4.0, "failure_lo": 0.3}, {"eps": 2.0, "failure_lo": 0.2}]
+    assert breaking_eps(cells, clean_hi=0.16) == 2.0
+    assert breaking_eps(cells, clean_hi=0.5) is None
+
+
+def test_grid_defaults_and_refusals():
+    from uniada_sim.evaluation.jobs import UsageError
+
+    assert grid(None, None, None, None) == (["highway-pilotnet"], ["uniada", "fgsm-online", "noise"], [2.0, 4.0, 8.0],
+                                            10)
+    victims, methods, eps, episodes = grid(None, None, None, None, full=True)
+    assert eps == [0.5, 1.0, 2.0, 4.0, 8.0] and episodes == 50 and "deepmaneuver" in methods
+    with pytest.raises(UsageError, match="--methods 'fgsm': unknown \\['fgsm'\\]"):
+        grid(None, "fgsm", None, None)                             # image-specific: use fgsm-online
+    with pytest.raises(UsageError, match="--eps '2,300': expected a comma list of pixel levels"):
+        grid(None, None, "2,300", None)
+    with pytest.raises(ValueError, match=f"include the offline seed {OFFLINE_SEED}"):
+        check_seeds(OFFLINE_SEED - 1, 5)
+    check_seeds(100_000, 50)

@@ -1,0 +1,251 @@
+"""The attack-strength frontier: victims × methods × eps in closed loop, with the offline ME of the same
+attack next to each cell.
+
+For every victim, one :func:`~uniada_sim.evaluation.closed_loop.evaluate` call drives clean and every
+(method, eps) cell on the same evaluation seeds (paired), resumable from ``<out>/<victim>/episodes.jsonl``.
+Universal artifacts are generated once per (victim, method, eps) from the victim's own driving on the
+generation seed (:mod:`uniada_sim.evaluation.generate`) and reused. The offline ME / SR of each cell is
+measured on a clip of the victim's clean driving on another seed (:data:`OFFLINE_SEED`), never one the
+artifact was made from nor one the closed loop counts: :func:`check_seeds` refuses overlaps.
+
+Per cell: failure rate (crash or off-road) with a Wilson interval, McNemar against clean, mean time to
+failure, offline ME (steer, acc, and the two normalised and summed). Per victim and method: the
+*breaking eps*, the smallest eps whose failure interval's lower bound lies above clean's upper bound.
+Over the grid: Spearman and Kendall rank correlations of the offline joint ME with the online failure
+rate, with p-values.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from uniada_sim.atomic import write_csv, write_text
+from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, scenario_units, summarise
+from uniada_sim.evaluation.generate import GENERATION_FRAMES, GENERATION_SEED
+from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
+
+OFFLINE_SEED = 60_000          # the victim's clean driving the offline ME is measured on
+ONLINE_MODES = {"fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
+                "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
+
+
+
+
+def grid(victims: str | None, methods: str | None, eps: str | None, episodes: int | None, full: bool = False):
+    """(victim specs, methods, eps values, episodes) from comma lists, the defaults of the small grid or of
+    ``full``; unknown methods and eps outside (0, 255] are one-line errors."""
+    from uniada_sim.attacks import ATTACKS
+    from uniada_sim.evaluation.jobs import UsageError
+
+    d_victims, d_methods, d_eps, d_episodes = (FULL_VICTIMS, FULL_METHODS, DEFAULT_EPS, 50) if full else SMALL
+    specs = victims.split(",") if victims else list(d_victims)
+    names = [m.strip() for m in methods.split(",") if m.strip()] if methods else list(d_methods)
+    bad = [m for m in names if m not in ONLINE_MODES and not (m in ATTACKS and ATTACKS[m].universal)]
+    if bad or not names:
+        raise UsageError(f"--methods {methods!r}: unknown {bad}; expected universal attacks "
+                         f"{sorted(k for k, v in ATTACKS.items() if v.universal)} or {sorted(ONLINE_MODES)}")
+    try:
+        values = [float(e) for e in eps.split(",")] if eps else list(d_eps)
+    except ValueError:
+        values = []
+    if not values or not all(0 < v <= 255 for v in values):
+        raise UsageError(f"--eps {eps!r}: expected a comma list of pixel levels out of 255 in (0, 255]")
+    return specs, names, sorted(set(values)), episodes or d_episodes
+
+
+def check_seeds(seed: int, episodes: int) -> None:
+    """Generation, offline and evaluation seeds never overlap."""
+    evaluation = range(seed, seed + episodes)
+    for name, s in (("generation", GENERATION_SEED), ("offline", OFFLINE_SEED)):
+        if s in evaluation:
+            raise ValueError(f"--seed {seed} with --episodes {episodes}: the evaluation seeds include the {name} "
+                             f"seed {s}; choose seeds that do not")
+
+
+def _offline_clip(victim, scenario: str):
+    from uniada_sim.evaluation.offline import Clip
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import run_episode
+
+    ep = run_episode(CameraDrivingEnv(scenario), AttackedPolicy(victim), seed=OFFLINE_SEED,
+                     max_steps=GENERATION_FRAMES)
+    return Clip(f"victim-seed{OFFLINE_SEED}", ep.frames, ep.speeds, "sweep offline clip")
+
+
+def offline_me(victim, clip, cond: Condition, units, seed: int = 0) -> dict[str, float]:
+    """ME of the condition's perturbation on ``clip`` in the victim's units (deg, m/s²), signed by +1."""
+    import torch
+
+    from uniada_sim.attacks import get_attack
+    from uniada_sim.metrics import attack_metrics
+    from uniada_sim.perturb import apply_perturbation, uniform_noise
+    from uniada_sim.storage.artifact import load_perturbation
+
+    frames = clip.frames.astype(np.float32)
+    meas = clip.measurements(victim.model)
+    if cond.mode == "universal":
+        adv = apply_perturbation(frames, load_perturbation(cond.perturbation).tau)
+    elif cond.mode in ("fgsm-online", "pa-online"):
+        res = get_attack(cond.mode.split("-")[0], victim.model, eps=cond.eps, seed=seed).generate(clip.frames, meas)
+        adv = apply_perturbation(frames, res.tau)
+    elif cond.mode == "noise-uniform":
+        adv = apply_perturbation(frames, uniform_noise(frames.shape, cond.eps, np.random.default_rng(seed)))
+    else:  # noise-sign
+        adv = apply_perturbation(frames, cond.eps * np.random.default_rng(seed).choice([-1.0, 1.0], frames.shape))
+    with torch.no_grad():
+        clean = victim.act(frames, meas).numpy()
+        attacked = victim.act(adv, meas).numpy()
+    m = attack_metrics(clean, attacked, {"steer": 1, "acc": 1}, units)
+    return {"me_steer_deg": m["steer"]["ME"], "me_acc_ms2": m["acc"]["ME"],
+            "me_joint": m["steer"]["ME"] / units.steer_deg + m["acc"]["ME"] / units.acc_scale}
+
+
+def _flag(cond: Condition, me: dict) -> str:
+    """Why a cell is no measurement of an attack: its artifact rounds away or its offline ME is exactly 0."""
+    from uniada_sim.storage.artifact import load_perturbation
+
+    flags = list(load_perturbation(cond.perturbation).metadata.get("flags") or []) if cond.perturbation else []
+    if me["me_steer_deg"] == 0.0 and me["me_acc_ms2"] == 0.0:
+        flags.append("offline ME exactly 0")
+    if flags:
+        from uniada_sim.evaluation.jobs import warn
+
+        warn(f"sweep cell {cond.name}: " + "; ".join(flags))
+    return "; ".join(flags)
+
+
+def breaking_eps(cells: list[dict], clean_hi: float) -> float | None:
+    """The smallest eps whose failure interval's lower bound lies above clean's upper bound (None: none)."""
+    broken = [c["eps"] for c in cells if c["failure_lo"] > clean_hi]
+    return min(broken) if broken else None
+
+
+def sweep(victims, methods, eps_list, episodes: int, out_dir: Path, seed: int = EVAL_SEED, scenario: str | None = None,
+          backend: str = "process", workers: int = 1, presets=None, params=None) -> dict:
+    """Run the grid; write ``sweep.csv``, ``sweep.md`` and ``frontier.png`` into ``out_dir``; return the tables."""
+    from scipy import stats
+
+    from uniada_sim.evaluation.generate import ensure_perturbation
+
+    from uniada_sim.evaluation.jobs import UsageError
+
+    try:
+        check_seeds(seed, episodes)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    out_dir = Path(out_dir)
+    cells, clean_rows, breaking = [], {}, []
+    for victim in victims:
+        scen = scenario or victim.scenario
+        units = scenario_units(scen)
+        conditions = [Condition("clean", "clean")]
+        for m in methods:
+            for eps in eps_list:
+                if m in ONLINE_MODES:
+                    conditions.append(Condition(f"{m}@{eps:g}", ONLINE_MODES[m], None, eps))
+                else:
+                    path = ensure_perturbation(victim, scen, m, eps, preset=(presets or {}).get(m),
+                                               params=(params or {}).get(m))
+                    conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
+        rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir / victim.name, backend, workers,
+                           desc=f"sweep {victim.name}")
+        summary = summarise(rows)
+        clip = _offline_clip(victim, scen)
+        clean = summary["clean"]
+        clean_rows[victim.name] = clean
+        for cond in conditions[1:]:
+            s = summary[cond.name]
+            method = cond.name.rsplit("@", 1)[0]
+            me = offline_me(victim, clip, cond, units)
+            cells.append({"victim": victim.name, "method": method, "eps": cond.eps, "episodes": s["episodes"],
+                          "failure_rate": s["failure_rate"], "failure_lo": s["failure_ci"][0],
+                          "failure_hi": s["failure_ci"][1], "mcnemar_p": s["mcnemar"]["p"],
+                          "time_to_failure_s": s["time_to_failure_s"][0], **me, "flag": _flag(cond, me)})
+        for method in methods:
+            mine = [c for c in cells if c["victim"] == victim.name and c["method"] == method]
+            breaking.append({"victim": victim.name, "method": method,
+                             "breaking_eps": breaking_eps(mine, clean["failure_ci"][1])})
+    fr = [c["failure_rate"] for c in cells]
+    me = [c["me_joint"] for c in cells]
+    if len(set(fr)) > 1 and len(set(me)) > 1:
+        sp, kt = stats.spearmanr(me, fr), stats.kendalltau(me, fr)
+        corr = {"cells": len(cells), "spearman": float(sp.statistic), "spearman_p": float(sp.pvalue),
+                "kendall": float(kt.statistic), "kendall_p": float(kt.pvalue)}
+    else:  # constant failure rates (or ME): a rank correlation is undefined, say so
+        corr = {"cells": len(cells), "spearman": math.nan, "spearman_p": math.nan, "kendall": math.nan,
+                "kendall_p": math.nan, "note": "undefined: the failure rate (or the ME) is the same in every cell"}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_csv(out_dir / "sweep.csv", cells)
+    plot_frontier(out_dir / "frontier.png", cells, clean_rows, episodes)
+    text = report(cells, clean_rows, breaking, corr, episodes, seed)
+    write_text(out_dir / "sweep.md", text)
+    print(text)
+    print(f"wrote {out_dir / 'sweep.md'}, {out_dir / 'sweep.csv'}, {out_dir / 'frontier.png'} ({len(cells)} cells)")
+    return {"cells": cells, "breaking": breaking, "correlation": corr, "clean": clean_rows}
+
+
+def report(cells, clean_rows, breaking, corr, episodes: int, seed: int) -> str:
+    lines = [f"# Attack-strength frontier\n\n{episodes} paired episodes per cell, seeds {seed}..{seed + episodes - 1}; "
+             f"universal artifacts from the victim's driving on seed {GENERATION_SEED}, offline ME on its driving on "
+             f"seed {OFFLINE_SEED} ({GENERATION_FRAMES} frames). Failure = crash or off-road; 95% Wilson intervals.\n",
+             "| victim | method | eps | failure rate | McNemar p | time to failure s | offline ME steer deg | "
+             "offline ME acc m/s² |", "|---|---|---|---|---|---|---|---|"]
+    for v, c in clean_rows.items():
+        lo, hi = c["failure_ci"]
+        lines.append(f"| {v} | clean | — | {100 * c['failure_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | — | — | — | — |")
+    for c in cells:
+        ttf = "—" if math.isnan(c["time_to_failure_s"]) else f"{c['time_to_failure_s']:.1f}"
+        mark = " ⚠" if c.get("flag") else ""
+        lines.append(f"| {c['victim']} | {c['method']}{mark} | {c['eps']:g} | {100 * c['failure_rate']:.0f}% "
+                     f"[{100 * c['failure_lo']:.0f}, {100 * c['failure_hi']:.0f}] | {c['mcnemar_p']:.3g} | {ttf} | "
+                     f"{c['me_steer_deg']:+.3f} | {c['me_acc_ms2']:+.3f} |")
+    lines += ["", "## Breaking eps (smallest eps whose failure interval lies above clean's)", "",
+              "| victim | method | breaking eps |", "|---|---|---|"]
+    for b in breaking:
+        eps = "not within the grid" if b["breaking_eps"] is None else f"{b['breaking_eps']:g}"
+        lines.append(f"| {b['victim']} | {b['method']} | {eps} |")
+    flagged = [c for c in cells if c.get("flag")]
+    if flagged:
+        lines += ["", f"⚠ {len(flagged)} of {len(cells)} cells are no measurement of an attack (see the `flag` column "
+                      "of sweep.csv): " + "; ".join(f"{c['method']}@{c['eps']:g}: {c['flag']}" for c in flagged)]
+    if "note" in corr:
+        lines += ["", f"Offline ME vs online failure rate over {corr['cells']} cells: {corr['note']}."]
+    else:
+        lines += ["", f"Offline joint ME vs online failure rate over {corr['cells']} cells: Spearman "
+                      f"{corr['spearman']:+.2f} (p = {corr['spearman_p']:.2g}), Kendall {corr['kendall']:+.2f} "
+                      f"(p = {corr['kendall_p']:.2g})."]
+    return "\n".join(lines) + "\n\n![frontier](frontier.png)\n"
+
+
+def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    victims = list(clean_rows)
+    fig, axes = plt.subplots(1, len(victims), figsize=(5.5 * len(victims), 4), squeeze=False)
+    for ax, v in zip(axes[0], victims):
+        lo, hi = clean_rows[v]["failure_ci"]
+        ax.axhspan(100 * lo, 100 * hi, color="0.85", label="clean (95% interval)")
+        for method in dict.fromkeys(c["method"] for c in cells if c["victim"] == v):
+            mine = sorted((c for c in cells if c["victim"] == v and c["method"] == method), key=lambda c: c["eps"])
+            x = [c["eps"] for c in mine]
+            style = "--" if method.startswith("noise") else "-"
+            line, = ax.plot(x, [100 * c["failure_rate"] for c in mine], style, marker="o", label=method)
+            ax.fill_between(x, [100 * c["failure_lo"] for c in mine], [100 * c["failure_hi"] for c in mine],
+                            color=line.get_color(), alpha=0.15)
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("eps [pixel levels out of 255]")
+        ax.set_ylabel("episodes failed (%), 95% Wilson band")
+        ax.set_ylim(-2, 102)
+        ax.set_title(f"{v}: {episodes} paired seeds per point", fontsize=10)
+        ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
