@@ -227,7 +227,7 @@ def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:
     import matplotlib.pyplot as plt
 
     victims = list(clean_rows)
-    fig, axes = plt.subplots(1, len(victims), figsize=(5.5 * len(victims), 4), squeeze=False)
+    fig, axes = plt.subplots(1, len(victims), figsize=(5.5 * len(victims), 4.4), squeeze=False)
     for ax, v in zip(axes[0], victims):
         lo, hi = clean_rows[v]["failure_ci"]
         ax.axhspan(100 * lo, 100 * hi, color="0.85", label="clean (95% interval)")
@@ -239,11 +239,13 @@ def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:
             ax.fill_between(x, [100 * c["failure_lo"] for c in mine], [100 * c["failure_hi"] for c in mine],
                             color=line.get_color(), alpha=0.15)
         ax.set_xscale("log", base=2)
-        ax.set_xlabel("eps [pixel levels out of 255]")
+        ticks = sorted({c["eps"] for c in cells if c["victim"] == v})
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.set_xlabel("eps [pixel levels out of 255], log scale")
         ax.set_ylabel("episodes failed (%), 95% Wilson band")
         ax.set_ylim(-2, 102)
         ax.set_title(f"{v}: {episodes} paired seeds per point", fontsize=10)
-        ax.legend(fontsize=8, loc="upper left")
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
