@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import sys
 from pathlib import Path
+
+from uniada_sim.errors import warn
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
 GENERATION_SEED, GENERATION_FRAMES = 50_000, 60
-
-
-def _warn(msg: str) -> None:
-    print(f"warning: {msg}", file=sys.stderr)
 
 
 def artifact_name(victim_name: str, method: str, eps: float, preset: str | None, params: dict | None) -> str:
@@ -64,7 +61,7 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params)
     log(f"  {describe_result(result)}")
     for flag in noop_flags(result, metrics):
-        _warn(f"{path}: {flag}")
+        warn(f"{path}: {flag}")
     save_perturbation(path, result.tau, artifact_metadata(
         result, metrics, clip, eps, seed, units, {"agent": victim.name, "agent_weights_sha256": victim.fingerprint},
         preset, None, recording=f"generated: victim episode seed {GENERATION_SEED}", recording_sha256=None,

@@ -15,17 +15,14 @@ import sys
 import time
 from pathlib import Path
 
-from uniada_sim.atomic import LockError, OutputLock, read_jsonl, write_text
+from uniada_sim.atomic import OutputLock, read_jsonl, write_text
+from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, format_table, scenario_units, summarise
 from uniada_sim.errors import UserError
 
 
 class UsageError(ValueError, UserError):
     """A job's arguments do not fit together (a condition, a file that exists, a victim without a folder)."""
-
-
-def warn(msg: str) -> None:
-    print(f"warning: {msg}", file=sys.stderr)
 
 
 def _interrupted(log: Path, what: str):

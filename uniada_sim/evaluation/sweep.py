@@ -24,11 +24,12 @@ import numpy as np
 from uniada_sim.atomic import write_csv, write_text
 from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, scenario_units, summarise
 from uniada_sim.evaluation.generate import GENERATION_FRAMES, GENERATION_SEED
+from uniada_sim.evaluation.jobs import ONLINE
 from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
 
 OFFLINE_SEED = 60_000          # the victim's clean driving the offline ME is measured on
-ONLINE_MODES = {"fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
-                "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
+#: the online attackers and noise controls a cell may name (jobs.ONLINE, less the clean reference)
+ONLINE_MODES = {k: v for k, v in ONLINE.items() if k != "clean"}
 
 
 
@@ -111,7 +112,7 @@ def _flag(cond: Condition, me: dict) -> str:
     if me["me_steer_deg"] == 0.0 and me["me_acc_ms2"] == 0.0:
         flags.append("offline ME exactly 0")
     if flags:
-        from uniada_sim.evaluation.jobs import warn
+        from uniada_sim.errors import warn
 
         warn(f"sweep cell {cond.name}: " + "; ".join(flags))
     return "; ".join(flags)
