@@ -187,7 +187,7 @@ def test_every_hyperparameter_parses_its_type_or_names_it(method, data):
 
 def test_help_lists_match_the_registries():
     from uniada_sim.attacks import ATTACKS
-    from uniada_sim.cli_options import ATTACK_NAMES, UNIVERSAL_ATTACK_NAMES
+    from uniada_sim.cli_options import ATTACK_NAMES, CLOSED_LOOP_ATTACK_NAMES, UNIVERSAL_ATTACK_NAMES
     from uniada_sim.evaluation.jobs import ONLINE
 
     from uniada_sim.cli_options import DATASET_PREFIXES
@@ -195,6 +195,7 @@ def test_help_lists_match_the_registries():
 
     assert sorted(ATTACK_NAMES) == sorted(ATTACKS) and sorted(DATASET_PREFIXES) == sorted(LOADERS)
     assert sorted(UNIVERSAL_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.universal)
+    assert sorted(CLOSED_LOOP_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.closed_loop)
     out = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "compare", "--help"], capture_output=True,
                          text=True, timeout=60).stdout
     text = "".join(out.split())  # argparse wraps lines, also at hyphens

@@ -191,10 +191,15 @@ def add_attack_common(p, offline: bool = False) -> None:
 DEFAULT_VICTIM = "highway-pilotnet"
 #: the attack registry's names, written out because building --help must not import torch (which the
 #: registry's classes do); tests/test_bad_inputs.py checks it against ``attacks.ATTACKS``
-ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "fgsm", "pa", "deepbillboard", "deepmaneuver")
+ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "uniada-cl", "fgsm", "pa", "deepbillboard",
+                "deepmaneuver")
 #: the dataset loaders' prefixes, written out for the same reason (cv2 and h5py); checked against LOADERS
 DATASET_PREFIXES = ("carla100", "coil-h5", "dave", "kitti", "recording", "udacity", "video", "frames")
-UNIVERSAL_ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "deepbillboard", "deepmaneuver")
+UNIVERSAL_ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "uniada-cl", "deepbillboard",
+                          "deepmaneuver")
+#: universal attacks that drive the victim to generate (compare and sweep only, not attack / offline)
+CLOSED_LOOP_ATTACK_NAMES = ("uniada-cl",)
+FRAME_ATTACK_NAMES = tuple(n for n in ATTACK_NAMES if n not in CLOSED_LOOP_ATTACK_NAMES)
 TRAIN_SKIP = ("expert.noise_std", "expert.noise_prob")  # DART sets the teacher's noise per episode
 
 
@@ -247,7 +252,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p = sub.add_parser("attack", help="generate a perturbation offline from a recording; print ME / SR")
     add_attack_common(p)
     p.add_argument("--method", "--methods", dest="method", default="uniada",
-                   help=f"the attack: {', '.join(ATTACK_NAMES)} (default: uniada); --methods is an alias")
+                   help=f"the attack: {', '.join(FRAME_ATTACK_NAMES)} (default: uniada); --methods is an alias")
     p.add_argument("--out", type=Path, required=True, help="the artifact .npz to write")
     p.add_argument("--plot", type=Path, default=None, help="also write a PNG of the ME and AWS weight traces")
     add_rerun_args(p)
@@ -255,7 +260,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
     add_attack_common(p, offline=True)
     p.add_argument("--methods", "--method", dest="methods", default="all",
-                   help=f"comma list of {', '.join(ATTACK_NAMES)}, or 'all' (default: all); --method is an alias")
+                   help=f"comma list of {', '.join(FRAME_ATTACK_NAMES)}, or 'all' (default: all); --method is an alias")
     p.add_argument("--runs", type=count, default=5,
                    help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
     p.add_argument("--out-dir", type=Path, default=Path("runs/offline"),

@@ -22,9 +22,10 @@ from uniada_sim.attacks.deepmaneuver import DeepManeuver
 from uniada_sim.attacks.fgsm import FGSM
 from uniada_sim.attacks.pa import PerturbationAttack
 from uniada_sim.attacks.uniada import UniAda, UniAdaAcc, UniAdaSteer, UniEqual
+from uniada_sim.attacks.uniada_cl import UniAdaCL
 
 ATTACKS: dict[str, type[Attack]] = {cls.name: cls for cls in (
-    UniAda, UniEqual, UniAdaSteer, UniAdaAcc, FGSM, PerturbationAttack, DeepBillboard, DeepManeuver)}
+    UniAda, UniEqual, UniAdaSteer, UniAdaAcc, UniAdaCL, FGSM, PerturbationAttack, DeepBillboard, DeepManeuver)}
 
 
 def get_attack(name: str, model, preset: str | None = None, params: dict | None = None, **kwargs) -> Attack:

@@ -96,6 +96,8 @@ class Attack:
     presets: dict[str, dict[str, Any]] = {"authors": {}}
     #: whether the attack paints only the given attack surface (mask)
     masked = False
+    #: whether the attack drives the victim in the simulator to generate (compare / sweep only)
+    closed_loop = False
 
     def __init__(self, model: torch.nn.Module, eps: float = 2.0, directions: dict[str, int] | None = None,
                  seed: int = 0, device: str = "cpu", batch_eval: int = 64, quantize: bool = True):

@@ -79,6 +79,13 @@ class UniAda(Attack):
         self.epochs, self.gamma, self.theta = int(epochs), gamma, theta
         self.decay, self.decay_every, self.grad_space, self.trace_every = decay, decay_every, grad_space, trace_every
         self.use_mask = self.masked = bool(use_mask)
+        self.start_tau = self.start_weights = None
+
+    def warm_start(self, tau, weights=None) -> None:
+        """Continue from ``tau`` (H, W, 3) [levels] and AWS ``weights`` (C,) instead of zeros and 1/C
+        (uniada-cl continues one perturbation across rounds)."""
+        self.start_tau = torch.as_tensor(tau, dtype=torch.float32)
+        self.start_weights = None if weights is None else torch.as_tensor(weights, dtype=torch.float32)
 
     def params(self):
         return {**super().params(), "objectives": list(self.objectives), "aws": self.use_aws}
@@ -118,6 +125,10 @@ class UniAda(Attack):
         l0 = torch.stack([exp_loss(clean[:, k], clean[:, k], d, self.beta).mean() for k, d in zip(cols, dirs)])
         a = torch.full((c,), 1.0 / c, device=x_ori.device)
         tau = torch.zeros_like(x_ori[0])
+        if self.start_tau is not None:
+            tau = self.project(self.start_tau.to(x_ori.device).reshape(tau.shape))
+        if self.start_weights is not None:
+            a = self.start_weights.to(x_ori.device) / self.start_weights.sum()
         gen = torch.Generator().manual_seed(self.seed)
         tr = {"loss": [], "weights": [], "batch_me": [], "grad_norm": [], "epoch": [], "clip_me": []}
         for epoch in tqdm(range(self.epochs), desc=self.name, unit="epoch", disable=not progress):

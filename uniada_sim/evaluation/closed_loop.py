@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from uniada_sim.atomic import append_jsonl, read_jsonl
+from uniada_sim.errors import UserError
 from uniada_sim.metrics import OBJECTIVES, Units
 from uniada_sim.stats import mcnemar_exact, mean_ci, wilson
 from uniada_sim.workers import pool as worker_pool
@@ -47,6 +48,27 @@ class Condition:
             raise ValueError(f"condition {self.name!r}: mode {self.mode!r}: expected one of {MODES}")
         if self.mode == "universal" and not self.perturbation:
             raise ValueError(f"condition {self.name!r}: mode 'universal' needs a perturbation artifact")
+
+
+class SeedOverlapError(ValueError, UserError):
+    """An evaluation seed the perturbation was generated on: that episode would not be unseen."""
+
+
+def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int) -> None:
+    """Refuse to count an episode on a seed any universal artifact was generated from (its
+    ``generation_seeds``; uniada-cl drives several per round)."""
+    from uniada_sim.storage.artifact import load_perturbation
+
+    evaluation = set(range(seed, seed + episodes))
+    for c in conditions:
+        if c.mode != "universal":
+            continue
+        used = set(load_perturbation(c.perturbation).metadata.get("generation_seeds") or [])
+        if used & evaluation:
+            bad = sorted(used & evaluation)
+            raise SeedOverlapError(f"{c.perturbation}: generated on seeds {bad[:5]}{'…' if len(bad) > 5 else ''}, "
+                                   f"which are evaluation seeds here ({seed}..{seed + episodes - 1}); choose "
+                                   "--seed / --episodes outside its generation seeds")
 
 
 def episode_row(job: dict):
@@ -146,6 +168,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     from uniada_sim.sim.config import load_scenario
 
     directions = directions or {"steer": 1, "acc": 1}
+    check_disjoint_seeds(conditions, seed, episodes)
     units = scenario_units(scenario)
     teacher = teacher_of(victim)
     scenario_values = load_scenario(scenario).values  # editing envs/<scenario>.toml invalidates old rows

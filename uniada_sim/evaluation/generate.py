@@ -32,10 +32,7 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     from uniada_sim.storage.artifact import load_perturbation, save_perturbation
     from uniada_sim.attacks import ATTACKS, resolve_params
     from uniada_sim.evaluation.closed_loop import scenario_units
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.evaluation.offline import Clip, artifact_metadata, describe_result, noop_flags, run_attack
-    from uniada_sim.evaluation.online import AttackedPolicy
-    from uniada_sim.sim.rollout import run_episode
+    from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, run_attack
 
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
@@ -53,17 +50,42 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
             log(f"{path} was made with other settings ({', '.join(f'{k}: {a} != {b}' for k, (a, b) in diff.items())}); "
                 "not used")
     path = GENERATED_PERTURBATIONS / name
-    env = CameraDrivingEnv(scenario)
-    ep = run_episode(env, AttackedPolicy(victim), seed=GENERATION_SEED, max_steps=GENERATION_FRAMES)
-    log(f"generating {path}: {method} from the victim's own driving (seed {GENERATION_SEED}, {len(ep.frames)} frames)")
     units = scenario_units(scenario)
-    clip = Clip(f"victim-seed{GENERATION_SEED}[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated")
-    result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params)
+    if cls.closed_loop:  # uniada-cl: round 0 is the uniada artifact of the same UniAda settings
+        from uniada_sim.attacks.uniada_cl import ROUND_KEYS
+        from uniada_sim.evaluation.offline import measure
+        from uniada_sim.evaluation import uniada_cl
+
+        base = {k: v for k, v in (params or {}).items() if k not in ROUND_KEYS}
+        start_path = ensure_perturbation(victim, scenario, "uniada", eps, seed, log, preset, base or None)
+        start = load_perturbation(start_path)
+        clip = generation_clip(victim, scenario)
+        log(f"generating {path}: {method}, closed-loop rounds from {start_path}")
+        result, attack, seeds, rounds = uniada_cl.generate(victim, scenario, eps, seed, {**wanted}, start, clip, log)
+        metrics = measure(attack, clip, result.tau, None, units)
+        extra = {"generation_seeds": seeds, "rounds": rounds,
+                 "recording": f"generated: closed-loop rounds on seeds {seeds[0]}-{seeds[-1]}"}
+    else:
+        clip = generation_clip(victim, scenario)
+        log(f"generating {path}: {method} from the victim's own driving (seed {GENERATION_SEED}, {len(clip.frames)} frames)")
+        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params)
+        extra = {"generation_seeds": [GENERATION_SEED], "recording": f"generated: victim episode seed {GENERATION_SEED}"}
     log(f"  {describe_result(result)}")
     for flag in noop_flags(result, metrics):
         warn(f"{path}: {flag}")
     save_perturbation(path, result.tau, artifact_metadata(
         result, metrics, clip, eps, seed, units, {"agent": victim.name, "agent_weights_sha256": victim.fingerprint},
-        preset, None, recording=f"generated: victim episode seed {GENERATION_SEED}", recording_sha256=None,
-        scenario=scenario), result.traces)
+        preset, None, recording_sha256=None, scenario=scenario, **extra), result.traces)
     return path
+
+
+def generation_clip(victim, scenario: str, seed: int = GENERATION_SEED):
+    """The first 60 frames of the victim's own clean driving on ``seed`` (default the generation seed: the
+    frames universal attacks are made from)."""
+    from uniada_sim.evaluation.offline import Clip
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import run_episode
+
+    ep = run_episode(CameraDrivingEnv(scenario), AttackedPolicy(victim), seed=seed, max_steps=GENERATION_FRAMES)
+    return Clip(f"victim-seed{seed}[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated")

@@ -103,15 +103,20 @@ def run_attack(model, clip: Clip, method: str, eps: float, seed: int, units: Uni
     (CoIL's three-objective mode), each with the attack's direction."""
     attack = get_attack(method, model, preset=preset, params=params, eps=eps, seed=seed, device=device,
                         directions=directions)
-    meas = clip.measurements(model)
-    result = attack.generate(clip.frames, meas, mask=clip.mask, progress=progress)
-    f, s = attack.prepare(clip.frames, meas)
+    result = attack.generate(clip.frames, clip.measurements(model), mask=clip.mask, progress=progress)
+    return result, measure(attack, clip, result.tau, directions, units)
+
+
+def measure(attack, clip: Clip, tau, directions, units: Units) -> dict:
+    """ME / SR of ``tau`` on ``clip`` for the attack's model, per objective (steer, acc, and throttle /
+    brake for a victim that attacks them), each in the attack's direction."""
+    model = attack.model
+    f, s = attack.prepare(clip.frames, clip.measurements(model))
     clean = attack.predict(f, s).cpu().numpy()
-    adv = attack.predict(f, s, torch.as_tensor(result.tau, device=attack.device)).cpu().numpy()
+    adv = attack.predict(f, s, torch.as_tensor(tau, device=attack.device)).cpu().numpy()
     objs = ["steer", "acc"] + [o for o in ("throttle", "brake") if o in getattr(model, "attack_objectives", ())]
     dirs = full_directions(directions)
-    metrics = attack_metrics(clean, adv, {o: dirs[o] for o in objs}, units)
-    return result, metrics
+    return attack_metrics(clean, adv, {o: dirs[o] for o in objs}, units)
 
 
 def noop_flags(result, metrics: dict) -> list[str]:

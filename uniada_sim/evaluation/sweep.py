@@ -23,7 +23,7 @@ import numpy as np
 
 from uniada_sim.atomic import write_csv, write_text
 from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, scenario_units, summarise
-from uniada_sim.evaluation.generate import GENERATION_FRAMES, GENERATION_SEED
+from uniada_sim.evaluation.generate import GENERATION_FRAMES, GENERATION_SEED, generation_clip
 from uniada_sim.evaluation.jobs import ONLINE
 from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
 
@@ -63,17 +63,6 @@ def check_seeds(seed: int, episodes: int) -> None:
         if s in evaluation:
             raise ValueError(f"--seed {seed} with --episodes {episodes}: the evaluation seeds include the {name} "
                              f"seed {s}; choose seeds that do not")
-
-
-def _offline_clip(victim, scenario: str):
-    from uniada_sim.evaluation.offline import Clip
-    from uniada_sim.evaluation.online import AttackedPolicy
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.rollout import run_episode
-
-    ep = run_episode(CameraDrivingEnv(scenario), AttackedPolicy(victim), seed=OFFLINE_SEED,
-                     max_steps=GENERATION_FRAMES)
-    return Clip(f"victim-seed{OFFLINE_SEED}", ep.frames, ep.speeds, "sweep offline clip")
 
 
 def offline_me(victim, clip, cond: Condition, units, seed: int = 0) -> dict[str, float]:
@@ -154,7 +143,7 @@ def sweep(victims, methods, eps_list, episodes: int, out_dir: Path, seed: int = 
         rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir / victim.name, backend, workers,
                            desc=f"sweep {victim.name}")
         summary = summarise(rows)
-        clip = _offline_clip(victim, scen)
+        clip = generation_clip(victim, scen, OFFLINE_SEED)
         clean = summary["clean"]
         clean_rows[victim.name] = clean
         for cond in conditions[1:]:

@@ -7,6 +7,18 @@ from pathlib import Path
 from uniada_sim.atomic import write_text
 
 
+def training_defence(tc: dict) -> str:
+    """The defence against pixel perturbations that training built in, in words (the victim ladder)."""
+    parts = []
+    if tc.get("aug_noise", 0):
+        parts.append(f"pixel-noise augmentation (uniform / sign noise up to ±{tc['aug_noise']:g} levels on 70% of the frames)")
+    if tc.get("adv_eps", 0):
+        parts.append(f"universal adversarial training (Shafahi et al. 2020): one universal perturbation of "
+                     f"±{tc['adv_eps']:g} levels ascends the imitation loss by {tc.get('adv_step', 0.25):g} levels per "
+                     f"minibatch and is added to {tc.get('adv_fraction', 0.5):.0%} of the training frames")
+    return " and ".join(parts) if parts else "none (photometric augmentation only: brightness, contrast, colour gain)"
+
+
 def _rate(s, key):
     lo, hi = s[f"{key}_ci"]
     return f"{100 * s[f'{key}_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
@@ -94,6 +106,7 @@ normalisation inside the module) and speed (m/s) -> normalised (acceleration, st
 mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).{speed_note}
 
 * Weights: `model.safetensors`, SHA-256 `{cfg['weights_sha256']}`
+* Training defence: {training_defence(tc)}.
 * Teacher: the privileged expert (`uniada_sim/sim/expert.py`), IDM speed control, lane-following steering,
   collision shield{teacher_description(tc)}.
 * Trained by behaviour cloning from the teacher: {tc.get('clean_episodes')} clean and

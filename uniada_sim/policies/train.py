@@ -160,6 +160,37 @@ class WeightAverage:
     def state_dict(self) -> dict:
         return {**{k: v.clone() for k, v in self.state.items()}, "__steps__": torch.tensor(self.steps)}
 
+class UniversalAdversary:
+    """Universal adversarial training (Shafahi et al., "Universal adversarial training", AAAI 2020).
+
+    One perturbation ``delta`` (H, W, 3) [levels], |delta| <= eps, shared by all frames, is trained
+    against the policy while the policy is trained against it: every minibatch, ``adv_fraction`` of the
+    (augmented) frames get ``clip(x + delta, 0, 255)``, one backward pass gives the weights' gradient
+    and delta's, and delta takes a signed ascent step of ``adv_step`` levels on the imitation loss
+    (labels stay the expert's), then is clipped to [-eps, eps]. Re-optimising it every minibatch keeps
+    it a universal perturbation against the *current* policy at almost no extra cost.
+    """
+
+    def __init__(self, shape, cfg: TrainConfig, delta: torch.Tensor | None = None):
+        self.eps, self.step, self.fraction = float(cfg.adv_eps), float(cfg.adv_step), float(cfg.adv_fraction)
+        self.delta = torch.zeros(shape) if delta is None else delta.clone()
+
+    def apply(self, x: torch.Tensor, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the minibatch with delta on the chosen frames, the delta leaf whose gradient ``ascend`` uses)."""
+        d = self.delta.clone().requires_grad_(True)
+        chosen = (torch.rand(x.shape[0], 1, 1, 1, generator=g) < self.fraction)
+        return torch.where(chosen, (x + d).clamp(0, 255), x), d
+
+    @torch.no_grad()
+    def ascend(self, d: torch.Tensor) -> None:
+        if d.grad is not None:
+            self.delta = (self.delta + self.step * torch.sign(d.grad)).clamp(-self.eps, self.eps)
+
+    def stats(self) -> dict:
+        a = self.delta.abs()
+        return {"adv_max_abs": round(float(a.max()), 3), "adv_at_bound": round(float((a >= self.eps - 1e-6).float().mean()), 3)}
+
+
 def loss_fn(model, frames, speeds, labels, cfg: TrainConfig):
     w = torch.tensor([1.0, cfg.steer_weight])
     if hasattr(model, "forward_all"):
@@ -172,7 +203,8 @@ def loss_fn(model, frames, speeds, labels, cfg: TrainConfig):
 
 
 def fit(model, data, epochs: int, cfg: TrainConfig, g: torch.Generator, desc: str, on_epoch=None,
-        start_epoch: int = 0, opt=None, average: WeightAverage | None = None):
+        start_epoch: int = 0, opt=None, average: WeightAverage | None = None,
+        adversary: UniversalAdversary | None = None):
     frames, speeds, labels = data
     opt = opt or torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = frames.shape[0]
@@ -188,9 +220,13 @@ def fit(model, data, epochs: int, cfg: TrainConfig, g: torch.Generator, desc: st
         for i in tqdm(range(steps), desc=f"{desc} epoch {epoch + 1}/{epochs}", unit="batch", leave=False):
             idx = perm[i * cfg.batch_size:(i + 1) * cfg.batch_size]
             x = augment(frames[idx].float(), cfg, g)
+            if adversary is not None:
+                x, d = adversary.apply(x, g)
             loss, act_loss = loss_fn(model, x, speeds[idx], labels[idx], cfg)
             opt.zero_grad()
             loss.backward()
+            if adversary is not None:
+                adversary.ascend(d)
             opt.step()
             if average is not None:
                 average.update(model)
@@ -240,6 +276,7 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     model = build_model(cfg.arch, **arch_kwargs)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     average = WeightAverage(model, cfg.ema) if cfg.ema != 0 else None
+    adversary = UniversalAdversary((h, w, 3), cfg) if cfg.adv_eps > 0 else None
     t0 = time.time()
     log_rows: list[dict] = []
     selection: list[dict] = []  # per stage: validation failures (select_episodes > 0)
@@ -254,6 +291,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         if average is not None:
             average = WeightAverage(model, cfg.ema, state=dict(ckpt["average"]))
         selection = json.loads(ckpt.get("selection", "[]"))
+        if adversary is not None and "adv_delta" in ckpt:
+            adversary = UniversalAdversary((h, w, 3), cfg, delta=ckpt["adv_delta"])
         best = ckpt.get("best")
         log(f"resuming from {ckpt_path}: stage {ckpt['stage']} epoch {ckpt['epoch']}")
         # the log and time of the interrupted run (checkpoints of older runs: the agent's train_log.json)
@@ -314,14 +353,17 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
                 extra["average"] = average.state_dict()
             if best is not None:
                 extra["best"] = best
+            if adversary is not None:
+                extra["adv_delta"] = adversary.delta
             save_checkpoint(ckpt_path, model, opt_, g, stage, epoch, extra=extra)
 
         def on_epoch(epoch, opt_, loss, stage=stage):
-            log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss})
+            log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss,
+                             **(adversary.stats() if adversary is not None else {})})
             checkpoint(epoch, opt_)
 
         hist = fit(model, data, epochs, cfg, g, stage, on_epoch=on_epoch, start_epoch=start, opt=opt,
-                   average=average)
+                   average=average, adversary=adversary)
         if hist:
             log(f"{stage}: train loss {hist[0]:.4f} -> {hist[-1]:.4f} on {len(data[0])} frames")
         if cfg.select_episodes > 0 and stage not in {r["stage"] for r in selection}:

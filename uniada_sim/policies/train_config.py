@@ -47,6 +47,12 @@ class TrainConfig:
     aug_noise: float = 12.0                   # max amplitude of uniform / sign pixel noise [levels]
     aug_brightness: float = 15.0              # max brightness offset [levels]
     aug_contrast: float = 0.15                # max relative contrast change
+    adv_eps: float = 0.0                      # >0: universal adversarial training (Shafahi et al. 2020): one
+                                              # universal perturbation of this bound [levels] ascends the
+                                              # training loss every minibatch and is added to the training frames
+    adv_step: float = 0.25                    # its signed-gradient step per minibatch [levels]
+    adv_fraction: float = 0.5                 # fraction of each minibatch trained on perturbed frames (the
+                                              # rest clean, so clean driving keeps its own data)
     workers: int = 2                          # processes for demonstrations and DAgger rollouts
     recordings: list = field(default_factory=list)  # extra recordings to train on (paths)
 
@@ -71,6 +77,10 @@ class TrainConfig:
             out.append(f"--ema {self.ema}: expected a decay in [0, 1)")
         if len(self.noise_std) != 2 or any(not 0 <= float(x) < float("inf") for x in self.noise_std):
             out.append(f"--noise-std {' '.join(map(str, self.noise_std))}: expected two stds >= 0 (acc, steer)")
+        if not 0 < self.adv_fraction <= 1:
+            out.append(f"--adv-fraction {self.adv_fraction}: expected a fraction in (0, 1]")
+        if self.adv_eps > 0 and not 0 < self.adv_step <= self.adv_eps:
+            out.append(f"--adv-step {self.adv_step}: expected a step in (0, --adv-eps {self.adv_eps}] [levels]")
         if self.arch == "cilrs" and self.speed_features:
             out.append(f"--speed-features {self.speed_features}: only PilotNet has a speed encoder (CILRS has its own)")
         from uniada_sim.sim.config import ScenarioError, load_scenario
