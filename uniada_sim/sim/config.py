@@ -29,6 +29,7 @@ class Key:
     hi: float | None = None
     choices: tuple[str, ...] | None = None
     required: bool = True
+    default: Any = None     # the value of an optional key that is not given (None: absent)
 
     def expected(self) -> str:
         if self.choices:
@@ -65,8 +66,18 @@ COMMON: dict[str, dict[str, Key]] = {
         "width": Key("int", "frame width [px]", 16, 1024),
         "scaling": Key("float", "zoom [px per m]", 0.1, 50),
         "ego_position": Key("pair", "ego position in the frame as fractions of (width, height)", 0, 1),
+        "view": Key("str", "what the camera shows: highway-env's top view turned to the ego's heading, or a "
+                           "first-person pinhole camera behind the windscreen", choices=("topdown", "dashcam"),
+                    required=False, default="topdown"),
+        "fov": Key("float", "dashcam: horizontal field of view [deg]", 20, 150, required=False),
+        "pitch": Key("float", "dashcam: downward tilt of the camera [deg]", -10, 45, required=False),
+        "mount_height": Key("float", "dashcam: camera height above the road [m]", 0.5, 5, required=False),
+        "mount_forward": Key("float", "dashcam: camera position ahead of the ego's centre [m]", -3, 3,
+                             required=False),
     },
 }
+#: keys of [camera] that a dashcam needs and a top view refuses
+DASHCAM_KEYS = ("fov", "pitch", "mount_height", "mount_forward")
 
 TRAFFIC: dict[str, dict[str, Key]] = {
     "highway-v0": {
@@ -182,10 +193,24 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
                     f"{path}: [{section}] unknown key {name_!r}; expected one of {sorted(keys)}")
         values[section] = {}
         for key_name, key in keys.items():
+            if key_name not in given and not key.required:
+                if key.default is not None:
+                    values[section][key_name] = key.default
+                continue
             if key_name not in given:
                 raise ScenarioError(
                     f"{path}: [{section}] missing key {key_name!r}: expected {key.expected()} ({key.doc})")
             values[section][key_name] = _check(path, section, key_name, key, given[key_name])
+    cam = values["camera"]
+    given = [k for k in DASHCAM_KEYS if k in cam]
+    if cam["view"] == "dashcam" and len(given) < len(DASHCAM_KEYS):
+        missing = next(k for k in DASHCAM_KEYS if k not in cam)
+        key = COMMON["camera"][missing]
+        raise ScenarioError(f"{path}: [camera] view = 'dashcam' needs key {missing!r}: expected {key.expected()} "
+                            f"({key.doc})")
+    if cam["view"] == "topdown" and given:
+        raise ScenarioError(f"{path}: [camera] {given[0]} = {cam[given[0]]!r}: applies to view = 'dashcam' only "
+                            f"(this camera is view = 'topdown')")
     ep = values["episode"]
     if ep["policy_frequency"] > ep["simulation_frequency"]:
         raise ScenarioError(

@@ -110,6 +110,13 @@ class CameraDrivingEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.base = _base_class(self.base_id)(config=highway_config(sc), render_mode="rgb_array")
         self.destination: str | None = None
+        self.view = cam["view"]
+        self.dashcam = None
+        if self.view == "dashcam":
+            from uniada_sim.sim.dashcam import DashcamRenderer, Pinhole
+
+            self.dashcam = DashcamRenderer(Pinhole(cam["height"], cam["width"], cam["fov"], cam["pitch"],
+                                                   cam["mount_height"], cam["mount_forward"]))
         self._square: np.ndarray | None = None
         self._image: np.ndarray | None = None
 
@@ -147,10 +154,15 @@ class CameraDrivingEnv(gym.Env):
         return float(gap), float(ttc)
 
     def _observe(self) -> dict[str, np.ndarray]:
-        self._square = check_frame(self.base.render())
         cam = self.scenario["camera"]
-        image = check_frame(ego_view(self._square, self.ego.heading, cam["height"], cam["width"],
-                                     cam["ego_position"]))
+        if self.dashcam is not None:
+            # the top view only when asked for (render_mode="rgb_array_topdown"): it costs a pygame render
+            self._square = check_frame(self.base.render()) if self.render_mode == "rgb_array_topdown" else None
+            image = check_frame(self.dashcam.render(self.road, self.ego))
+        else:
+            self._square = check_frame(self.base.render())
+            image = check_frame(ego_view(self._square, self.ego.heading, cam["height"], cam["width"],
+                                         cam["ego_position"]))
         self._image = image
         return {"image": image, "speed": np.array([np.clip(self.ego.speed, -MAX_SPEED, MAX_SPEED)],
                                                   dtype=np.float32)}
