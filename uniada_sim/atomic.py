@@ -20,6 +20,14 @@ def write_text(path: str | Path, text: str) -> Path:
     return path
 
 
+def write_bytes(path: str | Path, data: bytes) -> Path:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return path
+
+
 def write_csv(path: str | Path, rows: list[dict]) -> Path:
     path = Path(path)
     tmp = path.with_name(path.name + ".partial")

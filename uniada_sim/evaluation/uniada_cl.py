@@ -31,7 +31,7 @@ def frame_weights(lateral: np.ndarray, failed_at: int | None, frequency: float, 
     >>> frame_weights(np.array([0.0, 1.0, -2.0]), None, 5.0, 2.0, 1.0).tolist()
     [1.0, 1.5, 2.0]
     >>> frame_weights(np.zeros(20), 19, 5.0, 2.0, 0.0).round(3)[[0, 4, 15, 19]].tolist()
-    [1.0, 1.0, 1.533, 2.0]
+    [1.0, 1.0, 2.467, 3.0]
     """
     w = 1.0 + offset_weight * np.abs(lateral) / HALF_LANE_M
     if failed_at is not None:

@@ -82,6 +82,21 @@ def teacher_description(tc: dict) -> str:
     return "".join(", " + o for o in out)
 
 
+def camera_description(scenario: str) -> str:
+    """What the victim's camera shows, from its scenario file's ``[camera]``."""
+    from uniada_sim.sim.config import ScenarioError, load_scenario
+
+    try:
+        cam = load_scenario(scenario)["camera"]
+    except ScenarioError:
+        return "the one of its scenario file"
+    if cam.get("view") == "dashcam":
+        return (f"a dashcam rendered from highway-env's road and vehicles (pinhole, {cam['fov']:g}° horizontal field "
+                f"of view, {cam['mount_height']:g} m high, pitched {cam['pitch']:g}° down; flat shaded boxes, no "
+                "texture, lighting or weather)")
+    return "highway-env's top-down render turned to the ego's heading"
+
+
 def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
@@ -133,7 +148,7 @@ Raw numbers: `eval.json`.
 
 ## Limits
 
-Trained and evaluated only in its own scenario file; the camera is highway-env's top-down render, so
+Trained and evaluated only in its own scenario file; the camera is {camera_description(cfg['scenario'])}, so
 this is a test victim for adversarial-robustness research, not a driving stack.
 """
     return write_text(folder / "README.md", text)

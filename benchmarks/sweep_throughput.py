@@ -1,0 +1,67 @@
+"""Sweep machinery: 2 workers vs 1 on the same cells, and its per-episode overhead over the bare episode.
+
+Usage: python benchmarks/sweep_throughput.py [--victim highway-pilotnet] [--episodes 6]
+
+The cells are the sweep's own (`evaluate`, the one evaluator every sweep cell goes through): clean and
+uniform noise at eps 2 on the same seeds, each episode a seeded job. Three timings, in one run:
+* bare: the same episodes driven in this process by ``run_episode`` with one env and one driver
+  (what an episode costs by itself);
+* sweep machinery, 1 worker (process pool: job dicts, a fresh victim and env per job, rows, JSON lines);
+* sweep machinery, 2 workers.
+Prints the throughput ratio 2 vs 1 worker (target >= 1.8 on 2 free cores) and the overhead
+1-worker / bare - 1 (target <= 5%). Run it on an otherwise idle machine.
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--victim", default="highway-pilotnet")
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=100_000)
+    args = ap.parse_args()
+    import torch
+
+    from uniada_sim.evaluation.closed_loop import Condition, evaluate
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import run_episode
+    from uniada_sim.victims import load_victim
+
+    torch.set_num_threads(1)
+    victim = load_victim(args.victim)
+    conditions = [Condition("clean", "clean"), Condition("noise@2", "noise-uniform", None, 2.0)]
+    seeds = range(args.seed, args.seed + args.episodes)
+
+    t0 = time.perf_counter()
+    env = CameraDrivingEnv(victim.scenario)
+    steps = 0
+    for c in conditions:
+        driver = AttackedPolicy(victim, c.mode, None, c.eps)
+        for s in seeds:
+            steps += run_episode(env, driver, seed=s).steps
+    bare = time.perf_counter() - t0
+
+    times = {}
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            rows, _ = evaluate(victim, victim.scenario, conditions, args.episodes, args.seed, Path(tmp), "process",
+                               workers, desc=f"{workers} worker(s)")
+            times[workers] = time.perf_counter() - t0
+            assert sum(r["steps"] for r in rows) == steps, "the machinery drove other episodes than the bare loop"
+    n = len(conditions) * args.episodes
+    print(f"{n} episodes ({steps} steps) of {args.victim}: bare {bare:.1f} s ({1000 * bare / steps:.1f} ms/step), "
+          f"sweep machinery 1 worker {times[1]:.1f} s, 2 workers {times[2]:.1f} s")
+    print(f"throughput 2 vs 1 worker: {times[1] / times[2]:.2f}x (target >= 1.8)")
+    print(f"per-episode overhead of the machinery (1 worker vs bare): {100 * (times[1] / bare - 1):+.1f}% "
+          f"(target <= 5%)")
+
+
+if __name__ == "__main__":
+    main()
