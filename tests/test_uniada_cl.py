@@ -44,6 +44,11 @@ def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_p
     assert all(r["drive_s"] > 0 and r["optimise_s"] >= 0 for r in rounds[1:])
     assert 0 < np.abs(pert.tau).max() <= 2.0 + 1e-6
     assert not np.array_equal(pert.tau, base.tau)                          # the rounds changed tau
+    from uniada_sim.evaluation.jobs import artifact_line
+
+    line = artifact_line(path)                                             # what compare's report says of it
+    assert "uniada-cl preset authors" in line and "generation episodes failed under tau_0..: " in line
+    assert f"{rounds[1]['failures']}/1, {rounds[2]['failures']}/1 (seeds 50000-52000" in line
     # asked again with the same settings: found, not generated
     assert ensure_perturbation(tiny_victim, str(short_toml), "uniada-cl", 2.0, params=TINY_CL, log=print) == path
 

@@ -65,6 +65,11 @@ def artifact_line(path) -> str:
     parts.append(f"directions {dirs}")
     if inj:
         parts.append(f"max |tau| {inj['max_abs_over_eps']:.2f} x eps, {100 * inj['survival']:.0f}% of pixel values changed")
+    rounds = [r for r in meta.get("rounds") or [] if r.get("round", 0) > 0]
+    if rounds:  # uniada-cl: how the generation episodes went under each round's starting tau
+        parts.append("generation episodes failed under tau_0..: " + ", ".join(
+            f"{r['failures']}/{len(r['seeds'])}" for r in rounds) + f" (seeds {meta['generation_seeds'][0]}-"
+            f"{meta['generation_seeds'][-1]}; {sum(r['drive_s'] + r['optimise_s'] for r in rounds):.0f} s of rounds)")
     return "; ".join(parts)
 
 
