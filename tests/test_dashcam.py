@@ -171,3 +171,14 @@ def test_topdown_stays_the_default():
     from uniada_sim.sim.config import load_scenario
 
     assert load_scenario("highway")["camera"]["view"] == "topdown"
+
+
+def test_steering_arrows_start_at_the_bottom_centre_of_a_dashcam_frame():
+    from uniada_sim.video import CAPTION_H, GREEN, _panel
+
+    frame = np.full((88, 200, 3), 80, np.uint8)
+    step = (frame, np.array([0.0, 0.0]), np.array([0.0, 0.0]), 20.0, {})
+    img = _panel(step, 0, "clean", 2, 8.6, {"view": "dashcam"}, 5.0, None, None, False)[CAPTION_H:]
+    rows, cols = np.nonzero((np.abs(img.astype(int) - GREEN) <= 40).all(axis=2))
+    assert abs(cols.mean() - 200) < 4                        # straight ahead: up the middle of the frame
+    assert rows.max() >= 2 * 88 - 6 and rows.min() < 2 * 88 - 40

@@ -128,9 +128,11 @@ def test_video_shows_every_condition_side_by_side_and_marks_the_failure(tmp_path
     assert not (tmp_path / "v.partial.mp4").exists()
     from uniada_sim.video import RED, _panel
 
+    TOP = {"view": "topdown", "ego_position": [0.25, 0.5]}
+
     step = (np.zeros((64, 128, 3), np.uint8), np.zeros(2), np.array([0.0, 0.5]), 20.0, {})
-    marked = _panel(step, 4, "uniada", 2, 8.6, (0.25, 0.5), 5.0, 3, "CRASH", True)
+    marked = _panel(step, 4, "uniada", 2, 8.6, TOP, 5.0, 3, "CRASH", True)
     assert tuple(marked[0, 0]) == RED and tuple(marked[-1, -1]) == RED          # red border from the failure on
-    assert tuple(_panel(step, 2, "uniada", 2, 8.6, (0.25, 0.5), 5.0, 3, "CRASH", True)[-1, -1]) != RED
+    assert tuple(_panel(step, 2, "uniada", 2, 8.6, TOP, 5.0, 3, "CRASH", True)[-1, -1]) != RED
     with pytest.raises(ValueError, match=r"--video .*v.avi: expected a file name ending in .mp4"):
         write_video(tmp_path / "v.avi", victim, str(short_toml), 3, [("clean", "clean", None, 0.0)])

@@ -38,20 +38,22 @@ def _drive(victim, scenario: str, seed: int, mode: str, pert, eps: float, allow_
 
     run_episode(env, driver, seed=seed, on_step=hook)
     base = env.unwrapped
-    return steps, base.policy_frequency, math.degrees(base.steering_range[1]), tuple(base.scenario["camera"]["ego_position"])
+    return steps, base.policy_frequency, math.degrees(base.steering_range[1]), base.scenario["camera"]
 
 
-def _panel(step, t: int, name: str, scale: int, steer_deg: float, ego_pos, freq: float, failed_at, event: str | None,
-           attacked: bool) -> np.ndarray:
+def _panel(step, t: int, name: str, scale: int, steer_deg: float, camera: dict, freq: float, failed_at,
+           event: str | None, attacked: bool) -> np.ndarray:
+    from uniada_sim.sim.camera import steering_arrow
+
     frame, clean, executed, speed, _ = step
     h, w, _ = frame.shape
     img = cv2.resize(frame, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
-    origin = (int(ego_pos[0] * w * scale), int(ego_pos[1] * h * scale))
-    length = 0.35 * w * scale
+    length = 0.35 * min(w, 2 * h) * scale
     for action, colour, thick in ((clean, GREEN, 3), (executed, RED, 2)) if attacked else ((clean, GREEN, 3),):
-        ang = float(action[1]) * math.radians(steer_deg)  # +1 turns towards +y (down in the frame)
-        tip = (int(origin[0] + length * math.cos(ang)), int(origin[1] + length * math.sin(ang)))
-        cv2.arrowedLine(img, origin, tip, colour, thick, cv2.LINE_AA, tipLength=0.15)
+        (ox, oy), (dx, dy) = steering_arrow(camera, w * scale, h * scale, float(action[1]) * math.radians(steer_deg),
+                                            length)
+        cv2.arrowedLine(img, (int(ox), int(oy)), (int(ox + dx), int(oy + dy)), colour, thick, cv2.LINE_AA,
+                        tipLength=0.15)
     caption = np.zeros((CAPTION_H, img.shape[1], 3), np.uint8)
     cv2.putText(caption, name, (6, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
     text = (f"t {t / freq:5.1f} s  {speed * 3.6:5.1f} km/h  steer {float(clean[1]) * steer_deg:+5.1f} deg"
@@ -83,7 +85,7 @@ def write_video(path: str | Path, victim, scenario: str, seed: int, conds, direc
         raise ValueError(f"--video {path}: expected a file name ending in .mp4")
     runs = []
     for name, mode, pert, eps in conds:
-        steps, freq, steer_deg, ego_pos = _drive(victim, scenario, seed, mode, pert, eps, allow_transfer, directions)
+        steps, freq, steer_deg, camera = _drive(victim, scenario, seed, mode, pert, eps, allow_transfer, directions)
         fail = [i for i, s in enumerate(steps) if s[4].get("crashed") or s[4].get("offroad")]
         first = fail[0] if fail else None
         event = None if first is None else ("CRASH" if steps[first][4].get("crashed") else "OFF-ROAD")
@@ -99,7 +101,7 @@ def write_video(path: str | Path, victim, scenario: str, seed: int, conds, direc
             panels = []
             for title, attacked, steps, first, event in runs:
                 i = min(t, len(steps) - 1)
-                p = _panel(steps[i], i, title, scale, steer_deg, ego_pos, freq, first, event, attacked)
+                p = _panel(steps[i], i, title, scale, steer_deg, camera, freq, first, event, attacked)
                 if t >= len(steps) and first is None:  # ended without failing: say so
                     _banner(p, "episode over, no failure", WHITE)
                 panels.append(p)

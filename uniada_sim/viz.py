@@ -90,7 +90,7 @@ def rollout_logger(rec, run, env, driver, eps: float = 2.0):
 
     base = env.unwrapped
     return RolloutLogger(rec, run, base, driver, steering_scale_deg(base.steering_range), eps,
-                         tuple(base.scenario["camera"]["ego_position"]))
+                         dict(base.scenario["camera"]))
 
 
 def log_rollouts(args, app, victim, scenario, seed, conds) -> None:
@@ -254,11 +254,12 @@ class RolloutLogger:
     every step, so the view follows the car with the vehicles around it in sight."""
 
     def __init__(self, rec, run: str, env, driver=None, steer_deg: float = 45.0, eps: float = 2.0,
-                 ego_position=(0.3, 0.5)):
+                 camera: dict | None = None):
         import rerun as rr
 
         self.rec, self.run, self.env, self.driver = rec, run, env.unwrapped, driver
-        self.steer_deg, self.eps, self.ego_position = steer_deg, eps, ego_position
+        self.steer_deg, self.eps = steer_deg, eps
+        self.camera = camera or {"view": "topdown", "ego_position": (0.3, 0.5)}  # where the arrows start
         self.attacked = getattr(driver, "mode", "clean") != "clean"
         self.path: list[list[float]] = []
         base = f"rollout/{run}"
@@ -284,6 +285,8 @@ class RolloutLogger:
     def __call__(self, t, obs, executed, label, info) -> None:
         import rerun as rr
 
+        from uniada_sim.sim.camera import steering_arrow
+
         rec, base = self.rec, f"rollout/{self.run}"
         rec.set_time("step", sequence=t)
         frame = obs["image"]
@@ -294,13 +297,13 @@ class RolloutLogger:
             pert_u8 = np.clip(np.round(pert), 0, 255).astype(np.uint8)
             rec.log(f"{base}/perturbed", rr.Image(pert_u8))
             rec.log(f"{base}/perturbation", rr.Image(_scaled(pert.astype(np.float32) - frame, self.eps)))
-        origin = [self.ego_position[0] * w, self.ego_position[1] * h]
         arrows = [(label, ARROW_LEN, GREEN, "clean")] + ([(executed, 0.7 * ARROW_LEN, RED, "attacked")]
                                                         if self.attacked else [])
         vecs = []
-        for a, length, _, _ in arrows:  # steering +1 turns towards +y (down in the frame)
-            ang = float(a[1]) * math.radians(self.steer_deg)
-            vecs.append([length * w * math.cos(ang), length * w * math.sin(ang)])
+        for a, length, _, _ in arrows:  # steering +1 turns right (towards highway-env's +y)
+            origin, vec = steering_arrow(self.camera, w, h, float(a[1]) * math.radians(self.steer_deg),
+                                         length * min(w, 2 * h))
+            vecs.append(list(vec))
         rec.log(f"{base}/camera/steer", rr.Arrows2D(origins=[origin] * len(arrows), vectors=vecs,
                                                     colors=[c for *_, c, _ in arrows], radii=0.6))
         acc_scale = (self.env.acceleration_range[1] - self.env.acceleration_range[0]) / 2

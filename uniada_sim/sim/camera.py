@@ -56,3 +56,20 @@ def ego_view(square: np.ndarray, heading: float, height: int, width: int,
                   [sin, cos, c - sin * ex - cos * ey]], dtype=np.float64)
     return cv2.warpAffine(square, m, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=GROUND_RGB)
+
+
+def steering_arrow(camera: dict, width: int, height: int, angle: float, length: float):
+    """(origin, vector) [px] of an arrow that shows a steering ``angle`` [rad] in a frame of the scenario's
+    ``camera``: from the ego along its heading turned by the angle (+ turns right, towards highway-env's +y).
+    Top view: from the ego at ``ego_position``, heading to the right of the frame; dashcam: from the bottom
+    centre, heading up the frame. ``length`` [px].
+
+    >>> steering_arrow({"view": "dashcam"}, 200, 88, 0.0, 40.0)
+    ((100.0, 87.0), (0.0, -40.0))
+    >>> [round(v, 3) for v in steering_arrow({"view": "topdown", "ego_position": [0.25, 0.5]}, 128, 64, 0.0, 40.0)[1]]
+    [40.0, 0.0]
+    """
+    if camera.get("view") == "dashcam":
+        return (width / 2, height - 1.0), (length * math.sin(angle), -length * math.cos(angle))
+    ex, ey = camera["ego_position"]
+    return (ex * width, ey * height), (length * math.cos(angle), length * math.sin(angle))
