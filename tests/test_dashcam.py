@@ -182,3 +182,41 @@ def test_steering_arrows_start_at_the_bottom_centre_of_a_dashcam_frame():
     rows, cols = np.nonzero((np.abs(img.astype(int) - GREEN) <= 40).all(axis=2))
     assert abs(cols.mean() - 200) < 4                        # straight ahead: up the middle of the frame
     assert rows.max() >= 2 * 88 - 6 and rows.min() < 2 * 88 - 40
+
+
+def test_a_dashcam_victim_goes_through_drive_attack_offline_and_compare(tmp_path, monkeypatch, capsys):
+    """Everything downstream takes the dashcam frame as it comes: a PilotNet of DAVE-2's 66x200 input."""
+    import json
+
+    import torch
+
+    from uniada_sim.cli import main
+    from uniada_sim.policies.agents import save_agent
+    from uniada_sim.policies.models import build_model
+    from uniada_sim.sim.config import envs_dir
+    from uniada_sim.storage.artifact import load_perturbation
+    from uniada_sim.storage.recording import Recording
+
+    monkeypatch.chdir(tmp_path)
+    text = (envs_dir() / "highway-dashcam-dave.toml").read_text()
+    short = tmp_path / "dash.toml"
+    short.write_text(text.replace("duration = 40 ", "duration = 2 ").replace("vehicles_count = 20", "vehicles_count = 5"))
+    torch.manual_seed(0)
+    agent = save_agent(tmp_path / "dave", build_model("pilotnet", height=66, width=200).eval(), "pilotnet",
+                       {"height": 66, "width": 200}, "highway-dashcam-dave")
+    common = ["--victim", str(agent), "--scenario", str(short)]
+    assert main(["drive", *common, "--episodes", "1", "--conditions", "clean", "--backend", "serial",
+                 "--record", "rec.h5"]) == 0
+    with Recording(tmp_path / "rec.h5") as r:
+        assert tuple(r.frame_shape) == (66, 200, 3)
+    assert main(["attack", "--victim", str(agent), "--recording", "rec.h5", "--method", "uniada", "--eps", "8",
+                 "--param", "epochs=3", "--out", "p.npz"]) == 0
+    pert = load_perturbation(tmp_path / "p.npz")
+    assert pert.tau.shape == (66, 200, 3) and 0 < abs(pert.tau).max() <= 8
+    assert main(["offline", "--victim", str(agent), "--recording", "rec.h5", "--methods", "fgsm", "--eps", "8",
+                 "--runs", "1", "--out-dir", "off"]) == 0
+    assert main(["compare", *common, "--perturbation", "p.npz", "--conditions", "fgsm-online", "--eps", "8",
+                 "--episodes", "1", "--backend", "serial", "--out-dir", "cmp"]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "cmp/episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["condition"] for r in rows) == ["clean", "fgsm-online", "p"]
+    assert any(r["online_me_steer_deg"] != 0 for r in rows if r["condition"] == "fgsm-online")
