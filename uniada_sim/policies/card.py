@@ -128,7 +128,7 @@ mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).{speed_note}
   {tc.get('noisy_episodes')} DART episodes (executed-action noise std {tc.get('noise_std')}, frames labelled
   with the clean expert action), then {tc.get('dagger_iters')} DAgger rounds of {tc.get('dagger_episodes')}
   policy-driven episodes labelled by the expert{f", then {tc['final_epochs']} epochs on all aggregated frames" if tc.get('final_epochs') else ''}{f"; shipped: the weights after {chosen_stage(cfg['selection'])['stage']}, the stage whose policy failed least often in {tc['select_episodes']} validation episodes (seeds {tc['select_seed']}+; per stage: {', '.join(str(r['stage']) + ' ' + str(r['validation_failures']) for r in cfg['selection'])})" if cfg.get('selection') else ''}{f"; the shipped weights are the moving average of the trained weights (decay {tc['ema']} per step)" if tc.get('ema') else ''}; augmentation: brightness ±{tc.get('aug_brightness')} levels,
-  contrast ±{tc.get('aug_contrast')}, uniform / sign pixel noise up to ±{tc.get('aug_noise')} levels.
+  contrast ±{tc.get('aug_contrast')}{f", uniform / sign pixel noise up to ±{tc.get('aug_noise')} levels" if tc.get('aug_noise') else ", no pixel noise"}.
   {cfg.get('frames_trained')} frames, {cfg.get('train_seconds')} s on the CPU. Exact config: `config.json`
   (`train_config`); reproduce with `{train_command(cfg, folder.name)}` (seed {tc.get('seed')}).
 * Library versions: `versions.json` (torch {versions.get('torch', '?')}, highway-env {versions.get('highway-env', '?')}).
