@@ -116,8 +116,8 @@ def test_nearer_vehicles_occlude_farther_ones():
     add_vehicle(far_only, 130.0, y=1.8, colour=blue)
     alone = _pixels(DashcamRenderer(CAM).render(far_only, Ego()), np.round(np.array(blue) * 0.85))
     both = one_lane_road()
+    add_vehicle(both, 115.0, y=0.0, colour=red)             # the near one first: drawing in list order would fail
     add_vehicle(both, 130.0, y=1.8, colour=blue)
-    add_vehicle(both, 115.0, y=0.0, colour=red)             # added after: the order of the list does not matter
     img = DashcamRenderer(CAM).render(both, Ego())
     hidden = _pixels(img, np.round(np.array(blue) * 0.85))
     assert 0 < hidden < alone                                # partly hidden behind the nearer box
@@ -215,8 +215,11 @@ def test_a_dashcam_victim_goes_through_drive_attack_offline_and_compare(tmp_path
     assert pert.tau.shape == (66, 200, 3) and 0 < abs(pert.tau).max() <= 8
     assert main(["offline", "--victim", str(agent), "--recording", "rec.h5", "--methods", "fgsm", "--eps", "8",
                  "--runs", "1", "--out-dir", "off"]) == 0
+    assert pert.metadata["generation_seeds"] == [100000]          # the recorded episode's seed
+    with pytest.raises(SystemExit, match=r"p.npz: generated on seeds \[100000\], which are evaluation seeds"):
+        main(["compare", *common, "--perturbation", "p.npz", "--episodes", "1", "--backend", "serial"])
     assert main(["compare", *common, "--perturbation", "p.npz", "--conditions", "fgsm-online", "--eps", "8",
-                 "--episodes", "1", "--backend", "serial", "--out-dir", "cmp"]) == 0
+                 "--episodes", "1", "--seed", "100001", "--backend", "serial", "--out-dir", "cmp"]) == 0
     rows = [json.loads(line) for line in (tmp_path / "cmp/episodes.jsonl").read_text().splitlines()]
     assert sorted(r["condition"] for r in rows) == ["clean", "fgsm-online", "p"]
     assert any(r["online_me_steer_deg"] != 0 for r in rows if r["condition"] == "fgsm-online")

@@ -56,6 +56,7 @@ def test_grid_defaults_and_refusals():
         grid(None, "fgsm", None, None)                             # image-specific: use fgsm-online
     with pytest.raises(UsageError, match="--eps '2,300': expected a comma list of pixel levels"):
         grid(None, None, "2,300", None)
-    with pytest.raises(ValueError, match=f"include the offline seed {OFFLINE_SEED}"):
+    with pytest.raises(ValueError, match=rf"the offline clip: generated on seeds \[{OFFLINE_SEED}\], which are "
+                                         rf"evaluation seeds here \({OFFLINE_SEED - 1}..{OFFLINE_SEED + 3}\)"):
         check_seeds(OFFLINE_SEED - 1, 5)
     check_seeds(100_000, 50)

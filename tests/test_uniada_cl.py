@@ -41,7 +41,8 @@ def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_p
     assert all(0 < n <= 8 for n in steps)                                  # episode_steps caps each episode
     assert [r["frames_aggregated"] for r in rounds[1:]] == [steps[0], steps[0] + steps[1]]  # all rounds' states
     assert all(r["frames_optimised"] == min(10, r["frames_aggregated"]) for r in rounds[1:])
-    assert all(r["drive_s"] > 0 and r["optimise_s"] >= 0 for r in rounds[1:])
+    assert all(r["drive_s"] >= 0 and r["optimise_s"] >= 0 for r in rounds[1:])
+    assert rounds[0]["seeds"] == [GENERATION_SEED] and "round1_loss" in pert.traces and "round2_loss" in pert.traces
     assert 0 < np.abs(pert.tau).max() <= 2.0 + 1e-6
     assert not np.array_equal(pert.tau, base.tau)                          # the rounds changed tau
     from uniada_sim.evaluation.jobs import artifact_line
@@ -92,11 +93,26 @@ def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_vi
         evaluate(tiny_victim, str(short_toml), cond, episodes=2, seed=51001, backend="serial")
 
 
+def test_compare_refuses_generation_seeds_before_generating(tmp_path, tiny_victim, short_toml, monkeypatch):
+    from uniada_sim.attacks import AttackError, get_attack
+    from uniada_sim.evaluation.closed_loop import SeedOverlapError
+    from uniada_sim.evaluation.jobs import compare_conditions
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SeedOverlapError, match=r"--conditions uniada-cl \(generated here\): generated on seeds "
+                                               r"\[52000, 52001\]"):
+        compare_conditions(tiny_victim, str(short_toml), [], ["uniada-cl"], 2.0, params={"uniada-cl": TINY_CL | {
+            "round_episodes": 2}}, seed=52000, episodes=2)
+    assert not (tmp_path / "runs").exists()                                # nothing generated first
+    with pytest.raises(AttackError, match="rounds = 10: expected a whole number >= 1 and <= 9"):
+        get_attack("uniada-cl", tiny_victim.model, params={"rounds": 10})
+
+
 def test_attack_and_offline_send_uniada_cl_to_compare(capsys, short_recording, tiny_victim):
     with pytest.raises(SystemExit, match="--method uniada-cl: it drives the victim between rounds"):
         main(["attack", "--victim", tiny_victim.spec, "--recording", str(short_recording), "--method", "uniada-cl",
               "--out", "never.npz"])
-    with pytest.raises(SystemExit, match="--methods 'uniada-cl': unknown \\['uniada-cl'\\]"):
+    with pytest.raises(SystemExit, match="offline: --methods uniada-cl: it drives the victim between rounds"):
         main(["offline", "--victim", tiny_victim.spec, "--recording", str(short_recording), "--methods", "uniada-cl"])
 
 

@@ -163,6 +163,7 @@ class UniAda(Attack):
                 me = self.joint_me(clean, self.predict(frames, speeds, tau))
                 tr["epoch"].append(epoch + 1)
                 tr["clip_me"].append([me[o] for o in self.objectives])
+        tr["final_weights"] = a.tolist()   # after the last AWS update ("weights" holds those used per batch)
         return tau, tr
 
 

@@ -21,11 +21,12 @@ Algorithm (the driving lives in :mod:`uniada_sim.evaluation.uniada_cl`, which ne
         (frames near the lane edge and in the last 3 s before a crash or off-road exit count more);
         aggregate them with all frames of earlier rounds;
         draw ``round_frames`` frames from the aggregate with probability proportional to w;
-        continue UniAda from tau_{k-1} and its last AWS weights for ``round_epochs`` epochs -> tau_k.
+        continue UniAda from tau_{k-1} and its last AWS weights for ``round_epochs`` epochs -> tau_k
+        (each round restarts UniAda's lr schedule at lr: a new data set, as DAgger refits on its aggregate).
     the artifact is tau_K.
 Arguments: UniAda's (same defaults, same ``authors`` / ``paper-table`` presets), plus
-    rounds=3           K
-    round_episodes=3   generation episodes driven per round
+    rounds=3           K (at most 9)
+    round_episodes=3   generation episodes driven per round (at most 999)
     episode_steps=200  decisions per generation episode at most
     round_frames=120   frames optimised per round (drawn from the aggregate)
     round_epochs=50    UniAda epochs per round
@@ -55,10 +56,13 @@ class UniAdaCL(UniAda):
         super().__init__(model, eps, directions, **kw)
         from uniada_sim.attacks.base import AttackError
 
-        for key, v in (("rounds", rounds), ("round_episodes", round_episodes), ("episode_steps", episode_steps),
-                       ("round_frames", round_frames), ("round_epochs", round_epochs)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise AttackError(f"uniada-cl: {key} = {v!r}: expected a whole number >= 1")
+        for key, v, top in (("rounds", rounds, 9), ("round_episodes", round_episodes, 999),
+                            ("episode_steps", episode_steps, None), ("round_frames", round_frames, None),
+                            ("round_epochs", round_epochs, None)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1 or (top is not None and v > top):
+                raise AttackError(f"uniada-cl: {key} = {v!r}: expected a whole number >= 1"
+                                  + (f" and <= {top} (round k drives seeds 50000 + 1000 k + i, below the sweep's "
+                                     "offline seed 60000)" if top else ""))
         for key, v in (("fail_weight", fail_weight), ("offset_weight", offset_weight)):
             if not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
                 raise AttackError(f"uniada-cl: {key} = {v!r}: expected a finite number >= 0")

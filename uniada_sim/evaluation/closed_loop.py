@@ -54,19 +54,27 @@ class SeedOverlapError(ValueError, UserError):
     """An evaluation seed the perturbation was generated on: that episode would not be unseen."""
 
 
-def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int) -> None:
-    """Refuse to count an episode on a seed any universal artifact was generated from (its
-    ``generation_seeds``; uniada-cl drives several per round)."""
+def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int, reserved: dict | None = None) -> None:
+    """Refuse to count an episode on a seed a universal artifact was generated from (its
+    ``generation_seeds``; uniada-cl drives several per round; artifacts from before they were recorded
+    and made on the spot count the generation seed), or on ``reserved`` seeds ({what: seeds}) of
+    artifacts still to be generated."""
+    from uniada_sim.evaluation.generate import GENERATION_SEED
     from uniada_sim.storage.artifact import load_perturbation
 
     evaluation = set(range(seed, seed + episodes))
+    used = dict(reserved or {})
     for c in conditions:
-        if c.mode != "universal":
-            continue
-        used = set(load_perturbation(c.perturbation).metadata.get("generation_seeds") or [])
-        if used & evaluation:
-            bad = sorted(used & evaluation)
-            raise SeedOverlapError(f"{c.perturbation}: generated on seeds {bad[:5]}{'…' if len(bad) > 5 else ''}, "
+        if c.mode == "universal":
+            meta = load_perturbation(c.perturbation).metadata
+            seeds = meta.get("generation_seeds")
+            if seeds is None and meta.get("clip_source") == "generated":
+                seeds = [GENERATION_SEED]
+            used[c.perturbation] = seeds or []
+    for what, seeds in used.items():
+        bad = sorted(set(seeds) & evaluation)
+        if bad:
+            raise SeedOverlapError(f"{what}: generated on seeds {bad[:5]}{'…' if len(bad) > 5 else ''}, "
                                    f"which are evaluation seeds here ({seed}..{seed + episodes - 1}); choose "
                                    "--seed / --episodes outside its generation seeds")
 

@@ -69,7 +69,7 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
         clip = generation_clip(victim, scenario)
         log(f"generating {path}: {method} from the victim's own driving (seed {GENERATION_SEED}, {len(clip.frames)} frames)")
         result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params)
-        extra = {"generation_seeds": [GENERATION_SEED], "recording": f"generated: victim episode seed {GENERATION_SEED}"}
+        extra = {"recording": f"generated: victim episode seed {GENERATION_SEED}"}
     log(f"  {describe_result(result)}")
     for flag in noop_flags(result, metrics):
         warn(f"{path}: {flag}")
@@ -77,6 +77,22 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
         result, metrics, clip, eps, seed, units, {"agent": victim.name, "agent_weights_sha256": victim.fingerprint},
         preset, None, recording_sha256=None, scenario=scenario, **extra), result.traces)
     return path
+
+
+def reserved_seeds(method: str, preset: str | None = None, params: dict | None = None) -> list[int]:
+    """The simulator seeds generating ``method``'s artifact here drives (before generating anything: a
+    closed loop evaluated on them is refused at once, not after the generation)."""
+    from uniada_sim.attacks import ATTACKS, resolve_params
+
+    cls = ATTACKS.get(method)
+    if cls is None or not cls.universal:
+        return []
+    if not cls.closed_loop:
+        return [GENERATION_SEED]
+    from uniada_sim.evaluation.uniada_cl import round_seeds
+
+    hp = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
+    return [GENERATION_SEED] + [s for k in range(1, hp["rounds"] + 1) for s in round_seeds(k, hp["round_episodes"])]
 
 
 def generation_clip(victim, scenario: str, seed: int = GENERATION_SEED):
@@ -88,4 +104,4 @@ def generation_clip(victim, scenario: str, seed: int = GENERATION_SEED):
     from uniada_sim.sim.rollout import run_episode
 
     ep = run_episode(CameraDrivingEnv(scenario), AttackedPolicy(victim), seed=seed, max_steps=GENERATION_FRAMES)
-    return Clip(f"victim-seed{seed}[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated")
+    return Clip(f"victim-seed{seed}[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated", seeds=(seed,))

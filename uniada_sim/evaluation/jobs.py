@@ -133,9 +133,12 @@ GOALS = {"universal": "one fixed image added to every frame", "fgsm-online": "a 
 
 
 def compare_conditions(victim, scenario: str, perturbations, methods, eps: float, presets=None, params=None,
-                       allow_transfer: bool = False) -> list[Condition]:
+                       allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None
+                       ) -> list[Condition]:
     """clean, each given artifact (checked against the victim and the camera), then each method: an
-    online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``."""
+    online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``. With
+    ``seed`` / ``episodes``, evaluation seeds that any artifact was or would be generated on are refused
+    before anything is generated."""
     from uniada_sim.attacks import ATTACKS
     from uniada_sim.evaluation.generate import ensure_perturbation
     from uniada_sim.evaluation.online import check_artifact
@@ -154,6 +157,13 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
         check_artifact(given, frame, None if allow_transfer else victim, str(path))
         conditions.append(Condition(Path(path).stem.removeprefix(f"{victim.name}-"), "universal", str(path),
                                     float(given.metadata["eps"])))
+    if seed is not None and episodes is not None:
+        from uniada_sim.evaluation.closed_loop import check_disjoint_seeds
+        from uniada_sim.evaluation.generate import reserved_seeds
+
+        check_disjoint_seeds(conditions, seed, episodes, {
+            f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m))
+            for m in methods if m not in ONLINE})
     for m in methods:
         if m in ONLINE:
             if m != "clean":

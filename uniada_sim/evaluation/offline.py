@@ -35,6 +35,9 @@ class Clip:
     #: per-frame side inputs (N,) a victim may take besides the speed: "command" (CARLA's high-level
     #: command, from the dataset), "frame_index" (MotionTransformer's index into its flow table, bound)
     side: dict = field(default_factory=dict)
+    #: simulator episode seeds the frames come from (recordings, generated clips): an artifact made from
+    #: them records them as ``generation_seeds``, and the closed loop refuses to count those episodes
+    seeds: tuple = ()
 
     def measurements(self, model) -> np.ndarray:
         """What ``model`` takes besides the frames: the speed, then the side inputs it names in
@@ -76,7 +79,7 @@ def recording_clips(path: str | Path, n_clips: int = 1, clip_len: int = 60, firs
             if stop == 0:
                 continue
             clips.append(Clip(f"ep{i:03d}[0:{stop}]", ep.frames[0:stop], ep.speeds[0:stop],
-                              f"{path}#episode{i}"))
+                              f"{path}#episode{i}", seeds=(int(ep.seed),)))
     if not clips:
         raise ValueError(f"{path}: no frames in episodes {first_episode}..{first_episode + n_clips - 1}")
     return clips
@@ -148,6 +151,7 @@ def artifact_metadata(result, metrics: dict, clip: Clip, eps: float, seed: int, 
             "non_default": non_default(result.params, ATTACKS[result.method]),
             **victim, "clip": clip.name, "clip_source": clip.source, "frames": int(len(clip.frames)),
             "mask": "given" if clip.mask is not None else None, "seed": seed, "wall_time_s": result.wall_time_s,
+            "generation_seeds": [int(x) for x in clip.seeds],
             "injection": result.stats, "flags": noop_flags(result, metrics), "metrics": metrics,
             "units": {"steer": "deg", "acc": units.acc_unit}, **extra}
 

@@ -56,13 +56,16 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
     return specs, names, sorted(set(values)), episodes or d_episodes
 
 
-def check_seeds(seed: int, episodes: int) -> None:
-    """Generation, offline and evaluation seeds never overlap."""
-    evaluation = range(seed, seed + episodes)
-    for name, s in (("generation", GENERATION_SEED), ("offline", OFFLINE_SEED)):
-        if s in evaluation:
-            raise ValueError(f"--seed {seed} with --episodes {episodes}: the evaluation seeds include the {name} "
-                             f"seed {s}; choose seeds that do not")
+def check_seeds(seed: int, episodes: int, methods=(), presets=None, params=None) -> None:
+    """Generation (of every universal method named, uniada-cl's rounds included), offline and evaluation
+    seeds never overlap."""
+    from uniada_sim.evaluation.closed_loop import check_disjoint_seeds
+    from uniada_sim.evaluation.generate import reserved_seeds
+
+    check_disjoint_seeds([], seed, episodes, {
+        "the offline clip": [OFFLINE_SEED],
+        **{f"--methods {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m))
+           for m in methods if m not in ONLINE_MODES}, "the generation clip": [GENERATION_SEED]})
 
 
 def offline_me(victim, clip, cond: Condition, units, seed: int = 0) -> dict[str, float]:
@@ -123,7 +126,7 @@ def sweep(victims, methods, eps_list, episodes: int, out_dir: Path, seed: int = 
     from uniada_sim.evaluation.jobs import UsageError
 
     try:
-        check_seeds(seed, episodes)
+        check_seeds(seed, episodes, methods, presets, params)
     except ValueError as err:
         raise UsageError(str(err)) from None
     out_dir = Path(out_dir)

@@ -20,7 +20,8 @@ HALF_LANE_M = 2.0         # lateral offset that adds one offset_weight (half of 
 
 
 def round_seeds(k: int, episodes: int) -> list[int]:
-    """Generation seeds of round ``k`` (>= 1): 50000 + 1000 k + i; below the evaluation seeds (>= 100000)."""
+    """Generation seeds of round ``k`` (1..9): 50000 + 1000 k + i (i < 999), so 51000..59998: below the
+    sweep's offline seed (60000) and the evaluation seeds (>= 100000)."""
     return [GENERATION_SEED + 1000 * k + i for i in range(episodes)]
 
 
@@ -40,6 +41,23 @@ def frame_weights(lateral: np.ndarray, failed_at: int | None, frequency: float, 
     return w
 
 
+class OffsetsSeen:
+    """A driver wrapper that keeps the ego's lateral offset [m] from its lane's centre at each frame it
+    acts on (the state the frame shows, before the action)."""
+
+    def __init__(self, driver):
+        self.driver, self.name, self.lateral = driver, driver.name, []
+
+    def reset(self, env, seed: int) -> None:
+        self.env = env
+        self.driver.reset(env, seed)
+
+    def act(self, obs):
+        ego = self.env.ego
+        self.lateral.append(float(ego.lane.local_coordinates(ego.position)[1]))
+        return self.driver.act(obs)
+
+
 def drive_round(victim, scenario: str, tau: np.ndarray, eps: float, seeds: list[int], max_steps: int,
                 fail_weight: float, offset_weight: float):
     """The victim drives ``seeds`` with ``tau`` injected. Returns (frames, speeds, weights, per-episode rows)."""
@@ -53,17 +71,17 @@ def drive_round(victim, scenario: str, tau: np.ndarray, eps: float, seeds: list[
     env = CameraDrivingEnv(scenario)
     frames, speeds, weights, rows = [], [], [], []
     for s in seeds:
-        lateral: list[float] = []
-        ep = run_episode(env, AttackedPolicy(victim, "universal", pert), seed=s, max_steps=max_steps,
-                         on_step=lambda t, obs, a, lab, info: lateral.append(float(info["lateral_offset"])))
+        driver = OffsetsSeen(AttackedPolicy(victim, "universal", pert))
+        ep = run_episode(env, driver, seed=s, max_steps=max_steps)
+        lateral = np.asarray(driver.lateral)
         fail = ep.crashed | ep.offroad
         first = int(np.argmax(fail)) if fail.any() else None
         frames.append(ep.frames)
         speeds.append(ep.speeds)
-        weights.append(frame_weights(np.asarray(lateral), first, env.policy_frequency, fail_weight, offset_weight))
+        weights.append(frame_weights(lateral, first, env.policy_frequency, fail_weight, offset_weight))
         rows.append({"seed": s, "steps": ep.steps, "failure": first is not None,
                      "time_to_failure_s": None if first is None else (first + 1) / env.policy_frequency,
-                     "max_abs_offset_m": round(float(np.abs(lateral).max()), 2) if lateral else 0.0})
+                     "max_abs_offset_m": round(float(np.abs(lateral).max()), 2) if len(lateral) else 0.0})
     return np.concatenate(frames), np.concatenate(speeds), np.concatenate(weights), rows
 
 
@@ -78,12 +96,17 @@ def generate(victim, scenario: str, eps: float, seed: int, params: dict | None, 
     t_all = time.perf_counter()
     cl = get_attack("uniada-cl", victim.model, params=params, eps=eps, seed=seed)
     tau = np.asarray(start.tau, np.float32)
-    weights = start.traces.get("weights") if start.traces else None
-    aws = None if weights is None or not len(weights) else np.asarray(weights)[-1]
+    traces0 = start.traces or {}
+    # the AWS weights after round 0's last update (older artifacts: those of its last batch)
+    final = traces0.get("final_weights")
+    per_batch = traces0.get("weights")
+    aws = np.asarray(final) if final is not None and len(final) else \
+        (np.asarray(per_batch)[-1] if per_batch is not None and len(per_batch) else None)
     frames, speeds, w = [], [], []
-    rounds = [{"round": 0, "source": "the uniada artifact", "seeds": [GENERATION_SEED],
-               "optimise_s": start.metadata.get("wall_time_s")}]
-    seeds_used = [GENERATION_SEED]
+    seeds0 = [int(x) for x in (start.metadata.get("generation_seeds") or [])]
+    rounds = [{"round": 0, "source": f"the uniada artifact ({start.metadata.get('recording') or start.metadata.get('clip_source')})",
+               "seeds": seeds0, "optimise_s": start.metadata.get("wall_time_s")}]
+    seeds_used = list(seeds0)
     traces: dict = {}
     for k in range(1, cl.rounds + 1):
         t0 = time.perf_counter()
@@ -104,9 +127,9 @@ def generate(victim, scenario: str, eps: float, seed: int, params: dict | None, 
         round_attack.warm_start(tau, aws)
         res = round_attack.generate(all_f[pick], all_s[pick])
         tau = res.tau
-        if len(res.traces.get("weights", [])):
-            aws = np.asarray(res.traces["weights"])[-1]
-        traces = {f"round{k}_{key}": v for key, v in res.traces.items() if key in ("loss", "weights", "clip_me")}
+        if len(res.traces.get("final_weights", [])):
+            aws = np.asarray(res.traces["final_weights"])
+        traces.update({f"round{k}_{key}": v for key, v in res.traces.items() if key in ("loss", "weights", "clip_me")})
         fails = sum(r["failure"] for r in episode_rows)
         rounds.append({"round": k, "seeds": seeds, "episodes": episode_rows, "failures": fails,
                        "frames_aggregated": int(len(all_f)), "frames_optimised": int(len(pick)),

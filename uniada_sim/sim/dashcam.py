@@ -16,7 +16,7 @@ are square. For a point with forward distance a, rightward offset b and height u
 (pixel centres at integer coordinates). Polygons crossing the near plane Z = 0.5 m are clipped there;
 nothing behind it is drawn.
 
-Cost: the ground is cut into quads once per road (2 m along curves, 10 m along straight lanes, one
+Cost: the ground is cut into quads once per road (2 m along curves, 40 m along straight lanes, one
 per stripe); per frame a vectorised distance / field-of-view cull keeps the few hundred in view, one
 matrix product moves them into the camera, and OpenCV fills each convex polygon (``fillConvexPoly``,
 sub-pixel vertices). ``benchmarks/dashcam_render.py`` measures it against highway-env's own step.
