@@ -61,8 +61,8 @@ class UniAdaCL(UniAda):
                             ("round_epochs", round_epochs, None)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1 or (top is not None and v > top):
                 raise AttackError(f"uniada-cl: {key} = {v!r}: expected a whole number >= 1"
-                                  + (f" and <= {top} (round k drives seeds 50000 + 1000 k + i, below the sweep's "
-                                     "offline seed 60000)" if top else ""))
+                                  + (f" and <= {top} (round k drives seeds 50000 + 1000 k + i, below the "
+                                     "shipped recordings' seeds 60000..)" if top else ""))
         for key, v in (("fail_weight", fail_weight), ("offset_weight", offset_weight)):
             if not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
                 raise AttackError(f"uniada-cl: {key} = {v!r}: expected a finite number >= 0")

@@ -54,7 +54,8 @@ class SeedOverlapError(ValueError, UserError):
     """An evaluation seed the perturbation was generated on: that episode would not be unseen."""
 
 
-def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int, reserved: dict | None = None) -> None:
+def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int, reserved: dict | None = None,
+                         purpose: str = "evaluation seeds") -> None:
     """Refuse to count an episode on a seed a universal artifact was generated from (its
     ``generation_seeds``; uniada-cl drives several per round; artifacts from before they were recorded
     and made on the spot count the generation seed), or on ``reserved`` seeds ({what: seeds}) of
@@ -75,7 +76,7 @@ def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int, 
         bad = sorted(set(seeds) & evaluation)
         if bad:
             raise SeedOverlapError(f"{what}: generated on seeds {bad[:5]}{'…' if len(bad) > 5 else ''}, "
-                                   f"which are evaluation seeds here ({seed}..{seed + episodes - 1}); choose "
+                                   f"which are {purpose} here ({seed}..{seed + episodes - 1}); choose "
                                    "--seed / --episodes outside its generation seeds")
 
 

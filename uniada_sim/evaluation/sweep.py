@@ -22,12 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from uniada_sim.atomic import write_csv, write_text
-from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, scenario_units, summarise
+from uniada_sim.evaluation.closed_loop import (EVAL_SEED, Condition, check_disjoint_seeds, evaluate, scenario_units,
+                                               summarise)
 from uniada_sim.evaluation.generate import GENERATION_FRAMES, GENERATION_SEED, generation_clip
 from uniada_sim.evaluation.jobs import ONLINE
 from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
 
-OFFLINE_SEED = 60_000          # the victim's clean driving the offline ME is measured on
+OFFLINE_SEED = 70_000          # the victim's clean driving the offline ME is measured on (the shipped
+                               # artifacts were made from recordings on seeds 60000..)
 #: the online attackers and noise controls a cell may name (jobs.ONLINE, less the clean reference)
 ONLINE_MODES = {k: v for k, v in ONLINE.items() if k != "clean"}
 
@@ -59,7 +61,6 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
 def check_seeds(seed: int, episodes: int, methods=(), presets=None, params=None) -> None:
     """Generation (of every universal method named, uniada-cl's rounds included), offline and evaluation
     seeds never overlap."""
-    from uniada_sim.evaluation.closed_loop import check_disjoint_seeds
     from uniada_sim.evaluation.generate import reserved_seeds
 
     check_disjoint_seeds([], seed, episodes, {
@@ -143,6 +144,10 @@ def sweep(victims, methods, eps_list, episodes: int, out_dir: Path, seed: int = 
                     path = ensure_perturbation(victim, scen, m, eps, preset=(presets or {}).get(m),
                                                params=(params or {}).get(m))
                     conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
+        try:  # the offline ME of a cell is never measured on the frames its artifact was made from
+            check_disjoint_seeds(conditions, OFFLINE_SEED, 1, purpose="the offline clip's seed")
+        except ValueError as err:
+            raise UsageError(str(err)) from None
         rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir / victim.name, backend, workers,
                            desc=f"sweep {victim.name}")
         summary = summarise(rows)

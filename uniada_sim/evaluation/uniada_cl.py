@@ -21,7 +21,7 @@ HALF_LANE_M = 2.0         # lateral offset that adds one offset_weight (half of 
 
 def round_seeds(k: int, episodes: int) -> list[int]:
     """Generation seeds of round ``k`` (1..9): 50000 + 1000 k + i (i < 999), so 51000..59998: below the
-    sweep's offline seed (60000) and the evaluation seeds (>= 100000)."""
+    shipped recordings' seeds (60000..), the sweep's offline seed (70000) and the evaluation seeds (>= 100000)."""
     return [GENERATION_SEED + 1000 * k + i for i in range(episodes)]
 
 
