@@ -9,7 +9,9 @@ uniform noise at eps 2 on the same seeds, each episode a seeded job. Three timin
 * sweep machinery, 1 worker (process pool: job dicts, a fresh victim and env per job, rows, JSON lines);
 * sweep machinery, 2 workers.
 Prints the throughput ratio 2 vs 1 worker (target >= 1.8 on 2 free cores) and the overhead
-1-worker / bare - 1 (target <= 5%). Run it on an otherwise idle machine.
+1-worker / bare - 1 (target <= 5%), and, as the ceiling those ratios live under, the machine's own
+scaling: the same pure-Python busy loop in 2 processes at once vs one after the other. Run it on an
+otherwise idle machine; the bare loop is timed after one warm-up episode.
 """
 from __future__ import annotations
 
@@ -17,6 +19,30 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+
+
+def _busy(n: int) -> float:
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(n):
+        x += i * i % 7
+    return time.perf_counter() - t0
+
+
+def machine_scaling(n: int = 30_000_000) -> float:
+    """Two copies of a CPU-bound loop one after the other vs in 2 processes at once (2.0 = ideal)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2) as pool:
+        list(pool.map(_busy, [1000, 1000]))          # start the workers
+        t0 = time.perf_counter()
+        list(pool.map(_busy, [n]))
+        list(pool.map(_busy, [n]))
+        serial = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        list(pool.map(_busy, [n, n]))
+        parallel = time.perf_counter() - t0
+    return serial / parallel
 
 
 def main():
@@ -38,8 +64,9 @@ def main():
     conditions = [Condition("clean", "clean"), Condition("noise@2", "noise-uniform", None, 2.0)]
     seeds = range(args.seed, args.seed + args.episodes)
 
-    t0 = time.perf_counter()
     env = CameraDrivingEnv(victim.scenario)
+    run_episode(env, AttackedPolicy(victim), seed=args.seed - 1, max_steps=20)   # warm-up: imports, first passes
+    t0 = time.perf_counter()
     steps = 0
     for c in conditions:
         driver = AttackedPolicy(victim, c.mode, None, c.eps)
@@ -61,6 +88,7 @@ def main():
     print(f"throughput 2 vs 1 worker: {times[1] / times[2]:.2f}x (target >= 1.8)")
     print(f"per-episode overhead of the machinery (1 worker vs bare): {100 * (times[1] / bare - 1):+.1f}% "
           f"(target <= 5%)")
+    print(f"the machine's own scaling, a busy loop in 2 processes vs 1: {machine_scaling():.2f}x (the ceiling)")
 
 
 if __name__ == "__main__":
