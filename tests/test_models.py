@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,3 +176,26 @@ def test_pilotnet_speed_encoder_bypasses_the_dropout(tmp_path):
         PilotNet(speed_features=-1)
     with pytest.raises(ValueError, match="speed_features = 8 applies to arch 'pilotnet' only"):
         train(TrainConfig(arch="cilrs", speed_features=8, out=str(tmp_path / "c")))
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (Path(__file__).resolve().parents[1] / "agents").iterdir()
+                                        if (p / "config.json").is_file()))
+def test_every_shipped_agent_loads_meets_its_bar_and_names_its_defence(name):
+    """The ladder's rungs and the other shipped agents: weights verified, a frame through the model, the
+    clean-driving bar of its own eval.json (50 unseen seeds: crash <= 5%, off-road <= 2%, distance >= 90% of
+    the expert's), its defence in words."""
+    from uniada_sim.policies.card import training_defence
+
+    folder = Path(__file__).resolve().parents[1] / "agents" / name
+    agent = load_agent(folder)
+    h, w, _ = agent.frame_shape
+    with torch.no_grad():
+        out = agent.model(torch.zeros(1, h, w, 3), torch.tensor([20.0]))
+    assert out.shape == (1, 2) and out.abs().max() <= 1
+    ev = json.loads((folder / "eval.json").read_text())
+    clean = ev["summary"]["clean"]
+    assert ev["episodes"] >= 50 and ev["seed"] >= 100_000
+    assert clean["crash_rate"] <= 0.05 and clean["offroad_rate"] <= 0.02 and clean["distance_vs_expert"] >= 0.9
+    card = (folder / "README.md").read_text()
+    tc = json.loads((folder / "config.json").read_text())["train_config"]
+    assert f"* Training defence: {training_defence(tc)}." in card
