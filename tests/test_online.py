@@ -220,6 +220,10 @@ def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):
     import subprocess
     import sys
 
+    import ray
+
+    if ray.is_initialized():  # a local instance of an earlier test: `ray stop --force` below would kill its
+        ray.shutdown()        # GCS under this process, which then terminates itself 60 s later (exit code 1)
     ray_cli = shutil.which("ray") or os.path.join(os.path.dirname(sys.executable), "ray")
     agent, _, path = artifact
     port = 6391
