@@ -6,7 +6,7 @@ The cells are the sweep's own (`evaluate`, the one evaluator every sweep cell go
 uniform noise at eps 2 on the same seeds, each episode a seeded job. Three timings, in one run:
 * bare: the same episodes driven in this process by ``run_episode`` with one env and one driver
   (what an episode costs by itself);
-* sweep machinery, 1 worker (process pool: job dicts, a fresh victim and env per job, rows, JSON lines);
+* sweep machinery, 1 worker (job dicts, the worker's cached env and victim, rows, JSON lines);
 * sweep machinery, 2 workers.
 Prints the throughput ratio 2 vs 1 worker (target >= 1.8 on 2 free cores) and the overhead
 1-worker / bare - 1 (target <= 5%), and, as the ceiling those ratios live under, the machine's own

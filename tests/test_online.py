@@ -267,3 +267,31 @@ def _same_rows(a, b):
         for k in ("failure", "online_me_steer_deg"):
             if k in x and k in y:
                 assert x[k] == pytest.approx(y[k], abs=1e-4)
+
+
+def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, short_toml):
+    """Jobs in one process share one env per scenario file content and one victim per weights hash; an
+    episode driven on the reused env equals one driven on a fresh env (reset with the seed reproduces it)."""
+    from dataclasses import asdict
+
+    from uniada_sim.evaluation import closed_loop as cl
+
+    agent, _, path = artifact
+    units = asdict(cl.scenario_units(str(short_toml)))
+    job = {"victim": agent.spec, "victim_sha256": agent.fingerprint, "scenario": str(short_toml),
+           "condition": asdict(Condition("uniada@2", "universal", str(path), 2.0)), "seed": 5, "key": "k",
+           "units": units, "directions": {"steer": 1, "acc": 1}, "teacher": {}}
+    cl.clear_cache()
+    fresh, _ = cl.episode_row(job)
+    env = [v for k, v in cl._CACHE.items() if k[0] == "env"]
+    cl.episode_row({**job, "seed": 6})                      # another episode in between moves the env on
+    again, _ = cl.episode_row(job)
+    assert [v for k, v in cl._CACHE.items() if k[0] == "env"] == env and len(env) == 1  # the same env object
+    assert again == fresh
+    cl.episode_row({**job, "victim_sha256": "other weights"})
+    assert sum(k[0] == "victim" for k in cl._CACHE) == 2   # other weights: loaded afresh, not the cached one
+    short_toml.write_text(short_toml.read_text().replace("reverse = false", "reverse = true"))
+    cl.episode_row(job)
+    assert sum(k[0] == "env" for k in cl._CACHE) == 2      # an edited scenario file builds a new env
+    cl.clear_cache()
+    assert not cl._CACHE

@@ -80,6 +80,32 @@ def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int, 
                                    "--seed / --episodes outside its generation seeds")
 
 
+_CACHE: dict[tuple, object] = {}  # this process's envs (per scenario) and victims (per spec and weights)
+_CACHE_SIZE = 4                   # per kind: a sweep cell touches one env and one victim
+
+
+def _cached(kind: str, key, make):
+    """The ``kind`` object for ``key`` this process built before, else ``make()``; evicts the oldest.
+
+    A job rebuilds nothing a previous job in the same worker built: the env is reset with the
+    episode's seed (which reproduces the episode, tests check it), and the victim is keyed by its
+    weights' SHA-256 as the submitting process computed it, so changed weights load afresh."""
+    if (kind, key) not in _CACHE:
+        same = [k for k in _CACHE if k[0] == kind]
+        if len(same) >= _CACHE_SIZE:
+            old = _CACHE.pop(same[0])
+            getattr(old, "close", lambda: None)()
+        _CACHE[(kind, key)] = make()
+    return _CACHE[(kind, key)]
+
+
+def clear_cache() -> None:
+    """Close and drop this process's cached envs and victims."""
+    for obj in _CACHE.values():
+        getattr(obj, "close", lambda: None)()
+    _CACHE.clear()
+
+
 def episode_row(job: dict):
     """Worker: drive one episode of one condition; returns (JSON-able row, the Episode if kept else None)."""
     import torch
@@ -89,7 +115,10 @@ def episode_row(job: dict):
     from uniada_sim.sim.rollout import run_episode
 
     cond = Condition(**job["condition"])
-    env = CameraDrivingEnv(job["scenario"])
+    from uniada_sim.sim.config import load_scenario
+
+    values = json.dumps(load_scenario(job["scenario"]).values, sort_keys=True)  # an edited file: a new env
+    env = _cached("env", (job["scenario"], values), lambda: CameraDrivingEnv(job["scenario"]))
     if cond.mode == "expert":
         from uniada_sim.sim.expert import ExpertConfig
         from uniada_sim.sim.rollout import ExpertPolicy
@@ -101,7 +130,8 @@ def episode_row(job: dict):
         from uniada_sim.victims import load_victim
 
         pert = load_perturbation(cond.perturbation) if cond.perturbation else None
-        driver = AttackedPolicy(load_victim(job["victim"]), cond.mode, pert, cond.eps, directions=job["directions"],
+        victim = _cached("victim", (job["victim"], job["victim_sha256"]), lambda: load_victim(job["victim"]))
+        driver = AttackedPolicy(victim, cond.mode, pert, cond.eps, directions=job["directions"],
                                 allow_transfer=job.get("allow_transfer", False))
     ep = run_episode(env, driver, seed=job["seed"])
     fail = ep.crashed | ep.offroad
@@ -195,7 +225,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
         if r["condition"] != keep:  # a kept condition's episodes are driven again: only rows are stored
             done[(r["condition"], r.get("key"), r["seed"])] = r
     keys = {c.name: key(c) for c in conditions}
-    jobs = [{"victim": victim.spec, "scenario": scenario, "condition": asdict(c), "seed": seed + i,
+    jobs = [{"victim": victim.spec, "victim_sha256": victim.fingerprint, "scenario": scenario, "condition": asdict(c), "seed": seed + i,
              "key": keys[c.name], "units": asdict(units), "directions": directions, "teacher": teacher,
              "allow_transfer": allow_transfer, "keep": c.name == keep}
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]

@@ -199,7 +199,7 @@ class DashcamRenderer:
 
     def __init__(self, camera: Pinhole):
         self.camera = camera
-        self._road_id = None
+        self._road = None  # held, not its id(): a freed road's id can be reused by the next one
         self.background = self._background()
 
     def _background(self) -> np.ndarray:
@@ -220,7 +220,7 @@ class DashcamRenderer:
         self.radii = np.linalg.norm(quads - self.centres[:, None], axis=2).max(axis=1)
         self.reach = np.where(self.classes == MARKING_CLASS, MARKING_FAR_M, FAR_M) + self.radii
         self.colours = [CLASS_COLOURS[k] for k in range(len(CLASS_COLOURS))]
-        self._road_id = id(road)
+        self._road = road
 
     def _fill(self, img, cam_polys: np.ndarray, colours) -> None:
         """Fill convex polygons (K, N, 3) in camera coordinates, in order; those crossing the near plane
@@ -243,7 +243,7 @@ class DashcamRenderer:
 
     def render(self, road, ego) -> np.ndarray:
         """The frame (H, W, 3) uint8 the camera on ``ego`` sees of ``road`` and its vehicles."""
-        if id(road) != self._road_id:
+        if road is not self._road:
             self._prepare(road)
         cam = self.camera
         pose = (float(ego.position[0]), float(ego.position[1]), float(ego.heading))
