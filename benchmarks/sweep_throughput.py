@@ -8,10 +8,13 @@ uniform noise at eps 2 on the same seeds, each episode a seeded job. Three timin
   (what an episode costs by itself);
 * sweep machinery, 1 worker (job dicts, the worker's cached env and victim, rows, JSON lines);
 * sweep machinery, 2 workers.
-Prints the throughput ratio 2 vs 1 worker (target >= 1.8 on 2 free cores) and the overhead
-1-worker / bare - 1 (target <= 5%), and, as the ceiling those ratios live under, the machine's own
-scaling: the same pure-Python busy loop in 2 processes at once vs one after the other. Run it on an
-otherwise idle machine; the bare loop is timed after one warm-up episode.
+Prints the throughput ratio 2 vs 1 worker (target >= 1.8 on 2 free cores) and the per-episode
+overhead (target <= 5%) twice: inside the 1-worker run itself (its time outside ``run_episode`` over
+its time inside, both clocked in the same pass, so a machine that slows down between passes does
+not move it) and as 1-worker / bare - 1 (a cross-check that drifts with the machine's load). As the
+ceiling the ratios live under, it prints the machine's own scaling: the same pure-Python busy loop
+in 2 processes at once vs one after the other. Run it on an otherwise idle machine; the bare loop is
+timed after one warm-up episode.
 """
 from __future__ import annotations
 
@@ -74,8 +77,21 @@ def main():
             steps += run_episode(env, driver, seed=s).steps
     bare = time.perf_counter() - t0
 
+    import uniada_sim.sim.rollout as rollout
+
+    inside = []                 # seconds spent in run_episode by the in-process (1-worker) machinery
+    plain = rollout.run_episode
+
+    def clocked(*a, **kw):
+        t = time.perf_counter()
+        try:
+            return plain(*a, **kw)
+        finally:
+            inside.append(time.perf_counter() - t)
+
     times = {}
     for workers in (1, 2):
+        rollout.run_episode = clocked if workers == 1 else plain  # the 1-worker pool runs in this process
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             rows, _ = evaluate(victim, victim.scenario, conditions, args.episodes, args.seed, Path(tmp), "process",
@@ -86,8 +102,11 @@ def main():
     print(f"{n} episodes ({steps} steps) of {args.victim}: bare {bare:.1f} s ({1000 * bare / steps:.1f} ms/step), "
           f"sweep machinery 1 worker {times[1]:.1f} s, 2 workers {times[2]:.1f} s")
     print(f"throughput 2 vs 1 worker: {times[1] / times[2]:.2f}x (target >= 1.8)")
-    print(f"per-episode overhead of the machinery (1 worker vs bare): {100 * (times[1] / bare - 1):+.1f}% "
-          f"(target <= 5%)")
+    assert len(inside) == n, "the 1-worker machinery did not drive its episodes in this process"
+    print(f"per-episode overhead of the machinery, in the same pass (time outside run_episode / inside): "
+          f"{100 * (times[1] / sum(inside) - 1):+.1f}% (target <= 5%)")
+    print(f"per-episode overhead, 1 worker vs the bare loop (drifts with the machine's load): "
+          f"{100 * (times[1] / bare - 1):+.1f}%")
     print(f"the machine's own scaling, a busy loop in 2 processes vs 1: {machine_scaling():.2f}x (the ceiling)")
 
 
