@@ -269,17 +269,28 @@ def _same_rows(a, b):
                 assert x[k] == pytest.approx(y[k], abs=1e-4)
 
 
-def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, short_toml):
+@pytest.mark.parametrize("view, mode", [("topdown", "universal"), ("dashcam", "fgsm-online")])
+def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, short_toml, view, mode):
     """Jobs in one process share one env per scenario file content and one victim per weights hash; an
-    episode driven on the reused env equals one driven on a fresh env (reset with the seed reproduces it)."""
+    episode driven on the reused env (top view, or the dashcam's renderer) with the reused victim (a
+    universal artifact, or FGSM's gradients through the cached model) equals one driven afresh."""
     from dataclasses import asdict
 
     from uniada_sim.evaluation import closed_loop as cl
+    from uniada_sim.sim.config import envs_dir
 
+    if view == "dashcam":
+        text = (envs_dir() / "highway-dashcam.toml").read_text()
+        for a, b in [("duration = 40 ", "duration = 2 "), ("vehicles_count = 20", "vehicles_count = 5"),
+                     ("height = 88 ", "height = 64 "), ("width = 200 ", "width = 128 ")]:
+            text = text.replace(a, b)
+        short_toml.write_text(text)
     agent, _, path = artifact
     units = asdict(cl.scenario_units(str(short_toml)))
+    cond = (Condition("uniada@2", "universal", str(path), 2.0) if mode == "universal"
+            else Condition(mode, mode, None, 2.0))
     job = {"victim": agent.spec, "victim_sha256": agent.fingerprint, "scenario": str(short_toml),
-           "condition": asdict(Condition("uniada@2", "universal", str(path), 2.0)), "seed": 5, "key": "k",
+           "condition": asdict(cond), "seed": 5, "key": "k",
            "units": units, "directions": {"steer": 1, "acc": 1}, "teacher": {}}
     cl.clear_cache()
     fresh, _ = cl.episode_row(job)
@@ -295,3 +306,6 @@ def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, sho
     assert sum(k[0] == "env" for k in cl._CACHE) == 2      # an edited scenario file builds a new env
     cl.clear_cache()
     assert not cl._CACHE
+    unshared, _ = cl.episode_row({**job, "victim_reusable": False})   # a stateful victim: never cached
+    assert unshared == fresh and not any(k[0] == "victim" for k in cl._CACHE)
+    cl.clear_cache()

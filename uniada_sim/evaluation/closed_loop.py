@@ -85,22 +85,25 @@ _CACHE_SIZE = 4                   # per kind: a sweep cell touches one env and o
 
 
 def _cached(kind: str, key, make):
-    """The ``kind`` object for ``key`` this process built before, else ``make()``; evicts the oldest.
+    """The ``kind`` object for ``key`` this process built before, else ``make()``; evicts the least
+    recently used one beyond ``_CACHE_SIZE``.
 
     A job rebuilds nothing a previous job in the same worker built: the env is reset with the
     episode's seed (which reproduces the episode, tests check it), and the victim is keyed by its
     weights' SHA-256 as the submitting process computed it, so changed weights load afresh."""
-    if (kind, key) not in _CACHE:
+    if (kind, key) in _CACHE:
+        _CACHE[(kind, key)] = _CACHE.pop((kind, key))  # most recently used last
+    else:
         same = [k for k in _CACHE if k[0] == kind]
         if len(same) >= _CACHE_SIZE:
-            old = _CACHE.pop(same[0])
-            getattr(old, "close", lambda: None)()
+            getattr(_CACHE.pop(same[0]), "close", lambda: None)()
         _CACHE[(kind, key)] = make()
     return _CACHE[(kind, key)]
 
 
 def clear_cache() -> None:
-    """Close and drop this process's cached envs and victims."""
+    """Close and drop this process's cached envs and victims (``run_jobs`` does it before each batch, so
+    a serial run keeps nothing alive after it and a forked pool inherits nothing)."""
     for obj in _CACHE.values():
         getattr(obj, "close", lambda: None)()
     _CACHE.clear()
@@ -111,14 +114,13 @@ def episode_row(job: dict):
     import torch
 
     torch.set_num_threads(1)
+    from uniada_sim.sim.config import load_scenario
     from uniada_sim.sim.env import CameraDrivingEnv
     from uniada_sim.sim.rollout import run_episode
 
     cond = Condition(**job["condition"])
-    from uniada_sim.sim.config import load_scenario
-
-    values = json.dumps(load_scenario(job["scenario"]).values, sort_keys=True)  # an edited file: a new env
-    env = _cached("env", (job["scenario"], values), lambda: CameraDrivingEnv(job["scenario"]))
+    sc = load_scenario(job["scenario"])  # read once: the key and the env come from the same values
+    env = _cached("env", (job["scenario"], json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
     if cond.mode == "expert":
         from uniada_sim.sim.expert import ExpertConfig
         from uniada_sim.sim.rollout import ExpertPolicy
@@ -130,7 +132,10 @@ def episode_row(job: dict):
         from uniada_sim.victims import load_victim
 
         pert = load_perturbation(cond.perturbation) if cond.perturbation else None
-        victim = _cached("victim", (job["victim"], job["victim_sha256"]), lambda: load_victim(job["victim"]))
+        if job.get("victim_reusable", True):
+            victim = _cached("victim", (job["victim"], job["victim_sha256"]), lambda: load_victim(job["victim"]))
+        else:  # its forward may keep state: a fresh copy per episode
+            victim = load_victim(job["victim"])
         driver = AttackedPolicy(victim, cond.mode, pert, cond.eps, directions=job["directions"],
                                 allow_transfer=job.get("allow_transfer", False))
     ep = run_episode(env, driver, seed=job["seed"])
@@ -158,6 +163,7 @@ def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc:
     """Yield (row, kept episode) of ``jobs`` as they finish (order may differ from ``jobs``)."""
     if not jobs:
         return
+    clear_cache()
     if backend == "serial" or (backend == "process" and workers <= 1):
         for j in tqdm(jobs, desc=desc, unit="episode"):
             yield episode_row(j)
@@ -225,7 +231,8 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
         if r["condition"] != keep:  # a kept condition's episodes are driven again: only rows are stored
             done[(r["condition"], r.get("key"), r["seed"])] = r
     keys = {c.name: key(c) for c in conditions}
-    jobs = [{"victim": victim.spec, "victim_sha256": victim.fingerprint, "scenario": scenario, "condition": asdict(c), "seed": seed + i,
+    jobs = [{"victim": victim.spec, "victim_sha256": victim.fingerprint, "victim_reusable": victim.reusable,
+             "scenario": scenario, "condition": asdict(c), "seed": seed + i,
              "key": keys[c.name], "units": asdict(units), "directions": directions, "teacher": teacher,
              "allow_transfer": allow_transfer, "keep": c.name == keep}
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]

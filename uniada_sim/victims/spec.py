@@ -35,7 +35,8 @@ class Victim:
     the victim it was made for); ``frame_shape`` (H, W, 3) is the camera frame it takes, or ``None``
     for a model that resizes any frame; ``scenario`` is the scenario it was trained for (agents), the
     closed-loop default; ``config`` the agent folder's config.json (its teacher drives the expert
-    condition) or ``{}``.
+    condition) or ``{}``; ``reusable``: its forward keeps no state between calls, so a closed-loop
+    worker may keep one copy across episodes (``False`` reloads it for every episode).
     """
     model: "torch.nn.Module"
     units: Units
@@ -47,6 +48,7 @@ class Victim:
     scenario: str | None = None
     config: dict[str, Any] = field(default_factory=dict)
     folder: Path | None = None
+    reusable: bool = True
 
     def check_frames(self, shape, where: str) -> None:
         """Refuse frames of another shape than the victim takes (one line naming both)."""

@@ -100,4 +100,4 @@ def load(spec: str, kind: str, rest: str) -> Victim:
     model = TorchScriptVictim(path, **kw)
     units = Units(steer_deg=float(kw.get("steer_scale", 1.0)) * 57.29578, acc_scale=1.0, acc_unit="model units")
     return Victim(model.eval(), units, Path(path).stem, f"TorchScript {Path(path).name}", spec, file_sha256(path),
-                  frame_shape=frame)
+                  frame_shape=frame, reusable=False)  # user code: its forward may keep state between calls
