@@ -4,7 +4,8 @@
 clean / attacked episodes) both call :func:`evaluate`. Every condition drives the same seeds, so
 episode ``seed`` starts from the same state in each; each episode is a self-contained, seeded job
 (one worker function, :func:`episode_row`), so the rows do not depend on the backend or the worker
-count. With an output folder, finished rows are appended to ``episodes.jsonl`` and a rerun reuses
+count (a worker keeps its env and victim across jobs, :func:`_cached`; every episode starts from
+``env.reset(seed)``). With an output folder, finished rows are appended to ``episodes.jsonl`` and a rerun reuses
 those whose key (victim weights, scenario values, condition, directions, code) matches.
 
 :func:`summarise` gives the one set of metric names the tables, reports and model cards read:
@@ -103,7 +104,7 @@ def _cached(kind: str, key, make):
 
 def clear_cache() -> None:
     """Close and drop this process's cached envs and victims (``run_jobs`` does it before each batch, so
-    a serial run keeps nothing alive after it and a forked pool inherits nothing)."""
+    a forked pool inherits nothing and a serial batch's env lives only until the next batch)."""
     for obj in _CACHE.values():
         getattr(obj, "close", lambda: None)()
     _CACHE.clear()
