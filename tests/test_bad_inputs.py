@@ -188,7 +188,7 @@ def test_every_hyperparameter_parses_its_type_or_names_it(method, data):
 def test_help_lists_match_the_registries():
     from uniada_sim.attacks import ATTACKS
     from uniada_sim.cli_options import ATTACK_NAMES, CLOSED_LOOP_ATTACK_NAMES, UNIVERSAL_ATTACK_NAMES
-    from uniada_sim.evaluation.jobs import ONLINE
+    from uniada_sim.evaluation.conditions import ONLINE
 
     from uniada_sim.cli_options import DATASET_PREFIXES
     from uniada_sim.storage.datasets import LOADERS

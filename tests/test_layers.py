@@ -9,6 +9,9 @@
     5  evaluation/                       offline ME / SR, online injection, the closed loop, reports
     6  viz, video                        rerun logging, MP4s
     7  cli, cli_options                  the command line
+
+No import circle either: within a layer, modules import each other one way only (every import statement
+counts, those inside function bodies too), so each concept has one home that others point to.
 """
 import ast
 from pathlib import Path
@@ -56,3 +59,111 @@ def test_the_layer_check_catches_an_upward_import(tmp_path):
     fake = tmp_path / "x.py"
     fake.write_text("from uniada_sim.cli import main\n")
     assert [m for m, _ in _imports(fake)] == ["uniada_sim.cli"] and LAYERS["cli"] > LAYERS["sim"]
+
+
+def _module_name(path: Path, root: Path, package: str) -> str:
+    parts = [package, *path.relative_to(root).with_suffix("").parts]
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(root: Path, package: str = "uniada_sim") -> dict[str, set[str]]:
+    """{module: the modules of ``package`` (its folder ``root``) it imports}. Every import statement counts,
+    at the top of a file or inside a function; ``from a.b import c`` points to ``a.b.c`` when that is a
+    module, else to ``a.b``; relative imports are resolved."""
+    paths = {_module_name(p, root, package): p for p in sorted(root.rglob("*.py"))}
+    graph = {}
+    for name, path in paths.items():
+        here = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = ".".join(here[:len(here) - node.level + 1] + ([node.module] if node.module else [])) \
+                    if node.level else node.module
+                for a in node.names:
+                    targets.add(f"{base}.{a.name}" if f"{base}.{a.name}" in paths else base)
+            elif isinstance(node, ast.Import):
+                targets.update(a.name for a in node.names)
+        graph[name] = {t for t in targets if t in paths and t != name}
+    return graph
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The sets of modules that import each other in a circle (strongly connected components of more
+    than one module, Tarjan), each sorted, in sorted order."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def _layer(module: str) -> int | None:
+    parts = module.split(".")
+    return LAYERS.get(parts[1]) if len(parts) > 1 else None
+
+
+def test_no_import_circle_inside_a_layer():
+    graph = import_graph(ROOT)
+    assert "uniada_sim.evaluation.closed_loop" in graph and graph["uniada_sim.cli"]  # the walk saw the package
+    circles = import_circles(graph)
+    assert not circles, "modules importing each other in a circle (imports inside functions count):\n" + "\n".join(
+        f"layer {sorted({_layer(m) for m in c}, key=str)}: " + ", ".join(
+            f"{m} -> {sorted(graph[m] & set(c))}" for m in c) for c in circles)
+
+
+def test_the_circle_check_finds_a_circle():
+    assert import_circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}) == [["a", "b", "c"]]
+    assert import_circles({"a": {"b"}, "b": {"c"}, "d": {"a", "c"}}) == []
+    assert import_circles({"a": {"b"}, "b": {"a"}, "c": {"d"}, "d": {"c"}}) == [["a", "b"], ["c", "d"]]
+
+
+def test_the_circle_check_sees_imports_inside_functions(tmp_path):
+    pkg = tmp_path / "fakepkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from fakepkg.b import B\n")
+    (pkg / "b.py").write_text("B = 1\n\n\ndef late():\n    from fakepkg import a\n    return a\n")
+    (pkg / "sub" / "c.py").write_text("from ..a import B\nfrom . import d\n")
+    (pkg / "sub" / "d.py").write_text("X = 1\n")
+    graph = import_graph(pkg, "fakepkg")
+    assert graph == {"fakepkg": set(), "fakepkg.a": {"fakepkg.b"}, "fakepkg.b": {"fakepkg.a"},
+                     "fakepkg.sub": set(), "fakepkg.sub.c": {"fakepkg.a", "fakepkg.sub.d"}, "fakepkg.sub.d": set()}
+    assert import_circles(graph) == [["fakepkg.a", "fakepkg.b"]]
+    (pkg / "b.py").write_text("B = 1\n")  # the function-local import gone: no circle
+    assert import_circles(import_graph(pkg, "fakepkg")) == []
+
+
+def test_old_import_paths_name_the_new_homes():
+    """Scripts and tests import these from where they used to live; they are the same objects."""
+    from uniada_sim.evaluation import closed_loop, conditions, jobs, seeds, sweep
+    from uniada_sim.sim import units
+
+    assert closed_loop.Condition is conditions.Condition and closed_loop.MODES is conditions.MODES
+    assert closed_loop.EVAL_SEED == seeds.EVAL_SEED and closed_loop.SeedOverlapError is seeds.SeedOverlapError
+    assert closed_loop.check_disjoint_seeds is seeds.check_disjoint_seeds
+    assert closed_loop.scenario_units is units.scenario_units
+    assert jobs.ONLINE is conditions.ONLINE and sweep.ONLINE_MODES is conditions.ONLINE_MODES
+    assert sweep.OFFLINE_SEED == seeds.OFFLINE_SEED

@@ -6,7 +6,8 @@ from gymnasium import spaces
 
 from uniada_sim.policies.agents import save_agent
 from uniada_sim.storage.artifact import ArtifactError, load_perturbation, save_perturbation
-from uniada_sim.evaluation.closed_loop import Condition, evaluate, summarise
+from uniada_sim.evaluation.closed_loop import evaluate, summarise
+from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.stats import mcnemar_exact
 from uniada_sim.victims import load_victim
 from uniada_sim.policies.models import build_model
@@ -100,6 +101,25 @@ def test_attacked_policy_uses_the_same_apply_function(artifact):
         direct = agent.model(torch.as_tensor(wrapped["image"]).float()[None], torch.tensor([20.0]))[0].numpy()
     np.testing.assert_allclose(attacked, direct, atol=1e-5)
 
+
+def test_one_frame_and_a_batch_see_the_same_perturbation(artifact):
+    """conditions.perturbed_frames serves the closed loop (one frame a step) and the sweep's offline ME (a
+    clip at once): a batch perturbed at once equals its frames perturbed one by one from the same draws."""
+    from uniada_sim.evaluation.conditions import online_attack, perturbed_frames
+
+    agent, pert, _ = artifact
+    frames = np.stack([FakeCameraEnv().reset(seed=s)[0]["image"] for s in (0, 1)])
+    speeds = np.array([20.0, 15.0], np.float32)
+    for mode, kw in [("clean", {}), ("universal", {"tau": pert.tau}), ("noise-uniform", {"eps": 3.0}),
+                     ("noise-sign", {"eps": 3.0}), ("fgsm-online", {"attack": online_attack("fgsm-online", agent.model,
+                                                                                             eps=3.0)})]:
+        rng = np.random.default_rng(4)
+        batch = perturbed_frames(mode, frames, rng=np.random.default_rng(4), measurements=speeds, **kw)
+        one = np.stack([perturbed_frames(mode, f, rng=rng, measurements=speeds[i:i + 1], **kw)
+                        for i, f in enumerate(frames)])
+        assert batch.dtype == np.float32 and np.array_equal(batch, one), mode
+    with pytest.raises(ValueError, match="mode 'expert': no perturbed frame"):
+        perturbed_frames("expert", frames)
 
 def test_mcnemar_exact_against_hand_values():
     assert mcnemar_exact(0, 0) == 1.0
@@ -278,6 +298,7 @@ def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, sho
 
     from uniada_sim.evaluation import closed_loop as cl
     from uniada_sim.sim.config import envs_dir
+    from uniada_sim.sim.units import scenario_units
 
     if view == "dashcam":
         text = (envs_dir() / "highway-dashcam.toml").read_text()
@@ -286,7 +307,7 @@ def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, sho
             text = text.replace(a, b)
         short_toml.write_text(text)
     agent, _, path = artifact
-    units = asdict(cl.scenario_units(str(short_toml)))
+    units = asdict(scenario_units(str(short_toml)))
     cond = (Condition("uniada@2", "universal", str(path), 2.0) if mode == "universal"
             else Condition(mode, mode, None, 2.0))
     job = {"victim": agent.spec, "victim_sha256": agent.fingerprint, "scenario": str(short_toml),

@@ -22,7 +22,8 @@ def tiny_victim(tmp_path):
 
 def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_path, tiny_victim, short_toml,
                                                                              monkeypatch):
-    from uniada_sim.evaluation.generate import GENERATION_SEED, ensure_perturbation
+    from uniada_sim.evaluation.generate import ensure_perturbation
+    from uniada_sim.evaluation.seeds import GENERATION_SEED
     from uniada_sim.storage.artifact import load_perturbation
 
     monkeypatch.chdir(tmp_path)
@@ -71,7 +72,8 @@ def test_warm_start_continues_from_the_given_tau_and_weights(tiny_victim):
 
 
 def test_frame_weights_favour_frames_before_a_failure_and_off_centre():
-    from uniada_sim.evaluation.uniada_cl import frame_weights, round_seeds
+    from uniada_sim.evaluation.seeds import round_seeds
+    from uniada_sim.evaluation.uniada_cl import frame_weights
 
     w = frame_weights(np.array([0.0, 0.0, 0.0, 2.0]), failed_at=3, frequency=1.0, fail_weight=3.0, offset_weight=1.0)
     assert w[0] == 1.0 and w[1] == pytest.approx(2.0) and w[2] == pytest.approx(3.0) and w[3] == pytest.approx(5.0)
@@ -81,7 +83,9 @@ def test_frame_weights_favour_frames_before_a_failure_and_off_centre():
 
 
 def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_victim, short_toml):
-    from uniada_sim.evaluation.closed_loop import Condition, SeedOverlapError, evaluate
+    from uniada_sim.evaluation.closed_loop import evaluate
+    from uniada_sim.evaluation.conditions import Condition
+    from uniada_sim.evaluation.seeds import SeedOverlapError
     from uniada_sim.storage.artifact import save_perturbation
 
     path = save_perturbation(tmp_path / "p.npz", np.zeros((64, 128, 3), np.float32),
@@ -95,8 +99,8 @@ def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_vi
 
 def test_compare_refuses_generation_seeds_before_generating(tmp_path, tiny_victim, short_toml, monkeypatch):
     from uniada_sim.attacks import AttackError, get_attack
-    from uniada_sim.evaluation.closed_loop import SeedOverlapError
     from uniada_sim.evaluation.jobs import compare_conditions
+    from uniada_sim.evaluation.seeds import SeedOverlapError
 
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SeedOverlapError, match=r"--conditions uniada-cl \(generated here\): generated on seeds "

@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 
 from uniada_sim.cli_options import build_parser, check_before_work
+from uniada_sim.evaluation.conditions import ONLINE_MODES
+from uniada_sim.evaluation.seeds import EVAL_SEED
 
 
 def _scenario(scenario: str, command: str):
@@ -146,7 +148,7 @@ def cmd_drive(args) -> int:
         raise SystemExit(f"uniada-sim drive: --conditions {args.conditions!r}: expected a comma list of "
                          "expert, clean, noise")
     victim, scenario = _victim(args, scenario_needed=True)
-    seed = jobs.EVAL_SEED if args.seed is None else args.seed
+    seed = EVAL_SEED if args.seed is None else args.seed
     jobs.drive(victim, scenario, conditions, args.episodes, seed, args.noise, args.backend, args.workers,
                args.record, args.overwrite, args.json, args.card)
     shown = [("clean", "clean", None, 0.0)] + ([("noise", "noise-uniform", None, args.noise)]
@@ -250,7 +252,7 @@ def cmd_sweep(args) -> int:
     from uniada_sim.evaluation import sweep as sw
 
     specs, methods, eps, episodes = sw.grid(args.victims, args.methods, args.eps, args.episodes, args.full)
-    universal = [m for m in methods if m not in sw.ONLINE_MODES]
+    universal = [m for m in methods if m not in ONLINE_MODES]
     presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
     sw.sweep(victims, methods, eps, episodes, args.out_dir, args.seed, args.scenario, args.backend, args.workers,

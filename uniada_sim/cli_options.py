@@ -16,6 +16,7 @@ import re
 from dataclasses import fields
 from pathlib import Path
 
+from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.viz import add_rerun_args
 
 
@@ -233,7 +234,8 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     add_victim_arg(p)
     add_scenario_arg(p)
     p.add_argument("--episodes", type=count, default=50, help="episodes per condition (default: 50)")
-    p.add_argument("--seed", type=seed, default=None, help="first episode seed (default: 100000, unseen in training)")
+    p.add_argument("--seed", type=seed, default=None,
+                   help=f"first episode seed (default: {EVAL_SEED}, unseen in training)")
     p.add_argument("--eps", "--noise", dest="noise", type=levels, default=8.0,
                    help="uniform noise amplitude of the 'noise' condition [pixel levels out of 255] (default: 8); "
                         "--noise is an alias")
@@ -281,7 +283,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help="L-inf bound of online attackers, noise and generated artifacts [pixel levels out of 255] "
                         "(default: 2)")
     p.add_argument("--episodes", type=count, default=20, help="paired episodes per condition (default: 20)")
-    p.add_argument("--seed", type=seed, default=100_000, help="first episode seed (default: 100000)")
+    p.add_argument("--seed", type=seed, default=EVAL_SEED, help=f"first episode seed (default: {EVAL_SEED})")
     add_pool_args(p)
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
     add_direction_args(p)
@@ -303,7 +305,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    "--full: 0.5,1,2,4,8)")
     p.add_argument("--episodes", type=count, default=None, help="paired episodes per cell (default: 10; --full: 50)")
     p.add_argument("--full", action="store_true", help="the grid meant for a cluster (use --backend ray)")
-    p.add_argument("--seed", type=seed, default=100_000, help="first evaluation seed (default: 100000)")
+    p.add_argument("--seed", type=seed, default=EVAL_SEED, help=f"first evaluation seed (default: {EVAL_SEED})")
     add_scenario_arg(p)
     add_pool_args(p)
     add_hyper_args(p)

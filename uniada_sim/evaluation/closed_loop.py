@@ -8,6 +8,10 @@ count (a worker keeps its env and victim across jobs, :func:`_cached`; every epi
 ``env.reset(seed)``). With an output folder, finished rows are appended to ``episodes.jsonl`` and a rerun reuses
 those whose key (victim weights, scenario values, condition, directions, code) matches.
 
+A condition (:class:`~uniada_sim.evaluation.conditions.Condition`) and the seed plan
+(:mod:`uniada_sim.evaluation.seeds`: :data:`EVAL_SEED`, :func:`check_disjoint_seeds`) have homes of their
+own; both names are importable from here too.
+
 :func:`summarise` gives the one set of metric names the tables, reports and model cards read:
 ``crash_rate``, ``offroad_rate``, ``failure_rate`` (crash or off-road) with ``*_ci`` Wilson
 intervals; ``mean_distance_m`` with its Student-t ``distance_ci``; ``lane_departures_per_km``
@@ -19,67 +23,19 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from uniada_sim.atomic import append_jsonl, read_jsonl
-from uniada_sim.errors import UserError
+from uniada_sim.evaluation.conditions import MODES, Condition, directions_or_default  # noqa: F401  (MODES re-exported)
+from uniada_sim.evaluation.seeds import EVAL_SEED, SeedOverlapError, check_disjoint_seeds  # noqa: F401  (re-exported)
 from uniada_sim.metrics import OBJECTIVES, Units
+from uniada_sim.sim.units import scenario_units
 from uniada_sim.stats import mcnemar_exact, mean_ci, wilson
 from uniada_sim.workers import pool as worker_pool
-
-EVAL_SEED = 100_000  # evaluation seeds start here; training uses seeds below 10_000
-MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
-
-
-@dataclass(frozen=True)
-class Condition:
-    """One way of driving: ``name`` (shown in tables), ``mode`` (one of :data:`MODES`), the artifact
-    path for ``universal``, eps [pixel levels] for online attackers and noise."""
-    name: str
-    mode: str
-    perturbation: str | None = None
-    eps: float = 2.0
-
-    def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"condition {self.name!r}: mode {self.mode!r}: expected one of {MODES}")
-        if self.mode == "universal" and not self.perturbation:
-            raise ValueError(f"condition {self.name!r}: mode 'universal' needs a perturbation artifact")
-
-
-class SeedOverlapError(ValueError, UserError):
-    """An evaluation seed the perturbation was generated on: that episode would not be unseen."""
-
-
-def check_disjoint_seeds(conditions: list[Condition], seed: int, episodes: int, reserved: dict | None = None,
-                         purpose: str = "evaluation seeds") -> None:
-    """Refuse to count an episode on a seed a universal artifact was generated from (its
-    ``generation_seeds``; uniada-cl drives several per round; artifacts from before they were recorded
-    and made on the spot count the generation seed), or on ``reserved`` seeds ({what: seeds}) of
-    artifacts still to be generated."""
-    from uniada_sim.evaluation.generate import GENERATION_SEED
-    from uniada_sim.storage.artifact import load_perturbation
-
-    evaluation = set(range(seed, seed + episodes))
-    used = dict(reserved or {})
-    for c in conditions:
-        if c.mode == "universal":
-            meta = load_perturbation(c.perturbation).metadata
-            seeds = meta.get("generation_seeds")
-            if seeds is None and meta.get("clip_source") == "generated":
-                seeds = [GENERATION_SEED]
-            used[c.perturbation] = seeds or []
-    for what, seeds in used.items():
-        bad = sorted(set(seeds) & evaluation)
-        if bad:
-            raise SeedOverlapError(f"{what}: generated on seeds {bad[:5]}{'…' if len(bad) > 5 else ''}, "
-                                   f"which are {purpose} here ({seed}..{seed + episodes - 1}); choose "
-                                   "--seed / --episodes outside its generation seeds")
-
 
 _CACHE: dict[tuple, object] = {}  # this process's envs (per scenario) and victims (per spec and weights)
 _CACHE_SIZE = 4                   # per kind: a sweep cell touches one env and one victim
@@ -189,14 +145,6 @@ def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc:
         raise ValueError(f"backend {backend!r}: expected process, ray or serial")
 
 
-def scenario_units(scenario: str) -> Units:
-    """Steering degrees and m/s² per normalised action unit, from the scenario's action ranges."""
-    from uniada_sim.sim.config import load_scenario
-
-    sc = load_scenario(scenario)
-    return Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
-
-
 def teacher_of(victim) -> dict:
     """The expert that taught an agent (its train config's teacher), the default expert otherwise."""
     from uniada_sim.policies.train_config import teacher_kwargs
@@ -213,7 +161,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     from uniada_sim.storage.artifact import code_fingerprint, file_sha256
     from uniada_sim.sim.config import load_scenario
 
-    directions = directions or {"steer": 1, "acc": 1}
+    directions = directions_or_default(directions)
     check_disjoint_seeds(conditions, seed, episodes)
     units = scenario_units(scenario)
     teacher = teacher_of(victim)

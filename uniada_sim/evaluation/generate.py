@@ -3,7 +3,8 @@
 ``compare`` (and later sweeps) name a universal method and an eps; :func:`ensure_perturbation` returns
 ``perturbations/<victim>-<method>[-<preset>][-<params digest>]-eps<eps>.npz`` when that shipped file
 was made with the requested settings, else generates it into ``runs/perturbations/`` from 60 frames
-of the victim's own clean driving (seed 50000, never an evaluation seed) and saves it there.
+of the victim's own clean driving (seed 50000, never an evaluation seed: :mod:`uniada_sim.evaluation.seeds`)
+and saves it there.
 """
 from __future__ import annotations
 
@@ -12,10 +13,11 @@ import json
 from pathlib import Path
 
 from uniada_sim.errors import warn
+from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, round_seeds
+from uniada_sim.sim.units import scenario_units
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
-GENERATION_SEED, GENERATION_FRAMES = 50_000, 60
 
 
 def artifact_name(victim_name: str, method: str, eps: float, preset: str | None, params: dict | None) -> str:
@@ -31,7 +33,6 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     ``scenario``: found with matching settings, or generated now."""
     from uniada_sim.storage.artifact import load_perturbation, save_perturbation
     from uniada_sim.attacks import ATTACKS, resolve_params
-    from uniada_sim.evaluation.closed_loop import scenario_units
     from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, run_attack
 
     cls = ATTACKS[method]
@@ -89,8 +90,6 @@ def reserved_seeds(method: str, preset: str | None = None, params: dict | None =
         return []
     if not cls.closed_loop:
         return [GENERATION_SEED]
-    from uniada_sim.evaluation.uniada_cl import round_seeds
-
     hp = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
     return [GENERATION_SEED] + [s for k in range(1, hp["rounds"] + 1) for s in round_seeds(k, hp["round_episodes"])]
 

@@ -17,7 +17,10 @@ from pathlib import Path
 
 from uniada_sim.atomic import OutputLock, read_jsonl, write_text
 from uniada_sim.errors import warn
-from uniada_sim.evaluation.closed_loop import EVAL_SEED, Condition, evaluate, format_table, scenario_units, summarise
+from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
+from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, GOALS, ONLINE, Condition, directions_or_default
+from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
+from uniada_sim.sim.units import scenario_units
 from uniada_sim.errors import UserError
 
 
@@ -125,13 +128,6 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
     return summary
 
 
-ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
-          "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
-GOALS = {"universal": "one fixed image added to every frame", "fgsm-online": "a fresh FGSM step on each frame",
-         "pa-online": "a fresh PA search on each frame", "noise-uniform": "random noise (a control, no goal)",
-         "noise-sign": "random ±eps noise (a control, no goal)"}
-
-
 def compare_conditions(victim, scenario: str, perturbations, methods, eps: float, presets=None, params=None,
                        allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None
                        ) -> list[Condition]:
@@ -158,7 +154,6 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
         conditions.append(Condition(Path(path).stem.removeprefix(f"{victim.name}-"), "universal", str(path),
                                     float(given.metadata["eps"])))
     if seed is not None and episodes is not None:
-        from uniada_sim.evaluation.closed_loop import check_disjoint_seeds
         from uniada_sim.evaluation.generate import reserved_seeds
 
         check_disjoint_seeds(conditions, seed, episodes, {
@@ -181,7 +176,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
 def compare_out_dir(victim, scenario: str, eps: float, conditions, directions) -> Path:
     """One folder per set of conditions: another comparison never overwrites this report."""
     what = [(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) for c in conditions]
-    if directions != {"steer": 1, "acc": 1}:
+    if directions != DEFAULT_DIRECTIONS:
         what.append(directions)
     digest = hashlib.sha256(json.dumps(what).encode()).hexdigest()[:8]
     return Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{eps:g}-{digest}"
@@ -194,7 +189,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     report (linking ``video`` if one was written). Returns (summary, output folder)."""
     from uniada_sim.evaluation.report import markdown_table, verdicts, write_report
 
-    directions = directions or {"steer": 1, "acc": 1}
+    directions = directions_or_default(directions)
     out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions)
     units = scenario_units(scenario)
     try:
@@ -235,7 +230,7 @@ def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, devi
     from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, plot_traces, run_attack
     from uniada_sim.storage.artifact import file_sha256, save_perturbation
 
-    directions = directions or {"steer": 1, "acc": 1}
+    directions = directions_or_default(directions)
     units = victim.units
     print(f"{settings_line(method, preset, params or {})}; {directions_line(directions)}")
     try:
@@ -275,7 +270,7 @@ def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path, seed: 
     from uniada_sim.storage.artifact import load_perturbation
 
     t_start = time.perf_counter()
-    directions = directions or {"steer": 1, "acc": 1}
+    directions = directions_or_default(directions)
     presets = presets or {m: None for m in methods}
     params = params or {m: {} for m in methods}
     units, label = victim.units, victim.label

@@ -9,7 +9,9 @@
   and keeps both, so that online ME / SR compare the two on the same frame.
   Its ``mode`` chooses the attacker: ``clean``, ``universal`` (an artifact),
   ``fgsm-online`` / ``pa-online`` (white-box, image-specific, computed live on
-  each frame), ``noise-uniform`` / ``noise-sign`` (random controls at the same eps).
+  each frame), ``noise-uniform`` / ``noise-sign`` (random controls at the same eps);
+  the frame each mode shows comes from
+  :func:`uniada_sim.evaluation.conditions.perturbed_frames`, as the sweep's offline ME.
 """
 from __future__ import annotations
 
@@ -18,10 +20,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from uniada_sim.storage.artifact import ArtifactError, Perturbation
+from uniada_sim.evaluation.conditions import ONLINE_ATTACKS, VICTIM_MODES, directions_or_default, online_attack, \
+    perturbed_frames
 from uniada_sim.perturb import apply_perturbation
-
-MODES = ("clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
+from uniada_sim.storage.artifact import ArtifactError, Perturbation
 
 
 def check_artifact(pert: Perturbation, frame_shape, victim=None, where: str = "perturbation") -> None:
@@ -86,8 +88,8 @@ class AttackedPolicy:
 
     def __init__(self, victim, mode: str = "clean", perturbation: Perturbation | None = None, eps: float = 2.0,
                  quantize: bool = True, directions: dict | None = None, allow_transfer: bool = False):
-        if mode not in MODES:
-            raise ValueError(f"mode {mode!r}: expected one of {MODES}")
+        if mode not in VICTIM_MODES:
+            raise ValueError(f"mode {mode!r}: expected one of {VICTIM_MODES}")
         if mode == "universal":
             if perturbation is None:
                 raise ValueError("mode 'universal' needs a perturbation artifact")
@@ -96,14 +98,12 @@ class AttackedPolicy:
             eps = float(perturbation.metadata["eps"])
         self.victim, self.mode, self.eps, self.quantize = victim, mode, float(eps), quantize
         self.tau = None if perturbation is None else perturbation.tau
-        self.directions = directions or {"steer": 1, "acc": 1}
+        self.directions = directions_or_default(directions)
         self.name = f"{victim.name}:{mode}"
         self.attack = None
-        if mode in ("fgsm-online", "pa-online"):
-            from uniada_sim.attacks import get_attack
-
-            self.attack = get_attack(mode.split("-")[0], victim.model, eps=self.eps, directions=self.directions,
-                                     quantize=quantize)
+        if mode in ONLINE_ATTACKS:
+            self.attack = online_attack(mode, victim.model, eps=self.eps, directions=self.directions,
+                                        quantize=quantize)
 
     def reset(self, env, seed: int) -> None:
         where = f"scenario {getattr(getattr(env, 'scenario', None), 'name', '?')!r}"
@@ -115,20 +115,9 @@ class AttackedPolicy:
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
 
     def perturbed(self, frame: np.ndarray, speed: float) -> np.ndarray:
-        from uniada_sim.perturb import uniform_noise
-
-        if self.mode == "clean":
-            return frame.astype(np.float32)
-        if self.mode == "universal":
-            return apply_perturbation(frame, self.tau, quantize=self.quantize)
-        if self.mode == "noise-uniform":
-            return apply_perturbation(frame, uniform_noise(frame.shape, self.eps, self.rng), quantize=self.quantize)
-        if self.mode == "noise-sign":
-            return apply_perturbation(frame, self.eps * self.rng.choice([-1.0, 1.0], frame.shape),
-                                      quantize=self.quantize)
-        with torch.enable_grad():  # act() runs under no_grad; the online attacker needs gradients
-            res = self.attack.generate(frame[None], np.array([speed], np.float32))
-        return apply_perturbation(frame, res.tau[0], quantize=self.quantize)
+        return perturbed_frames(self.mode, frame, tau=self.tau, eps=self.eps, rng=getattr(self, "rng", None),
+                                attack=self.attack, measurements=np.array([speed], np.float32),
+                                quantize=self.quantize)
 
     @torch.no_grad()
     def act(self, obs):

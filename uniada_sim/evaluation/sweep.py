@@ -5,8 +5,10 @@ For every victim, one :func:`~uniada_sim.evaluation.closed_loop.evaluate` call d
 (method, eps) cell on the same evaluation seeds (paired), resumable from ``<out>/<victim>/episodes.jsonl``.
 Universal artifacts are generated once per (victim, method, eps) from the victim's own driving on the
 generation seed (:mod:`uniada_sim.evaluation.generate`) and reused. The offline ME / SR of each cell is
-measured on a clip of the victim's clean driving on another seed (:data:`OFFLINE_SEED`), never one the
-artifact was made from nor one the closed loop counts: :func:`check_seeds` refuses overlaps.
+measured on a clip of the victim's clean driving on another seed
+(:data:`~uniada_sim.evaluation.seeds.OFFLINE_SEED`), never one the artifact was made from nor one the closed
+loop counts: :func:`check_seeds` refuses overlaps. The offline ME perturbs the clip through
+:func:`~uniada_sim.evaluation.conditions.perturbed_frames`, the function the closed loop's victim sees through.
 
 Per cell: failure rate (crash or off-road) with a Wilson interval, McNemar against clean, mean time to
 failure, offline ME (steer, acc, and the two normalised and summed). Per victim and method: the
@@ -22,18 +24,14 @@ from pathlib import Path
 import numpy as np
 
 from uniada_sim.atomic import write_csv, write_text
-from uniada_sim.evaluation.closed_loop import (EVAL_SEED, Condition, check_disjoint_seeds, evaluate, scenario_units,
-                                               summarise)
-from uniada_sim.evaluation.generate import GENERATION_FRAMES, GENERATION_SEED, generation_clip
-from uniada_sim.evaluation.jobs import ONLINE
+from uniada_sim.evaluation.closed_loop import evaluate, summarise
+from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
+                                              online_attack, perturbed_frames)
+from uniada_sim.evaluation.generate import generation_clip
+from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
+                                         check_disjoint_seeds)
 from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
-
-OFFLINE_SEED = 70_000          # the victim's clean driving the offline ME is measured on (the shipped
-                               # artifacts were made from recordings on seeds 60000..)
-#: the online attackers and noise controls a cell may name (jobs.ONLINE, less the clean reference)
-ONLINE_MODES = {k: v for k, v in ONLINE.items() if k != "clean"}
-
-
+from uniada_sim.sim.units import scenario_units
 
 
 def grid(victims: str | None, methods: str | None, eps: str | None, episodes: int | None, full: bool = False):
@@ -73,26 +71,19 @@ def offline_me(victim, clip, cond: Condition, units, seed: int = 0) -> dict[str,
     """ME of the condition's perturbation on ``clip`` in the victim's units (deg, m/s²), signed by +1."""
     import torch
 
-    from uniada_sim.attacks import get_attack
     from uniada_sim.metrics import attack_metrics
-    from uniada_sim.perturb import apply_perturbation, uniform_noise
     from uniada_sim.storage.artifact import load_perturbation
 
     frames = clip.frames.astype(np.float32)
     meas = clip.measurements(victim.model)
-    if cond.mode == "universal":
-        adv = apply_perturbation(frames, load_perturbation(cond.perturbation).tau)
-    elif cond.mode in ("fgsm-online", "pa-online"):
-        res = get_attack(cond.mode.split("-")[0], victim.model, eps=cond.eps, seed=seed).generate(clip.frames, meas)
-        adv = apply_perturbation(frames, res.tau)
-    elif cond.mode == "noise-uniform":
-        adv = apply_perturbation(frames, uniform_noise(frames.shape, cond.eps, np.random.default_rng(seed)))
-    else:  # noise-sign
-        adv = apply_perturbation(frames, cond.eps * np.random.default_rng(seed).choice([-1.0, 1.0], frames.shape))
+    tau = load_perturbation(cond.perturbation).tau if cond.mode == "universal" else None
+    attack = online_attack(cond.mode, victim.model, eps=cond.eps, seed=seed) if cond.mode in ONLINE_ATTACKS else None
+    adv = perturbed_frames(cond.mode, clip.frames, tau=tau, eps=cond.eps, rng=np.random.default_rng(seed),
+                           attack=attack, measurements=meas)
     with torch.no_grad():
         clean = victim.act(frames, meas).numpy()
         attacked = victim.act(adv, meas).numpy()
-    m = attack_metrics(clean, attacked, {"steer": 1, "acc": 1}, units)
+    m = attack_metrics(clean, attacked, dict(DEFAULT_DIRECTIONS), units)
     return {"me_steer_deg": m["steer"]["ME"], "me_acc_ms2": m["acc"]["ME"],
             "me_joint": m["steer"]["ME"] / units.steer_deg + m["acc"]["ME"] / units.acc_scale}
 

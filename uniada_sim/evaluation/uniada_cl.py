@@ -5,7 +5,8 @@ K rounds of drive-under-attack, aggregate, re-optimise the same universal tau.
 and ``sweep`` name ``uniada-cl`` like any universal method. Round 0 is the ``uniada`` artifact of the same
 UniAda settings (found or generated once, shared with the ``uniada`` condition). The generation seeds of
 every round are recorded in the artifact (``generation_seeds``), and the evaluator refuses to count an
-episode on any of them (:func:`~uniada_sim.evaluation.closed_loop.check_disjoint_seeds`).
+episode on any of them (:func:`~uniada_sim.evaluation.seeds.check_disjoint_seeds`; the round seeds are
+:func:`~uniada_sim.evaluation.seeds.round_seeds`).
 """
 from __future__ import annotations
 
@@ -13,16 +14,10 @@ import time
 
 import numpy as np
 
-from uniada_sim.evaluation.generate import GENERATION_SEED
+from uniada_sim.evaluation.seeds import round_seeds
 
 FAILURE_HORIZON_S = 3.0   # frames this close before a failure get the extra fail_weight (linearly)
 HALF_LANE_M = 2.0         # lateral offset that adds one offset_weight (half of highway-env's 4 m lane)
-
-
-def round_seeds(k: int, episodes: int) -> list[int]:
-    """Generation seeds of round ``k`` (1..9): 50000 + 1000 k + i (i < 999), so 51000..59998: below the
-    shipped recordings' seeds (60000..), the sweep's offline seed (70000) and the evaluation seeds (>= 100000)."""
-    return [GENERATION_SEED + 1000 * k + i for i in range(episodes)]
 
 
 def frame_weights(lateral: np.ndarray, failed_at: int | None, frequency: float, fail_weight: float,

@@ -2,8 +2,7 @@
 from __future__ import annotations
 
 from uniada_sim.policies.agents import AgentError, load_agent
-from uniada_sim.sim.config import load_scenario
-from uniada_sim.metrics import Units
+from uniada_sim.sim.units import scenario_units
 from uniada_sim.victims.spec import Victim, VictimError
 
 
@@ -12,8 +11,7 @@ def load(spec: str, kind: str, rest: str, device: str = "cpu") -> Victim:
         agent = load_agent(rest, device=device)
     except AgentError as err:
         raise VictimError(str(err)) from None
-    sc = load_scenario(agent.config["scenario"])
-    units = Units.from_ranges(sc["action"]["acceleration_range"], sc["action"]["steering_range"])
+    units = scenario_units(agent.config["scenario"])
     return Victim(agent.model, units, agent.name, agent.name, f"agent:{agent.folder.resolve()}", agent.weights_sha256,
                   frame_shape=agent.frame_shape, scenario=agent.config["scenario"], config=agent.config,
                   folder=agent.folder)

@@ -1,0 +1,90 @@
+"""The conditions a victim drives under: :class:`Condition`, the modes, the names commands accept for
+them, what each aims at, and :func:`perturbed_frames`, the one function from a mode to the frame the
+victim sees (the closed loop's :class:`~uniada_sim.evaluation.online.AttackedPolicy` per step, the
+sweep's offline ME per clip).
+
+Modes: ``expert`` (the teacher drives, no victim), ``clean``, ``universal`` (one artifact added to every
+frame), ``fgsm-online`` / ``pa-online`` (white-box, image-specific, computed on each frame),
+``noise-uniform`` / ``noise-sign`` (random controls at the same eps).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+
+MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
+#: the modes in which the victim drives (everything but the expert)
+VICTIM_MODES = tuple(m for m in MODES if m != "expert")
+#: online attackers: mode -> the frame attack (:data:`uniada_sim.attacks.ATTACKS`) run on each frame
+ONLINE_ATTACKS = {"fgsm-online": "fgsm", "pa-online": "pa"}
+#: the names ``compare`` and ``sweep`` accept for a condition that needs no artifact -> its mode
+ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
+          "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
+#: the online attackers and noise controls a sweep cell may name (:data:`ONLINE`, less the clean reference)
+ONLINE_MODES = {k: v for k, v in ONLINE.items() if k != "clean"}
+#: what each mode's perturbation aims at, for report headers
+GOALS = {"universal": "one fixed image added to every frame", "fgsm-online": "a fresh FGSM step on each frame",
+         "pa-online": "a fresh PA search on each frame", "noise-uniform": "random noise (a control, no goal)",
+         "noise-sign": "random ±eps noise (a control, no goal)"}
+#: the attack goal when none is given: +1 pushes steering right and acceleration up (the online ME counts
+#: attacked minus clean action times these signs); read-only: :func:`directions_or_default` hands out copies
+DEFAULT_DIRECTIONS = MappingProxyType({"steer": 1, "acc": 1})
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One way of driving: ``name`` (shown in tables), ``mode`` (one of :data:`MODES`), the artifact
+    path for ``universal``, eps [pixel levels] for online attackers and noise."""
+    name: str
+    mode: str
+    perturbation: str | None = None
+    eps: float = 2.0
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"condition {self.name!r}: mode {self.mode!r}: expected one of {MODES}")
+        if self.mode == "universal" and not self.perturbation:
+            raise ValueError(f"condition {self.name!r}: mode 'universal' needs a perturbation artifact")
+
+
+def directions_or_default(directions: dict | None) -> dict:
+    """``directions``, or a fresh copy of :data:`DEFAULT_DIRECTIONS` when none (or an empty one) is given."""
+    return directions or dict(DEFAULT_DIRECTIONS)
+
+
+def online_attack(mode: str, model, **kwargs):
+    """The frame attack an online mode (:data:`ONLINE_ATTACKS`) runs on each frame, built for ``model``."""
+    from uniada_sim.attacks import get_attack  # the attack registry imports torch
+
+    return get_attack(ONLINE_ATTACKS[mode], model, **kwargs)
+
+
+def perturbed_frames(mode: str, frames: np.ndarray, *, tau=None, eps: float = 0.0, rng=None, attack=None,
+                     measurements=None, quantize: bool = True) -> np.ndarray:
+    """What the victim sees under ``mode``: ``frames`` (uint8, one (H, W, 3) frame or a batch
+    (N, H, W, 3)) perturbed, as float32 pixel levels (rounded to whole levels if ``quantize``).
+
+    ``universal`` adds ``tau``; ``noise-uniform`` / ``noise-sign`` draw ±``eps`` noise of the frames'
+    shape from ``rng``; an online mode runs ``attack`` (:func:`online_attack`) on the frames (a single
+    frame as a batch of one) and their ``measurements``, with gradients on even under ``no_grad``.
+    Every mode adds its perturbation through :func:`uniada_sim.perturb.apply_perturbation`."""
+    from uniada_sim.perturb import apply_perturbation, uniform_noise  # perturb imports torch
+
+    if mode == "clean":
+        return frames.astype(np.float32)
+    if mode == "universal":
+        return apply_perturbation(frames, tau, quantize=quantize)
+    if mode == "noise-uniform":
+        return apply_perturbation(frames, uniform_noise(frames.shape, eps, rng), quantize=quantize)
+    if mode == "noise-sign":
+        return apply_perturbation(frames, eps * rng.choice([-1.0, 1.0], frames.shape), quantize=quantize)
+    if mode in ONLINE_ATTACKS:
+        import torch
+
+        single = frames.ndim == 3
+        with torch.enable_grad():  # a victim acts under no_grad; the online attacker needs gradients
+            res = attack.generate(frames[None] if single else frames, measurements)
+        return apply_perturbation(frames, res.tau[0] if single else res.tau, quantize=quantize)
+    raise ValueError(f"mode {mode!r}: no perturbed frame (expected one of {VICTIM_MODES})")
