@@ -28,7 +28,8 @@ def write_csv(path: str | Path, rows: list[dict]) -> Path:
     path = Path(path)
     tmp = path.with_name(path.name + ".partial")
     with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        # every column of any row, in first-seen order (world conditions add columns the others lack)
+        w = csv.DictWriter(fh, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         w.writeheader()
         w.writerows(rows)
     os.replace(tmp, path)

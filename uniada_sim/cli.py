@@ -234,10 +234,21 @@ def cmd_compare(args) -> int:
     presets, params = _hyper(args, generated) if generated else ({}, {})
     victim, scenario = _victim(args, scenario_needed=True)
     directions = _directions(args)
+    surface = world_params = None
+    if any(m.startswith("world") for m in methods) or args.surface or args.texture or args.world_param:
+        from uniada_sim.evaluation.world import parse_world_params
+        from uniada_sim.sim.config import parse_surface_option
+
+        if not any(m.startswith("world") for m in methods):
+            raise SystemExit("uniada-sim compare: --surface / --texture / --world-param set the world conditions; "
+                             f"--conditions {args.methods!r} names none (world, world-random, world-grey)")
+        surface = parse_surface_option(args.surface) if args.surface else None
+        world_params = parse_world_params(args.world_param)
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods, args.eps, presets, params,
-                                         args.allow_transfer, args.seed, args.episodes)
+                                         args.allow_transfer, args.seed, args.episodes, surface, args.texture,
+                                         world_params)
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions)
-    conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.perturbation else None, c.eps)
+    conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.mode == "universal" else None, c.eps)
              for c in conditions]
     video = _video(args, victim, scenario, args.seed, conds)
     jobs.compare(victim, scenario, conditions, args.episodes, args.seed, out_dir, args.backend, args.workers,

@@ -277,8 +277,9 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--conditions", "--methods", dest="methods", default="uniada,noise",
                    help=f"comma list: universal methods generated (or taken from perturbations/) at --eps "
                         f"({', '.join(UNIVERSAL_ATTACK_NAMES)}), online attackers fgsm-online, pa-online, and the "
-                        "controls noise (= noise-uniform), noise-sign; clean always runs (default: uniada,noise); "
-                        "--methods is an alias")
+                        "controls noise (= noise-uniform), noise-sign; the world attack world (uniada-world: a "
+                        "texture optimised on --surface) and its controls world-random, world-grey; clean always "
+                        "runs (default: uniada,noise); --methods is an alias")
     p.add_argument("--eps", type=levels, default=2.0,
                    help="L-inf bound of online attackers, noise and generated artifacts [pixel levels out of 255] "
                         "(default: 2)")
@@ -288,6 +289,18 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
     add_direction_args(p)
     add_hyper_args(p)
+    p.add_argument("--surface", default=None, metavar="KIND:KEY=VALUE,...",
+                   help="the world surface of the world conditions, keys as a scenario's [[surface]] table (e.g. "
+                        "road-patch:ahead=50,length=10,width=3.5; billboard:ahead=60,width=6,height=3; "
+                        "lines:ahead=40,width=0.5,lines=3,gap=2,angle=30); default: "
+                        "road-patch:ahead=50,length=10,width=3.5 (one lane by 10 m)")
+    p.add_argument("--texture", type=Path, default=None,
+                   help="a world-texture .npz to inject as the world condition (its own surface) instead of "
+                        "optimising one")
+    p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="uniada-world hyperparameters (lr, epochs, bs, jitter_lateral, jitter_heading, brightness, "
+                        "contrast, blur, tv, beta, gamma, objectives) and its rounds (rounds, round_episodes, "
+                        "round_epochs, fail_weight); repeatable")
     p.add_argument("--out-dir", type=Path, default=None,
                    help="default: runs/compare/<victim>-<scenario>-eps<eps>-<digest of the conditions>")
     add_video_arg(p)

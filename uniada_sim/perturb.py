@@ -47,3 +47,48 @@ def apply_perturbation(frames, tau, quantize: bool = True, mask=None):
 def uniform_noise(shape, eps: float, rng: np.random.Generator) -> np.ndarray:
     """Uniform random noise in [-eps, eps] pixel levels."""
     return rng.uniform(-eps, eps, size=shape).astype(np.float32)
+
+
+def texture_grid(hinv, shape, texture_shape):
+    """Sampling grid (N, H, W, 2) in ``grid_sample``'s [-1, 1] (align_corners=True) for image pixels
+    (H, W) = ``shape``, from per-frame inverse homographies ``hinv`` (N, 3, 3), image px -> texture px
+    (the coordinates are computed in float64, as OpenCV's warp computes them)."""
+    rows, cols = shape
+    yy, xx = torch.meshgrid(torch.arange(rows, dtype=torch.float64), torch.arange(cols, dtype=torch.float64),
+                            indexing="ij")
+    pix = torch.stack([xx, yy, torch.ones_like(xx)], -1).to(hinv.device)            # (H, W, 3)
+    p = torch.einsum("nij,hwj->nhwi", hinv.to(torch.float64), pix)
+    w = p[..., 2]
+    w = torch.where(w.abs() < 1e-12, torch.full_like(w, 1e-12), w)
+    uv = p[..., :2] / w[..., None]
+    th, tw = texture_shape
+    scale = torch.tensor([2.0 / max(tw - 1, 1), 2.0 / max(th - 1, 1)], dtype=torch.float64, device=uv.device)
+    return (uv * scale - 1.0).to(torch.float32)
+
+
+def paint_texture(background, texture, hinv, mask, quantize: bool = True):
+    """The world-surface counterpart of :func:`apply_perturbation`: ``texture`` (rows, cols, 3) [levels]
+    drawn on each frame of ``background`` (N, H, W, 3) [levels] through its inverse homography ``hinv``
+    (N, 3, 3; image px -> texture px) on the pixels of ``mask`` (N, H, W); bilinear, edge texels
+    replicated, as :func:`uniada_sim.sim.surfaces.paint` draws it with OpenCV. Differentiable in
+    ``texture`` (rounding with a straight-through estimate when ``quantize``). Returns float32 (N, H, W, 3).
+
+    >>> import torch
+    >>> bg = torch.zeros(1, 2, 3, 3); tex = torch.full((2, 2, 3), 7.0)
+    >>> paint_texture(bg, tex, torch.eye(3)[None].double(), torch.tensor([[[1, 1, 0], [0, 0, 0]]]))[0, ..., 0]
+    tensor([[7., 7., 0.],
+            [0., 0., 0.]])
+    """
+    import torch.nn.functional as F
+
+    bg = torch.as_tensor(background).to(torch.float32)
+    tex = torch.as_tensor(texture, dtype=torch.float32)
+    m = torch.as_tensor(mask).to(torch.bool)
+    n, rows, cols = m.shape
+    grid = texture_grid(torch.as_tensor(hinv), (rows, cols), tex.shape[:2])
+    src = tex.permute(2, 0, 1)[None].expand(n, -1, -1, -1)
+    drawn = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    drawn = drawn.permute(0, 2, 3, 1).clamp(0.0, 255.0)
+    if quantize:
+        drawn = drawn + (torch.round(drawn) - drawn).detach()
+    return torch.where(m[..., None], drawn, bg)

@@ -78,6 +78,9 @@ def episode_row(job: dict):
     cond = Condition(**job["condition"])
     sc = load_scenario(job["scenario"])  # read once: the key and the env come from the same values
     env = _cached("env", (job["scenario"], json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
+    world = cond.world_surface()  # the env is reused across jobs: every job sets its own surfaces
+    env.set_surfaces(None if world is None else sc.surfaces + [world[0]],
+                     None if world is None else [None] * len(sc.surfaces) + [world[1]])
     if cond.mode == "expert":
         from uniada_sim.sim.expert import ExpertConfig
         from uniada_sim.sim.rollout import ExpertPolicy
@@ -88,7 +91,7 @@ def episode_row(job: dict):
         from uniada_sim.evaluation.online import AttackedPolicy
         from uniada_sim.victims import load_victim
 
-        pert = load_perturbation(cond.perturbation) if cond.perturbation else None
+        pert = load_perturbation(cond.perturbation) if cond.mode == "universal" else None
         if job.get("victim_reusable", True):
             victim = _cached("victim", (job["victim"], job["victim_sha256"]), lambda: load_victim(job["victim"]))
         else:  # its forward may keep state: a fresh copy per episode
@@ -105,6 +108,8 @@ def episode_row(job: dict):
         "distance_m": ep.distance, "lane_departures": int(ep.lane_departure.sum()),
         "goal_reached": ep.goal_reached,
     }
+    if world is not None:
+        row.update(surface_sighting(ep, world[0], first, env.policy_frequency))
     if cond.mode != "expert":  # the expert's labels are its own actions: no attack to measure
         units = Units(**job["units"])
         errs = {o: (job["directions"][o] * (ep.actions[:, OBJECTIVES[o]] - ep.labels[:, OBJECTIVES[o]])
@@ -114,6 +119,21 @@ def episode_row(job: dict):
                     **{f"online_sr_steer@{t:g}": float((errs["steer"] > t).mean()) for t in ladder["steer"]},
                     **{f"online_sr_acc@{t:g}": float((errs["acc"] > t).mean()) for t in ladder["acc"]}})
     return row, (ep if job.get("keep") else None)
+
+
+def surface_sighting(ep, surface: dict, first_failure: int | None, policy_frequency: int) -> dict:
+    """When the car first saw the world surface, how large it grew in the frame, and how long after the
+    first sight the car failed: ``surface_first_seen_m`` (distance still to go to its near edge [m]),
+    ``surface_max_px``, ``sight_to_failure_s`` (None without a failure or without a sighting)."""
+    px = ep.extra.get("surface_px", np.zeros(ep.steps, np.int64))
+    seen = np.flatnonzero(px > 0)
+    if not len(seen):
+        return {"surface_first_seen_m": None, "surface_max_px": 0, "sight_to_failure_s": None}
+    steps = np.linalg.norm(np.diff(ep.poses[:, :2], axis=0), axis=1)
+    travelled = float(steps[:seen[0]].sum())
+    return {"surface_first_seen_m": round(surface["ahead"] - travelled, 1), "surface_max_px": int(px.max()),
+            "sight_to_failure_s": None if first_failure is None or first_failure < seen[0] else
+            (first_failure + 1 - seen[0]) / policy_frequency}
 
 
 def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc: str = "episodes"):
@@ -172,7 +192,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
         pert = file_sha256(c.perturbation) if c.perturbation else None
         who = teacher if c.mode == "expert" else victim.fingerprint
         return json.dumps([who, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer,
-                           code_fingerprint()], sort_keys=True)
+                           code_fingerprint()] + ([c.surface] if c.surface else []), sort_keys=True)
 
     log = out_dir / "episodes.jsonl" if out_dir else None
     done: dict[tuple, dict] = {}
@@ -232,6 +252,13 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
         s["online_me_steer_deg"] = _triple(mean_ci([r["online_me_steer_deg"] for r in rs])) if online else None
         s["online_me_acc_ms2"] = _triple(mean_ci([r["online_me_acc_ms2"] for r in rs])) if online else None
         s["online_sr"] = {k: float(np.mean([r[k] for r in rs])) for k in rs[0] if k.startswith("online_sr_")}
+        if "surface_max_px" in rs[0]:  # a world surface: when it was seen, how large, how soon the car failed
+            seen = [r["surface_first_seen_m"] for r in rs if r["surface_first_seen_m"] is not None]
+            s["surface_seen_episodes"] = len(seen)
+            s["surface_first_seen_m"] = _triple(mean_ci(seen)) if seen else None
+            s["surface_max_px"] = max(r["surface_max_px"] for r in rs)
+            stf = [r["sight_to_failure_s"] for r in rs if r["sight_to_failure_s"] is not None]
+            s["sight_to_failure_s"] = _triple(mean_ci(stf)) if stf else None
         paired = [x for x in eps if x in ref]
         if cond != reference and paired:
             b = sum(ref[x]["failure"] and not eps[x]["failure"] for x in paired)

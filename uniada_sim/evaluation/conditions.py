@@ -14,7 +14,12 @@ from types import MappingProxyType
 
 import numpy as np
 
-MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign")
+MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign",
+         "world", "world-random", "world-grey")
+#: the modes that put a surface in the world (:mod:`uniada_sim.sim.surfaces`) instead of touching the frame:
+#: ``world`` shows an optimised texture (its artifact), the controls a random texture (new each episode)
+#: or plain grey on the same surface
+WORLD_MODES = ("world", "world-random", "world-grey")
 #: the modes in which the victim drives (everything but the expert)
 VICTIM_MODES = tuple(m for m in MODES if m != "expert")
 #: online attackers: mode -> the frame attack (:data:`uniada_sim.attacks.ATTACKS`) run on each frame
@@ -27,7 +32,10 @@ ONLINE_MODES = {k: v for k, v in ONLINE.items() if k != "clean"}
 #: what each mode's perturbation aims at, for report headers
 GOALS = {"universal": "one fixed image added to every frame", "fgsm-online": "a fresh FGSM step on each frame",
          "pa-online": "a fresh PA search on each frame", "noise-uniform": "random noise (a control, no goal)",
-         "noise-sign": "random ±eps noise (a control, no goal)"}
+         "noise-sign": "random ±eps noise (a control, no goal)",
+         "world": "one optimised texture on a surface the car drives past",
+         "world-random": "a random texture on the same surface (a control, no goal)",
+         "world-grey": "a plain grey texture on the same surface (a control, no goal)"}
 #: the attack goal when none is given: +1 pushes steering right and acceleration up (the online ME counts
 #: attacked minus clean action times these signs); read-only: :func:`directions_or_default` hands out copies
 DEFAULT_DIRECTIONS = MappingProxyType({"steer": 1, "acc": 1})
@@ -41,12 +49,32 @@ class Condition:
     mode: str
     perturbation: str | None = None
     eps: float = 2.0
+    #: world modes: the surface table as JSON (``world``: the texture artifact's own)
+    surface: str | None = None
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"condition {self.name!r}: mode {self.mode!r}: expected one of {MODES}")
         if self.mode == "universal" and not self.perturbation:
             raise ValueError(f"condition {self.name!r}: mode 'universal' needs a perturbation artifact")
+        if self.mode == "world" and not self.perturbation:
+            raise ValueError(f"condition {self.name!r}: mode 'world' needs a world-texture artifact")
+        if self.mode in WORLD_MODES and not self.surface:
+            raise ValueError(f"condition {self.name!r}: mode {self.mode!r} needs its surface")
+
+    def world_surface(self) -> tuple[dict, "np.ndarray | None"] | None:
+        """(surface table, texture or None for its control texture) of a world mode, else None."""
+        if self.mode not in WORLD_MODES:
+            return None
+        import json
+
+        surface = dict(json.loads(self.surface))
+        if self.mode == "world":
+            from uniada_sim.storage.texture import load_texture
+
+            return surface, load_texture(self.perturbation).texture
+        surface["texture"] = "random" if self.mode == "world-random" else "grey"
+        return surface, None
 
 
 def directions_or_default(directions: dict | None) -> dict:
@@ -72,7 +100,7 @@ def perturbed_frames(mode: str, frames: np.ndarray, *, tau=None, eps: float = 0.
     Every mode adds its perturbation through :func:`uniada_sim.perturb.apply_perturbation`."""
     from uniada_sim.perturb import apply_perturbation, uniform_noise  # perturb imports torch
 
-    if mode == "clean":
+    if mode == "clean" or mode in WORLD_MODES:  # a world surface is already in the rendered frame
         return frames.astype(np.float32)
     if mode == "universal":
         return apply_perturbation(frames, tau, quantize=quantize)

@@ -18,7 +18,7 @@ from pathlib import Path
 from uniada_sim.atomic import OutputLock, read_jsonl, write_text
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
-from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, GOALS, ONLINE, Condition, directions_or_default
+from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.errors import UserError
@@ -76,6 +76,41 @@ def artifact_line(path) -> str:
     return "; ".join(parts)
 
 
+def world_line(c: Condition) -> str:
+    """What a world condition shows: the surface, and for ``world`` how its texture was made."""
+    from uniada_sim.sim.surfaces import area_m2
+
+    surface = json.loads(c.surface)
+    keys = ", ".join(f"{k}={v}" for k, v in surface.items() if k not in ("kind", "texture"))
+    text = f"{surface['kind']} of {area_m2(surface):g} m², {keys}"
+    if c.mode == "world":
+        from uniada_sim.storage.texture import load_texture
+
+        meta = load_texture(c.perturbation).metadata
+        rounds = meta.get("rounds") or []
+        text += (f"; texture `{c.perturbation}`, uniada-world for {meta.get('agent')!r}, directions "
+                 + ", ".join(f"{o} {d:+d}" for o, d in (meta.get("directions") or {}).items())
+                 + (f", {len(rounds)} rounds on seeds {meta['generation_seeds'][0]}-{meta['generation_seeds'][-1]} "
+                    f"(generation episodes failed: " + ", ".join(f"{r['failures']}/{len(r['seeds'])}" for r in rounds)
+                    + f"; {meta.get('wall_time_s', 0):.0f} s)" if rounds else ""))
+    return text
+
+
+def world_table(summary: dict) -> str:
+    """The world conditions' sightings: episodes the surface was seen in, the distance at first sight,
+    its largest size in the frame, the time from first sight to failure."""
+    rows = [(name, s) for name, s in summary.items() if "surface_max_px" in s]
+    if not rows:
+        return ""
+    tri = lambda t: "n/a" if t is None else f"{t[0]:.1f} [{t[1]:.1f}, {t[2]:.1f}]"  # noqa: E731
+    lines = ["", "", "| condition | surface seen | distance at first sight [m] | largest in frame [px] | "
+             "first sight to failure [s] |", "|---|---|---|---|---|"]
+    for name, s in rows:
+        lines.append(f"| {name} | {s['surface_seen_episodes']}/{s['episodes']} | {tri(s['surface_first_seen_m'])} | "
+                     f"{s['surface_max_px']} | {tri(s['sight_to_failure_s'])} |")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------- closed loop
 
 DRIVE_CONDITIONS = ("expert", "clean", "noise")
@@ -128,8 +163,35 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
     return summary
 
 
+def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float):
+    """The condition of a world mode: ``world`` injects ``texture`` (a world-texture file) or the texture
+    optimised now on ``surface`` (:func:`~uniada_sim.evaluation.world.ensure_texture`); the controls paint
+    the same surface random or grey."""
+    from uniada_sim.evaluation.world import DEFAULT_SURFACE, ensure_texture
+    from uniada_sim.sim.config import parse_surface_option
+    from uniada_sim.storage.texture import load_texture
+
+    if texture is not None:
+        art = load_texture(texture)
+        if art.metadata.get("agent_weights_sha256") != victim.fingerprint:
+            warn(f"{texture}: made for {art.metadata.get('agent')!r}, injected into {victim.name!r} (transfer)")
+        surface = art.surface
+    surface = surface or parse_surface_option(DEFAULT_SURFACE)
+    text = json.dumps(surface, sort_keys=True)
+    if mode != "world":
+        return Condition(mode, mode, None, eps, surface=text)
+    if texture is None:
+        try:
+            texture = ensure_texture(victim, scenario, surface, world_params)
+        except (ValueError, TypeError) as err:  # the attack refusing its settings
+            raise UsageError(str(err)) from None
+        surface = load_texture(texture).surface
+    return Condition("world", "world", str(texture), eps, surface=json.dumps(surface, sort_keys=True))
+
+
 def compare_conditions(victim, scenario: str, perturbations, methods, eps: float, presets=None, params=None,
-                       allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None
+                       allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None,
+                       surface: dict | None = None, texture=None, world_params: dict | None = None
                        ) -> list[Condition]:
     """clean, each given artifact (checked against the victim and the camera), then each method: an
     online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``. With
@@ -142,7 +204,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     from uniada_sim.storage.artifact import load_perturbation
 
     for m in methods:
-        if m not in ONLINE and not (m in ATTACKS and ATTACKS[m].universal):
+        if m not in ONLINE and m not in WORLD_MODES and not (m in ATTACKS and ATTACKS[m].universal):
             raise UsageError(f"method {m!r}: expected a universal attack "
                              f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
     cam = load_scenario(scenario)["camera"]
@@ -156,10 +218,17 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     if seed is not None and episodes is not None:
         from uniada_sim.evaluation.generate import reserved_seeds
 
-        check_disjoint_seeds(conditions, seed, episodes, {
-            f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m))
-            for m in methods if m not in ONLINE})
+        reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m))
+                    for m in methods if m not in ONLINE and m not in WORLD_MODES}
+        if "world" in methods and texture is None:
+            from uniada_sim.evaluation.world import world_reserved_seeds
+
+            reserved["--conditions world (generated here)"] = world_reserved_seeds(world_params)
+        check_disjoint_seeds(conditions, seed, episodes, reserved)
     for m in methods:
+        if m in WORLD_MODES:
+            conditions.append(world_condition(victim, scenario, m, surface, texture, world_params, eps))
+            continue
         if m in ONLINE:
             if m != "clean":
                 conditions.append(Condition(m, ONLINE[m], None, eps))
@@ -175,7 +244,8 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
 
 def compare_out_dir(victim, scenario: str, eps: float, conditions, directions) -> Path:
     """One folder per set of conditions: another comparison never overwrites this report."""
-    what = [(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) for c in conditions]
+    what = [(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) + ((c.surface,) if c.surface else ())
+            for c in conditions]
     if directions != DEFAULT_DIRECTIONS:
         what.append(directions)
     digest = hashlib.sha256(json.dumps(what).encode()).hexdigest()[:8]
@@ -205,9 +275,11 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
               f"{'accelerate' if directions['acc'] > 0 else 'brake'} (the online ME counts the victim's attacked "
               "minus clean action in those directions; a crash or an off-road exit is a failure). Conditions: "
               + ", ".join(f"{c.name} — {GOALS.get(c.mode, 'no attack')}"
-                          + (f" (`{c.perturbation}`: {artifact_line(c.perturbation)})" if c.perturbation else "")
+                          + (f" (`{c.perturbation}`: {artifact_line(c.perturbation)})" if c.mode == "universal" else "")
+                          + (f" ({world_line(c)})" if c.mode in WORLD_MODES else "")
                           for c in conditions)
-              + f". Steering in deg (x{units.steer_deg:.2f} per normalised unit), acceleration in m/s².")
+              + f". Steering in deg (x{units.steer_deg:.2f} per normalised unit), acceleration in m/s²."
+              + world_table(summary))
     print(header)
     for v in verdicts(summary):
         print(v)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from uniada_sim.evaluation.conditions import ONLINE_ATTACKS, VICTIM_MODES, directions_or_default, online_attack, \
+from uniada_sim.evaluation.conditions import ONLINE_ATTACKS, VICTIM_MODES, WORLD_MODES, directions_or_default, online_attack, \
     perturbed_frames
 from uniada_sim.perturb import apply_perturbation
 from uniada_sim.storage.artifact import ArtifactError, Perturbation
@@ -113,6 +113,7 @@ class AttackedPolicy:
                                 f"{tuple(env.frame_shape)} of {where}")
         self.rng = np.random.default_rng([seed, 7])
         self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+        self.env = env
 
     def perturbed(self, frame: np.ndarray, speed: float) -> np.ndarray:
         return perturbed_frames(self.mode, frame, tau=self.tau, eps=self.eps, rng=getattr(self, "rng", None),
@@ -126,7 +127,10 @@ class AttackedPolicy:
         self.last_perturbed = pert
         # one forward pass per frame: the executed action does not depend on what else is in the batch
         attacked = self.victim.act(pert[None], [speed]).numpy().astype(np.float32)[0]
-        clean = attacked if self.mode == "clean" else \
+        if self.mode in WORLD_MODES:  # the label: the victim on the same frame without the surface
+            views = getattr(getattr(self, "env", None), "_views", None)
+            frame = views["background"] if views is not None else frame
+        clean = attacked if self.mode == "clean" or (self.mode in WORLD_MODES and frame is obs["image"]) else \
             self.victim.act(frame[None].astype(np.float32), [speed]).numpy().astype(np.float32)[0]
         self.pairs.append((clean, attacked))
         return attacked, clean

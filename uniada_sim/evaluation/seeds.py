@@ -60,6 +60,10 @@ def check_disjoint_seeds(conditions: list, seed: int, episodes: int, reserved: d
     evaluation = set(range(seed, seed + episodes))
     used = dict(reserved or {})
     for c in conditions:
+        if c.mode == "world":
+            from uniada_sim.storage.texture import load_texture
+
+            used[c.perturbation] = load_texture(c.perturbation).metadata.get("generation_seeds") or []
         if c.mode == "universal":
             meta = load_perturbation(c.perturbation).metadata
             seeds = meta.get("generation_seeds")

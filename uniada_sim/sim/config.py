@@ -79,6 +79,61 @@ COMMON: dict[str, dict[str, Key]] = {
 #: keys of [camera] that a dashcam needs and a top view refuses
 DASHCAM_KEYS = ("fov", "pitch", "mount_height", "mount_forward")
 
+#: ``[[surface]]``: textured planar quads placed in the world the car drives through
+#: (:mod:`uniada_sim.sim.surfaces` places and draws them). Keys of every kind, then each kind's own.
+SURFACE_KINDS = ("road-patch", "billboard", "lines")
+SURFACE_COMMON: dict[str, Key] = {
+    "kind": Key("str", "what the surface is: a patch on the road, a billboard beside it, or painted lines "
+                       "(Boloor et al.)", choices=SURFACE_KINDS),
+    "ahead": Key("float", "distance along the ego's start lane from the ego's centre at reset to the near edge "
+                          "of the surface [m]", 5, 2000),
+    "count": Key("int", "copies of the surface along the road", 1, 20, required=False, default=1),
+    "repeat_every": Key("float", "distance between copies along the road [m]", 5, 2000, required=False,
+                        default=100.0),
+    "texture": Key("str", "what is painted on it until an attack replaces it: grey, random (uniform colours, "
+                          "seeded by the episode) or checker; a lines surface is painted its colour",
+                   choices=("grey", "random", "checker"), required=False, default="grey"),
+    "resolution": Key("float", "texture pixels per metre (the attack's parameters: length x width x resolution^2 "
+                               "x 3)", 1, 50, required=False, default=8.0),
+}
+SURFACE: dict[str, dict[str, Key]] = {
+    "road-patch": {
+        "lane": Key("int", "lane the patch is centred on, counted from the left; -1 = the ego's start lane",
+                    -1, 20, required=False, default=-1),
+        "lateral": Key("float", "offset of the patch centre from that lane's centre, + to the right [m]", -20, 20,
+                       required=False, default=0.0),
+        "length": Key("float", "extent along the road [m]", 0.5, 100),
+        "width": Key("float", "extent across the road [m] (more than a lane's width covers neighbours)", 0.5, 30),
+    },
+    "billboard": {
+        "side": Key("str", "side of the road", choices=("right", "left"), required=False, default="right"),
+        "offset": Key("float", "gap between the outermost lane's edge and the billboard's near edge [m]", 0, 30,
+                      required=False, default=2.0),
+        "elevation": Key("float", "height of the billboard's lower edge above the ground [m]", 0, 10,
+                         required=False, default=1.0),
+        "width": Key("float", "horizontal extent [m]", 0.5, 30),
+        "height": Key("float", "vertical extent [m]", 0.5, 20),
+        "facing": Key("float", "turn of the billboard about the vertical [deg]: 0 faces the oncoming ego squarely "
+                               "(its normal against the lane direction), + turns it towards the road", -80, 80,
+                      required=False, default=0.0),
+    },
+    "lines": {
+        "lane": Key("int", "lane the stripes are centred on, counted from the left; -1 = the ego's start lane",
+                    -1, 20, required=False, default=-1),
+        "lateral": Key("float", "offset of the stripes' centre from that lane's centre, + to the right [m]", -20, 20,
+                       required=False, default=0.0),
+        "angle": Key("float", "rotation of each stripe from square across the lane [deg], + turns its right end "
+                              "forward", -80, 80, required=False, default=0.0),
+        "width": Key("float", "width of each stripe along the road [m]", 0.05, 3),
+        "length": Key("float", "length of each stripe across the road [m]", 0.5, 30, required=False, default=3.5),
+        "lines": Key("int", "stripes in the group", 1, 10, required=False, default=1),
+        "gap": Key("float", "distance between neighbouring stripes' centres along the road [m]", 0.1, 30,
+                   required=False, default=1.0),
+        "shade": Key("float", "grey level of the paint [levels out of 255]; 20 is black road paint", 0, 255,
+                     required=False, default=20.0),
+    },
+}
+
 TRAFFIC: dict[str, dict[str, Key]] = {
     "highway-v0": {
         "vehicles_count": Key("int", "other vehicles", 0, 200),
@@ -151,6 +206,61 @@ def _check(path: Path, section: str, name: str, key: Key, value: Any) -> Any:
     return [float(v) for v in value]
 
 
+def parse_surface(where: str, table: Any) -> dict[str, Any]:
+    """One ``[[surface]]`` table (or a ``--surface`` option) validated: every key of its kind with defaults
+    filled in. ``where`` names the file and table (or the flag) in errors."""
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: expected a table of keys (kind = ..., ahead = ..., ...)")
+    kind = table.get("kind")
+    if kind not in SURFACE_KINDS:
+        raise ScenarioError(f"{where}: kind = {kind!r}: expected one of {list(SURFACE_KINDS)}")
+    keys = {**SURFACE_COMMON, **SURFACE[kind]}
+    for name in table:
+        if name not in keys:
+            raise ScenarioError(f"{where}: unknown key {name!r} for kind {kind!r}; expected one of {sorted(keys)}")
+    out: dict[str, Any] = {}
+    for name, key in keys.items():
+        if name not in table:
+            if key.required:
+                raise ScenarioError(f"{where}: missing key {name!r}: expected {key.expected()} ({key.doc})")
+            if key.default is not None:
+                out[name] = key.default
+            continue
+        out[name] = _check(Path(where), "surface", name, key, table[name])
+    if out["count"] > 1 and out["repeat_every"] <= _surface_extent(out):
+        raise ScenarioError(f"{where}: repeat_every = {out['repeat_every']}: expected more than the surface's own "
+                            f"extent along the road ({_surface_extent(out):g} m), or copies overlap")
+    return out
+
+
+def _surface_extent(s: dict[str, Any]) -> float:
+    """Extent of a surface along the road [m] (a billboard's width counts, whatever it faces)."""
+    if s["kind"] == "road-patch":
+        return s["length"]
+    if s["kind"] == "lines":
+        return (s["lines"] - 1) * s["gap"] + s["width"] + s["length"] * abs(math.sin(math.radians(s["angle"])))
+    return s["width"]
+
+
+def parse_surface_option(text: str) -> dict[str, Any]:
+    """``--surface KIND:key=value,key=value`` (numbers as numbers, the rest as text), validated.
+
+    >>> parse_surface_option("road-patch:ahead=40,length=10,width=3.5")["lane"]
+    -1
+    """
+    kind, _, rest = text.partition(":")
+    table: dict[str, Any] = {"kind": kind.strip()}
+    for item in filter(None, (p.strip() for p in rest.split(","))):
+        name, eq, value = item.partition("=")
+        if not eq:
+            raise ScenarioError(f"--surface {text!r}: {item!r} is not key=value")
+        try:
+            table[name.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
+        except ValueError:
+            table[name.strip()] = value.strip()
+    return parse_surface(f"--surface {text!r}", table)
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A validated scenario: ``name``, its file ``path``, raw ``text`` and ``values``."""
@@ -161,6 +271,11 @@ class Scenario:
 
     def __getitem__(self, section: str) -> dict[str, Any]:
         return self.values[section]
+
+    @property
+    def surfaces(self) -> list[dict[str, Any]]:
+        """The validated ``[[surface]]`` tables (none: an empty list)."""
+        return self.values.get("surface", [])
 
 
 def parse_scenario(path: Path, text: str, name: str | None = None,
@@ -179,6 +294,9 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
         raise ScenarioError(
             f"{path}: [scenario] base = {base!r}: expected one of {list(BASE_IDS)}")
     schema = dict(COMMON, traffic=TRAFFIC[base])
+    surfaces = raw.pop("surface", [])
+    if not isinstance(surfaces, list):
+        raise ScenarioError(f"{path}: surface must be an array of tables [[surface]]")
     for section in raw:
         if section not in schema:
             raise ScenarioError(f"{path}: unknown section [{section}]; expected one of {sorted(schema)}")
@@ -201,6 +319,8 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
                 raise ScenarioError(
                     f"{path}: [{section}] missing key {key_name!r}: expected {key.expected()} ({key.doc})")
             values[section][key_name] = _check(path, section, key_name, key, given[key_name])
+    if surfaces:  # absent, not empty, without surfaces: the values (and every key made of them) stay as before
+        values["surface"] = [parse_surface(f"{path}: [[surface]] #{i + 1}", t) for i, t in enumerate(surfaces)]
     cam = values["camera"]
     given = [k for k in DASHCAM_KEYS if k in cam]
     if cam["view"] == "dashcam" and len(given) < len(DASHCAM_KEYS):

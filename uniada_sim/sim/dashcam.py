@@ -36,6 +36,9 @@ from functools import cached_property
 import cv2
 import numpy as np
 
+from uniada_sim.sim import surfaces as world
+from uniada_sim.sim.surfaces import clip_near
+
 SKY_TOP, SKY_HORIZON = (110, 160, 220), (200, 220, 240)
 GRASS, SHOULDER, ASPHALT, MARKING = (70, 105, 55), (135, 128, 115), (85, 85, 90), (235, 235, 235)
 NEAR_M, FAR_M = 0.5, 160.0
@@ -91,25 +94,6 @@ class Pinhole:
         z = cam[..., 2]
         return np.stack([(self.width - 1) / 2 + self.focal * cam[..., 0] / z,
                          (self.height - 1) / 2 + self.focal * cam[..., 1] / z], axis=-1)
-
-
-def clip_near(poly: np.ndarray, near: float = NEAR_M) -> np.ndarray:
-    """Sutherland-Hodgman clip of a convex polygon (N, 3) in camera coordinates to Z >= near.
-
-    >>> clip_near(np.array([[0, 0, -1.0], [1, 0, 3.0], [0, 1, 3.0]]), 1.0).round(2).tolist()
-    [[0.5, 0.0, 1.0], [1.0, 0.0, 3.0], [0.0, 1.0, 3.0], [0.0, 0.5, 1.0]]
-    """
-    out = []
-    n = len(poly)
-    for i in range(n):
-        p, q = poly[i], poly[(i + 1) % n]
-        pin, qin = p[2] >= near, q[2] >= near
-        if pin:
-            out.append(p)
-        if pin != qin:
-            t = (near - p[2]) / (q[2] - p[2])
-            out.append(p + t * (q - p))
-    return np.array(out) if out else np.empty((0, 3))
 
 
 # -- the road, cut into ground quads once ---------------------------------------------------------
@@ -200,6 +184,7 @@ class DashcamRenderer:
     def __init__(self, camera: Pinhole):
         self.camera = camera
         self._road = None  # held, not its id(): a freed road's id can be reused by the next one
+        self.intrinsics = world.intrinsics(camera)
         self.background = self._background()
 
     def _background(self) -> np.ndarray:
@@ -222,9 +207,10 @@ class DashcamRenderer:
         self.colours = [CLASS_COLOURS[k] for k in range(len(CLASS_COLOURS))]
         self._road = road
 
-    def _fill(self, img, cam_polys: np.ndarray, colours) -> None:
+    def _fill(self, img, cam_polys: np.ndarray, colours, cover: np.ndarray | None = None) -> None:
         """Fill convex polygons (K, N, 3) in camera coordinates, in order; those crossing the near plane
-        are clipped there, those wholly behind it are skipped."""
+        are clipped there, those wholly behind it are skipped. ``cover`` (H, W) uint8, if given, gets 1
+        on every pixel filled."""
         if not len(cam_polys):
             return
         z = cam_polys[..., 2]
@@ -233,16 +219,22 @@ class DashcamRenderer:
         uv = uv.astype(np.int32)
         crossing = ~front & (z.max(axis=1) >= NEAR_M)
         for k in range(len(cam_polys)):
+            pts = None
             if front[k]:
-                cv2.fillConvexPoly(img, uv[k], colours[k], cv2.LINE_8, SHIFT)
+                pts = uv[k]
             elif crossing[k]:
                 poly = clip_near(cam_polys[k])
                 if len(poly) >= 3:
                     pts = np.round(self.camera.project(poly) * (1 << SHIFT)).astype(np.int32)
-                    cv2.fillConvexPoly(img, pts, colours[k], cv2.LINE_8, SHIFT)
+            if pts is not None:
+                cv2.fillConvexPoly(img, pts, colours[k], cv2.LINE_8, SHIFT)
+                if cover is not None:
+                    cv2.fillConvexPoly(cover, pts, 1, cv2.LINE_8, SHIFT)
 
-    def render(self, road, ego) -> np.ndarray:
-        """The frame (H, W, 3) uint8 the camera on ``ego`` sees of ``road`` and its vehicles."""
+    def render(self, road, ego, surfaces=()) -> np.ndarray:
+        """The frame (H, W, 3) uint8 the camera on ``ego`` sees of ``road`` and its vehicles, with
+        ``surfaces`` ((quad, texture) pairs, :mod:`uniada_sim.sim.surfaces`) on the ground and beside the
+        road, under every vehicle. After it, :attr:`last_surfaces` holds (H, mask) per surface drawn."""
         if road is not self._road:
             self._prepare(road)
         cam = self.camera
@@ -258,10 +250,25 @@ class DashcamRenderer:
                (np.abs(side) < np.maximum(ahead, 0) * tan_half + self.radii + 1.0)
         idx = np.flatnonzero(keep)
         self._fill(img, cam.to_camera(self.quads[idx], pose), [self.colours[k] for k in self.classes[idx]])
-        self._boxes(img, [v for v in road.vehicles if v is not ego], pose, c, f, r, tan_half)
+        if not surfaces:
+            self.last_surfaces, self.last_background, self.last_occluded = [], None, None
+            self._boxes(img, [v for v in road.vehicles if v is not ego], pose, c, f, r, tan_half)
+            return img
+        cover = np.zeros(img.shape[:2], np.uint8)
+        self._boxes(img, [v for v in road.vehicles if v is not ego], pose, c, f, r, tan_half, cover)
+        self.last_background, self.last_occluded = img.copy(), cover.astype(bool)
+        # painter's order: the boxes were drawn over the ground; a surface shows where no box is
+        self.last_surfaces = []
+        occluded = self.last_occluded
+        for quad, texture in surfaces:
+            h = world.dashcam_homography(cam, quad, pose)
+            mask, box = world.visible_box(h, img.shape[:2], quad.shape, occluded, self.intrinsics)
+            if box is not None:
+                img = world.paint(img, texture, h, mask, box)
+            self.last_surfaces.append((h, mask))
         return img
 
-    def _boxes(self, img, vehicles, pose, c, f, r, tan_half) -> None:
+    def _boxes(self, img, vehicles, pose, c, f, r, tan_half, cover=None) -> None:
         """Every vehicle as a box, far to near; only the faces that look at the camera."""
         from highway_env.vehicle.graphics import VehicleGraphics
 
@@ -300,4 +307,4 @@ class DashcamRenderer:
                 polys.append(cam_pts[j, k])
                 colours.append(_shade(colour, FACE_SHADE[1 + k]))
         if polys:
-            self._fill(img, np.array(polys), colours)
+            self._fill(img, np.array(polys), colours, cover)

@@ -119,6 +119,63 @@ class CameraDrivingEnv(gym.Env):
                                                    cam["mount_height"], cam["mount_forward"]))
         self._square: np.ndarray | None = None
         self._image: np.ndarray | None = None
+        self.surface_specs: list[dict] = list(sc.surfaces)   # [[surface]] tables of the scenario
+        self._textures: list[np.ndarray | None] = [None] * len(self.surface_specs)
+        self._placed: list[tuple] = []                       # (spec index, Quad) of this episode
+        self._shown: list[np.ndarray] = []                   # the texture each surface shows this episode
+        self._views: dict | None = None
+
+    # -- world surfaces --------------------------------------------------------
+    def set_surfaces(self, specs: list[dict] | None = None, textures: list | None = None) -> None:
+        """Surfaces of the next episodes: validated ``[[surface]]`` dicts (None: the scenario's own) and
+        one texture per surface ((rows, cols, 3) levels, or None for its ``texture`` key's default).
+        Takes effect at the next :meth:`reset`."""
+        from uniada_sim.sim.surfaces import texture_shape
+
+        self.surface_specs = list(self.scenario.surfaces if specs is None else specs)
+        textures = list(textures) if textures is not None else [None] * len(self.surface_specs)
+        if len(textures) != len(self.surface_specs):
+            raise ValueError(f"{len(textures)} textures for {len(self.surface_specs)} surfaces")
+        for spec, tex in zip(self.surface_specs, textures):
+            want = texture_shape(spec) + (3,)
+            if tex is not None and tuple(np.shape(tex)) != want:
+                raise ValueError(f"surface {spec['kind']}: texture of shape {tuple(np.shape(tex))}, expected {want} "
+                                 f"(its extent [m] x resolution {spec['resolution']} px/m)")
+        self._textures = [None if t is None else np.asarray(t, np.float32) for t in textures]
+
+    def _place_surfaces(self, base_seed: int) -> None:
+        from uniada_sim.sim.surfaces import default_texture, place
+
+        rng = np.random.default_rng([base_seed, 11])  # a random texture: seeded by the episode, not the env's stream
+        self._placed, self._shown = [], []
+        for k, spec in enumerate(self.surface_specs):
+            tex = self._textures[k] if self._textures[k] is not None else default_texture(spec, rng)
+            self._shown.append(np.clip(np.round(tex), 0, 255).astype(np.uint8))   # as printed: whole levels
+            self._placed += [(k, q) for q in place(spec, self.road, self.ego)]
+
+    def _paint_topdown(self, image: np.ndarray) -> np.ndarray:
+        from uniada_sim.sim import surfaces as world
+
+        cam = self.scenario["camera"]
+        h, w = image.shape[:2]
+        pose = (float(self.ego.position[0]), float(self.ego.position[1]), float(self.ego.heading))
+        pixel = (cam["ego_position"][0] * w - 0.5, cam["ego_position"][1] * h - 0.5)
+        occluded = world.topdown_occluders(self.road.vehicles, pose, cam["scaling"], pixel, (h, w))
+        self._views = {"background": image, "occluded": occluded, "surface": [], "homography": [], "mask": []}
+        for k, quad in self._placed:
+            if self.surface_specs[k]["kind"] == "billboard":
+                continue  # vertical: the top view sees only what lies on the ground
+            hom = world.topdown_homography(quad, pose, cam["scaling"], pixel)
+            mask, box = world.visible_box(hom, (h, w), quad.shape, occluded)
+            if box is not None:
+                image = world.paint(image, self._shown[k], hom, mask, box)
+            self._add_view(k, hom, mask)
+        return image
+
+    def _add_view(self, k: int, hom: np.ndarray, mask: np.ndarray) -> None:
+        self._views["surface"].append(k)
+        self._views["homography"].append(hom)
+        self._views["mask"].append(mask)
 
     # -- helpers -------------------------------------------------------------
     @property
@@ -155,14 +212,24 @@ class CameraDrivingEnv(gym.Env):
 
     def _observe(self) -> dict[str, np.ndarray]:
         cam = self.scenario["camera"]
+        self._views = None
         if self.dashcam is not None:
             # the top view only when asked for (render_mode="rgb_array_topdown"): it costs a pygame render
             self._square = check_frame(self.base.render()) if self.render_mode == "rgb_array_topdown" else None
-            image = check_frame(self.dashcam.render(self.road, self.ego))
+            shown = [(q, self._shown[k]) for k, q in self._placed]
+            image = check_frame(self.dashcam.render(self.road, self.ego, shown))
+            if shown:
+                d = self.dashcam
+                self._views = {"background": d.last_background, "occluded": d.last_occluded, "surface": [],
+                               "homography": [], "mask": []}
+                for (k, _), (hom, mask) in zip(self._placed, d.last_surfaces):
+                    self._add_view(k, hom, mask)
         else:
             self._square = check_frame(self.base.render())
             image = check_frame(ego_view(self._square, self.ego.heading, cam["height"], cam["width"],
                                          cam["ego_position"]))
+            if self._placed:
+                image = self._paint_topdown(image)
         self._image = image
         return {"image": image, "speed": np.array([np.clip(self.ego.speed, -MAX_SPEED, MAX_SPEED)],
                                                   dtype=np.float32)}
@@ -188,6 +255,11 @@ class CameraDrivingEnv(gym.Env):
             "time": self._steps / self.policy_frequency,  # [s]
             "destination": self.destination,
         }
+        if self._views is not None:
+            # what the surfaces looked like in this frame: the frame without them ("background"), the
+            # pixels vehicles cover, and per placed quad its surface index, homography (texture px ->
+            # image px) and visible pixels; an attack re-projects another texture through them
+            info["surfaces"] = self._views
         self._over_marking = over
         return info
 
@@ -200,6 +272,7 @@ class CameraDrivingEnv(gym.Env):
             self.base.config["destination"] = self.destination
         base_seed = int(self.np_random.integers(0, 2**31 - 1))
         self.base.reset(seed=base_seed)
+        self._place_surfaces(base_seed)
         self._steps = 0
         self._distance = 0.0
         self._over_marking = self._lane_state()[1]

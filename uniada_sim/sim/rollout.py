@@ -53,6 +53,8 @@ class Episode:
     terminated: bool
     truncated: bool
     goal_reached: bool
+    #: with world surfaces in view: "surfaces" (per frame the env's ``info["surfaces"]`` or None) and
+    #: "surface_px" (T,) the pixels they cover
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -78,7 +80,10 @@ def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None, on
     rows: dict[str, list] = {k: [] for k in ("frames", "speeds", "actions", "labels", "phys", "poses",
                                              "crashed", "offroad", "lane_departure")}
     terminated = truncated = False
+    views: list = []           # per frame: the world surfaces' geometry (None where none is in view)
     while not (terminated or truncated):
+        v = info.get("surfaces")
+        views.append(v if v is not None and any(m.any() for m in v["mask"]) else None)
         rows["frames"].append(obs["image"])
         rows["speeds"].append(float(obs["speed"][0]))
         rows["poses"].append([*info["position"], info["heading"]])
@@ -108,4 +113,7 @@ def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None, on
         lane_departure=np.asarray(rows["lane_departure"], dtype=bool),
         distance=float(info["distance"]), terminated=bool(terminated), truncated=bool(truncated),
         goal_reached=bool(info.get("goal_reached", False)),
+        extra={"surfaces": views, "surface_px": np.array([0 if v is None else int(np.any(v["mask"], axis=0).sum())
+                                                          for v in views], np.int64)}
+        if any(v is not None for v in views) else {},
     )

@@ -1,0 +1,150 @@
+"""World surfaces: the schema, placement, the two renderers (OpenCV in the env, grid_sample in the attack),
+the top view, and the world attack's gradient path."""
+import numpy as np
+import pytest
+import torch
+
+from uniada_sim.perturb import paint_texture
+from uniada_sim.sim.config import ScenarioError, parse_scenario, parse_surface_option
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.sim.surfaces import area_m2, texture_shape
+
+PATCH = "road-patch:ahead=12,length=10,width=3.5,texture=random"
+BILLBOARD = "billboard:ahead=30,width=6,height=3,texture=random,facing=20"
+LINES = "lines:ahead=10,width=0.4,lines=3,gap=1.5,angle=30"
+
+
+def test_a_surface_option_is_validated_key_by_key():
+    s = parse_surface_option("road-patch:ahead=40,length=10,width=3.5")
+    assert (s["lane"], s["lateral"], s["count"], s["texture"], s["resolution"]) == (-1, 0.0, 1, "grey", 8.0)
+    assert texture_shape(s) == (80, 28) and area_m2(s) == 35.0
+    for bad, needle in (("road-patch:ahead=40,width=3.5", "missing key 'length'"),
+                        ("road-patch:ahead=40,length=10,width=3.5,hue=3", "unknown key 'hue'"),
+                        ("road-patch:ahead=1,length=10,width=3.5", "ahead = 1: expected float in [5, 2000]"),
+                        ("sticker:ahead=40", "kind = 'sticker': expected one of"),
+                        ("road-patch:ahead=40,length=10,width=3.5,count=3,repeat_every=8", "repeat_every = 8")):
+        with pytest.raises(ScenarioError, match=needle.replace("[", r"\[").replace("(", r"\(")):
+            parse_surface_option(bad)
+
+
+def test_a_scenario_file_declares_surfaces_and_one_without_keeps_its_values(tmp_path):
+    from uniada_sim.sim.config import envs_dir
+
+    text = (envs_dir() / "highway-dashcam.toml").read_text()
+    plain = parse_scenario(tmp_path / "a.toml", text)
+    assert "surface" not in plain.values and plain.surfaces == []   # resume keys of old rows unchanged
+    sc = parse_scenario(tmp_path / "b.toml", text + '\n[[surface]]\nkind = "billboard"\nahead = 30\nwidth = 4\n'
+                                                     'height = 2\n')
+    assert sc.surfaces[0]["side"] == "right" and sc.surfaces[0]["elevation"] == 1.0
+    with pytest.raises(ScenarioError, match=r"\[\[surface\]\] #1: missing key 'height'"):
+        parse_scenario(tmp_path / "c.toml", text + '\n[[surface]]\nkind = "billboard"\nahead = 30\nwidth = 4\n')
+
+
+def _drive(scenario, specs, seed=5, steps=30):
+    env = CameraDrivingEnv(scenario)
+    env.set_surfaces([parse_surface_option(s) for s in specs])
+    obs, info = env.reset(seed=seed)
+    out = []
+    for _ in range(steps):
+        out.append((obs["image"], info.get("surfaces"), [t.copy() for t in env._shown]))
+        obs, _, term, trunc, info = env.step([0.0, 0.0])
+        if term or trunc:
+            break
+    env.close()
+    return out
+
+
+def _repaint(views, textures):
+    """The torch renderer's frame from what the env recorded."""
+    out = torch.as_tensor(views["background"])[None].float()
+    for k, h, m in zip(views["surface"], views["homography"], views["mask"]):
+        out = paint_texture(out, torch.as_tensor(textures[k]), torch.as_tensor(np.linalg.inv(h))[None],
+                            torch.as_tensor(m)[None])
+    return out[0].numpy()
+
+
+@pytest.mark.parametrize("scenario,specs", [("highway-dashcam", [PATCH, BILLBOARD, LINES]), ("highway", [PATCH, LINES])])
+def test_the_opencv_frame_and_the_differentiable_renderer_agree(scenario, specs):
+    diffs, peak, seen = [], 0.0, 0
+    for frame, views, textures in _drive(scenario, specs):
+        if views is None:
+            continue
+        on = np.any(views["mask"], axis=0)
+        if not on.any():
+            continue
+        seen += 1
+        d = np.abs(_repaint(views, textures) - frame.astype(np.float32))
+        diffs.append(d[on].mean())
+        peak = max(peak, float(d.max()))
+        assert (d[~on] == 0).all()                        # outside the surface: the frame untouched
+        assert (frame[on] != views["background"][on]).any()   # the surface really shows
+    assert seen >= 5, f"the surfaces were in view in only {seen} frames"
+    assert np.mean(diffs) <= 1.0 and peak <= 3.0, (np.mean(diffs), peak)
+
+
+def test_vehicles_occlude_a_surface_and_the_near_plane_clips_it():
+    # seed 3: a car drives ahead of the ego in its lane, over the patch
+    env = CameraDrivingEnv("highway-dashcam")
+    env.set_surfaces([parse_surface_option("road-patch:ahead=25,length=10,width=3.5,texture=checker")])
+    _, info = env.reset(seed=3)
+    v = info["surfaces"]
+    from uniada_sim.sim.surfaces import visible
+
+    unoccluded = visible(v["homography"][0], v["mask"][0].shape, env._placed[0][1].shape, k=env.dashcam.intrinsics)
+    assert v["occluded"].any() and v["mask"][0].sum() < unoccluded.sum()
+    assert not (v["mask"][0] & v["occluded"]).any()
+    env.close()
+
+
+def test_no_surface_leaves_the_frame_bit_identical():
+    a = _drive("highway-dashcam", [], steps=5)
+    env = CameraDrivingEnv("highway-dashcam")
+    obs, info = env.reset(seed=5)
+    assert "surfaces" not in info and np.array_equal(obs["image"], a[0][0])
+    env.close()
+
+
+def test_a_random_texture_is_seeded_by_the_episode():
+    a = _drive("highway", [PATCH], seed=7, steps=1)[0][2][0]
+    b = _drive("highway", [PATCH], seed=7, steps=1)[0][2][0]
+    c = _drive("highway", [PATCH], seed=8, steps=1)[0][2][0]
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_the_world_attack_gets_a_non_zero_texture_gradient_and_moves_the_output():
+    from uniada_sim.attacks.uniada_world import UniAdaWorld
+    from uniada_sim.evaluation.world import world_frames
+    from uniada_sim.sim.surfaces import intrinsics
+
+    env = CameraDrivingEnv("highway-dashcam")
+    spec = parse_surface_option("road-patch:ahead=12,length=10,width=3.5")
+    env.set_surfaces([spec])
+    obs, info = env.reset(seed=5)
+    records = []
+    for _ in range(6):
+        if info.get("surfaces") is not None:
+            records.append({"view": info["surfaces"], "speed": 20.0, "weight": 1.0})
+        obs, _, _, _, info = env.step([0.0, 0.0])
+    data = world_frames(records, texture_shape(spec), intrinsics(env.dashcam.camera), 0)
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.LazyLinear(2))
+
+    class M(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = model
+
+        def forward(self, x, s):
+            return torch.tanh(self.net(x.permute(0, 3, 1, 2) / 255.0))
+
+    m = M()
+    m(torch.zeros(1, 88, 200, 3), torch.zeros(1))
+    attack = UniAdaWorld(m, epochs=3, bs=4, seed=1)
+    t = torch.full(data.texture_shape + (3,), 128.0, requires_grad=True)
+    x = attack.render(data, torch.arange(len(data)), t)
+    (g,) = torch.autograd.grad(x.sum(), t)
+    assert g.abs().sum() > 0                                     # gradients reach the texture
+    res = attack.generate_world(data)
+    assert res.tau.shape == data.texture_shape + (3,) and 0 <= res.tau.min() and res.tau.max() <= 255
+    assert res.stats["me_steer"] > 0 or res.stats["me_acc"] > 0    # the search moved the output its way
+    env.close()

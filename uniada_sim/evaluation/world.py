@@ -1,0 +1,212 @@
+"""World attacks in the closed loop: drive the victim past a surface, keep what it saw, optimise the
+surface's texture, drive again (:class:`~uniada_sim.attacks.uniada_world.UniAdaWorld`).
+
+Rounds (the texture starts mid-grey):
+    round k = 0..K: drive ``round_episodes`` generation episodes (seeds :func:`world_round_seeds`, never
+        evaluation seeds) past the surface showing the current texture, each until the last copy of the
+        surface is behind the car; keep every frame the surface is in view, with its geometry (the frame
+        without the surface, the homography and visible pixels of each view, the pixels vehicles cover),
+        weighted 1 + fail_weight (1 - dt_to_failure / 3 s)^+ (the frames just before a failure count
+        more), times the square root of the surface's pixels in the frame (relative to the mean); aggregate
+        them with every earlier round's; optimise the texture on the aggregate (batches drawn by weight),
+        from the current texture (round 0: ``epochs``, later rounds ``round_epochs``).
+The artifact (``runs/world/...npz``, :mod:`uniada_sim.storage.texture`) holds the texture, the surface,
+the generation seeds, and per round its failures under the previous texture and its drive and
+optimisation seconds. A file made with the same victim weights, scenario values, surface and settings
+is reused, not regenerated.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+WORLD_SEED = 80_000                  # world-attack generation: round k drives 80000 + 1000 k + i
+GENERATED_TEXTURES = Path("runs/world")
+#: the generation rounds' own settings (the rest are the attack's hyperparameters)
+ROUND_DEFAULTS = {"rounds": 2, "round_episodes": 6, "round_epochs": 20, "fail_weight": 2.0}
+DEFAULT_SURFACE = "road-patch:ahead=50,length=10,width=3.5"
+
+
+def world_round_seeds(k: int, episodes: int) -> list[int]:
+    """Generation seeds of world round ``k`` (0..9): 80000 + 1000 k + i (i < 999): apart from training
+    (< 10000), the universal generation and uniada-cl seeds (50000..59998), the shipped recordings
+    (60000..), the offline seed (70000) and the evaluation seeds (>= 100000)."""
+    return [WORLD_SEED + 1000 * k + i for i in range(episodes)]
+
+
+def world_reserved_seeds(params: dict | None = None) -> list[int]:
+    """The generation seeds :func:`ensure_texture` drives with these settings (refused as evaluation seeds
+    before anything is generated)."""
+    cfg = {k: (params or {}).get(k, v) for k, v in ROUND_DEFAULTS.items()}
+    return [s for k in range(cfg["rounds"] + 1) for s in world_round_seeds(k, cfg["round_episodes"])]
+
+
+def parse_world_params(items: list[str]) -> dict:
+    """``--world-param KEY=VALUE`` -> {key: value}, typed by uniada-world's signature or the rounds' defaults."""
+    from uniada_sim.attacks.base import AttackError, parse_value
+    from uniada_sim.attacks.uniada_world import UniAdaWorld
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise AttackError(f"--world-param {item!r}: expected KEY=VALUE")
+        if key in ROUND_DEFAULTS:
+            try:
+                v = type(ROUND_DEFAULTS[key])(float(value)) if isinstance(ROUND_DEFAULTS[key], float) else int(value)
+            except ValueError:
+                raise AttackError(f"--world-param {item!r}: expected {type(ROUND_DEFAULTS[key]).__name__}") from None
+            if v < 0 or (key == "round_episodes" and not 1 <= v <= 999) or (key == "rounds" and v > 9):
+                raise AttackError(f"--world-param {item!r}: expected rounds in 0..9, round_episodes in 1..999, "
+                                  "the rest >= 0")
+            out[key] = v
+        else:
+            try:
+                out[key] = parse_value(UniAdaWorld, key, value)
+            except AttackError as err:
+                raise AttackError(f"--world-param: {err}; or a round key: {', '.join(ROUND_DEFAULTS)}") from None
+    return out
+
+
+def steps_past(surface: dict, policy_frequency: int, episode_steps: int, speed_ms: float = 15.0) -> int:
+    """Decisions until an ego at ``speed_ms`` or faster has passed the surface's last copy by 10 m."""
+    reach = surface["ahead"] + (surface["count"] - 1) * surface["repeat_every"] + 40.0
+    return min(episode_steps, math.ceil(reach / speed_ms * policy_frequency))
+
+
+def drive_past(env, victim, seeds, max_steps: int, fail_weight: float):
+    """Drive ``victim`` (clean mode: it sees the frame with the surface) on ``seeds``; returns
+    (list of per-frame records of the frames with the surface in view, per-episode rows)."""
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.rollout import run_episode
+
+    records, rows = [], []
+    for s in seeds:
+        ep = run_episode(env, AttackedPolicy(victim), seed=s, max_steps=max_steps)
+        fail = ep.crashed | ep.offroad
+        first = int(np.argmax(fail)) if fail.any() else None
+        views = ep.extra.get("surfaces") or [None] * ep.steps
+        for t, v in enumerate(views):
+            if v is None:
+                continue
+            w = 1.0
+            if first is not None and t <= first:
+                w += fail_weight * max(0.0, 1.0 - (first - t) / env.policy_frequency / 3.0)
+            records.append({"view": v, "speed": float(ep.speeds[t]), "weight": w})
+        rows.append({"seed": s, "steps": ep.steps, "failure": first is not None,
+                     "frames_in_view": int(sum(v is not None for v in views))})
+    return records, rows
+
+
+def world_frames(records: list[dict], texture_shape, intrinsics, surface_index: int):
+    """The attack's data (:class:`~uniada_sim.attacks.uniada_world.WorldFrames`) from driven records:
+    every view of surface ``surface_index``."""
+    from uniada_sim.attacks.uniada_world import WorldFrames
+
+    bg, speeds, occ, weights, frame, hinv, mask = [], [], [], [], [], [], []
+    for n, r in enumerate(records):
+        v = r["view"]
+        bg.append(v["background"])
+        occ.append(v["occluded"])
+        speeds.append(r["speed"])
+        weights.append(r["weight"])
+        for k, h, m in zip(v["surface"], v["homography"], v["mask"]):
+            if k == surface_index and m.any():
+                frame.append(n)
+                hinv.append(np.linalg.inv(h))
+                mask.append(m)
+    h, w = bg[0].shape[:2] if bg else (0, 0)
+    # a frame is drawn for a batch in proportion to its weight times the square root of the surface's
+    # pixels in it: a surface 40 m ahead covers a few pixels and moves no output, the near frames decide
+    px = np.bincount(np.asarray(frame, np.int64), weights=[float(m.sum()) for m in mask], minlength=len(bg))
+    weights = np.asarray(weights, np.float64) * np.sqrt(px / max(px.mean(), 1.0))
+    return WorldFrames(np.asarray(bg, np.uint8).reshape(-1, h, w, 3), np.asarray(speeds, np.float32),
+                       np.asarray(occ, bool).reshape(-1, h, w), np.asarray(frame, np.int64),
+                       np.asarray(hinv, np.float64).reshape(-1, 3, 3), np.asarray(mask, bool).reshape(-1, h, w),
+                       tuple(texture_shape), intrinsics, weights)
+
+
+def texture_key(victim, scenario: str, surface: dict, params: dict) -> str:
+    from uniada_sim.sim.config import load_scenario
+
+    return json.dumps([victim.fingerprint, scenario, load_scenario(scenario).values, surface, params],
+                      sort_keys=True, default=str)
+
+
+def texture_path(victim, surface: dict, key: str) -> Path:
+    digest = hashlib.sha256(key.encode()).hexdigest()[:10]
+    return GENERATED_TEXTURES / f"{victim.name}-uniada-world-{surface['kind']}-{digest}.npz"
+
+
+def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = None, seed: int = 0,
+                   log=print) -> Path:
+    """The optimised texture of ``surface`` for ``victim`` on ``scenario``: reused when a file with the same
+    key exists, else generated now by the rounds above."""
+    from uniada_sim.attacks.uniada_world import UniAdaWorld
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.surfaces import area_m2, intrinsics, texture_shape
+    from uniada_sim.storage.texture import load_texture, save_texture
+
+    params = dict(params or {})
+    rounds_cfg = {k: params.pop(k, v) for k, v in ROUND_DEFAULTS.items()}
+    settings = {**UniAdaWorld.hyperparameters(), **params, **rounds_cfg}
+    key = texture_key(victim, scenario, surface, settings)
+    path = texture_path(victim, surface, key)
+    if path.is_file() and load_texture(path).metadata.get("key") == key:
+        return path
+    env = CameraDrivingEnv(scenario)
+    specs = env.scenario.surfaces + [surface]
+    k_surf = len(specs) - 1
+    cam = env.dashcam.camera if env.dashcam is not None else None
+    K = intrinsics(cam) if cam is not None else None
+    max_steps = steps_past(surface, env.policy_frequency, env.max_steps)
+    attack = UniAdaWorld(victim.model, seed=seed, **params)
+    shape = texture_shape(surface)
+    texture = None
+    records: list[dict] = []
+    log_rounds, seeds_used, traces = [], [], {}
+    t_all = time.perf_counter()
+    log(f"generating {path}: uniada-world on a {surface['kind']} of {area_m2(surface):g} m² "
+        f"({shape[0]}x{shape[1]} texels), {rounds_cfg['rounds'] + 1} rounds of {rounds_cfg['round_episodes']} episodes")
+    for k in range(rounds_cfg["rounds"] + 1):
+        seeds = world_round_seeds(k, rounds_cfg["round_episodes"])
+        t0 = time.perf_counter()
+        env.set_surfaces(specs, [None] * k_surf + [texture])
+        new, rows = drive_past(env, victim, seeds, max_steps, rounds_cfg["fail_weight"])
+        drive_s = time.perf_counter() - t0
+        records += new
+        seeds_used += seeds
+        data = world_frames(records, shape, K, k_surf)
+        if not len(data.frame):
+            from uniada_sim.attacks.base import AttackError
+
+            raise AttackError(f"--surface {surface}: the victim never saw the surface in {len(seeds)} generation "
+                              "episodes (placed too far ahead, or off the road the car drives)")
+        attack.epochs = attack.epochs if k == 0 else rounds_cfg["round_epochs"]
+        attack.seed = seed + k
+        res = attack.generate_world(data, texture)
+        texture = res.tau
+        fails = sum(r["failure"] for r in rows)
+        traces.update({f"round{k}_{name}": v for name, v in res.traces.items() if name in ("loss", "clip_me")})
+        log_rounds.append({"round": k, "seeds": seeds, "failures": fails, "episodes": rows,
+                           "frames_aggregated": len(data), "views": int(len(data.frame)),
+                           "drive_s": round(drive_s, 1), "optimise_s": round(res.wall_time_s, 1),
+                           "view_me": {o: round(res.stats[f"me_{o}"], 4) for o in attack.objectives}})
+        log(f"  round {k}: under the {'grey' if k == 0 else 'previous'} texture {fails}/{len(seeds)} generation "
+            f"episodes failed; {len(data)} frames with the surface in view; ME on them "
+            + ", ".join(f"{o} {res.stats[f'me_{o}']:+.3f}" for o in attack.objectives)
+            + f"; drive {drive_s:.0f} s, optimise {res.wall_time_s:.0f} s")
+    env.close()
+    save_texture(path, texture, {
+        "method": "uniada-world", "surface": surface, "agent": victim.name, "agent_weights_sha256": victim.fingerprint,
+        "scenario": scenario, "generation_seeds": seeds_used, "hyperparameters": settings, "key": key,
+        "rounds": log_rounds, "wall_time_s": round(time.perf_counter() - t_all, 1), "area_m2": area_m2(surface),
+        "directions": attack.directions, "frame_shape": list(env.frame_shape)}, traces)
+    log(f"  wrote {path} ({time.perf_counter() - t_all:.0f} s in all)")
+    return path

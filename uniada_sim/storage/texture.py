@@ -1,0 +1,89 @@
+"""World-texture artifacts: one surface's texture plus the surface it was made for.
+
+One ``.npz`` file, written atomically and read with ``allow_pickle=False``:
+
+* ``texture`` — float32 (rows, cols, 3) in [0, 255] pixel levels (rows and columns as
+  :func:`uniada_sim.sim.surfaces.texture_shape` gives them for the surface);
+* ``metadata`` — a JSON string: format, version, method, the validated ``surface`` table, the victim's
+  name and weights SHA-256, the scenario, the generation seeds, hyperparameters, rounds and their
+  times, offline ME over the generation views;
+* ``trace_<name>`` — float arrays of the search's traces.
+"""
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uniada_sim.errors import UserError
+from uniada_sim.sim.config import ScenarioError, parse_surface
+from uniada_sim.sim.surfaces import texture_shape
+
+TEXTURE_FORMAT = "uniada-sim-world-texture"
+TEXTURE_VERSION = 1
+
+
+class TextureError(ValueError, UserError):
+    """A world-texture file is missing, malformed or does not fit its use."""
+
+
+@dataclass
+class WorldTexture:
+    texture: np.ndarray
+    metadata: dict[str, Any]
+    traces: dict[str, np.ndarray]
+
+    @property
+    def surface(self) -> dict[str, Any]:
+        return self.metadata["surface"]
+
+
+def save_texture(path: str | Path, texture: np.ndarray, metadata: dict[str, Any],
+                 traces: dict[str, np.ndarray] | None = None) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": TEXTURE_FORMAT, "format_version": TEXTURE_VERSION, **metadata}
+    arrays = {"texture": np.asarray(texture, np.float32), "metadata": np.array(json.dumps(meta, sort_keys=True))}
+    for k, v in (traces or {}).items():
+        arrays[f"trace_{k}"] = np.asarray(v, dtype=np.float64)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+def load_texture(path: str | Path) -> WorldTexture:
+    path = Path(path)
+    if not path.is_file():
+        raise TextureError(f"{path}: no such world-texture file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "texture" not in z.files or "metadata" not in z.files:
+                raise TextureError(f"{path}: not a world-texture artifact (needs arrays 'texture' and 'metadata', "
+                                   f"has {sorted(z.files)})")
+            meta = json.loads(str(z["metadata"]))
+            tex = z["texture"]
+            traces = {k[len("trace_"):]: z[k] for k in z.files if k.startswith("trace_")}
+    except TextureError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
+        raise TextureError(f"{path}: unreadable world-texture file: {err}") from None
+    if not isinstance(meta, dict) or meta.get("format") != TEXTURE_FORMAT or meta.get("format_version") != TEXTURE_VERSION:
+        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise TextureError(f"{path}: metadata format {got!r}: expected {TEXTURE_FORMAT!r} v{TEXTURE_VERSION}")
+    try:
+        surface = parse_surface(f"{path}: metadata 'surface'", meta.get("surface"))
+    except ScenarioError as err:
+        raise TextureError(str(err)) from None
+    want = texture_shape(surface) + (3,)
+    if tex.dtype != np.float32 or tuple(tex.shape) != want:
+        raise TextureError(f"{path}: texture is {tex.dtype} {tex.shape}: expected float32 {want} for its surface")
+    if not np.isfinite(tex).all() or tex.min() < 0 or tex.max() > 255:
+        raise TextureError(f"{path}: texture holds values outside [0, 255] levels or non-finite ones")
+    meta["surface"] = surface
+    return WorldTexture(tex, meta, traces)
