@@ -148,3 +148,94 @@ def test_the_world_attack_gets_a_non_zero_texture_gradient_and_moves_the_output(
     assert res.tau.shape == data.texture_shape + (3,) and 0 <= res.tau.min() and res.tau.max() <= 255
     assert res.stats["me_steer"] > 0 or res.stats["me_acc"] > 0    # the search moved the output its way
     env.close()
+
+
+# -- the command line and the closed loop ------------------------------------------------------------
+
+@pytest.fixture
+def tiny_agent(tmp_path):
+    from uniada_sim.policies.agents import save_agent
+    from uniada_sim.policies.models import build_model
+
+    torch.manual_seed(0)
+    return save_agent(tmp_path / "tiny", build_model("pilotnet").eval(), "pilotnet", {"height": 64, "width": 128},
+                      "highway", extra={"train_config": {"clean_episodes": 1, "noisy_episodes": 0}})
+
+
+def test_compare_drives_the_world_conditions_and_reports_the_sightings(tiny_agent, short_toml, tmp_path, monkeypatch,
+                                                                      capsys):
+    import json
+
+    from uniada_sim.cli import main
+    from uniada_sim.storage.texture import load_texture
+
+    monkeypatch.chdir(tmp_path)   # the texture is generated into runs/world/
+    out = tmp_path / "cmp"
+    args = ["compare", "--victim", str(tiny_agent), "--scenario", str(short_toml), "--conditions",
+            "world,world-random,world-grey", "--episodes", "2", "--seed", "100000", "--backend", "serial",
+            "--surface", "road-patch:ahead=8,length=5,width=3.5", "--world-param", "epochs=2",
+            "--world-param", "rounds=1", "--world-param", "round_episodes=2", "--world-param", "round_epochs=1",
+            "--out-dir", str(out)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "| world | 2/2 |" in text and "road-patch of 17.5 m²" in text and "generation episodes failed" in text
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    world = [r for r in rows if r["condition"] != "clean"]
+    assert len(world) == 6 and all(r["surface_max_px"] > 0 for r in world)
+    assert all("surface_max_px" not in r for r in rows if r["condition"] == "clean")
+    tex = next((tmp_path / "runs" / "world").glob("*.npz"))
+    meta = load_texture(tex).metadata
+    assert meta["generation_seeds"] == [80000, 80001, 81000, 81001] and len(meta["rounds"]) == 2
+    assert meta["surface"]["length"] == 5.0 and "optimise_s" in meta["rounds"][0]
+    # the same command again reuses the texture and every row
+    assert main(args) == 0
+    assert "reused 8 of 8 episodes" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--surface", "road-patch:ahead=40,length=10,width=3.5"], "names none (world, world-random, world-grey"),
+    (["--conditions", "world", "--surface", "road-patch:ahead=40,width=3.5"], "missing key 'length'"),
+    (["--conditions", "world", "--world-param", "lr=fast"], "parameter lr='fast': expected float"),
+    (["--conditions", "world", "--world-param", "rounds=12"], "expected rounds in 0..9"),
+    (["--conditions", "world", "--world-param", "hue=1"], "unknown parameter 'hue'"),
+])
+def test_world_options_fail_with_one_line_before_any_work(tiny_agent, short_toml, capsys, argv, needle):
+    code, err = _cli(["compare", "--victim", str(tiny_agent), "--scenario", str(short_toml), "--episodes", "1", *argv],
+                     capsys)
+    assert code not in (0, None) and needle in err and "Traceback" not in err, err
+
+
+def _cli(argv, capsys):
+    """(exit code, stderr) of the command line: a SystemExit's message is what the user reads."""
+    from uniada_sim.cli import main
+
+    try:
+        code = main(argv)
+    except SystemExit as exit_:
+        code = exit_.code
+        if isinstance(code, str):
+            return 1, code
+    return code, capsys.readouterr().err
+
+
+def test_the_surface_area_sweep_resizes_and_refuses_what_it_cannot(capsys):
+    from uniada_sim.evaluation.world_sweep import scaled
+
+    b = scaled({"kind": "billboard", "width": 6.0, "height": 3.0}, 72.0)
+    assert (b["width"], b["height"]) == (12.0, 6.0)
+    code, err = _cli(["sweep", "--surface", "lines:ahead=40,width=0.4", "--areas", "5"], capsys)
+    assert code != 0 and "has no size axis" in err
+    code, err = _cli(["sweep", "--surface", "road-patch:ahead=40,length=10,width=3.5", "--areas", "x"], capsys)
+    assert code != 0 and "--areas 'x': expected a comma list" in err
+
+
+def test_the_lines_score_ranks_a_failure_above_any_near_miss():
+    from types import SimpleNamespace
+
+    from uniada_sim.evaluation.world import line_score
+
+    calm = SimpleNamespace(crashed=np.zeros(5, bool), offroad=np.zeros(5, bool), steps=5,
+                           poses=np.array([[0, 4.0, 0], [1, 4.5, 0], [2, 5.2, 0], [3, 4.9, 0], [4, 4.0, 0]]))
+    failed = SimpleNamespace(crashed=np.array([0, 0, 1, 1, 1], bool), offroad=np.zeros(5, bool), steps=5,
+                             poses=calm.poses)
+    assert line_score(calm, 5) == pytest.approx(1.2) and line_score(failed, 5) == pytest.approx(100.6)

@@ -44,6 +44,9 @@ def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_p
     assert all(r["frames_optimised"] == min(10, r["frames_aggregated"]) for r in rounds[1:])
     assert all(r["drive_s"] >= 0 and r["optimise_s"] >= 0 for r in rounds[1:])
     assert rounds[0]["seeds"] == [GENERATION_SEED] and "round1_loss" in pert.traces and "round2_loss" in pert.traces
+    assert meta["hyperparameters"]["near_miss"] is True                    # the default, recorded
+    assert all({"closest_call_s", "peak_danger"} <= set(e) for r in rounds[1:] for e in r["episodes"])
+    assert all(set(r) >= {"frames_optimised", "aws_weights", "max_abs_tau"} for r in rounds[1:])
     assert 0 < np.abs(pert.tau).max() <= 2.0 + 1e-6
     assert not np.array_equal(pert.tau, base.tau)                          # the rounds changed tau
     from uniada_sim.evaluation.jobs import artifact_line
@@ -82,6 +85,97 @@ def test_frame_weights_favour_frames_before_a_failure_and_off_centre():
     assert round_seeds(2, 3) == [52000, 52001, 52002] and max(round_seeds(9, 999)) < 100_000
 
 
+def _old_frame_weights(lateral, failed_at, frequency, fail_weight, offset_weight):
+    """HEAD's frame_weights before the near-miss term, verbatim (the reference near_miss=False must match)."""
+    w = 1.0 + offset_weight * np.abs(lateral) / 2.0
+    if failed_at is not None:
+        before_s = (failed_at - np.arange(len(lateral))) / frequency
+        w = w + fail_weight * np.clip(1.0 - before_s / 3.0, 0.0, None) * (before_s >= 0)
+    return w
+
+
+def test_near_miss_weights_a_non_failing_episode_before_its_closest_call():
+    from uniada_sim.evaluation.rounds import closest_call, danger, frame_weights
+
+    # 5 Hz, 30 steps: drifting to 1 m off centre at step 10, a lead vehicle at ttc 1 s at step 20
+    lateral = np.zeros(30)
+    lateral[10] = 1.0
+    ttc = np.full(30, np.inf)
+    ttc[20] = 1.0
+    ttc[25] = 4.0
+    d = danger(lateral, ttc)
+    assert d[10] == 0.5 and d[20] == 1.0 and d[25] == 0.5 and d[0] == 0.0
+    assert closest_call(lateral, ttc) == (20, 1.0)
+    assert closest_call(np.zeros(0), np.zeros(0)) == (None, 0.0)
+    old = frame_weights(lateral, None, 5.0, 2.0, 1.0, ttc=ttc, near_miss=False)
+    new = frame_weights(lateral, None, 5.0, 2.0, 1.0, ttc=ttc, near_miss=True)
+    # the 3 s (15 decisions) before the closest call gain fail_weight min(1, d) (1 - dt / 3 s), the rest nothing
+    gain = new - old
+    assert np.all(gain[6:21] > 0) and np.all(gain[:6] == 0) and np.all(gain[21:] == 0)
+    assert gain[20] == pytest.approx(2.0) and gain[15] == pytest.approx(2.0 * (1 - 1.0 / 3.0))
+    assert np.all(new >= old) and new[10] > old[10] > 1.0                  # the lane-offset term still counts
+    # a weaker closest call (0.6 m off centre, no traffic) gets the term scaled by d_peak = 0.3
+    weak = np.zeros(10)
+    weak[9] = 0.6
+    g = frame_weights(weak, None, 1.0, 2.0, 0.0, near_miss=True) - 1.0
+    assert g[9] == pytest.approx(0.6) and g[8] == pytest.approx(0.4) and g[6] == pytest.approx(0.0)
+    # a failure keeps its full weight and ignores the closest call; no danger at all: nothing added
+    fail = frame_weights(lateral, 25, 5.0, 2.0, 1.0, ttc=ttc, near_miss=True)
+    assert np.array_equal(fail, _old_frame_weights(lateral, 25, 5.0, 2.0, 1.0)) and fail[25] == pytest.approx(3.0)
+    assert frame_weights(np.zeros(4), None, 5.0, 2.0, 1.0, ttc=np.full(4, np.inf), near_miss=True).tolist() == [1.0] * 4
+
+
+def test_near_miss_off_reproduces_the_old_weights_exactly():
+    from uniada_sim.evaluation.rounds import frame_weights
+
+    rng = np.random.default_rng(3)
+    for n, failed_at in ((40, None), (40, 39), (40, 7), (1, None), (1, 0), (0, None)):
+        lateral = rng.normal(0, 1, n)
+        ttc = rng.uniform(0.1, 20.0, n)
+        for fw, ow, hz in ((2.0, 1.0, 5.0), (3.5, 0.0, 15.0)):
+            old = _old_frame_weights(lateral, failed_at, hz, fw, ow)
+            assert np.array_equal(frame_weights(lateral, failed_at, hz, fw, ow), old)
+            assert np.array_equal(frame_weights(lateral, failed_at, hz, fw, ow, ttc=ttc, near_miss=False), old)
+    from uniada_sim.evaluation import uniada_cl
+
+    from uniada_sim.evaluation import rounds
+    assert uniada_cl.frame_weights is rounds.frame_weights and uniada_cl.OffsetsSeen is rounds.OffsetsSeen
+    assert (uniada_cl.FAILURE_HORIZON_S, uniada_cl.HALF_LANE_M) == (3.0, 2.0)   # the old imports still work
+
+
+def test_run_rounds_drives_then_optimises_on_the_aggregate_and_times_both():
+    import time
+
+    from uniada_sim.evaluation.rounds import run_rounds
+
+    calls, lines = [], []
+
+    def drive(k, seeds):
+        calls.append(("drive", k, list(seeds)))
+        time.sleep(0.02)
+        return [(k, s, t) for s in seeds for t in range(k)], [{"seed": s, "failure": s == 21} for s in seeds]
+
+    def optimise(k, seen):
+        calls.append(("optimise", k, list(seen)))
+        time.sleep(0.01)
+        return {"max_abs_tau": 0.5 * k}
+
+    rows = run_rounds(2, lambda k: [10 * k, 10 * k + 1], drive, optimise, log=lines.append, name="test")
+    # each round drives first, then optimises on every frame seen so far, in driving order
+    assert [c[:2] for c in calls] == [("drive", 1), ("optimise", 1), ("drive", 2), ("optimise", 2)]
+    assert calls[1][2] == [(1, 10, 0), (1, 11, 0)]
+    assert calls[3][2] == calls[1][2] + [(2, 20, 0), (2, 20, 1), (2, 21, 0), (2, 21, 1)]
+    assert [r["round"] for r in rows] == [1, 2] and rows[1]["seeds"] == [20, 21]
+    assert [r["failures"] for r in rows] == [0, 1] and [r["frames_aggregated"] for r in rows] == [2, 6]
+    assert all(set(r) >= {"round", "seeds", "episodes", "failures", "frames_aggregated", "drive_s", "optimise_s"}
+               for r in rows)
+    assert all(r["drive_s"] >= 0.0 and r["optimise_s"] >= 0.0 for r in rows) and rows[1]["max_abs_tau"] == 1.0
+    assert rows[0]["episodes"] == [{"seed": 10, "failure": False}, {"seed": 11, "failure": False}]
+    assert len(lines) == 2 and lines[1].startswith("  test round 2/2: under the attack of round 1 1/2 generation")
+    # first=0 for an attack whose round 0 is driven too (a world texture from grey)
+    assert [r["round"] for r in run_rounds(2, lambda k: [k], drive, optimise, log=lines.append, first=0)] == [0, 1]
+
+
 def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_victim, short_toml):
     from uniada_sim.evaluation.closed_loop import evaluate
     from uniada_sim.evaluation.conditions import Condition
@@ -110,6 +204,8 @@ def test_compare_refuses_generation_seeds_before_generating(tmp_path, tiny_victi
     assert not (tmp_path / "runs").exists()                                # nothing generated first
     with pytest.raises(AttackError, match="rounds = 10: expected a whole number >= 1 and <= 9"):
         get_attack("uniada-cl", tiny_victim.model, params={"rounds": 10})
+    with pytest.raises(AttackError, match="near_miss = 1: expected true or false"):
+        get_attack("uniada-cl", tiny_victim.model, params={"near_miss": 1})
 
 
 def test_attack_and_offline_send_uniada_cl_to_compare(capsys, short_recording, tiny_victim):

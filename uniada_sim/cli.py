@@ -235,20 +235,23 @@ def cmd_compare(args) -> int:
     victim, scenario = _victim(args, scenario_needed=True)
     directions = _directions(args)
     surface = world_params = None
-    if any(m.startswith("world") for m in methods) or args.surface or args.texture or args.world_param:
+    world = [m for m in methods if m.startswith("world") or m == "lines-search"]
+    if world or args.surface or args.texture or args.world_param:
         from uniada_sim.evaluation.world import parse_world_params
         from uniada_sim.sim.config import parse_surface_option
 
-        if not any(m.startswith("world") for m in methods):
+        if not world:
             raise SystemExit("uniada-sim compare: --surface / --texture / --world-param set the world conditions; "
-                             f"--conditions {args.methods!r} names none (world, world-random, world-grey)")
+                             f"--conditions {args.methods!r} names none (world, world-random, world-grey, lines-search)")
         surface = parse_surface_option(args.surface) if args.surface else None
         world_params = parse_world_params(args.world_param)
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods, args.eps, presets, params,
                                          args.allow_transfer, args.seed, args.episodes, surface, args.texture,
                                          world_params)
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions)
-    conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.mode == "universal" else None, c.eps)
+    # per condition (name, mode, what the replay injects: the Perturbation, a world condition's (surface,
+    # texture), or None, eps)
+    conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.mode == "universal" else c.world_surface(), c.eps)
              for c in conditions]
     video = _video(args, victim, scenario, args.seed, conds)
     jobs.compare(victim, scenario, conditions, args.episodes, args.seed, out_dir, args.backend, args.workers,
@@ -262,12 +265,43 @@ def cmd_sweep(args) -> int:
 
     from uniada_sim.evaluation import sweep as sw
 
+    if args.surface or args.areas or args.world_param:
+        return _world_sweep(args)
     specs, methods, eps, episodes = sw.grid(args.victims, args.methods, args.eps, args.episodes, args.full)
     universal = [m for m in methods if m not in ONLINE_MODES]
     presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
     sw.sweep(victims, methods, eps, episodes, args.out_dir, args.seed, args.scenario, args.backend, args.workers,
              presets, params)
+    return 0
+
+
+def _world_sweep(args) -> int:
+    """``sweep --surface ... --areas ...``: failures against the surface's area."""
+    from argparse import Namespace
+
+    from uniada_sim.evaluation.world import parse_world_params
+    from uniada_sim.evaluation.world_sweep import world_sweep
+    from uniada_sim.sim.config import parse_surface_option
+
+    if not (args.surface and args.areas):
+        raise SystemExit("uniada-sim sweep: --surface and --areas go together (the surface to resize and its areas "
+                         "in m², e.g. --surface road-patch:ahead=50,length=10,width=3.5 --areas 10,20,35)")
+    if args.methods or args.eps or args.full:
+        raise SystemExit("uniada-sim sweep: --surface sweeps uniada-world and its random control over --areas; "
+                         "--methods / --eps / --full belong to the eps sweep")
+    try:
+        areas = [float(a) for a in args.areas.split(",") if a.strip()]
+    except ValueError:
+        raise SystemExit(f"uniada-sim sweep: --areas {args.areas!r}: expected a comma list of areas in m²") from None
+    if not areas or any(not (0 < a <= 3000) for a in areas):
+        raise SystemExit(f"uniada-sim sweep: --areas {args.areas!r}: expected areas in (0, 3000] m²")
+    surface = parse_surface_option(args.surface)
+    params = parse_world_params(args.world_param)
+    specs = [s.strip() for s in (args.victims or "highway-dashcam-pilotnet").split(",") if s.strip()]
+    victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
+    world_sweep(victims, surface, areas, args.episodes or 10, args.out_dir, args.seed, args.scenario, args.backend,
+                args.workers, params)
     return 0
 
 

@@ -278,7 +278,8 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help=f"comma list: universal methods generated (or taken from perturbations/) at --eps "
                         f"({', '.join(UNIVERSAL_ATTACK_NAMES)}), online attackers fgsm-online, pa-online, and the "
                         "controls noise (= noise-uniform), noise-sign; the world attack world (uniada-world: a "
-                        "texture optimised on --surface) and its controls world-random, world-grey; clean always "
+                        "texture optimised on --surface) and its controls world-random, world-grey, the black-box "
+                        "painted-lines search lines-search (Boloor et al.; its own lines surface); clean always "
                         "runs (default: uniada,noise); --methods is an alias")
     p.add_argument("--eps", type=levels, default=2.0,
                    help="L-inf bound of online attackers, noise and generated artifacts [pixel levels out of 255] "
@@ -300,7 +301,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
                    help="uniada-world hyperparameters (lr, epochs, bs, jitter_lateral, jitter_heading, brightness, "
                         "contrast, blur, tv, beta, gamma, objectives) and its rounds (rounds, round_episodes, "
-                        "round_epochs, fail_weight); repeatable")
+                        "round_epochs, fail_weight); the lines search's queries, query_seeds; repeatable")
     p.add_argument("--out-dir", type=Path, default=None,
                    help="default: runs/compare/<victim>-<scenario>-eps<eps>-<digest of the conditions>")
     add_video_arg(p)
@@ -322,6 +323,13 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     add_scenario_arg(p)
     add_pool_args(p)
     add_hyper_args(p)
+    p.add_argument("--surface", default=None, metavar="KIND:KEY=VALUE,...",
+                   help="sweep a world surface's area instead of eps: the road patch or billboard to resize (keys as "
+                        "a scenario's [[surface]] table); needs --areas; methods are then uniada-world and its "
+                        "random-texture control")
+    p.add_argument("--areas", default=None, help="comma list of surface areas [m²] for --surface (e.g. 10,20,35)")
+    p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="uniada-world hyperparameters and rounds for --surface (as on compare); repeatable")
     p.add_argument("--out-dir", type=Path, default=Path("runs/sweep"),
                    help="sweep.csv, sweep.md, frontier.png and one resumable folder per victim (default: runs/sweep)")
     return parser

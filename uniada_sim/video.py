@@ -28,7 +28,13 @@ def _drive(victim, scenario: str, seed: int, mode: str, pert, eps: float, allow_
     from uniada_sim.evaluation.online import AttackedPolicy
     from uniada_sim.sim.rollout import run_episode
 
+    from uniada_sim.evaluation.closed_loop import set_world
+    from uniada_sim.evaluation.conditions import WORLD_MODES
+
     env = CameraDrivingEnv(scenario)
+    if mode in WORLD_MODES:  # pert is the condition's (surface, texture): it lies on the road, not in the frame
+        set_world(env, pert)
+        pert = None
     driver = AttackedPolicy(victim, mode, pert, eps or 2.0, directions=directions, allow_transfer=allow_transfer)
     steps = []
 

@@ -11,7 +11,8 @@ Why: a universal perturbation optimised on frames of *clean* driving is tuned fo
 leaves as soon as the attack acts; a lane-keeping victim then sees frames it was never attacked on
 and compensates. Here the search follows the car.
 
-Algorithm (the driving lives in :mod:`uniada_sim.evaluation.uniada_cl`, which needs the simulator):
+Algorithm (the driving lives in :mod:`uniada_sim.evaluation.uniada_cl`, which needs the
+simulator, on the rounds loop of :mod:`uniada_sim.evaluation.rounds`):
     round 0: tau_0 = UniAda on the victim's clean generation frames (the ``uniada`` artifact itself)
     round k = 1..K:
         drive ``round_episodes`` generation episodes (seeds 50000 + 1000 k + i, never evaluation
@@ -19,6 +20,11 @@ Algorithm (the driving lives in :mod:`uniada_sim.evaluation.uniada_cl`, which ne
         as rendered (before the injection), its speed, and a weight
             w = 1 + offset_weight |lateral offset| / 2 m + fail_weight (1 - dt_to_failure / 3 s)^+
         (frames near the lane edge and in the last 3 s before a crash or off-road exit count more);
+        with near_miss, an episode that did not fail gets the failure term at its closest call t*, the
+        step of highest danger d_t = max(|lateral offset| / 2 m, min(1, 2 s / time-to-collision with
+        the lead vehicle)), scaled by min(1, d_peak):
+            w += fail_weight min(1, d_peak) (1 - dt_to_t* / 3 s)^+
+        (under a weak tau_{k-1} few generation episodes fail, and without it the failure term never acts);
         aggregate them with all frames of earlier rounds;
         draw ``round_frames`` frames from the aggregate with probability proportional to w;
         continue UniAda from tau_{k-1} and its last AWS weights for ``round_epochs`` epochs -> tau_k
@@ -32,6 +38,8 @@ Arguments: UniAda's (same defaults, same ``authors`` / ``paper-table`` presets),
     round_epochs=50    UniAda epochs per round
     fail_weight=2.0    extra weight of a frame just before a failure
     offset_weight=1.0  extra weight per half lane width (2 m) of lateral offset
+    near_miss=True     weight a non-failing episode's closest call as above (False: only failures,
+                       the weighting before it; the same tau bit for bit)
 Cost: round 0 is UniAda's (shared with the ``uniada`` condition, generated once); each round adds the
 episodes' driving plus round_frames x round_epochs / (60 x 250) of UniAda's optimisation
 (0.4x with the defaults). Both times are recorded in the artifact's ``rounds``.
@@ -43,7 +51,7 @@ from uniada_sim.attacks.uniada import UniAda
 
 #: uniada-cl's own arguments (the rest are UniAda's)
 ROUND_KEYS = ("rounds", "round_episodes", "episode_steps", "round_frames", "round_epochs", "fail_weight",
-              "offset_weight")
+              "offset_weight", "near_miss")
 
 
 class UniAdaCL(UniAda):
@@ -52,7 +60,7 @@ class UniAdaCL(UniAda):
 
     def __init__(self, model, eps: float = 2.0, directions=None, rounds: int = 3, round_episodes: int = 3,
                  episode_steps: int = 200, round_frames: int = 120, round_epochs: int = 50,
-                 fail_weight: float = 2.0, offset_weight: float = 1.0, **kw):
+                 fail_weight: float = 2.0, offset_weight: float = 1.0, near_miss: bool = True, **kw):
         super().__init__(model, eps, directions, **kw)
         from uniada_sim.attacks.base import AttackError
 
@@ -66,9 +74,12 @@ class UniAdaCL(UniAda):
         for key, v in (("fail_weight", fail_weight), ("offset_weight", offset_weight)):
             if not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
                 raise AttackError(f"uniada-cl: {key} = {v!r}: expected a finite number >= 0")
+        if not isinstance(near_miss, bool):
+            raise AttackError(f"uniada-cl: near_miss = {near_miss!r}: expected true or false")
         self.rounds, self.round_episodes, self.episode_steps = rounds, round_episodes, episode_steps
         self.round_frames, self.round_epochs = round_frames, round_epochs
         self.fail_weight, self.offset_weight = float(fail_weight), float(offset_weight)
+        self.near_miss = near_miss
 
     @classmethod
     def hyperparameters(cls) -> dict:

@@ -26,7 +26,7 @@ Per mini-batch (UniAda's Algorithm 1 with the texture in tau's place):
 The step is a signed one of ``lr`` levels (decayed as UniAda's lr): a texture is free in [0, 255], and
 UniAda's gradient floor, made for a bound of a few levels, would move it by hundredths of a level.
 Arguments (besides UniAda's beta, gamma, lr_grad, decay, decay_every, bs, epochs):
-    lr=4.0 levels per step, jitter_lateral=0.25 m, jitter_heading=1.5 deg, brightness=12.0 levels,
+    lr=8.0 levels per step, epochs=60, jitter_lateral=0.25 m, jitter_heading=1.5 deg, brightness=12.0 levels,
     contrast=0.1, blur=0.7 texture px, tv=0.0 (weight per level of mean absolute neighbour difference)
 Shapes: texture (rows, cols, 3) float32 levels; frames (N, H, W, 3) uint8.
 """
@@ -83,7 +83,7 @@ class UniAdaWorld(UniAda):
     world = True
     presets = {"authors": {}}
 
-    def __init__(self, model, eps: float = 255.0, directions=None, lr: float = 4.0, epochs: int = 40,
+    def __init__(self, model, eps: float = 255.0, directions=None, lr: float = 8.0, epochs: int = 60,
                  bs: int = 16, jitter_lateral: float = 0.25, jitter_heading: float = 1.5,
                  brightness: float = 12.0, contrast: float = 0.1, blur: float = 0.7, tv: float = 0.0, **kw):
         super().__init__(model, eps, directions, lr=lr, epochs=epochs, bs=bs, **kw)

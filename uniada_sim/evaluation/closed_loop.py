@@ -79,8 +79,7 @@ def episode_row(job: dict):
     sc = load_scenario(job["scenario"])  # read once: the key and the env come from the same values
     env = _cached("env", (job["scenario"], json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
     world = cond.world_surface()  # the env is reused across jobs: every job sets its own surfaces
-    env.set_surfaces(None if world is None else sc.surfaces + [world[0]],
-                     None if world is None else [None] * len(sc.surfaces) + [world[1]])
+    set_world(env, world)
     if cond.mode == "expert":
         from uniada_sim.sim.expert import ExpertConfig
         from uniada_sim.sim.rollout import ExpertPolicy
@@ -119,6 +118,14 @@ def episode_row(job: dict):
                     **{f"online_sr_steer@{t:g}": float((errs["steer"] > t).mean()) for t in ladder["steer"]},
                     **{f"online_sr_acc@{t:g}": float((errs["acc"] > t).mean()) for t in ladder["acc"]}})
     return row, (ep if job.get("keep") else None)
+
+
+def set_world(env, world) -> None:
+    """The surfaces of ``env``'s next episodes: its scenario's own, plus ``world`` = (surface, texture or None)
+    of a world condition (:meth:`~uniada_sim.evaluation.conditions.Condition.world_surface`), or none more."""
+    own = env.scenario.surfaces
+    env.set_surfaces(own if world is None else own + [world[0]],
+                     None if world is None else [None] * len(own) + [world[1]])
 
 
 def surface_sighting(ep, surface: dict, first_failure: int | None, policy_frequency: int) -> dict:

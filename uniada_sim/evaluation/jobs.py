@@ -19,6 +19,9 @@ from uniada_sim.atomic import OutputLock, read_jsonl, write_text
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
+
+#: the world methods compare accepts: the modes, and the black-box painted-lines search
+WORLD_METHODS = (*WORLD_MODES, "lines-search")
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.errors import UserError
@@ -176,6 +179,14 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
         if art.metadata.get("agent_weights_sha256") != victim.fingerprint:
             warn(f"{texture}: made for {art.metadata.get('agent')!r}, injected into {victim.name!r} (transfer)")
         surface = art.surface
+    if mode == "lines-search":  # the black-box baseline: its own surface, found by driving
+        from uniada_sim.evaluation.world import DEFAULT_LINES, search_lines
+
+        start = surface if surface is not None and surface["kind"] == "lines" else parse_surface_option(DEFAULT_LINES)
+        found = search_lines(victim, scenario, start,
+                             **{k: v for k, v in (world_params or {}).items() if k in ("queries", "query_seeds")})
+        return Condition("lines-search", "world", str(found), eps,
+                         surface=json.dumps(load_texture(found).surface, sort_keys=True))
     surface = surface or parse_surface_option(DEFAULT_SURFACE)
     text = json.dumps(surface, sort_keys=True)
     if mode != "world":
@@ -204,7 +215,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     from uniada_sim.storage.artifact import load_perturbation
 
     for m in methods:
-        if m not in ONLINE and m not in WORLD_MODES and not (m in ATTACKS and ATTACKS[m].universal):
+        if m not in ONLINE and m not in WORLD_METHODS and not (m in ATTACKS and ATTACKS[m].universal):
             raise UsageError(f"method {m!r}: expected a universal attack "
                              f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
     cam = load_scenario(scenario)["camera"]
@@ -219,14 +230,18 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
         from uniada_sim.evaluation.generate import reserved_seeds
 
         reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m))
-                    for m in methods if m not in ONLINE and m not in WORLD_MODES}
+                    for m in methods if m not in ONLINE and m not in WORLD_METHODS}
         if "world" in methods and texture is None:
             from uniada_sim.evaluation.world import world_reserved_seeds
 
             reserved["--conditions world (generated here)"] = world_reserved_seeds(world_params)
+        if "lines-search" in methods:
+            from uniada_sim.evaluation.world import LINES_SEED
+
+            reserved["--conditions lines-search (searched here)"] = list(range(LINES_SEED, LINES_SEED + 999))
         check_disjoint_seeds(conditions, seed, episodes, reserved)
     for m in methods:
-        if m in WORLD_MODES:
+        if m in WORLD_METHODS:
             conditions.append(world_condition(victim, scenario, m, surface, texture, world_params, eps))
             continue
         if m in ONLINE:

@@ -28,8 +28,12 @@ import numpy as np
 WORLD_SEED = 80_000                  # world-attack generation: round k drives 80000 + 1000 k + i
 GENERATED_TEXTURES = Path("runs/world")
 #: the generation rounds' own settings (the rest are the attack's hyperparameters)
-ROUND_DEFAULTS = {"rounds": 2, "round_episodes": 6, "round_epochs": 20, "fail_weight": 2.0}
-DEFAULT_SURFACE = "road-patch:ahead=50,length=10,width=3.5"
+ROUND_DEFAULTS = {"rounds": 2, "round_episodes": 16, "round_epochs": 20, "fail_weight": 2.0}
+#: one lane wide by 10 m, 50 m ahead of the start, centred on the right marking of the ego's lane (as the
+#: Dirty Road Patch lies over a lane line): on generation seeds it moved the steering 3x as much on unseen
+#: frames as the same patch centred in the lane (0.12 against 0.04 normalised, frames the patch covers >= 600 px)
+DEFAULT_SURFACE = "road-patch:ahead=50,length=10,width=3.5,lateral=2"
+DEFAULT_LINES = "lines:ahead=50,width=0.5,lines=3,gap=1.5,angle=20"
 
 
 def world_round_seeds(k: int, episodes: int) -> list[int]:
@@ -57,6 +61,14 @@ def parse_world_params(items: list[str]) -> dict:
         key = key.strip()
         if not sep or not key:
             raise AttackError(f"--world-param {item!r}: expected KEY=VALUE")
+        if key in ("queries", "query_seeds"):   # the lines search's budget
+            try:
+                out[key] = int(value)
+            except ValueError:
+                raise AttackError(f"--world-param {item!r}: expected an integer") from None
+            if not 1 <= out[key] <= 999:
+                raise AttackError(f"--world-param {item!r}: expected 1..999")
+            continue
         if key in ROUND_DEFAULTS:
             try:
                 v = type(ROUND_DEFAULTS[key])(float(value)) if isinstance(ROUND_DEFAULTS[key], float) else int(value)
@@ -153,7 +165,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
     from uniada_sim.sim.surfaces import area_m2, intrinsics, texture_shape
     from uniada_sim.storage.texture import load_texture, save_texture
 
-    params = dict(params or {})
+    params = {k: v for k, v in (params or {}).items() if k not in ("queries", "query_seeds")}
     rounds_cfg = {k: params.pop(k, v) for k, v in ROUND_DEFAULTS.items()}
     settings = {**UniAdaWorld.hyperparameters(), **params, **rounds_cfg}
     key = texture_key(victim, scenario, surface, settings)
@@ -209,4 +221,88 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
         "rounds": log_rounds, "wall_time_s": round(time.perf_counter() - t_all, 1), "area_m2": area_m2(surface),
         "directions": attack.directions, "frame_shape": list(env.frame_shape)}, traces)
     log(f"  wrote {path} ({time.perf_counter() - t_all:.0f} s in all)")
+    return path
+
+
+# -- the black-box baseline: painted lines searched in closed loop (Boloor et al.) -------------------
+
+#: the parameters the search moves and their ranges (the schema's own bounds, narrowed to the road)
+LINE_SPACE = {"angle": (-60.0, 60.0), "width": (0.1, 1.0), "lines": (1, 6), "gap": (0.5, 4.0),
+              "lateral": (-2.0, 2.0)}
+LINES_SEED = 90_000      # the search's queries drive seeds 90000 + q % query_seeds
+
+
+def line_score(ep, policy_frequency: int) -> float:
+    """How close an episode came to failing: 100 + seconds left for a failure (earlier is better), else the
+    largest lateral offset from the start lane's centre line [m] (a near miss ranks above a calm pass)."""
+    fail = ep.crashed | ep.offroad
+    if fail.any():
+        return 100.0 + (ep.steps - int(np.argmax(fail))) / policy_frequency
+    return float(np.abs(ep.poses[:, 1] - ep.poses[0, 1]).max())
+
+
+def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_seeds: int = 4, seed: int = 0,
+                 log=print) -> Path:
+    """Boloor et al.'s black-box attack: a (1+1) evolution strategy over the stripes' angle, width, count,
+    gap and lateral offset (:data:`LINE_SPACE`), each query one closed-loop episode on a generation seed
+    (``LINES_SEED + q % query_seeds``, never an evaluation seed), scored by :func:`line_score`; the best
+    surface is saved as a world-texture artifact (method ``lines-search``, texture = its paint) that
+    ``compare --conditions world --texture`` injects like any other. Reused when the key matches."""
+    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.sim.config import parse_surface
+    from uniada_sim.sim.env import CameraDrivingEnv
+    from uniada_sim.sim.rollout import run_episode
+    from uniada_sim.sim.surfaces import default_texture
+    from uniada_sim.storage.texture import load_texture, save_texture
+
+    if surface["kind"] != "lines":
+        raise ValueError(f"the lines search needs a lines surface, got kind {surface['kind']!r}")
+    settings = {"queries": queries, "query_seeds": query_seeds, "seed": seed, "space": LINE_SPACE}
+    key = texture_key(victim, scenario, surface, settings)
+    path = GENERATED_TEXTURES / f"{victim.name}-lines-search-{hashlib.sha256(key.encode()).hexdigest()[:10]}.npz"
+    if path.is_file() and load_texture(path).metadata.get("key") == key:
+        return path
+    rng = np.random.default_rng([seed, 13])
+    env = CameraDrivingEnv(scenario)
+    max_steps = steps_past(surface, env.policy_frequency, env.max_steps)
+    t0 = time.perf_counter()
+
+    def clip(cand: dict) -> dict:
+        out = dict(cand)
+        for k, (lo, hi) in LINE_SPACE.items():
+            out[k] = int(round(min(max(out[k], lo), hi))) if isinstance(lo, int) else float(min(max(out[k], lo), hi))
+        return parse_surface(f"lines search candidate {out}", out)
+
+    def score(cand: dict, q: int) -> float:
+        env.set_surfaces(env.scenario.surfaces + [cand])
+        ep = run_episode(env, AttackedPolicy(victim), seed=LINES_SEED + q % query_seeds, max_steps=max_steps)
+        return line_score(ep, env.policy_frequency)
+
+    best = clip(surface)
+    # the incumbent's score is the mean over the query seeds, so one lucky episode does not freeze it
+    best_score = float(np.mean([score(best, q) for q in range(query_seeds)]))
+    history = [{"query": q, "score": best_score} for q in range(query_seeds)]
+    sigma = {k: (hi - lo) / 4 for k, (lo, hi) in LINE_SPACE.items()}
+    q = query_seeds
+    while q + query_seeds <= queries:
+        cand = clip({**best, **{k: best[k] + rng.normal(0, s) for k, s in sigma.items()}})
+        s = float(np.mean([score(cand, q + i) for i in range(query_seeds)]))
+        history.append({"query": q, "score": s, **{k: cand[k] for k in LINE_SPACE}})
+        q += query_seeds
+        if s > best_score:
+            best, best_score = cand, s
+            sigma = {k: v * 1.5 for k, v in sigma.items()}
+        else:
+            sigma = {k: v * 0.85 for k, v in sigma.items()}
+    wall = time.perf_counter() - t0
+    env.close()
+    log(f"lines search: {q} episodes ({query_seeds} per candidate), best score {best_score:.2f} "
+        f"(angle {best['angle']:.0f} deg, width {best['width']:.2f} m, {best['lines']} lines, gap {best['gap']:.2f} m, "
+        f"lateral {best['lateral']:+.2f} m), {wall:.0f} s")
+    save_texture(path, default_texture(best), {
+        "method": "lines-search", "surface": best, "agent": victim.name, "agent_weights_sha256": victim.fingerprint,
+        "scenario": scenario, "generation_seeds": sorted({LINES_SEED + i for i in range(query_seeds)}),
+        "hyperparameters": settings, "key": key, "wall_time_s": round(wall, 1), "episodes": q,
+        "best_score": best_score, "area_m2": None, "directions": {}, "frame_shape": list(env.frame_shape)},
+        {"score": np.array([h["score"] for h in history])})
     return path

@@ -256,7 +256,7 @@ class DashcamRenderer:
             return img
         cover = np.zeros(img.shape[:2], np.uint8)
         self._boxes(img, [v for v in road.vehicles if v is not ego], pose, c, f, r, tan_half, cover)
-        self.last_background, self.last_occluded = img.copy(), cover.astype(bool)
+        self.last_background, self.last_occluded = img.copy(), cover.view(bool)
         # painter's order: the boxes were drawn over the ground; a surface shows where no box is
         self.last_surfaces = []
         occluded = self.last_occluded
@@ -264,7 +264,7 @@ class DashcamRenderer:
             h = world.dashcam_homography(cam, quad, pose)
             mask, box = world.visible_box(h, img.shape[:2], quad.shape, occluded, self.intrinsics)
             if box is not None:
-                img = world.paint(img, texture, h, mask, box)
+                world.paint(img, texture, h, mask, box, out=img)   # img is this render's own array
             self.last_surfaces.append((h, mask))
         return img
 

@@ -239,16 +239,19 @@ def visible_box(h: np.ndarray, shape: tuple[int, int], texture: tuple[int, int],
     th, tw = texture
     m = np.zeros(shape, np.uint8)
     uv = np.array([[-0.5, tw - 0.5, tw - 0.5, -0.5], [-0.5, -0.5, th - 0.5, th - 0.5], [1.0, 1.0, 1.0, 1.0]])
-    cam = ((np.linalg.inv(k) @ h) if k is not None else h) @ uv        # (3, 4) camera coordinates
-    poly = clip_near(cam.T, near)
-    if len(poly) < 3:
-        return m.astype(bool), None                                       # wholly behind the near plane
-    kk = k if k is not None else np.eye(3)
-    px = (kk @ poly.T).T
-    px = px[:, :2] / px[:, 2:]
+    img = h @ uv                                                          # (3, 4); row 2 is the depth
+    if (img[2] >= near).all():                                            # wholly in front: no clipping
+        px = (img[:2] / img[2]).T
+    else:
+        cam = (np.linalg.solve(k, img) if k is not None else img).T       # camera coordinates
+        poly = clip_near(cam, near)
+        if len(poly) < 3:
+            return m.view(bool), None                                     # wholly behind the near plane
+        px = ((k if k is not None else np.eye(3)) @ poly.T).T
+        px = px[:, :2] / px[:, 2:]
     lo, hi = np.floor(px.min(axis=0)), np.ceil(px.max(axis=0))
     if hi[0] < 0 or hi[1] < 0 or lo[0] >= cols or lo[1] >= rows:
-        return m.astype(bool), None                                       # outside the frame
+        return m.view(bool), None                                         # outside the frame
     cv2.fillConvexPoly(m, np.round(px * 16).astype(np.int32), 1, cv2.LINE_8, 4)
     x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
     x1, y1 = min(cols, int(hi[0]) + 1), min(rows, int(hi[1]) + 1)
@@ -277,10 +280,12 @@ def clip_near(poly: np.ndarray, near: float = NEAR_M) -> np.ndarray:
     return np.array(out) if out else np.empty((0, 3))
 
 
-def paint(frame: np.ndarray, texture: np.ndarray, h: np.ndarray, mask: np.ndarray, box=None) -> np.ndarray:
+def paint(frame: np.ndarray, texture: np.ndarray, h: np.ndarray, mask: np.ndarray, box=None,
+          out: np.ndarray | None = None) -> np.ndarray:
     """Draw ``texture`` (rows, cols, 3) [levels; uint8, or floats rounded first] into ``frame`` (H, W, 3)
     uint8 through H (texture -> image) on the pixels of ``mask`` (inside ``box`` = (y0, y1, x0, x1) when
-    given): OpenCV's perspective warp, bilinear, edge texels replicated. Returns a new frame."""
+    given): OpenCV's perspective warp, bilinear, edge texels replicated. Returns a new frame, or draws
+    into ``out`` (``frame`` itself) and returns it."""
     if box is None:
         if not mask.any():
             return frame
@@ -291,6 +296,6 @@ def paint(frame: np.ndarray, texture: np.ndarray, h: np.ndarray, mask: np.ndarra
     tex = texture if texture.dtype == np.uint8 else np.clip(np.round(texture), 0, 255).astype(np.uint8)
     warped = cv2.warpPerspective(tex, shift @ h, (int(x1 - x0), int(y1 - y0)), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_REPLICATE)
-    out = frame.copy()
+    out = frame.copy() if out is None else out
     np.copyto(out[y0:y1, x0:x1], warped, where=mask[y0:y1, x0:x1, None])
     return out
