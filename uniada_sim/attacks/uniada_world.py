@@ -95,6 +95,7 @@ class UniAdaWorld(UniAda):
             raise AttackError(f"contrast = {contrast}: expected < 1 (a factor of 1 +- contrast)")
         self.jitter_lateral, self.jitter_heading = float(jitter_lateral), float(jitter_heading)
         self.brightness, self.contrast, self.blur, self.tv = float(brightness), float(contrast), float(blur), float(tv)
+        self.frames_per_epoch: int | None = None   # frames an epoch draws (None: as many as show the surface)
 
     # -- rendering ------------------------------------------------------------------------------
     def render(self, data: WorldFrames, idx: torch.Tensor, texture: torch.Tensor, gen=None) -> torch.Tensor:
@@ -191,7 +192,8 @@ class UniAdaWorld(UniAda):
         l0 = torch.stack([exp_loss(clean[:, k], clean[:, k], d, self.beta).mean() for k, d in zip(cols_, dirs)])
         a = torch.full((c,), 1.0 / c)
         tr = {"loss": [], "weights": [], "batch_me": [], "epoch": [], "clip_me": []}
-        steps = max(1, math.ceil(len(shown) / self.bs))
+        budget = len(shown) if self.frames_per_epoch is None else min(len(shown), self.frames_per_epoch)
+        steps = max(1, math.ceil(budget / self.bs))
         for epoch in tqdm(range(self.epochs), desc=self.name, unit="epoch", disable=not progress):
             lr, lr_grad = self.schedule(epoch)
             for _ in range(steps):

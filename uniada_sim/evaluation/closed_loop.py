@@ -117,6 +117,10 @@ def episode_row(job: dict):
         row.update({"online_me_steer_deg": float(errs["steer"].mean()), "online_me_acc_ms2": float(errs["acc"].mean()),
                     **{f"online_sr_steer@{t:g}": float((errs["steer"] > t).mean()) for t in ladder["steer"]},
                     **{f"online_sr_acc@{t:g}": float((errs["acc"] > t).mean()) for t in ladder["acc"]}})
+        if world is not None:  # the surface shows in a few frames: its effect there, not diluted by the rest
+            seen = ep.extra.get("surface_px", np.zeros(ep.steps, np.int64)) > 0
+            row.update({f"in_view_me_{o}": float(errs[o][seen].mean()) if seen.any() else None for o in ("steer", "acc")})
+            row["in_view_steps"] = int(seen.sum())
     return row, (ep if job.get("keep") else None)
 
 
@@ -266,6 +270,9 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
             s["surface_max_px"] = max(r["surface_max_px"] for r in rs)
             stf = [r["sight_to_failure_s"] for r in rs if r["sight_to_failure_s"] is not None]
             s["sight_to_failure_s"] = _triple(mean_ci(stf)) if stf else None
+            for o in ("steer", "acc"):
+                v = [r[f"in_view_me_{o}"] for r in rs if r.get(f"in_view_me_{o}") is not None]
+                s[f"in_view_me_{o}"] = _triple(mean_ci(v)) if len(v) > 1 else None
         paired = [x for x in eps if x in ref]
         if cond != reference and paired:
             b = sum(ref[x]["failure"] and not eps[x]["failure"] for x in paired)

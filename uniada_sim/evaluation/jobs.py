@@ -106,11 +106,14 @@ def world_table(summary: dict) -> str:
     if not rows:
         return ""
     tri = lambda t: "n/a" if t is None else f"{t[0]:.1f} [{t[1]:.1f}, {t[2]:.1f}]"  # noqa: E731
+    tri2 = lambda t: "n/a" if t is None else f"{t[0]:+.2f} [{t[1]:+.2f}, {t[2]:+.2f}]"  # noqa: E731
     lines = ["", "", "| condition | surface seen | distance at first sight [m] | largest in frame [px] | "
-             "first sight to failure [s] |", "|---|---|---|---|---|"]
+             "first sight to failure [s] | ME steer while in view [deg] | ME acc while in view [m/s²] |",
+             "|---|---|---|---|---|---|---|"]
     for name, s in rows:
         lines.append(f"| {name} | {s['surface_seen_episodes']}/{s['episodes']} | {tri(s['surface_first_seen_m'])} | "
-                     f"{s['surface_max_px']} | {tri(s['sight_to_failure_s'])} |")
+                     f"{s['surface_max_px']} | {tri(s['sight_to_failure_s'])} | {tri2(s.get('in_view_me_steer'))} | "
+                     f"{tri2(s.get('in_view_me_acc'))} |")
     return "\n".join(lines)
 
 

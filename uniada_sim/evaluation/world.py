@@ -9,7 +9,8 @@ Rounds (the texture starts mid-grey):
         weighted 1 + fail_weight (1 - dt_to_failure / 3 s)^+ (the frames just before a failure count
         more), times the square root of the surface's pixels in the frame (relative to the mean); aggregate
         them with every earlier round's; optimise the texture on the aggregate (batches drawn by weight),
-        from the current texture (round 0: ``epochs``, later rounds ``round_epochs``).
+        from the current texture (round 0: ``epochs``, later rounds ``round_epochs``; an epoch draws
+        ``round_frames`` frames, so a round's cost stays flat as the aggregate grows).
 The artifact (``runs/world/...npz``, :mod:`uniada_sim.storage.texture`) holds the texture, the surface,
 the generation seeds, and per round its failures under the previous texture and its drive and
 optimisation seconds. A file made with the same victim weights, scenario values, surface and settings
@@ -28,7 +29,7 @@ import numpy as np
 WORLD_SEED = 80_000                  # world-attack generation: round k drives 80000 + 1000 k + i
 GENERATED_TEXTURES = Path("runs/world")
 #: the generation rounds' own settings (the rest are the attack's hyperparameters)
-ROUND_DEFAULTS = {"rounds": 2, "round_episodes": 16, "round_epochs": 20, "fail_weight": 2.0}
+ROUND_DEFAULTS = {"rounds": 2, "round_episodes": 16, "round_epochs": 20, "fail_weight": 2.0, "round_frames": 160}
 #: one lane wide by 10 m, 50 m ahead of the start, centred on the right marking of the ego's lane (as the
 #: Dirty Road Patch lies over a lane line): on generation seeds it moved the steering 3x as much on unseen
 #: frames as the same patch centred in the lane (0.12 against 0.04 normalised, frames the patch covers >= 600 px)
@@ -201,6 +202,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
             raise AttackError(f"--surface {surface}: the victim never saw the surface in {len(seeds)} generation "
                               "episodes (placed too far ahead, or off the road the car drives)")
         attack.epochs = attack.epochs if k == 0 else rounds_cfg["round_epochs"]
+        attack.frames_per_epoch = rounds_cfg["round_frames"]   # the aggregate grows; an epoch's cost does not
         attack.seed = seed + k
         res = attack.generate_world(data, texture)
         texture = res.tau
