@@ -40,6 +40,15 @@ Arguments: UniAda's (same defaults, same ``authors`` / ``paper-table`` presets),
     offset_weight=1.0  extra weight per half lane width (2 m) of lateral offset
     near_miss=True     weight a non-failing episode's closest call as above (False: only failures,
                        the weighting before it; the same tau bit for bit)
+Defaults, as measured (issue 24 item 6; tuned on generation-range seeds 59000..59029 only, 30 paired
+episodes each, never on evaluation seeds): old weighting 11/30 failures; near_miss 15/30 (and 12/30 when the
+same settings were regenerated with one torch thread instead of two: the rounds are chaotic, a different
+float rounding gives a different tau); near_miss with rounds=5, round_episodes=6 14/30; fail_weight=8 9/30;
+round_frames=240 13/30. None is outside the others' noise (a 30-episode Wilson interval is +-17 points), so
+the cheaper rounds=3, round_episodes=3 stay. On the evaluation seeds 100000..100049: 19/50 before (the
+README's), 18/50 with near_miss. What limits it: under tau_0..tau_2 the generation episodes still do
+not fail (0/3 each round), and a closest call adds fail_weight d_peak x 8 frames' worth of weight (4 to 12
+at d_peak 0.27..0.74) to an episode of 200 frames each weighing >= 1: about 2-5% of the sampling weight.
 Cost: round 0 is UniAda's (shared with the ``uniada`` condition, generated once); each round adds the
 episodes' driving plus round_frames x round_epochs / (60 x 250) of UniAda's optimisation
 (0.4x with the defaults). Both times are recorded in the artifact's ``rounds``.
