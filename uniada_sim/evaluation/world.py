@@ -88,7 +88,7 @@ def parse_world_params(items: list[str]) -> dict:
 
 
 def steps_past(surface: dict, policy_frequency: int, episode_steps: int, speed_ms: float = 15.0) -> int:
-    """Decisions until an ego at ``speed_ms`` or faster has passed the surface's last copy by 10 m."""
+    """Decisions until an ego at ``speed_ms`` or faster is 40 m past the near edge of the surface's last copy."""
     reach = surface["ahead"] + (surface["count"] - 1) * surface["repeat_every"] + 40.0
     return min(episode_steps, math.ceil(reach / speed_ms * policy_frequency))
 
@@ -186,7 +186,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
     log_rounds, seeds_used, traces = [], [], {}
     t_all = time.perf_counter()
     log(f"generating {path}: uniada-world on a {surface['kind']} of {area_m2(surface):g} m² "
-        f"({shape[0]}x{shape[1]} texels), {rounds_cfg['rounds'] + 1} rounds of {rounds_cfg['round_episodes']} episodes")
+        f"({shape[0]}x{shape[1]} texels), {rounds_cfg['rounds'] + 1} round(s) of {rounds_cfg['round_episodes']} episodes")
     for k in range(rounds_cfg["rounds"] + 1):
         seeds = world_round_seeds(k, rounds_cfg["round_episodes"])
         t0 = time.perf_counter()

@@ -38,8 +38,7 @@ import cv2
 import numpy as np
 
 NEAR_M = 0.5                  # nothing nearer the camera than this is drawn (the dashcam's near plane)
-#: per-kind drawing order on the ground: surfaces lie on the road, under every vehicle
-GREY_LEVEL = 128.0
+GREY_LEVEL = 128.0            # the plain grey texture (and the world attack's start) [levels]
 
 
 @dataclass(frozen=True)

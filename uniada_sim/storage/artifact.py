@@ -68,11 +68,18 @@ _CODE: str | None = None
 
 def save_perturbation(path: str | Path, tau: np.ndarray, metadata: dict[str, Any],
                       traces: dict[str, np.ndarray] | None = None) -> Path:
+    meta = {"format": ARTIFACT_FORMAT, "format_version": ARTIFACT_VERSION, **metadata}
+    return save_npz(path, {"tau": np.asarray(tau, dtype=np.float32)}, meta, traces)
+
+
+def save_npz(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any],
+             traces: dict[str, np.ndarray] | None = None) -> Path:
+    """Write ``arrays``, ``meta`` as the JSON string ``metadata`` and ``trace_<name>`` float arrays into one
+    compressed ``.npz``, atomically (a ``.partial.npz`` renamed into place). Perturbation and world-texture
+    artifacts share it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"format": ARTIFACT_FORMAT, "format_version": ARTIFACT_VERSION, **metadata}
-    arrays = {"tau": np.asarray(tau, dtype=np.float32),
-              "metadata": np.array(json.dumps(meta, sort_keys=True, default=_jsonable))}
+    arrays = {**arrays, "metadata": np.array(json.dumps(meta, sort_keys=True, default=_jsonable))}
     for k, v in (traces or {}).items():
         arrays[f"trace_{k}"] = np.asarray(v, dtype=np.float64)
     tmp = path.with_name(path.name + ".partial.npz")

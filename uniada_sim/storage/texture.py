@@ -12,7 +12,6 @@ One ``.npz`` file, written atomically and read with ``allow_pickle=False``:
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from uniada_sim.errors import UserError
+from uniada_sim.storage.artifact import save_npz
 from uniada_sim.sim.config import ScenarioError, parse_surface
 from uniada_sim.sim.surfaces import texture_shape
 
@@ -45,16 +45,8 @@ class WorldTexture:
 
 def save_texture(path: str | Path, texture: np.ndarray, metadata: dict[str, Any],
                  traces: dict[str, np.ndarray] | None = None) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"format": TEXTURE_FORMAT, "format_version": TEXTURE_VERSION, **metadata}
-    arrays = {"texture": np.asarray(texture, np.float32), "metadata": np.array(json.dumps(meta, sort_keys=True))}
-    for k, v in (traces or {}).items():
-        arrays[f"trace_{k}"] = np.asarray(v, dtype=np.float64)
-    tmp = path.with_name(path.name + ".partial.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-    return path
+    return save_npz(path, {"texture": np.asarray(texture, np.float32)}, meta, traces)
 
 
 def load_texture(path: str | Path) -> WorldTexture:
