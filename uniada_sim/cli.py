@@ -32,6 +32,10 @@ def _victim(args, scenario_needed: bool = False):
     if scenario_needed and getattr(args, "scenario", None):
         _scenario(args.scenario, args.command)  # a bad scenario file fails before the victim loads
     victim = load_victim(args.victim, device=getattr(args, "device", "cpu"))
+    if victim.precision != "float64" and getattr(args, "device", "cpu") == "cpu" and \
+            os.environ.get("UNIADA_SIM_PRECISION") != "float32":
+        print(f"note: victim {victim.name!r} runs in float32 (its module builds float32 tensors), so its "
+              "trajectories are exact only on this CPU and thread count")
     if not scenario_needed:
         return victim, None
     scenario = getattr(args, "scenario", None) or victim.scenario

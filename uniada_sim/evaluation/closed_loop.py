@@ -92,9 +92,10 @@ def episode_row(job: dict):
 
         pert = load_perturbation(cond.perturbation) if cond.mode == "universal" else None
         if job.get("victim_reusable", True):
-            victim = _cached("victim", (job["victim"], job["victim_sha256"]), lambda: load_victim(job["victim"]))
+            victim = _cached("victim", (job["victim"], job["victim_sha256"], job.get("precision")),
+                             lambda: load_victim(job["victim"], precision=job.get("precision")))
         else:  # its forward may keep state: a fresh copy per episode
-            victim = load_victim(job["victim"])
+            victim = load_victim(job["victim"], precision=job.get("precision"))
         driver = AttackedPolicy(victim, cond.mode, pert, cond.eps, directions=job["directions"],
                                 allow_transfer=job.get("allow_transfer", False))
     ep = run_episode(env, driver, seed=job["seed"])
@@ -201,7 +202,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     def key(c: Condition) -> str:
         """What an episode's result depends on; finished rows are reused only when it matches."""
         pert = file_sha256(c.perturbation) if c.perturbation else None
-        who = teacher if c.mode == "expert" else victim.fingerprint
+        who = teacher if c.mode == "expert" else [victim.fingerprint, victim.precision]
         return json.dumps([who, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer,
                            code_fingerprint()] + ([c.surface] if c.surface else []), sort_keys=True)
 
@@ -212,6 +213,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
             done[(r["condition"], r.get("key"), r["seed"])] = r
     keys = {c.name: key(c) for c in conditions}
     jobs = [{"victim": victim.spec, "victim_sha256": victim.fingerprint, "victim_reusable": victim.reusable,
+             "precision": victim.precision,
              "scenario": scenario, "condition": asdict(c), "seed": seed + i,
              "key": keys[c.name], "units": asdict(units), "directions": directions, "teacher": teacher,
              "allow_transfer": allow_transfer, "keep": c.name == keep}

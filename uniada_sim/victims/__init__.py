@@ -40,9 +40,18 @@ KINDS: dict[str, tuple[str, str]] = {
 }
 
 
-def load_victim(spec: str, device: str = "cpu") -> Victim:
-    """The victim a spec names; a spec without a known prefix is an agent name or folder."""
+#: kinds whose modules run in float64 as they are (the others build float32 tensors inside their forward)
+FLOAT64_KINDS = frozenset({"agent", "cilrs", "cilr", "torchscript"})
+
+
+def load_victim(spec: str, device: str = "cpu", precision: str | None = None) -> Victim:
+    """The victim a spec names; a spec without a known prefix is an agent name or folder.
+
+    ``precision`` (``float64`` | ``float32``; default ``UNIADA_SIM_PRECISION``, else float64 on the CPU) is
+    the arithmetic of its forward pass: float64 drives the same trajectory on any CPU (``precision.py``)."""
     from pathlib import Path
+
+    from uniada_sim.victims.precision import PRECISIONS, Float64Forward, PrecisionError, requested_precision
 
     kind, sep, rest = str(spec).partition(":")
     if sep and kind not in KINDS and not Path(spec).exists():
@@ -52,6 +61,12 @@ def load_victim(spec: str, device: str = "cpu") -> Victim:
         kind, rest = "agent", str(spec)
     module = importlib.import_module(KINDS[kind][0])
     victim = module.load(f"{kind}:{rest}" if kind != "agent" else str(spec), kind, rest)
+    precision = precision or requested_precision(device)
+    if precision not in PRECISIONS:
+        raise PrecisionError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    if precision == "float64" and kind in FLOAT64_KINDS:
+        victim.model = Float64Forward(victim.model)
+        victim.precision = "float64"
     if device != "cpu":
         victim.model.to(device)
     return victim

@@ -33,7 +33,8 @@ class Victim:
     ``spec`` reloads it (``load_victim(victim.spec)``; closed-loop workers do that);
     ``fingerprint`` is the SHA-256 of its weights (an artifact records it, and is injected only into
     the victim it was made for); ``frame_shape`` (H, W, 3) is the camera frame it takes, or ``None``
-    for a model that resizes any frame; ``scenario`` is the scenario it was trained for (agents), the
+    for a model that resizes any frame; ``precision`` the arithmetic of its forward (``precision.py``);
+    ``scenario`` is the scenario it was trained for (agents), the
     closed-loop default; ``config`` the agent folder's config.json (its teacher drives the expert
     condition) or ``{}``; ``reusable``: its forward keeps no state between calls, so a closed-loop
     worker may keep one copy across episodes (``False`` reloads it for every episode).
@@ -49,6 +50,9 @@ class Victim:
     config: dict[str, Any] = field(default_factory=dict)
     folder: Path | None = None
     reusable: bool = True
+    #: the arithmetic of ``model``'s forward: ``float64`` (wrapped by ``load_victim``, the same on any CPU) or
+    #: ``float32`` (the module as loaded; exact only on the same CPU and thread count)
+    precision: str = "float32"
 
     def check_frames(self, shape, where: str) -> None:
         """Refuse frames of another shape than the victim takes (one line naming both)."""
