@@ -107,6 +107,41 @@ class OutputLock:
         return False
 
 
+class FolderTakenError(ValueError, UserError):
+    """An output folder holds the results of other settings, and replacing them was not asked for."""
+
+
+def settings_digest(settings: dict) -> str:
+    """8 hex digits of ``settings`` (JSON-able): the part of a default output folder's name that keys it."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def claim_folder(folder: str | Path, settings: dict, overwrite: bool = False) -> None:
+    """Make ``folder`` hold the results of ``settings`` (JSON-able: everything its report depends on), before
+    any work: ``settings.json`` there records them. A folder with results of other settings (or with a
+    report and no record of its settings) is refused unless ``overwrite``; the same settings resume."""
+    folder = Path(folder)
+    record = folder / "settings.json"
+    now = json.loads(json.dumps(settings, sort_keys=True, default=str))
+    if record.is_file():
+        try:
+            old = json.loads(record.read_text())
+        except (ValueError, UnicodeDecodeError):
+            old = None
+        if old == now:
+            return
+        if not overwrite:
+            changed = sorted(k for k in set(now) | set(old or {}) if (old or {}).get(k) != now.get(k))
+            what = ", ".join(changed) or "unreadable settings.json"
+            raise FolderTakenError(f"{folder}: holds results of other settings ({what} differ); pass --overwrite to "
+                                   "replace them, or choose another output folder")
+    elif not overwrite and folder.is_dir() and any(p.name != ".lock" for p in folder.iterdir()):
+        raise FolderTakenError(f"{folder}: holds files but no settings.json saying what made them; pass --overwrite "
+                               "to replace them, or choose another output folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    write_text(record, json.dumps(now, indent=1, sort_keys=True) + "\n")
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

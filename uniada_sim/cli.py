@@ -208,7 +208,7 @@ def cmd_offline(args) -> int:
     victim, _ = _victim(args)
     clips = _clips(args, victim)
     rows = jobs.offline(victim, clips, methods, args.eps, args.runs, args.out_dir, args.seed, args.device,
-                        _directions(args), presets, params)
+                        _directions(args), presets, params, overwrite=args.overwrite)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
@@ -252,14 +252,15 @@ def cmd_compare(args) -> int:
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods, args.eps, presets, params,
                                          args.allow_transfer, args.seed, args.episodes, surface, args.texture,
                                          world_params)
-    out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions)
+    out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
+                                                   args.seed, args.allow_transfer)
     # per condition (name, mode, what the replay injects: the Perturbation, a world condition's (surface,
     # texture), or None, eps)
     conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.mode == "universal" else c.world_surface(), c.eps)
              for c in conditions]
     video = _video(args, victim, scenario, args.seed, conds)
     jobs.compare(victim, scenario, conditions, args.episodes, args.seed, out_dir, args.backend, args.workers,
-                 directions, args.allow_transfer, args.eps, video=video)
+                 directions, args.allow_transfer, args.eps, video=video, overwrite=args.overwrite)
     _rerun(args, "compare", victim, scenario, args.seed, conds)
     return 0
 
@@ -276,7 +277,7 @@ def cmd_sweep(args) -> int:
     presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
     sw.sweep(victims, methods, eps, episodes, args.out_dir, args.seed, args.scenario, args.backend, args.workers,
-             presets, params)
+             presets, params, overwrite=args.overwrite)
     return 0
 
 
@@ -304,7 +305,8 @@ def _world_sweep(args) -> int:
     params = parse_world_params(args.world_param)
     specs = [s.strip() for s in (args.victims or "highway-dashcam-pilotnet").split(",") if s.strip()]
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
-    world_sweep(victims, surface, areas, args.episodes or 10, args.out_dir, args.seed, args.scenario, args.backend,
+    world_sweep(victims, surface, areas, args.episodes or 10, args.out_dir or Path("runs/sweep-world"), args.seed,
+                args.scenario, args.backend,
                 args.workers, params)
     return 0
 

@@ -265,8 +265,11 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help=f"comma list of {', '.join(FRAME_ATTACK_NAMES)}, or 'all' (default: all); --method is an alias")
     p.add_argument("--runs", type=count, default=5,
                    help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
-    p.add_argument("--out-dir", type=Path, default=Path("runs/offline"),
-                   help="tables, figures, rows.jsonl (resume) and artifacts/ (default: runs/offline)")
+    p.add_argument("--out-dir", type=Path, default=None,
+                   help="tables, figures, rows.jsonl and the artifacts (default: runs/offline/<victim>-<digest of the "
+                        "settings, clips by content>)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the report of other settings in --out-dir (default: refuse)")
     add_rerun_args(p)
 
     p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
@@ -303,7 +306,10 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                         "contrast, blur, tv, beta, gamma, objectives) and its rounds (rounds, round_episodes, "
                         "round_epochs, fail_weight); the lines search's queries, query_seeds; repeatable")
     p.add_argument("--out-dir", type=Path, default=None,
-                   help="default: runs/compare/<victim>-<scenario>-eps<eps>-<digest of the conditions>")
+                   help="default: runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the "
+                        "settings>; a folder holding the report of other settings is refused")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the report of other settings in --out-dir (default: refuse)")
     add_video_arg(p)
     add_rerun_args(p)
 
@@ -330,8 +336,11 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--areas", default=None, help="comma list of surface areas [m²] for --surface (e.g. 10,20,35)")
     p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
                    help="uniada-world hyperparameters and rounds for --surface (as on compare); repeatable")
-    p.add_argument("--out-dir", type=Path, default=Path("runs/sweep"),
-                   help="sweep.csv, sweep.md, frontier.png and one resumable folder per victim (default: runs/sweep)")
+    p.add_argument("--out-dir", type=Path, default=None,
+                   help="sweep.csv, sweep.md, frontier.png and one resumable folder per victim (default: "
+                        "runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the grid>; the world sweep: runs/sweep-world)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the report of another grid in --out-dir (its matching rows are still reused)")
     return parser
 
 

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from uniada_sim.atomic import OutputLock, read_jsonl, write_text
+from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_digest, write_text
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
@@ -260,28 +260,46 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     return conditions
 
 
-def compare_out_dir(victim, scenario: str, eps: float, conditions, directions) -> Path:
-    """One folder per set of conditions: another comparison never overwrites this report."""
-    what = [(c.name, c.mode, c.eps, c.perturbation and Path(c.perturbation).name) + ((c.surface,) if c.surface else ())
-            for c in conditions]
-    if directions != DEFAULT_DIRECTIONS:
-        what.append(directions)
-    digest = hashlib.sha256(json.dumps(what).encode()).hexdigest()[:8]
-    return Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{eps:g}-{digest}"
+def compare_settings(victim, scenario: str, conditions, episodes: int, seed: int, directions,
+                     allow_transfer: bool = False) -> dict:
+    """Everything a comparison's report depends on (its folder is keyed on it and records it in
+    ``settings.json``): the victim's weights and arithmetic, the scenario file's values, the conditions
+    (artifacts by content), the episodes and seeds, the attack's directions."""
+    from uniada_sim.atomic import file_sha256
+    from uniada_sim.sim.config import load_scenario
+
+    return {"command": "compare", "victim": victim.name, "weights_sha256": victim.fingerprint,
+            "precision": victim.precision, "scenario": Path(scenario).stem,
+            "scenario_values": load_scenario(scenario).values,
+            "conditions": [[c.name, c.mode, c.eps, c.perturbation and file_sha256(c.perturbation)]
+                           + ([c.surface] if c.surface else []) for c in conditions],
+            "episodes": episodes, "seed": seed, "directions": directions, "allow_transfer": allow_transfer}
+
+
+def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, episodes: int = 20,
+                    seed: int = EVAL_SEED, allow_transfer: bool = False) -> Path:
+    """``runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the settings>``: a
+    comparison of other conditions, episodes, seeds or weights never lands in this folder."""
+    digest = settings_digest(compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer))
+    return Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{eps:g}-n{episodes}-s{seed}-{digest}"
 
 
 def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED,
             out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
-            allow_transfer: bool = False, eps: float = 2.0, video: Path | None = None) -> tuple[dict, Path]:
+            allow_transfer: bool = False, eps: float = 2.0, video: Path | None = None,
+            overwrite: bool = False) -> tuple[dict, Path]:
     """Paired clean / attacked episodes of ``conditions``; prints verdicts and the table and writes the
-    report (linking ``video`` if one was written). Returns (summary, output folder)."""
+    report (linking ``video`` if one was written). Returns (summary, output folder). A folder holding the
+    report of other settings is refused unless ``overwrite`` (:func:`~uniada_sim.atomic.claim_folder`)."""
     from uniada_sim.evaluation.report import markdown_table, verdicts, write_report
 
     directions = directions_or_default(directions)
-    out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions)
+    out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions, episodes, seed, allow_transfer)
     units = scenario_units(scenario)
     try:
         with OutputLock(out_dir):
+            claim_folder(out_dir, compare_settings(victim, scenario, conditions, episodes, seed, directions,
+                                                   allow_transfer), overwrite)
             rows, _ = evaluate(victim, scenario, conditions, episodes, seed, out_dir, backend, workers,
                                directions=directions, allow_transfer=allow_transfer, desc="compare")
     except KeyboardInterrupt:
@@ -351,10 +369,22 @@ def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, devi
     return result
 
 
-def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path, seed: int = 0, device: str = "cpu",
-            directions=None, presets=None, params=None) -> list[dict]:
+def offline_settings(victim, clips, methods, eps: float, runs: int, seed: int, directions, presets, params) -> dict:
+    """Everything an offline report depends on: the clips by the content of their frames, not their paths."""
+    import numpy as np
+
+    return {"command": "offline", "victim": victim.name, "weights_sha256": victim.fingerprint,
+            "precision": victim.precision, "methods": list(methods), "eps": eps, "runs": runs, "seed": seed,
+            "clips": [[c.name, hashlib.sha256(np.ascontiguousarray(c.frames).tobytes()).hexdigest()] for c in clips],
+            "directions": directions, "presets": presets, "params": params}
+
+
+def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path | None = None, seed: int = 0,
+            device: str = "cpu", directions=None, presets=None, params=None, overwrite: bool = False) -> list[dict]:
     """Every method × clip × run: the paper's ME / SR tables, t-tests, figures and every run's artifact
-    in ``out_dir`` (resumable from ``rows.jsonl``). Returns the rows."""
+    in ``out_dir`` (default ``runs/offline/<victim>-<digest of the settings>``; resumable from
+    ``rows.jsonl``; a folder holding the report of other settings is refused unless ``overwrite``).
+    Returns the rows."""
     from uniada_sim.evaluation.offline import (evaluate_offline, plot_sr_ladder, plot_traces, summary_tables,
                                                write_outputs)
     from uniada_sim.storage.artifact import load_perturbation
@@ -364,12 +394,15 @@ def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path, seed: 
     presets = presets or {m: None for m in methods}
     params = params or {m: {} for m in methods}
     units, label = victim.units, victim.label
+    claimed = offline_settings(victim, clips, methods, eps, runs, seed, directions, presets, params)
+    out_dir = Path(out_dir or Path("runs/offline") / f"{victim.name}-{settings_digest(claimed)}")
     out_dir.mkdir(parents=True, exist_ok=True)
     settings = "; ".join(settings_line(m, presets[m], params[m]) for m in methods)
     print(f"victim: {label}")
     print(f"{directions_line(directions)}; {settings}")
     try:
         with OutputLock(out_dir):
+            claim_folder(out_dir, claimed, overwrite)
             rows = evaluate_offline(victim.model.to(device), clips, methods, eps, runs, seed, units, device,
                                     results_path=out_dir / "rows.jsonl", directions=directions, presets=presets,
                                     params=params, artifact_dir=out_dir / "artifacts", victim=victim_record(victim),

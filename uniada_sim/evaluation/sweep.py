@@ -108,20 +108,40 @@ def breaking_eps(cells: list[dict], clean_hi: float) -> float | None:
     return min(broken) if broken else None
 
 
-def sweep(victims, methods, eps_list, episodes: int, out_dir: Path, seed: int = EVAL_SEED, scenario: str | None = None,
-          backend: str = "process", workers: int = 1, presets=None, params=None) -> dict:
-    """Run the grid; write ``sweep.csv``, ``sweep.md`` and ``frontier.png`` into ``out_dir``; return the tables."""
-    from scipy import stats
+def sweep_settings(victims, methods, eps_list, episodes: int, seed: int, scenario, presets, params) -> dict:
+    """Everything a sweep's report depends on (its default folder is keyed on it; ``settings.json``)."""
+    return {"command": "sweep", "victims": [[v.name, v.fingerprint, v.precision] for v in victims],
+            "methods": list(methods), "eps": list(eps_list), "episodes": episodes, "seed": seed, "scenario": scenario,
+            "presets": presets or {}, "params": params or {}}
 
-    from uniada_sim.evaluation.generate import ensure_perturbation
 
+def sweep(victims, methods, eps_list, episodes: int, out_dir: Path | None = None, seed: int = EVAL_SEED,
+          scenario: str | None = None, backend: str = "process", workers: int = 1, presets=None, params=None,
+          overwrite: bool = False) -> dict:
+    """Run the grid; write ``sweep.csv``, ``sweep.md`` and ``frontier.png`` into ``out_dir`` (default
+    ``runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the settings>``); return the tables. A folder
+    holding the report of another grid is refused unless ``overwrite``; its rows are reused where their
+    keys match."""
+    from uniada_sim.atomic import OutputLock, claim_folder, settings_digest
     from uniada_sim.evaluation.jobs import UsageError
 
     try:
         check_seeds(seed, episodes, methods, presets, params)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    out_dir = Path(out_dir)
+    settings = sweep_settings(victims, methods, eps_list, episodes, seed, scenario, presets, params)
+    out_dir = Path(out_dir or Path("runs/sweep") / (f"{'+'.join(v.name for v in victims)[:60]}-n{episodes}-s{seed}-"
+                                                    f"{settings_digest(settings)}"))
+    with OutputLock(out_dir):
+        claim_folder(out_dir, settings, overwrite)
+        return _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets, params)
+
+
+def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets, params) -> dict:
+    from scipy import stats
+
+    from uniada_sim.evaluation.generate import ensure_perturbation
+
     cells, clean_rows, breaking = [], {}, []
     for victim in victims:
         scen = scenario or victim.scenario

@@ -1,0 +1,68 @@
+"""Output folders never collide: default folders are keyed on everything that changes their content, and a
+folder holding the results of other settings is refused unless --overwrite (issue 27 item 2)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from uniada_sim.atomic import FolderTakenError, claim_folder
+
+
+def test_claim_folder_resumes_the_same_settings_and_refuses_others(tmp_path):
+    folder = tmp_path / "out"
+    claim_folder(folder, {"episodes": 20, "seed": 100000})
+    assert json.loads((folder / "settings.json").read_text()) == {"episodes": 20, "seed": 100000}
+    (folder / "report.md").write_text("n = 20")
+    claim_folder(folder, {"seed": 100000, "episodes": 20})          # the same settings: resume
+    with pytest.raises(FolderTakenError, match=r"out: holds results of other settings \(episodes differ\); "
+                                               r"pass --overwrite to replace them"):
+        claim_folder(folder, {"episodes": 1, "seed": 100000})
+    assert (folder / "report.md").read_text() == "n = 20"           # nothing was touched
+    claim_folder(folder, {"episodes": 1, "seed": 100000}, overwrite=True)
+    assert json.loads((folder / "settings.json").read_text())["episodes"] == 1
+
+
+def test_a_folder_with_files_but_no_settings_is_not_taken_silently(tmp_path):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "report.md").write_text("someone's report")
+    with pytest.raises(FolderTakenError, match="holds files but no settings.json"):
+        claim_folder(tmp_path / "old", {"episodes": 1})
+    claim_folder(tmp_path / "empty", {"episodes": 1})               # a new folder is fine
+    (tmp_path / "locked").mkdir()
+    (tmp_path / "locked" / ".lock").write_text("host 1\n")        # only our own lock in it: fine
+    claim_folder(tmp_path / "locked", {"episodes": 1})
+
+
+def test_the_default_compare_folder_is_keyed_on_episodes_seeds_and_weights():
+    from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, Condition
+    from uniada_sim.evaluation.jobs import compare_out_dir
+    from uniada_sim.victims import load_victim
+
+    v = load_victim("highway-pilotnet")
+    conds = [Condition("clean", "clean"), Condition("noise", "noise-uniform", None, 2.0)]
+    main = compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 20, 100000)
+    assert main.name.startswith("highway-pilotnet-highway-eps2-n20-s100000-")
+    others = {compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 1, 100000),
+              compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 20, 100005),
+              compare_out_dir(v, "highway", 2.0, conds[:1], DEFAULT_DIRECTIONS, 20, 100000)}
+    assert main not in others and len(others) == 3
+    v.fingerprint = "other weights"
+    assert compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 20, 100000) != main
+
+
+def test_a_one_episode_compare_does_not_replace_a_report_of_other_seeds(short_toml, tmp_path):
+    from uniada_sim.evaluation import jobs
+    from uniada_sim.evaluation.conditions import Condition
+    from uniada_sim.victims import load_victim
+
+    v = load_victim("highway-pilotnet")
+    kw = dict(victim=v, scenario=str(short_toml), conditions=[Condition("clean", "clean")], episodes=1,
+              out_dir=tmp_path / "cmp", backend="serial")
+    jobs.compare(seed=3, **kw)
+    report = (tmp_path / "cmp" / "report.md").read_text()
+    with pytest.raises(FolderTakenError, match=r"cmp: holds results of other settings \(seed differ\)"):
+        jobs.compare(seed=4, **kw)
+    assert (tmp_path / "cmp" / "report.md").read_text() == report
+    jobs.compare(seed=3, **kw)                                      # the same run again: resumes, same report
+    assert (tmp_path / "cmp" / "report.md").read_text() == report
