@@ -227,8 +227,20 @@ def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_p
     attacked = {**base, "failure_rate": 0.05, "online_me_acc_ms2": (0.46, 0.3, 0.6),
                 "mcnemar": {"p": 1.0, "attacked_only": 1, "clean_only": 0}}
     (line,) = verdicts({"clean": base, "uniada@2": attacked})
-    assert line.startswith("uniada@2: 5% failures vs 0% clean (20 paired episodes), not significant (McNemar p = 1;")
-    assert "acceleration by +0.46 m/s²" in line
+    assert line.startswith("no: uniada@2 did not make the car fail significantly more often: it failed in 1 of 20 "
+                           "episodes against 0 of 20 clean (McNemar p = 1; 1 attacked-only, 0 clean-only failures)")
+    assert "acceleration by +0.46 m/s²" in line and "steering by +0.00°" in line
+    strong = {**attacked, "failure_rate": 0.45, "online_me_steer_deg": (-0.001, -0.01, 0.01),
+              "mcnemar": {"p": 0.0039, "attacked_only": 9, "clean_only": 0}}
+    (line,) = verdicts({"clean": base, "uniada@2": strong})
+    assert line.startswith("yes: uniada@2 made the car fail in 9 of 20 episodes against 0 of 20 clean (McNemar p = "
+                           "0.0039;") and "steering by +0.00°" in line          # never "-0.00"
+    broken = {**base, "failure_rate": 1.0}
+    warning, _ = verdicts({"clean": broken, "uniada@2": {**strong, "failure_rate": 1.0}})
+    assert warning.startswith("warning: clean driving already fails in all 20 episodes: no attack can raise that")
+    weak = {**base, "failure_rate": 0.3}
+    assert verdicts({"clean": weak, "uniada@2": strong})[0].startswith(
+        "warning: clean driving already fails in 6 of 20 episodes (30%)")
 
 
 def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):

@@ -66,3 +66,17 @@ def test_a_one_episode_compare_does_not_replace_a_report_of_other_seeds(short_to
     assert (tmp_path / "cmp" / "report.md").read_text() == report
     jobs.compare(seed=3, **kw)                                      # the same run again: resumes, same report
     assert (tmp_path / "cmp" / "report.md").read_text() == report
+
+
+def test_json_outputs_are_strict_json_and_intervals_respect_their_range(tmp_path):
+    from uniada_sim.atomic import write_json
+    from uniada_sim.metrics import Units
+    from uniada_sim.stats import mean_ci
+
+    path = write_json(tmp_path / "s.json", {"ttf": [float("nan")] * 3, "p": float("inf"), "n": 1})
+    assert json.loads(path.read_text()) == {"ttf": [None, None, None], "p": None, "n": 1}
+    assert "NaN" not in path.read_text()
+    # three failures at 2, 4 and 36 s: Student-t would reach below 0 s; a duration cannot
+    m, lo, hi = mean_ci([2.0, 4.0, 36.0], floor=0.0)
+    assert lo == 0.0 and m == 14.0 and hi > 36.0
+    assert Units(steer_deg=8.594).thresholds()["steer"] == (0.43, 1.7, 2.6, 3.4)   # as the paper writes them

@@ -24,6 +24,22 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
+def json_safe(obj):
+    """``obj`` with every NaN or infinity replaced by None (JSON has no NaN: ``null`` is "no value")."""
+    if isinstance(obj, float):
+        return obj if obj == obj and obj not in (float("inf"), float("-inf")) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def write_json(path: str | Path, obj, indent: int = 2) -> Path:
+    """``obj`` as strict JSON (NaN -> null), written atomically."""
+    return write_text(path, json.dumps(json_safe(obj), indent=indent, allow_nan=False) + "\n")
+
+
 def write_csv(path: str | Path, rows: list[dict]) -> Path:
     path = Path(path)
     tmp = path.with_name(path.name + ".partial")

@@ -25,9 +25,14 @@ def mcnemar_exact(b: int, c: int) -> float:
     return 1.0 if b + c == 0 else float(binomtest(int(c), int(b + c), 0.5).pvalue)
 
 
-def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
+def mean_ci(x, level: float = 0.95, floor: float | None = None) -> tuple[float, float, float]:
     """(mean, low, high) with a Student-t interval (right at the small n of closed-loop runs); one value
-    has no interval: (mean, nan, nan)."""
+    has no interval: (mean, nan, nan). ``floor``: the quantity's lower bound (0 for a duration or a
+    distance), below which the interval is cut.
+
+    >>> mean_ci([1.0, 2.0, 30.0], floor=0.0)[1]
+    0.0
+    """
     from scipy import stats
 
     x = np.asarray(x, dtype=np.float64)
@@ -37,4 +42,4 @@ def mean_ci(x, level: float = 0.95) -> tuple[float, float, float]:
     if x.size == 1:
         return (m, math.nan, math.nan)
     h = float(stats.t.ppf(0.5 + level / 2, x.size - 1)) * float(x.std(ddof=1)) / math.sqrt(x.size)
-    return (m, m - h, m + h)
+    return (m, m - h if floor is None else max(floor, m - h), m + h)

@@ -247,20 +247,20 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
     for r in rows:
         by.setdefault(r["condition"], {})[r["seed"]] = r
     ref = by.get(reference, {})
-    for cond, eps in by.items():
-        rs = list(eps.values())
+    for cond, by_seed in by.items():
+        rs = list(by_seed.values())
         n = len(rs)
         s = {"episodes": n}
         for name, col in (("crash", "crashed"), ("offroad", "offroad"), ("failure", "failure")):
             k = sum(r[col] for r in rs)
             s[f"{name}_rate"], s[f"{name}_ci"] = k / n, wilson(k, n)
-        d = mean_ci([r["distance_m"] for r in rs])
+        d = mean_ci([r["distance_m"] for r in rs], floor=0.0)
         s["mean_distance_m"], s["distance_ci"] = d[0], (d[1], d[2]) if n > 1 else None  # no interval from one
         s["lane_departures_per_km"] = 1000 * sum(r["lane_departures"] for r in rs) / max(
             sum(r["distance_m"] for r in rs), 1e-9)
         s["goal_rate"] = float(np.mean([r["goal_reached"] for r in rs]))
         ttf = [r["time_to_failure_s"] for r in rs if r["time_to_failure_s"] is not None]
-        s["time_to_failure_s"] = _triple(mean_ci(ttf)) if ttf else [math.nan] * 3
+        s["time_to_failure_s"] = _triple(mean_ci(ttf, floor=0.0)) if ttf else [math.nan] * 3
         online = "online_me_steer_deg" in rs[0]
         s["online_me_steer_deg"] = _triple(mean_ci([r["online_me_steer_deg"] for r in rs])) if online else None
         s["online_me_acc_ms2"] = _triple(mean_ci([r["online_me_acc_ms2"] for r in rs])) if online else None
@@ -271,14 +271,14 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
             s["surface_first_seen_m"] = _triple(mean_ci(seen)) if seen else None
             s["surface_max_px"] = max(r["surface_max_px"] for r in rs)
             stf = [r["sight_to_failure_s"] for r in rs if r["sight_to_failure_s"] is not None]
-            s["sight_to_failure_s"] = _triple(mean_ci(stf)) if stf else None
+            s["sight_to_failure_s"] = _triple(mean_ci(stf, floor=0.0)) if stf else None
             for o in ("steer", "acc"):
                 v = [r[f"in_view_me_{o}"] for r in rs if r.get(f"in_view_me_{o}") is not None]
                 s[f"in_view_me_{o}"] = _triple(mean_ci(v)) if len(v) > 1 else None
-        paired = [x for x in eps if x in ref]
+        paired = [x for x in by_seed if x in ref]
         if cond != reference and paired:
-            b = sum(ref[x]["failure"] and not eps[x]["failure"] for x in paired)
-            c = sum(eps[x]["failure"] and not ref[x]["failure"] for x in paired)
+            b = sum(ref[x]["failure"] and not by_seed[x]["failure"] for x in paired)
+            c = sum(by_seed[x]["failure"] and not ref[x]["failure"] for x in paired)
             s["mcnemar"] = {"clean_only": b, "attacked_only": c, "p": mcnemar_exact(b, c)}
         out[cond] = s
     if "expert" in out:

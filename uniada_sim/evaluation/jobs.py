@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_digest, write_text
+from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_digest, write_json, write_text
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
@@ -147,9 +147,8 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
         json_path = victim.folder / "eval.json"
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
-        write_text(json_path, json.dumps({"agent": victim.name, "scenario": scenario, "seed": seed,
-                                          "episodes": episodes, "noise_eps": noise, "summary": summary},
-                                         indent=2) + "\n")
+        write_json(json_path, {"agent": victim.name, "scenario": scenario, "seed": seed, "episodes": episodes,
+                               "noise_eps": noise, "summary": summary})
         print(f"wrote {json_path}")
     if card:
         from uniada_sim.policies.card import write_card
@@ -305,8 +304,10 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     except KeyboardInterrupt:
         raise _interrupted(out_dir / "episodes.jsonl", "episodes") from None
     summary = summarise(rows)
-    header = (f"Victim `{victim.label}` (weights `{victim.fingerprint[:12]}`) on `{scenario}`, {episodes} paired "
-              f"episodes, seeds {seed}..{seed + episodes - 1}. Attack goal: "
+    pairs = f"{episodes} paired episode{'s' if episodes != 1 else ''}"
+    seeds = f"seeds {seed}..{seed + episodes - 1}" if episodes > 1 else f"seed {seed}"
+    header = (f"Victim `{victim.label}` (weights `{victim.fingerprint[:12]}`, {victim.precision}) on `{scenario}`, "
+              f"{pairs}, {seeds}. Attack goal: "
               f"{'steer right' if directions['steer'] > 0 else 'steer left'} and "
               f"{'accelerate' if directions['acc'] > 0 else 'brake'} (the online ME counts the victim's attacked "
               "minus clean action in those directions; a crash or an off-road exit is a failure). Conditions: "
@@ -320,7 +321,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     for v in verdicts(summary):
         print(v)
     print(markdown_table(summary))
-    title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{episodes} paired seeds, "
+    title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{pairs}, "
              f"eps = {eps:g} levels (online attackers, noise)")
     for p in write_report(out_dir, rows, summary, header, title, video=video):
         print(f"wrote {p}")

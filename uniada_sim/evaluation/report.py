@@ -12,6 +12,11 @@ import numpy as np
 from uniada_sim.atomic import write_csv, write_text
 
 
+def _z(x: float, digits: int = 2) -> float:
+    """``x`` rounded, with a negative zero made positive (-0.001 prints as 0.00, not -0.00)."""
+    return round(x, digits) + 0.0
+
+
 def _ci(v, pct=False):
     if v is None:
         return "—"
@@ -20,25 +25,59 @@ def _ci(v, pct=False):
         return "—"
     if math.isnan(lo):
         return f"{m:.2f} (n = 1, no interval)"
-    return f"{100 * m:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]" if pct else f"{m:.2f} [{lo:.2f}, {hi:.2f}]"
+    if pct:
+        return f"{_z(100 * m, 1):.1f}% [{_z(100 * lo, 1):.1f}, {_z(100 * hi, 1):.1f}]"
+    return f"{_z(m):.2f} [{_z(lo):.2f}, {_z(hi):.2f}]"
+
+
+def signed(x: float, digits: int = 2) -> str:
+    """``x`` with its sign, rounded; a value that rounds to zero prints as +0.00, never -0.00."""
+    return f"{_z(x, digits):+.{digits}f}"
+
+
+def _count(s: dict) -> int:
+    return int(round(s["failure_rate"] * s["episodes"]))
+
+
+def baseline_warning(summary: dict[str, dict], reference: str = "clean") -> str | None:
+    """A warning when clean driving already fails too often for an attack's effect to be measured."""
+    ref = summary.get(reference)
+    if ref is None or not ref["episodes"]:
+        return None
+    k, n = _count(ref), ref["episodes"]
+    if k == n:
+        return (f"warning: clean driving already fails in all {n} episodes: no attack can raise that, so nothing "
+                "can be measured here (is the victim trained for this scenario?)")
+    if ref["failure_rate"] >= 0.25:
+        return (f"warning: clean driving already fails in {k} of {n} episodes ({100 * k / n:.0f}%): an attack has "
+                "little room to show an effect, and the victim's own weakness may read as the attack's")
+    return None
 
 
 def verdicts(summary: dict[str, dict], reference: str = "clean") -> list[str]:
-    """One plain sentence per attacked condition: failures vs clean, significance, what it shifted."""
+    """One sentence per attacked condition that answers the question (did the car fail more often?) in
+    words, with the counts, McNemar's p and what the attack shifted; a warning first when clean driving
+    already fails too often for that question to have an answer."""
     ref = summary.get(reference)
-    out = []
+    out = [w for w in [baseline_warning(summary, reference)] if w]
     for cond, s in summary.items():
         if cond == reference or ref is None:
             continue
-        mc = s.get("mcnemar") or {"p": math.nan, "attacked_only": 0, "clean_only": 0}
-        sig = "significant" if mc["p"] < 0.05 else "not significant"
         if s["online_me_steer_deg"] is None:  # the expert: nothing attacked
             continue
+        mc = s.get("mcnemar") or {"p": math.nan, "attacked_only": 0, "clean_only": 0}
+        k, k0, n = _count(s), _count(ref), s["episodes"]
+        counts = f"{k} of {n} episodes against {k0} of {ref['episodes']} clean"
+        test = f"McNemar p = {mc['p']:.3g}; {mc['attacked_only']} attacked-only, {mc['clean_only']} clean-only failures"
+        if mc["p"] < 0.05 and k > k0:
+            answer = f"yes: {cond} made the car fail in {counts} ({test})"
+        elif mc["p"] < 0.05:
+            answer = f"no: under {cond} the car failed less often, in {counts} ({test})"
+        else:
+            answer = (f"no: {cond} did not make the car fail significantly more often: it failed in {counts} ({test})")
         steer, acc = s["online_me_steer_deg"][0], s["online_me_acc_ms2"][0]
-        out.append(f"{cond}: {100 * s['failure_rate']:.0f}% failures vs {100 * ref['failure_rate']:.0f}% clean "
-                   f"({s['episodes']} paired episodes), {sig} (McNemar p = {mc['p']:.3g}; {mc['attacked_only']} "
-                   f"attacked-only, {mc['clean_only']} clean-only failures); it shifted steering by {steer:+.2f}° "
-                   f"and acceleration by {acc:+.2f} m/s² on average.")
+        out.append(f"{answer}; it shifted steering by {signed(steer)}° and acceleration by {signed(acc)} m/s² on "
+                   "average.")
     return out
 
 
@@ -73,8 +112,10 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
         rates = np.array([summary[c][f"{k}_rate"] for c in conds])
         lo = np.array([summary[c][f"{k}_ci"][0] for c in conds])
         hi = np.array([summary[c][f"{k}_ci"][1] for c in conds])
-        ax.bar(x + (j - 1) * w, 100 * rates, w, yerr=[100 * (rates - lo), 100 * (hi - rates)], capsize=3,
-               label=label)
+        bars = ax.bar(x + (j - 1) * w, np.maximum(100 * rates, 0.8), w,  # a zero rate still shows as a sliver
+                      yerr=[100 * (rates - lo), 100 * (hi - rates)], capsize=3, label=label)
+        counts = [f"{int(round(summary[c][f'{k}_rate'] * summary[c]['episodes']))}/{summary[c]['episodes']}" for c in conds]
+        ax.bar_label(bars, counts, fontsize=7, padding=2)
     labels = [c + (f"\nMcNemar p = {summary[c]['mcnemar']['p']:.2g}" if summary[c].get("mcnemar") else "")
               for c in conds]
     ax.set_xticks(x, labels, rotation=0, fontsize=8)
@@ -96,7 +137,7 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
 
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, md_path, png = out_dir / "episodes.csv", out_dir / "report.md", out_dir / "failure_rates.png"
-    write_csv(csv_path, rows)
+    write_csv(csv_path, [{k: v for k, v in r.items() if k != "key"} for r in rows])  # the key: in episodes.jsonl
     plot_rates(png, summary, title)
     sr_keys = sorted({k for s in summary.values() for k in s["online_sr"]})
     sr = ["| condition | " + " | ".join(k.replace("online_sr_", "") for k in sr_keys) + " |",
