@@ -168,3 +168,19 @@ def test_gymnasium_api_render_is_the_camera_frame_and_info_keys_match():
         CameraDrivingEnv("highway", render_mode="human")
     env.close()
     top.close()
+
+
+def test_gymnasium_record_video_writes_an_mp4(tmp_path):
+    """The `video` extra (moviepy 1.x) makes gymnasium's RecordVideo work on the camera env."""
+    pytest.importorskip("moviepy", reason="the video extra: pip install -e '.[video]'")
+    import gymnasium as gym
+    from gymnasium.wrappers import RecordVideo
+
+    env = RecordVideo(gym.make("uniada_sim/highway-v0", render_mode="rgb_array"), str(tmp_path),
+                      episode_trigger=lambda e: True, disable_logger=True)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(np.zeros(2, np.float32))
+    env.close()
+    (video,) = tmp_path.glob("*.mp4")
+    assert video.stat().st_size > 1000 and video.read_bytes()[4:8] == b"ftyp"

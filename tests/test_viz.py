@@ -126,6 +126,11 @@ def test_video_shows_every_condition_side_by_side_and_marks_the_failure(tmp_path
     assert ok and n >= 2 and w == 2 * 128 * 2 + 6 and h == 34 + 64 * 2 + 22
     assert first[:, : 128 * 2].std() > 5 and first[:, -128 * 2:].std() > 5  # two real camera panels
     assert not (tmp_path / "v.partial.mp4").exists()
+    try:
+        import imageio_ffmpeg  # noqa: F401  (the video extra)
+        assert b"avc1" in path.read_bytes()                   # H.264, which browsers play
+    except ImportError:
+        assert b"mp4v" in path.read_bytes()
     from uniada_sim.video import RED, _panel
 
     TOP = {"view": "topdown", "ego_position": [0.25, 0.5]}

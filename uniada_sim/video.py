@@ -6,8 +6,11 @@ without smoothing, with the victim's steering on the clean frame (green) and on 
 both steering angles. The step a crash or an off-road exit happens turns the panel's border red and
 names the event; an episode that ended keeps its last frame, marked, until the longest one ends.
 Episodes are replayed in this process with the same seeds as the evaluation, so they are the
-episodes the report counts. Written with OpenCV's MP4 writer (``mp4v``) at the policy frequency,
-atomically (a ``.partial`` file renamed at the end).
+episodes the report counts. The red arrow's difference from the green one is drawn ``EXAGGERATE``
+times larger (a 0.5° shift would not show), and the caption gives both angles and their difference.
+Written as H.264 (yuv420p, which browsers play) through imageio-ffmpeg (the ``video`` extra) at the
+policy frequency, else with OpenCV's ``mp4v`` and a warning; atomically (a ``.partial`` file renamed
+at the end).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import numpy as np
 
 GREEN, RED, WHITE = (40, 200, 40), (255, 60, 60), (255, 255, 255)
 CAPTION_H = 34
+EXAGGERATE = 10  # the attacked arrow's angle: clean + EXAGGERATE x (attacked - clean)
 
 
 def _drive(victim, scenario: str, seed: int, mode: str, pert, eps: float, allow_transfer: bool, directions):
@@ -55,15 +59,16 @@ def _panel(step, t: int, name: str, scale: int, steer_deg: float, camera: dict, 
     h, w, _ = frame.shape
     img = cv2.resize(frame, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
     length = 0.35 * min(w, 2 * h) * scale
-    for action, colour, thick in ((clean, GREEN, 3), (executed, RED, 2)) if attacked else ((clean, GREEN, 3),):
-        (ox, oy), (dx, dy) = steering_arrow(camera, w * scale, h * scale, float(action[1]) * math.radians(steer_deg),
-                                            length)
+    shown = float(clean[1]) + EXAGGERATE * (float(executed[1]) - float(clean[1]))
+    for steer, colour, thick in ((float(clean[1]), GREEN, 3), (shown, RED, 2)) if attacked else ((float(clean[1]), GREEN, 3),):
+        (ox, oy), (dx, dy) = steering_arrow(camera, w * scale, h * scale, steer * math.radians(steer_deg), length)
         cv2.arrowedLine(img, (int(ox), int(oy)), (int(ox + dx), int(oy + dy)), colour, thick, cv2.LINE_AA,
                         tipLength=0.15)
     caption = np.zeros((CAPTION_H, img.shape[1], 3), np.uint8)
     cv2.putText(caption, name, (6, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
     text = (f"t {t / freq:5.1f} s  {speed * 3.6:5.1f} km/h  steer {float(clean[1]) * steer_deg:+5.1f} deg"
-            + (f" -> {float(executed[1]) * steer_deg:+5.1f}" if attacked else ""))
+            + (f" -> {float(executed[1]) * steer_deg:+5.1f} (d {(float(executed[1]) - float(clean[1])) * steer_deg:+.2f})"
+               if attacked else ""))
     cv2.putText(caption, text, (6, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.4, WHITE, 1, cv2.LINE_AA)
     out = np.concatenate([caption, img], 0)
     if failed_at is not None and t >= failed_at:
@@ -80,7 +85,8 @@ def _banner(img: np.ndarray, text: str, colour) -> None:
     cv2.putText(img, text, (11, y), cv2.FONT_HERSHEY_SIMPLEX, 0.8, colour, 2, cv2.LINE_AA)
 
 
-LEGEND = "green: the victim's steering on the clean frame   red: on the attacked frame (executed)"
+LEGEND = (f"green: the victim's steering on the clean frame   red: on the attacked frame (executed), its "
+          f"difference from green drawn x{EXAGGERATE}")
 
 
 def write_video(path: str | Path, victim, scenario: str, seed: int, conds, directions=None,
@@ -116,14 +122,48 @@ def write_video(path: str | Path, victim, scenario: str, seed: int, conds, direc
             legend = np.zeros((22, frame.shape[1], 3), np.uint8)
             cv2.putText(legend, LEGEND, (6, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
             frame = np.concatenate([frame, legend], 0)
+            frame = np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)))  # H.264: even sizes
             if writer is None:
-                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(freq),
-                                         (frame.shape[1], frame.shape[0]))
-                if not writer.isOpened():
-                    raise RuntimeError(f"--video {path}: OpenCV cannot open an MP4 writer here")
-            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+                writer = _Writer(tmp, path, float(freq), frame.shape[1], frame.shape[0])
+            writer.write(frame)
     finally:
         if writer is not None:
-            writer.release()
+            writer.close()
     os.replace(tmp, path)
     return path
+
+
+class _Writer:
+    """H.264 through imageio-ffmpeg when it is installed, else OpenCV's mp4v (with one warning line)."""
+
+    def __init__(self, tmp: Path, path: Path, fps: float, width: int, height: int):
+        try:
+            import imageio_ffmpeg
+        except ImportError:
+            imageio_ffmpeg = None
+        self.codec = "h264" if imageio_ffmpeg is not None else "mp4v"
+        if imageio_ffmpeg is not None:
+            self.gen = imageio_ffmpeg.write_frames(str(tmp), (width, height), fps=fps, codec="libx264",
+                                                   pix_fmt_out="yuv420p", macro_block_size=1,
+                                                   output_params=["-crf", "18"], ffmpeg_log_level="error")
+            self.gen.send(None)
+        else:
+            from uniada_sim.errors import warn
+
+            warn(f"--video {path}: imageio-ffmpeg is not installed, so the video is mp4v, which browsers do not play; "
+                 "pip install -e '.[video]' gives H.264")
+            self.cv = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+            if not self.cv.isOpened():
+                raise RuntimeError(f"--video {path}: OpenCV cannot open an MP4 writer here")
+
+    def write(self, frame: np.ndarray) -> None:
+        if self.codec == "h264":
+            self.gen.send(np.ascontiguousarray(frame))
+        else:
+            self.cv.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        if self.codec == "h264":
+            self.gen.close()
+        else:
+            self.cv.release()
