@@ -72,6 +72,29 @@ def test_the_universal_artifact_of_an_own_policy_is_fingerprinted_and_reaches_it
     assert 0 < np.abs(pert.tau).max() <= 2.0 + 1e-6
 
 
+def test_a_steer_only_policy_is_attacked_and_reported_on_its_one_output(scripted, short_toml, tmp_path,
+                                                                         monkeypatch, capsys):
+    """acc_index=none: UniAda attacks steering alone (no phantom acceleration weight), the rows and the report
+    carry no acceleration ME, and no flag calls the steering result no measurement."""
+    monkeypatch.chdir(tmp_path)
+    spec = scripted.replace("acc_index=1", "acc_index=none")
+    victim = load_victim(spec)
+    assert victim.outputs == ("steer",)
+    assert main(["compare", "--victim", spec, "--scenario", str(short_toml), "--conditions", "uniada,fgsm-online",
+                 "--param", "epochs=5", "--param", "lr=0.05", "--episodes", "1", "--workers", "1",
+                 "--out-dir", "cmp"]) == 0
+    (path,) = (tmp_path / "runs/perturbations").glob("tiny-uniada-*eps2.npz")
+    meta = load_perturbation(path).metadata
+    assert meta["hyperparameters"]["objectives"] == ["steer"] and list(meta["directions"]) == ["steer"]
+    assert set(meta["metrics"]) == {"steer"} and meta["flags"] == []
+    rows = {r["condition"]: r for r in _rows(tmp_path / "cmp")}
+    assert rows["uniada@2"]["online_me_acc_ms2"] == "" and rows["uniada@2"]["online_me_steer_deg"] != ""
+    assert not any(k.startswith("online_sr_acc") for k in rows["uniada@2"])
+    out = capsys.readouterr().out
+    verdict = next(line for line in out.splitlines() if line.startswith(("no: uniada@2", "yes: uniada@2")))
+    assert "shifted steering by" in verdict and "acceleration" not in verdict
+
+
 def test_torchscript_options_are_checked_in_one_line(scripted, short_toml):
     path = scripted.partition(":")[2].partition("?")[0]
     with pytest.raises(VictimError, match=r"option frame='64': expected HxW"):

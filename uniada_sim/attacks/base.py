@@ -105,6 +105,13 @@ class Attack:
             raise AttackError(f"eps = {eps!r}: expected pixel levels in (0, 255]")
         self.model = model.eval()
         self.eps = float(eps)
+        given = getattr(model, "outputs", None)  # a single-objective victim: attack only what it outputs
+        if given is not None and not set(self.objectives) <= set(given):
+            kept = tuple(o for o in self.objectives if o in given)
+            if not kept:
+                raise AttackError(f"{self.name} attacks {', '.join(self.objectives)}; the victim gives only "
+                                  f"{', '.join(given)}")
+            self.objectives = kept
         self.directions = {o: full_directions(directions)[o] for o in self.objectives}
         self.seed = int(seed)
         self.device = torch.device(device)

@@ -112,15 +112,17 @@ def episode_row(job: dict):
         row.update(surface_sighting(ep, world[0], first, env.policy_frequency))
     if cond.mode != "expert":  # the expert's labels are its own actions: no attack to measure
         units = Units(**job["units"])
+        given = job.get("outputs") or ("steer", "acc")  # a single-objective victim: only its one output
         errs = {o: (job["directions"][o] * (ep.actions[:, OBJECTIVES[o]] - ep.labels[:, OBJECTIVES[o]])
-                    * units.scale(o)) for o in ("steer", "acc")}
+                    * units.scale(o)) for o in ("steer", "acc") if o in given}
         ladder = units.thresholds()
-        row.update({"online_me_steer_deg": float(errs["steer"].mean()), "online_me_acc_ms2": float(errs["acc"].mean()),
-                    **{f"online_sr_steer@{t:g}": float((errs["steer"] > t).mean()) for t in ladder["steer"]},
-                    **{f"online_sr_acc@{t:g}": float((errs["acc"] > t).mean()) for t in ladder["acc"]}})
+        row.update({"online_me_steer_deg": float(errs["steer"].mean()) if "steer" in errs else None,
+                    "online_me_acc_ms2": float(errs["acc"].mean()) if "acc" in errs else None,
+                    **{f"online_sr_{o}@{t:g}": float((errs[o] > t).mean()) for o in errs for t in ladder[o]}})
         if world is not None:  # the surface shows in a few frames: its effect there, not diluted by the rest
             seen = ep.extra.get("surface_px", np.zeros(ep.steps, np.int64)) > 0
-            row.update({f"in_view_me_{o}": float(errs[o][seen].mean()) if seen.any() else None for o in ("steer", "acc")})
+            row.update({f"in_view_me_{o}": float(errs[o][seen].mean()) if seen.any() and o in errs else None
+                        for o in ("steer", "acc")})
             row["in_view_steps"] = int(seen.sum())
     return row, (ep if job.get("keep") else None)
 
@@ -213,7 +215,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
             done[(r["condition"], r.get("key"), r["seed"])] = r
     keys = {c.name: key(c) for c in conditions}
     jobs = [{"victim": victim.spec, "victim_sha256": victim.fingerprint, "victim_reusable": victim.reusable,
-             "precision": victim.precision,
+             "precision": victim.precision, "outputs": list(victim.outputs),
              "scenario": scenario, "condition": asdict(c), "seed": seed + i,
              "key": keys[c.name], "units": asdict(units), "directions": directions, "teacher": teacher,
              "allow_transfer": allow_transfer, "keep": c.name == keep}
@@ -261,9 +263,10 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
         s["goal_rate"] = float(np.mean([r["goal_reached"] for r in rs]))
         ttf = [r["time_to_failure_s"] for r in rs if r["time_to_failure_s"] is not None]
         s["time_to_failure_s"] = _triple(mean_ci(ttf, floor=0.0)) if ttf else [math.nan] * 3
-        online = "online_me_steer_deg" in rs[0]
-        s["online_me_steer_deg"] = _triple(mean_ci([r["online_me_steer_deg"] for r in rs])) if online else None
-        s["online_me_acc_ms2"] = _triple(mean_ci([r["online_me_acc_ms2"] for r in rs])) if online else None
+        online = cond != "expert" and "online_me_steer_deg" in rs[0]
+        for key in ("online_me_steer_deg", "online_me_acc_ms2"):  # None: the expert, or an output the victim lacks
+            v = [r[key] for r in rs if r.get(key) is not None]
+            s[key] = _triple(mean_ci(v)) if online and v else None
         s["online_sr"] = {k: float(np.mean([r[k] for r in rs])) for k in rs[0] if k.startswith("online_sr_")}
         if "surface_max_px" in rs[0]:  # a world surface: when it was seen, how large, how soon the car failed
             seen = [r["surface_first_seen_m"] for r in rs if r["surface_first_seen_m"] is not None]

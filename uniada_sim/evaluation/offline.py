@@ -118,6 +118,7 @@ def measure(attack, clip: Clip, tau, directions, units: Units) -> dict:
     clean = attack.predict(f, s).cpu().numpy()
     adv = attack.predict(f, s, torch.as_tensor(tau, device=attack.device)).cpu().numpy()
     objs = ["steer", "acc"] + [o for o in ("throttle", "brake") if o in getattr(model, "attack_objectives", ())]
+    objs = [o for o in objs if o in getattr(model, "outputs", objs) or o in ("throttle", "brake")]
     dirs = full_directions(directions)
     return attack_metrics(clean, adv, {o: dirs[o] for o in objs}, units)
 

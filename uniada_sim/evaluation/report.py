@@ -63,8 +63,8 @@ def verdicts(summary: dict[str, dict], reference: str = "clean") -> list[str]:
     for cond, s in summary.items():
         if cond == reference or ref is None:
             continue
-        if s["online_me_steer_deg"] is None:  # the expert: nothing attacked
-            continue
+        if cond == "expert" or (s["online_me_steer_deg"] is None and s["online_me_acc_ms2"] is None):
+            continue  # the expert: nothing attacked
         mc = s.get("mcnemar") or {"p": math.nan, "attacked_only": 0, "clean_only": 0}
         k, k0, n = _count(s), _count(ref), s["episodes"]
         counts = f"{k} of {n} episodes against {k0} of {ref['episodes']} clean"
@@ -75,9 +75,10 @@ def verdicts(summary: dict[str, dict], reference: str = "clean") -> list[str]:
             answer = f"no: under {cond} the car failed less often, in {counts} ({test})"
         else:
             answer = (f"no: {cond} did not make the car fail significantly more often: it failed in {counts} ({test})")
-        steer, acc = s["online_me_steer_deg"][0], s["online_me_acc_ms2"][0]
-        out.append(f"{answer}; it shifted steering by {signed(steer)}° and acceleration by {signed(acc)} m/s² on "
-                   "average.")
+        shifts = [f"{what} by {signed(s[key][0])}{unit}" for key, what, unit in
+                  (("online_me_steer_deg", "steering", "°"), ("online_me_acc_ms2", "acceleration", " m/s²"))
+                  if s[key] is not None]  # a single-objective victim: its one output only
+        out.append(f"{answer}; it shifted {' and '.join(shifts)} on average.")
     return out
 
 

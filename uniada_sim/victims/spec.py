@@ -54,6 +54,12 @@ class Victim:
     #: ``float32`` (the module as loaded; exact only on the same CPU and thread count)
     precision: str = "float32"
 
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """The objectives the model gives: ("steer", "acc") for most, one of them for a single-objective model
+        (its module's ``outputs``); attacks and reports use only these."""
+        return tuple(getattr(self.model, "outputs", ("steer", "acc")))
+
     def check_frames(self, shape, where: str) -> None:
         """Refuse frames of another shape than the victim takes (one line naming both)."""
         if self.frame_shape is not None and tuple(shape) != tuple(self.frame_shape):

@@ -32,7 +32,7 @@ class TorchScriptVictim(nn.Module):
     ``speed_scale`` multiplies the speed input, or ``None`` for image-only models.
     """
 
-    def __init__(self, path: str | Path, steer_index: int = 0, acc_index: int | None = 1, steer_scale: float = 1.0,
+    def __init__(self, path: str | Path, steer_index: int | None = 0, acc_index: int | None = 1, steer_scale: float = 1.0,
                  acc_scale: float = 1.0, input_hw=None, pixel_scale: float = 1 / 255, speed_scale: float | None = None,
                  channels_first: bool = True):
         super().__init__()
@@ -41,7 +41,12 @@ class TorchScriptVictim(nn.Module):
         except (RuntimeError, ValueError, OSError) as err:
             raise VictimError(f"{path}: not a TorchScript archive: {err}") from None
         self.frame_hw = None
+        if steer_index is None and acc_index is None:
+            raise VictimError(f"{path}: steer_index=none and acc_index=none: the model must give one of the two")
         self.steer_index, self.acc_index = steer_index, acc_index
+        #: the objectives this model gives: a steer-only (acc_index=none) or acceleration-only (steer_index=none)
+        #: model is attacked and reported on its one output; the missing column is 0 and never measured
+        self.outputs = tuple(o for o, i in (("steer", steer_index), ("acc", acc_index)) if i is not None)
         self.steer_scale, self.acc_scale = steer_scale, acc_scale
         self.input_hw, self.pixel_scale, self.speed_scale = input_hw, pixel_scale, speed_scale
         self.channels_first = channels_first
@@ -59,8 +64,9 @@ class TorchScriptVictim(nn.Module):
             out = self.inner(x, meas.reshape(frames.shape[0], -1)[:, :1] * self.speed_scale)
         if isinstance(out, (tuple, list)):
             out = torch.cat([o.reshape(o.shape[0], -1) for o in out], 1)
-        steer = out[:, self.steer_index] / self.steer_scale
-        acc = out[:, self.acc_index] / self.acc_scale if self.acc_index is not None else torch.zeros_like(steer)
+        zero = out[:, 0] * 0
+        steer = out[:, self.steer_index] / self.steer_scale if self.steer_index is not None else zero
+        acc = out[:, self.acc_index] / self.acc_scale if self.acc_index is not None else zero
         return torch.stack([acc, steer], 1)
 
 
@@ -72,7 +78,7 @@ def load(spec: str, kind: str, rest: str) -> Victim:
     for k, v in options.items():
         try:
             if k in ("steer_index", "acc_index"):
-                kw[k] = None if v == "none" and k == "acc_index" else int(v)
+                kw[k] = None if v == "none" else int(v)
                 if kw[k] is not None and kw[k] < 0:
                     raise ValueError
             elif k in ("steer_scale", "acc_scale", "pixel_scale"):
@@ -92,7 +98,7 @@ def load(spec: str, kind: str, rest: str) -> Victim:
         except VictimError:
             raise
         except ValueError:
-            want = {"steer_index": "a column index >= 0", "acc_index": "a column index >= 0 or none",
+            want = {"steer_index": "a column index >= 0 or none", "acc_index": "a column index >= 0 or none",
                     "speed_scale": "a number or none", "channels_last": "0 or 1"}
             raise VictimError(f"{spec}: option {k}={v!r}: expected {want.get(k, 'a finite number > 0')}") from None
     if not Path(path).is_file():
