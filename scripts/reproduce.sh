@@ -47,7 +47,7 @@ f=perturbations/$A-uniada-paper-table-eps$EPS.npz
 
 # offline tables (all methods x 5 runs)
 uniada-sim offline --agent $A --recording recordings/$A.h5 --methods all --runs 5 --eps $EPS \
-    --out-dir runs/offline/$A-eps$EPS
+    --out runs/offline/$A-eps$EPS
 
 # closed loop
-uniada-sim compare --agent $A --methods uniada,uniequal,fgsm-online,noise --eps $EPS --episodes 50
+uniada-sim compare --agent $A --conditions uniada,uniequal,fgsm-online,noise --eps $EPS --episodes 50

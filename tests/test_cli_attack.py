@@ -65,7 +65,7 @@ def test_offline_cli_tables_csv_markdown_and_resume(setup, capsys):
     tmp, rec, agent = setup
     out = tmp / "offline"
     args = ["offline", "--agent", str(agent), "--recording", str(rec), "--clips", "2", "--clip-len", "6",
-            "--methods", "uniada,uniequal,fgsm", "--runs", "2", "--out-dir", str(out),
+            "--methods", "uniada,uniequal,fgsm", "--runs", "2", "--out", str(out),
             "--param", "uniada.epochs=2", "--param", "uniequal.epochs=2"]
     assert main(args) == 0
     first = capsys.readouterr().out
@@ -100,7 +100,7 @@ def test_param_and_preset_are_validated_in_one_line(setup, tmp_path, capsys):
         main(base + ["--param", "epochs"])
     with pytest.raises(SystemExit, match=r"--preset 'nope': no such preset for uniada; presets: authors, paper-table"):
         main(base + ["--preset", "nope"])
-    off = ["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "fgsm,pa", "--out-dir",
+    off = ["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "fgsm,pa", "--out",
            str(tmp_path / "o")]
     with pytest.raises(SystemExit, match=r"unknown parameter 'epochs' for fgsm, pa; valid keys: alpha, batch, beta"):
         main(off + ["--param", "epochs=3"])
@@ -117,7 +117,7 @@ def test_param_and_preset_are_validated_in_one_line(setup, tmp_path, capsys):
     with pytest.raises(SystemExit, match="no data: give --recording FILE.h5 or --dataset PREFIX:PATH"):
         main(["offline", "--victim", "highway-pilotnet", "--methods", "fgsm"])
     with pytest.raises(SystemExit, match=r"uniada-sim offline: bs = 0"):
-        main(off[:6] + ["uniada", "--out-dir", str(tmp_path / "o2"), "--param", "bs=0"])
+        main(off[:6] + ["uniada", "--out", str(tmp_path / "o2"), "--param", "bs=0"])
     assert not (tmp_path / "x.npz").exists() and not (tmp_path / "o").exists()
 
 
@@ -127,7 +127,7 @@ def test_offline_honours_directions(setup, tmp_path, capsys):
     for d in (1, -1):
         out = tmp_path / f"d{d}"
         assert main(["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "fgsm", "--runs", "1",
-                     "--clip-len", "8", "--steer-direction", str(d), "--out-dir", str(out)]) == 0
+                     "--clip-len", "8", "--steer-direction", str(d), "--out", str(out)]) == 0
         row = json.loads((out / "rows.jsonl").read_text().splitlines()[0])
         assert f"directions steer {d:+d}" in capsys.readouterr().out
         art = load_perturbation(row["artifact"])
@@ -141,7 +141,7 @@ def test_a_perturbation_that_rounds_away_is_flagged_not_reported(setup, tmp_path
     tmp, rec, agent = setup
     out = tmp_path / "tiny"
     assert main(["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "uniada", "--runs", "1",
-                 "--clip-len", "5", "--eps", "0.4", "--param", "epochs=1", "--out-dir", str(out)]) == 0
+                 "--clip-len", "5", "--eps", "0.4", "--param", "epochs=1", "--out", str(out)]) == 0
     cap = capsys.readouterr()
     assert "NO-OP: the quantised perturbation changes no pixel" in cap.err and "warning:" in cap.err
     row = json.loads((out / "rows.jsonl").read_text().splitlines()[0])

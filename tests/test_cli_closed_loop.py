@@ -56,7 +56,7 @@ def test_compare_reports_verdicts_reuses_rows_and_drives_the_clean_episodes_driv
     out = tmp_path / "cmp"
     argv = ["compare", "--victim", str(agent), "--scenario", str(short_toml), "--perturbation", str(pert),
             "--conditions", "noise", "--eps", "4", "--episodes", "2", "--seed", "5", "--workers", "1",
-            "--backend", "serial", "--out-dir", str(out)]
+            "--backend", "serial", "--out", str(out)]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "Attack goal: steer right and accelerate" in text

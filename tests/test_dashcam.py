@@ -214,12 +214,12 @@ def test_a_dashcam_victim_goes_through_drive_attack_offline_and_compare(tmp_path
     pert = load_perturbation(tmp_path / "p.npz")
     assert pert.tau.shape == (66, 200, 3) and 0 < abs(pert.tau).max() <= 8
     assert main(["offline", "--victim", str(agent), "--recording", "rec.h5", "--methods", "fgsm", "--eps", "8",
-                 "--runs", "1", "--out-dir", "off"]) == 0
+                 "--runs", "1", "--out", "off"]) == 0
     assert pert.metadata["generation_seeds"] == [100000]          # the recorded episode's seed
     with pytest.raises(SystemExit, match=r"p.npz: generated on seeds \[100000\], which are evaluation seeds"):
         main(["compare", *common, "--perturbation", "p.npz", "--episodes", "1", "--backend", "serial"])
     assert main(["compare", *common, "--perturbation", "p.npz", "--conditions", "fgsm-online", "--eps", "8",
-                 "--episodes", "1", "--seed", "100001", "--backend", "serial", "--out-dir", "cmp"]) == 0
+                 "--episodes", "1", "--seed", "100001", "--backend", "serial", "--out", "cmp"]) == 0
     rows = [json.loads(line) for line in (tmp_path / "cmp/episodes.jsonl").read_text().splitlines()]
     assert sorted(r["condition"] for r in rows) == ["clean", "fgsm-online", "p"]
     assert any(r["online_me_steer_deg"] != 0 for r in rows if r["condition"] == "fgsm-online")

@@ -192,7 +192,7 @@ def test_offline_mode_end_to_end_on_untrained_cilrs(tmp_path, capsys, monkeypatc
              "playerMeasurements": {"forwardSpeed": 4.0}}))
     out = tmp_path / "out"
     assert main(["offline", "--dataset", f"carla100:{clip}", "--model", "cilrs:random", "--methods",
-                 "uniada,uniequal,fgsm", "--runs", "2", "--param", "epochs=1", "--out-dir", str(out)]) == 0
+                 "uniada,uniequal,fgsm", "--runs", "2", "--param", "epochs=1", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "UNTRAINED" in printed and "attacked frames/s" in printed
     report = (out / "offline_report.md").read_text()

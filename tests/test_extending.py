@@ -87,7 +87,7 @@ def test_a_toy_dataset_format_is_one_loader_and_one_registry_entry(tmp_path, mon
     monkeypatch.setitem(LOADERS, "npy", load_npy)                      # the registry line
     out_dir = tmp_path / "off"
     assert main(["offline", "--dataset", f"npy:{folder}", "--victim", "cilrs:random", "--methods", "fgsm",
-                 "--runs", "1", "--out-dir", str(out_dir)]) == 0
+                 "--runs", "1", "--out", str(out_dir)]) == 0
     (row,) = [json.loads(x) for x in (out_dir / "rows.jsonl").read_text().splitlines()]
     assert row["method"] == "fgsm" and row["clip"] == "clip" and row["max_abs_over_eps"] == pytest.approx(1.0)
     assert "up to 6 frames" in (out_dir / "offline_report.md").read_text()

@@ -77,14 +77,14 @@ def test_offline_and_compare_resume_without_redoing_finished_work(short):
     agent = ROOT / "agents" / "highway-pilotnet"
     base = ["offline", "--agent", agent, "--recording", rec, "--clips", 6, "--clip-len", 8, "--methods", "fgsm,pa",
             "--runs", 2]
-    _run(base + ["--out-dir", tmp / "off-full"], tmp)
+    _run(base + ["--out", tmp / "off-full"], tmp)
     want = [json.loads(x) for x in (tmp / "off-full" / "rows.jsonl").read_text().splitlines()]
     key = lambda r: (r["method"], r["clip"], r["run"])  # noqa: E731
     for sig in (signal.SIGINT, signal.SIGKILL):
         cut = tmp / f"off-{sig.name}"
-        _killed(base + ["--out-dir", cut], tmp, sig, 5.0)
+        _killed(base + ["--out", cut], tmp, sig, 5.0)
         kept = len((cut / "rows.jsonl").read_text().splitlines()) if (cut / "rows.jsonl").exists() else 0
-        proc = _run(base + ["--out-dir", cut], tmp)
+        proc = _run(base + ["--out", cut], tmp)
         got = [json.loads(x) for x in (cut / "rows.jsonl").read_text().splitlines()]
         assert proc.stdout.count(" run ") == len(want) - kept      # finished runs are not redone
         assert sorted(map(key, got)) == sorted(map(key, want))    # no duplicates, nothing missing
@@ -93,12 +93,12 @@ def test_offline_and_compare_resume_without_redoing_finished_work(short):
 
     cmp = ["compare", "--agent", agent, "--scenario", scenario, "--methods", "noise", "--episodes", 6,
            "--workers", 1]
-    _run(cmp + ["--out-dir", tmp / "cmp-full"], tmp)
+    _run(cmp + ["--out", tmp / "cmp-full"], tmp)
     want = [json.loads(x) for x in (tmp / "cmp-full" / "episodes.jsonl").read_text().splitlines()]
     for sig in (signal.SIGINT, signal.SIGKILL):
         cut = tmp / f"cmp-{sig.name}"
-        _killed(cmp + ["--out-dir", cut], tmp, sig, 6.0)
-        _run(cmp + ["--out-dir", cut], tmp)
+        _killed(cmp + ["--out", cut], tmp, sig, 6.0)
+        _run(cmp + ["--out", cut], tmp)
         got = [json.loads(x) for x in (cut / "episodes.jsonl").read_text().splitlines()]
         k = lambda r: (r["condition"], r["seed"])  # noqa: E731
         assert sorted(map(k, got)) == sorted(map(k, want))

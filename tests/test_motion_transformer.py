@@ -176,7 +176,7 @@ def test_offline_report_says_the_second_objective_is_speed(tmp_path, capsys):
         cv2.imwrite(str(clip / f"{i}.png"), f)
     out = tmp_path / "out"
     assert main(["offline", "--dataset", f"frames:{clip}", "--model", "mt:random?crop=0,0", "--methods", "fgsm",
-                 "--runs", "1", "--out-dir", str(out)]) == 0
+                 "--runs", "1", "--out", str(out)]) == 0
     report = (out / "offline_report.md").read_text()
     assert "UNTRAINED" in report and "second objective is the predicted speed" in report
 

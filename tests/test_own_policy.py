@@ -50,7 +50,7 @@ def test_a_torchscript_policy_drives_and_is_attacked_in_the_loop(scripted, short
     out = tmp_path / "cmp"
     assert main(["compare", "--victim", scripted, "--scenario", str(short_toml), "--conditions",
                  "uniada,fgsm-online", "--param", "epochs=2", "--episodes", "1", "--workers", "1",
-                 "--out-dir", str(out)]) == 0
+                 "--out", str(out)]) == 0
     rows = {r["condition"]: r for r in _rows(out)}
     assert set(rows) == {"clean", "uniada@2", "fgsm-online"}
     assert float(rows["clean"]["online_me_steer_deg"]) == 0.0
@@ -64,7 +64,7 @@ def test_the_universal_artifact_of_an_own_policy_is_fingerprinted_and_reaches_it
                                                                                         tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # generated artifacts land in ./runs/perturbations
     assert main(["compare", "--victim", scripted, "--scenario", str(short_toml), "--conditions", "uniada",
-                 "--param", "epochs=3", "--episodes", "1", "--workers", "1", "--out-dir", "cmp"]) == 0
+                 "--param", "epochs=3", "--episodes", "1", "--workers", "1", "--out", "cmp"]) == 0
     (path,) = (tmp_path / "runs/perturbations").glob("tiny-uniada-*eps2.npz")
     pert = load_perturbation(path)
     model_file = scripted.partition(":")[2].partition("?")[0]
@@ -82,7 +82,7 @@ def test_a_steer_only_policy_is_attacked_and_reported_on_its_one_output(scripted
     assert victim.outputs == ("steer",)
     assert main(["compare", "--victim", spec, "--scenario", str(short_toml), "--conditions", "uniada,fgsm-online",
                  "--param", "epochs=5", "--param", "lr=0.05", "--episodes", "1", "--workers", "1",
-                 "--out-dir", "cmp"]) == 0
+                 "--out", "cmp"]) == 0
     (path,) = (tmp_path / "runs/perturbations").glob("tiny-uniada-*eps2.npz")
     meta = load_perturbation(path).metadata
     assert meta["hyperparameters"]["objectives"] == ["steer"] and list(meta["directions"]) == ["steer"]
@@ -153,7 +153,7 @@ def test_a_stable_baselines3_policy_drives_and_is_attacked_in_the_loop(sb3_zip, 
     _, path = sb3_zip
     out = tmp_path / "cmp"
     assert main(["compare", "--victim", f"sb3:{path}", "--scenario", str(short_toml), "--conditions",
-                 "fgsm-online,noise", "--episodes", "1", "--workers", "1", "--out-dir", str(out)]) == 0
+                 "fgsm-online,noise", "--episodes", "1", "--workers", "1", "--out", str(out)]) == 0
     rows = {r["condition"]: r for r in _rows(out)}
     assert set(rows) == {"clean", "fgsm-online", "noise"}
     assert float(rows["fgsm-online"]["online_me_steer_deg"]) > 0

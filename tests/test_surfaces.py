@@ -175,7 +175,7 @@ def test_compare_drives_the_world_conditions_and_reports_the_sightings(tiny_agen
             "world,world-random,world-grey", "--episodes", "2", "--seed", "100000", "--backend", "serial",
             "--surface", "road-patch:ahead=8,length=5,width=3.5", "--world-param", "epochs=2",
             "--world-param", "rounds=1", "--world-param", "round_episodes=2", "--world-param", "round_epochs=1",
-            "--out-dir", str(out)]
+            "--out", str(out)]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "| world | 2/2 |" in text and "road-patch of 17.5 m²" in text and "generation episodes failed" in text

@@ -17,9 +17,9 @@ def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_pa
     torch.manual_seed(0)
     agent = save_agent(tmp_path / "tiny", build_model("pilotnet").eval(), "pilotnet", {"height": 64, "width": 128},
                        "highway")
-    argv = ["sweep", "--victims", str(agent), "--scenario", str(short_toml), "--methods", "uniada,noise",
+    argv = ["sweep", "--victim", str(agent), "--scenario", str(short_toml), "--methods", "uniada,noise",
             "--eps", "2,8", "--episodes", "2", "--workers", "1", "--backend", "serial", "--param", "epochs=2",
-            "--out-dir", "sw"]
+            "--out", "sw"]
     assert main(argv) == 0
     cells = list(csv.DictReader(open(tmp_path / "sw/sweep.csv")))
     assert [(c["method"], float(c["eps"])) for c in cells] == [("uniada", 2.0), ("uniada", 8.0), ("noise", 2.0),

@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from uniada_sim.cli_options import build_parser, check_before_work
+from uniada_sim.cli_options import build_parser, canonical_argv, check_before_work
 from uniada_sim.evaluation.conditions import ONLINE_MODES
 from uniada_sim.evaluation.seeds import EVAL_SEED
 
@@ -325,8 +325,17 @@ def run(args) -> int:
         raise SystemExit(f"uniada-sim {args.command}: {err}") from None
 
 
+DESCRIPTION = ("A closed-loop test bed for adversarial attacks on end-to-end driving policies:\n"
+               "drive a victim, attack it offline or while it drives, and compare failure rates with intervals.")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser(__doc__.splitlines()[0]).parse_args(argv)
+    called = argv
+    argv, notes = canonical_argv(list(sys.argv[1:] if argv is None else argv))
+    for note in notes:
+        print(note, file=sys.stderr)
+    args = build_parser(DESCRIPTION).parse_args(argv)
+    argv = called
     check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate
         return run(args)

@@ -204,10 +204,49 @@ FRAME_ATTACK_NAMES = tuple(n for n in ATTACK_NAMES if n not in CLOSED_LOOP_ATTAC
 TRAIN_SKIP = ("expert.noise_std", "expert.noise_prob")  # DART sets the teacher's noise per episode
 
 
+#: old spellings, per command -> the one name every command uses now (each use prints one line)
+DEPRECATED = {
+    "drive": {"--eps": "--noise-eps", "--noise": "--noise-eps", "--methods": "--conditions"},
+    "compare": {"--out-dir": "--out", "--methods": "--conditions"},
+    "offline": {"--out-dir": "--out"},
+    "sweep": {"--out-dir": "--out", "--victims": "--victim", "--methods": "--conditions"},
+}
+
+VOCABULARY = """\
+The same flag means the same thing on every command:
+  --victim SPEC     the model driven or attacked (--agent is an alias)
+  --conditions      the ways of driving compared on drive / compare / sweep (clean, noise, attacks);
+                    --method / --methods name the attacks of attack / offline, which drive nothing
+  --eps LEVELS      the attack's L-inf bound in pixel levels out of 255 (drive's noise: --noise-eps)
+  --out PATH        where the command writes (a file for record / attack, a folder otherwise)
+  --episodes N      drive: 50 (the cards' size); compare: 20 (the main job); sweep: 10 per cell
+  --seed N          the first episode seed on the closed-loop commands (default 100000, never a training
+                    or generation seed); the attack's random seed on attack / offline (default 0)
+  --workers N       episode processes (default: the cores; each runs torch on 1 thread, so workers x
+                    threads never exceed the cores)
+Old spellings (--out-dir, --victims, --methods on drive / compare / sweep, drive --eps) still work and
+print one line naming the new one."""
+
+
+def canonical_argv(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``argv`` with the deprecated spellings of :data:`DEPRECATED` replaced, and one note per replacement."""
+    command = next((a for a in argv if not a.startswith("-")), None)
+    table = DEPRECATED.get(command, {})
+    out, notes = [], []
+    for a in argv:
+        flag, eq, value = a.partition("=")
+        if flag in table:
+            notes.append(f"uniada-sim {command}: {flag} is deprecated; use {table[flag]}")
+            a = table[flag] + eq + value
+        out.append(a)
+    return out, list(dict.fromkeys(notes))
+
+
 def build_parser(description: str = "") -> argparse.ArgumentParser:
     from uniada_sim.policies.train_config import TrainConfig
 
-    parser = argparse.ArgumentParser(prog="uniada-sim", description=description)
+    parser = argparse.ArgumentParser(prog="uniada-sim", description=description, epilog=VOCABULARY,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("record", help="the expert drives episodes into a lossless HDF5 recording")
@@ -236,12 +275,11 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=count, default=50, help="episodes per condition (default: 50)")
     p.add_argument("--seed", type=seed, default=None,
                    help=f"first episode seed (default: {EVAL_SEED}, unseen in training)")
-    p.add_argument("--eps", "--noise", dest="noise", type=levels, default=8.0,
-                   help="uniform noise amplitude of the 'noise' condition [pixel levels out of 255] (default: 8); "
-                        "--noise is an alias")
-    p.add_argument("--conditions", "--methods", dest="conditions", default="expert,clean,noise",
-                   help="comma list of expert (the teacher on the same seeds), clean, noise (default: all three); "
-                        "--methods is an alias")
+    p.add_argument("--noise-eps", dest="noise", type=levels, default=8.0,
+                   help="uniform noise amplitude of the 'noise' condition [pixel levels out of 255] (default: 8, "
+                        "the agents' cards' noise check; --eps is the attack bound on the attacking commands)")
+    p.add_argument("--conditions", dest="conditions", default="expert,clean,noise",
+                   help="comma list of expert (the teacher on the same seeds), clean, noise (default: all three)")
     add_pool_args(p)
     p.add_argument("--record", type=Path, default=None, help="write the victim's clean episodes to this .h5")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --record file (default: refuse)")
@@ -265,11 +303,11 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help=f"comma list of {', '.join(FRAME_ATTACK_NAMES)}, or 'all' (default: all); --method is an alias")
     p.add_argument("--runs", type=count, default=5,
                    help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
-    p.add_argument("--out-dir", type=Path, default=None,
+    p.add_argument("--out", dest="out_dir", type=Path, default=None,
                    help="tables, figures, rows.jsonl and the artifacts (default: runs/offline/<victim>-<digest of the "
                         "settings, clips by content>)")
     p.add_argument("--overwrite", action="store_true",
-                   help="replace the report of other settings in --out-dir (default: refuse)")
+                   help="replace the report of other settings in --out (default: refuse)")
     add_rerun_args(p)
 
     p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
@@ -277,7 +315,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     add_scenario_arg(p)
     p.add_argument("--perturbation", type=Path, action="append", default=[],
                    help="universal artifact .npz (repeatable); each joins the conditions as <file stem>")
-    p.add_argument("--conditions", "--methods", dest="methods", default="uniada,noise",
+    p.add_argument("--conditions", dest="methods", default="uniada,noise",
                    help=f"comma list: universal methods generated (or taken from perturbations/) at --eps "
                         f"({', '.join(UNIVERSAL_ATTACK_NAMES)}), online attackers fgsm-online, pa-online, and the "
                         "controls noise (= noise-uniform), noise-sign; the world attack world (uniada-world: a "
@@ -305,21 +343,21 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help="uniada-world hyperparameters (lr, epochs, bs, jitter_lateral, jitter_heading, brightness, "
                         "contrast, blur, tv, beta, gamma, objectives) and its rounds (rounds, round_episodes, "
                         "round_epochs, fail_weight); the lines search's queries, query_seeds; repeatable")
-    p.add_argument("--out-dir", type=Path, default=None,
+    p.add_argument("--out", dest="out_dir", type=Path, default=None,
                    help="default: runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the "
                         "settings>; a folder holding the report of other settings is refused")
     p.add_argument("--overwrite", action="store_true",
-                   help="replace the report of other settings in --out-dir (default: refuse)")
+                   help="replace the report of other settings in --out (default: refuse)")
     add_video_arg(p)
     add_rerun_args(p)
 
     from uniada_sim.evaluation.sweep_grid import FULL_METHODS, FULL_VICTIMS
 
     p = sub.add_parser("sweep", help="the frontier: failure rate vs eps for victims x methods, offline ME beside it")
-    p.add_argument("--victims", default=None,
+    p.add_argument("--victim", dest="victims", default=None,
                    help="comma list of victim specs (default: highway-pilotnet; with --full: " + ",".join(FULL_VICTIMS)
                         + ")")
-    p.add_argument("--methods", default=None, help="comma list of universal attacks, fgsm-online, pa-online, noise, "
+    p.add_argument("--conditions", dest="methods", default=None, help="comma list of universal attacks, fgsm-online, pa-online, noise, "
                    "noise-sign (default: uniada,fgsm-online,noise; with --full: " + ",".join(FULL_METHODS) + ")")
     p.add_argument("--eps", default=None, help="comma list of eps [pixel levels out of 255] (default: 2,4,8; with "
                    "--full: 0.5,1,2,4,8)")
@@ -336,11 +374,11 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--areas", default=None, help="comma list of surface areas [m²] for --surface (e.g. 10,20,35)")
     p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
                    help="uniada-world hyperparameters and rounds for --surface (as on compare); repeatable")
-    p.add_argument("--out-dir", type=Path, default=None,
+    p.add_argument("--out", dest="out_dir", type=Path, default=None,
                    help="sweep.csv, sweep.md, frontier.png and one resumable folder per victim (default: "
                         "runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the grid>; the world sweep: runs/sweep-world)")
     p.add_argument("--overwrite", action="store_true",
-                   help="replace the report of another grid in --out-dir (its matching rows are still reused)")
+                   help="replace the report of another grid in --out (its matching rows are still reused)")
     return parser
 
 
