@@ -1,4 +1,4 @@
-"""The README's "Extending" recipes, each run through the real command with a toy extension.
+"""The "Extending" recipes (docs/extending.md), each run through the real command with a toy extension.
 
 Each extension is one new file plus at most one registry line: here the file is the test's own code
 and the registry line is a ``monkeypatch.setitem`` on the same registry the package reads.

@@ -145,6 +145,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_drive(args) -> int:
+    from uniada_sim import api
     from uniada_sim.evaluation import jobs
 
     conditions = tuple(dict.fromkeys(c.strip() for c in args.conditions.split(",") if c.strip()))
@@ -153,8 +154,8 @@ def cmd_drive(args) -> int:
                          "expert, clean, noise")
     victim, scenario = _victim(args, scenario_needed=True)
     seed = EVAL_SEED if args.seed is None else args.seed
-    jobs.drive(victim, scenario, conditions, args.episodes, seed, args.noise, args.backend, args.workers,
-               args.record, args.overwrite, args.json, args.card)
+    api.drive(victim, scenario, conditions, args.episodes, seed, args.noise, args.workers, args.backend, args.record,
+              args.json, args.card, args.overwrite, verbose=True)
     shown = [("clean", "clean", None, 0.0)] + ([("noise", "noise-uniform", None, args.noise)]
                                                 if "noise" in conditions else [])
     _video(args, victim, scenario, seed, shown)
@@ -226,6 +227,7 @@ def cmd_offline(args) -> int:
 
 
 def cmd_compare(args) -> int:
+    from uniada_sim import api
     from uniada_sim.attacks import ATTACKS
     from uniada_sim.evaluation import jobs
     from uniada_sim.storage.artifact import load_perturbation
@@ -259,8 +261,9 @@ def cmd_compare(args) -> int:
     conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.mode == "universal" else c.world_surface(), c.eps)
              for c in conditions]
     video = _video(args, victim, scenario, args.seed, conds)
-    jobs.compare(victim, scenario, conditions, args.episodes, args.seed, out_dir, args.backend, args.workers,
-                 directions, args.allow_transfer, args.eps, video=video, overwrite=args.overwrite)
+    api.compare(victim, scenario, eps=args.eps, episodes=args.episodes, seed=args.seed, out=out_dir, workers=args.workers,
+                backend=args.backend, directions=directions, allow_transfer=args.allow_transfer, overwrite=args.overwrite,
+                video=video, verbose=True, _conditions=conditions)
     _rerun(args, "compare", victim, scenario, args.seed, conds)
     return 0
 

@@ -124,9 +124,10 @@ DRIVE_CONDITIONS = ("expert", "clean", "noise")
 
 def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50, seed: int = EVAL_SEED,
           noise: float = 8.0, backend: str = "process", workers: int = 1, record: Path | None = None,
-          overwrite: bool = False, json_path: Path | None = None, card: bool = False) -> dict:
+          overwrite: bool = False, json_path: Path | None = None, card: bool = False) -> tuple[dict, list[dict]]:
     """The victim clean, under fresh uniform noise of ±``noise`` levels and the expert on the same seeds;
-    prints the table; optionally writes the summary JSON, the model card and the clean episodes (.h5)."""
+    prints the table; optionally writes the summary JSON, the model card and the clean episodes (.h5).
+    Returns (summary, rows)."""
     modes = {"expert": Condition("expert", "expert"), "clean": Condition("clean", "clean"),
              "noise": Condition("noise", "noise-uniform", eps=noise)}
     unknown = [c for c in conditions if c not in modes]
@@ -165,7 +166,7 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
             for ep in kept:
                 w.write(ep)
         print(f"wrote {record} ({len(kept)} episodes of the victim driving)")
-    return summary
+    return summary, rows
 
 
 def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float):
@@ -286,9 +287,9 @@ def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, e
 def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED,
             out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
             allow_transfer: bool = False, eps: float = 2.0, video: Path | None = None,
-            overwrite: bool = False) -> tuple[dict, Path]:
+            overwrite: bool = False) -> tuple[dict, Path, list[dict]]:
     """Paired clean / attacked episodes of ``conditions``; prints verdicts and the table and writes the
-    report (linking ``video`` if one was written). Returns (summary, output folder). A folder holding the
+    report (linking ``video`` if one was written). Returns (summary, output folder, rows). A folder holding the
     report of other settings is refused unless ``overwrite`` (:func:`~uniada_sim.atomic.claim_folder`)."""
     from uniada_sim.evaluation.report import markdown_table, verdicts, write_report
 
@@ -325,7 +326,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
              f"eps = {eps:g} levels (online attackers, noise)")
     for p in write_report(out_dir, rows, summary, header, title, video=video):
         print(f"wrote {p}")
-    return summary, out_dir
+    return summary, out_dir, rows
 
 
 # ---------------------------------------------------------------- offline

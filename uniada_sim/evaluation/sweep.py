@@ -134,7 +134,8 @@ def sweep(victims, methods, eps_list, episodes: int, out_dir: Path | None = None
                                                     f"{settings_digest(settings)}"))
     with OutputLock(out_dir):
         claim_folder(out_dir, settings, overwrite)
-        return _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets, params)
+        return {**_sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets,
+                         params), "out": out_dir}
 
 
 def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets, params) -> dict:

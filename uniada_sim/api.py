@@ -1,0 +1,177 @@
+"""The Python API: ``drive``, ``compare``, ``attack``, ``offline`` and ``sweep`` as functions that return a
+:class:`Result` (rows as a pandas DataFrame, the summary, the files written) instead of printing.
+
+The command line calls these same functions with ``verbose=True``. With the default ``verbose=False``
+what a command would print is kept in :attr:`Result.log`; progress bars still go to stderr. Bad input
+raises :class:`~uniada_sim.errors.UserError` with the command line's one-line message.
+
+>>> from uniada_sim import api
+>>> api.drive("highway-pilotnet", conditions=["clean"], episodes=0)
+Traceback (most recent call last):
+...
+uniada_sim.errors.UserError: episodes = 0: expected an integer >= 1
+
+A notebook-style walk through, run by the tests: ``docs/api.md``.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from uniada_sim.errors import UserError
+from uniada_sim.evaluation.seeds import EVAL_SEED
+
+
+@dataclass
+class Result:
+    """What a command produced.
+
+    ``rows``: one row per episode (drive, compare), per run (offline) or per cell (sweep), as a
+    ``pandas.DataFrame``; ``summary``: per condition the metrics of
+    :func:`uniada_sim.evaluation.closed_loop.summarise` (drive, compare), the tables (offline), the
+    breaking eps and correlation (sweep) or the artifact's metrics (attack); ``out``: the folder or
+    file written (``None`` if none); ``log``: the text the command line prints."""
+    rows: Any
+    summary: dict
+    out: Path | None = None
+    log: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def _run(verbose: bool, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` and the text it printed (printed as well when ``verbose``)."""
+    if verbose:
+        return fn(*args, **kwargs), ""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        out = fn(*args, **kwargs)
+    return out, buf.getvalue()
+
+
+def _frame(rows: list[dict]):
+    import pandas as pd
+
+    return pd.DataFrame([{k: v for k, v in r.items() if k != "key"} for r in rows])
+
+
+def _count(name: str, n) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise UserError(f"{name} = {n!r}: expected an integer >= 1")
+    return n
+
+
+def _victim(victim, scenario: str | None = None):
+    """(Victim, scenario) from a spec or a loaded victim; the scenario defaults to the victim's own."""
+    from uniada_sim.sim.config import load_scenario
+    from uniada_sim.victims import Victim, load_victim
+
+    v = victim if isinstance(victim, Victim) else load_victim(str(victim))
+    scenario = scenario or v.scenario
+    if scenario is None:
+        raise UserError(f"victim {v.name!r} names no scenario of its own; pass scenario=")
+    cam = load_scenario(scenario)["camera"]
+    v.check_frames((cam["height"], cam["width"], 3), f"scenario {scenario!r}")
+    return v, scenario
+
+
+def drive(victim="highway-pilotnet", scenario: str | None = None, conditions: Sequence[str] = ("expert", "clean", "noise"),
+          episodes: int = 50, seed: int = EVAL_SEED, noise_eps: float = 8.0, workers: int = 1,
+          backend: str = "process", record: str | Path | None = None, json_path: str | Path | None = None,
+          card: bool = False, overwrite: bool = False, verbose: bool = False) -> Result:
+    """The victim (a spec or a :class:`~uniada_sim.victims.Victim`) clean, under uniform noise of
+    ±``noise_eps`` pixel levels and the expert, on seeds ``seed .. seed + episodes - 1``; optionally the
+    clean episodes to a ``record`` .h5, the summary to ``json_path``, the model card (``card``)."""
+    from uniada_sim.evaluation import jobs
+
+    _count("episodes", episodes)
+    v, scenario = _victim(victim, scenario)
+    (summary, rows), log = _run(verbose, jobs.drive, v, scenario, tuple(conditions), episodes, seed, noise_eps,
+                                backend, workers, Path(record) if record else None, overwrite,
+                                Path(json_path) if json_path else None, card)
+    return Result(_frame(rows), summary, Path(record) if record else None, log)
+
+
+def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: Sequence[str] = ("uniada", "noise"),
+            eps: float = 2.0, episodes: int = 20, seed: int = EVAL_SEED, perturbations: Sequence[str | Path] = (),
+            out: str | Path | None = None, workers: int = 1, backend: str = "process", directions: dict | None = None,
+            allow_transfer: bool = False, overwrite: bool = False, video: str | Path | None = None,
+            verbose: bool = False, _conditions=None) -> Result:
+    """Paired clean / attacked episodes: ``conditions`` as on the command line (universal attacks are
+    generated on the spot when no shipped artifact fits; ``fgsm-online``, ``noise``, ...), plus each
+    artifact in ``perturbations``. ``out``: the report folder (default: keyed on every setting);
+    ``video``: an MP4 written beforehand that the report links."""
+    from uniada_sim.evaluation import jobs
+
+    _count("episodes", episodes)
+    v, scenario = _victim(victim, scenario)
+    if _conditions is None:  # the command line passes the conditions it has built and checked itself
+        _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
+                                 list(conditions), eps, None, None, allow_transfer, seed, episodes)
+    else:
+        log0 = ""
+    (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,
+                                        Path(out) if out else None, backend, workers, directions,
+                                        allow_transfer, eps, Path(video) if video else None, overwrite)
+    return Result(_frame(rows), summary, folder, log0 + log,
+                  {"report": folder / "report.md", "conditions": _conditions})
+
+
+def attack(victim, recording: str | Path, out: str | Path, method: str = "uniada", eps: float = 2.0, seed: int = 0,
+           clip_len: int = 60, params: dict | None = None, verbose: bool = False) -> Result:
+    """One perturbation from the first ``clip_len`` frames of a recording's first episode, saved to ``out``."""
+    from uniada_sim.evaluation import jobs
+    from uniada_sim.evaluation.offline import bind_clips, recording_clips
+    from uniada_sim.storage.artifact import load_perturbation
+
+    from uniada_sim.victims import Victim, load_victim
+
+    v = victim if isinstance(victim, Victim) else load_victim(str(victim))
+    try:
+        clip = bind_clips(v.model, recording_clips(recording, 1, clip_len))[0]
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    result, log = _run(verbose, jobs.attack, v, clip, method, eps, Path(out), seed, params=params)
+    pert = load_perturbation(out)
+    return Result(None, pert.metadata.get("metrics", {}), Path(out), log, {"tau": result.tau, "result": result})
+
+
+def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] = (), methods: Sequence[str] = ("uniada",),
+            eps: float = 2.0, runs: int = 5, clips: int = 1, clip_len: int = 60, out: str | Path | None = None,
+            seed: int = 0, overwrite: bool = False, verbose: bool = False) -> Result:
+    """ME / SR tables of ``methods`` on clips of a recording or of dataset specs (``carla100:PATH``, ...)."""
+    from uniada_sim.evaluation import jobs
+    from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
+    from uniada_sim.victims import Victim, load_victim
+
+    _count("runs", runs)
+    v = victim if isinstance(victim, Victim) else load_victim(str(victim))
+    if bool(recording) == bool(dataset):
+        raise UserError("offline: give exactly one of recording= and dataset=")
+    try:
+        found = dataset_clips(list(dataset), clip_len) if dataset else recording_clips(recording, clips, clip_len)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    found = bind_clips(v.model, found)
+    rows, log = _run(verbose, jobs.offline, v, found, list(methods), eps, runs, Path(out) if out else None, seed,
+                     overwrite=overwrite)
+    folder = Path(out) if out else None
+    return Result(_frame(rows), {}, folder, log)
+
+
+def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[str] = ("uniada", "fgsm-online", "noise"),
+          eps: Sequence[float] = (2, 4, 8), episodes: int = 10, seed: int = EVAL_SEED, out: str | Path | None = None,
+          workers: int = 1, backend: str = "process", overwrite: bool = False, verbose: bool = False) -> Result:
+    """The frontier: failure rate against eps for victims x conditions, the offline ME beside it."""
+    from uniada_sim.evaluation import sweep as sw
+
+    _count("episodes", episodes)
+    vs = [_victim(v)[0] for v in victims]
+    res, log = _run(verbose, sw.sweep, vs, list(conditions), [float(e) for e in eps], episodes,
+                    Path(out) if out else None, seed, None, backend, workers, overwrite=overwrite)
+    return Result(_frame(res["cells"]), {k: v for k, v in res.items() if k != "cells"}, res.get("out"), log)
+
+
+__all__ = ["Result", "attack", "compare", "drive", "offline", "sweep"]
