@@ -60,7 +60,8 @@ def test_compare_reports_verdicts_reuses_rows_and_drives_the_clean_episodes_driv
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "Attack goal: steer right and accelerate" in text
-    assert "sign: " in text and "noise: " in text and "paired episodes" in text        # one verdict each
+    assert " sign " in text and " noise " in text and "paired episodes" in text        # one verdict each
+    assert sum(line.startswith(("no: ", "yes: ")) for line in text.splitlines()) == 2
     rows = list(csv.DictReader(open(out / "episodes.csv")))
     assert [(r["condition"], int(r["seed"])) for r in rows] == [(c, s) for c in ("clean", "sign", "noise")
                                                                 for s in (5, 6)]
