@@ -79,4 +79,4 @@ def test_json_outputs_are_strict_json_and_intervals_respect_their_range(tmp_path
     # three failures at 2, 4 and 36 s: Student-t would reach below 0 s; a duration cannot
     m, lo, hi = mean_ci([2.0, 4.0, 36.0], floor=0.0)
     assert lo == 0.0 and m == 14.0 and hi > 36.0
-    assert Units(steer_deg=8.594).thresholds()["steer"] == (0.43, 1.7, 2.6, 3.4)   # as the paper writes them
+    assert Units(steer_deg=8.594).thresholds()["steer"] == (0.43, 1.72, 2.58, 3.44)   # not steer@0.4297

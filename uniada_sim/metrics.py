@@ -66,17 +66,17 @@ class Units:
 
     def thresholds(self) -> dict[str, tuple[float, ...]]:
         """SR thresholds in reported units: degrees for steer, ``acc_unit`` for acc / throttle / brake."""
-        acc = tuple(self.acc_ladder or (_two_digits(f * self.acc_scale) for f in ACC_FRACTIONS))
-        return {"steer": tuple(self.steer_ladder or (_two_digits(f * self.steer_deg) for f in STEER_FRACTIONS)),
+        acc = tuple(self.acc_ladder or (_short(f * self.acc_scale) for f in ACC_FRACTIONS))
+        return {"steer": tuple(self.steer_ladder or (_short(f * self.steer_deg) for f in STEER_FRACTIONS)),
                 "acc": acc, "throttle": acc, "brake": acc}
 
     def scale(self, objective: str) -> float:
         return self.steer_deg if objective == "steer" else self.acc_scale
 
 
-def _two_digits(x: float) -> float:
-    """A threshold as the paper writes them: two significant digits (0.4297 -> 0.43, 13.75 -> 14)."""
-    return float(f"{x:.2g}")
+def _short(x: float) -> float:
+    """A threshold as the paper writes them: at most three significant digits (0.4297 -> 0.43, 13.5 stays)."""
+    return float(f"{x:.3g}")
 
 
 def signed_errors(clean: np.ndarray, adv: np.ndarray, directions: dict[str, int], units: Units) -> dict[str, np.ndarray]:
