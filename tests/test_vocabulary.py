@@ -33,3 +33,13 @@ def test_the_top_level_help_is_complete():
     err = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "drive", "--eps", "4", "--help"],
                          capture_output=True, text=True).stderr
     assert err.strip() == "uniada-sim drive: --eps is deprecated; use --noise-eps"
+
+
+def test_a_bad_thread_count_is_one_line_before_any_work():
+    import os
+
+    out = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "drive", "--victim", "highway-pilotnet",
+                          "--episodes", "1"], capture_output=True, text=True,
+                         env={**os.environ, "UNIADA_SIM_THREADS": "two"})
+    assert out.returncode == 1 and out.stderr.strip() == (
+        "uniada-sim: UNIADA_SIM_THREADS='two': expected an integer from 1 to 1024")

@@ -332,6 +332,19 @@ DESCRIPTION = ("A closed-loop test bed for adversarial attacks on end-to-end dri
                "drive a victim, attack it offline or while it drives, and compare failure rates with intervals.")
 
 
+def _threads() -> None:
+    """``UNIADA_SIM_THREADS=N``: torch threads of the work done in this process (generation, offline attacks,
+    training); episode workers always run 1 thread each. Unset: torch's default, the cores."""
+    value = os.environ.get("UNIADA_SIM_THREADS", "").strip()
+    if not value:
+        return
+    if not value.isdigit() or not 1 <= int(value) <= 1024:
+        raise SystemExit(f"uniada-sim: UNIADA_SIM_THREADS={value!r}: expected an integer from 1 to 1024")
+    import torch
+
+    torch.set_num_threads(int(value))
+
+
 def main(argv: list[str] | None = None) -> int:
     called = argv
     argv, notes = canonical_argv(list(sys.argv[1:] if argv is None else argv))
@@ -339,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         print(note, file=sys.stderr)
     args = build_parser(DESCRIPTION).parse_args(argv)
     argv = called
+    _threads()
     check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate
         return run(args)

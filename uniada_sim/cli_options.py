@@ -223,7 +223,9 @@ The same flag means the same thing on every command:
   --seed N          the first episode seed on the closed-loop commands (default 100000, never a training
                     or generation seed); the attack's random seed on attack / offline (default 0)
   --workers N       episode processes (default: the cores; each runs torch on 1 thread, so workers x
-                    threads never exceed the cores)
+                    threads never exceed the cores); UNIADA_SIM_THREADS=N sets the threads of the work
+                    done in the main process (generation, offline attacks, training; default: the cores),
+                    e.g. 1 on a host shared with other jobs
 Old spellings (--out-dir, --victims, --methods on drive / compare / sweep, drive --eps) still work and
 print one line naming the new one."""
 

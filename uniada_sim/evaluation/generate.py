@@ -69,7 +69,8 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     else:
         clip = generation_clip(victim, scenario)
         log(f"generating {path}: {method} from the victim's own driving (seed {GENERATION_SEED}, {len(clip.frames)} frames)")
-        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params)
+        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params,
+                                     progress=True)  # a bar on stderr: compare does not sit silent while it generates
         extra = {"recording": f"generated: victim episode seed {GENERATION_SEED}"}
     log(f"  {describe_result(result)}")
     for flag in noop_flags(result, metrics):
