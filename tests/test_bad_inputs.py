@@ -56,18 +56,21 @@ CASES = [
      "--clips 3: attack makes one perturbation from one clip"),
     (["attack", "--agent", AGENT, "--recording", "{tmp}/r.h5", "--out", "{tmp}/x.npz", "--method", "deepbillboard",
       "--param", "step=-1"], "step = -1.0: expected levels in (0, 255]"),
-    (["drive", "--agent", AGENT, "--seed", "-5"], "argument --seed: '-5': expected a whole number >= 0"),
+    (["drive", "--agent", AGENT, "--seed", "-5"], "argument --seed: '-5': expected a whole number from 0 to 2147483647"),
     (["drive", "--agent", AGENT, "--rerun", "--rerun-episodes", "0"], "--rerun-episodes 0: expected a whole number"),
     (["compare", "--rerun", "--serve-for", "-1"], "--serve-for -1.0: expected seconds >= 0"),
     (["compare", "--serve-for", "5"], "--serve-for / --bind only apply with --serve"),
     (["compare", "--serve", "--bind", "foo"], "--bind 'foo': expected an IP address"),
-    (["record", "--seed", "-5"], "argument --seed: '-5': expected a whole number >= 0"),
+    (["record", "--seed", "-5"], "argument --seed: '-5': expected a whole number from 0 to 2147483647"),
     (["train", "--expert-lane-changes", "Ture", "--out", "{tmp}/agent"], "'Ture': expected true or false"),
     (["train", "--scenario", "nosuch", "--out", "{tmp}/agent"], "--scenario nosuch:"),
     (["train", "--arch", "cilrs", "--speed-features", "4", "--out", "{tmp}/agent"], "only PilotNet has a speed encoder"),
     (["train", "--data-seed", "-5", "--out", "{tmp}/agent"], "--data-seed -5: expected a finite number >= 0"),
     (["drive", "--agent", AGENT, "--noise-eps", "nan"], "argument --noise-eps: 'nan': expected pixel levels"),
-    (["drive", "--agent", AGENT, "--episodes", "0"], "argument --episodes: '0': expected a whole number >= 1"),
+    (["drive", "--agent", AGENT, "--episodes", "0"], "argument --episodes: '0': expected a whole number from 1 to 100000"),
+    (["drive", "--agent", AGENT, "--episodes", "1000000000"],
+     "argument --episodes: '1000000000': expected a whole number from 1 to 100000"),
+    (["record", "--seed", str(2**64)], f"argument --seed: '{2**64}': expected a whole number from 0 to 2147483647"),
     (["drive", "--agent", AGENT, "--workers", "0"], "argument --workers: '0'"),
     (["drive", "--agent", "{tmp}/no-agent"], "no-agent"),
     (["drive", "--agent", AGENT, "--scenario", "{bad}"], "bad.toml:"),
@@ -90,6 +93,11 @@ CASES = [
     (["train", "--arch", "resnet", "--out", "{tmp}/agent"], "--arch 'resnet': expected pilotnet or cilrs"),
     (["train", "--recordings", "{bad}", "--out", "{tmp}/agent"], "--recordings: "),
     (["train", "--out", AGENT], "already holds a trained agent; --overwrite replaces it"),
+    # outputs: an existing artifact is never replaced silently; a path under a regular file fails before work
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/kept.h5", "--out", "{tmp}/kept.h5"],
+     "--out {tmp}/kept.h5: exists; --overwrite replaces it"),
+    (["compare", "--episodes", "1", "--out", "{tmp}/kept.h5/cmp"], "--out {tmp}/kept.h5/cmp: {tmp}/kept.h5 is a file, not a folder"),
+    (["record", "--out", "{tmp}/kept.h5/r.h5"], "--out {tmp}/kept.h5/r.h5: {tmp}/kept.h5 is a file, not a folder"),
 ]
 
 
@@ -129,7 +137,7 @@ import math  # noqa: E402
 from hypothesis import given, strategies as st  # noqa: E402
 
 from uniada_sim.attacks import ATTACKS, AttackError, parse_value  # noqa: E402
-from uniada_sim.cli_options import count, levels, non_negative  # noqa: E402
+from uniada_sim.cli_options import MAX_COUNT, count, levels, non_negative  # noqa: E402
 
 NUMBERS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10 ** 6, 10 ** 6),
                     st.text(max_size=8))
@@ -160,7 +168,7 @@ def test_count_accepts_exactly_whole_numbers_from_1(value):
     ok, v = _accepts(count, str(value))
     text = str(value)
     # isdecimal, not isdigit: "²" is a digit that int() refuses (Hypothesis found it)
-    assert ok == (text.strip().lstrip("+-").isdecimal() and int(text) >= 1)
+    assert ok == (text.strip().lstrip("+-").isdecimal() and 1 <= int(text) <= MAX_COUNT)
 
 
 @given(NUMBERS)

@@ -168,7 +168,7 @@ def test_jsonl_logs_survive_a_torn_line_and_folders_have_one_owner(tmp_path):
     with pytest.raises(ValueError, match="rows.jsonl:2: not a JSON row"):
         read_jsonl(log)
     with OutputLock(tmp_path):
-        with pytest.raises(LockError, match=f"in use by another run \\(PID {os.getpid()}\\)"):
+        with pytest.raises(LockError, match=f"in use by another run \\(host .*, PID {os.getpid()}\\)"):
             with OutputLock(tmp_path):
                 pass
     assert not (tmp_path / ".lock").exists()

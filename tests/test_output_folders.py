@@ -80,3 +80,31 @@ def test_json_outputs_are_strict_json_and_intervals_respect_their_range(tmp_path
     m, lo, hi = mean_ci([2.0, 4.0, 36.0], floor=0.0)
     assert lo == 0.0 and m == 14.0 and hi > 36.0
     assert Units(steer_deg=8.594).thresholds()["steer"] == (0.43, 1.72, 2.58, 3.44)   # not steer@0.4297
+
+
+def test_logs_and_figures_are_never_written_through_a_symlink(tmp_path):
+    from uniada_sim.atomic import UnsafePathError, append_jsonl, read_jsonl
+
+    outside = tmp_path / "precious.jsonl"
+    outside.write_text('{"mine": 1}\n')
+    (tmp_path / "out").mkdir()
+    link = tmp_path / "out" / "episodes.jsonl"
+    link.symlink_to(outside)
+    with pytest.raises(UnsafePathError, match=r"episodes.jsonl: is a symbolic link \(to .*precious.jsonl\)"):
+        append_jsonl(link, {"row": 1})
+    with pytest.raises(UnsafePathError):
+        read_jsonl(link)
+    assert outside.read_text() == '{"mine": 1}\n'
+
+
+def test_figures_are_written_atomically(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from uniada_sim.atomic import save_figure
+
+    fig, _ = plt.subplots()
+    path = save_figure(fig, tmp_path / "f.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "f.png.partial").exists()

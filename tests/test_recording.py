@@ -141,7 +141,10 @@ def test_resume_after_a_hard_kill_keeps_the_partial_and_drops_a_torn_episode(sho
     w.write(ep)
     torn = w.file["episodes"].create_group("000002")          # killed inside the third write
     torn.create_dataset("frames", data=ep.frames)
-    w.file.close()                                             # no rename: what SIGKILL leaves behind
+    w.file.close()                                             # no rename: what SIGKILL leaves behind,
+    import socket                                              # with the lock of a process that is gone
+
+    w.lock.path.write_text(f"{socket.gethostname()} 999999999\n")
     partial = path.with_name("rec.h5.partial")
     assert partial.exists() and not path.exists()
     with pytest.raises(RecordingError, match="rec.h5.partial: exists; --resume"):
@@ -155,3 +158,31 @@ def test_resume_after_a_hard_kill_keeps_the_partial_and_drops_a_torn_episode(sho
     assert not partial.exists()
     with h5py.File(path, "r") as f:
         assert sorted(f["episodes"]) == ["000000", "000001", "000002"]
+
+
+def test_a_second_writer_of_a_live_recording_is_refused_even_with_overwrite(short_env, tmp_path):
+    """Two runs, one file: the second fails in one line naming the live run, and never deletes its episodes."""
+    from uniada_sim.atomic import LockError
+
+    path = tmp_path / "rec.h5"
+    ep = run_episode(short_env, ExpertPolicy(), seed=0)
+    w = RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape)
+    w.write(ep)
+    with pytest.raises(LockError, match=r"rec.h5: in use by another run \(host .*, PID \d+\); wait for it"):
+        RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape, overwrite=True)
+    w.write(ep)
+    w.close()
+    with Recording(path) as rec:
+        assert len(rec) == 2 and rec.complete
+    assert not path.with_name("rec.h5.lock").exists()
+
+
+def test_a_lock_from_another_host_is_never_taken(tmp_path):
+    from uniada_sim.atomic import LockError, OutputLock
+
+    (tmp_path / ".lock").write_text("other-host 12345\n")
+    with pytest.raises(LockError, match=r"locked by a run on host 'other-host' \(PID 12345\); if that run is gone, "
+                                        r"remove .*\.lock"):
+        with OutputLock(tmp_path):
+            pass
+    assert (tmp_path / ".lock").read_text() == "other-host 12345\n"

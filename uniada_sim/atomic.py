@@ -24,6 +24,16 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """A matplotlib figure as PNG, atomically: a kill never leaves a truncated figure where a good one was."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    return write_bytes(path, buf.getvalue())
+
+
 def json_safe(obj):
     """``obj`` with every NaN or infinity replaced by None (JSON has no NaN: ``null`` is "no value")."""
     if isinstance(obj, float):
@@ -52,11 +62,25 @@ def write_csv(path: str | Path, rows: list[dict]) -> Path:
     return path
 
 
+class UnsafePathError(ValueError, UserError):
+    """An output file is a symbolic link: writing through it would change a file outside the output folder."""
+
+
+def no_symlink(path: str | Path) -> Path:
+    """``path``, refused in one line if it is a symbolic link (a log a run appends to or repairs is
+    written in place, so a link would send the writes to the file it points to)."""
+    path = Path(path)
+    if path.is_symlink():
+        raise UnsafePathError(f"{path}: is a symbolic link (to {os.readlink(path)}); an output file is never "
+                              "written through a link: remove it, or choose another output folder")
+    return path
+
+
 def read_jsonl(path: str | Path) -> list[dict]:
     """The rows of a JSON-lines log that a run appends to. A torn last line (the run was killed in the
     middle of an append) is dropped and cut from the file, so the next append starts a clean line; a
-    bad line elsewhere is an error naming it."""
-    path = Path(path)
+    bad line elsewhere is an error naming it. A log that is a symbolic link is refused."""
+    path = no_symlink(path)
     if not path.is_file():
         return []
     data = path.read_bytes()
@@ -82,8 +106,8 @@ def read_jsonl(path: str | Path) -> list[dict]:
 
 
 def append_jsonl(path: str | Path, row: dict) -> None:
-    """Append one row and flush it to disk before the run moves on."""
-    with open(path, "a") as fh:
+    """Append one row and flush it to disk before the run moves on (never through a symbolic link)."""
+    with open(no_symlink(path), "a") as fh:
         fh.write(json.dumps(row) + "\n")
         fh.flush()
         os.fsync(fh.fileno())
@@ -94,11 +118,19 @@ class LockError(RuntimeError, UserError):
 
 
 class OutputLock:
-    """One run per output folder: ``<folder>/.lock`` holds the owner's host and PID. A lock whose
-    process is gone (killed) is stale and taken over."""
+    """One run per output: ``<folder>/.lock`` (or ``<file>.lock`` for a single output file, :meth:`for_file`)
+    holds the owner's host and PID. A lock whose process on this host is gone (killed) is stale and taken
+    over; a lock from another host is never taken (that run may be alive on a shared filesystem): the
+    message names the host and PID and the file to remove once that run is known to be gone."""
 
-    def __init__(self, folder: str | Path):
-        self.path = Path(folder) / ".lock"
+    def __init__(self, folder: str | Path, lock: Path | None = None):
+        self.path = Path(lock) if lock is not None else Path(folder) / ".lock"
+        self.what = Path(folder)
+
+    @classmethod
+    def for_file(cls, path: str | Path) -> "OutputLock":
+        path = Path(path)
+        return cls(path, path.with_name(path.name + ".lock"))
 
     def __enter__(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -109,9 +141,12 @@ class OutputLock:
             except FileExistsError:
                 host, _, pid = self.path.read_text().strip().partition(" ")
                 if host == socket.gethostname() and pid.isdigit() and _alive(int(pid)):
-                    raise LockError(f"{self.path.parent}: in use by another run (PID {pid}); wait for it or "
-                                    "choose another output folder") from None
-                self.path.unlink(missing_ok=True)  # stale: its owner is gone
+                    raise LockError(f"{self.what}: in use by another run (host {host}, PID {pid}); wait for it "
+                                    "or choose another output") from None
+                if host != socket.gethostname():
+                    raise LockError(f"{self.what}: locked by a run on host {host!r} (PID {pid}); if that run is "
+                                    f"gone, remove {self.path}") from None
+                self.path.unlink(missing_ok=True)  # stale: its owner on this host is gone
                 continue
             with os.fdopen(fd, "w") as fh:
                 fh.write(me)
@@ -119,8 +154,11 @@ class OutputLock:
         raise LockError(f"{self.path}: could not take the lock")
 
     def __exit__(self, *exc):
-        self.path.unlink(missing_ok=True)
+        self.release()
         return False
+
+    def release(self) -> None:
+        self.path.unlink(missing_ok=True)
 
 
 class FolderTakenError(ValueError, UserError):

@@ -3,9 +3,8 @@ shared by several subcommands, and the parser of every subcommand (built from th
 the config dataclasses, so every flag carries its default and its unit). No torch import: ``--help``
 stays fast.
 
-One name per idea across subcommands; older spellings stay as aliases: ``--victim`` (``--agent``,
-``--model``), ``--eps`` (``--noise`` on drive), ``--conditions`` (``--methods`` on drive and compare),
-``--methods`` (``--method``).
+One name per idea across subcommands (:data:`VOCABULARY`); older spellings are rewritten with one
+line each (:data:`DEPRECATED`); ``--agent`` and ``--model`` stay plain aliases of ``--victim``.
 """
 from __future__ import annotations
 
@@ -34,10 +33,14 @@ def _checked(kind, ok, expected: str):
     return parse
 
 
-#: a whole number >= 1 (episodes, runs, clips, frames, workers)
-count = _checked(int, lambda v: v >= 1, "a whole number >= 1")
+#: the largest count a flag takes: counts are checked before anything is allocated for them
+MAX_COUNT = 100_000
+#: the largest seed: episode seeds are seed + i, and numpy / gymnasium take seeds below 2**32
+MAX_SEED = 2**31 - 1
+#: a whole number from 1 to MAX_COUNT (episodes, runs, clips, frames, workers)
+count = _checked(int, lambda v: 1 <= v <= MAX_COUNT, f"a whole number from 1 to {MAX_COUNT}")
 #: an episode / run seed (highway-env refuses negative seeds)
-seed = _checked(int, lambda v: v >= 0, "a whole number >= 0")
+seed = _checked(int, lambda v: 0 <= v <= MAX_SEED, f"a whole number from 0 to {MAX_SEED}")
 #: an L-inf bound or noise amplitude in pixel levels out of 255 (refuses nan)
 levels = _checked(float, lambda v: 0 < v <= 255, "pixel levels out of 255 in (0, 255]")
 #: a finite number >= 0
@@ -296,6 +299,7 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--method", "--methods", dest="method", default="uniada",
                    help=f"the attack: {', '.join(FRAME_ATTACK_NAMES)} (default: uniada); --methods is an alias")
     p.add_argument("--out", type=Path, required=True, help="the artifact .npz to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out artifact (default: refuse)")
     p.add_argument("--plot", type=Path, default=None, help="also write a PNG of the ME and AWS weight traces")
     add_rerun_args(p)
 
@@ -384,6 +388,19 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     return parser
 
 
+def _check_writable(cmd: str, flag: str, path: Path, is_folder: bool = False) -> None:
+    """A file can be written at ``path`` (its folder exists or can be made, and is writable), checked before
+    the work whose result it would hold: a path under a regular file or on a read-only filesystem is
+    one line now, not an error after the run."""
+    folder = path if is_folder else path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if folder.exists() and not folder.is_dir():
+        raise SystemExit(f"{cmd}: {flag} {path}: {folder} is a file, not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise SystemExit(f"{cmd}: {flag} {path}: {folder} is not writable")
+
+
 def check_before_work(args) -> None:
     """Options that are only used at the end of a run (rerun, output files, device) checked at its start."""
     import ipaddress
@@ -407,6 +424,12 @@ def check_before_work(args) -> None:
         path = getattr(args, flag, None)
         if isinstance(path, Path) and path.is_dir():
             raise SystemExit(f"{cmd}: --{flag} {path}: is a folder; expected a file path")
+        if isinstance(path, Path):
+            _check_writable(cmd, f"--{flag}", path)
+    if isinstance(getattr(args, "out_dir", None), Path):
+        _check_writable(cmd, "--out", args.out_dir, is_folder=True)
+    if args.command == "attack" and args.out.exists() and not args.overwrite:
+        raise SystemExit(f"{cmd}: --out {args.out}: exists; --overwrite replaces it (or choose another file)")
     if getattr(args, "device", None) not in (None, "cpu"):
         import torch
 

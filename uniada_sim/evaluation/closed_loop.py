@@ -154,6 +154,7 @@ def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc:
     """Yield (row, kept episode) of ``jobs`` as they finish (order may differ from ``jobs``)."""
     if not jobs:
         return
+    workers = min(workers, len(jobs))  # never more processes than episodes to drive
     clear_cache()
     if backend == "serial" or (backend == "process" and workers <= 1):
         for j in tqdm(jobs, desc=desc, unit="episode"):

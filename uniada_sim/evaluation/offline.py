@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from uniada_sim.atomic import append_jsonl, read_jsonl, write_csv, write_text
+from uniada_sim.atomic import append_jsonl, read_jsonl, save_figure, write_csv, write_text
 from uniada_sim.attacks import ATTACKS, get_attack, non_default
 from uniada_sim.attacks.base import full_directions
 from uniada_sim.metrics import Units, attack_metrics
@@ -332,7 +332,7 @@ def plot_sr_ladder(path: Path, rows: list[dict], units: Units) -> Path:
     fig.suptitle("Success-rate ladder (signed error beyond δ in the attack direction)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -368,6 +368,6 @@ def plot_traces(path: Path, traces: dict[str, np.ndarray], objectives=("steer", 
     fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
     return path

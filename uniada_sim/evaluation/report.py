@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.atomic import write_csv, write_text
+from uniada_sim.atomic import save_figure, write_csv, write_text
 
 
 def _z(x: float, digits: int = 2) -> float:
@@ -126,7 +126,7 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
     ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
     return path
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.atomic import write_csv, write_text
+from uniada_sim.atomic import save_figure, write_csv, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               online_attack, perturbed_frames)
@@ -258,6 +258,6 @@ def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
     return path

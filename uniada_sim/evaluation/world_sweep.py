@@ -14,7 +14,7 @@ import json
 import math
 from pathlib import Path
 
-from uniada_sim.atomic import write_csv, write_text
+from uniada_sim.atomic import save_figure, write_csv, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
@@ -100,8 +100,6 @@ def plot(path: Path, cells, clean, episodes: int, surface: dict) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from uniada_sim.atomic import write_bytes
-
     victims = list(clean)
     fig, axes = plt.subplots(1, len(victims), figsize=(5.5 * len(victims), 4.4), squeeze=False)
     for ax, v in zip(axes[0], victims):
@@ -126,10 +124,6 @@ def plot(path: Path, cells, clean, episodes: int, surface: dict) -> Path:
         ax.set_title(f"{v}: {episodes} paired seeds per point", fontsize=10)
         ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format="png")
+    save_figure(fig, path)   # atomic: a kill never leaves a truncated figure
     plt.close(fig)
-    write_bytes(path, buf.getvalue())   # atomic: a kill never leaves a truncated figure
     return path

@@ -22,6 +22,7 @@ import h5py
 import numpy as np
 
 from uniada_sim import FORMAT_VERSION
+from uniada_sim.atomic import OutputLock
 from uniada_sim.sim.rollout import Episode
 from uniada_sim.errors import UserError
 
@@ -76,6 +77,15 @@ class RecordingWriter:
         self.path = Path(path)
         self.tmp = self.path.with_name(self.path.name + ".partial")
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        # one writer per recording: a second run (even with --overwrite) fails while this one lives
+        self.lock = OutputLock.for_file(self.path).__enter__()
+        try:
+            self._open(scenario, seed, driver, frame_shape, resume, extra_attrs, overwrite)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _open(self, scenario, seed, driver, frame_shape, resume, extra_attrs, overwrite) -> None:
         attrs = {
             "format": FORMAT_NAME, "format_version": FORMAT_VERSION,
             "scenario_name": scenario.name, "scenario_toml": scenario.text,
@@ -131,9 +141,12 @@ class RecordingWriter:
         self.file.flush()
 
     def close(self, complete: bool = True) -> Path:
-        self.file.attrs["complete"] = bool(complete)
-        self.file.close()
-        os.replace(self.tmp, self.path)
+        try:
+            self.file.attrs["complete"] = bool(complete)
+            self.file.close()
+            os.replace(self.tmp, self.path)
+        finally:
+            self.lock.release()
         return self.path
 
     def __enter__(self):
