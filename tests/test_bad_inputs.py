@@ -93,6 +93,7 @@ CASES = [
     (["train", "--arch", "resnet", "--out", "{tmp}/agent"], "--arch 'resnet': expected pilotnet or cilrs"),
     (["train", "--recordings", "{bad}", "--out", "{tmp}/agent"], "--recordings: "),
     (["train", "--out", AGENT], "already holds a trained agent; --overwrite replaces it"),
+    (["train", "--out", AGENT, "--resume"], "--resume: no checkpoint.pt to resume from, and the folder holds a trained agent"),
     # outputs: an existing artifact is never replaced silently; a path under a regular file fails before work
     (["attack", "--agent", AGENT, "--recording", "{tmp}/kept.h5", "--out", "{tmp}/kept.h5"],
      "--out {tmp}/kept.h5: exists; --overwrite replaces it"),

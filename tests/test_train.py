@@ -68,6 +68,10 @@ def test_weight_average_is_shipped_and_survives_resume(short_toml, tmp_path, mon
     _interrupt_at_checkpoint(monkeypatch, 1)
     with pytest.raises(KeyboardInterrupt):
         train(replace(cfg, out=str(tmp_path / "b")), log=lambda *_: None)
+    from uniada_sim.policies.train import TrainResumeError
+
+    with pytest.raises(TrainResumeError, match=r"--resume with other settings than the interrupted run \(ema 0.9 -> 0.5\)"):
+        train(replace(cfg, out=str(tmp_path / "b"), ema=0.5), resume=True, log=lambda *_: None)
     train(replace(cfg, out=str(tmp_path / "b")), resume=True, log=lambda *_: None)
     resumed = load_file(str(tmp_path / "b/model.safetensors"))
     assert all(torch.equal(shipped[k], resumed[k]) for k in shipped)  # the average resumes exactly

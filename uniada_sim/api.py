@@ -120,14 +120,17 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
 
 
 def attack(victim, recording: str | Path, out: str | Path, method: str = "uniada", eps: float = 2.0, seed: int = 0,
-           clip_len: int = 60, params: dict | None = None, verbose: bool = False) -> Result:
-    """One perturbation from the first ``clip_len`` frames of a recording's first episode, saved to ``out``."""
+           clip_len: int = 60, params: dict | None = None, overwrite: bool = False, verbose: bool = False) -> Result:
+    """One perturbation from the first ``clip_len`` frames of a recording's first episode, saved to ``out``
+    (an existing file is refused unless ``overwrite``)."""
     from uniada_sim.evaluation import jobs
     from uniada_sim.evaluation.offline import bind_clips, recording_clips
     from uniada_sim.storage.artifact import load_perturbation
 
     from uniada_sim.victims import Victim, load_victim
 
+    if Path(out).exists() and not overwrite:
+        raise UserError(f"attack: out={str(out)!r}: exists; overwrite=True replaces it")
     v = victim if isinstance(victim, Victim) else load_victim(str(victim))
     try:
         clip = bind_clips(v.model, recording_clips(recording, 1, clip_len))[0]

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from uniada_sim.errors import UserError
 from uniada_sim.workers import pool as worker_pool
 from uniada_sim.policies.models import build_model
 
@@ -239,6 +240,15 @@ def fit(model, data, epochs: int, cfg: TrainConfig, g: torch.Generator, desc: st
 
 # -- checkpoints --------------------------------------------------------------
 
+class TrainResumeError(ValueError, UserError):
+    """``--resume`` that would lose a trained agent or mix the settings of two runs."""
+
+
+def _settings(cfg) -> str:
+    """The run's settings as the checkpoint records them (the output folder is where, not what)."""
+    return json.dumps({k: v for k, v in asdict(cfg).items() if k != "out"}, sort_keys=True, default=str)
+
+
 def save_checkpoint(path: Path, model, opt, g, stage: str, epoch: int, extra: dict | None = None) -> None:
     tmp = path.with_name(path.name + ".partial")
     state = {"model": model.state_dict(), "opt": opt.state_dict(), "rng": g.get_state(),
@@ -282,7 +292,15 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     selection: list[dict] = []  # per stage: validation failures (select_episodes > 0)
     best = None                 # the weights of the best stage so far
 
+    if resume and not ckpt_path.is_file() and (out / "model.safetensors").is_file():
+        raise TrainResumeError(f"{out}: --resume: no checkpoint.pt to resume from, and the folder holds a trained "
+                               "agent (its weights would be replaced by a run from scratch); --overwrite retrains it")
     ckpt = load_checkpoint(ckpt_path) if resume and ckpt_path.is_file() else None
+    if ckpt is not None and "config" in ckpt and ckpt["config"] != _settings(cfg):
+        old, new = json.loads(ckpt["config"]), json.loads(_settings(cfg))
+        changed = [f"{k} {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+        raise TrainResumeError(f"{ckpt_path}: --resume with other settings than the interrupted run "
+                               f"({'; '.join(changed)}); run again with the same settings, or --overwrite to start afresh")
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["opt"])
@@ -348,7 +366,8 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
             opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
         def checkpoint(epoch, opt_, stage=stage):
-            extra = {"log": json.dumps(log_rows), "elapsed_s": time.time() - t0, "selection": json.dumps(selection)}
+            extra = {"log": json.dumps(log_rows), "elapsed_s": time.time() - t0, "selection": json.dumps(selection),
+                     "config": _settings(cfg)}
             if average is not None:
                 extra["average"] = average.state_dict()
             if best is not None:
