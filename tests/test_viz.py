@@ -141,3 +141,155 @@ def test_video_shows_every_condition_side_by_side_and_marks_the_failure(tmp_path
     assert tuple(_panel(step, 2, "uniada", 2, 8.6, TOP, 5.0, 3, "CRASH", True)[-1, -1]) != RED
     with pytest.raises(ValueError, match=r"--video .*v.avi: expected a file name ending in .mp4"):
         write_video(tmp_path / "v.avi", victim, str(short_toml), 3, [("clean", "clean", None, 0.0)])
+
+
+# --- the --serve server: dies with its run, refuses busy ports, keeps rerun's telemetry off (issue 26 item 6)
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie nobody reaps, as under a PID 1 that reaps none, counts as gone)."""
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+        except OSError:
+            continue
+    return out
+
+
+#: a run that serves: open_stream with --serve on the ports of argv, then long work
+_SERVING_RUN = """
+import argparse, sys, time
+from uniada_sim import viz
+viz.GRPC_PORT, viz.WEB_PORT = int(sys.argv[1]), int(sys.argv[2])
+args = argparse.Namespace(rerun=False, save=None, spawn=False, serve=True, bind="127.0.0.1")
+viz.open_stream(args, "test")
+print(args.rerun_server.pid, flush=True)
+time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG and /proc are Linux's")
+def test_serve_dies_with_its_run_on_sigkill():
+    import os
+    import select
+    import signal
+    import time
+
+    grpc, web = _free_port(), _free_port()
+    run = subprocess.Popen([sys.executable, "-c", _SERVING_RUN, str(grpc), str(web)], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    procs = []
+    try:
+        line = ""
+        while not line.strip().isdigit():  # after serve()'s own line (the URL)
+            assert select.select([run.stdout], [], [], 60)[0], "the run did not start serving in 60 s"
+            line = run.stdout.readline()
+            assert line, run.stderr.read()
+        watchdog = int(line)
+        procs = [watchdog, *_children(watchdog)]
+        assert len(procs) == 2 and all(map(_alive, procs)) and _listening(grpc) and _listening(web)
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait(10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and (any(map(_alive, procs)) or _listening(grpc) or _listening(web)):
+            time.sleep(0.1)
+        assert not any(map(_alive, procs)), "the rerun server outlived its SIGKILLed run"
+        assert _listening(grpc) == set() and _listening(web) == set()
+    finally:
+        run.kill()
+        run.wait()
+        for pid in procs:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_serve_refuses_a_busy_port_in_one_line(monkeypatch):
+    import argparse
+    import socket
+
+    from uniada_sim import viz
+    from uniada_sim.errors import UserError
+
+    busy, web = _free_port(), _free_port()
+    monkeypatch.setattr(viz, "GRPC_PORT", busy)
+    monkeypatch.setattr(viz, "WEB_PORT", web)
+    with socket.socket() as other:  # another viewer on the data port
+        other.bind(("127.0.0.1", busy))
+        other.listen()
+        with pytest.raises(viz.ServeError, match=rf"^--serve: port {busy} \(rerun's data port\) on 127.0.0.1 is "
+                                                 r"in use .*; stop it, or log with --save FILE.rrd / --spawn") as err:
+            viz.serve("127.0.0.1")
+        assert isinstance(err.value, UserError) and "\n" not in str(err.value)
+        assert _listening(web) == set()                    # nothing was started
+        with pytest.raises(SystemExit, match=rf"^uniada-sim compare: --serve: port {busy} "):
+            viz.check_serve_ports(argparse.Namespace(command="compare", serve=True, bind="127.0.0.1"))
+    viz.check_serve_ports(argparse.Namespace(command="compare", serve=True, bind="127.0.0.1"))   # free again
+    viz.check_serve_ports(argparse.Namespace(command="compare", serve=False, bind="127.0.0.1"))
+    with pytest.raises(viz.ServeError, match=r"^--bind 192.0.2.1: cannot listen on port \d+ there"):
+        viz.check_ports("192.0.2.1")                       # TEST-NET-1: no address of this machine
+
+
+def test_cli_serve_on_a_busy_port_says_one_line_without_traceback(tmp_path):
+    import socket
+
+    from uniada_sim.viz import GRPC_PORT
+
+    with socket.socket() as other:
+        try:
+            other.bind(("127.0.0.1", GRPC_PORT))
+            other.listen()
+        except OSError:
+            pass  # taken already: busy all the same
+        out = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "record", "--serve", "--episodes", "1",
+                              "--out", str(tmp_path / "r.h5")], capture_output=True, text=True, timeout=120)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"uniada-sim record: --serve: port {GRPC_PORT} "), out.stderr
+    assert "serving" not in out.stdout and not (tmp_path / "r.h5").exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the child's /proc/<pid>/environ")
+def test_serve_keeps_rerun_telemetry_off_unless_asked(monkeypatch):
+    import os
+
+    from uniada_sim.viz import _environ, quiet_rerun_vars, serve, stop_server
+
+    assert quiet_rerun_vars({}) == {"TELEMETRY_ENABLED": "false", "CI": "1"}
+    assert quiet_rerun_vars({"TELEMETRY_ENABLED": "true", "FORCE_RERUN_ANALYTICS": "1"}) == {}   # asked for
+    assert quiet_rerun_vars({"CI": "true"}) == {"TELEMETRY_ENABLED": "false"}
+    for name in ("TELEMETRY_ENABLED", "CI", "FORCE_RERUN_ANALYTICS"):
+        monkeypatch.delenv(name, raising=False)
+    proc, _ = serve("127.0.0.1", grpc_port=_free_port(), web_port=_free_port())
+    try:
+        (server,) = _children(proc.pid)
+        env = dict(e.split(b"=", 1) for e in Path(f"/proc/{server}/environ").read_bytes().split(b"\0") if b"=" in e)
+        assert env[b"TELEMETRY_ENABLED"] == b"false" and env[b"CI"] == b"1"
+    finally:
+        stop_server(proc)
+    assert "CI" not in os.environ                           # set for rerun's processes only
+    with _environ({"CI": "1"}):                             # around --spawn: the SDK's own child inherits it
+        assert os.environ["CI"] == "1"
+    assert "CI" not in os.environ
+    monkeypatch.setenv("TELEMETRY_ENABLED", "true")
+    proc, _ = serve("127.0.0.1", grpc_port=_free_port(), web_port=_free_port())
+    try:
+        (server,) = _children(proc.pid)
+        assert b"TELEMETRY_ENABLED=true" in Path(f"/proc/{server}/environ").read_bytes().split(b"\0")
+    finally:
+        stop_server(proc)
