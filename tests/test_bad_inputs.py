@@ -94,6 +94,10 @@ CASES = [
     (["train", "--recordings", "{bad}", "--out", "{tmp}/agent"], "--recordings: "),
     (["train", "--out", AGENT], "already holds a trained agent; --overwrite replaces it"),
     (["train", "--out", AGENT, "--resume"], "--resume: no checkpoint.pt to resume from, and the folder holds a trained agent"),
+    # directions: an artifact is injected only under the goal it was optimised for
+    (["compare", "--episodes", "1", "--steer-direction", "-1", "--conditions", "clean", "--perturbation",
+      str(ROOT / "perturbations" / "highway-pilotnet-uniada-eps2.npz")],
+     "highway-pilotnet-uniada-eps2.npz: optimised for steer +1; this run asks for steer -1"),
     # outputs: an existing artifact is never replaced silently; a path under a regular file fails before work
     (["attack", "--agent", AGENT, "--recording", "{tmp}/kept.h5", "--out", "{tmp}/kept.h5"],
      "--out {tmp}/kept.h5: exists; --overwrite replaces it"),

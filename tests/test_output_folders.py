@@ -108,3 +108,25 @@ def test_figures_are_written_atomically(tmp_path):
     fig, _ = plt.subplots()
     path = save_figure(fig, tmp_path / "f.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "f.png.partial").exists()
+
+
+def test_offline_resume_is_keyed_on_the_frames_not_the_path(tmp_path):
+    """A recording replaced under the same name and path: its old rows are not reused as if fresh."""
+    import numpy as np
+
+    from uniada_sim.evaluation.offline import Clip, evaluate_offline
+    from uniada_sim.metrics import Units
+    from uniada_sim.victims import load_victim
+
+    model = load_victim("highway-pilotnet").model
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (4, 64, 128, 3), dtype=np.uint8)
+    log = tmp_path / "rows.jsonl"
+    kw = dict(methods=["fgsm"], eps=2.0, runs=1, seed=0, units=Units(), log=lambda *_: None, results_path=log)
+    clip = Clip("rec-ep0", frames, np.full(4, 20.0, np.float32), "rec.h5")
+    evaluate_offline(model, [clip], **kw)
+    evaluate_offline(model, [clip], **kw)
+    assert len(log.read_text().splitlines()) == 1                 # the same frames: reused
+    replaced = Clip("rec-ep0", 255 - frames, clip.speeds, "rec.h5")  # same name, same source, other content
+    evaluate_offline(model, [replaced], **kw)
+    assert len(log.read_text().splitlines()) == 2                 # recomputed

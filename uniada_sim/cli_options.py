@@ -16,7 +16,7 @@ from dataclasses import fields
 from pathlib import Path
 
 from uniada_sim.evaluation.seeds import EVAL_SEED
-from uniada_sim.viz import add_rerun_args
+from uniada_sim.viz import add_rerun_args, check_serve_ports
 
 
 def _checked(kind, ok, expected: str):
@@ -417,6 +417,7 @@ def check_before_work(args) -> None:
             ipaddress.ip_address(args.bind)
         except ValueError:
             raise SystemExit(f"{cmd}: --bind {args.bind!r}: expected an IP address such as 127.0.0.1") from None
+        check_serve_ports(args)  # busy ports: one line now, not after the episodes
     video = getattr(args, "video", None)
     if video is not None and video.suffix.lower() != ".mp4":
         raise SystemExit(f"{cmd}: --video {video}: expected a file name ending in .mp4")

@@ -260,6 +260,24 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     return conditions
 
 
+def check_directions(conditions, directions: dict, allow: bool = False) -> None:
+    """Refuse to inject a universal artifact under other attack directions than it was optimised for (its
+    ``directions``): the report would state a goal the perturbation does not pursue. ``allow``
+    (``--allow-transfer``) measures that on purpose."""
+    from uniada_sim.storage.artifact import load_perturbation
+
+    for c in conditions:
+        if c.mode != "universal" or allow:
+            continue
+        made = load_perturbation(c.perturbation).metadata.get("directions") or {}
+        other = {o: (d, directions[o]) for o, d in made.items() if o in directions and int(d) != int(directions[o])}
+        if other:
+            raise UsageError(f"{c.perturbation}: optimised for " + ", ".join(f"{o} {d:+d}" for o, (d, _) in other.items())
+                             + "; this run asks for " + ", ".join(f"{o} {w:+d}" for o, (_, w) in other.items())
+                             + " (--steer-direction / --acc-direction); generate one for these directions, or pass "
+                             "--allow-transfer to inject it anyway")
+
+
 def compare_settings(victim, scenario: str, conditions, episodes: int, seed: int, directions,
                      allow_transfer: bool = False) -> dict:
     """Everything a comparison's report depends on (its folder is keyed on it and records it in
@@ -294,6 +312,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     from uniada_sim.evaluation.report import markdown_table, verdicts, write_report
 
     directions = directions_or_default(directions)
+    check_directions(conditions, directions, allow_transfer)
     out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions, episodes, seed, allow_transfer)
     units = scenario_units(scenario)
     try:

@@ -194,9 +194,10 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
         settings = json.dumps({"directions": full_directions(directions), "preset": presets.get(method),
                                "params": params.get(method, {})}, sort_keys=True, default=str)
         for clip in clips:
+            content = hashlib.sha256(np.ascontiguousarray(clip.frames).tobytes()).hexdigest()  # the frames, not the path
             for run in range(runs):
                 # everything the row depends on: an edited setting, seed, victim or clip recomputes it
-                key = hashlib.sha256(json.dumps([method, clip.name, clip.source, len(clip.frames), run, seed + run,
+                key = hashlib.sha256(json.dumps([method, clip.name, clip.source, content, run, seed + run,
                                                  eps, settings, victim or {}, code_fingerprint()],
                                                 default=str).encode()).hexdigest()[:16]
                 if key in done:
