@@ -149,7 +149,7 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         write_json(json_path, {"agent": victim.name, "scenario": scenario, "seed": seed, "episodes": episodes,
-                               "noise_eps": noise, "summary": summary})
+                               "noise_eps": noise, "precision": victim.precision, "summary": summary})
         print(f"wrote {json_path}")
     if card:
         from uniada_sim.policies.card import write_card

@@ -97,6 +97,14 @@ def camera_description(scenario: str) -> str:
     return "highway-env's top-down render turned to the ego's heading"
 
 
+def _arithmetic(evaluation: dict) -> str:
+    """How exact the table is: float64 victims drive the same episodes on any CPU."""
+    if evaluation.get("precision") == "float64":
+        return "The agent computed in float64, so these episodes are the same on any CPU."
+    return ("Measured before victims computed in float64: the episodes are exact only on the CPU that measured them "
+            "(the rates hold within their intervals).")
+
+
 def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
@@ -138,7 +146,7 @@ mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).{speed_note}
 `uniada-sim drive --agent {folder.name} --episodes {evaluation['episodes']}` — seeds {evaluation['seed']}..
 {evaluation['seed'] + evaluation['episodes'] - 1} (never used in training; training seeds are < 10000),
 the expert on the same seeds, and the agent with fresh uniform noise of ±{evaluation['noise_eps']:g} pixel
-levels on every frame. Rates with 95% Wilson intervals.
+levels on every frame. Rates with 95% Wilson intervals. {_arithmetic(evaluation)}
 
 | condition | episodes | crash | off-road | crash or off-road | distance m | vs expert | lane departures/km |
 |---|---|---|---|---|---|---|---|
