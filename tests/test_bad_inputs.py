@@ -82,9 +82,9 @@ CASES = [
     (["drive", "--victim", "sb3:{tmp}/none.zip", "--scenario", "highway"], "none.zip"),
     (["compare", "--episodes", "-1"], "argument --episodes: '-1'"),
     (["compare", "--scenario", "{bad}"], "bad.toml:"),
-    (["compare", "--methods", "nope"], "method 'nope': expected a universal attack"),
+    (["compare", "--conditions", "nope"], "method 'nope': expected a universal attack"),
     (["compare", "--perturbation", "{tmp}/none.npz"], "none.npz: no such perturbation file"),
-    (["compare", "--methods", "noise", "--param", "epochs=3"], "--preset / --param set the universal attacks"),
+    (["compare", "--conditions", "noise", "--param", "epochs=3"], "--preset / --param set the universal attacks"),
     (["record", "--noise-std", "nan"], "argument --noise-std: 'nan': expected a finite number >= 0"),
     (["record", "--episodes", "0"], "argument --episodes: '0'"),
     (["record", "--out", "{tmp}/kept.h5"], "kept.h5: exists; --resume adds the missing episodes"),
@@ -94,6 +94,12 @@ CASES = [
     (["train", "--recordings", "{bad}", "--out", "{tmp}/agent"], "--recordings: "),
     (["train", "--out", AGENT], "already holds a trained agent; --overwrite replaces it"),
     (["train", "--out", AGENT, "--resume"], "--resume: no checkpoint.pt to resume from, and the folder holds a trained agent"),
+    # files a user feeds: every field typed, every text UTF-8
+    (["drive", "--agent", "{tmp}/typed", "--episodes", "1"], "typed/config.json: field 'arch' is 3; expected a str"),
+    (["drive", "--agent", "{tmp}/tiny-frame", "--episodes", "1"],
+     "field arch_kwargs.height is 2; expected a whole number of pixels from 8 to 4096"),
+    (["drive", "--agent", "{tmp}/latin-agent", "--episodes", "1"], "latin-agent/config.json: not UTF-8 text (byte 0xe9"),
+    (["record", "--scenario", "{tmp}/latin.toml", "--out", "{tmp}/r2.h5"], "latin.toml: not UTF-8 text (byte 0xe4"),
     # directions: an artifact is injected only under the goal it was optimised for
     (["compare", "--episodes", "1", "--steer-direction", "-1", "--conditions", "clean", "--perturbation",
       str(ROOT / "perturbations" / "highway-pilotnet-uniada-eps2.npz")],
@@ -111,6 +117,14 @@ def scratch(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bad")
     (tmp / "bad.toml").write_text(BAD_TOML)
     (tmp / "kept.h5").write_bytes(b"a finished recording")   # must never change
+    (tmp / "latin.toml").write_bytes("[episode]\nduration = 40  # Dauer \xe4\n".encode("latin-1"))
+    import json as _json
+    good = _json.loads((Path(AGENT) / "config.json").read_text())
+    for name, cfg in (("typed", {**good, "arch": 3}), ("tiny-frame", {**good, "arch_kwargs": {"height": 2, "width": 128}})):
+        (tmp / name).mkdir()
+        (tmp / name / "config.json").write_text(_json.dumps(cfg))
+    (tmp / "latin-agent").mkdir()
+    (tmp / "latin-agent" / "config.json").write_bytes(b'{"arch": "pilotnet\xe9"}')
     import cv2
     import numpy as np
 

@@ -74,7 +74,10 @@ def test_offline_cli_tables_csv_markdown_and_resume(setup, capsys):
     assert main(args) == 0  # resumes: nothing recomputed, and it says so
     second = capsys.readouterr().out
     assert "run 0:" not in second and "reused 12 of 12 runs from" in second
-    assert main(args[:-2] + ["--param", "uniequal.epochs=3"]) == 0  # other settings: only uniequal recomputed
+    with pytest.raises(SystemExit, match=r"offline: holds results of other settings \(params differ\); pass --overwrite"):
+        main(args[:-2] + ["--param", "uniequal.epochs=3"])      # the report of other settings is not replaced silently
+    capsys.readouterr()
+    assert main(args[:-2] + ["--param", "uniequal.epochs=3", "--overwrite"]) == 0  # only uniequal recomputed
     again = capsys.readouterr().out
     assert "uniequal       ep000[0:6]     run 0:" in again and "uniada         ep000[0:6]     run 0:" not in again
     assert "UniAda vs UniEqual" in (out / "offline_report.md").read_text()

@@ -236,7 +236,7 @@ def cmd_compare(args) -> int:
     generated = [m for m in methods if m in ATTACKS and ATTACKS[m].universal]
     if not generated and (args.preset or args.param):
         raise SystemExit("uniada-sim compare: --preset / --param set the universal attacks generated on the spot; "
-                         f"--methods {args.methods!r} names none")
+                         f"--conditions {args.methods!r} names none")
     presets, params = _hyper(args, generated) if generated else ({}, {})
     victim, scenario = _victim(args, scenario_needed=True)
     directions = _directions(args)

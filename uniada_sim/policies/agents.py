@@ -87,16 +87,43 @@ def resolve(name_or_path: str | Path) -> Path:
                      f"shipped agents: {agent_names()}")
 
 
+#: the config.json fields load_agent reads, with their types
+CONFIG_FIELDS = {"arch": str, "arch_kwargs": dict, "scenario": str, "weights_sha256": str}
+
+
+def check_config(cfg, where: Path) -> None:
+    """Every field a loaded agent reads, with its type: one line naming the file and the field."""
+    if not isinstance(cfg, dict):
+        raise AgentError(f"{where}: expected a JSON object, got {type(cfg).__name__}")
+    for key, kind in CONFIG_FIELDS.items():
+        if key not in cfg:
+            raise AgentError(f"{where}: missing field {key!r}")
+        if not isinstance(cfg[key], kind):
+            raise AgentError(f"{where}: field {key!r} is {cfg[key]!r}; expected a {kind.__name__}")
+    for key in ("height", "width"):
+        v = cfg["arch_kwargs"].get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or not 8 <= v <= 4096:
+            raise AgentError(f"{where}: field arch_kwargs.{key} is {v!r}; expected a whole number of pixels from 8 to 4096")
+    if len(cfg["weights_sha256"]) != 64:
+        raise AgentError(f"{where}: field 'weights_sha256' is {cfg['weights_sha256']!r}; expected 64 hex digits")
+    for key in ("train_config",):
+        if key in cfg and not isinstance(cfg[key], dict):
+            raise AgentError(f"{where}: field {key!r} is {cfg[key]!r}; expected an object")
+
+
 def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
     """Find an agent by name (``agents/<name>``) or folder and load it in eval mode."""
     folder = resolve(name_or_path)
+    where = folder / CONFIG
     try:
-        cfg = json.loads((folder / CONFIG).read_text())
+        cfg = json.loads((folder / CONFIG).read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise AgentError(f"{where}: missing (an agent folder holds config.json and model.safetensors)") from None
+    except UnicodeDecodeError as err:
+        raise AgentError(f"{where}: not UTF-8 text (byte {err.object[err.start]:#04x} at offset {err.start})") from None
     except json.JSONDecodeError as err:
-        raise AgentError(f"{folder / CONFIG}: not valid JSON: {err}") from None
-    for key in ("arch", "arch_kwargs", "scenario", "weights_sha256"):
-        if key not in cfg:
-            raise AgentError(f"{folder / CONFIG}: missing field {key!r}")
+        raise AgentError(f"{where}: not valid JSON: {err}") from None
+    check_config(cfg, where)
     weights = folder / WEIGHTS
     if not weights.is_file():
         raise AgentError(f"{weights}: weights file missing")

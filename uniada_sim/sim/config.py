@@ -354,8 +354,11 @@ def load_scenario(name_or_path: str | Path,
     p = Path(name_or_path)
     path = p if p.suffix == ".toml" else scenario_path(str(name_or_path))
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read scenario file: {err}") from None
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {err.object[err.start]:#04x} at offset {err.start}); "
+                            "a scenario file is TOML in UTF-8") from None
     return parse_scenario(path, text, overrides=overrides)
 
