@@ -314,3 +314,24 @@ def test_side_inputs_travel_in_the_clip_and_reach_only_the_victims_that_take_the
     coil = clip.measurements(CoILModel())
     assert coil.shape == (4, 2) and coil[:, 1].tolist() == [2, 2, 2, 2]                 # speed, command
     assert clip.measurements(build_model("pilotnet")).shape == (4,)                      # the speed only
+
+
+def test_a_clip_reads_only_files_inside_its_folder(tmp_path):
+    """A listed ../ or absolute path, or an image linked from outside, is refused in one line."""
+    import cv2
+
+    from uniada_sim.storage.datasets import load_clip
+    from uniada_sim.storage.datasets.base import DatasetError
+
+    secret = tmp_path / "secret.png"
+    cv2.imwrite(str(secret), np.zeros((8, 8, 3), np.uint8))
+    clip = tmp_path / "clip"
+    clip.mkdir()
+    (clip / "interpolated.csv").write_text("index,timestamp,width,height,frame_id,filename,angle,speed\n"
+                                           "0,1,8,8,center_camera,../secret.png,0.0,10.0\n")
+    with pytest.raises(DatasetError, match=r"interpolated.csv: '../secret.png' is outside the clip folder"):
+        load_clip(f"udacity:{clip}")
+    (clip / "interpolated.csv").unlink()
+    (clip / "0001.png").symlink_to(secret)
+    with pytest.raises(DatasetError, match=r"'0001.png' is outside the clip folder"):
+        load_clip(f"udacity:{clip}")

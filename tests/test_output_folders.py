@@ -130,3 +130,24 @@ def test_offline_resume_is_keyed_on_the_frames_not_the_path(tmp_path):
     replaced = Clip("rec-ep0", 255 - frames, clip.speeds, "rec.h5")  # same name, same source, other content
     evaluate_offline(model, [replaced], **kw)
     assert len(log.read_text().splitlines()) == 2                 # recomputed
+
+
+def test_an_npz_that_would_inflate_is_refused_from_its_header(tmp_path):
+    """A tiny compressed file whose array header claims billions of elements: refused before decompressing."""
+    import numpy as np
+
+    from uniada_sim.storage.artifact import ArtifactError, load_perturbation
+
+    import io
+    import zipfile
+
+    path = tmp_path / "bomb.npz"
+    header = io.BytesIO()  # what a zip bomb's .npy starts with: a header claiming 3.2e9 elements
+    np.lib.format.write_array_header_1_0(header, {"descr": "|u1", "fortran_order": False, "shape": (2**15, 2**15, 3)})
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("tau.npy", header.getvalue() + bytes(1000))
+        zf.writestr("metadata.npy", header.getvalue())
+    assert path.stat().st_size < 10_000
+    with pytest.raises(ArtifactError, match=r"bomb.npz: array 'tau' has shape \(32768, 32768, 3\) "
+                                            r"\(3221225472 elements\); an artifact holds at most"):
+        load_perturbation(path)

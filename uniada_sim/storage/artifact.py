@@ -88,10 +88,38 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, An
     return path
 
 
+#: the most elements any array of an artifact may hold (a 4096 x 4096 RGB frame, times 4): checked in the
+#: .npz headers before anything is decompressed, so a small file cannot inflate to gigabytes
+MAX_ELEMENTS = 4 * 4096 * 4096 * 3
+
+
+def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
+    """{array: shape} read from the headers of an ``.npz``, each bounded by :data:`MAX_ELEMENTS`, without
+    decompressing the arrays; one line (``error`` class) naming the array and its shape otherwise."""
+    error = error or ArtifactError
+    shapes = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                with zf.open(info) as fh:
+                    major, _ = np.lib.format.read_magic(fh)
+                    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read(fh)
+                n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+                if n > MAX_ELEMENTS or n * dtype.itemsize > 8 * MAX_ELEMENTS:
+                    raise error(f"{path}: array {info.filename.removesuffix('.npy')!r} has shape {shape} "
+                                f"({n} elements); an artifact holds at most {MAX_ELEMENTS}")
+                shapes[info.filename.removesuffix(".npy")] = shape
+    except (zipfile.BadZipFile, ValueError, OSError) as err:
+        raise error(f"{path}: not a readable .npz file: {err}") from None
+    return shapes
+
+
 def load_perturbation(path: str | Path) -> Perturbation:
     path = Path(path)
     if not path.is_file():
         raise ArtifactError(f"{path}: no such perturbation file")
+    check_npz_sizes(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             files = set(z.files)

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from uniada_sim.errors import UserError
-from uniada_sim.storage.artifact import save_npz
+from uniada_sim.storage.artifact import check_npz_sizes, save_npz
 from uniada_sim.sim.config import ScenarioError, parse_surface
 from uniada_sim.sim.surfaces import texture_shape
 
@@ -53,6 +53,7 @@ def load_texture(path: str | Path) -> WorldTexture:
     path = Path(path)
     if not path.is_file():
         raise TextureError(f"{path}: no such world-texture file")
+    check_npz_sizes(path, TextureError)
     try:
         with np.load(path, allow_pickle=False) as z:
             if "texture" not in z.files or "metadata" not in z.files:

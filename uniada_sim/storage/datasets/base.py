@@ -70,9 +70,21 @@ def stack_frames(paths: list[Path]) -> np.ndarray:
     return np.stack(frames).astype(np.uint8)
 
 
+def contained(folder: Path, name: str, where: str) -> Path:
+    """``folder / name``, refused in one line unless it resolves inside ``folder`` (a listed ``../`` or
+    absolute path, or a link out of the clip folder, would read a file the user did not give)."""
+    candidate = folder / name
+    root = folder.resolve()
+    if not candidate.resolve().is_relative_to(root):
+        raise DatasetError(f"{where}: {name!r} is outside the clip folder {folder}; a clip reads only its own files")
+    return candidate
+
+
 def image_files(folder: Path, pattern: str = "*") -> list[Path]:
+    """The images of a clip folder, in natural order; a link that leads out of the folder is refused."""
     exts = {".png", ".jpg", ".jpeg", ".bmp"}
-    files = [p for p in folder.glob(pattern) if p.suffix.lower() in exts]
+    files = [contained(folder, p.relative_to(folder).as_posix(), str(folder))
+             for p in folder.glob(pattern) if p.suffix.lower() in exts]
     return sorted(files, key=natural_key)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, contained, image_files, register, require_dir, stack_frames
 
 REQUIRED = ("timestamp", "filename", "angle", "speed")
 
@@ -29,7 +29,7 @@ def load(path: Path) -> DataClip:
                 raise DatasetError(f"{table}: missing columns {missing}; has {reader.fieldnames}")
             rows = [r for r in reader if r.get("frame_id", "center_camera") == "center_camera"]
         rows.sort(key=lambda r: int(r["timestamp"]))
-        files = [path / r["filename"] for r in rows]
+        files = [contained(path, r["filename"], str(table)) for r in rows]
         for f in files:
             if not f.is_file():
                 raise DatasetError(f"{f}: listed in {table.name} but missing")
