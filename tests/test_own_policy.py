@@ -171,3 +171,30 @@ def test_a_stable_baselines3_zip_with_python_objects_in_its_kwargs_is_refused(tm
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
     with pytest.raises(VictimError, match="not a Stable-Baselines3 model zip"):
         load_victim(f"sb3:{tmp_path / 'junk.zip'}")
+
+
+def test_a_frozen_torchscript_archive_stays_float32_and_works(tmp_path):
+    """torch.jit.freeze turns weights into float32 constants: the float64 wrapper cannot run it, so the
+    victim keeps its float32 (precision says so) instead of failing on the first frame."""
+    torch.manual_seed(0)
+    path = tmp_path / "frozen.pt"
+    torch.jit.freeze(torch.jit.script(TinyDriver().eval())).save(str(path))
+    v = load_victim(f"torchscript:{path}?speed_scale=1&frame=64x128")
+    assert v.precision == "float32"
+    assert v.act(np.zeros((1, 64, 128, 3), np.float32), [20.0]).shape == (1, 2)
+    scripted = tmp_path / "plain.pt"
+    torch.jit.script(TinyDriver().eval()).save(str(scripted))
+    assert load_victim(f"torchscript:{scripted}?speed_scale=1&frame=64x128").precision == "float64"
+
+
+def test_a_left_steering_goal_generates_its_own_artifact(scripted, short_toml, tmp_path, monkeypatch, capsys):
+    """--steer-direction -1: the artifact generated on the spot pursues that goal (its name and metadata say
+    so) instead of the default right-steering one being refused or, worse, injected under the wrong goal."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["compare", "--victim", scripted, "--scenario", str(short_toml), "--conditions", "uniada",
+                 "--param", "epochs=2", "--steer-direction", "-1", "--episodes", "1", "--workers", "1",
+                 "--out", "cmp"]) == 0
+    (path,) = (tmp_path / "runs/perturbations").glob("tiny-uniada-*.npz")
+    assert path.name.endswith("-steer-left-eps2.npz")
+    assert load_perturbation(path).metadata["directions"]["steer"] == -1
+    assert "Attack goal: steer left" in capsys.readouterr().out

@@ -11,6 +11,14 @@ import os
 # SDL (pygame, under highway-env's renderer) would turn SIGINT / SIGTERM into quit events; without its
 # handlers Ctrl-C and kill work as usual (see workers.py). Must be set before SDL starts.
 os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
+# numpy runs float64 trig / power / exp through other (AVX-512) loops on AVX-512 hosts, a few ulps away
+# from the AVX2 / libm results, and a closed loop turns that last bit into another trajectory; with those
+# loops off the simulator computes the same bits on any x86-64 CPU. Only before numpy loads (a process
+# that imported numpy first keeps its dispatch: see docs/reproducibility.md).
+NUMPY_FEATURES_OFF = ("X86_V4 AVX512F AVX512CD AVX512VL AVX512BW AVX512DQ AVX512_SKX AVX512_CLX AVX512_CNL "
+                      "AVX512_ICL AVX512_SPR AVX512_KNL AVX512_KNM AVX512FP16 AVX512BF16")
+if "numpy" not in __import__("sys").modules:
+    os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", NUMPY_FEATURES_OFF)
 if not os.environ.get("XDG_RUNTIME_DIR"):
     # SDL prints "error: XDG_RUNTIME_DIR is invalid or not set" on every start without one; a private
     # (0700) folder of this user's is what it asks for

@@ -109,7 +109,8 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
     v, scenario = _victim(victim, scenario)
     if _conditions is None:  # the command line passes the conditions it has built and checked itself
         _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
-                                 list(conditions), eps, None, None, allow_transfer, seed, episodes)
+                                 list(conditions), eps, None, None, allow_transfer, seed, episodes, None, None, None,
+                                 directions)
     else:
         log0 = ""
     (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,

@@ -253,7 +253,8 @@ def cmd_compare(args) -> int:
         world_params = parse_world_params(args.world_param)
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods, args.eps, presets, params,
                                          args.allow_transfer, args.seed, args.episodes, surface, args.texture,
-                                         world_params)
+                                         world_params, directions)
+    jobs.check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
                                                    args.seed, args.allow_transfer)
     # per condition (name, mode, what the replay injects: the Perturbation, a world condition's (surface,
@@ -297,7 +298,7 @@ def _world_sweep(args) -> int:
                          "in m², e.g. --surface road-patch:ahead=50,length=10,width=3.5 --areas 10,20,35)")
     if args.methods or args.eps or args.full:
         raise SystemExit("uniada-sim sweep: --surface sweeps uniada-world and its random control over --areas; "
-                         "--methods / --eps / --full belong to the eps sweep")
+                         "--conditions / --eps / --full belong to the eps sweep")
     try:
         areas = [float(a) for a in args.areas.split(",") if a.strip()]
     except ValueError:
@@ -338,7 +339,7 @@ def _threads() -> None:
     value = os.environ.get("UNIADA_SIM_THREADS", "").strip()
     if not value:
         return
-    if not value.isdigit() or not 1 <= int(value) <= 1024:
+    if not value.isdecimal() or not value.isascii() or not 1 <= int(value) <= 1024:
         raise SystemExit(f"uniada-sim: UNIADA_SIM_THREADS={value!r}: expected an integer from 1 to 1024")
     import torch
 

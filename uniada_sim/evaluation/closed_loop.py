@@ -205,7 +205,8 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     def key(c: Condition) -> str:
         """What an episode's result depends on; finished rows are reused only when it matches."""
         pert = file_sha256(c.perturbation) if c.perturbation else None
-        who = teacher if c.mode == "expert" else [victim.fingerprint, victim.precision]
+        # the weights, their arithmetic, and the spec's options (a TorchScript file's column mapping, scales)
+        who = teacher if c.mode == "expert" else [victim.fingerprint, victim.precision, victim.spec.partition("?")[2]]
         return json.dumps([who, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer,
                            code_fingerprint()] + ([c.surface] if c.surface else []), sort_keys=True)
 

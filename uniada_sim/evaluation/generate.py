@@ -20,30 +20,40 @@ SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
 
 
-def artifact_name(victim_name: str, method: str, eps: float, preset: str | None, params: dict | None) -> str:
+def artifact_name(victim_name: str, method: str, eps: float, preset: str | None, params: dict | None,
+                  directions: dict | None = None) -> str:
     tag = "" if preset in (None, "authors") else f"-{preset}"
     if params:
         tag += "-" + hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    words = {"steer": "steer-left", "acc": "acc-down"}  # the default goal (right, up) keeps the plain name
+    tag += "".join(f"-{words.get(o, o + '-neg')}" for o, d in sorted((directions or {}).items()) if d < 0)
     return f"{victim_name}-{method}{tag}-eps{eps:g}.npz"
 
 
 def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: int = 0, log=print,
-                        preset: str | None = None, params: dict | None = None) -> Path:
+                        preset: str | None = None, params: dict | None = None, directions: dict | None = None) -> Path:
     """The artifact of ``method`` at ``eps`` for ``victim`` (a :class:`~uniada_sim.victims.Victim`) driving
-    ``scenario``: found with matching settings, or generated now."""
+    ``scenario``, optimised for ``directions`` (default: steer right, accelerate): found with matching
+    settings, or generated now."""
     from uniada_sim.storage.artifact import load_perturbation, save_perturbation
     from uniada_sim.attacks import ATTACKS, resolve_params
     from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, run_attack
 
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
-    name = artifact_name(victim.name, method, eps, preset, params)
+    from uniada_sim.evaluation.conditions import directions_or_default
+
+    wanted_dirs = directions_or_default(directions)
+    name = artifact_name(victim.name, method, eps, preset, params, wanted_dirs)
     for path in (SHIPPED_PERTURBATIONS / name, GENERATED_PERTURBATIONS / name):
         if path.is_file():
             pert = load_perturbation(path)
             got = pert.metadata.get("hyperparameters", {})
             diff = {k: (got.get(k), v) for k, v in wanted.items()
                     if k != "objectives" and json.dumps(got.get(k), default=str) != json.dumps(v, default=str)}
+            made = pert.metadata.get("directions") or {}
+            if any(int(d) != int(wanted_dirs.get(o, d)) for o, d in made.items()):
+                diff["directions"] = (made, wanted_dirs)
             if pert.metadata.get("agent_weights_sha256") != victim.fingerprint:
                 diff["victim weights"] = (str(pert.metadata.get("agent_weights_sha256"))[:12], victim.fingerprint[:12])
             if not diff:
@@ -69,15 +79,15 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     else:
         clip = generation_clip(victim, scenario)
         log(f"generating {path}: {method} from the victim's own driving (seed {GENERATION_SEED}, {len(clip.frames)} frames)")
-        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, preset=preset, params=params,
-                                     progress=True)  # a bar on stderr: compare does not sit silent while it generates
+        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, directions=wanted_dirs,
+                                     preset=preset, params=params, progress=True)  # a bar on stderr: compare does not sit silent while it generates
         extra = {"recording": f"generated: victim episode seed {GENERATION_SEED}"}
     log(f"  {describe_result(result)}")
     for flag in noop_flags(result, metrics):
         warn(f"{path}: {flag}")
     save_perturbation(path, result.tau, artifact_metadata(
         result, metrics, clip, eps, seed, units, {"agent": victim.name, "agent_weights_sha256": victim.fingerprint},
-        preset, None, recording_sha256=None, scenario=scenario, **extra), result.traces)
+        preset, wanted_dirs, recording_sha256=None, scenario=scenario, **extra), result.traces)
     return path
 
 

@@ -205,8 +205,8 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
 
 def compare_conditions(victim, scenario: str, perturbations, methods, eps: float, presets=None, params=None,
                        allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None,
-                       surface: dict | None = None, texture=None, world_params: dict | None = None
-                       ) -> list[Condition]:
+                       surface: dict | None = None, texture=None, world_params: dict | None = None,
+                       directions: dict | None = None) -> list[Condition]:
     """clean, each given artifact (checked against the victim and the camera), then each method: an
     online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``. With
     ``seed`` / ``episodes``, evaluation seeds that any artifact was or would be generated on are refused
@@ -253,7 +253,8 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
             continue
         try:
             path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
-                                       params=(params or {}).get(m))
+                                       params=(params or {}).get(m),
+                                       directions=None if ATTACKS[m].closed_loop else directions)
         except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
             raise UsageError(str(err)) from None
         conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
@@ -264,13 +265,15 @@ def check_directions(conditions, directions: dict, allow: bool = False) -> None:
     """Refuse to inject a universal artifact under other attack directions than it was optimised for (its
     ``directions``): the report would state a goal the perturbation does not pursue. ``allow``
     (``--allow-transfer``) measures that on purpose."""
+    from uniada_sim.attacks.base import full_directions
     from uniada_sim.storage.artifact import load_perturbation
 
+    wanted = full_directions(directions)  # steer, acc and CoIL's throttle / brake
     for c in conditions:
         if c.mode != "universal" or allow:
             continue
-        made = load_perturbation(c.perturbation).metadata.get("directions") or {}
-        other = {o: (d, directions[o]) for o, d in made.items() if o in directions and int(d) != int(directions[o])}
+        made = load_perturbation(c.perturbation).metadata.get("directions") or {"steer": 1, "acc": 1}  # older: default
+        other = {o: (int(d), int(wanted[o])) for o, d in made.items() if o in wanted and int(d) != int(wanted[o])}
         if other:
             raise UsageError(f"{c.perturbation}: optimised for " + ", ".join(f"{o} {d:+d}" for o, (d, _) in other.items())
                              + "; this run asks for " + ", ".join(f"{o} {w:+d}" for o, (_, w) in other.items())
@@ -287,7 +290,7 @@ def compare_settings(victim, scenario: str, conditions, episodes: int, seed: int
     from uniada_sim.sim.config import load_scenario
 
     return {"command": "compare", "victim": victim.name, "weights_sha256": victim.fingerprint,
-            "precision": victim.precision, "scenario": Path(scenario).stem,
+            "precision": victim.precision, "spec_options": victim.spec.partition("?")[2], "scenario": Path(scenario).stem,
             "scenario_values": load_scenario(scenario).values,
             "conditions": [[c.name, c.mode, c.eps, c.perturbation and file_sha256(c.perturbation)]
                            + ([c.surface] if c.surface else []) for c in conditions],
@@ -491,6 +494,9 @@ def record(scenario: str, episodes: int, seed: int = 0, out: Path | None = None,
         writer.close(complete=False)
         print(f"interrupted: {out} keeps its {n} completed episodes; rerun with --resume to finish", file=sys.stderr)
         raise SystemExit(130) from None
+    except BaseException:  # any other failure: the finished episodes stay resumable and the lock is released
+        writer.close(complete=False)
+        raise
     writer.close(complete=True)
     for s in summaries:
         print(json.dumps(s))

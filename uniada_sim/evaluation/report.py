@@ -113,8 +113,8 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
         rates = np.array([summary[c][f"{k}_rate"] for c in conds])
         lo = np.array([summary[c][f"{k}_ci"][0] for c in conds])
         hi = np.array([summary[c][f"{k}_ci"][1] for c in conds])
-        bars = ax.bar(x + (j - 1) * w, np.maximum(100 * rates, 0.8), w,  # a zero rate still shows as a sliver
-                      yerr=[100 * (rates - lo), 100 * (hi - rates)], capsize=3, label=label)
+        shown = np.maximum(100 * rates, 0.8)  # a zero rate still shows as a sliver; the interval stays the rate's
+        bars = ax.bar(x + (j - 1) * w, shown, w, yerr=[shown - 100 * lo, 100 * hi - shown], capsize=3, label=label)
         counts = [f"{int(round(summary[c][f'{k}_rate'] * summary[c]['episodes']))}/{summary[c]['episodes']}" for c in conds]
         ax.bar_label(bars, counts, fontsize=7, padding=2)
     labels = [c + (f"\nMcNemar p = {summary[c]['mcnemar']['p']:.2g}" if summary[c].get("mcnemar") else "")

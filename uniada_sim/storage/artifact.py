@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import zipfile
 from dataclasses import dataclass
@@ -105,7 +106,7 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
                     major, _ = np.lib.format.read_magic(fh)
                     read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
                     shape, _, dtype = read(fh)
-                n = int(np.prod(shape, dtype=np.int64)) if shape else 1
+                n = math.prod(int(d) for d in shape)  # Python ints: a forged huge shape cannot wrap to 0
                 if n > MAX_ELEMENTS or n * dtype.itemsize > 8 * MAX_ELEMENTS:
                     raise error(f"{path}: array {info.filename.removesuffix('.npy')!r} has shape {shape} "
                                 f"({n} elements); an artifact holds at most {MAX_ELEMENTS}")

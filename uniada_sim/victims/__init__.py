@@ -65,11 +65,30 @@ def load_victim(spec: str, device: str = "cpu", precision: str | None = None) ->
     if precision not in PRECISIONS:
         raise PrecisionError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
     if precision == "float64" and kind in FLOAT64_KINDS:
-        victim.model = Float64Forward(victim.model)
-        victim.precision = "float64"
+        wrapped = Float64Forward(victim.model)
+        if kind == "torchscript" and not _runs_in_float64(wrapped, victim.frame_shape):
+            wrapped.inner.float()  # a frozen or traced archive with float32 inside: it stays float32
+        else:
+            victim.model = wrapped
+            victim.precision = "float64"
     if device != "cpu":
         victim.model.to(device)
     return victim
+
+
+def _runs_in_float64(model, frame_shape) -> bool:
+    """One forward pass of a user's module in float64 on a blank frame: frozen or traced TorchScript
+    archives hold float32 constants or casts and fail there (they then run in float32)."""
+    import torch
+
+    if frame_shape is None:
+        return False
+    try:
+        with torch.no_grad():
+            model(torch.zeros((1, *frame_shape)), torch.zeros(1))
+        return True
+    except RuntimeError:
+        return False
 
 
 def help_text() -> str:
