@@ -333,11 +333,17 @@ DESCRIPTION = ("A closed-loop test bed for adversarial attacks on end-to-end dri
                "drive a victim, attack it offline or while it drives, and compare failure rates with intervals.")
 
 
-def _threads() -> None:
-    """``UNIADA_SIM_THREADS=N``: torch threads of the work done in this process (generation, offline attacks,
-    training); episode workers always run 1 thread each. Unset: torch's default, the cores."""
+def _threads(command: str) -> None:
+    """``UNIADA_SIM_THREADS=N``: torch threads of the work done in this process (generation, offline attacks);
+    episode workers always run 1 thread each. Unset: 1, except for ``train`` (torch's default, the cores).
+    Measured (benchmarks/threads.py, UniAda on 60 frames, 2 cores): 2 threads against 1 took 1.05x the wall
+    time on an idle host and 4.47x beside two busy processes, where OpenMP's waiting threads burn 6.7x the CPU."""
     value = os.environ.get("UNIADA_SIM_THREADS", "").strip()
     if not value:
+        if command != "train":
+            import torch
+
+            torch.set_num_threads(1)
         return
     if not value.isdecimal() or not value.isascii() or not 1 <= int(value) <= 1024:
         raise SystemExit(f"uniada-sim: UNIADA_SIM_THREADS={value!r}: expected an integer from 1 to 1024")
@@ -353,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         print(note, file=sys.stderr)
     args = build_parser(DESCRIPTION).parse_args(argv)
     argv = called
-    _threads()
+    _threads(args.command)
     check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate
         return run(args)

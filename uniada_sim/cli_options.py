@@ -227,8 +227,8 @@ The same flag means the same thing on every command:
                     or generation seed); the attack's random seed on attack / offline (default 0)
   --workers N       episode processes (default: the cores; each runs torch on 1 thread, so workers x
                     threads never exceed the cores); UNIADA_SIM_THREADS=N sets the threads of the work
-                    done in the main process (generation, offline attacks, training; default: the cores),
-                    e.g. 1 on a host shared with other jobs
+                    done in the main process (generation, offline attacks; default 1: measured no faster
+                    with 2 on an idle host and 4.5x slower on a loaded one; train: the cores)
 Old spellings (--out-dir, --victims, --methods on drive / compare / sweep, drive --eps) still work and
 print one line naming the new one."""
 
