@@ -100,13 +100,27 @@ CASES = [
      "field arch_kwargs.height is 2; expected a whole number of pixels from 8 to 4096"),
     (["drive", "--agent", "{tmp}/latin-agent", "--episodes", "1"], "latin-agent/config.json: not UTF-8 text (byte 0xe9"),
     (["record", "--scenario", "{tmp}/latin.toml", "--out", "{tmp}/r2.h5"], "latin.toml: not UTF-8 text (byte 0xe4"),
+    # found by a stranger's probe: merged conditions, outputs onto inputs, devices as scenarios, offline-only victims
+    (["compare", "--conditions", ",,", "--episodes", "1"], "--conditions ',,': expected a comma list of conditions"),
+    (["compare", "--perturbation", "{tmp}/noise.npz", "--conditions", "noise", "--episodes", "1"],
+     "conditions named 'noise' twice"),
+    (["drive", "--agent", AGENT, "--record", "{tmp}/same.out", "--json", "{tmp}/same.out", "--episodes", "1"],
+     "--record {tmp}/same.out is also --json: an output never replaces an input or another output"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/kept.h5", "--out", "{tmp}/kept.h5", "--overwrite"],
+     "--out {tmp}/kept.h5 is also --recording"),
+    (["record", "--scenario", "{tmp}/zero.toml", "--out", "{tmp}/r3.h5"], "zero.toml: not a regular file"),
+    (["drive", "--victim", "mt:random", "--scenario", "highway", "--episodes", "1"], "so it runs offline only"),
+    (["sweep", "--conditions", "bogus"], "--conditions 'bogus': unknown ['bogus']"),
+    (["drive", "--agent", AGENT, "--episodes", "1", "--video", "{tmp}/v.mp4", "--video-seed", "5"],
+     "--video-seed 5: not one of the episodes this run counts (seeds 100000..100000)"),
+    (["compare", "--episodes", "1", "--perturbation", "{tmp}"], "is a folder; expected a perturbation"),
     # directions: an artifact is injected only under the goal it was optimised for
     (["compare", "--episodes", "1", "--steer-direction", "-1", "--conditions", "clean", "--perturbation",
       str(ROOT / "perturbations" / "highway-pilotnet-uniada-eps2.npz")],
      "highway-pilotnet-uniada-eps2.npz: optimised for steer +1; this run asks for steer -1"),
     # outputs: an existing artifact is never replaced silently; a path under a regular file fails before work
-    (["attack", "--agent", AGENT, "--recording", "{tmp}/kept.h5", "--out", "{tmp}/kept.h5"],
-     "--out {tmp}/kept.h5: exists; --overwrite replaces it"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/kept.h5", "--out", "{tmp}/noise.npz"],
+     "--out {tmp}/noise.npz: exists; --overwrite replaces it"),
     (["compare", "--episodes", "1", "--out", "{tmp}/kept.h5/cmp"], "--out {tmp}/kept.h5/cmp: {tmp}/kept.h5 is a file, not a folder"),
     (["record", "--out", "{tmp}/kept.h5/r.h5"], "--out {tmp}/kept.h5/r.h5: {tmp}/kept.h5 is a file, not a folder"),
 ]
@@ -123,6 +137,9 @@ def scratch(tmp_path_factory):
     for name, cfg in (("typed", {**good, "arch": 3}), ("tiny-frame", {**good, "arch_kwargs": {"height": 2, "width": 128}})):
         (tmp / name).mkdir()
         (tmp / name / "config.json").write_text(_json.dumps(cfg))
+    import shutil as _shutil
+    _shutil.copy(ROOT / "perturbations" / "highway-pilotnet-uniada-eps2.npz", tmp / "noise.npz")
+    (tmp / "zero.toml").symlink_to("/dev/zero")
     (tmp / "latin-agent").mkdir()
     (tmp / "latin-agent" / "config.json").write_bytes(b'{"arch": "pilotnet\xe9"}')
     import cv2

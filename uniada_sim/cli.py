@@ -32,12 +32,16 @@ def _victim(args, scenario_needed: bool = False):
     if scenario_needed and getattr(args, "scenario", None):
         _scenario(args.scenario, args.command)  # a bad scenario file fails before the victim loads
     victim = load_victim(args.victim, device=getattr(args, "device", "cpu"))
-    if victim.precision != "float64" and getattr(args, "device", "cpu") == "cpu" and \
-            os.environ.get("UNIADA_SIM_PRECISION") != "float32":
+    from uniada_sim.victims.precision import requested_precision
+
+    if victim.precision != requested_precision(getattr(args, "device", "cpu")):
         print(f"note: victim {victim.name!r} runs in float32 (its module builds float32 tensors), so its "
               "trajectories are exact only on this CPU and thread count")
     if not scenario_needed:
         return victim, None
+    if hasattr(victim.model, "bind_clips"):
+        raise SystemExit(f"uniada-sim {args.command}: --victim {args.victim}: its inputs are computed from a whole "
+                         "recorded clip (optical flow), so it runs offline only (uniada-sim offline)")
     scenario = getattr(args, "scenario", None) or victim.scenario
     if scenario is None:
         raise SystemExit(f"uniada-sim {args.command}: --scenario: victim {victim.name!r} names no scenario of its own; "
@@ -52,7 +56,7 @@ def _directions(args) -> dict[str, int]:
 
 
 def _methods(text: str, allowed, flag: str) -> list[str]:
-    methods = list(allowed) if text == "all" else [m.strip() for m in text.split(",") if m.strip()]
+    methods = list(allowed) if text == "all" else list(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
     bad = [m for m in methods if m not in allowed]
     if bad or not methods:
         raise SystemExit(f"uniada-sim {flag}: --methods {text!r}: unknown {bad}; expected a comma list of "
@@ -232,7 +236,10 @@ def cmd_compare(args) -> int:
     from uniada_sim.evaluation import jobs
     from uniada_sim.storage.artifact import load_perturbation
 
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    methods = list(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
+    if not methods:
+        raise SystemExit(f"uniada-sim compare: --conditions {args.methods!r}: expected a comma list of conditions, "
+                         "e.g. uniada,noise")
     generated = [m for m in methods if m in ATTACKS and ATTACKS[m].universal]
     if not generated and (args.preset or args.param):
         raise SystemExit("uniada-sim compare: --preset / --param set the universal attacks generated on the spot; "

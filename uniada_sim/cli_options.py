@@ -401,6 +401,24 @@ def _check_writable(cmd: str, flag: str, path: Path, is_folder: bool = False) ->
         raise SystemExit(f"{cmd}: {flag} {path}: {folder} is not writable")
 
 
+def _check_distinct(cmd: str, args) -> None:
+    """No output is an input or another output: ``attack --out`` onto its own --recording would replace
+    the data it reads, and ``drive --record X --json X`` would write one file twice."""
+    outs = [(f"--{f}", Path(getattr(args, f))) for f in ("out", "json", "record", "save", "plot", "video")
+            if isinstance(getattr(args, f, None), Path)]
+    ins = [(f"--{f.replace('_', '-')}", Path(p)) for f in ("recording", "texture", "scenario")
+           for p in [getattr(args, f, None)] if isinstance(p, (str, Path)) and p and Path(p).is_file()]
+    ins += [("--perturbation", Path(p)) for p in getattr(args, "perturbation", None) or []]
+    seen: list[tuple[str, Path]] = []
+    for flag, path in outs:
+        for other, q in ins + seen:
+            same = path.resolve() == q.resolve() or (path.exists() and q.exists() and os.path.samefile(path, q))
+            if same:
+                raise SystemExit(f"{cmd}: {flag} {path} is also {other}: an output never replaces an input or "
+                                 "another output; choose another file")
+        seen.append((flag, path))
+
+
 def check_before_work(args) -> None:
     """Options that are only used at the end of a run (rerun, output files, device) checked at its start."""
     import ipaddress
@@ -417,6 +435,9 @@ def check_before_work(args) -> None:
             ipaddress.ip_address(args.bind)
         except ValueError:
             raise SystemExit(f"{cmd}: --bind {args.bind!r}: expected an IP address such as 127.0.0.1") from None
+        if ":" in args.bind:
+            raise SystemExit(f"{cmd}: --bind {args.bind}: rerun's server takes an IPv4 address here (127.0.0.1 for "
+                             "this machine only, 0.0.0.0 for every interface)")
         check_serve_ports(args)  # busy ports: one line now, not after the episodes
     video = getattr(args, "video", None)
     if video is not None and video.suffix.lower() != ".mp4":
@@ -429,6 +450,12 @@ def check_before_work(args) -> None:
             _check_writable(cmd, f"--{flag}", path)
     if isinstance(getattr(args, "out_dir", None), Path):
         _check_writable(cmd, "--out", args.out_dir, is_folder=True)
+    _check_distinct(cmd, args)
+    vs, first, n = getattr(args, "video_seed", None), getattr(args, "seed", None), getattr(args, "episodes", None)
+    first = EVAL_SEED if first is None and args.command == "drive" else first
+    if vs is not None and isinstance(first, int) and isinstance(n, int) and not first <= vs < first + n:
+        raise SystemExit(f"{cmd}: --video-seed {vs}: not one of the episodes this run counts (seeds {first}.."
+                         f"{first + n - 1}); the video shows an episode of the report")
     if args.command == "attack" and args.out.exists() and not args.overwrite:
         raise SystemExit(f"{cmd}: --out {args.out}: exists; --overwrite replaces it (or choose another file)")
     if getattr(args, "device", None) not in (None, "cpu"):

@@ -258,6 +258,11 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
         except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
             raise UsageError(str(err)) from None
         conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
+    names = [c.name for c in conditions]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:  # rows are keyed by condition name: two conditions of one name would merge into one row
+        raise UsageError(f"conditions named {', '.join(map(repr, twice))} twice (a --perturbation is named by its "
+                         "file stem, minus the victim's name): rename the file, or drop one")
     return conditions
 
 
@@ -273,6 +278,9 @@ def check_directions(conditions, directions: dict, allow: bool = False) -> None:
         if c.mode != "universal" or allow:
             continue
         made = load_perturbation(c.perturbation).metadata.get("directions") or {"steer": 1, "acc": 1}  # older: default
+        if not isinstance(made, dict) or not all(isinstance(d, int) and d in (1, -1) for d in made.values()):
+            raise UsageError(f"{c.perturbation}: metadata 'directions' is {made!r}; expected objective -> +1 or -1, "
+                             "e.g. {'steer': 1, 'acc': 1}")
         other = {o: (int(d), int(wanted[o])) for o, d in made.items() if o in wanted and int(d) != int(wanted[o])}
         if other:
             raise UsageError(f"{c.perturbation}: optimised for " + ", ".join(f"{o} {d:+d}" for o, (d, _) in other.items())

@@ -41,11 +41,14 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
     from uniada_sim.evaluation.jobs import UsageError
 
     d_victims, d_methods, d_eps, d_episodes = (FULL_VICTIMS, FULL_METHODS, DEFAULT_EPS, 50) if full else SMALL
-    specs = victims.split(",") if victims else list(d_victims)
-    names = [m.strip() for m in methods.split(",") if m.strip()] if methods else list(d_methods)
+    for flag, text in (("--victim", victims), ("--conditions", methods), ("--eps", eps)):
+        if text is not None and not text.strip(" ,"):
+            raise UsageError(f"{flag} {text!r}: expected a comma list (leave the flag out for the default grid)")
+    specs = list(dict.fromkeys(v.strip() for v in victims.split(",") if v.strip())) if victims else list(d_victims)
+    names = list(dict.fromkeys(m.strip() for m in methods.split(",") if m.strip())) if methods else list(d_methods)
     bad = [m for m in names if m not in ONLINE_MODES and not (m in ATTACKS and ATTACKS[m].universal)]
     if bad or not names:
-        raise UsageError(f"--methods {methods!r}: unknown {bad}; expected universal attacks "
+        raise UsageError(f"--conditions {methods!r}: unknown {bad}; expected universal attacks "
                          f"{sorted(k for k, v in ATTACKS.items() if v.universal)} or {sorted(ONLINE_MODES)}")
     try:
         values = [float(e) for e in eps.split(",")] if eps else list(d_eps)

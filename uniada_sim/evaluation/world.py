@@ -75,7 +75,8 @@ def parse_world_params(items: list[str]) -> dict:
                 v = type(ROUND_DEFAULTS[key])(float(value)) if isinstance(ROUND_DEFAULTS[key], float) else int(value)
             except ValueError:
                 raise AttackError(f"--world-param {item!r}: expected {type(ROUND_DEFAULTS[key]).__name__}") from None
-            if v < 0 or (key == "round_episodes" and not 1 <= v <= 999) or (key == "rounds" and v > 9):
+            if not math.isfinite(v) or v < 0 or (key == "round_episodes" and not 1 <= v <= 999) or \
+                    (key == "rounds" and v > 9):
                 raise AttackError(f"--world-param {item!r}: expected rounds in 0..9, round_episodes in 1..999, "
                                   "the rest >= 0")
             out[key] = v

@@ -345,6 +345,10 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
     return Scenario(name or path.stem, path, text, values)
 
 
+#: a scenario file's largest size: it is read whole, before its fields are checked
+MAX_SCENARIO_BYTES = 1 << 20
+
+
 def load_scenario(name_or_path: str | Path,
                   overrides: dict[str, dict[str, Any]] | None = None) -> Scenario:
     """Load ``envs/<name>.toml`` (or a path to a ``.toml`` file) and validate it.
@@ -353,6 +357,10 @@ def load_scenario(name_or_path: str | Path,
     """
     p = Path(name_or_path)
     path = p if p.suffix == ".toml" else scenario_path(str(name_or_path))
+    if path.exists() and not path.is_file():
+        raise ScenarioError(f"{path}: not a regular file (a folder or a device); a scenario is a .toml file")
+    if path.is_file() and path.stat().st_size > MAX_SCENARIO_BYTES:
+        raise ScenarioError(f"{path}: {path.stat().st_size} bytes; a scenario file holds at most {MAX_SCENARIO_BYTES}")
     try:
         text = path.read_bytes().decode("utf-8")
     except OSError as err:

@@ -118,6 +118,8 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
 
 def load_perturbation(path: str | Path) -> Perturbation:
     path = Path(path)
+    if path.is_dir():
+        raise ArtifactError(f"{path}: is a folder; expected a perturbation (.npz file)")
     if not path.is_file():
         raise ArtifactError(f"{path}: no such perturbation file")
     check_npz_sizes(path)

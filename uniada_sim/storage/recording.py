@@ -204,6 +204,8 @@ class Recording:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        if self.path.is_dir():
+            raise RecordingError(f"{self.path}: is a folder; expected a recording (.h5 file)")
         if not self.path.is_file():
             raise RecordingError(f"{self.path}: no such recording file")
         try:

@@ -51,6 +51,8 @@ def save_texture(path: str | Path, texture: np.ndarray, metadata: dict[str, Any]
 
 def load_texture(path: str | Path) -> WorldTexture:
     path = Path(path)
+    if path.is_dir():
+        raise TextureError(f"{path}: is a folder; expected a world texture (.npz file)")
     if not path.is_file():
         raise TextureError(f"{path}: no such world-texture file")
     check_npz_sizes(path, TextureError)

@@ -39,7 +39,7 @@ def requested_precision(device: str = "cpu") -> str:
     """The precision ``UNIADA_SIM_PRECISION`` asks for, else ``float64`` on the CPU and ``float32`` elsewhere."""
     value = os.environ.get(ENV_VAR, "").strip()
     if not value:
-        return "float64" if str(device) == "cpu" else "float32"
+        return "float64" if str(device).split(":")[0].strip().lower() == "cpu" else "float32"
     if value not in PRECISIONS:
         raise PrecisionError(f"{ENV_VAR}={value!r}: expected one of {', '.join(PRECISIONS)}")
     return value
