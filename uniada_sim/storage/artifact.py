@@ -112,7 +112,7 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
                                 f"({n} elements); an artifact holds at most {MAX_ELEMENTS}")
                 shapes[info.filename.removesuffix(".npy")] = shape
     except (zipfile.BadZipFile, ValueError, OSError) as err:
-        raise error(f"{path}: not a readable .npz file: {err}") from None
+        raise error(f"{path}: unreadable .npz file: {err}") from None
     return shapes
 
 
