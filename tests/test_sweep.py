@@ -53,10 +53,13 @@ def test_grid_defaults_and_refusals():
                                             10)
     victims, methods, eps, episodes = grid(None, None, None, None, full=True)
     assert eps == [0.5, 1.0, 2.0, 4.0, 8.0] and episodes == 50 and "deepmaneuver" in methods
-    with pytest.raises(UsageError, match="--methods 'fgsm': unknown \\['fgsm'\\]"):
+    with pytest.raises(UsageError, match="--conditions 'fgsm': unknown \\['fgsm'\\]"):
         grid(None, "fgsm", None, None)                             # image-specific: use fgsm-online
     with pytest.raises(UsageError, match="--eps '2,300': expected a comma list of pixel levels"):
         grid(None, None, "2,300", None)
+    with pytest.raises(UsageError, match="--eps ' , ': expected a comma list \\(leave the flag out"):
+        grid(None, None, " , ", None)                              # empty: not silently the default grid
+    assert grid("highway-pilotnet,highway-pilotnet", "noise,noise", None, None)[:2] == (["highway-pilotnet"], ["noise"])
     with pytest.raises(ValueError, match=rf"the offline clip: generated on seeds \[{OFFLINE_SEED}\], which are "
                                          rf"evaluation seeds here \({OFFLINE_SEED - 1}..{OFFLINE_SEED + 3}\)"):
         check_seeds(OFFLINE_SEED - 1, 5)
