@@ -31,9 +31,10 @@ class Result:
 
     ``rows``: one row per episode (drive, compare), per run (offline) or per cell (sweep), as a
     ``pandas.DataFrame``; ``summary``: per condition the metrics of
-    :func:`uniada_sim.evaluation.closed_loop.summarise` (drive, compare), the tables (offline), the
-    breaking eps and correlation (sweep) or the artifact's metrics (attack); ``out``: the folder or
-    file written (``None`` if none); ``log``: the text the command line prints."""
+    :func:`uniada_sim.evaluation.closed_loop.summarise` (drive, compare), the breaking eps and
+    correlation (sweep), the artifact's metrics (attack), or ``{}`` (offline: its tables are the report
+    in its folder); ``out``: the folder or file written (``None`` where the command chose the default
+    folder itself: offline; it is named in ``log``); ``log``: the text the command line prints."""
     rows: Any
     summary: dict
     out: Path | None = None
