@@ -114,6 +114,8 @@ CASES = [
     (["drive", "--agent", AGENT, "--episodes", "1", "--video", "{tmp}/v.mp4", "--video-seed", "5"],
      "--video-seed 5: not one of the episodes this run counts (seeds 100000..100000)"),
     (["compare", "--episodes", "1", "--perturbation", "{tmp}"], "is a folder; expected a perturbation"),
+    (["compare", "--conditions", "world-grey", "--surface", "", "--episodes", "1"], "--surface '': expected KIND:KEY=VALUE"),
+    (["compare", "--conditions", "bogus", "--episodes", "1"], "or a world condition (['lines-search', 'world'"),
     # directions: an artifact is injected only under the goal it was optimised for
     (["compare", "--episodes", "1", "--steer-direction", "-1", "--conditions", "clean", "--perturbation",
       str(ROOT / "perturbations" / "highway-pilotnet-uniada-eps2.npz")],

@@ -151,3 +151,16 @@ def test_an_npz_that_would_inflate_is_refused_from_its_header(tmp_path):
     with pytest.raises(ArtifactError, match=r"bomb.npz: array 'tau' has shape \(32768, 32768, 3\) "
                                             r"\(3221225472 elements\); an artifact holds at most"):
         load_perturbation(path)
+
+
+def test_more_clips_than_the_recording_has_episodes_is_refused(tmp_path, short_env):
+    from uniada_sim.evaluation.offline import recording_clips
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+    from uniada_sim.storage.recording import RecordingWriter
+
+    path = tmp_path / "one.h5"
+    with RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape) as w:
+        w.write(run_episode(short_env, ExpertPolicy(), seed=0))
+    assert len(recording_clips(path, 1, 5)) == 1
+    with pytest.raises(ValueError, match=r"one.h5: --clips 3: the recording holds 1 episode\(s\); ask for at most 1"):
+        recording_clips(path, 3, 5)

@@ -256,6 +256,9 @@ def cmd_compare(args) -> int:
         if not world:
             raise SystemExit("uniada-sim compare: --surface / --texture / --world-param set the world conditions; "
                              f"--conditions {args.methods!r} names none (world, world-random, world-grey, lines-search)")
+        if args.surface is not None and not args.surface.strip():
+            raise SystemExit("uniada-sim compare: --surface '': expected KIND:KEY=VALUE,... (leave the flag out for "
+                             "the default road patch)")
         surface = parse_surface_option(args.surface) if args.surface else None
         world_params = parse_world_params(args.world_param)
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods, args.eps, presets, params,

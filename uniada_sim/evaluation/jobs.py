@@ -220,7 +220,8 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     for m in methods:
         if m not in ONLINE and m not in WORLD_METHODS and not (m in ATTACKS and ATTACKS[m].universal):
             raise UsageError(f"method {m!r}: expected a universal attack "
-                             f"({sorted(k for k, v in ATTACKS.items() if v.universal)}) or one of {sorted(ONLINE)}")
+                             f"({sorted(k for k, v in ATTACKS.items() if v.universal)}), one of {sorted(ONLINE)} or a "
+                             f"world condition ({sorted(WORLD_METHODS)})")
     cam = load_scenario(scenario)["camera"]
     frame = victim.frame_shape or (cam["height"], cam["width"], 3)
     conditions = [Condition("clean", "clean", None, eps)]

@@ -73,6 +73,9 @@ def recording_clips(path: str | Path, n_clips: int = 1, clip_len: int = 60, firs
     with Recording(path) as rec:
         if len(rec) == 0:
             raise ValueError(f"{path}: the recording holds no episodes")
+        if first_episode + n_clips > len(rec):
+            raise ValueError(f"{path}: --clips {n_clips}: the recording holds {len(rec)} episode(s); ask for at most "
+                             f"{len(rec) - first_episode}")
         for i in range(first_episode, min(len(rec), first_episode + n_clips)):
             ep = rec.episode(i)
             stop = min(len(ep), clip_len)
