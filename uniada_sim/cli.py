@@ -363,12 +363,10 @@ def _threads(command: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    called = argv
-    argv, notes = canonical_argv(list(sys.argv[1:] if argv is None else argv))
+    words, notes = canonical_argv(list(sys.argv[1:] if argv is None else argv))
     for note in notes:
         print(note, file=sys.stderr)
-    args = build_parser(DESCRIPTION).parse_args(argv)
-    argv = called
+    args = build_parser(DESCRIPTION).parse_args(words)
     _threads(args.command)
     check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate

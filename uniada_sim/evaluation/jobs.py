@@ -9,7 +9,6 @@ kept and exits with status 130; rerunning the same call resumes it.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 import time
@@ -18,7 +17,7 @@ from pathlib import Path
 from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_digest, write_json, write_text
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
-from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
+from uniada_sim.evaluation.conditions import GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
 
 #: the world methods compare accepts: the modes, and the black-box painted-lines search
 WORLD_METHODS = (*WORLD_MODES, "lines-search")
@@ -307,11 +306,12 @@ def compare_settings(victim, scenario: str, conditions, episodes: int, seed: int
 
 
 def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, episodes: int = 20,
-                    seed: int = EVAL_SEED, allow_transfer: bool = False) -> Path:
+                    seed: int = EVAL_SEED, allow_transfer: bool = False, settings: dict | None = None) -> Path:
     """``runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the settings>``: a
     comparison of other conditions, episodes, seeds or weights never lands in this folder."""
-    digest = settings_digest(compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer))
-    return Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{eps:g}-n{episodes}-s{seed}-{digest}"
+    settings = settings or compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer)
+    return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{eps:g}-n{episodes}-s{seed}-"
+            f"{settings_digest(settings)}")
 
 
 def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED,
@@ -325,12 +325,12 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
 
     directions = directions_or_default(directions)
     check_directions(conditions, directions, allow_transfer)
-    out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions, episodes, seed, allow_transfer)
+    settings = compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer)
+    out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions, episodes, seed, settings=settings)
     units = scenario_units(scenario)
     try:
         with OutputLock(out_dir):
-            claim_folder(out_dir, compare_settings(victim, scenario, conditions, episodes, seed, directions,
-                                                   allow_transfer), overwrite)
+            claim_folder(out_dir, settings, overwrite)
             rows, _ = evaluate(victim, scenario, conditions, episodes, seed, out_dir, backend, workers,
                                directions=directions, allow_transfer=allow_transfer, desc="compare")
     except KeyboardInterrupt:
@@ -404,11 +404,9 @@ def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, devi
 
 def offline_settings(victim, clips, methods, eps: float, runs: int, seed: int, directions, presets, params) -> dict:
     """Everything an offline report depends on: the clips by the content of their frames, not their paths."""
-    import numpy as np
-
     return {"command": "offline", "victim": victim.name, "weights_sha256": victim.fingerprint,
             "precision": victim.precision, "methods": list(methods), "eps": eps, "runs": runs, "seed": seed,
-            "clips": [[c.name, hashlib.sha256(np.ascontiguousarray(c.frames).tobytes()).hexdigest()] for c in clips],
+            "clips": [[c.name, c.content_sha256] for c in clips],
             "directions": directions, "presets": presets, "params": params}
 
 

@@ -13,6 +13,7 @@ import json
 import math
 import sys
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,11 @@ class Clip:
     #: simulator episode seeds the frames come from (recordings, generated clips): an artifact made from
     #: them records them as ``generation_seeds``, and the closed loop refuses to count those episodes
     seeds: tuple = ()
+
+    @cached_property
+    def content_sha256(self) -> str:
+        """SHA-256 of the frames: what resume keys and report folders name a clip by (not its path)."""
+        return hashlib.sha256(np.ascontiguousarray(self.frames).tobytes()).hexdigest()
 
     def measurements(self, model) -> np.ndarray:
         """What ``model`` takes besides the frames: the speed, then the side inputs it names in
@@ -197,10 +203,9 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
         settings = json.dumps({"directions": full_directions(directions), "preset": presets.get(method),
                                "params": params.get(method, {})}, sort_keys=True, default=str)
         for clip in clips:
-            content = hashlib.sha256(np.ascontiguousarray(clip.frames).tobytes()).hexdigest()  # the frames, not the path
             for run in range(runs):
                 # everything the row depends on: an edited setting, seed, victim or clip recomputes it
-                key = hashlib.sha256(json.dumps([method, clip.name, clip.source, content, run, seed + run,
+                key = hashlib.sha256(json.dumps([method, clip.name, clip.source, clip.content_sha256, run, seed + run,
                                                  eps, settings, victim or {}, code_fingerprint()],
                                                 default=str).encode()).hexdigest()[:16]
                 if key in done:

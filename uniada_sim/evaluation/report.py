@@ -121,7 +121,8 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
               for c in conds]
     ax.set_xticks(x, labels, rotation=0, fontsize=8)
     ax.set_ylabel("episodes with the event (%)\n95% Wilson interval")
-    ax.set_ylim(0, 100)
+    ax.set_ylim(0, 112)  # room above 100% for the k/n labels
+    ax.set_yticks(range(0, 101, 20))
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
