@@ -5,7 +5,7 @@
     1  sim/                              scenario files, camera env, actions, expert, rollout
     2  storage/                          recordings, perturbation artifacts, dataset loaders
     3  policies/                         the project's own policies: models, agents, training, cards
-    4  victims/, attacks/                what is attacked, and how
+    4  victims/, defences/, attacks/     what is attacked, what stands in front of it, and how
     5  evaluation/                       offline ME / SR, online injection, the closed loop, reports
     6  viz, video, api                   rerun logging, MP4s, the Python API
     7  cli, cli_options                  the command line
@@ -19,7 +19,7 @@ from pathlib import Path
 import uniada_sim
 
 LAYERS = {"errors": 0, "atomic": 0, "workers": 0, "stats": 0, "metrics": 0, "perturb": 0, "sim": 1, "storage": 2, "policies": 3,
-          "victims": 4, "attacks": 4, "evaluation": 5, "viz": 6, "video": 6, "api": 6, "cli": 7, "cli_options": 7}
+          "victims": 4, "defences": 4, "attacks": 4, "evaluation": 5, "viz": 6, "video": 6, "api": 6, "cli": 7, "cli_options": 7}
 ROOT = Path(uniada_sim.__file__).parent
 
 

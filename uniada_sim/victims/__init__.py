@@ -53,6 +53,12 @@ def load_victim(spec: str, device: str = "cpu", precision: str | None = None) ->
 
     from uniada_sim.victims.precision import PRECISIONS, Float64Forward, PrecisionError, requested_precision
 
+    from uniada_sim.defences import split_chain
+
+    if not Path(spec).exists():
+        base, chain = split_chain(spec)
+        if chain:
+            return _defended(load_victim(base, device, precision), chain, spec)
     kind, sep, rest = str(spec).partition(":")
     if sep and kind not in KINDS and not Path(spec).exists():
         raise VictimError(f"victim {spec!r}: unknown kind {kind!r}; expected " + ", ".join(f"{k}:" for k in KINDS)
@@ -76,6 +82,29 @@ def load_victim(spec: str, device: str = "cpu", precision: str | None = None) ->
     return victim
 
 
+def _defended(victim: Victim, chain: list[tuple[str, str]], spec: str) -> Victim:
+    """``victim`` behind the defences ``chain`` names (``defences/``): its name, spec and fingerprint say
+    which, so an artifact made against the defended victim is injected into it alone."""
+    import hashlib
+
+    from uniada_sim.defences import build
+    from uniada_sim.defences.base import Defended
+
+    defences = [build(name, query, spec) for name, query in chain]
+    terms = tuple(d.term() for d in defences)
+    victim.model = Defended(victim.model, defences)
+    victim.name = victim.name + "".join(f"+{d.short()}" for d in defences)
+    victim.label = victim.label + "".join(f"+{t}" for t in terms)
+    victim.spec = victim.spec + "".join(f"+{t}" for t in terms)
+    victim.fingerprint = hashlib.sha256("+".join((victim.fingerprint, *terms)).encode()).hexdigest()
+    victim.defences = victim.defences + terms
+    kinds = [d.gradient for d in defences]
+    victim.defence_gradient = "none" if "none" in kinds else ", ".join(dict.fromkeys(kinds))
+    if any(d.random for d in defences):
+        victim.reusable = False  # a fresh noise stream per episode: rows do not depend on job order
+    return victim
+
+
 def _runs_in_float64(model, frame_shape) -> bool:
     """One forward pass of a user's module in float64 on a blank frame: frozen or traced TorchScript
     archives hold float32 constants or casts and fail there (they then run in float32)."""
@@ -92,7 +121,9 @@ def _runs_in_float64(model, frame_shape) -> bool:
 
 
 def help_text() -> str:
-    return "; ".join(desc for _, desc in KINDS.values())
+    from uniada_sim.defences import help_text as defences
+
+    return "; ".join(desc for _, desc in KINDS.values()) + "; any of them followed by defences: " + defences()
 
 
 __all__ = ["KINDS", "Victim", "VictimError", "help_text", "load_victim"]

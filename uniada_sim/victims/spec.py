@@ -53,6 +53,10 @@ class Victim:
     #: the arithmetic of ``model``'s forward: ``float64`` (wrapped by ``load_victim``, the same on any CPU) or
     #: ``float32`` (the module as loaded; exact only on the same CPU and thread count)
     precision: str = "float32"
+    #: the defences in front of the module, as spec terms (``jpeg?quality=75&bpda=identity``; ``defences/``)
+    defences: tuple[str, ...] = ()
+    #: how attacks get gradients through them: "" (no defence), "exact", "bpda-identity", "eot", "none" (broken)
+    defence_gradient: str = ""
 
     @property
     def outputs(self) -> tuple[str, ...]:
