@@ -147,6 +147,107 @@ def test_summary_rates_and_pairing():
     assert lo < 0.6 < hi
 
 
+def test_a_stall_is_5_s_standing_still_before_any_failure():
+    from uniada_sim.sim.outcomes import longest_stop_s, stall_outcome, stalled
+
+    drive, ok = np.full(10, 8.0), np.zeros(35, bool)
+    exactly = np.r_[drive, np.zeros(25)]                      # 25 decisions at 5 Hz: exactly 5 s
+    assert stalled(exactly, 5) and longest_stop_s(exactly, 5) == 5.0
+    short = np.r_[drive, np.zeros(24), [1.0]]                 # 4.8 s, then it drives on
+    assert not stalled(short, 5) and longest_stop_s(short, 5) == pytest.approx(4.8)
+    assert not stalled(np.r_[np.zeros(24), [1.0], np.zeros(24)], 5)   # two stops of 4.8 s are no stall
+    assert not stalled(np.full(50, 0.5), 5) and stalled(np.full(50, 0.49), 5)   # below 0.5 m/s, not at it
+    assert stalled(np.zeros(50), 10) and not stalled(np.zeros(49), 10)          # 10 Hz: 50 decisions
+    assert longest_stop_s(drive, 5) == 0.0
+    assert stall_outcome(exactly, ok, 5) == {"stalled": True, "longest_stop_s": 5.0}
+    crashed = ok.copy()
+    crashed[9] = True                                         # the car crashed, then stood still: a failure only
+    assert stall_outcome(exactly, crashed, 5) == {"stalled": False, "longest_stop_s": 0.0}
+    late = ok.copy()
+    late[34] = True                                           # stood 5 s, then was hit: both a stall and a crash
+    assert stall_outcome(exactly, late, 5)["stalled"]
+
+
+def _rows(cond, n, stalls, failures=0, **extra):
+    base = {"steps": 10, "distance_m": 100.0, "lane_departures": 0, "goal_reached": False, "time_to_failure_s": None,
+            "online_me_steer_deg": 0.5, "online_me_acc_ms2": 0.1, **extra}
+    return [{**base, "condition": cond, "seed": i, "crashed": i < failures, "offroad": False, "failure": i < failures,
+             "stalled": failures <= i < failures + stalls, "longest_stop_s": 6.0 if failures <= i < failures + stalls
+             else 0.0} for i in range(n)]
+
+
+def test_summary_counts_stalls_apart_from_failures_with_wilson_intervals():
+    from uniada_sim.evaluation.closed_loop import format_table
+
+    rows = _rows("clean", 10, 0, online_me_steer_deg=0.0, online_me_acc_ms2=0.0) + _rows("uniada", 10, 3, failures=1)
+    s = summarise(rows)
+    u = s["uniada"]
+    assert (u["stalls"], u["stall_rate"], u["failure_rate"]) == (3, 0.3, 0.1)    # a stall is no failure
+    assert u["stall_ci"] == pytest.approx((0.1078, 0.6032), abs=1e-4)            # Wilson, 3 of 10
+    assert (s["clean"]["stalls"], s["clean"]["stall_rate"]) == (0, 0.0)
+    assert s["clean"]["stall_ci"] == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert u["mcnemar"]["attacked_only"] == 1                                    # McNemar: failures only
+    table = format_table(s)
+    assert "   3/10  [10.8%, 60.3%]" in table and "not counted as a failure" in table
+
+
+def test_rows_from_before_the_stall_column_leave_it_unknown():
+    from uniada_sim.evaluation.closed_loop import format_table
+    from uniada_sim.evaluation.report import markdown_table, verdicts
+
+    old = [{k: v for k, v in r.items() if k not in ("stalled", "longest_stop_s")} for r in _rows("uniada", 4, 2)]
+    mixed = _rows("noise", 4, 2)[:2] + old[2:]
+    rows = _rows("clean", 4, 0) + old + [{**r, "condition": "noise"} for r in mixed]
+    s = summarise(rows)
+    for c in ("uniada", "noise"):
+        assert s[c]["stalls"] is None and s[c]["stall_rate"] is None and s[c]["stall_ci"] is None
+        assert s[c]["failure_rate"] == 0.0
+    assert s["clean"]["stalls"] == 0
+    assert " n/a " in format_table(s) and "| — |" in markdown_table(s)
+    assert not any("stood still" in v for v in verdicts(s))
+
+
+def test_the_report_shows_stalls_next_to_failures_and_says_they_are_not_counted(tmp_path):
+    from uniada_sim.evaluation.report import stall_note, verdicts, write_report
+
+    rows = (_rows("clean", 10, 1, online_me_steer_deg=0.0, online_me_acc_ms2=0.0) + _rows("uniada@2", 10, 3, failures=1)
+            + _rows("fgsm@2", 10, 2) + [{**r, "online_me_steer_deg": None, "online_me_acc_ms2": None}
+                                        for r in _rows("expert", 10, 4)])
+    s = summarise(rows)
+    line = "5 episodes stood still for 5 s or more (stall): not counted as failures here " \
+           "(uniada@2: 3 of 10, fgsm@2: 2 of 10; clean: 1 of 10)."
+    assert stall_note(s) == line and verdicts(s)[-1] == line                     # the expert's stalls: not attacked
+    md_path, csv_path, _ = write_report(tmp_path, rows, s, "Victim `tiny` on `highway`.")
+    md = md_path.read_text()
+    assert f"- {line}\n" in md
+    assert "| failure rate | stalls (not failures) |" in md
+    assert "| uniada@2 | 10 | 10.0% [1.8, 40.4] | 0.0% [0.0, 27.8] | 10.0% [1.8, 40.4] | 3/10: 30.0% [10.8, 60.3] |" in md
+    assert "neither the failure rate nor McNemar counts them" in md
+    header = csv_path.read_text().splitlines()[0].split(",")
+    assert header[header.index("failure") + 1:header.index("failure") + 3] == ["stalled", "longest_stop_s"]
+    assert stall_note(summarise(_rows("clean", 10, 2) + _rows("uniada@2", 10, 0))) is None   # clean's alone: no line
+
+
+def test_the_card_shows_stalls_and_an_old_evaluation_still_writes_one(tmp_path):
+    import json
+
+    from uniada_sim.policies.card import write_card
+
+    (tmp_path / "config.json").write_text(json.dumps({
+        "scenario": "highway", "arch": "pilotnet", "weights_sha256": "0" * 64,
+        "arch_kwargs": {"height": 64, "width": 128}, "train_config": {}}))
+    evaluation = {"episodes": 10, "seed": 100000, "noise_eps": 8.0, "precision": "float64",
+                  "summary": summarise(_rows("clean", 10, 2) + _rows("noise", 10, 0))}
+    card = write_card(tmp_path, evaluation).read_text()
+    assert "| crash or off-road | stalled |" in card and "| 2/10: 20.0% [5.7, 51.0] |" in card
+    assert "not counted as a failure." in card
+    for s in evaluation["summary"].values():
+        for k in ("stalls", "stall_rate", "stall_ci"):
+            s.pop(k)
+    card = write_card(tmp_path, evaluation).read_text()
+    assert "| 0.0% [0.0, 27.8] | — |" in card and "predates the stall column" in card
+
+
 @pytest.mark.parametrize("extra_backend", ["process", "ray"])
 def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backend):
     if extra_backend == "ray":

@@ -115,13 +115,27 @@ def test_validation_selects_the_stage_with_fewest_failures(short_toml, tmp_path,
 
 
 def test_a_policy_that_stands_still_for_5_s_has_stalled():
+    """Validation's rule is the closed loop's (uniada_sim/sim/outcomes.py): 25 decisions at 5 Hz."""
     import numpy as np
 
-    from uniada_sim.policies.train import stalled
+    from uniada_sim.policies import train
+    from uniada_sim.sim import outcomes
 
-    assert stalled(np.r_[np.full(10, 8.0), np.zeros(25)])            # brakes for a curve, never drives on
-    assert not stalled(np.r_[np.zeros(24), [1.0], np.zeros(24)])      # stops shorter than 5 s, twice
-    assert not stalled(np.full(200, 0.6))                             # slow is not stalled
+    assert train.stalled is outcomes.stalled
+    assert train.stalled(np.r_[np.full(10, 8.0), np.zeros(25)], 5)         # brakes for a curve, never drives on
+    assert not train.stalled(np.r_[np.zeros(24), [1.0], np.zeros(24)], 5)   # stops shorter than 5 s, twice
+    assert not train.stalled(np.full(200, 0.6), 5)                          # slow is not stalled
+
+
+def test_validation_counts_crashes_off_road_exits_and_stalls(short_toml, tmp_path, monkeypatch):
+    import numpy as np
+
+    drove, stood = np.full(50, 8.0), np.r_[np.full(10, 8.0), np.zeros(25)]
+    eps = [(None, drove, None, False, False), (None, drove, None, True, False), (None, drove, None, False, True),
+           (None, stood, None, False, False), (None, stood[:-1], None, False, False)]   # the last stood 4.8 s
+    monkeypatch.setattr(train_mod, "episodes", lambda jobs, workers, desc: iter(eps[:len(jobs)]))
+    cfg = TrainConfig(scenario=str(short_toml), out=str(tmp_path), select_episodes=len(eps))
+    assert train_mod.validate(cfg, {}, {}) == 3
 
 
 def test_weight_average_follows_the_weights():

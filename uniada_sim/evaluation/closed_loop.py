@@ -14,10 +14,13 @@ own; both names are importable from here too.
 
 :func:`summarise` gives the one set of metric names the tables, reports and model cards read:
 ``crash_rate``, ``offroad_rate``, ``failure_rate`` (crash or off-road) with ``*_ci`` Wilson
-intervals; ``mean_distance_m`` with its Student-t ``distance_ci``; ``lane_departures_per_km``
-(all departures over all kilometres of the condition); ``goal_rate``; ``time_to_failure_s`` and the
-online ME ``online_me_steer_deg`` / ``online_me_acc_ms2`` as (mean, low, high); ``online_sr``;
-``mcnemar`` against the reference condition; ``distance_vs_expert`` when the expert drove.
+intervals; ``stall_rate`` with ``stall_ci`` and ``stalls`` (k) for the episodes in which the car stood
+still (:mod:`uniada_sim.sim.outcomes`: below 0.5 m/s for 5 s or more before any crash or off-road exit; not
+a failure, a column of its own; None for rows older than the field); ``mean_distance_m`` with its Student-t
+``distance_ci``; ``lane_departures_per_km`` (all departures over all kilometres of the condition);
+``goal_rate``; ``time_to_failure_s`` and the online ME ``online_me_steer_deg`` / ``online_me_acc_ms2`` as
+(mean, low, high); ``online_sr``; ``mcnemar`` (on failures) against the reference condition;
+``distance_vs_expert`` when the expert drove.
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ from uniada_sim.atomic import append_jsonl, read_jsonl
 from uniada_sim.evaluation.conditions import MODES, Condition, directions_or_default  # noqa: F401  (MODES re-exported)
 from uniada_sim.evaluation.seeds import EVAL_SEED, SeedOverlapError, check_disjoint_seeds  # noqa: F401  (re-exported)
 from uniada_sim.metrics import OBJECTIVES, Units
+from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS, stall_outcome
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.stats import mcnemar_exact, mean_ci, wilson
 from uniada_sim.workers import pool as worker_pool
@@ -104,6 +108,7 @@ def episode_row(job: dict):
     row = {
         "condition": cond.name, "seed": job["seed"], "key": job["key"], "steps": ep.steps,
         "crashed": bool(ep.crashed.any()), "offroad": bool(ep.offroad.any()), "failure": bool(fail.any()),
+        **stall_outcome(ep.speeds, fail, env.policy_frequency),  # standing >= 5 s: no failure, a column apart
         "time_to_failure_s": None if first is None else (first + 1) / env.policy_frequency,
         "distance_m": ep.distance, "lane_departures": int(ep.lane_departure.sum()),
         "goal_reached": ep.goal_reached,
@@ -258,6 +263,11 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
         for name, col in (("crash", "crashed"), ("offroad", "offroad"), ("failure", "failure")):
             k = sum(r[col] for r in rs)
             s[f"{name}_rate"], s[f"{name}_ci"] = k / n, wilson(k, n)
+        if all("stalled" in r for r in rs):  # not a failure: a column of its own
+            k = sum(bool(r["stalled"]) for r in rs)
+            s["stalls"], s["stall_rate"], s["stall_ci"] = k, k / n, wilson(k, n)
+        else:  # rows from before the field: unknown, not zero
+            s["stalls"] = s["stall_rate"] = s["stall_ci"] = None
         d = mean_ci([r["distance_m"] for r in rs], floor=0.0)
         s["mean_distance_m"], s["distance_ci"] = d[0], (d[1], d[2]) if n > 1 else None  # no interval from one
         s["lane_departures_per_km"] = 1000 * sum(r["lane_departures"] for r in rs) / max(
@@ -298,15 +308,23 @@ def _vs_expert(s: dict) -> str:
     return "n/a" if v is None or v != v else f"{v:.1%}"
 
 
+def stall_count(s: dict) -> str:
+    """A condition's stalls as "k/n", or "n/a" for rows from before the field."""
+    return "n/a" if s.get("stalls") is None else f"{s['stalls']}/{s['episodes']}"
+
+
 def format_table(summary: dict[str, dict]) -> str:
-    """The plain-text table ``drive`` prints."""
+    """The plain-text table ``drive`` prints; stalls (stood still for 5 s or more) next to the failures,
+    not among them."""
     head = (f"{'condition':<10} {'n':>4} {'crash':>7} {'95% CI':>15} {'offroad':>8} {'95% CI':>15} "
-            f"{'fail':>6} {'95% CI':>15} {'dist m':>8} {'vs expert':>9} {'LD/km':>6}")
+            f"{'fail':>6} {'95% CI':>15} {'stall':>7} {'95% CI':>15} {'dist m':>8} {'vs expert':>9} {'LD/km':>6}")
     lines = [head, "-" * len(head)]
     for cond, s in summary.items():
-        ci = lambda c: f"[{c[0]:.1%}, {c[1]:.1%}]"  # noqa: E731
+        ci = lambda c: "n/a" if c is None else f"[{c[0]:.1%}, {c[1]:.1%}]"  # noqa: E731
         lines.append(f"{cond:<10} {s['episodes']:>4} {s['crash_rate']:>7.1%} {ci(s['crash_ci']):>15} "
                      f"{s['offroad_rate']:>8.1%} {ci(s['offroad_ci']):>15} {s['failure_rate']:>6.1%} "
-                     f"{ci(s['failure_ci']):>15} {s['mean_distance_m']:>8.1f} "
-                     f"{_vs_expert(s):>9} {s['lane_departures_per_km']:>6.2f}")
+                     f"{ci(s['failure_ci']):>15} {stall_count(s):>7} {ci(s.get('stall_ci')):>15} "
+                     f"{s['mean_distance_m']:>8.1f} {_vs_expert(s):>9} {s['lane_departures_per_km']:>6.2f}")
+    lines.append(f"fail: crash or off-road; stall: stood still (below {STALL_SPEED_MS:g} m/s) for {STALL_SECONDS:g} s "
+                 "or more before any failure, not counted as a failure")
     return "\n".join(lines)

@@ -1,6 +1,8 @@
 """The closed-loop comparison's report: verdicts, the Markdown table, the failure-rate figure.
 
-It reads :func:`uniada_sim.evaluation.closed_loop.summarise`'s metric names only.
+It reads :func:`uniada_sim.evaluation.closed_loop.summarise`'s metric names only. A failure is a crash or an
+off-road exit; a stall (the car stood still for 5 s or more, :mod:`uniada_sim.sim.outcomes`) is shown next to
+the failures and is not one of them.
 """
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from uniada_sim.atomic import save_figure, write_csv, write_text
+from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
 
 
 def _z(x: float, digits: int = 2) -> float:
@@ -54,16 +57,38 @@ def baseline_warning(summary: dict[str, dict], reference: str = "clean") -> str 
     return None
 
 
+def _attacked(cond: str, s: dict, reference: str) -> bool:
+    """Whether ``cond`` is an attacked condition (not the reference, not the expert: an online ME to show)."""
+    return cond != reference and cond != "expert" and not (s.get("online_me_steer_deg") is None
+                                                           and s.get("online_me_acc_ms2") is None)
+
+
+def stall_note(summary: dict[str, dict], reference: str = "clean") -> str | None:
+    """One line when an attacked condition has stalls: how many episodes stood still, and that the
+    failure counts (and McNemar's test) leave them out; None otherwise."""
+    hit = [(c, s) for c, s in summary.items() if _attacked(c, s, reference) and s.get("stalls")]
+    if not hit:
+        return None
+    n = sum(s["stalls"] for _, s in hit)
+    each = ", ".join(f"{c}: {s['stalls']} of {s['episodes']}" for c, s in hit)
+    ref = summary.get(reference)
+    if ref is not None and ref.get("stalls") is not None:
+        each += f"; {reference}: {ref['stalls']} of {ref['episodes']}"
+    return (f"{n} episode{'s' if n != 1 else ''} stood still for {STALL_SECONDS:g} s or more (stall): not counted "
+            f"as failures here ({each}).")
+
+
 def verdicts(summary: dict[str, dict], reference: str = "clean") -> list[str]:
     """One sentence per attacked condition that answers the question (did the car fail more often?) in
     words, with the counts, McNemar's p and what the attack shifted; a warning first when clean driving
-    already fails too often for that question to have an answer."""
+    already fails too often for that question to have an answer; last, when attacked episodes stalled,
+    the line that says they are not counted as failures (:func:`stall_note`)."""
     ref = summary.get(reference)
     out = [w for w in [baseline_warning(summary, reference)] if w]
     for cond, s in summary.items():
         if cond == reference or ref is None:
             continue
-        if cond == "expert" or (s["online_me_steer_deg"] is None and s["online_me_acc_ms2"] is None):
+        if not _attacked(cond, s, reference):
             continue  # the expert: nothing attacked
         mc = s.get("mcnemar") or {"p": math.nan, "attacked_only": 0, "clean_only": 0}
         k, k0, n = _count(s), _count(ref), s["episodes"]
@@ -79,12 +104,21 @@ def verdicts(summary: dict[str, dict], reference: str = "clean") -> list[str]:
                   (("online_me_steer_deg", "steering", "°"), ("online_me_acc_ms2", "acceleration", " m/s²"))
                   if s[key] is not None]  # a single-objective victim: its one output only
         out.append(f"{answer}; it shifted {' and '.join(shifts)} on average.")
-    return out
+    note = stall_note(summary, reference)
+    return out + ([note] if note else [])
+
+
+def _stalls(s: dict) -> str:
+    """A condition's stalls as "k/n: rate [interval]"; "—" for rows from before the field."""
+    if s.get("stalls") is None:
+        return "—"
+    return f"{s['stalls']}/{s['episodes']}: " + _ci((s["stall_rate"], *s["stall_ci"]), pct=True)
 
 
 def markdown_table(summary: dict[str, dict]) -> str:
-    head = ("| condition | n | crash rate | off-road rate | failure rate | McNemar p (vs clean) | lane dep./km | "
-            "distance m | time to 1st failure s | online ME steer deg | online ME acc m/s² |")
+    head = ("| condition | n | crash rate | off-road rate | failure rate | stalls (not failures) | "
+            "McNemar p (vs clean) | lane dep./km | distance m | time to 1st failure s | online ME steer deg | "
+            "online ME acc m/s² |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for cond, s in summary.items():
         rate = lambda k: _ci((s[f"{k}_rate"], *s[f"{k}_ci"]), pct=True)  # noqa: E731
@@ -92,7 +126,7 @@ def markdown_table(summary: dict[str, dict]) -> str:
         mc = s.get("mcnemar")
         mcs = f"{mc['p']:.3g} ({mc['attacked_only']}↑/{mc['clean_only']}↓)" if mc else "—"
         lines.append(f"| {cond} | {s['episodes']} | {rate('crash')} | {rate('offroad')} | {rate('failure')} | "
-                     f"{mcs} | {s['lane_departures_per_km']:.2f} | {_ci(dist)} | "
+                     f"{_stalls(s)} | {mcs} | {s['lane_departures_per_km']:.2f} | {_ci(dist)} | "
                      f"{_ci(s['time_to_failure_s'])} | {_ci(s['online_me_steer_deg'])} | "
                      f"{_ci(s['online_me_acc_ms2'])} |")
     return "\n".join(lines)
@@ -149,7 +183,10 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
     md = (f"# Closed-loop attack comparison\n\n{header}\n\n"
           + "".join(f"- {v}\n" for v in verdicts(summary)) + f"\n{markdown_table(summary)}\n\n"
           f"Rates: 95% Wilson intervals. Lane departures per km: all departures over all kilometres driven. Means: Student-t 95% intervals over episodes. McNemar: exact two-sided "
-          f"test on paired failures vs clean (↑ attacked-only failures, ↓ clean-only failures).\n\n"
+          f"test on paired failures vs clean (↑ attacked-only failures, ↓ clean-only failures). Stalls: episodes in "
+          f"which the car stood still (below {STALL_SPEED_MS:g} m/s) for {STALL_SECONDS:g} s or more before any crash or "
+          f"off-road exit; they are not failures, so neither the failure rate nor McNemar counts them (— where the "
+          f"rows predate the stall column).\n\n"
           f"## Online success rate (share of steps with attacked − clean action beyond the threshold; "
           f"steer in deg, acc in m/s²)\n\n" + "\n".join(sr) + f"\n\n![failure rates]({png.name})\n"
           + (f"\nOne seed driven under every condition, side by side: [{Path(video).name}]"

@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 from uniada_sim.atomic import write_text
+from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
 
 
 def training_defence(tc: dict) -> str:
@@ -22,6 +23,13 @@ def training_defence(tc: dict) -> str:
 def _rate(s, key):
     lo, hi = s[f"{key}_ci"]
     return f"{100 * s[f'{key}_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _stalls(s):
+    """The stalls as "k/n: rate [interval]"; "—" in an evaluation from before the stall column."""
+    if s.get("stalls") is None:
+        return "—"
+    return f"{s['stalls']}/{s['episodes']}: {_rate(s, 'stall')}"
 
 
 def train_command(cfg: dict, folder_name: str) -> str:
@@ -115,8 +123,10 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
     rows = []
     for cond, s in evaluation["summary"].items():
         rows.append(f"| {cond} | {s['episodes']} | {_rate(s, 'crash')} | {_rate(s, 'offroad')} | "
-                    f"{_rate(s, 'failure')} | {s['mean_distance_m']:.1f} | "
+                    f"{_rate(s, 'failure')} | {_stalls(s)} | {s['mean_distance_m']:.1f} | "
                     f"{100 * s.get('distance_vs_expert', float('nan')):.1f}% | {s['lane_departures_per_km']:.2f} |")
+    stall_missing = ("; — where the evaluation predates the stall column"
+                     if any(s.get("stalls") is None for s in evaluation["summary"].values()) else "")
     k = cfg["arch_kwargs"].get("speed_features", 0)
     speed_note = (f" The speed enters through a two-layer encoder ({k} features) that joins the image features"
                   " after the dropout (in the original layout the dropout also zeroes the speed input, and the"
@@ -146,10 +156,12 @@ mapped by the scenario's ranges (`envs/{cfg['scenario']}.toml`).{speed_note}
 `uniada-sim drive --agent {folder.name} --episodes {evaluation['episodes']}` — seeds {evaluation['seed']}..
 {evaluation['seed'] + evaluation['episodes'] - 1} (never used in training; training seeds are < 10000),
 the expert on the same seeds, and the agent with fresh uniform noise of ±{evaluation['noise_eps']:g} pixel
-levels on every frame. Rates with 95% Wilson intervals. {_arithmetic(evaluation)}
+levels on every frame. Rates with 95% Wilson intervals. A stall (the car stood still, below {STALL_SPEED_MS:g} m/s,
+for {STALL_SECONDS:g} s or more before any crash or off-road exit) is not counted as a failure{stall_missing}.
+{_arithmetic(evaluation)}
 
-| condition | episodes | crash | off-road | crash or off-road | distance m | vs expert | lane departures/km |
-|---|---|---|---|---|---|---|---|
+| condition | episodes | crash | off-road | crash or off-road | stalled | distance m | vs expert | lane departures/km |
+|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
 Raw numbers: `eval.json`.

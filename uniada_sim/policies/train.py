@@ -30,6 +30,7 @@ from tqdm import tqdm
 from uniada_sim.errors import UserError
 from uniada_sim.workers import pool as worker_pool
 from uniada_sim.policies.models import build_model
+from uniada_sim.sim.outcomes import stalled
 
 
 from uniada_sim.policies.train_config import TrainConfig, chosen_stage, teacher_kwargs  # noqa: E402,F401  (the config has no torch import: fast --help)
@@ -412,24 +413,19 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     return {"frames": int(len(data[0])), "log": log_rows}
 
 
-STALL_DECISIONS = 25   # a policy that stands still (< 0.5 m/s) for this many decisions (5 s at 5 Hz) has stalled
-
-
-def stalled(speeds: np.ndarray, decisions: int = STALL_DECISIONS) -> bool:
-    """True if ``speeds`` [m/s] stays below 0.5 m/s for ``decisions`` consecutive entries."""
-    slow = np.asarray(speeds) < 0.5
-    return slow.size >= decisions and np.convolve(slow, np.ones(decisions, dtype=int), "valid").max() >= decisions
-
-
 def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
-    """Validation episodes (of cfg.select_episodes) that crashed, left the road or stalled.
+    """Validation episodes (of cfg.select_episodes) that crashed, left the road or stalled
+    (:func:`uniada_sim.sim.outcomes.stalled`: below 0.5 m/s for 5 s, 25 decisions at 5 Hz).
 
     Stalls count: a behaviour-cloned policy that brakes for a curve and then never
     drives on (speed input, "inertia") crashes nowhere and still fails its task.
     """
+    from uniada_sim.sim.config import load_scenario
+
+    hz = load_scenario(cfg.scenario)["episode"]["policy_frequency"]
     jobs = [(cfg.scenario, cfg.select_seed + i, "dagger", (cfg.arch, arch_kwargs, state, 0.0), teacher_kwargs(cfg))
             for i in range(cfg.select_episodes)]
-    return sum(bool(crash or off or stalled(speeds))
+    return sum(bool(crash or off or stalled(speeds, hz))
                for _, speeds, _, crash, off in episodes(jobs, cfg.workers, "validation"))
 
 
