@@ -325,8 +325,21 @@ def _world_sweep(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from uniada_sim.evaluation.bench import Protocol, bench
+
+    victim, scenario = _victim(args, scenario_needed=True)
+    if args.surrogate:
+        from argparse import Namespace
+
+        _victim(Namespace(**{**vars(args), "victim": args.surrogate}), scenario_needed=True)  # a bad spec: now
+    bench(victim, scenario, args.surrogate, Protocol(episodes=args.episodes), args.out_dir, args.backend,
+          args.workers, publish=args.publish, overwrite=args.overwrite)
+    return 0
+
+
 COMMANDS = {"record": cmd_record, "train": cmd_train, "drive": cmd_drive, "attack": cmd_attack,
-            "offline": cmd_offline, "compare": cmd_compare, "sweep": cmd_sweep}
+            "offline": cmd_offline, "compare": cmd_compare, "sweep": cmd_sweep, "bench": cmd_bench}
 
 
 def run(args) -> int:

@@ -385,6 +385,32 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                         "runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the grid>; the world sweep: runs/sweep-world)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the report of another grid in --out (its matching rows are still reused)")
+
+    from uniada_sim.evaluation.seeds import BENCH_SEED
+
+    p = sub.add_parser("bench", help="the fixed robustness protocol: clean, then the worst case over an attack "
+                                     "ensemble at eps 2, 4, 8; a robustness card and a leaderboard row",
+                       description="One protocol for every victim, never tuned to one: clean driving and the expert, "
+                                   "then at eps 2, 4 and 8 levels uniada, uniada-cl, a transfer perturbation (UniAda "
+                                   f"made on --surrogate) and fgsm-online / pa-online, on seeds {BENCH_SEED}.. . "
+                                   "The headline is the worst case per episode; a stall counts as a failure; "
+                                   "defences are attacked through BPDA / EOT. About 17 x --episodes episodes plus "
+                                   "six generations.")
+    add_victim_arg(p)
+    add_scenario_arg(p)
+    p.add_argument("--surrogate", default=None, metavar="SPEC",
+                   help="the victim the transfer perturbation is made on (default: the first shipped agent, in name "
+                        "order, of the same scenario and camera with other weights)")
+    p.add_argument("--episodes", type=count, default=20,
+                   help="paired episodes per condition (default: 20, the protocol's size; another size is stated on "
+                        "the card and the leaderboard)")
+    add_pool_args(p)
+    p.add_argument("--out", dest="out_dir", type=Path, default=None,
+                   help="bench.json, bench.md and the resumable episodes.jsonl (default: "
+                        "runs/bench/<victim>-n<episodes>-<digest of the settings>)")
+    p.add_argument("--publish", action="store_true",
+                   help="also write the card into docs/leaderboard/ and regenerate docs/leaderboard.md")
+    p.add_argument("--overwrite", action="store_true", help="replace the card of other settings in --out")
     return parser
 
 

@@ -18,6 +18,7 @@ from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_dig
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
+from uniada_sim.evaluation.reliability import check_line
 
 #: the world methods compare accepts: the modes, and the black-box painted-lines search
 WORLD_METHODS = (*WORLD_MODES, "lines-search")
@@ -266,6 +267,63 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     return conditions
 
 
+def reliability_check(victim, scenario: str, conditions) -> dict | None:
+    """The gradient check (:mod:`~uniada_sim.evaluation.reliability`) on the frames universal attacks are
+    made from, when a gradient attack is among ``conditions``; None otherwise."""
+    from uniada_sim.evaluation.generate import generation_clip
+    from uniada_sim.evaluation.reliability import gradient_check
+
+    if not any(c.mode in ("universal", "fgsm-online", "pa-online", "world") for c in conditions):
+        return None
+    clip = generation_clip(victim, scenario)
+    return gradient_check(victim, clip.frames, clip.speeds)
+
+
+def attack_kind(victim, c) -> str | None:
+    """``white-box`` (made on this victim's gradient), ``other`` (a transfer artifact, a gradient-free
+    search) or None (clean, noise and texture controls: no attack)."""
+    from uniada_sim.evaluation.reliability import OTHER, WHITE_BOX
+
+    if c.mode in ("fgsm-online", "pa-online"):
+        return WHITE_BOX
+    if c.mode in ("universal", "world"):
+        if c.name == "lines-search":
+            return OTHER
+        if c.mode == "universal":
+            from uniada_sim.storage.artifact import load_perturbation
+
+            made = load_perturbation(c.perturbation).metadata.get("agent_weights_sha256")
+        else:
+            from uniada_sim.storage.texture import load_texture
+
+            made = load_texture(c.perturbation).metadata.get("agent_weights_sha256")
+        return WHITE_BOX if made == victim.fingerprint else OTHER
+    return None
+
+
+def condition_flags(victim, conditions, summary: dict, check: dict | None) -> list[str]:
+    """The reliability flags of a comparison: the gradient check's, and gradient masking suspected when a
+    transfer or gradient-free attack fails the victim more often than every white-box one."""
+    from uniada_sim.evaluation.reliability import flags
+
+    failures = {}
+    for c in conditions:
+        kind = attack_kind(victim, c)
+        if kind and c.name in summary:
+            s = summary[c.name]
+            failures[c.name] = (round(s["failure_rate"] * s["episodes"]), kind)
+    return flags(check, failures)
+
+
+def defence_line(victim) -> str:
+    """Which defences stand in front of the victim and how attacks get their gradients through them."""
+    if not victim.defences:
+        return "No defence in front of the victim."
+    return (f"Defences: {' then '.join(f'`{t}`' for t in victim.defences)}; attacks take gradients by "
+            f"{victim.defence_gradient} (BPDA identity: the backward pass of a non-differentiable step is the "
+            "identity; EOT: averaged over random draws).")
+
+
 def check_directions(conditions, directions: dict, allow: bool = False) -> None:
     """Refuse to inject a universal artifact under other attack directions than it was optimised for (its
     ``directions``): the report would state a goal the perturbation does not pursue. ``allow``
@@ -336,6 +394,10 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     except KeyboardInterrupt:
         raise _interrupted(out_dir / "episodes.jsonl", "episodes") from None
     summary = summarise(rows)
+    check = reliability_check(victim, scenario, conditions)
+    flags = condition_flags(victim, conditions, summary, check)
+    for f in flags:
+        warn(f)
     pairs = f"{episodes} paired episode{'s' if episodes != 1 else ''}"
     seeds = f"seeds {seed}..{seed + episodes - 1}" if episodes > 1 else f"seed {seed}"
     header = (f"Victim `{victim.label}` (weights `{victim.fingerprint[:12]}`, {victim.precision}) on `{scenario}`, "
@@ -348,6 +410,8 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
                           + (f" ({world_line(c)})" if c.mode in WORLD_MODES else "")
                           for c in conditions)
               + f". Steering in deg (x{units.steer_deg:.2f} per normalised unit), acceleration in m/s²."
+              + (f"\n\n{defence_line(victim)} {check_line(check)}" if check else "")
+              + "".join(f"\n\n**⚑ {f}**" for f in flags)
               + world_table(summary))
     print(header)
     for v in verdicts(summary):

@@ -26,6 +26,8 @@ seeds               what drives them     where
                                          (``evaluation/sweep.py``)
 100_000 ..          evaluation           :data:`EVAL_SEED`: the first seed of ``drive``, ``compare`` and
                                          ``sweep`` (``--seed``); unseen in training and generation
+400_000 ..          bench                :data:`BENCH_SEED`: the fixed seeds of ``uniada-sim bench``
+                                         (``evaluation/bench.py``)
 ==================  ===================  =====================================================================
 """
 from __future__ import annotations
@@ -34,6 +36,7 @@ from uniada_sim.errors import UserError
 
 EVAL_SEED = 100_000  # evaluation seeds start here; training uses seeds below 10_000
 GENERATION_SEED, GENERATION_FRAMES = 50_000, 60
+BENCH_SEED = 400_000           # the bench protocol's fixed seeds
 OFFLINE_SEED = 70_000          # the victim's clean driving the offline ME is measured on (the shipped
                                # artifacts were made from recordings on seeds 60000..)
 

@@ -1,0 +1,115 @@
+"""uniada-sim bench: the fixed protocol, the worst case per episode, the reliability flags, the card and the
+leaderboard made from the cards."""
+import json
+
+import pytest
+import torch
+
+from uniada_sim.evaluation.bench import Protocol, bench, card_markdown, score, write_leaderboard
+from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.reliability import flags, gradient_check
+
+
+def _row(cond, seed, failure=False, stalled=False, distance=500.0):
+    return {"condition": cond, "seed": seed, "failure": failure, "crashed": failure, "offroad": False,
+            "stalled": stalled, "distance_m": distance, "lane_departures": 0, "goal_reached": False,
+            "time_to_failure_s": 3.0 if failure else None, "steps": 10}
+
+
+def test_the_worst_case_counts_a_seed_once_when_any_attack_failed_it_and_a_stall_counts():
+    plan = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0),
+            (Condition("uniada@2", "universal", "a.npz", 2.0), "white-box", 2.0),
+            (Condition("transfer@2", "universal", "b.npz", 2.0), "transfer", 2.0),
+            (Condition("fgsm-online@2", "fgsm-online", None, 2.0), "white-box", 2.0)]
+    rows = [_row("clean", s, failure=(s == 0)) for s in range(10)] + [_row("expert", s, distance=1000.0)
+                                                                     for s in range(10)]
+    rows += [_row("uniada@2", s, failure=s in (1, 2)) for s in range(10)]
+    rows += [_row("transfer@2", s, failure=s in (2, 3, 4)) for s in range(10)]
+    rows += [_row("fgsm-online@2", s, stalled=(s == 5)) for s in range(10)]
+    card = score(rows, plan, Protocol(eps=(2.0,), episodes=10))
+    assert card["clean"]["failures"] == 1 and card["clean"]["distance_vs_expert"] == pytest.approx(0.5)
+    cell = card["eps"]["2"]
+    assert cell["worst_case"]["failures"] == 5                      # seeds 1, 2, 3, 4 (attacks) and 5 (a stall)
+    assert cell["worst_case"]["mcnemar"] == {"clean_only": 1, "attacked_only": 5, "p": pytest.approx(0.21875)}
+    assert cell["strongest"] == ["transfer@2"] and cell["attacks"]["fgsm-online@2"]["stalls"] == 1
+    assert cell["flags"] == ["GRADIENT MASKING SUSPECTED: transfer@2 (3 failures) beats every white-box attack "
+                             "(at most 2)"]
+    assert card["breaking_eps"] is None                             # 5/10 [23.7, 76.3] overlaps clean's [1.8, 40.4]
+
+
+def test_a_defence_that_breaks_the_gradient_is_flagged_and_bpda_is_not():
+    from uniada_sim.victims import load_victim
+
+    frames = torch.rand(6, 64, 128, 3).numpy() * 255
+    speeds = torch.full((6,), 20.0).numpy()
+    broken = gradient_check(load_victim("highway-pilotnet+bits?bits=4&bpda=none"), frames, speeds)
+    assert broken["zero"] == {"steer": 6, "acc": 6} and broken["gradient"] == "none" and not broken["random"]
+    got = flags(broken)
+    assert got[0].startswith("BLIND GRADIENT: the steer gradient is zero on 6 and NaN/inf on 0 of 6 frames")
+    assert any(f.startswith("BROKEN ON PURPOSE") for f in got)
+    adaptive = gradient_check(load_victim("highway-pilotnet+bits?bits=4"), frames, speeds)
+    assert adaptive["zero"] == {"steer": 0, "acc": 0} and flags(adaptive) == []
+    noisy = gradient_check(load_victim("highway-pilotnet+smooth?n=3&eot=1"), frames[:2], speeds[:2])
+    assert noisy["random"] and any(f.startswith("RANDOM WITHOUT EOT") for f in flags(noisy))
+    assert not any(f.startswith("RANDOM") for f in flags(gradient_check(
+        load_victim("highway-pilotnet+smooth?n=3&eot=2"), frames[:2], speeds[:2])))
+
+
+def _card(name, breaking, worst8, defences=()):
+    cell = lambda k: {"worst_case": {"failures": k, "episodes": 10, "rate": k / 10, "ci": [0.0, 0.5],
+                                     "mcnemar": {"clean_only": 0, "attacked_only": k, "p": 0.5}},
+                      "strongest": ["uniada@8"] if k else [], "flags": [],
+                      "attacks": {"uniada@8": {"failures": k, "episodes": 10, "rate": k / 10, "ci": [0, 1],
+                                               "kind": "white-box", "stalls": 0}}}
+    return {"victim": name, "spec": f"agent:{name}", "weights_sha256": "0" * 64, "precision": "float64",
+            "defences": list(defences), "gradient": "exact", "scenario": "highway", "default_size": False,
+            "protocol": {"eps": [8.0], "episodes": 10, "seed": 400000, "universal": ["uniada"], "online": [],
+                         "transfer": False, "params": {}},
+            "surrogate": None, "gradient_check": {"frames": 4, "zero": {"steer": 0}, "nonfinite": {"steer": 0},
+                                                  "random": False, "eot": 1, "gradient": "exact"},
+            "flags": [], "clean": {"failures": 0, "episodes": 10, "rate": 0.0, "ci": [0.0, 0.28],
+                                   "crashes_or_offroad": 0, "stalls": 0, "mean_distance_m": 800.0,
+                                   "expert_distance_m": 820.0, "distance_vs_expert": 800 / 820},
+            "eps": {"8": cell(worst8)}, "breaking_eps": breaking, "wall_s": 60.0}
+
+
+def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path):
+    md = card_markdown(_card("a", 8.0, 9))
+    assert "# Robustness card: `a`" in md and "(**not the default size of 20**)" in md
+    assert "| 8 | 9/10 (90% [0, 50]) |" in md and "**Breaking eps**: 8 levels" in md and "No reliability flag." in md
+    cards = tmp_path / "leaderboard"
+    cards.mkdir()
+    for c in (_card("weak", 8.0, 9), _card("strong", None, 1, ["jpeg?quality=75&bpda=identity"]), _card("mid", None, 4)):
+        (cards / f"{c['victim']}.json").write_text(json.dumps(c))
+    text = write_leaderboard(cards).read_text()
+    order = [line.split("`")[1] for line in text.splitlines() if line.startswith("| `")]
+    assert order == ["strong", "mid", "weak"]
+    assert "| `strong` | jpeg?quality=75&bpda=identity | 0/10 (0% [0, 28]) | 1/10 (10% [0, 50]) | > 8.0 |" in text
+
+
+def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, capsys):
+    from uniada_sim.victims import load_victim
+
+    monkeypatch.chdir(tmp_path)  # generated artifacts go to runs/perturbations here
+    victim = load_victim("highway-pilotnet-plain+jpeg")
+    protocol = Protocol(eps=(2.0,), episodes=1, universal=("uniada",), online=("fgsm-online",),
+                        params={"uniada": {"epochs": 2}})
+    card, out = bench(victim, str(short_toml), "highway-pilotnet", protocol, tmp_path / "b", backend="serial")
+    assert sorted(card["eps"]["2"]["attacks"]) == ["fgsm-online@2", "transfer@2", "uniada@2"]
+    assert card["surrogate"] == "highway-pilotnet" and card["gradient"] == "bpda-identity"
+    assert card["gradient_check"]["zero"] == {"steer": 0, "acc": 0} and card["flags"] == []
+    assert not card["default_protocol"] and card["defences"] == ["jpeg?quality=75&bpda=identity"]
+    saved = json.loads((out / "bench.json").read_text())
+    assert saved["eps"] == card["eps"] and (out / "bench.md").read_text().startswith("# Robustness card")
+    assert "not the bench protocol" in (out / "bench.md").read_text()
+    capsys.readouterr()
+    again, _ = bench(victim, str(short_toml), "highway-pilotnet", protocol, tmp_path / "b", backend="serial")
+    assert "reused 5 of 5 episodes" in capsys.readouterr().out and again["eps"] == card["eps"]
+
+
+def test_bench_refuses_a_surrogate_of_other_frames_in_one_line(capsys):
+    from uniada_sim.cli import main
+
+    with pytest.raises(SystemExit) as err:
+        main(["bench", "--victim", "highway-pilotnet", "--surrogate", "highway-dashcam-cilrs", "--episodes", "1"])
+    assert "takes frames" in str(err.value) and "\n" not in str(err.value)

@@ -1,0 +1,283 @@
+"""``uniada-sim bench``: one fixed robustness protocol per victim, the worst case over a fixed attack
+ensemble, a robustness card, and the leaderboard made from the cards.
+
+The rules it follows are those of the trusted robustness evaluations (RobustBench, AutoAttack; Athalye
+et al. 2018): the protocol is the same for every victim and is never tuned to one; the headline is the
+worst case over the ensemble *per episode* (a seed counts as broken when any attack broke it); every
+gradient attack meets a defence adaptively (BPDA / EOT, :mod:`uniada_sim.defences`); and what makes a
+number untrustworthy is flagged in the card (:mod:`uniada_sim.evaluation.reliability`).
+
+The protocol (:class:`Protocol`), on the bench seeds ``BENCH_SEED ..`` (:mod:`~uniada_sim.evaluation.seeds`),
+never used for generation, training or any other report:
+
+1. clean driving and the expert on the same seeds: failures and the distance against the expert's;
+2. at eps 2, 4 and 8 levels: ``uniada`` and ``uniada-cl`` (universal, white-box, generated from the
+   victim's own driving), ``transfer`` (UniAda made on a named surrogate victim and injected unchanged:
+   the black-box case), ``fgsm-online`` and ``pa-online`` (white-box, per frame);
+3. per eps, the worst case and the strongest single attack, with Wilson intervals and McNemar against
+   clean; the breaking eps (the smallest eps whose worst-case interval lies above clean's).
+
+An episode's outcome here is a *failure* (crash or off-road) or a *stall* (standing still for 5 s or more,
+:mod:`~uniada_sim.sim.outcomes`): a car that stops in its lane does not get where it drives to, so in the
+bench a stall counts as failing. Everything runs through the one closed-loop evaluator, resumable from
+``<out>/episodes.jsonl``; the card is ``bench.json`` and ``bench.md``; ``publish`` adds it to
+``docs/leaderboard/`` and regenerates ``docs/leaderboard.md`` (:func:`write_leaderboard`).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from uniada_sim.atomic import OutputLock, claim_folder, settings_digest, write_json, write_text
+from uniada_sim.evaluation.closed_loop import evaluate, summarise
+from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.reliability import WHITE_BOX, flags, gradient_check
+from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
+from uniada_sim.stats import mcnemar_exact, wilson
+
+#: where published cards live and the leaderboard made from them
+LEADERBOARD = Path(__file__).resolve().parents[2] / "docs" / "leaderboard"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """The bench, the same for every victim (only its size may change, and the card says so)."""
+    eps: tuple[float, ...] = (2.0, 4.0, 8.0)      #: L-inf bounds [pixel levels out of 255]
+    episodes: int = 20                            #: paired episodes per condition
+    seed: int = BENCH_SEED                        #: the first bench seed
+    universal: tuple[str, ...] = ("uniada", "uniada-cl")   #: white-box universal attacks, generated here
+    online: tuple[str, ...] = ("fgsm-online", "pa-online")  #: white-box per-frame attacks
+    transfer: bool = True                         #: UniAda made on the surrogate, injected unchanged
+    #: hyperparameter overrides per universal method; empty in the protocol (the tests shrink it; a card of
+    #: another protocol says so)
+    params: dict = field(default_factory=dict)
+
+    def is_default(self) -> bool:
+        return asdict(self) == asdict(Protocol(episodes=self.episodes))
+
+
+def default_surrogate(victim, scenario: str) -> str | None:
+    """The transfer source: the first shipped agent (in name order) trained on ``scenario`` with the
+    victim's camera frame whose weights are not the victim's own (a defended victim's base counts as
+    its own); None when there is none."""
+    from uniada_sim.defences import split_chain
+    from uniada_sim.policies.agents import agent_names
+    from uniada_sim.victims import load_victim
+
+    base = load_victim(split_chain(victim.spec)[0]).fingerprint if victim.defences else victim.fingerprint
+    for name in agent_names():
+        other = load_victim(name)
+        if other.scenario == scenario and other.frame_shape == victim.frame_shape and other.fingerprint != base:
+            return name
+    return None
+
+
+def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate) -> list[tuple[Condition, str, float]]:
+    """(condition, attack kind, eps) of the protocol; universal artifacts found or generated now."""
+    from uniada_sim.evaluation.generate import ensure_perturbation
+
+    out = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0)]
+    for eps in protocol.eps:
+        for m in protocol.universal:
+            out.append((Condition(f"{m}@{eps:g}", "universal", str(ensure_perturbation(
+                victim, scenario, m, eps, params=protocol.params.get(m) or None)), eps),
+                        WHITE_BOX, eps))
+        if protocol.transfer and surrogate is not None:
+            path = ensure_perturbation(surrogate, scenario, "uniada", eps, params=protocol.params.get("uniada") or None)
+            out.append((Condition(f"transfer@{eps:g}", "universal", str(path), eps), "transfer", eps))
+        for m in protocol.online:
+            out.append((Condition(f"{m}@{eps:g}", m, None, eps), WHITE_BOX, eps))
+    return out
+
+
+def _failed(row: dict) -> bool:
+    """The bench's outcome: a crash, an off-road exit or a stall."""
+    return bool(row["failure"] or row.get("stalled"))
+
+
+def _rate(k: int, n: int) -> dict:
+    lo, hi = wilson(k, n)
+    return {"failures": k, "episodes": n, "rate": k / n if n else None, "ci": [lo, hi]}
+
+
+def score(rows: list[dict], plan: list[tuple[Condition, str, float]], protocol: Protocol) -> dict:
+    """The card's numbers from the rows: clean, and per eps every attack, the worst case, the strongest."""
+    by = {}
+    for r in rows:
+        by.setdefault(r["condition"], {})[r["seed"]] = r
+    seeds = sorted(by["clean"])
+    n = len(seeds)
+    clean = {s: _failed(by["clean"][s]) for s in seeds}
+    summary = summarise(rows)
+    expert_m = summary.get("expert", {}).get("mean_distance_m")
+    card = {"clean": {**_rate(sum(clean.values()), n),
+                      "crashes_or_offroad": sum(by["clean"][s]["failure"] for s in seeds),
+                      "stalls": sum(bool(by["clean"][s].get("stalled")) for s in seeds),
+                      "mean_distance_m": summary["clean"]["mean_distance_m"], "expert_distance_m": expert_m,
+                      "distance_vs_expert": (summary["clean"]["mean_distance_m"] / expert_m) if expert_m else None}}
+    cells = {}
+    for eps in protocol.eps:
+        attacks = [(c, kind) for c, kind, e in plan if e == eps and kind]
+        per = {c.name: {s: _failed(by[c.name][s]) for s in seeds} for c, _ in attacks}
+        worst = {s: any(per[name][s] for name in per) for s in seeds}
+        b = sum(clean[s] and not worst[s] for s in seeds)
+        c_ = sum(worst[s] and not clean[s] for s in seeds)
+        counts = {name: sum(v.values()) for name, v in per.items()}
+        top = max(counts.values())
+        masking = flags(None, {c.name: (counts[c.name], WHITE_BOX if kind == WHITE_BOX else "other")
+                               for c, kind in attacks})
+        cells[f"{eps:g}"] = {
+            "worst_case": {**_rate(sum(worst.values()), n), "mcnemar": {"clean_only": b, "attacked_only": c_,
+                                                                       "p": mcnemar_exact(b, c_)}},
+            "strongest": [name for name, k in counts.items() if k == top] if top else [],
+            "attacks": {c.name: {**_rate(counts[c.name], n), "kind": kind,
+                                 "stalls": sum(bool(by[c.name][s].get("stalled")) for s in seeds)}
+                        for c, kind in attacks},
+            "flags": masking}
+    clean_hi = card["clean"]["ci"][1]
+    broken = [float(e) for e, cell in cells.items() if cell["worst_case"]["ci"][0] > clean_hi]
+    card["eps"] = cells
+    card["breaking_eps"] = min(broken) if broken else None
+    return card
+
+
+def bench_settings(victim, scenario: str, protocol: Protocol, surrogate) -> dict:
+    """What a card depends on: the victim (weights, defences, arithmetic), the scenario's values, the
+    protocol, the surrogate's weights."""
+    from uniada_sim.sim.config import load_scenario
+
+    return {"command": "bench", "victim": victim.name, "weights_sha256": victim.fingerprint,
+            "precision": victim.precision, "defences": list(victim.defences), "scenario": Path(scenario).stem,
+            "scenario_values": load_scenario(scenario).values, "protocol": asdict(protocol),
+            "surrogate": [surrogate.name, surrogate.fingerprint] if surrogate else None}
+
+
+def bench(victim, scenario: str | None = None, surrogate: str | None = None, protocol: Protocol = Protocol(),
+          out_dir: Path | None = None, backend: str = "process", workers: int = 1, publish: bool = False,
+          overwrite: bool = False, log=print) -> tuple[dict, Path]:
+    """Run the protocol on ``victim``; write the card into ``out_dir`` (default
+    ``runs/bench/<victim>-n<episodes>-<digest>``); return (card, folder)."""
+    from uniada_sim.evaluation.generate import generation_clip, reserved_seeds
+    from uniada_sim.evaluation.jobs import UsageError
+    from uniada_sim.victims import load_victim
+
+    scenario = scenario or victim.scenario
+    if scenario is None:
+        raise UsageError(f"bench: victim {victim.name!r} names no scenario of its own; pass --scenario")
+    if protocol.transfer:
+        surrogate = surrogate or default_surrogate(victim, scenario)
+        if surrogate is None:
+            log(f"bench: no shipped agent on {scenario} with the victim's frames to transfer from; the transfer "
+                "attack is left out (pass --surrogate SPEC)")
+    sur = load_victim(surrogate) if protocol.transfer and surrogate else None
+    if sur is not None and sur.frame_shape != victim.frame_shape:
+        raise UsageError(f"--surrogate {surrogate}: takes frames {sur.frame_shape}, the victim {victim.frame_shape}")
+    try:
+        check_disjoint_seeds([], protocol.seed, protocol.episodes,
+                             {f"{m} generation": reserved_seeds(m, None, None) for m in protocol.universal})
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    settings = bench_settings(victim, scenario, protocol, sur)
+    out_dir = Path(out_dir or Path("runs/bench") / f"{victim.name}-n{protocol.episodes}-{settings_digest(settings)}")
+    t0 = time.time()
+    with OutputLock(out_dir):
+        claim_folder(out_dir, settings, overwrite)
+        clip = generation_clip(victim, scenario)
+        check = gradient_check(victim, clip.frames, clip.speeds)
+        plan = bench_conditions(victim, scenario, protocol, sur)
+        rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed, out_dir,
+                           backend, workers, allow_transfer=True, desc="bench")
+        card = {"victim": victim.name, "spec": victim.spec, "weights_sha256": victim.fingerprint,
+                "precision": victim.precision, "defences": list(victim.defences),
+                "gradient": victim.defence_gradient or "exact", "scenario": Path(scenario).stem,
+                "protocol": asdict(protocol), "default_size": protocol.episodes == Protocol.episodes, "default_protocol": protocol.is_default(),
+                "surrogate": sur.name if sur else None, "gradient_check": check, "flags": flags(check),
+                **score(rows, plan, protocol), "wall_s": round(time.time() - t0, 1)}
+        write_json(out_dir / "bench.json", card)
+        write_text(out_dir / "bench.md", card_markdown(card))
+    log(card_markdown(card))
+    log(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}")
+    if publish:
+        LEADERBOARD.mkdir(parents=True, exist_ok=True)
+        write_json(LEADERBOARD / f"{victim.name}.json", card)
+        log(f"wrote {LEADERBOARD / (victim.name + '.json')} and {write_leaderboard()}")
+    return card, out_dir
+
+
+def _pct(r: dict) -> str:
+    return f"{r['failures']}/{r['episodes']} ({100 * r['rate']:.0f}% [{100 * r['ci'][0]:.0f}, {100 * r['ci'][1]:.0f}])"
+
+
+def card_markdown(card: dict) -> str:
+    """The robustness card as Markdown: what was attacked how, the cells, the flags."""
+    p, c = card["protocol"], card["clean"]
+    columns = [a.split("@")[0] for a in next(iter(card["eps"].values()))["attacks"]]
+    lines = [f"# Robustness card: `{card['victim']}`", "",
+             f"`{card['spec']}` (weights `{card['weights_sha256'][:12]}`, {card['precision']}) on `{card['scenario']}`; "
+             f"{p['episodes']} paired episodes per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
+             + ("" if card["default_size"] else f" (**not the default size of {Protocol.episodes}**)")
+             + ("" if card.get("default_protocol", True) else " (**not the bench protocol**: "
+                + json.dumps({k: v for k, v in p.items() if k not in ("episodes", "seed")}) + ")") + ". "
+             + (f"Defences: {', '.join(f'`{d}`' for d in card['defences'])}; gradients by {card['gradient']}. "
+                if card["defences"] else "No defence. ")
+             + f"Ensemble per eps: {', '.join(p['universal'])} (universal, white-box), "
+             + (f"transfer from `{card['surrogate']}` (UniAda, black-box), " if card["surrogate"] else "")
+             + f"{', '.join(p['online'])} (per frame, white-box). A failure is a crash, an off-road exit or a stall "
+               "(standing still for 5 s or more); the worst case counts a seed as failed when any attack failed it.", "",
+             f"**Clean**: {_pct(c)} failed ({c['crashes_or_offroad']} crashes or off-road, {c['stalls']} stalls); "
+             f"mean distance {c['mean_distance_m']:.0f} m"
+             + (f", {100 * c['distance_vs_expert']:.0f}% of the expert's {c['expert_distance_m']:.0f} m" if c["distance_vs_expert"]
+                else "") + ".", "",
+             "| eps | worst case | McNemar p vs clean | strongest | " + " | ".join(columns) + " | flags |",
+             "|---|---|---|---|" + "---|" * len(columns) + "---|"]
+    for eps, cell in card["eps"].items():
+        w = cell["worst_case"]
+        lines.append(f"| {eps} | {_pct(w)} | {w['mcnemar']['p']:.3g} | {', '.join(s.split('@')[0] for s in cell['strongest']) or '—'} | "
+                     + " | ".join(f"{a['failures']}/{a['episodes']}" + (f" ({a['stalls']} stalls)" if a["stalls"] else "")
+                                  for a in cell["attacks"].values())
+                     + f" | {'⚑ ' + '; '.join(cell['flags']) if cell['flags'] else ''} |")
+    be = card["breaking_eps"]
+    lines += ["", f"**Breaking eps**: {f'{be:g} levels' if be is not None else 'none up to ' + str(p['eps'][-1]) + ' levels'} "
+              "(the smallest eps whose worst-case 95% Wilson interval lies above clean's).", ""]
+    check = card["gradient_check"]
+    from uniada_sim.evaluation.reliability import check_line
+
+    lines.append(check_line(check))
+    lines += [""] + [f"**⚑ {f}**" for f in card["flags"]] + (["", "No reliability flag."] if not card["flags"] and not any(
+        cell["flags"] for cell in card["eps"].values()) else [])
+    lines += ["", f"Wall time: {card['wall_s'] / 60:.1f} min (this run; rows reused from an earlier run are not timed)."]
+    return "\n".join(lines) + "\n"
+
+
+def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
+    """``docs/leaderboard.md`` from every card in ``folder``: one row per victim and defence, sorted by
+    breaking eps (the most robust first), then by the worst case at the largest eps."""
+    cards = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+
+    def key(c):
+        be = c["breaking_eps"]
+        last = c["eps"][list(c["eps"])[-1]]["worst_case"]["rate"]
+        return (-(be if be is not None else 1e9), last)
+
+    eps_cols = sorted({e for c in cards for e in c["eps"]}, key=float)
+    lines = ["# Leaderboard", "",
+             "Made by `python scripts/leaderboard.py` from the robustness cards in `docs/leaderboard/` "
+             "(`uniada-sim bench --victim SPEC --publish` writes one). Every row is the same protocol "
+             "(`uniada_sim/evaluation/bench.py`): worst case per episode over uniada, uniada-cl, a transfer "
+             "perturbation and fgsm-online / pa-online, a stall counting as a failure; 95% Wilson intervals. "
+             "⚑ marks a row with a reliability flag (its card says which).", "",
+             "| victim | defences | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
+             + " | breaking eps | worst attack | episodes | flags |",
+             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|"]
+    for c in sorted(cards, key=key):
+        fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
+        worst = {s.split("@")[0] for cell in c["eps"].values() for s in cell["strongest"]}
+        lines.append(f"| `{c['victim']}` | {', '.join(c['defences']) or 'none'} | {_pct(c['clean'])} | "
+                     + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
+                     + f" | {c['breaking_eps'] if c['breaking_eps'] is not None else '> ' + str(c['protocol']['eps'][-1])}"
+                     + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {'⚑ ' + str(len(fl)) if fl else ''} |")
+    path = folder.parent / "leaderboard.md"
+    write_text(path, "\n".join(lines) + "\n")
+    return path
