@@ -102,9 +102,13 @@ def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, 
     saved = json.loads((out / "bench.json").read_text())
     assert saved["eps"] == card["eps"] and (out / "bench.md").read_text().startswith("# Robustness card")
     assert "not the bench protocol" in (out / "bench.md").read_text()
-    capsys.readouterr()
-    again, _ = bench(victim, str(short_toml), "highway-pilotnet", protocol, tmp_path / "b", backend="serial")
-    assert "reused 5 of 5 episodes" in capsys.readouterr().out and again["eps"] == card["eps"]
+    from uniada_sim import api
+
+    again = api.bench(victim, str(short_toml), "highway-pilotnet", out=tmp_path / "b", backend="serial",
+                      protocol=protocol)                              # the Python API, resuming every row
+    assert "reused 5 of 5 episodes" in again.log and again.summary["eps"] == card["eps"]
+    assert sorted(again.rows["attack"]) == ["fgsm-online@2", "transfer@2", "uniada@2", "worst case"]
+    assert again.out == out and again.extra["card"] == out / "bench.md"
 
 
 def test_bench_refuses_a_surrogate_of_other_frames_in_one_line(capsys):

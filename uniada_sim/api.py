@@ -1,4 +1,4 @@
-"""The Python API: ``drive``, ``compare``, ``attack``, ``offline`` and ``sweep`` as functions that return a
+"""The Python API: ``drive``, ``compare``, ``attack``, ``offline``, ``sweep`` and ``bench`` as functions that return a
 :class:`Result` (rows as a pandas DataFrame, the summary, the files written) instead of printing.
 
 The command line calls these same functions with ``verbose=True``. With the default ``verbose=False``
@@ -179,4 +179,28 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
     return Result(_frame(res["cells"]), {k: v for k, v in res.items() if k != "cells"}, res.get("out"), log)
 
 
-__all__ = ["Result", "attack", "compare", "drive", "offline", "sweep"]
+def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str | None = None, episodes: int = 20,
+          out: str | Path | None = None, workers: int = 1, backend: str = "process", publish: bool = False,
+          overwrite: bool = False, verbose: bool = False, protocol=None) -> Result:
+    """The fixed robustness protocol (:mod:`uniada_sim.evaluation.bench`) on one victim: ``summary`` is
+    the robustness card, ``rows`` one row per (eps, attack) plus the worst case, ``out`` the card's
+    folder. ``protocol`` (a :class:`~uniada_sim.evaluation.bench.Protocol`) replaces the bench's own;
+    the card then says it is not the bench protocol."""
+    from uniada_sim.evaluation.bench import Protocol
+    from uniada_sim.evaluation.bench import bench as run_bench
+
+    _count("episodes", episodes)
+    v, scenario = _victim(victim, scenario)
+    if surrogate is not None:
+        _victim(surrogate, scenario)
+    protocol = protocol or Protocol(episodes=episodes)
+    (card, folder), log = _run(verbose, run_bench, v, scenario, surrogate, protocol, Path(out) if out else None,
+                               backend, workers, publish, overwrite)
+    cells = [{"eps": float(e), "attack": name, **{k: a[k] for k in ("failures", "episodes", "rate", "kind", "stalls")}}
+             for e, cell in card["eps"].items() for name, a in cell["attacks"].items()]
+    cells += [{"eps": float(e), "attack": "worst case", **{k: cell["worst_case"][k] for k in ("failures", "episodes", "rate")},
+               "kind": "ensemble", "stalls": None} for e, cell in card["eps"].items()]
+    return Result(_frame(cells), card, folder, log, {"card": folder / "bench.md"})
+
+
+__all__ = ["Result", "attack", "bench", "compare", "drive", "offline", "sweep"]

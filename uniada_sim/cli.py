@@ -326,15 +326,15 @@ def _world_sweep(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from uniada_sim.evaluation.bench import Protocol, bench
+    from uniada_sim import api
 
     victim, scenario = _victim(args, scenario_needed=True)
     if args.surrogate:
         from argparse import Namespace
 
         _victim(Namespace(**{**vars(args), "victim": args.surrogate}), scenario_needed=True)  # a bad spec: now
-    bench(victim, scenario, args.surrogate, Protocol(episodes=args.episodes), args.out_dir, args.backend,
-          args.workers, publish=args.publish, overwrite=args.overwrite)
+    api.bench(victim, scenario, args.surrogate, args.episodes, args.out_dir, args.workers, args.backend,
+              publish=args.publish, overwrite=args.overwrite, verbose=True)
     return 0
 
 
