@@ -72,6 +72,43 @@ def load(spec, kind, rest):
     sys.modules.pop("toy_victim", None)
 
 
+def test_a_toy_defence_is_one_module_and_one_registry_entry(recording, tmp_path, monkeypatch, capsys):
+    (tmp_path / "toy_defence.py").write_text('''
+from uniada_sim.defences.base import Defence, bpda
+from uniada_sim.defences.options import Option
+
+
+class Posterise(Defence):
+    """Toy: every level rounded to a multiple of ``step`` (BPDA identity for the rounding)."""
+    name = "posterise"
+    OPTIONS = {"step": Option(int, 16, 2, 128)}
+
+    @property
+    def gradient(self):
+        return "bpda-identity"
+
+    def transform(self, frames):
+        s = self.options["step"]
+        return bpda(frames, (frames.detach() / s).round() * s, "identity")
+
+
+DEFENCE = Posterise
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from uniada_sim.defences import DEFENCES
+
+    monkeypatch.setitem(DEFENCES, "posterise", ("toy_defence", "+posterise[?step=16] a toy"))   # the registry line
+    out = tmp_path / "toy.npz"
+    assert main(["attack", "--victim", "highway-pilotnet+posterise?step=32", "--recording", str(recording),
+                 "--method", "fgsm", "--eps", "4", "--clip-len", "8", "--out", str(out)]) == 0
+    from uniada_sim.storage.artifact import load_perturbation
+
+    meta = load_perturbation(out).metadata
+    assert "Defences: `posterise?step=32`; attacks take gradients by bpda-identity" in capsys.readouterr().out
+    assert meta["agent"] == "highway-pilotnet+posterise" and meta["victim_spec"].endswith("+posterise?step=32")
+    sys.modules.pop("toy_defence", None)
+
+
 def test_a_toy_dataset_format_is_one_loader_and_one_registry_entry(tmp_path, monkeypatch):
     from uniada_sim.storage.datasets.base import LOADERS, DataClip
 

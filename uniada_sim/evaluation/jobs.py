@@ -438,6 +438,8 @@ def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, devi
     directions = directions_or_default(directions)
     units = victim.units
     print(f"{settings_line(method, preset, params or {})}; {directions_line(directions)}")
+    if victim.defences:
+        print(defence_line(victim))
     try:
         result, metrics = run_attack(victim.model, clip, method, eps, seed, units, device, directions=directions,
                                      progress=True, preset=preset, params=params)
@@ -523,7 +525,7 @@ def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path | None 
               f"runs), seeds {seed}..{seed + runs - 1}. {directions_line(directions).capitalize()}. "
               f"Methods: {settings}. Steering in degrees (x{units.steer_deg:.2f} per normalised unit), acceleration "
               f"objective in {units.acc_unit} (x{units.acc_scale:g}). Artifacts: `{out_dir / 'artifacts'}`."
-              + (f" {units.note}" if units.note else "")
+              + (f" {units.note}" if units.note else "") + (f" {defence_line(victim)}" if victim.defences else "")
               + "".join(f" Note: {c.note}." for c in clips if c.note))
     print(header)
     for key in ("me", "injection", "sr", "ttest"):
