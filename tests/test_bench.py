@@ -117,3 +117,21 @@ def test_bench_refuses_a_surrogate_of_other_frames_in_one_line(capsys):
     with pytest.raises(SystemExit) as err:
         main(["bench", "--victim", "highway-pilotnet", "--surrogate", "highway-dashcam-cilrs", "--episodes", "1"])
     assert "takes frames" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_the_transfer_matrix_injects_each_victims_perturbation_into_every_other(tmp_path, short_toml, monkeypatch):
+    from uniada_sim.evaluation.transfer import transfer_matrix
+    from uniada_sim.victims import load_victim
+
+    monkeypatch.chdir(tmp_path)
+    victims = [load_victim("highway-pilotnet"), load_victim("highway-pilotnet-plain")]
+    t = transfer_matrix(victims, str(short_toml), 4.0, 1, 410_000, tmp_path / "t", backend="serial",
+                        params={"epochs": 2}, log=lambda *a: None)
+    assert t["sources"] == t["targets"] == ["highway-pilotnet", "highway-pilotnet-plain"]
+    assert set(t["cells"]["highway-pilotnet"]) == {"highway-pilotnet", "highway-pilotnet-plain"}
+    assert all(c["episodes"] == 1 for row in t["cells"].values() for c in row.values())
+    md = (tmp_path / "t" / "transfer.md").read_text()
+    assert md.count("\n| `highway-pilotnet") == 2 and "The diagonal is the white-box case" in md
+    with pytest.raises(ValueError, match="different frames"):
+        transfer_matrix([victims[0], load_victim("highway-dashcam-cilrs")], str(short_toml), 4.0, 1, 410_000,
+                        tmp_path / "u", backend="serial")
