@@ -45,7 +45,8 @@ def test_a_defence_that_breaks_the_gradient_is_flagged_and_bpda_is_not():
     broken = gradient_check(load_victim("highway-pilotnet+bits?bits=4&bpda=none"), frames, speeds)
     assert broken["zero"] == {"steer": 6, "acc": 6} and broken["gradient"] == "none" and not broken["random"]
     got = flags(broken)
-    assert got[0].startswith("BLIND GRADIENT: the steer gradient is zero on 6 and NaN/inf on 0 of 6 frames")
+    assert got[0] == ("BLIND GRADIENT: the steer gradient is zero on 6 and NaN/inf on 0, the acc gradient is zero on 6 "
+                      "and NaN/inf on 0 of 6 frames; a gradient attack cannot use it (BPDA needed)")
     assert any(f.startswith("BROKEN ON PURPOSE") for f in got)
     adaptive = gradient_check(load_victim("highway-pilotnet+bits?bits=4"), frames, speeds)
     assert adaptive["zero"] == {"steer": 0, "acc": 0} and flags(adaptive) == []

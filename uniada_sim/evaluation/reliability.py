@@ -53,11 +53,11 @@ def flags(check: dict | None, failures: dict[str, tuple[int, str]] | None = None
     out = []
     if check:
         n = check["frames"]
-        for o in check["zero"]:
-            bad = check["zero"][o] + check["nonfinite"][o]
-            if n and bad / n > BLIND_SHARE:
-                out.append(f"BLIND GRADIENT: the {o} gradient is zero on {check['zero'][o]} and NaN/inf on "
-                           f"{check['nonfinite'][o]} of {n} frames; a gradient attack cannot use it (BPDA needed)")
+        blind = [o for o in check["zero"] if n and (check["zero"][o] + check["nonfinite"][o]) / n > BLIND_SHARE]
+        if blind:
+            out.append("BLIND GRADIENT: " + ", ".join(f"the {o} gradient is zero on {check['zero'][o]} and NaN/inf on "
+                                                       f"{check['nonfinite'][o]}" for o in blind)
+                       + f" of {n} frames; a gradient attack cannot use it (BPDA needed)")
         if check["random"] and check["eot"] <= 1:
             out.append("RANDOM WITHOUT EOT: the victim's forward differs between calls and attacks take one "
                        "draw per gradient (use eot > 1)")
