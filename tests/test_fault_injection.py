@@ -106,3 +106,49 @@ def test_offline_and_compare_resume_without_redoing_finished_work(short):
         for r in want:
             assert by[k(r)]["crashed"] == r["crashed"] and by[k(r)]["distance_m"] == pytest.approx(r["distance_m"])
         assert not (cut / ".lock").exists()
+
+
+def test_a_file_size_limit_during_record_ends_in_one_line_and_a_recording_resume_completes(short):
+    """ulimit -f during record: HDF5 never writes past the limit (it crashed on a failed write), the
+    episodes before it stay intact, and --resume gives the uninterrupted recording."""
+    import resource
+
+    tmp, scenario = short
+    out, whole = tmp / "limited.h5", tmp / "unlimited.h5"
+    args = ["record", "--scenario", scenario, "--episodes", "6", "--seed", "0", "--out", out]
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (120 * 1024, resource.RLIM_INFINITY))
+
+    proc = subprocess.run(_cli(*args, cwd=tmp), cwd=tmp, capture_output=True, text=True, timeout=600, preexec_fn=limit)
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("uniada-sim record:")]
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr
+    assert "the file-size limit (ulimit -f) leaves" in lines[0] and "rerun with --resume" in lines[0]
+    kept, complete = _frames(out)
+    assert 1 <= len(kept) < 6 and not complete and not (tmp / "limited.h5.lock").exists()
+    _run(args + ["--resume"], tmp)
+    _run(["record", "--scenario", scenario, "--episodes", "6", "--seed", "0", "--out", whole], tmp)
+    resumed, done = _frames(out)
+    assert done and len(resumed) == 6 and all(np.array_equal(a, b) for a, b in zip(resumed, _frames(whole)[0]))
+
+
+def test_a_full_disk_refuses_the_episode_before_hdf5_writes_it(tmp_path, monkeypatch, short_env):
+    import os as _os
+    from types import SimpleNamespace
+
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+    from uniada_sim.storage import recording
+    from uniada_sim.storage.recording import RecordingError, RecordingWriter
+
+    ep = run_episode(short_env, ExpertPolicy(), seed=0)
+    path = tmp_path / "full.h5"
+    real = _os.statvfs
+    with RecordingWriter(path, short_env.scenario, 0, "expert", short_env.frame_shape) as w:
+        w.write(ep)
+        monkeypatch.setattr(recording.os, "statvfs", lambda p: SimpleNamespace(f_bavail=10, f_frsize=4096))
+        with pytest.raises(RecordingError, match=r"episode 1 needs about 0\.\d+ MB, the disk leaves 0\.04 MB; "
+                                                 r"1 episode\(s\) kept intact"):
+            w.write(ep)
+        monkeypatch.setattr(recording.os, "statvfs", real)
+    kept, complete = _frames(path)
+    assert len(kept) == 1 and complete and np.array_equal(kept[0], ep.frames)

@@ -7,12 +7,20 @@ valid recording of its completed episodes (attribute ``complete`` = False)
 that :class:`RecordingWriter` can resume — after Ctrl-C (the file under its final
 name) and after a hard kill (the ``.partial``, whose torn last episode is dropped).
 An existing recording or ``.partial`` is never replaced without ``overwrite``.
+
+HDF5 cannot survive a failed write (a full disk or a file-size limit left a file it then crashed on), so
+:meth:`RecordingWriter.write` never lets one happen: before each episode it compresses the frames as the
+file will (zlib level 6 per frame) and refuses, in one line, an episode that would not fit in the space
+left (the disk's free space and the process's file-size limit, with a margin for HDF5's metadata). The
+``.partial`` then holds every earlier episode, intact, and ``--resume`` continues it.
 """
 from __future__ import annotations
 
 import json
 import os
 import platform
+import resource
+import zlib
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -126,10 +134,31 @@ class RecordingWriter:
     def episodes_written(self) -> int:
         return len(self.file["episodes"])
 
+    #: bytes kept free beyond an episode's estimate: HDF5's B-tree nodes, attributes and the closing write
+    METADATA_MARGIN = 64 * 1024
+
+    def _check_space(self, ep: Episode) -> None:
+        """Refuse an episode that would not fit (disk or file-size limit) before HDF5 writes any of it."""
+        frames = np.ascontiguousarray(ep.frames)
+        need = sum(len(zlib.compress(f.tobytes(), 6)) + 96 for f in frames)  # each chunk and its index entry
+        need += sum(getattr(ep, n).astype(EPISODE_DATASETS[n][0]).nbytes for n in EPISODE_DATASETS if n != "frames")
+        need += self.METADATA_MARGIN
+        st = os.statvfs(self.tmp.parent)
+        left = {"the disk": st.f_bavail * st.f_frsize}
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY:
+            left["the file-size limit (ulimit -f)"] = limit - self.tmp.stat().st_size
+        where, room = min(left.items(), key=lambda kv: kv[1])
+        if need > room:
+            raise RecordingError(f"{self.tmp}: episode {self.episodes_written} needs about {need / 1e6:.2f} MB, "
+                                 f"{where} leaves {max(room, 0) / 1e6:.2f} MB; {self.episodes_written} episode(s) kept "
+                                 "intact; make room and rerun with --resume")
+
     def write(self, ep: Episode) -> None:
         if ep.frames.shape[1:] != self.frame_shape:
             raise RecordingError(f"{self.path}: episode frames {ep.frames.shape[1:]} != recording "
                                  f"frame shape {self.frame_shape}")
+        self._check_space(ep)
         g = self.file["episodes"].create_group(f"{self.episodes_written:06d}")
         g.create_dataset("frames", data=ep.frames, chunks=(1, *self.frame_shape),
                          compression="gzip", compression_opts=6, shuffle=False)
