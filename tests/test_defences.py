@@ -38,6 +38,24 @@ def test_jpeg_is_the_libjpeg_round_trip_of_the_rounded_frame_and_lower_quality_l
     assert np.array_equal(jpeg_round_trip(u8, 75), jpeg_round_trip(u8, 75))   # deterministic
 
 
+def test_the_differentiable_jpeg_is_close_to_libjpeg_and_passes_a_gradient_of_its_own(short_env):
+    from uniada_sim.defences.jpeg import differentiable_jpeg, quant_table, _LUMA
+
+    assert quant_table(_LUMA, 50)[0, 0] == 16 and quant_table(_LUMA, 75)[0, 0] == 8 and quant_table(_LUMA, 100).max() == 1
+    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+
+    frames = run_episode(short_env, ExpertPolicy(), seed=0).frames[:4]              # rendered road frames
+    x = torch.from_numpy(frames).float()
+    real = torch.from_numpy(jpeg_round_trip(frames, 75)).float()
+    soft = differentiable_jpeg(x, 75)
+    assert float((soft - real).abs().mean()) < 0.3 * float((real - x).abs().mean())   # closer to JPEG than to the input
+    approx = Jpeg(quality=75, bpda="approx")
+    assert torch.equal(approx.transform(x), real)                                   # the forward is the real JPEG
+    w = torch.randn_like(x)
+    g = _grad(approx, x, w)
+    assert float(g.abs().sum()) > 0 and not torch.allclose(g, w) and approx.gradient == "bpda-approx"
+
+
 @pytest.mark.parametrize("make", [lambda m: Jpeg(quality=75, bpda=m), lambda m: Bits(bits=4, bpda=m)])
 def test_bpda_passes_the_gradient_unchanged_where_the_plain_gradient_is_zero(make):
     x, w = _frames(), torch.randn(3, 16, 24, 3)
@@ -143,6 +161,7 @@ def test_a_defended_spec_loads_with_its_own_name_spec_and_fingerprint():
     ("highway-pilotnet+jpeg?q=75", "unknown option 'q'; expected quality=, bpda="),
     ("highway-pilotnet+smooth?sigma=nan", "option sigma='nan': expected a number in [0.5, 64]"),
     ("highway-pilotnet+bits?bpda=bpda", "option bpda='bpda': expected one of identity, none"),
+    ("highway-pilotnet+jpeg?bpda=bpda", "option bpda='bpda': expected one of identity, approx, none"),
 ])
 def test_bad_defence_terms_are_one_line_errors(spec, message):
     with pytest.raises(DefenceError, match=None) as err:

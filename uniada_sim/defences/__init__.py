@@ -9,7 +9,8 @@ over transformation (``eot=N`` forwards averaged whenever a gradient is taken). 
 ``eot=1`` give the naive, broken gradient on purpose, to show what an evaluation without the rule
 reports; the reliability check then flags the result.
 
-- ``jpeg``: JPEG round trip (libjpeg via OpenCV), ``quality`` 1-100 (75); gradient by BPDA identity.
+- ``jpeg``: JPEG round trip (libjpeg via OpenCV), ``quality`` 1-100 (75); gradient by BPDA identity, or
+  (``bpda=approx``) through a differentiable JPEG.
 - ``median``: k x k median filter per channel, ``k`` odd 3-9 (3); exact gradient (a subgradient).
 - ``bits``: bit-depth reduction to ``bits`` 1-7 per channel (5); BPDA identity.
 - ``blur``: Gaussian blur, ``sigma`` 0.3-5 pixels (1.0); exact gradient.
@@ -28,7 +29,7 @@ from uniada_sim.defences.options import DefenceError, parse_options
 
 #: name -> (module holding ``DEFENCE``, one-line description for --help)
 DEFENCES: dict[str, tuple[str, str]] = {
-    "jpeg": ("uniada_sim.defences.jpeg", "+jpeg[?quality=75&bpda=identity|none] JPEG compression (Dziugaite et al. 2016)"),
+    "jpeg": ("uniada_sim.defences.jpeg", "+jpeg[?quality=75&bpda=identity|approx|none] JPEG compression (Dziugaite et al. 2016)"),
     "median": ("uniada_sim.defences.median", "+median[?k=3] median filter (Xu et al. 2018, feature squeezing)"),
     "bits": ("uniada_sim.defences.bits", "+bits[?bits=5&bpda=identity|none] bit-depth reduction (Xu et al. 2018)"),
     "blur": ("uniada_sim.defences.blur", "+blur[?sigma=1.0] Gaussian blur"),
