@@ -125,6 +125,25 @@ CASES = [
      "--out {tmp}/noise.npz: exists; --overwrite replaces it"),
     (["compare", "--episodes", "1", "--out", "{tmp}/kept.h5/cmp"], "--out {tmp}/kept.h5/cmp: {tmp}/kept.h5 is a file, not a folder"),
     (["record", "--out", "{tmp}/kept.h5/r.h5"], "--out {tmp}/kept.h5/r.h5: {tmp}/kept.h5 is a file, not a folder"),
+    # the stranger's probe, second round
+    (["compare", "--conditions", "noise,noise-uniform", "--episodes", "1"],
+     "--conditions: noise and noise-uniform are one condition (noise-uniform); name it once"),
+    (["sweep", "--conditions", "noise-uniform,noise", "--episodes", "1"], "noise-uniform and noise are one condition"),
+    (["compare", "--conditions", "world", "--surface", "billboard:ahead=60,width=6,height=3,offset=1", "--episodes", "1"],
+     "a billboard on scenario 'highway': its top view shows only what lies on the ground"),
+    (["sweep", "--victim", "highway-pilotnet", "--surface", "billboard:ahead=60,width=6,height=3,offset=1", "--areas",
+      "10", "--episodes", "1"],
+     "--surface billboard: highway-pilotnet drive(s) a top-view scenario"),
+    (["compare", "--victim", "highway-dashcam-pilotnet", "--conditions", "world", "--texture", "{tmp}/other.npz",
+      "--episodes", "1"], "other.npz: made for 'someone-else' (weights 000000000000), not for 'highway-dashcam-pilotnet'"),
+    (["attack", "--agent", AGENT, "--recording", "{tmp}/kept.h5", "--method", "fgsm", "--out", "{tmp}/f.npz",
+      "--plot", "{tmp}/f.png"], "--plot {tmp}/f.png: fgsm keeps no ME / AWS weight traces to plot"),
+    (["offline", "--agent", AGENT, "--dataset", "recording:"], "dataset 'recording:': no path after 'recording:'"),
+    (["offline", "--model", "cilrs:random", "--dataset", "udacity:{tmp}/kept.h5"],
+     "kept.h5: is a file; expected a folder (a Udacity clip folder)"),
+    (["compare", "--victim", "highway-pilotnet+jpg", "--episodes", "1"],
+     "unknown defence 'jpg'; expected one of jpeg, median, bits, blur, smooth"),
+    (["bench", "--victim", "highway-pilotnet+median?k=2", "--episodes", "1"], "option k='2': expected an odd integer"),
 ]
 
 
@@ -139,9 +158,18 @@ def scratch(tmp_path_factory):
     for name, cfg in (("typed", {**good, "arch": 3}), ("tiny-frame", {**good, "arch_kwargs": {"height": 2, "width": 128}})):
         (tmp / name).mkdir()
         (tmp / name / "config.json").write_text(_json.dumps(cfg))
+    import numpy as np
     import shutil as _shutil
     _shutil.copy(ROOT / "perturbations" / "highway-pilotnet-uniada-eps2.npz", tmp / "noise.npz")
     (tmp / "zero.toml").symlink_to("/dev/zero")
+    from uniada_sim.evaluation.world import DEFAULT_SURFACE
+    from uniada_sim.sim.config import parse_surface_option
+    from uniada_sim.sim.surfaces import texture_shape
+    from uniada_sim.storage.texture import save_texture
+
+    surface = parse_surface_option(DEFAULT_SURFACE)
+    save_texture(tmp / "other.npz", np.full(texture_shape(surface) + (3,), 128.0, np.float32),
+                 {"surface": surface, "agent": "someone-else", "agent_weights_sha256": "0" * 64})
     (tmp / "latin-agent").mkdir()
     (tmp / "latin-agent" / "config.json").write_bytes(b'{"arch": "pilotnet\xe9"}')
     import cv2
@@ -242,6 +270,12 @@ def test_help_lists_match_the_registries():
     assert sorted(ATTACK_NAMES) == sorted(ATTACKS) and sorted(DATASET_PREFIXES) == sorted(LOADERS)
     assert sorted(UNIVERSAL_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.universal)
     assert sorted(CLOSED_LOOP_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.closed_loop)
+    from uniada_sim.attacks.uniada_world import UniAdaWorld
+    from uniada_sim.cli_options import WORLD_ATTACK_KEYS, WORLD_ROUND_KEYS
+    from uniada_sim.evaluation.world import ROUND_DEFAULTS
+
+    assert sorted(WORLD_ATTACK_KEYS) == sorted(k for k in UniAdaWorld.hyperparameters() if k != "objectives")
+    assert sorted(WORLD_ROUND_KEYS) == sorted(ROUND_DEFAULTS)
     out = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "compare", "--help"], capture_output=True,
                          text=True, timeout=60).stdout
     text = "".join(out.split())  # argparse wraps lines, also at hyphens

@@ -75,3 +75,17 @@ def test_compare_reports_verdicts_reuses_rows_and_drives_the_clean_episodes_driv
     drive = json.loads((tmp_path / "d.json").read_text())["summary"]["clean"]
     clean = [float(r["distance_m"]) for r in rows if r["condition"] == "clean"]
     assert drive["mean_distance_m"] == pytest.approx(np.mean(clean), abs=1e-9)   # one evaluator, same episodes
+
+
+def test_a_given_artifact_that_rounds_away_is_said_to_drive_clean(agent, short_toml, tmp_path, capsys):
+    from uniada_sim.victims import load_victim
+
+    victim = load_victim(str(agent))
+    tau = np.full((64, 128, 3), 0.3, np.float32)
+    pert = save_perturbation(tmp_path / "tiny-faint.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0,
+                                                                "agent": "tiny", "agent_weights_sha256": victim.fingerprint})
+    assert main(["compare", "--victim", str(agent), "--scenario", str(short_toml), "--perturbation", str(pert),
+                 "--conditions", "clean", "--episodes", "1", "--seed", "5", "--workers", "1", "--backend", "serial",
+                 "--out", str(tmp_path / "c")]) == 0
+    err = capsys.readouterr().err
+    assert f"{pert}: NO-OP: max |tau| 0.3 levels rounds to 0 on every pixel of a uint8 frame; this condition drives clean" in err

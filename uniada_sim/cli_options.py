@@ -201,6 +201,10 @@ ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "uniada-cl",
 DATASET_PREFIXES = ("carla100", "coil-h5", "dave", "kitti", "recording", "udacity", "video", "frames")
 UNIVERSAL_ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "uniada-cl", "deepbillboard",
                           "deepmaneuver")
+#: the --world-param keys, written out so --help imports no torch (tests check them against uniada-world's
+#: signature and the rounds' defaults)
+WORLD_ATTACK_KEYS = ("lr", "epochs", "bs", "jitter_lateral", "jitter_heading", "brightness", "contrast", "blur", "tv")
+WORLD_ROUND_KEYS = ("rounds", "round_episodes", "round_epochs", "fail_weight", "round_frames")
 #: universal attacks that drive the victim to generate (compare and sweep only, not attack / offline)
 CLOSED_LOOP_ATTACK_NAMES = ("uniada-cl",)
 FRAME_ATTACK_NAMES = tuple(n for n in ATTACK_NAMES if n not in CLOSED_LOOP_ATTACK_NAMES)
@@ -346,9 +350,8 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help="a world-texture .npz to inject as the world condition (its own surface) instead of "
                         "optimising one")
     p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
-                   help="uniada-world hyperparameters (lr, epochs, bs, jitter_lateral, jitter_heading, brightness, "
-                        "contrast, blur, tv, beta, gamma, objectives) and its rounds (rounds, round_episodes, "
-                        "round_epochs, fail_weight); the lines search's queries, query_seeds; repeatable")
+                   help=f"uniada-world hyperparameters ({', '.join(WORLD_ATTACK_KEYS)}) and its rounds "
+                        f"({', '.join(WORLD_ROUND_KEYS)}); the lines search's queries, query_seeds; repeatable")
     p.add_argument("--out", dest="out_dir", type=Path, default=None,
                    help="default: runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the "
                         "settings>; a folder holding the report of other settings is refused")

@@ -169,7 +169,8 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
     return summary, rows
 
 
-def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float):
+def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float,
+                    allow_transfer: bool = False):
     """The condition of a world mode: ``world`` injects ``texture`` (a world-texture file) or the texture
     optimised now on ``surface`` (:func:`~uniada_sim.evaluation.world.ensure_texture`); the controls paint
     the same surface random or grey."""
@@ -180,6 +181,10 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
     if texture is not None:
         art = load_texture(texture)
         if art.metadata.get("agent_weights_sha256") != victim.fingerprint:
+            if not allow_transfer:
+                raise UsageError(f"--texture {texture}: made for {art.metadata.get('agent')!r} (weights "
+                                 f"{str(art.metadata.get('agent_weights_sha256'))[:12]}), not for {victim.name!r} "
+                                 f"(weights {victim.fingerprint[:12]}); --allow-transfer injects it anyway")
             warn(f"{texture}: made for {art.metadata.get('agent')!r}, injected into {victim.name!r} (transfer)")
         surface = art.surface
     if mode == "lines-search":  # the black-box baseline: its own surface, found by driving
@@ -223,11 +228,32 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
                              f"({sorted(k for k, v in ATTACKS.items() if v.universal)}), one of {sorted(ONLINE)} or a "
                              f"world condition ({sorted(WORLD_METHODS)})")
     cam = load_scenario(scenario)["camera"]
+    if cam.get("view") != "dashcam" and any(m in WORLD_METHODS and m != "lines-search" for m in methods):
+        kind = (surface or {}).get("kind")
+        if texture is not None:
+            from uniada_sim.storage.texture import load_texture
+
+            kind = load_texture(texture).surface.get("kind")
+        if kind == "billboard":
+            raise UsageError(f"a billboard on scenario {Path(scenario).stem!r}: its top view shows only what lies on "
+                             "the ground (road-patch, lines), so the victim would never see it; use a dashcam "
+                             "scenario ([camera] view = \"dashcam\")")
+    same = {}
+    for m in methods:
+        same.setdefault(ONLINE.get(m, m), []).append(m)
+    twice = [names for names in same.values() if len(names) > 1]
+    if twice:
+        raise UsageError(f"--conditions: {' and '.join(twice[0])} are one condition ({ONLINE.get(twice[0][0], twice[0][0])}); "
+                         "name it once")
     frame = victim.frame_shape or (cam["height"], cam["width"], 3)
     conditions = [Condition("clean", "clean", None, eps)]
     for path in perturbations:
         given = load_perturbation(path)
         check_artifact(given, frame, None if allow_transfer else victim, str(path))
+        top = float(abs(given.tau).max()) if given.tau.size else 0.0
+        if top < 0.5:  # uint8 frames: x + tau rounds back to x on every pixel
+            warn(f"{path}: NO-OP: max |tau| {top:.3g} levels rounds to 0 on every pixel of a uint8 frame; this "
+                 "condition drives clean")
         conditions.append(Condition(Path(path).stem.removeprefix(f"{victim.name}-"), "universal", str(path),
                                     float(given.metadata["eps"])))
     if seed is not None and episodes is not None:
@@ -246,7 +272,8 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
         check_disjoint_seeds(conditions, seed, episodes, reserved)
     for m in methods:
         if m in WORLD_METHODS:
-            conditions.append(world_condition(victim, scenario, m, surface, texture, world_params, eps))
+            conditions.append(world_condition(victim, scenario, m, surface, texture, world_params, eps,
+                                              allow_transfer))
             continue
         if m in ONLINE:
             if m != "clean":
@@ -368,8 +395,10 @@ def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, e
     """``runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the settings>``: a
     comparison of other conditions, episodes, seeds or weights never lands in this folder."""
     settings = settings or compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer)
-    return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}-eps{eps:g}-n{episodes}-s{seed}-"
-            f"{settings_digest(settings)}")
+    uses = any(c.mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online") or
+               (c.mode == "universal" and c.name.endswith(f"@{eps:g}")) for c in conditions)
+    return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}{f'-eps{eps:g}' if uses else ''}-n{episodes}-"
+            f"s{seed}-{settings_digest(settings)}")
 
 
 def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED,

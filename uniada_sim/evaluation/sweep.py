@@ -46,6 +46,13 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
             raise UsageError(f"{flag} {text!r}: expected a comma list (leave the flag out for the default grid)")
     specs = list(dict.fromkeys(v.strip() for v in victims.split(",") if v.strip())) if victims else list(d_victims)
     names = list(dict.fromkeys(m.strip() for m in methods.split(",") if m.strip())) if methods else list(d_methods)
+    same = {}
+    for m in names:
+        same.setdefault(ONLINE_MODES.get(m, m), []).append(m)
+    twice = [ms for ms in same.values() if len(ms) > 1]
+    if twice:
+        raise UsageError(f"--conditions: {' and '.join(twice[0])} are one condition ({ONLINE_MODES[twice[0][0]]}); "
+                         "name it once")
     bad = [m for m in names if m not in ONLINE_MODES and not (m in ATTACKS and ATTACKS[m].universal)]
     if bad or not names:
         raise UsageError(f"--conditions {methods!r}: unknown {bad}; expected universal attacks "

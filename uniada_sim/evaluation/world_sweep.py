@@ -47,6 +47,14 @@ def world_sweep(victims, surface: dict, areas: list[float], episodes: int, out_d
     from uniada_sim.sim.surfaces import area_m2
 
     sized = {a: parse_surface(f"--areas {a:g}", scaled(surface, a)) for a in areas}  # every size valid, first
+    if surface.get("kind") == "billboard":
+        from uniada_sim.evaluation.jobs import UsageError
+        from uniada_sim.sim.config import load_scenario
+
+        top = [v.name for v in victims if load_scenario(scenario or v.scenario)["camera"].get("view") != "dashcam"]
+        if top:
+            raise UsageError(f"--surface billboard: {', '.join(top)} drive(s) a top-view scenario, which shows only "
+                             "what lies on the ground (road-patch, lines); use dashcam victims or scenarios")
     check_disjoint_seeds([], seed, episodes, {"uniada-world (generated here)": world_reserved_seeds(world_params)})
     out_dir = Path(out_dir)
     cells, clean = [], {}

@@ -19,6 +19,8 @@ def load_clip(spec: str) -> DataClip:
     prefix, sep, path = spec.partition(":")
     if not sep or prefix not in LOADERS:
         raise DatasetError(f"dataset {spec!r}: expected PREFIX:PATH with PREFIX one of {sorted(LOADERS)}")
+    if not path.strip():
+        raise DatasetError(f"dataset {spec!r}: no path after {prefix + ':'!r}; expected {prefix}:PATH")
     clip = LOADERS[prefix](Path(path))
     coords = Path(path) / COORDINATES
     if clip.mask is None and coords.is_file():

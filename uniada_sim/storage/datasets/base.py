@@ -89,6 +89,8 @@ def image_files(folder: Path, pattern: str = "*") -> list[Path]:
 
 
 def require_dir(path: Path, what: str) -> Path:
+    if path.is_file():
+        raise DatasetError(f"{path}: is a file; expected a folder ({what})")
     if not path.is_dir():
         raise DatasetError(f"{path}: no such folder ({what})")
     return path
