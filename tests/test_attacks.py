@@ -256,3 +256,26 @@ def test_authors_baselines_pa_four_steps_deepmaneuver_one_sided(victim, clip):
     assert sym.tau.min() < 0.0
     db = get_attack("deepbillboard", victim, eps=3.0, iterations=6, keep="best")
     assert db.params()["keep"] == "best" and db.params()["score"] == "abs-sum"
+
+
+@pytest.mark.parametrize("method", ["fgsm", "pa", "uniada", "deepbillboard", "deepmaneuver"])
+def test_attacks_run_the_model_in_eval_mode_and_give_it_back_in_its_own(method):
+    from uniada_sim.attacks import get_attack
+
+    class Spy(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(8 * 8 * 3, 2)
+            self.seen = set()
+
+        def forward(self, x, s):
+            self.seen.add(self.training)
+            return torch.tanh(self.lin(x.reshape(len(x), -1) / 255))
+
+    model = Spy().train()
+    params = {"uniada": {"epochs": 2}, "deepbillboard": {"iterations": 2}, "deepmaneuver": {"iterations": 2}}.get(method, {})
+    attack = get_attack(method, model, eps=2.0, params=params)
+    frames = np.random.default_rng(0).integers(0, 255, (6, 8, 8, 3), dtype=np.uint8)
+    result = attack.generate(frames, np.full(6, 20.0, np.float32))
+    assert model.seen == {False} and model.training is True
+    assert float(np.abs(result.tau).max()) <= 2.0 + 1e-6

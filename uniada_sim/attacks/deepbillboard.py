@@ -110,7 +110,7 @@ class DeepBillboard(Attack):
             if m is not None:
                 g = g * m[..., None]
             step = step0 * 0.8 ** (i // 50)
-            cand = (tau + step * self.combined_gradient(g)).clamp(-self.eps, self.eps)
+            cand = self.project(tau + step * self.combined_gradient(g))
             value = self._score(frames, speeds, clean, cand)
             temp = self.temperature * self.cooling ** i
             accept = value > current or (value != current and rng.random() < math.exp(min(0.0, (value - current) / temp)))

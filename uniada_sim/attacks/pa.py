@@ -47,6 +47,6 @@ class PerturbationAttack(FGSM):
             delta = torch.zeros_like(x0)
             for _ in range(self.steps()):
                 x = (x0 + delta).clamp(0, 255)
-                delta = (delta - self.alpha * self._step_sign(x, c, s)).clamp(-self.eps, self.eps)
+                delta = self.project(delta - self.alpha * self._step_sign(x, c, s))
             deltas.append(delta)
         return torch.cat(deltas), {}

@@ -150,7 +150,7 @@ class UniAda(Attack):
                     grads_t = grads_t * m[..., None]
                 w = a if self.use_aws or c == 1 else torch.full_like(a, 1.0 / c)
                 big_g = self.floor((w.view(c, 1, 1, 1, 1) * grads_t).sum(0).mean(0))
-                tau = ((tau / scale - lr * big_g) * scale).clamp(-self.eps, self.eps)
+                tau = self.project((tau / scale - lr * big_g) * scale)
                 tr["loss"].append(float((w.view(c, 1) * losses_t).sum(0).mean()))
                 tr["weights"].append(w.tolist())
                 tr["grad_norm"].append(float(big_g.norm()))
