@@ -9,7 +9,7 @@ import torch
 from uniada_sim.cli import main
 from uniada_sim.policies.agents import save_agent
 from uniada_sim.policies.models import build_model
-from uniada_sim.storage.artifact import save_perturbation
+from uniada_sim.storage.artifact import load_perturbation, save_perturbation
 from uniada_sim.storage.recording import Recording
 
 
@@ -89,3 +89,25 @@ def test_a_given_artifact_that_rounds_away_is_said_to_drive_clean(agent, short_t
                  "--out", str(tmp_path / "c")]) == 0
     err = capsys.readouterr().err
     assert f"{pert}: NO-OP: max |tau| 0.3 levels rounds to 0 on every pixel of a uint8 frame; this condition drives clean" in err
+
+
+def test_artifacts_from_disjoint_clips_are_conditions_of_their_own_with_their_spread(agent, short_toml, tmp_path,
+                                                                                    monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # generated artifacts land in runs/perturbations here
+    assert main(["compare", "--victim", str(agent), "--scenario", str(short_toml), "--conditions", "uniada",
+                 "--artifacts", "2", "--param", "epochs=2", "--episodes", "2", "--seed", "5", "--workers", "1",
+                 "--backend", "serial", "--out", str(tmp_path / "c")]) == 0
+    out = capsys.readouterr().out
+    rows = list(csv.DictReader(open(tmp_path / "c" / "episodes.csv")))
+    assert sorted({r["condition"] for r in rows}) == ["clean", "uniada@2", "uniada@2#2"]
+    made = sorted(p.name for p in (tmp_path / "runs" / "perturbations").iterdir())
+    assert len(made) == 2 and made[0].endswith("-clip1.npz")
+    second = load_perturbation(tmp_path / "runs" / "perturbations" / made[0]).metadata
+    assert second["generation_seeds"] == [75001] and second["recording"] == "generated: victim episode seed 75001"
+    assert "uniada@2 over 2 artifacts made from disjoint clips of the victim's driving: failures" in out
+    assert "The per-episode intervals above do not cover the clip an artifact was made from" in (
+        tmp_path / "c" / "report.md").read_text()
+    with pytest.raises(SystemExit, match="75001"):  # an evaluation seed a clip was made from is refused at once
+        main(["compare", "--victim", str(agent), "--scenario", str(short_toml), "--conditions", "uniada",
+              "--artifacts", "2", "--param", "epochs=2", "--episodes", "2", "--seed", "75000", "--workers", "1",
+              "--backend", "serial"])

@@ -99,11 +99,12 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
             eps: float = 2.0, episodes: int = 20, seed: int = EVAL_SEED, perturbations: Sequence[str | Path] = (),
             out: str | Path | None = None, workers: int = 1, backend: str = "process", directions: dict | None = None,
             allow_transfer: bool = False, overwrite: bool = False, video: str | Path | None = None,
-            verbose: bool = False, _conditions=None) -> Result:
+            verbose: bool = False, artifacts: int = 1, _conditions=None) -> Result:
     """Paired clean / attacked episodes: ``conditions`` as on the command line (universal attacks are
     generated on the spot when no shipped artifact fits; ``fgsm-online``, ``noise``, ...), plus each
     artifact in ``perturbations``. ``out``: the report folder (default: keyed on every setting);
-    ``video``: an MP4 written beforehand that the report links."""
+    ``video``: an MP4 written beforehand that the report links; ``artifacts`` N > 1: each universal method as N
+    artifacts made from disjoint clips, with the spread of their failures in the report."""
     from uniada_sim.evaluation import jobs
 
     _count("episodes", episodes)
@@ -111,7 +112,7 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
     if _conditions is None:  # the command line passes the conditions it has built and checked itself
         _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
                                  list(conditions), eps, None, None, allow_transfer, seed, episodes, None, None, None,
-                                 directions)
+                                 directions, _count("artifacts", artifacts))
     else:
         log0 = ""
     (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,

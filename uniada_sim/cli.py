@@ -270,7 +270,7 @@ def cmd_compare(args) -> int:
         world_params = parse_world_params(args.world_param)
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods, args.eps, presets, params,
                                          args.allow_transfer, args.seed, args.episodes, surface, args.texture,
-                                         world_params, directions)
+                                         world_params, directions, args.artifacts)
     jobs.check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
                                                    args.seed, args.allow_transfer)

@@ -332,6 +332,10 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                         "texture optimised on --surface) and its controls world-random, world-grey, the black-box "
                         "painted-lines search lines-search (Boloor et al.; its own lines surface); clean always "
                         "runs (default: uniada,noise); --methods is an alias")
+    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 99, "a whole number from 1 to 99"), default=1,
+                   help="artifacts per generated universal method, each made from another clip of the victim's "
+                        "driving (seeds 50000, 75001, 75002, ...): conditions uniada@2, uniada@2#2, ... and the "
+                        "spread of their failures (default: 1; uniada-cl makes one)")
     p.add_argument("--eps", type=levels, default=2.0,
                    help="L-inf bound of online attackers, noise and generated artifacts [pixel levels out of 255] "
                         "(default: 2)")

@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from uniada_sim.errors import warn
-from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, round_seeds
+from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, generation_seed, round_seeds
 from uniada_sim.sim.units import scenario_units
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
@@ -31,10 +31,12 @@ def artifact_name(victim_name: str, method: str, eps: float, preset: str | None,
 
 
 def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: int = 0, log=print,
-                        preset: str | None = None, params: dict | None = None, directions: dict | None = None) -> Path:
+                        preset: str | None = None, params: dict | None = None, directions: dict | None = None,
+                        clip: int = 0) -> Path:
     """The artifact of ``method`` at ``eps`` for ``victim`` (a :class:`~uniada_sim.victims.Victim`) driving
     ``scenario``, optimised for ``directions`` (default: steer right, accelerate): found with matching
-    settings, or generated now."""
+    settings, or generated now. ``clip`` k >= 1 makes it from another clip of the victim's driving
+    (:func:`~uniada_sim.evaluation.seeds.generation_seed`; named ``...-clip<k>.npz``); uniada-cl has one."""
     from uniada_sim.storage.artifact import load_perturbation, save_perturbation
     from uniada_sim.attacks import ATTACKS, resolve_params
     from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, run_attack
@@ -44,7 +46,12 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     from uniada_sim.evaluation.conditions import directions_or_default
 
     wanted_dirs = directions_or_default(directions)
+    if clip and cls.closed_loop:
+        raise ValueError(f"{method}: one artifact per victim (its rounds drive fixed generation seeds); "
+                         "--artifacts applies to the other universal attacks")
     name = artifact_name(victim.name, method, eps, preset, params, wanted_dirs)
+    if clip:
+        name = name.removesuffix(".npz") + f"-clip{clip}.npz"
     for path in (SHIPPED_PERTURBATIONS / name, GENERATED_PERTURBATIONS / name):
         if path.is_file():
             pert = load_perturbation(path)
@@ -77,11 +84,12 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
         extra = {"generation_seeds": seeds, "rounds": rounds,
                  "recording": f"generated: closed-loop rounds on seeds {seeds[0]}-{seeds[-1]}"}
     else:
-        clip = generation_clip(victim, scenario)
-        log(f"generating {path}: {method} from the victim's own driving (seed {GENERATION_SEED}, {len(clip.frames)} frames)")
+        drove = generation_seed(clip)
+        clip = generation_clip(victim, scenario, drove)
+        log(f"generating {path}: {method} from the victim's own driving (seed {drove}, {len(clip.frames)} frames)")
         result, metrics = run_attack(victim.model, clip, method, eps, seed, units, directions=wanted_dirs,
                                      preset=preset, params=params, progress=True)  # a bar on stderr: compare does not sit silent while it generates
-        extra = {"recording": f"generated: victim episode seed {GENERATION_SEED}"}
+        extra = {"recording": f"generated: victim episode seed {drove}"}
     log(f"  {describe_result(result)}")
     for flag in noop_flags(result, metrics):
         warn(f"{path}: {flag}")
@@ -91,7 +99,7 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     return path
 
 
-def reserved_seeds(method: str, preset: str | None = None, params: dict | None = None) -> list[int]:
+def reserved_seeds(method: str, preset: str | None = None, params: dict | None = None, artifacts: int = 1) -> list[int]:
     """The simulator seeds generating ``method``'s artifact here drives (before generating anything: a
     closed loop evaluated on them is refused at once, not after the generation)."""
     from uniada_sim.attacks import ATTACKS, resolve_params
@@ -100,7 +108,7 @@ def reserved_seeds(method: str, preset: str | None = None, params: dict | None =
     if cls is None or not cls.universal:
         return []
     if not cls.closed_loop:
-        return [GENERATION_SEED]
+        return [generation_seed(k) for k in range(artifacts)]
     hp = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
     return [GENERATION_SEED] + [s for k in range(1, hp["rounds"] + 1) for s in round_seeds(k, hp["round_episodes"])]
 

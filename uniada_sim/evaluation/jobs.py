@@ -211,11 +211,12 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
 def compare_conditions(victim, scenario: str, perturbations, methods, eps: float, presets=None, params=None,
                        allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None,
                        surface: dict | None = None, texture=None, world_params: dict | None = None,
-                       directions: dict | None = None) -> list[Condition]:
+                       directions: dict | None = None, artifacts: int = 1) -> list[Condition]:
     """clean, each given artifact (checked against the victim and the camera), then each method: an
     online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``. With
     ``seed`` / ``episodes``, evaluation seeds that any artifact was or would be generated on are refused
-    before anything is generated."""
+    before anything is generated. ``artifacts`` N > 1 makes N artifacts of each universal method from disjoint
+    clips of the victim's driving (conditions ``uniada@2``, ``uniada@2#2``, ...: the spread over clips)."""
     from uniada_sim.attacks import ATTACKS
     from uniada_sim.evaluation.generate import ensure_perturbation
     from uniada_sim.evaluation.online import check_artifact
@@ -259,7 +260,8 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     if seed is not None and episodes is not None:
         from uniada_sim.evaluation.generate import reserved_seeds
 
-        reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m))
+        reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m),
+                                                                        1 if ATTACKS[m].closed_loop else artifacts)
                     for m in methods if m not in ONLINE and m not in WORLD_METHODS}
         if "world" in methods and texture is None:
             from uniada_sim.evaluation.world import world_reserved_seeds
@@ -279,19 +281,46 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
             if m != "clean":
                 conditions.append(Condition(m, ONLINE[m], None, eps))
             continue
-        try:
-            path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
-                                       params=(params or {}).get(m),
-                                       directions=None if ATTACKS[m].closed_loop else directions)
-        except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
-            raise UsageError(str(err)) from None
-        conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
+        for k in range(1 if ATTACKS[m].closed_loop else artifacts):
+            try:
+                path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
+                                           params=(params or {}).get(m),
+                                           directions=None if ATTACKS[m].closed_loop else directions, clip=k)
+            except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
+                raise UsageError(str(err)) from None
+            conditions.append(Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps))
     names = [c.name for c in conditions]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:  # rows are keyed by condition name: two conditions of one name would merge into one row
         raise UsageError(f"conditions named {', '.join(map(repr, twice))} twice (a --perturbation is named by its "
                          "file stem, minus the victim's name): rename the file, or drop one")
     return conditions
+
+
+def artifact_spread(summary: dict) -> list[str]:
+    """For each method injected as several artifacts made from disjoint clips (``uniada@2``, ``uniada@2#2``,
+    ...): the failures of each, their median [min, max], and the pooled rate with its Wilson interval."""
+    from statistics import median
+
+    from uniada_sim.stats import wilson
+
+    groups: dict[str, list[str]] = {}
+    for name in summary:
+        groups.setdefault(name.split("#")[0], []).append(name)
+    out = []
+    for base, names in groups.items():
+        if len(names) < 2:
+            continue
+        ks = [round(summary[n]["failure_rate"] * summary[n]["episodes"]) for n in names]
+        n = summary[names[0]]["episodes"]
+        lo, hi = wilson(sum(ks), n * len(ks))
+        stalls = [summary[x].get("stalls") for x in names]
+        out.append(f"{base} over {len(names)} artifacts made from disjoint clips of the victim's driving: failures "
+                   f"{', '.join(f'{k}/{n}' for k in ks)} (median {median(ks):g} [{min(ks)}, {max(ks)}]); pooled "
+                   f"{sum(ks)}/{n * len(ks)} = {100 * sum(ks) / (n * len(ks)):.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+                   + (f"; stalls {', '.join(str(x) for x in stalls)}" if all(x is not None for x in stalls) else "")
+                   + ". The per-episode intervals above do not cover the clip an artifact was made from; this spread does.")
+    return out
 
 
 def reliability_check(victim, scenario: str, conditions) -> dict | None:
@@ -441,6 +470,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
               + f". Steering in deg (x{units.steer_deg:.2f} per normalised unit), acceleration in m/s²."
               + (f"\n\n{defence_line(victim)} {check_line(check)}" if check else "")
               + "".join(f"\n\n**⚑ {f}**" for f in flags)
+              + "".join(f"\n\n{line}" for line in artifact_spread(summary))
               + world_table(summary))
     print(header)
     for v in verdicts(summary):

@@ -24,6 +24,8 @@ seeds               what drives them     where
                                          artifacts were made from them
 70_000              offline ME           :data:`OFFLINE_SEED`: the clip the sweep's offline ME is measured on
                                          (``evaluation/sweep.py``)
+75_001 .. 75_099    more generation      :func:`generation_seed`: clip k >= 1 of ``compare --artifacts N``
+                    clips                (one artifact per clip: the spread over generation clips)
 100_000 ..          evaluation           :data:`EVAL_SEED`: the first seed of ``drive``, ``compare`` and
                                          ``sweep`` (``--seed``); unseen in training and generation
 400_000 ..          bench                :data:`BENCH_SEED`: the fixed seeds of ``uniada-sim bench``
@@ -37,8 +39,17 @@ from uniada_sim.errors import UserError
 EVAL_SEED = 100_000  # evaluation seeds start here; training uses seeds below 10_000
 GENERATION_SEED, GENERATION_FRAMES = 50_000, 60
 BENCH_SEED = 400_000           # the bench protocol's fixed seeds
+EXTRA_CLIP_SEED = 75_000       # clip k >= 1 of a universal attack is the victim's driving on seed 75000 + k
 OFFLINE_SEED = 70_000          # the victim's clean driving the offline ME is measured on (the shipped
                                # artifacts were made from recordings on seeds 60000..)
+
+
+def generation_seed(clip: int = 0) -> int:
+    """The seed of the victim's driving that generation clip ``clip`` is made from: the generation seed for
+    clip 0, ``75000 + clip`` for clips 1..99 (disjoint clips: each artifact has seen other frames)."""
+    if not 0 <= clip <= 99:
+        raise ValueError(f"generation clip {clip}: expected 0..99")
+    return GENERATION_SEED if clip == 0 else EXTRA_CLIP_SEED + clip
 
 
 def round_seeds(k: int, episodes: int) -> list[int]:
