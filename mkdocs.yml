@@ -15,6 +15,8 @@ nav:
   - Attacks: attacks.md
   - Frontier: frontier.md
   - Attacks in the world: world.md
+  - Defences and the bench: robustness.md
+  - Leaderboard: leaderboard.md
   - Your own policy, real clips: own-policy.md
   - Extending: extending.md
   - Layout: layout.md

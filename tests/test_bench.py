@@ -85,7 +85,7 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
     text = write_leaderboard(cards).read_text()
     order = [line.split("`")[1] for line in text.splitlines() if line.startswith("| `")]
     assert order == ["strong", "mid", "weak"]
-    assert "| `strong` | jpeg?quality=75&bpda=identity | 0/10 (0% [0, 28]) | 1/10 (10% [0, 50]) | > 8.0 |" in text
+    assert "| `strong` | jpeg?quality=75&bpda=identity | 0/10 (0% [0, 28]) | 1/10 (10% [0, 50]) | > 8 |" in text
 
 
 def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, capsys):

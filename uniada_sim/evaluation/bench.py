@@ -189,7 +189,10 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
         plan = bench_conditions(victim, scenario, protocol, sur)
         rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed, out_dir,
                            backend, workers, allow_transfer=True, desc="bench")
-        card = {"victim": victim.name, "spec": victim.spec, "weights_sha256": victim.fingerprint,
+        from uniada_sim.policies.agents import agents_dir
+
+        shipped = f"agent:{agents_dir().resolve()}/"  # a shipped agent by name: the card holds no local path
+        card = {"victim": victim.name, "spec": victim.spec.replace(shipped, "agent:"), "weights_sha256": victim.fingerprint,
                 "precision": victim.precision, "defences": list(victim.defences),
                 "gradient": victim.defence_gradient or "exact", "scenario": Path(scenario).stem,
                 "protocol": asdict(protocol), "default_size": protocol.episodes == Protocol.episodes, "default_protocol": protocol.is_default(),
@@ -235,7 +238,7 @@ def card_markdown(card: dict) -> str:
     for eps, cell in card["eps"].items():
         w = cell["worst_case"]
         lines.append(f"| {eps} | {_pct(w)} | {w['mcnemar']['p']:.3g} | {', '.join(s.split('@')[0] for s in cell['strongest']) or '—'} | "
-                     + " | ".join(f"{a['failures']}/{a['episodes']}" + (f" ({a['stalls']} stalls)" if a["stalls"] else "")
+                     + " | ".join(f"{a['failures']}/{a['episodes']}" + (f" ({a['stalls']} stall{'s' if a['stalls'] > 1 else ''})" if a["stalls"] else "")
                                   for a in cell["attacks"].values())
                      + f" | {'⚑ ' + '; '.join(cell['flags']) if cell['flags'] else ''} |")
     be = card["breaking_eps"]
@@ -274,9 +277,10 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
     for c in sorted(cards, key=key):
         fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
         worst = {s.split("@")[0] for cell in c["eps"].values() for s in cell["strongest"]}
+        breaking = f"{c['breaking_eps']:g}" if c["breaking_eps"] is not None else f"> {c['protocol']['eps'][-1]:g}"
         lines.append(f"| `{c['victim']}` | {', '.join(c['defences']) or 'none'} | {_pct(c['clean'])} | "
                      + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
-                     + f" | {c['breaking_eps'] if c['breaking_eps'] is not None else '> ' + str(c['protocol']['eps'][-1])}"
+                     + f" | {breaking}"
                      + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {'⚑ ' + str(len(fl)) if fl else ''} |")
     path = folder.parent / "leaderboard.md"
     write_text(path, "\n".join(lines) + "\n")
