@@ -152,3 +152,19 @@ def test_a_full_disk_refuses_the_episode_before_hdf5_writes_it(tmp_path, monkeyp
         monkeypatch.setattr(recording.os, "statvfs", real)
     kept, complete = _frames(path)
     assert len(kept) == 1 and complete and np.array_equal(kept[0], ep.frames)
+
+
+@pytest.mark.parametrize("when", [0.05, 0.3, 0.8, 1.5])
+def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path, when):
+    """Ctrl-C during the imports (torch, gymnasium) once gave a traceback from inside an import, or an abort from
+    torch's C++ side; the console script keeps it quiet until the command's own handling takes over."""
+    script = Path(sys.executable).with_name("uniada-sim")
+    proc = subprocess.Popen([str(script), "drive", "--victim", "highway-pilotnet", "--episodes", "1", "--conditions",
+                             "clean", "--workers", "1"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(when)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    lines = [ln for ln in err.splitlines() if ln.strip() and "%|" not in ln and "XDG_RUNTIME_DIR" not in ln]
+    assert proc.returncode == 130 and "Traceback" not in err and "what()" not in err, err
+    assert lines and lines[-1] in ("uniada-sim: interrupted while starting", "uniada-sim drive: interrupted"), err

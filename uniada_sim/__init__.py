@@ -7,6 +7,12 @@ Importing the package registers one gymnasium id per scenario file in
 from __future__ import annotations
 
 import os
+import sys as _sys
+
+if _sys.argv and os.path.basename(_sys.argv[0]) == "uniada-sim":  # the console script: Ctrl-C while starting
+    from uniada_sim.entry import quiet_start                      # is one line, not a traceback (entry.py)
+
+    quiet_start()
 
 # SDL (pygame, under highway-env's renderer) would turn SIGINT / SIGTERM into quit events; without its
 # handlers Ctrl-C and kill work as usual (see workers.py). Must be set before SDL starts.

@@ -391,6 +391,9 @@ def main(argv: list[str] | None = None) -> int:
     check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate
         return run(args)
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # the console script kept Ctrl-C quiet until here
     try:
         return run(args)
     except KeyboardInterrupt:

@@ -1,0 +1,34 @@
+"""The ``uniada-sim`` console script: Ctrl-C while the package is still importing (torch takes a second or
+two) ends the run with one line and status 130, like Ctrl-C later on, not with a traceback from inside an
+import or an abort from torch's C++ side."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+
+
+def _interrupted_while_starting(signum, frame):  # pragma: no cover - exercised through a subprocess
+    sys.stderr.write("uniada-sim: interrupted while starting\n")
+    sys.stderr.flush()
+    os._exit(130)
+
+
+def quiet_start() -> None:
+    """Ctrl-C ends the process quietly (status 130) until :func:`uniada_sim.cli.main` restores Python's handler;
+    the package calls it first thing when it runs as the ``uniada-sim`` script (its import registers the
+    scenarios, which imports gymnasium)."""
+    signal.signal(signal.SIGINT, _interrupted_while_starting)
+
+
+def main() -> int:
+    """Quiet Ctrl-C until :func:`uniada_sim.cli.main` has parsed its arguments and imported what they need;
+    it then restores Python's handler, and Ctrl-C becomes the KeyboardInterrupt it reports."""
+    quiet_start()
+    from uniada_sim.cli import main as run
+
+    return run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
