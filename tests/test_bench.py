@@ -88,6 +88,7 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
     assert "| `strong` | jpeg?quality=75&bpda=identity | 0/10 (0% [0, 28]) | 1/10 (10% [0, 50]) | > 8 |" in text
 
 
+@pytest.mark.slow
 def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, capsys):
     from uniada_sim.victims import load_victim
 
@@ -120,6 +121,7 @@ def test_bench_refuses_a_surrogate_of_other_frames_in_one_line(capsys):
     assert "takes frames" in str(err.value) and "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_the_transfer_matrix_injects_each_victims_perturbation_into_every_other(tmp_path, short_toml, monkeypatch):
     from uniada_sim.evaluation.transfer import transfer_matrix
     from uniada_sim.victims import load_victim

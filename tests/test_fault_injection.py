@@ -54,6 +54,7 @@ def short(tmp_path_factory):
 
 
 @pytest.mark.parametrize("sig,when", [(signal.SIGINT, 4.5), (signal.SIGKILL, 4.5), (signal.SIGKILL, 6.0)])
+@pytest.mark.slow
 def test_record_resumes_to_the_uninterrupted_recording(short, sig, when):
     tmp, scenario = short
     full = tmp / "full.h5"
@@ -69,6 +70,7 @@ def test_record_resumes_to_the_uninterrupted_recording(short, sig, when):
     assert not out.with_name(out.name + ".partial").exists()
 
 
+@pytest.mark.slow
 def test_offline_and_compare_resume_without_redoing_finished_work(short):
     tmp, scenario = short
     rec = tmp / "full.h5"
@@ -108,6 +110,7 @@ def test_offline_and_compare_resume_without_redoing_finished_work(short):
         assert not (cut / ".lock").exists()
 
 
+@pytest.mark.slow
 def test_a_file_size_limit_during_record_ends_in_one_line_and_a_recording_resume_completes(short):
     """ulimit -f during record: HDF5 never writes past the limit (it crashed on a failed write), the
     episodes before it stay intact, and --resume gives the uninterrupted recording."""

@@ -344,6 +344,7 @@ def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_p
         "warning: clean driving already fails in 6 of 20 episodes (30%)")
 
 
+@pytest.mark.slow
 def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):
     """A head and a worker node started with `ray start` on this machine, reached through RAY_ADDRESS."""
     pytest.importorskip("ray", reason="ray is an optional extra: pip install -e '.[ray]'")

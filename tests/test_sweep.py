@@ -12,6 +12,7 @@ from uniada_sim.policies.agents import save_agent
 from uniada_sim.policies.models import build_model
 
 
+@pytest.mark.slow
 def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_path, short_toml, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # generated artifacts land in ./runs/perturbations
     torch.manual_seed(0)

@@ -29,6 +29,7 @@ def _interrupt_at_checkpoint(monkeypatch, n: int) -> None:
     monkeypatch.setattr(train_mod, "save_checkpoint", save_then_interrupt)
 
 
+@pytest.mark.slow
 def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     a = train(_cfg(short_toml, tmp_path / "a"), log=lambda *_: None)
     b = train(_cfg(short_toml, tmp_path / "b"), log=lambda *_: None)
@@ -52,6 +53,7 @@ def test_training_is_seeded_and_resumable(short_toml, tmp_path, monkeypatch):
     assert ckpt["stage"] == "final"
 
 
+@pytest.mark.slow
 def test_weight_average_is_shipped_and_survives_resume(short_toml, tmp_path, monkeypatch):
     from dataclasses import replace
 
@@ -77,6 +79,7 @@ def test_weight_average_is_shipped_and_survives_resume(short_toml, tmp_path, mon
     assert all(torch.equal(shipped[k], resumed[k]) for k in shipped)  # the average resumes exactly
 
 
+@pytest.mark.slow
 def test_validation_selects_the_stage_with_fewest_failures(short_toml, tmp_path, monkeypatch):
     import json
     from dataclasses import replace

@@ -87,6 +87,7 @@ def _listening(port: int) -> set[str]:
     return out
 
 
+@pytest.mark.slow
 def test_serve_binds_to_loopback_only_and_stops(capsys):
     import argparse
 
@@ -185,6 +186,7 @@ time.sleep(120)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG and /proc are Linux's")
+@pytest.mark.slow
 def test_serve_dies_with_its_run_on_sigkill():
     import os
     import select
@@ -245,6 +247,7 @@ def test_serve_refuses_a_busy_port_in_one_line(monkeypatch):
         viz.check_ports("192.0.2.1")                       # TEST-NET-1: no address of this machine
 
 
+@pytest.mark.slow
 def test_cli_serve_on_a_busy_port_says_one_line_without_traceback(tmp_path):
     import socket
 

@@ -21,7 +21,8 @@ Conventions for every attack in this package:
 
 Hyperparameters are each attack's keyword arguments; the defaults are its ``authors`` preset
 (the settings of the UniAda authors' evaluation code), other named sets live in ``presets``.
-:func:`make_attack` applies a preset plus overrides and checks every key against the signature.
+:func:`resolve_params` applies a preset plus overrides and checks every key against the signature
+(``attacks.get_attack`` builds an attack with them).
 """
 from __future__ import annotations
 

@@ -166,10 +166,6 @@ def artifact_metadata(result, metrics: dict, clip: Clip, eps: float, seed: int, 
             "units": {"steer": "deg", "acc": units.acc_unit}, **extra}
 
 
-def attack_dir(directions, objective):
-    return int((directions or {}).get(objective, 1))
-
-
 def welch_t(a, b) -> float:
     """Two-sided p-value of a two-sample t-test (Welch); nan when undefined."""
     from scipy import stats

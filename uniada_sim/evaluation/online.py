@@ -77,7 +77,7 @@ class PerturbationWrapper(gym.ObservationWrapper):
 
 
 class AttackedPolicy:
-    """The victim driving under attack; keeps (clean action, attacked action) per step.
+    """The victim driving under attack; each step returns (attacked action, clean action).
 
     ``victim`` is a :class:`~uniada_sim.victims.Victim`. In mode ``clean`` the victim sees the frame
     as rendered (one forward pass); otherwise every step runs it on the attacked frame (the executed
@@ -112,7 +112,6 @@ class AttackedPolicy:
             raise ArtifactError(f"perturbation shape {tuple(self.tau.shape)} does not match the camera frame "
                                 f"{tuple(env.frame_shape)} of {where}")
         self.rng = np.random.default_rng([seed, 7])
-        self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
         self.env = env
 
     def perturbed(self, frame: np.ndarray, speed: float) -> np.ndarray:
@@ -132,5 +131,4 @@ class AttackedPolicy:
             frame = views["background"] if views is not None else frame
         clean = attacked if self.mode == "clean" or (self.mode in WORLD_MODES and frame is obs["image"]) else \
             self.victim.act(frame[None].astype(np.float32), [speed]).numpy().astype(np.float32)[0]
-        self.pairs.append((clean, attacked))
         return attacked, clean
