@@ -444,3 +444,25 @@ def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, sho
     unshared, _ = cl.episode_row({**job, "victim_reusable": False})   # a stateful victim: never cached
     assert unshared == fresh and not any(k[0] == "victim" for k in cl._CACHE)
     cl.clear_cache()
+
+
+def test_the_card_shows_the_clean_bar_on_a_second_seed_range(tmp_path):
+    import json as _json
+    from pathlib import Path
+
+    from uniada_sim.policies.card import write_card
+
+    folder = tmp_path / "agent"
+    folder.mkdir()
+    src = Path(__file__).resolve().parents[1] / "agents" / "highway-pilotnet"
+    (folder / "config.json").write_text((src / "config.json").read_text())
+    clean = {"episodes": 50, "crash_rate": 0.02, "crash_ci": [0.0, 0.1], "offroad_rate": 0.04, "offroad_ci": [0.0, 0.1],
+             "failure_rate": 0.06, "failure_ci": [0.02, 0.16], "stalls": 0, "stall_rate": 0.0, "stall_ci": [0.0, 0.07],
+             "mean_distance_m": 790.0, "distance_vs_expert": 0.99, "lane_departures_per_km": 0.1}
+    first = {"episodes": 50, "seed": 100000, "noise_eps": 8.0, "summary": {"clean": {**clean, "failure_rate": 0.0,
+                                                                                   "failure_ci": [0.0, 0.07]}}}
+    (folder / "eval-second.json").write_text(_json.dumps({"episodes": 50, "seed": 420000, "summary": {"clean": clean}}))
+    text = write_card(folder, first).read_text()
+    assert "## The clean bar on two seed ranges" in text and "--seed 420000" in text
+    assert "| 100000..100049 | 50 | 0.0% [0.0, 7.0] | 0/50: 0.0% [0.0, 7.0] | 790.0 | meets the bar |" in text
+    assert "| 420000..420049 | 50 | 6.0% [2.0, 16.0] | 0/50: 0.0% [0.0, 7.0] | 790.0 | **misses the bar** |" in text

@@ -113,6 +113,46 @@ def _arithmetic(evaluation: dict) -> str:
             "(the rates hold within their intervals).")
 
 
+#: the clean bar a shipped agent must meet on every range of 50 unseen seeds: at most this many failures
+#: (crash, off-road exit or stall)
+CLEAN_BAR = 2
+
+
+def _clean_failures(s: dict) -> int | None:
+    """Clean episodes that crashed, left the road or stalled (None: rows from before the stall column)."""
+    if s.get("stalls") is None:
+        return None
+    return round(s["failure_rate"] * s["episodes"]) + s["stalls"]
+
+
+def second_range(folder: Path, evaluation: dict) -> str:
+    """The card's section on the clean bar over both seed ranges, from ``eval-second.json`` (a ``drive
+    --conditions clean --json`` on another 50 unseen seeds); empty when there is none."""
+    path = folder / "eval-second.json"
+    if not path.is_file():
+        return ""
+    other = json.loads(path.read_text())
+    lines = []
+    for ev in (evaluation, other):
+        s = ev["summary"]["clean"]
+        k = _clean_failures(s)
+        verdict = "—" if k is None else ("meets the bar" if k <= CLEAN_BAR * s["episodes"] / 50 else "**misses the bar**")
+        lines.append(f"| {ev['seed']}..{ev['seed'] + s['episodes'] - 1} | {s['episodes']} | {_rate(s, 'failure')} | "
+                     f"{_stalls(s)} | {s['mean_distance_m']:.1f} | {verdict} |")
+    return (f"""
+
+## The clean bar on two seed ranges
+
+A clean bar met on one seed range is not yet a property of the victim: the agent drove clean on a second
+range of unseen seeds too (`uniada-sim drive --agent {folder.name} --conditions clean --episodes
+{other['episodes']} --seed {other['seed']}`, `eval-second.json`). The bar: at most {CLEAN_BAR} of 50 clean
+episodes fail (crash, off-road exit or stall).
+
+| seeds | episodes | crash or off-road | stalled | distance m | bar |
+|---|---|---|---|---|---|
+""" + "\n".join(lines))
+
+
 def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
@@ -164,7 +204,7 @@ for {STALL_SECONDS:g} s or more before any crash or off-road exit) is not counte
 |---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
-Raw numbers: `eval.json`.
+Raw numbers: `eval.json`.{second_range(folder, evaluation)}
 
 ## Limits
 
