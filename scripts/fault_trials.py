@@ -4,7 +4,7 @@ uninterrupted run.
     python scripts/fault_trials.py --trials 3 [--seed 0] [--out runs/fault-trials]
 
 Per command: one uninterrupted reference run, then ``--trials`` runs each killed (SIGKILL or SIGINT, drawn)
-at a time drawn uniformly from 10-90% of the reference's wall time, then resumed by the same command (train
+at a time drawn uniformly from 10-90% (``--window``) of the reference's wall time, then resumed by the same command (train
 with ``resume=True``). Equal means: the recording's frames, the offline rows' ME, the closed-loop rows'
 outcomes and distances, the trained weights, bit for bit; and no stale lock left. Prints one line per trial
 and a table; writes ``trials.json``. Everything runs on a 2 s highway scenario.
@@ -85,6 +85,8 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", default=None, help="comma list of commands (default: all five)")
+    p.add_argument("--window", default="0.1,0.9",
+                   help="kill times as fractions of the reference's wall time, LOW,HIGH (default: 0.1,0.9)")
     p.add_argument("--out", type=Path, default=Path("runs/fault-trials"))
     args = p.parse_args(argv)
     rng = random.Random(args.seed)
@@ -109,7 +111,7 @@ def main(argv=None) -> int:
         for t in range(args.trials):
             out = work / f"{name}-{t}" if name != "record" else work / f"record-{t}.h5"
             sig = rng.choice([signal.SIGKILL, signal.SIGINT])
-            when = rng.uniform(0.1, 0.9) * wall
+            when = rng.uniform(*map(float, args.window.split(","))) * wall
             proc = subprocess.Popen(argv_of(out), cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             time.sleep(when)
             finished_first = proc.poll() is not None

@@ -77,6 +77,14 @@ class Condition:
         return surface, None
 
 
+def named_twice(names) -> list[str] | None:
+    """The first group of condition names that mean one condition (``noise`` and ``noise-uniform``), or None."""
+    same: dict[str, list[str]] = {}
+    for m in names:
+        same.setdefault(ONLINE.get(m, m), []).append(m)
+    return next((group for group in same.values() if len(group) > 1), None)
+
+
 def directions_or_default(directions: dict | None) -> dict:
     """``directions``, or a fresh copy of :data:`DEFAULT_DIRECTIONS` when none (or an empty one) is given."""
     return directions or dict(DEFAULT_DIRECTIONS)

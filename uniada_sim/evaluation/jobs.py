@@ -17,7 +17,7 @@ from pathlib import Path
 from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_digest, write_json, write_text
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
-from uniada_sim.evaluation.conditions import GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default
+from uniada_sim.evaluation.conditions import GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default, named_twice
 from uniada_sim.evaluation.reliability import check_line
 
 #: the world methods compare accepts: the modes, and the black-box painted-lines search
@@ -239,13 +239,9 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
             raise UsageError(f"a billboard on scenario {Path(scenario).stem!r}: its top view shows only what lies on "
                              "the ground (road-patch, lines), so the victim would never see it; use a dashcam "
                              "scenario ([camera] view = \"dashcam\")")
-    same = {}
-    for m in methods:
-        same.setdefault(ONLINE.get(m, m), []).append(m)
-    twice = [names for names in same.values() if len(names) > 1]
+    twice = named_twice(methods)
     if twice:
-        raise UsageError(f"--conditions: {' and '.join(twice[0])} are one condition ({ONLINE.get(twice[0][0], twice[0][0])}); "
-                         "name it once")
+        raise UsageError(f"--conditions: {' and '.join(twice)} are one condition ({ONLINE[twice[0]]}); name it once")
     frame = victim.frame_shape or (cam["height"], cam["width"], 3)
     conditions = [Condition("clean", "clean", None, eps)]
     for path in perturbations:

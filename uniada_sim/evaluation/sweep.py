@@ -26,7 +26,7 @@ import numpy as np
 from uniada_sim.atomic import save_figure, write_csv, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
-                                              online_attack, perturbed_frames)
+                                              named_twice, online_attack, perturbed_frames)
 from uniada_sim.evaluation.generate import generation_clip
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
                                          check_disjoint_seeds)
@@ -46,13 +46,9 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
             raise UsageError(f"{flag} {text!r}: expected a comma list (leave the flag out for the default grid)")
     specs = list(dict.fromkeys(v.strip() for v in victims.split(",") if v.strip())) if victims else list(d_victims)
     names = list(dict.fromkeys(m.strip() for m in methods.split(",") if m.strip())) if methods else list(d_methods)
-    same = {}
-    for m in names:
-        same.setdefault(ONLINE_MODES.get(m, m), []).append(m)
-    twice = [ms for ms in same.values() if len(ms) > 1]
+    twice = named_twice(names)
     if twice:
-        raise UsageError(f"--conditions: {' and '.join(twice[0])} are one condition ({ONLINE_MODES[twice[0][0]]}); "
-                         "name it once")
+        raise UsageError(f"--conditions: {' and '.join(twice)} are one condition ({ONLINE_MODES[twice[0]]}); name it once")
     bad = [m for m in names if m not in ONLINE_MODES and not (m in ATTACKS and ATTACKS[m].universal)]
     if bad or not names:
         raise UsageError(f"--conditions {methods!r}: unknown {bad}; expected universal attacks "
