@@ -111,3 +111,27 @@ def test_artifacts_from_disjoint_clips_are_conditions_of_their_own_with_their_sp
         main(["compare", "--victim", str(agent), "--scenario", str(short_toml), "--conditions", "uniada",
               "--artifacts", "2", "--param", "epochs=2", "--episodes", "2", "--seed", "75000", "--workers", "1",
               "--backend", "serial"])
+
+
+def test_drive_streams_the_recording_in_seed_order_from_a_pool(agent, short_toml, tmp_path):
+    """--record writes each clean episode as it arrives (a pool finishes them in any order), in seed order."""
+    from uniada_sim.evaluation.jobs import _InSeedOrder
+
+    class Sink:
+        def __init__(self):
+            self.seeds = []
+
+        def write(self, ep):
+            self.seeds.append(ep.seed)
+
+    sink = Sink()
+    order = _InSeedOrder(sink, 5)
+    for s in (7, 5, 9, 6, 8):
+        order(type("Ep", (), {"seed": s})())
+        assert len(order.waiting) <= 2
+    assert sink.seeds == [5, 6, 7, 8, 9] and not order.waiting
+    rec = tmp_path / "pool.h5"
+    assert main(["drive", "--victim", str(agent), "--scenario", str(short_toml), "--episodes", "3", "--seed", "5",
+                 "--conditions", "clean", "--workers", "2", "--record", str(rec)]) == 0
+    with Recording(rec) as r:
+        assert [int(r.episode(i).seed) for i in range(len(r))] == [5, 6, 7] and r.complete

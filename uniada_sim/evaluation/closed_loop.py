@@ -194,10 +194,12 @@ def teacher_of(victim) -> dict:
 
 def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED,
              out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
-             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes"):
+             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes", on_kept=None):
     """Drive every condition on seeds ``seed .. seed + episodes - 1``.
 
-    Returns (rows sorted by condition and seed, the Episodes of condition ``keep``)."""
+    Returns (rows sorted by condition and seed, the Episodes of condition ``keep``). With ``on_kept``, each
+    kept Episode goes to ``on_kept(episode)`` as it arrives (in completion order) instead of the list, so a
+    run holds at most the episodes in flight."""
     from uniada_sim.storage.artifact import code_fingerprint, file_sha256
     from uniada_sim.sim.config import load_scenario
 
@@ -237,7 +239,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     for row, ep in run_jobs(jobs, backend, workers, desc):
         rows.append(row)
         if ep is not None:
-            kept.append(ep)
+            on_kept(ep) if on_kept else kept.append(ep)
         if log:
             append_jsonl(log, row)
     names = [c.name for c in conditions]

@@ -9,6 +9,7 @@ kept and exits with status 130; rerunning the same call resumes it.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -139,8 +140,9 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
         raise UsageError(f"--record {record}: exists; --overwrite replaces it")
     if card and victim.folder is None:
         raise UsageError(f"--card writes into an agent folder; victim {victim.name!r} has none")
-    rows, kept = evaluate(victim, scenario, [modes[c] for c in conditions], episodes, seed, backend=backend,
-                          workers=workers, keep="clean" if record else None, desc="drive")
+    with _recording(victim, scenario, seed, record, overwrite) as write:
+        rows, _ = evaluate(victim, scenario, [modes[c] for c in conditions], episodes, seed, backend=backend,
+                           workers=workers, keep="clean" if record else None, desc="drive", on_kept=write)
     summary = summarise(rows)
     print(f"victim {victim.name} on {scenario}, {episodes} episodes from seed {seed}, noise ±{noise:g} levels")
     print(format_table(summary))
@@ -156,17 +158,38 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
 
         print(f"wrote {write_card(victim.folder, json.loads(json_path.read_text()))}")
     if record:
-        from uniada_sim.sim.config import load_scenario
-        from uniada_sim.storage.recording import RecordingWriter
-
-        sc = load_scenario(scenario)
-        shape = (sc["camera"]["height"], sc["camera"]["width"], 3)
-        with RecordingWriter(record, sc, seed, f"victim:{victim.name}", shape, overwrite=overwrite,
-                             extra_attrs={"agent_weights_sha256": victim.fingerprint}) as w:
-            for ep in kept:
-                w.write(ep)
-        print(f"wrote {record} ({len(kept)} episodes of the victim driving)")
+        print(f"wrote {record} ({episodes} episodes of the victim driving)")
     return summary, rows
+
+
+class _InSeedOrder:
+    """Writes episodes in seed order as they arrive in any order; holds only those ahead of a gap."""
+
+    def __init__(self, writer, first_seed: int):
+        self.writer, self.next, self.waiting = writer, first_seed, {}
+
+    def __call__(self, ep) -> None:
+        self.waiting[ep.seed] = ep
+        while self.next in self.waiting:
+            self.writer.write(self.waiting.pop(self.next))
+            self.next += 1
+
+
+@contextlib.contextmanager
+def _recording(victim, scenario: str, seed: int, record: Path | None, overwrite: bool):
+    """``drive --record``: a callback that streams the clean episodes into the recording in seed order while
+    they are driven (None without ``record``); an interrupted run leaves the episodes written so far."""
+    if record is None:
+        yield None
+        return
+    from uniada_sim.sim.config import load_scenario
+    from uniada_sim.storage.recording import RecordingWriter
+
+    sc = load_scenario(scenario)
+    shape = (sc["camera"]["height"], sc["camera"]["width"], 3)
+    with RecordingWriter(record, sc, seed, f"victim:{victim.name}", shape, overwrite=overwrite,
+                         extra_attrs={"agent_weights_sha256": victim.fingerprint}) as w:
+        yield _InSeedOrder(w, seed)
 
 
 def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float,
