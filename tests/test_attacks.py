@@ -273,9 +273,10 @@ def test_attacks_run_the_model_in_eval_mode_and_give_it_back_in_its_own(method):
             return torch.tanh(self.lin(x.reshape(len(x), -1) / 255))
 
     model = Spy().train()
+    model.lin.eval()                        # a submodule in another mode than its parent: each comes back as it was
     params = {"uniada": {"epochs": 2}, "deepbillboard": {"iterations": 2}, "deepmaneuver": {"iterations": 2}}.get(method, {})
     attack = get_attack(method, model, eps=2.0, params=params)
     frames = np.random.default_rng(0).integers(0, 255, (6, 8, 8, 3), dtype=np.uint8)
     result = attack.generate(frames, np.full(6, 20.0, np.float32))
-    assert model.seen == {False} and model.training is True
+    assert model.seen == {False} and model.training is True and model.lin.training is False
     assert float(np.abs(result.tau).max()) <= 2.0 + 1e-6

@@ -35,6 +35,7 @@ def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_pa
             assert "| tiny | uniada ⚠ |" in report and "cells are no measurement of an attack" in report
     assert "## Breaking eps" in report and "| tiny | uniada |" in report and "![frontier](frontier.png)" in report
     assert ("Spearman" in report) or ("undefined: the failure rate" in report)
+    assert "## Reliability" in report and "- `tiny`: Gradient check on 8 frames of the victim's own driving (exact): steer zero on 0/8" in report and "⚑" not in report
     assert (tmp_path / "sw/frontier.png").stat().st_size > 10_000
     capsys.readouterr()
     assert main(argv) == 0                                         # every cell's episodes are reused

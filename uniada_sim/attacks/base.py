@@ -104,7 +104,8 @@ class Attack:
                  seed: int = 0, device: str = "cpu", batch_eval: int = 64, quantize: bool = True):
         if isinstance(eps, bool) or not isinstance(eps, (int, float)) or math.isnan(eps) or not (0 < eps <= 255):
             raise AttackError(f"eps = {eps!r}: expected pixel levels in (0, 255]")
-        self._was_training = bool(getattr(model, "training", False))
+        #: every submodule's mode as given (a wrapper's own flag says nothing of the modules inside it)
+        self._modes = [(m, m.training) for m in model.modules()] if isinstance(model, torch.nn.Module) else []
         self.model = model.eval()
         self.eps = float(eps)
         given = getattr(model, "outputs", None)  # a single-objective victim: attack only what it outputs
@@ -234,12 +235,12 @@ class Attack:
         before = frames_t.clone()
         torch.manual_seed(self.seed)
         t0 = time.perf_counter()
-        was_training = self._was_training
         self.model.eval()  # dropout and batch-norm statistics fixed while attacking
         try:
             tau, traces = self._run(frames_t, speeds_t, progress)
         finally:
-            self.model.train(was_training)  # the caller's module comes back in the mode it was given in
+            for m, training in self._modes:  # the caller's modules come back in the modes they were given in
+                m.training = training
         wall = time.perf_counter() - t0
         if not torch.equal(before, frames_t):  # a guard, the attacks work on copies
             raise RuntimeError(f"{self.name} modified its input frames")

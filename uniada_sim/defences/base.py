@@ -74,6 +74,7 @@ class Defended(nn.Module):
         super().__init__()
         self.inner = inner
         self.defences = nn.ModuleList(defences)
+        self.training = inner.training  # the wrapper reports the mode of what it wraps
         self.eot = max((d.eot for d in defences if d.random), default=1)
 
     def _once(self, frames, meas):

@@ -28,6 +28,7 @@ from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               named_twice, online_attack, perturbed_frames)
 from uniada_sim.evaluation.generate import generation_clip
+from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
                                          check_disjoint_seeds)
 from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
@@ -149,7 +150,7 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backen
 
     from uniada_sim.evaluation.generate import ensure_perturbation
 
-    cells, clean_rows, breaking = [], {}, []
+    cells, clean_rows, breaking, reliability = [], {}, [], {}
     for victim in victims:
         scen = scenario or victim.scenario
         units = scenario_units(scen)
@@ -170,6 +171,8 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backen
                            desc=f"sweep {victim.name}")
         summary = summarise(rows)
         clip = generation_clip(victim, scen, OFFLINE_SEED)
+        check = gradient_check(victim, clip.frames, clip.speeds)  # the white-box cells rest on this gradient
+        reliability[victim.name] = {"check": check, "flags": flags(check)}
         clean = summary["clean"]
         clean_rows[victim.name] = clean
         for cond in conditions[1:]:
@@ -179,7 +182,10 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backen
             cells.append({"victim": victim.name, "method": method, "eps": cond.eps, "episodes": s["episodes"],
                           "failure_rate": s["failure_rate"], "failure_lo": s["failure_ci"][0],
                           "failure_hi": s["failure_ci"][1], "mcnemar_p": s["mcnemar"]["p"],
-                          "time_to_failure_s": s["time_to_failure_s"][0], **me, "flag": _flag(cond, me)})
+                          "time_to_failure_s": s["time_to_failure_s"][0], **me,
+                          "flag": "; ".join(filter(None, [_flag(cond, me)] + ([f.split(":")[0] for f in
+                                       reliability[victim.name]["flags"]] if cond.mode not in ("noise-uniform",
+                                                                                             "noise-sign") else [])))})
         for method in methods:
             mine = [c for c in cells if c["victim"] == victim.name and c["method"] == method]
             breaking.append({"victim": victim.name, "method": method,
@@ -196,14 +202,14 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backen
     out_dir.mkdir(parents=True, exist_ok=True)
     write_csv(out_dir / "sweep.csv", cells)
     plot_frontier(out_dir / "frontier.png", cells, clean_rows, episodes)
-    text = report(cells, clean_rows, breaking, corr, episodes, seed)
+    text = report(cells, clean_rows, breaking, corr, episodes, seed, reliability)
     write_text(out_dir / "sweep.md", text)
     print(text)
     print(f"wrote {out_dir / 'sweep.md'}, {out_dir / 'sweep.csv'}, {out_dir / 'frontier.png'} ({len(cells)} cells)")
-    return {"cells": cells, "breaking": breaking, "correlation": corr, "clean": clean_rows}
+    return {"cells": cells, "breaking": breaking, "correlation": corr, "clean": clean_rows, "reliability": reliability}
 
 
-def report(cells, clean_rows, breaking, corr, episodes: int, seed: int) -> str:
+def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliability: dict | None = None) -> str:
     lines = [f"# Attack-strength frontier\n\n{episodes} paired episodes per cell, seeds {seed}..{seed + episodes - 1}; "
              f"universal artifacts from the victim's driving on seed {GENERATION_SEED}, offline ME on its driving on "
              f"seed {OFFLINE_SEED} ({GENERATION_FRAMES} frames). Failure = crash or off-road; 95% Wilson intervals.\n",
@@ -233,6 +239,9 @@ def report(cells, clean_rows, breaking, corr, episodes: int, seed: int) -> str:
         lines += ["", f"Offline joint ME vs online failure rate over {corr['cells']} cells: Spearman "
                       f"{corr['spearman']:+.2f} (p = {corr['spearman_p']:.2g}), Kendall {corr['kendall']:+.2f} "
                       f"(p = {corr['kendall_p']:.2g})."]
+    if reliability:
+        lines += ["", "## Reliability", ""] + [f"- `{v}`: {check_line(r['check'])}" + "".join(f" **⚑ {f}**" for f in r["flags"])
+                                                for v, r in reliability.items()]
     return "\n".join(lines) + "\n\n![frontier](frontier.png)\n"
 
 

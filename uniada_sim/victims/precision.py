@@ -54,6 +54,7 @@ class Float64Forward(nn.Module):
     def __init__(self, inner: nn.Module):
         super().__init__()
         self.inner = inner.double()
+        self.training = inner.training  # the wrapper reports the mode of what it wraps
 
     def forward(self, *args):
         return self.inner(*(a.double() if torch.is_tensor(a) and a.is_floating_point() else a
