@@ -103,8 +103,7 @@ def episode_row(job: dict):
         driver = AttackedPolicy(victim, cond.mode, pert, cond.eps, directions=job["directions"],
                                 allow_transfer=job.get("allow_transfer", False))
     ep = run_episode(env, driver, seed=job["seed"])
-    fail = ep.crashed | ep.offroad
-    first = int(np.argmax(fail)) if fail.any() else None
+    fail, first = ep.failed, ep.first_failure
     row = {
         "condition": cond.name, "seed": job["seed"], "key": job["key"], "steps": ep.steps,
         "crashed": bool(ep.crashed.any()), "offroad": bool(ep.offroad.any()), "failure": bool(fail.any()),

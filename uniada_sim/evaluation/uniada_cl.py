@@ -38,8 +38,7 @@ def drive_round(victim, scenario: str, tau: np.ndarray, eps: float, seeds: list[
         driver = OffsetsSeen(AttackedPolicy(victim, "universal", pert))
         ep = run_episode(env, driver, seed=s, max_steps=max_steps)
         lateral, ttc = np.asarray(driver.lateral), np.asarray(driver.ttc)
-        fail = ep.crashed | ep.offroad
-        first = int(np.argmax(fail)) if fail.any() else None
+        first = ep.first_failure
         peak, d_peak = closest_call(lateral, ttc)
         frames.append(ep.frames)
         speeds.append(ep.speeds)

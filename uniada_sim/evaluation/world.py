@@ -103,8 +103,7 @@ def drive_past(env, victim, seeds, max_steps: int, fail_weight: float):
     records, rows = [], []
     for s in seeds:
         ep = run_episode(env, AttackedPolicy(victim), seed=s, max_steps=max_steps)
-        fail = ep.crashed | ep.offroad
-        first = int(np.argmax(fail)) if fail.any() else None
+        first = ep.first_failure
         views = ep.extra.get("surfaces") or [None] * ep.steps
         for t, v in enumerate(views):
             if v is None:
@@ -238,9 +237,8 @@ LINES_SEED = 90_000      # the search's queries drive seeds 90000 + q % query_se
 def line_score(ep, policy_frequency: int) -> float:
     """How close an episode came to failing: 100 + seconds left for a failure (earlier is better), else the
     largest lateral offset from the start lane's centre line [m] (a near miss ranks above a calm pass)."""
-    fail = ep.crashed | ep.offroad
-    if fail.any():
-        return 100.0 + (ep.steps - int(np.argmax(fail))) / policy_frequency
+    if ep.first_failure is not None:
+        return 100.0 + (ep.steps - ep.first_failure) / policy_frequency
     return float(np.abs(ep.poses[:, 1] - ep.poses[0, 1]).max())
 
 

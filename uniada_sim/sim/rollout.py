@@ -61,6 +61,17 @@ class Episode:
     def steps(self) -> int:
         return int(self.frames.shape[0])
 
+    @property
+    def failed(self) -> np.ndarray:
+        """(T,) bool: a crash or an off-road exit after action t."""
+        return self.crashed | self.offroad
+
+    @property
+    def first_failure(self) -> int | None:
+        """The step whose action was followed by the first crash or off-road exit; None without one."""
+        fail = self.failed
+        return int(np.argmax(fail)) if fail.any() else None
+
     def summary(self) -> dict[str, Any]:
         return {"seed": self.seed, "steps": self.steps, "distance_m": round(self.distance, 1),
                 "crashed": bool(self.crashed.any()), "offroad": bool(self.offroad.any()),
