@@ -234,8 +234,8 @@ def test_the_lines_score_ranks_a_failure_above_any_near_miss():
 
     from uniada_sim.evaluation.world import line_score
 
-    calm = SimpleNamespace(crashed=np.zeros(5, bool), offroad=np.zeros(5, bool), steps=5,
+    calm = SimpleNamespace(crashed=np.zeros(5, bool), offroad=np.zeros(5, bool), steps=5, first_failure=None,
                            poses=np.array([[0, 4.0, 0], [1, 4.5, 0], [2, 5.2, 0], [3, 4.9, 0], [4, 4.0, 0]]))
     failed = SimpleNamespace(crashed=np.array([0, 0, 1, 1, 1], bool), offroad=np.zeros(5, bool), steps=5,
-                             poses=calm.poses)
+                             first_failure=2, poses=calm.poses)
     assert line_score(calm, 5) == pytest.approx(1.2) and line_score(failed, 5) == pytest.approx(100.6)
