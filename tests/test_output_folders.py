@@ -164,3 +164,35 @@ def test_more_clips_than_the_recording_has_episodes_is_refused(tmp_path, short_e
     assert len(recording_clips(path, 1, 5)) == 1
     with pytest.raises(ValueError, match=r"one.h5: --clips 3: the recording holds 1 episode\(s\); ask for at most 1"):
         recording_clips(path, 3, 5)
+
+
+@pytest.mark.parametrize("command", ["compare", "sweep", "offline", "bench"])
+def test_a_second_run_on_a_live_runs_folder_is_one_line_and_touches_nothing(command, tmp_path):
+    """Two writers, one folder: while a run holds its output's lock, another run of any folder command on the
+    same --out stops at once with the holder's host and PID, without suggesting --overwrite."""
+    import os
+    import subprocess
+    import sys
+
+    from uniada_sim.atomic import OutputLock
+
+    import cv2
+    import numpy as np
+
+    (tmp_path / "clip").mkdir()
+    cv2.imwrite(str(tmp_path / "clip" / "0.png"), np.full((88, 200, 3), 90, np.uint8))
+    out = tmp_path / "live"
+    out.mkdir()
+    (out / "episodes.jsonl").write_text('{"condition": "clean"}\n')
+    argv = {"compare": ["compare", "--conditions", "noise", "--episodes", "1"],
+            "sweep": ["sweep", "--conditions", "noise", "--episodes", "1"],
+            "offline": ["offline", "--victim", "cilrs:random", "--dataset", f"frames:{tmp_path / 'clip'}", "--methods", "fgsm"],
+            "bench": ["bench", "--victim", "highway-pilotnet", "--episodes", "1"]}[command]
+    with OutputLock(out):  # this test process is the live run
+        proc = subprocess.run([sys.executable, "-m", "uniada_sim.cli", *argv, "--out", str(out), "--overwrite"],
+                              capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and "XDG_RUNTIME_DIR" not in ln and "%|" not in ln]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"in use by another run (host {os.uname().nodename}, PID {os.getpid()})" in lines[-1], proc.stderr
+    assert "--overwrite" not in lines[-1]
+    assert (out / "episodes.jsonl").read_text() == '{"condition": "clean"}\n' and not (out / "settings.json").exists()
