@@ -9,10 +9,19 @@ from __future__ import annotations
 import os
 import sys as _sys
 
-if _sys.argv and os.path.basename(_sys.argv[0]) == "uniada-sim":  # the console script: Ctrl-C while starting
-    from uniada_sim.entry import quiet_start                      # is one line, not a traceback (entry.py)
 
-    quiet_start()
+
+def _interrupted_while_starting(signum, frame):  # pragma: no cover - exercised through a subprocess
+    """Ctrl-C before the command's own handling: one line and status 130 (``uniada_sim.entry``)."""
+    _sys.stderr.write("uniada-sim: interrupted while starting\n")
+    _sys.stderr.flush()
+    os._exit(130)
+
+
+if _sys.argv and os.path.basename(_sys.argv[0]) == "uniada-sim":  # the console script: Ctrl-C while starting
+    import signal as _signal                                       # (importing gymnasium, torch) is one line
+
+    _signal.signal(_signal.SIGINT, _interrupted_while_starting)
 
 # SDL (pygame, under highway-env's renderer) would turn SIGINT / SIGTERM into quit events; without its
 # handlers Ctrl-C and kill work as usual (see workers.py). Must be set before SDL starts.

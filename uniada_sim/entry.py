@@ -3,21 +3,16 @@ two) ends the run with one line and status 130, like Ctrl-C later on, not with a
 import or an abort from torch's C++ side."""
 from __future__ import annotations
 
-import os
 import signal
 import sys
 
 
-def _interrupted_while_starting(signum, frame):  # pragma: no cover - exercised through a subprocess
-    sys.stderr.write("uniada-sim: interrupted while starting\n")
-    sys.stderr.flush()
-    os._exit(130)
-
-
 def quiet_start() -> None:
     """Ctrl-C ends the process quietly (status 130) until :func:`uniada_sim.cli.main` restores Python's handler;
-    the package calls it first thing when it runs as the ``uniada-sim`` script (its import registers the
+    the package does the same first thing when it runs as the ``uniada-sim`` script (its import registers the
     scenarios, which imports gymnasium)."""
+    from uniada_sim import _interrupted_while_starting
+
     signal.signal(signal.SIGINT, _interrupted_while_starting)
 
 
