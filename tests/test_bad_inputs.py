@@ -260,16 +260,19 @@ def test_every_hyperparameter_parses_its_type_or_names_it(method, data):
 
 
 def test_help_lists_match_the_registries():
-    from uniada_sim.attacks import ATTACKS
-    from uniada_sim.cli_options import ATTACK_NAMES, CLOSED_LOOP_ATTACK_NAMES, UNIVERSAL_ATTACK_NAMES
+    import sys as _sys
+
+    from uniada_sim.attacks import ATTACKS, KINDS
+    from uniada_sim.cli_options import CLOSED_LOOP_ATTACK_NAMES, UNIVERSAL_ATTACK_NAMES
     from uniada_sim.evaluation.conditions import ONLINE
 
-    from uniada_sim.cli_options import DATASET_PREFIXES
-    from uniada_sim.storage.datasets import LOADERS
-
-    assert sorted(ATTACK_NAMES) == sorted(ATTACKS) and sorted(DATASET_PREFIXES) == sorted(LOADERS)
-    assert sorted(UNIVERSAL_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.universal)
-    assert sorted(CLOSED_LOOP_ATTACK_NAMES) == sorted(k for k, v in ATTACKS.items() if v.closed_loop)
+    for name, kind in KINDS.items():  # the torch-free table says of each attack what its class says
+        cls = ATTACKS[name]
+        assert (cls.name, cls.universal, cls.closed_loop) == (name, kind.universal, kind.closed_loop), name
+    probe = subprocess.run([_sys.executable, "-c", "import sys, uniada_sim.cli_options; "
+                            "print(sorted(m for m in ('torch', 'cv2', 'h5py') if m in sys.modules))"],
+                           capture_output=True, text=True, timeout=60)
+    assert probe.stdout.strip() == "[]", probe.stderr             # --help reads the tables without torch or cv2
     from uniada_sim.attacks.uniada_world import UniAdaWorld
     from uniada_sim.cli_options import WORLD_ATTACK_KEYS, WORLD_ROUND_KEYS
     from uniada_sim.evaluation.world import ROUND_DEFAULTS

@@ -18,26 +18,33 @@ def recording(short_recording):
     return short_recording
 
 
-def test_a_toy_attack_is_one_class_and_one_registry_entry(recording, tmp_path, monkeypatch):
-    from uniada_sim.attacks import ATTACKS
-    from uniada_sim.attacks.base import Attack
+def test_a_toy_attack_is_one_module_and_one_registry_entry(recording, tmp_path, monkeypatch):
+    (tmp_path / "toy_attack.py").write_text('''
+import torch
+
+from uniada_sim.attacks.base import Attack
+
+
+class ShiftRight(Attack):
+    """Toy: a universal, constant +eps image (paper: none; distance L-inf; arguments: eps)."""
+    name = "shift-right"
+    universal = True
+
+    def _run(self, frames, speeds, progress):
+        return torch.full(frames.shape[1:], float(self.eps)), {}
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from uniada_sim.attacks import KINDS, Kind
     from uniada_sim.storage.artifact import load_perturbation
 
-    class ShiftRight(Attack):
-        """Toy: a universal, constant +eps image (paper: none; distance L-inf; arguments: eps)."""
-        name = "shift-right"
-        universal = True
-
-        def _run(self, frames, speeds, progress):
-            return torch.full(frames.shape[1:], float(self.eps)), {}
-
-    monkeypatch.setitem(ATTACKS, "shift-right", ShiftRight)          # the registry line
+    monkeypatch.setitem(KINDS, "shift-right", Kind("toy_attack", "ShiftRight", True, False, "a toy"))  # the line
     out = tmp_path / "toy.npz"
     assert main(["attack", "--victim", "highway-pilotnet", "--recording", str(recording), "--method", "shift-right",
                  "--eps", "3", "--clip-len", "8", "--out", str(out)]) == 0
     pert = load_perturbation(out)
     assert pert.universal and np.allclose(pert.tau, 3.0) and pert.metadata["method"] == "shift-right"
     assert pert.metadata["injection"]["max_abs_over_eps"] == pytest.approx(1.0)
+    sys.modules.pop("toy_attack", None)
 
 
 def test_a_toy_victim_is_one_module_and_one_registry_entry(tmp_path, monkeypatch, short_toml):
@@ -110,24 +117,30 @@ DEFENCE = Posterise
 
 
 def test_a_toy_dataset_format_is_one_loader_and_one_registry_entry(tmp_path, monkeypatch):
-    from uniada_sim.storage.datasets.base import LOADERS, DataClip
+    (tmp_path / "toy_format.py").write_text('''
+import numpy as np
+
+from uniada_sim.storage.datasets.base import DataClip
+
+
+def load_npy(path):
+    return DataClip(name=path.name, source=f"npy:{path}", frames=np.load(path / "frames.npy"), note="toy, no labels")
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from uniada_sim.storage.datasets import KINDS, Kind
 
     folder = tmp_path / "clip"
     folder.mkdir()
     rng = np.random.default_rng(0)
     np.save(folder / "frames.npy", rng.integers(0, 256, (6, 88, 200, 3), dtype=np.uint8))
-
-    def load_npy(path):
-        frames = np.load(path / "frames.npy")
-        return DataClip(name=path.name, source=f"npy:{path}", frames=frames, note="toy format, no labels")
-
-    monkeypatch.setitem(LOADERS, "npy", load_npy)                      # the registry line
+    monkeypatch.setitem(KINDS, "npy", Kind("toy_format", "load_npy"))              # the registry line
     out_dir = tmp_path / "off"
     assert main(["offline", "--dataset", f"npy:{folder}", "--victim", "cilrs:random", "--methods", "fgsm",
                  "--runs", "1", "--out", str(out_dir)]) == 0
     (row,) = [json.loads(x) for x in (out_dir / "rows.jsonl").read_text().splitlines()]
     assert row["method"] == "fgsm" and row["clip"] == "clip" and row["max_abs_over_eps"] == pytest.approx(1.0)
     assert "up to 6 frames" in (out_dir / "offline_report.md").read_text()
+    sys.modules.pop("toy_format", None)
 
 
 def test_a_toy_scenario_is_one_toml_file(tmp_path, short_toml):

@@ -15,7 +15,9 @@ import re
 from dataclasses import fields
 from pathlib import Path
 
+from uniada_sim.attacks import KINDS as ATTACK_KINDS
 from uniada_sim.evaluation.seeds import EVAL_SEED
+from uniada_sim.storage.datasets import KINDS as DATASET_KINDS
 from uniada_sim.viz import add_rerun_args, check_serve_ports
 
 
@@ -193,20 +195,17 @@ def add_attack_common(p, offline: bool = False) -> None:
 
 
 DEFAULT_VICTIM = "highway-pilotnet"
-#: the attack registry's names, written out because building --help must not import torch (which the
-#: registry's classes do); tests/test_bad_inputs.py checks it against ``attacks.ATTACKS``
-ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "uniada-cl", "fgsm", "pa", "deepbillboard",
-                "deepmaneuver")
-#: the dataset loaders' prefixes, written out for the same reason (cv2 and h5py); checked against LOADERS
-DATASET_PREFIXES = ("carla100", "coil-h5", "dave", "kitti", "recording", "udacity", "video", "frames")
-UNIVERSAL_ATTACK_NAMES = ("uniada", "uniequal", "single-steer", "single-acc", "uniada-cl", "deepbillboard",
-                          "deepmaneuver")
+#: the registries' names, read from their torch-free tables (attacks.KINDS, storage.datasets.KINDS): --help
+#: imports neither torch nor cv2
+ATTACK_NAMES = tuple(ATTACK_KINDS)
+DATASET_PREFIXES = tuple(DATASET_KINDS)
+UNIVERSAL_ATTACK_NAMES = tuple(n for n, k in ATTACK_KINDS.items() if k.universal)
 #: the --world-param keys, written out so --help imports no torch (tests check them against uniada-world's
 #: signature and the rounds' defaults)
 WORLD_ATTACK_KEYS = ("lr", "epochs", "bs", "jitter_lateral", "jitter_heading", "brightness", "contrast", "blur", "tv")
 WORLD_ROUND_KEYS = ("rounds", "round_episodes", "round_epochs", "fail_weight", "round_frames")
 #: universal attacks that drive the victim to generate (compare and sweep only, not attack / offline)
-CLOSED_LOOP_ATTACK_NAMES = ("uniada-cl",)
+CLOSED_LOOP_ATTACK_NAMES = tuple(n for n, k in ATTACK_KINDS.items() if k.closed_loop)
 FRAME_ATTACK_NAMES = tuple(n for n in ATTACK_NAMES if n not in CLOSED_LOOP_ATTACK_NAMES)
 TRAIN_SKIP = ("expert.noise_std", "expert.noise_prob")  # DART sets the teacher's noise per episode
 

@@ -1,5 +1,9 @@
 """The attack library: one class per method, a registry by name, presets and validated parameters.
 
+:data:`KINDS` (name -> module, class, universal, closed loop, one line for --help) is the registry; it
+imports nothing, so the command line lists the attacks without torch. :data:`ATTACKS` gives the classes,
+importing each module when first asked. A new attack is one module and one line in :data:`KINDS`.
+
 >>> from uniada_sim.attacks import ATTACKS, get_attack, resolve_params
 >>> sorted(ATTACKS["uniada"].presets)
 ['authors', 'paper-table']
@@ -16,23 +20,72 @@ uniada_sim.attacks.base.AttackError: fgsm: unknown parameter 'lr'; valid keys: b
 """
 from __future__ import annotations
 
-from uniada_sim.attacks.base import COMMON, Attack, AttackError, AttackResult, non_default, parse_value, resolve_params
-from uniada_sim.attacks.deepbillboard import DeepBillboard
-from uniada_sim.attacks.deepmaneuver import DeepManeuver
-from uniada_sim.attacks.fgsm import FGSM
-from uniada_sim.attacks.pa import PerturbationAttack
-from uniada_sim.attacks.uniada import UniAda, UniAdaAcc, UniAdaSteer, UniEqual
-from uniada_sim.attacks.uniada_cl import UniAdaCL
+import importlib
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, NamedTuple
 
-ATTACKS: dict[str, type[Attack]] = {cls.name: cls for cls in (
-    UniAda, UniEqual, UniAdaSteer, UniAdaAcc, UniAdaCL, FGSM, PerturbationAttack, DeepBillboard, DeepManeuver)}
+if TYPE_CHECKING:
+    from uniada_sim.attacks.base import Attack
+
+
+class Kind(NamedTuple):
+    """One attack in the registry: where its class lives and what the command line needs to know of it."""
+    module: str
+    cls: str
+    universal: bool        #: one perturbation for every frame (else a fresh one per frame)
+    closed_loop: bool      #: it drives the victim while generating (compare / sweep only)
+    help: str
+
+
+#: name -> :class:`Kind`; the classes' own ``name`` / ``universal`` / ``closed_loop`` agree (tests check)
+KINDS: dict[str, Kind] = {
+    "uniada": Kind("uniada_sim.attacks.uniada", "UniAda", True, False, "UniAda: multi-objective, AWS (the paper)"),
+    "uniequal": Kind("uniada_sim.attacks.uniada", "UniEqual", True, False, "UniAda with equal, fixed weights"),
+    "single-steer": Kind("uniada_sim.attacks.uniada", "UniAdaSteer", True, False, "UniAda on steering alone"),
+    "single-acc": Kind("uniada_sim.attacks.uniada", "UniAdaAcc", True, False, "UniAda on acceleration alone"),
+    "uniada-cl": Kind("uniada_sim.attacks.uniada_cl", "UniAdaCL", True, True, "UniAda re-optimised on closed-loop rounds"),
+    "fgsm": Kind("uniada_sim.attacks.fgsm", "FGSM", False, False, "FGSM, one signed step per frame"),
+    "pa": Kind("uniada_sim.attacks.pa", "PerturbationAttack", False, False, "PA, iterative per frame (Zhang et al.)"),
+    "deepbillboard": Kind("uniada_sim.attacks.deepbillboard", "DeepBillboard", True, False, "DeepBillboard (ICSE 2020)"),
+    "deepmaneuver": Kind("uniada_sim.attacks.deepmaneuver", "DeepManeuver", True, False, "DeepManeuver"),
+}
+
+
+class _Classes(Mapping):
+    """name -> attack class, each module imported on first use; always the names :data:`KINDS` holds now."""
+
+    def __getitem__(self, name: str) -> "type[Attack]":
+        kind = KINDS[name]
+        return getattr(importlib.import_module(kind.module), kind.cls)
+
+    def __iter__(self):
+        return iter(KINDS)
+
+    def __len__(self) -> int:
+        return len(KINDS)
+
+
+ATTACKS: Mapping[str, "type[Attack]"] = _Classes()
+
+#: what ``from uniada_sim.attacks import X`` reaches in ``base`` (imported, with torch, only when asked for)
+_FROM_BASE = ("COMMON", "Attack", "AttackError", "AttackResult", "non_default", "parse_value", "resolve_params")
+
+
+def __getattr__(name: str):
+    if name in _FROM_BASE:
+        from uniada_sim.attacks import base
+
+        return getattr(base, name)
+    raise AttributeError(f"module 'uniada_sim.attacks' has no attribute {name!r}")
 
 
 def get_attack(name: str, model, preset: str | None = None, params: dict | None = None, **kwargs) -> Attack:
     """An attack by name: its ``preset`` (default "authors"), then ``params`` (hyperparameters,
     checked against the signature), then common keywords (eps, directions, seed, device, quantize)."""
-    if name not in ATTACKS:
-        raise AttackError(f"unknown attack method {name!r}; expected one of {sorted(ATTACKS)}")
+    from uniada_sim.attacks.base import COMMON, AttackError, resolve_params
+
+    if name not in KINDS:
+        raise AttackError(f"unknown attack method {name!r}; expected one of {sorted(KINDS)}")
     cls = ATTACKS[name]
     common = {k: v for k, v in kwargs.items() if k in COMMON}
     hyper = {**(params or {}), **{k: v for k, v in kwargs.items() if k not in COMMON}}
@@ -44,6 +97,8 @@ def parse_param_args(items: list[str], methods: list[str]) -> dict[str, dict]:
 
     A bare key applies to every listed method that has it; a key no listed method has, or a value
     of the wrong type, is an :class:`AttackError` naming the valid keys."""
+    from uniada_sim.attacks.base import AttackError, parse_value
+
     out: dict[str, dict] = {m: {} for m in methods}
     for item in items:
         key, sep, value = item.partition("=")
@@ -66,6 +121,8 @@ def parse_param_args(items: list[str], methods: list[str]) -> dict[str, dict]:
 def check_preset(preset: str | None, methods: list[str]) -> dict[str, str | None]:
     """The preset each method runs under: ``preset`` where the method has it, else its default;
     a preset none of the methods has is an error."""
+    from uniada_sim.attacks.base import AttackError
+
     if preset is None:
         return {m: None for m in methods}
     have = [m for m in methods if preset in ATTACKS[m].presets]
@@ -75,5 +132,5 @@ def check_preset(preset: str | None, methods: list[str]) -> dict[str, str | None
     return {m: (preset if m in have else None) for m in methods}
 
 
-__all__ = ["ATTACKS", "Attack", "AttackError", "AttackResult", "check_preset", "get_attack", "non_default",
+__all__ = ["ATTACKS", "KINDS", "Attack", "AttackError", "AttackResult", "check_preset", "get_attack", "non_default",
            "parse_param_args", "parse_value", "resolve_params"]

@@ -7,15 +7,64 @@ carry ``coordinates.txt``, an attack surface for DeepBillboard / DeepManeuver (U
 """
 from __future__ import annotations
 
+import importlib
+from collections.abc import Mapping
 from pathlib import Path
+from typing import NamedTuple
 
-from uniada_sim.storage.datasets import carla100, coil_h5, dave, kitti, recording, udacity, video  # noqa: F401  (register)
-from uniada_sim.storage.datasets.base import COORDINATES, LOADERS, DataClip, DatasetError, attack_surface
+
+class Kind(NamedTuple):
+    """One dataset format: the module and the function ``PATH -> DataClip`` that reads it."""
+    module: str
+    function: str
+
+
+#: prefix -> :class:`Kind`; imports nothing, so the command line lists the formats without cv2 or h5py. A new
+#: format is one module with a loader and one line here.
+KINDS: dict[str, Kind] = {
+    "carla100": Kind("uniada_sim.storage.datasets.carla100", "load"),
+    "coil-h5": Kind("uniada_sim.storage.datasets.coil_h5", "load"),
+    "dave": Kind("uniada_sim.storage.datasets.dave", "load"),
+    "kitti": Kind("uniada_sim.storage.datasets.kitti", "load"),
+    "recording": Kind("uniada_sim.storage.datasets.recording", "load"),
+    "udacity": Kind("uniada_sim.storage.datasets.udacity", "load"),
+    "video": Kind("uniada_sim.storage.datasets.video", "load_video"),
+    "frames": Kind("uniada_sim.storage.datasets.video", "load_frames"),
+}
+
+
+class _Loaders(Mapping):
+    """prefix -> loader, each module imported on first use; always the prefixes :data:`KINDS` holds now."""
+
+    def __getitem__(self, prefix: str):
+        kind = KINDS[prefix]
+        return getattr(importlib.import_module(kind.module), kind.function)
+
+    def __iter__(self):
+        return iter(KINDS)
+
+    def __len__(self) -> int:
+        return len(KINDS)
+
+
+LOADERS = _Loaders()
+
+_FROM_BASE = ("COORDINATES", "DataClip", "DatasetError", "attack_surface")
+
+
+def __getattr__(name: str):
+    if name in _FROM_BASE:
+        from uniada_sim.storage.datasets import base
+
+        return getattr(base, name)
+    raise AttributeError(f"module 'uniada_sim.storage.datasets' has no attribute {name!r}")
 
 
 def load_clip(spec: str) -> DataClip:
     """The clip behind ``PREFIX:PATH``. A folder holding ``coordinates.txt`` (the UniAda authors' billboard
     corners, one row per frame) gives the clip its attack-surface mask, whatever the format."""
+    from uniada_sim.storage.datasets.base import COORDINATES, DatasetError, attack_surface
+
     prefix, sep, path = spec.partition(":")
     if not sep or prefix not in LOADERS:
         raise DatasetError(f"dataset {spec!r}: expected PREFIX:PATH with PREFIX one of {sorted(LOADERS)}")
@@ -28,4 +77,4 @@ def load_clip(spec: str) -> DataClip:
     return clip
 
 
-__all__ = ["LOADERS", "DataClip", "DatasetError", "load_clip"]
+__all__ = ["KINDS", "LOADERS", "DataClip", "DatasetError", "load_clip"]

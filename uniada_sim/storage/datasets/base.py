@@ -4,7 +4,6 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -38,16 +37,6 @@ class DataClip:
 
     def __len__(self) -> int:
         return int(self.frames.shape[0])
-
-
-LOADERS: dict[str, Callable[[Path], DataClip]] = {}
-
-
-def register(prefix: str):
-    def deco(fn):
-        LOADERS[prefix] = fn
-        return fn
-    return deco
 
 
 def natural_key(path: Path):

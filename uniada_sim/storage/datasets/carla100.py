@@ -11,12 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, require_dir, stack_frames
 
 CARLA_STEER_DEG = 70.0  # degrees per unit of CARLA steer, as in the UniAda authors' code
 
 
-@register("carla100")
 def load(path: Path) -> DataClip:
     require_dir(path, "a Carla100 episode folder")
     images = image_files(path, "CentralRGB_*")

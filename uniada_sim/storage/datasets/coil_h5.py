@@ -11,13 +11,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, register
+from uniada_sim.storage.datasets.base import DataClip, DatasetError
 from uniada_sim.storage.datasets.carla100 import CARLA_STEER_DEG
 
 COLUMNS = {"steer_raw": 0, "throttle": 1, "brake": 2, "speed_ms": 10, "command": 24}
 
 
-@register("coil-h5")
 def load(path: Path) -> DataClip:
     if not path.is_file():
         raise DatasetError(f"{path}: no such CoIL HDF5 file")

@@ -9,10 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, require_dir, stack_frames
 
 
-@register("dave")
 def load(path: Path) -> DataClip:
     require_dir(path, "a Dave clip folder")
     files = image_files(path)

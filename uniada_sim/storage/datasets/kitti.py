@@ -13,12 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, natural_key, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, natural_key, require_dir, stack_frames
 
 VF, AF, WU = 8, 14, 22
 
 
-@register("kitti")
 def load(path: Path) -> DataClip:
     require_dir(path, "a KITTI raw drive folder")
     if not (path / "image_02").is_dir() and not (path / "oxts").is_dir():

@@ -3,10 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, register
+from uniada_sim.storage.datasets.base import DataClip, DatasetError
 
 
-@register("recording")
 def load(path: Path) -> DataClip:
     from uniada_sim.storage.recording import Recording, RecordingError
 

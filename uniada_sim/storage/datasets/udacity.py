@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, contained, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, contained, image_files, require_dir, stack_frames
 
 REQUIRED = ("timestamp", "filename", "angle", "speed")
 
 
-@register("udacity")
 def load(path: Path) -> DataClip:
     require_dir(path, "a Udacity clip folder")
     table = path / "interpolated.csv"

@@ -6,10 +6,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, register, require_dir, stack_frames
+from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, require_dir, stack_frames
 
 
-@register("video")
 def load_video(path: Path) -> DataClip:
     if not path.is_file():
         raise DatasetError(f"{path}: no such video file")
@@ -29,7 +28,6 @@ def load_video(path: Path) -> DataClip:
                     [str(i) for i in range(len(frames))])
 
 
-@register("frames")
 def load_frames(path: Path) -> DataClip:
     require_dir(path, "a folder of frames")
     files = image_files(path)
