@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,3 +181,12 @@ def test_jsonl_logs_survive_a_torn_line_and_folders_have_one_owner(tmp_path):
     (tmp_path / ".lock").write_text(f"{socket.gethostname()} {dead.stdout.strip()}\n")   # a killed owner
     with OutputLock(tmp_path):                           # stale: taken over
         assert (tmp_path / ".lock").read_text().split()[1] == str(os.getpid())
+
+
+def test_api_offline_names_the_default_folder_it_chose(short_recording, tmp_path, monkeypatch):
+    from uniada_sim import api
+
+    monkeypatch.chdir(tmp_path)
+    res = api.offline("highway-pilotnet", recording=short_recording, methods=["fgsm"], runs=1, clip_len=8)
+    assert res.out is not None and res.out.parent == Path("runs/offline") and res.out.name.startswith("highway-pilotnet-")
+    assert (res.out / "offline_report.md").is_file() and len(res.rows) == 1

@@ -192,6 +192,24 @@ def test_compare_drives_the_world_conditions_and_reports_the_sightings(tiny_agen
     assert "reused 8 of 8 episodes" in capsys.readouterr().out
 
 
+@pytest.mark.slow
+def test_the_world_sweep_claims_a_folder_keyed_on_its_settings(tiny_agent, short_toml, tmp_path, monkeypatch, capsys):
+    from uniada_sim.atomic import FolderTakenError
+    from uniada_sim.evaluation.world_sweep import world_sweep
+    from uniada_sim.victims import load_victim
+
+    monkeypatch.chdir(tmp_path)
+    victim = load_victim(str(tiny_agent))
+    surface = parse_surface_option("road-patch:ahead=8,length=5,width=3.5")
+    params = {"epochs": 1, "rounds": 0, "round_episodes": 1}
+    res = world_sweep([victim], surface, [10.0], 1, None, 100000, str(short_toml), "serial", 1, params)
+    (folder,) = list((tmp_path / "runs" / "sweep-world").iterdir())
+    assert folder.name.startswith(f"{victim.name}-n1-s100000-") and (folder / "settings.json").is_file()
+    assert (folder / "world_sweep.md").is_file() and len(res["cells"]) == 2
+    with pytest.raises(FolderTakenError):   # another grid in that folder is refused
+        world_sweep([victim], surface, [12.0], 1, folder, 100000, str(short_toml), "serial", 1, params)
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["--surface", "road-patch:ahead=40,length=10,width=3.5"], "names none (world, world-random, world-grey"),
     (["--conditions", "world", "--surface", "road-patch:ahead=40,width=3.5"], "missing key 'length'"),

@@ -33,8 +33,8 @@ class Result:
     ``pandas.DataFrame``; ``summary``: per condition the metrics of
     :func:`uniada_sim.evaluation.closed_loop.summarise` (drive, compare), the breaking eps and
     correlation (sweep), the artifact's metrics (attack), or ``{}`` (offline: its tables are the report
-    in its folder); ``out``: the folder or file written (``None`` where the command chose the default
-    folder itself: offline; it is named in ``log``); ``log``: the text the command line prints."""
+    in its folder); ``out``: the folder or file written (the default folder too, when the command chose
+    it); ``log``: the text the command line prints."""
     rows: Any
     summary: dict
     out: Path | None = None
@@ -161,9 +161,8 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
     except ValueError as err:
         raise UserError(str(err)) from None
     found = bind_clips(v.model, found)
-    rows, log = _run(verbose, jobs.offline, v, found, list(methods), eps, runs, Path(out) if out else None, seed,
-                     overwrite=overwrite)
-    folder = Path(out) if out else None
+    (rows, folder), log = _run(verbose, jobs.offline, v, found, list(methods), eps, runs, Path(out) if out else None,
+                               seed, overwrite=overwrite)
     return Result(_frame(rows), {}, folder, log)
 
 

@@ -219,8 +219,8 @@ def cmd_offline(args) -> int:
         raise SystemExit("uniada-sim offline: no data: give --recording FILE.h5 or --dataset PREFIX:PATH")
     victim, _ = _victim(args)
     clips = _clips(args, victim)
-    rows = jobs.offline(victim, clips, methods, args.eps, args.runs, args.out_dir, args.seed, args.device,
-                        _directions(args), presets, params, overwrite=args.overwrite)
+    rows, _ = jobs.offline(victim, clips, methods, args.eps, args.runs, args.out_dir, args.seed, args.device,
+                           _directions(args), presets, params, overwrite=args.overwrite)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
@@ -326,9 +326,8 @@ def _world_sweep(args) -> int:
     params = parse_world_params(args.world_param)
     specs = [s.strip() for s in (args.victims or "highway-dashcam-pilotnet").split(",") if s.strip()]
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
-    world_sweep(victims, surface, areas, args.episodes or 10, args.out_dir or Path("runs/sweep-world"), args.seed,
-                args.scenario, args.backend,
-                args.workers, params)
+    world_sweep(victims, surface, areas, args.episodes or 10, args.out_dir, args.seed, args.scenario, args.backend,
+                args.workers, params, overwrite=args.overwrite)
     return 0
 
 

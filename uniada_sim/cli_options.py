@@ -388,7 +388,8 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help="uniada-world hyperparameters and rounds for --surface (as on compare); repeatable")
     p.add_argument("--out", dest="out_dir", type=Path, default=None,
                    help="sweep.csv, sweep.md, frontier.png and one resumable folder per victim (default: "
-                        "runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the grid>; the world sweep: runs/sweep-world)")
+                        "runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the grid>; the world sweep: "
+                        "runs/sweep-world/<victims>-n<episodes>-s<seed>-<digest>)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the report of another grid in --out (its matching rows are still reused)")
 

@@ -613,7 +613,7 @@ def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path | None 
     flagged = sum(bool(r.get("flag")) for r in rows)
     if flagged:
         warn(f"{flagged} of {len(rows)} runs are no measurement (⚠ in the report): see the 'flag' column")
-    return rows
+    return rows, out_dir
 
 
 # ---------------------------------------------------------------- recording

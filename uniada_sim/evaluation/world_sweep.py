@@ -39,12 +39,15 @@ def scaled(surface: dict, area: float) -> dict:
     return out
 
 
-def world_sweep(victims, surface: dict, areas: list[float], episodes: int, out_dir: Path, seed: int = EVAL_SEED,
-                scenario: str | None = None, backend: str = "process", workers: int = 1,
-                world_params: dict | None = None) -> dict:
-    from uniada_sim.evaluation.world import ensure_texture, world_reserved_seeds
+def world_sweep(victims, surface: dict, areas: list[float], episodes: int, out_dir: Path | None = None,
+                seed: int = EVAL_SEED, scenario: str | None = None, backend: str = "process", workers: int = 1,
+                world_params: dict | None = None, overwrite: bool = False) -> dict:
+    """Failures against the surface's area: ``world_sweep.md`` / ``.csv`` / ``world_frontier.png`` in ``out_dir``
+    (default ``runs/sweep-world/<victims>-n<episodes>-s<seed>-<digest of the settings>``, claimed like every
+    output folder: other settings are refused unless ``overwrite``)."""
+    from uniada_sim.atomic import OutputLock, claim_folder, settings_digest
+    from uniada_sim.evaluation.world import world_reserved_seeds
     from uniada_sim.sim.config import parse_surface
-    from uniada_sim.sim.surfaces import area_m2
 
     sized = {a: parse_surface(f"--areas {a:g}", scaled(surface, a)) for a in areas}  # every size valid, first
     if surface.get("kind") == "billboard":
@@ -56,7 +59,20 @@ def world_sweep(victims, surface: dict, areas: list[float], episodes: int, out_d
             raise UsageError(f"--surface billboard: {', '.join(top)} drive(s) a top-view scenario, which shows only "
                              "what lies on the ground (road-patch, lines); use dashcam victims or scenarios")
     check_disjoint_seeds([], seed, episodes, {"uniada-world (generated here)": world_reserved_seeds(world_params)})
-    out_dir = Path(out_dir)
+    settings = {"command": "world-sweep", "victims": [[v.name, v.fingerprint, v.precision] for v in victims],
+                "surface": surface, "areas": list(areas), "episodes": episodes, "seed": seed, "scenario": scenario,
+                "world_params": world_params or {}}
+    out_dir = Path(out_dir or Path("runs/sweep-world") / (f"{'+'.join(v.name for v in victims)[:60]}-n{episodes}-"
+                                                          f"s{seed}-{settings_digest(settings)}"))
+    with OutputLock(out_dir):
+        claim_folder(out_dir, settings, overwrite)
+        return _areas(victims, sized, surface, episodes, out_dir, seed, scenario, backend, workers, world_params)
+
+
+def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, backend, workers, world_params) -> dict:
+    from uniada_sim.evaluation.world import ensure_texture
+    from uniada_sim.sim.surfaces import area_m2
+
     cells, clean = [], {}
     for victim in victims:
         scen = scenario or victim.scenario
