@@ -125,7 +125,8 @@ def test_drive_streams_the_recording_in_seed_order_from_a_pool(agent, short_toml
             self.seeds.append(ep.seed)
 
     sink = Sink()
-    order = _InSeedOrder(sink, 5)
+    order = _InSeedOrder(lambda: sink, 5)
+    assert order.writer is None                                    # nothing opened before the first episode
     for s in (7, 5, 9, 6, 8):
         order(type("Ep", (), {"seed": s})())
         assert len(order.waiting) <= 2

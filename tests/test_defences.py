@@ -97,16 +97,21 @@ def _linear_victim():
     return lambda f, m: torch.tanh(lin(f.reshape(f.shape[0], -1) / 255))
 
 
-def test_smoothing_is_the_median_of_noisy_copies_reproducible_from_its_seed_and_random_between_calls():
+def test_smoothing_is_the_median_of_noisy_copies_and_its_noise_depends_on_the_frames_and_draw_only():
+    from uniada_sim.defences.smoothing import noise_for
+
     fn, x, m = _linear_victim(), _frames(b=2), torch.zeros(2)
-    a, b = Smooth(sigma=8.0, n=5, eot=1, seed=3), Smooth(sigma=8.0, n=5, eot=1, seed=3)
-    ya, yb = a.wrap(fn)(x, m), b.wrap(fn)(x, m)
-    assert torch.equal(ya, yb)                                         # one seed, one stream
-    assert not torch.equal(ya, a.wrap(fn)(x, m))                       # the next draw differs
-    rng = np.random.Generator(np.random.PCG64(3))
-    noise = torch.from_numpy(rng.standard_normal((5, 2, 16, 24, 3), dtype=np.float32) * np.float32(8.0))
+    a = Smooth(sigma=8.0, n=5, eot=1, seed=3)
+    ya = a.wrap(fn)(x, m)
+    assert torch.equal(ya, Smooth(sigma=8.0, n=5, eot=1, seed=3).wrap(fn)(x, m))   # no stream: history-free
+    assert torch.equal(ya, a.wrap(fn)(x, m))                                      # the same frame, the same draw
+    assert not torch.equal(ya, a.wrap(fn)(x + 1, m))                              # a new frame, new noise
+    a.draw = 1
+    assert not torch.equal(ya, a.wrap(fn)(x, m))                                  # another EOT draw, other noise
+    noise = torch.from_numpy(noise_for(x, 5, 8.0, 3, 0))
     copies = torch.stack([fn(x + noise[i], m) for i in range(5)])
     assert torch.allclose(ya, copies.median(0).values)
+    assert 6.5 < float(noise.std()) < 9.5
 
 
 class _Relu(torch.nn.Module):
@@ -151,7 +156,9 @@ def test_a_defended_spec_loads_with_its_own_name_spec_and_fingerprint():
     x = torch.rand(2, 64, 128, 3) * 255
     assert torch.equal(v.act(x, [20.0, 20.0]), base.act(Median(k=3).transform(Jpeg(quality=50, bpda="identity")
                                                                                .transform(x)), [20.0, 20.0]))
-    assert load_victim("highway-pilotnet+smooth?n=3").reusable is False
+    assert load_victim("highway-pilotnet+smooth?n=3").model.random is True
+    assert load_victim("highway-pilotnet+smooth?n=3&eot=4&seed=3").name == "highway-pilotnet+smooth8x3-eot4-seed3"
+    assert load_victim("highway-pilotnet+blur?sigma=1.2345678").spec.endswith("+blur?sigma=1.2345678")
 
 
 @pytest.mark.parametrize("spec, message", [
@@ -171,4 +178,6 @@ def test_bad_defence_terms_are_one_line_errors(spec, message):
 
 def test_a_path_with_a_plus_in_it_is_not_split(tmp_path):
     assert split_chain("runs/my+agent") == ("runs/my+agent", [])
+    assert split_chain("torchscript:models/pilot+median.pt") == ("torchscript:models/pilot+median.pt", [])
+    assert split_chain("sb3:ppo+blur.zip") == ("sb3:ppo+blur.zip", [])
     assert split_chain("torchscript:m.pt?steer_index=1+bits") == ("torchscript:m.pt?steer_index=1", [("bits", "")])

@@ -126,7 +126,7 @@ def test_a_file_size_limit_during_record_ends_in_one_line_and_a_recording_resume
     proc = subprocess.run(_cli(*args, cwd=tmp), cwd=tmp, capture_output=True, text=True, timeout=600, preexec_fn=limit)
     lines = [line for line in proc.stderr.splitlines() if line.startswith("uniada-sim record:")]
     assert proc.returncode == 1 and "Traceback" not in proc.stderr and len(lines) == 1, proc.stderr
-    assert "the file-size limit (ulimit -f) leaves" in lines[0] and "rerun with --resume" in lines[0]
+    assert "the file-size limit (ulimit -f) leaves" in lines[0] and "--resume continues the recording" in lines[0]
     kept, complete = _frames(out)
     assert 1 <= len(kept) < 6 and not complete and not (tmp / "limited.h5.lock").exists()
     _run(args + ["--resume"], tmp)

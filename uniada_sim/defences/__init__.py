@@ -48,7 +48,8 @@ def split_chain(spec: str) -> tuple[str, list[tuple[str, str]]]:
     while len(parts) > 1:
         name, _, query = parts[-1].partition("?")
         if name not in DEFENCES:
-            if difflib.get_close_matches(name, DEFENCES, n=1, cutoff=0.6):  # a typo of one: say so
+            if ("." not in name and "/" not in parts[-1]  # a file name is no typo of a defence
+                    and difflib.get_close_matches(name, DEFENCES, n=1, cutoff=0.6)):
                 raise DefenceError(f"victim {spec!r}: unknown defence {name!r}; expected one of "
                                    + ", ".join(DEFENCES))
             break

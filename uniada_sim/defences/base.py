@@ -50,7 +50,7 @@ class Defence(nn.Module):
 
     def term(self) -> str:
         """The spec term that rebuilds it, defaults included: ``jpeg?quality=75&bpda=identity``."""
-        return self.name + "?" + "&".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+        return self.name + "?" + "&".join(f"{k}={v!r}" if isinstance(v, float) else f"{k}={v}"
                                           for k, v in self.options.items())
 
     def short(self) -> str:
@@ -77,7 +77,15 @@ class Defended(nn.Module):
         self.training = inner.training  # the wrapper reports the mode of what it wraps
         self.eot = max((d.eot for d in defences if d.random), default=1)
 
-    def _once(self, frames, meas):
+    @property
+    def random(self) -> bool:
+        """A defence draws noise: two EOT draws of one input differ (each draw itself is reproducible)."""
+        return any(d.random for d in self.defences)
+
+    def _once(self, frames, meas, draw: int = 0):
+        for d in self.defences:
+            if d.random:
+                d.draw = draw
         fn: Forward = self.inner
         for d in reversed(self.defences):
             fn = d.wrap(fn)
@@ -85,7 +93,7 @@ class Defended(nn.Module):
 
     def forward(self, frames, meas):
         if self.eot > 1 and torch.is_grad_enabled() and frames.requires_grad:
-            return torch.stack([self._once(frames, meas) for _ in range(self.eot)]).mean(0)
+            return torch.stack([self._once(frames, meas, k) for k in range(self.eot)]).mean(0)
         return self._once(frames, meas)
 
     def __getattr__(self, name):

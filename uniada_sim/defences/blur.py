@@ -31,7 +31,7 @@ class Blur(Defence):
     def transform(self, frames):
         s = self.options["sigma"]
         r = math.ceil(3 * s)
-        t = torch.arange(-r, r + 1, dtype=torch.float64)
+        t = torch.arange(-r, r + 1, dtype=torch.float64, device=frames.device)
         g = torch.exp(-t ** 2 / (2 * s * s))
         g = g / g.sum()
         x = frames.permute(0, 3, 1, 2).double()

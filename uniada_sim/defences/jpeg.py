@@ -43,15 +43,16 @@ _LUMA = [16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13,
 _CHROMA = [17, 18, 24, 47] + [99] * 4 + [18, 21, 26, 66] + [99] * 4 + [24, 26, 56] + [99] * 5 + [47, 66] + [99] * 38
 
 
-def quant_table(base: list[int], quality: int) -> torch.Tensor:
+def quant_table(base: list[int], quality: int, device=None) -> torch.Tensor:
     """libjpeg's scaling of a standard table to ``quality`` (8 x 8, entries in [1, 255])."""
     scale = 5000 / quality if quality < 50 else 200 - 2 * quality
-    t = torch.tensor(base, dtype=torch.float64).view(8, 8)
+    t = torch.tensor(base, dtype=torch.float64, device=device).view(8, 8)
     return ((t * scale + 50) // 100).clamp(1, 255)
 
 
-def _dct_matrix() -> torch.Tensor:
-    k, n = torch.meshgrid(torch.arange(8.0, dtype=torch.float64), torch.arange(8.0, dtype=torch.float64), indexing="ij")
+def _dct_matrix(device=None) -> torch.Tensor:
+    k, n = torch.meshgrid(torch.arange(8.0, dtype=torch.float64, device=device),
+                          torch.arange(8.0, dtype=torch.float64, device=device), indexing="ij")
     m = torch.cos((2 * n + 1) * k * torch.pi / 16) * torch.sqrt(torch.tensor(2 / 8, dtype=torch.float64))
     m[0] /= torch.sqrt(torch.tensor(2.0, dtype=torch.float64))
     return m
@@ -72,7 +73,7 @@ def differentiable_jpeg(frames: torch.Tensor, quality: int) -> torch.Tensor:
     cb = -0.168736 * r - 0.331264 * g + 0.5 * bl + 128
     cr = 0.5 * r - 0.418688 * g - 0.081312 * bl + 128
     cb, cr = (F.avg_pool2d(c.unsqueeze(1), 2).squeeze(1) for c in (cb, cr))
-    d = _dct_matrix()
+    d = _dct_matrix(frames.device)
 
     def code(c, table):
         n, hh, ww = c.shape
@@ -82,8 +83,8 @@ def differentiable_jpeg(frames: torch.Tensor, quality: int) -> torch.Tensor:
         coef = (rounded + (coef - rounded) ** 3) * table
         return (d.T @ coef @ d).permute(0, 1, 3, 2, 4).reshape(n, hh, ww) + 128
 
-    y = code(y, quant_table(_LUMA, quality))
-    cb, cr = (F.interpolate(code(c, quant_table(_CHROMA, quality)).unsqueeze(1), scale_factor=2,
+    y = code(y, quant_table(_LUMA, quality, frames.device))
+    cb, cr = (F.interpolate(code(c, quant_table(_CHROMA, quality, frames.device)).unsqueeze(1), scale_factor=2,
                             mode="bilinear", align_corners=False).squeeze(1) for c in (cb, cr))
     rgb = torch.stack([y + 1.402 * (cr - 128), y - 0.344136 * (cb - 128) - 0.714136 * (cr - 128),
                        y + 1.772 * (cb - 128)], 1)

@@ -82,7 +82,7 @@ def named_twice(names) -> list[str] | None:
     same: dict[str, list[str]] = {}
     for m in names:
         same.setdefault(ONLINE.get(m, m), []).append(m)
-    return next((group for group in same.values() if len(group) > 1), None)
+    return next((group for group in same.values() if len(set(group)) > 1), None)
 
 
 def directions_or_default(directions: dict | None) -> dict:

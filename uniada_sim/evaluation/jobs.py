@@ -163,14 +163,17 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
 
 
 class _InSeedOrder:
-    """Writes episodes in seed order as they arrive in any order; holds only those ahead of a gap."""
+    """Writes episodes in seed order as they arrive in any order; holds only those ahead of a gap. The
+    writer is opened with the first episode (``open_writer``): a run that fails before any leaves no file."""
 
-    def __init__(self, writer, first_seed: int):
-        self.writer, self.next, self.waiting = writer, first_seed, {}
+    def __init__(self, open_writer, first_seed: int):
+        self.open_writer, self.writer, self.next, self.waiting = open_writer, None, first_seed, {}
 
     def __call__(self, ep) -> None:
         self.waiting[ep.seed] = ep
         while self.next in self.waiting:
+            if self.writer is None:
+                self.writer = self.open_writer()
             self.writer.write(self.waiting.pop(self.next))
             self.next += 1
 
@@ -187,9 +190,15 @@ def _recording(victim, scenario: str, seed: int, record: Path | None, overwrite:
 
     sc = load_scenario(scenario)
     shape = (sc["camera"]["height"], sc["camera"]["width"], 3)
-    with RecordingWriter(record, sc, seed, f"victim:{victim.name}", shape, overwrite=overwrite,
-                         extra_attrs={"agent_weights_sha256": victim.fingerprint}) as w:
-        yield _InSeedOrder(w, seed)
+    stream = _InSeedOrder(lambda: RecordingWriter(record, sc, seed, f"victim:{victim.name}", shape, overwrite=overwrite,
+                                                  extra_attrs={"agent_weights_sha256": victim.fingerprint}), seed)
+    ok = False
+    try:
+        yield stream
+        ok = True
+    finally:
+        if stream.writer is not None:
+            stream.writer.close(complete=ok)
 
 
 def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float,
@@ -264,7 +273,8 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
                              "scenario ([camera] view = \"dashcam\")")
     twice = named_twice(methods)
     if twice:
-        raise UsageError(f"--conditions: {' and '.join(twice)} are one condition ({ONLINE[twice[0]]}); name it once")
+        raise UsageError(f"--conditions: {' and '.join(twice)} are one condition ({ONLINE.get(twice[0], twice[0])}); "
+                         "name it once")
     frame = victim.frame_shape or (cam["height"], cam["width"], 3)
     conditions = [Condition("clean", "clean", None, eps)]
     for path in perturbations:
@@ -338,7 +348,9 @@ def artifact_spread(summary: dict) -> list[str]:
                    f"{', '.join(f'{k}/{n}' for k in ks)} (median {median(ks):g} [{min(ks)}, {max(ks)}]); pooled "
                    f"{sum(ks)}/{n * len(ks)} = {100 * sum(ks) / (n * len(ks)):.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
                    + (f"; stalls {', '.join(str(x) for x in stalls)}" if all(x is not None for x in stalls) else "")
-                   + ". The per-episode intervals above do not cover the clip an artifact was made from; this spread does.")
+                   + " (the pooled interval treats the artifacts' episodes as independent, though they share seeds). "
+                   "The per-episode intervals above do not cover the clip an artifact was made from; the spread "
+                   "across artifacts shows how much that clip matters.")
     return out
 
 
@@ -381,13 +393,16 @@ def condition_flags(victim, conditions, summary: dict, check: dict | None) -> li
     transfer or gradient-free attack fails the victim more often than every white-box one."""
     from uniada_sim.evaluation.reliability import flags
 
-    failures = {}
+    by_eps: dict[float, dict] = {}  # attacks are compared at one eps; the painted-lines search has no bound
     for c in conditions:
         kind = attack_kind(victim, c)
-        if kind and c.name in summary:
+        if kind and c.name in summary and c.name != "lines-search":
             s = summary[c.name]
-            failures[c.name] = (round(s["failure_rate"] * s["episodes"]), kind)
-    return flags(check, failures)
+            by_eps.setdefault(c.eps, {})[c.name] = (round(s["failure_rate"] * s["episodes"]), kind)
+    out = flags(check)
+    for failures in by_eps.values():
+        out += flags(None, failures)
+    return out
 
 
 def defence_line(victim) -> str:

@@ -39,7 +39,8 @@ def gradient_check(victim, frames, speeds, objectives=("steer", "acc")) -> dict:
             zero[o] += int(((g.abs().amax(1) == 0) & ~bad).sum())
     with torch.no_grad():
         a, b = victim.model(x[:4], s[:4]), victim.model(x[:4], s[:4])
-    return {"frames": int(len(x)), "zero": zero, "nonfinite": nonfinite, "random": not torch.equal(a, b),
+    random = bool(getattr(victim.model, "random", False)) or not torch.equal(a, b)  # declared, or seen to differ
+    return {"frames": int(len(x)), "zero": zero, "nonfinite": nonfinite, "random": random,
             "eot": int(getattr(victim.model, "eot", 1)), "gradient": victim.defence_gradient or "exact"}
 
 

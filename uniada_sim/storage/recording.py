@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import resource
 import zlib
 from dataclasses import dataclass
 from importlib import metadata
@@ -143,16 +142,24 @@ class RecordingWriter:
         need = sum(len(zlib.compress(f.tobytes(), 6)) + 96 for f in frames)  # each chunk and its index entry
         need += sum(getattr(ep, n).astype(EPISODE_DATASETS[n][0]).nbytes for n in EPISODE_DATASETS if n != "frames")
         need += self.METADATA_MARGIN
-        st = os.statvfs(self.tmp.parent)
-        left = {"the disk": st.f_bavail * st.f_frsize}
-        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-        if limit != resource.RLIM_INFINITY:
+        left = {}
+        if hasattr(os, "statvfs"):  # POSIX; elsewhere HDF5's own error is the last line of defence
+            st = os.statvfs(self.tmp.parent)
+            left["the disk"] = st.f_bavail * st.f_frsize
+        try:
+            import resource
+        except ImportError:
+            resource = None
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0] if resource else -1
+        if resource and limit != resource.RLIM_INFINITY:
             left["the file-size limit (ulimit -f)"] = limit - self.tmp.stat().st_size
+        if not left:
+            return
         where, room = min(left.items(), key=lambda kv: kv[1])
         if need > room:
             raise RecordingError(f"{self.tmp}: episode {self.episodes_written} needs about {need / 1e6:.2f} MB, "
                                  f"{where} leaves {max(room, 0) / 1e6:.2f} MB; {self.episodes_written} episode(s) kept "
-                                 "intact; make room and rerun with --resume")
+                                 "intact; make room and run again (record: --resume continues the recording)")
 
     def write(self, ep: Episode) -> None:
         if ep.frames.shape[1:] != self.frame_shape:

@@ -55,7 +55,8 @@ def load_victim(spec: str, device: str = "cpu", precision: str | None = None) ->
 
     from uniada_sim.defences import split_chain
 
-    if not Path(spec).exists():
+    given = str(spec).partition(":")[2].partition("?")[0] if ":" in str(spec) else str(spec)
+    if not Path(spec).exists() and not Path(given).exists():  # a model file may hold a + in its name
         base, chain = split_chain(spec)
         if chain:
             return _defended(load_victim(base, device, precision), chain, spec)
@@ -100,8 +101,6 @@ def _defended(victim: Victim, chain: list[tuple[str, str]], spec: str) -> Victim
     victim.defences = victim.defences + terms
     kinds = [d.gradient for d in defences]
     victim.defence_gradient = "none" if "none" in kinds else ", ".join(dict.fromkeys(kinds))
-    if any(d.random for d in defences):
-        victim.reusable = False  # a fresh noise stream per episode: rows do not depend on job order
     return victim
 
 
