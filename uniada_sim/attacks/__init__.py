@@ -20,9 +20,10 @@ uniada_sim.attacks.base.AttackError: fgsm: unknown parameter 'lr'; valid keys: b
 """
 from __future__ import annotations
 
-import importlib
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, NamedTuple
+
+from uniada_sim.lazy import Lazy
 
 if TYPE_CHECKING:
     from uniada_sim.attacks.base import Attack
@@ -51,21 +52,8 @@ KINDS: dict[str, Kind] = {
 }
 
 
-class _Classes(Mapping):
-    """name -> attack class, each module imported on first use; always the names :data:`KINDS` holds now."""
-
-    def __getitem__(self, name: str) -> "type[Attack]":
-        kind = KINDS[name]
-        return getattr(importlib.import_module(kind.module), kind.cls)
-
-    def __iter__(self):
-        return iter(KINDS)
-
-    def __len__(self) -> int:
-        return len(KINDS)
-
-
-ATTACKS: Mapping[str, "type[Attack]"] = _Classes()
+#: name -> attack class, each module imported on first use
+ATTACKS: Mapping[str, "type[Attack]"] = Lazy(KINDS, "cls")
 
 #: what ``from uniada_sim.attacks import X`` reaches in ``base`` (imported, with torch, only when asked for)
 _FROM_BASE = ("COMMON", "Attack", "AttackError", "AttackResult", "non_default", "parse_value", "resolve_params")

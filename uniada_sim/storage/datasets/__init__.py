@@ -7,10 +7,10 @@ carry ``coordinates.txt``, an attack surface for DeepBillboard / DeepManeuver (U
 """
 from __future__ import annotations
 
-import importlib
-from collections.abc import Mapping
 from pathlib import Path
 from typing import NamedTuple
+
+from uniada_sim.lazy import Lazy
 
 
 class Kind(NamedTuple):
@@ -33,21 +33,8 @@ KINDS: dict[str, Kind] = {
 }
 
 
-class _Loaders(Mapping):
-    """prefix -> loader, each module imported on first use; always the prefixes :data:`KINDS` holds now."""
-
-    def __getitem__(self, prefix: str):
-        kind = KINDS[prefix]
-        return getattr(importlib.import_module(kind.module), kind.function)
-
-    def __iter__(self):
-        return iter(KINDS)
-
-    def __len__(self) -> int:
-        return len(KINDS)
-
-
-LOADERS = _Loaders()
+#: prefix -> loader, each module imported on first use
+LOADERS = Lazy(KINDS, "function")
 
 _FROM_BASE = ("COORDINATES", "DataClip", "DatasetError", "attack_surface")
 
