@@ -113,9 +113,23 @@ def reserved_seeds(method: str, preset: str | None = None, params: dict | None =
     return [GENERATION_SEED] + [s for k in range(1, hp["rounds"] + 1) for s in round_seeds(k, hp["round_episodes"])]
 
 
+_CLIPS: dict[tuple, object] = {}  # this process's generation clips: the bench and compare ask for one many times
+
+
 def generation_clip(victim, scenario: str, seed: int = GENERATION_SEED):
     """The first 60 frames of the victim's own clean driving on ``seed`` (default the generation seed: the
-    frames universal attacks are made from)."""
+    frames universal attacks are made from). Driven once per process for a victim's weights, arithmetic,
+    scenario values and seed (the episode is deterministic), then reused."""
+    from uniada_sim.sim.config import load_scenario
+
+    key = (victim.fingerprint, victim.precision, victim.spec, scenario,
+           json.dumps(load_scenario(scenario).values, sort_keys=True, default=str), seed)
+    if key not in _CLIPS:
+        _CLIPS[key] = _drive_clip(victim, scenario, seed)
+    return _CLIPS[key]
+
+
+def _drive_clip(victim, scenario: str, seed: int):
     from uniada_sim.evaluation.offline import Clip
     from uniada_sim.evaluation.online import AttackedPolicy
     from uniada_sim.sim.env import CameraDrivingEnv
