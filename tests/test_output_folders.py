@@ -196,3 +196,50 @@ def test_a_second_run_on_a_live_runs_folder_is_one_line_and_touches_nothing(comm
     assert f"in use by another run (host {os.uname().nodename}, PID {os.getpid()})" in lines[-1], proc.stderr
     assert "--overwrite" not in lines[-1]
     assert (out / "episodes.jsonl").read_text() == '{"condition": "clean"}\n' and not (out / "settings.json").exists()
+
+
+@pytest.mark.parametrize("command", ["train", "attack"])
+def test_train_and_attack_hold_their_outputs_lock(command, tmp_path, short_recording):
+    """train locks its agent folder and attack its artifact file (``<out>.lock``): a second writer stops in one
+    line naming the live run, and the output is untouched."""
+    import os
+    import subprocess
+    import sys
+
+    from uniada_sim.atomic import OutputLock
+
+    out = tmp_path / ("agent" if command == "train" else "a.npz")
+    argv = {"train": ["train", "--out", str(out), "--overwrite"],
+            "attack": ["attack", "--victim", "highway-pilotnet", "--recording", str(short_recording), "--out", str(out),
+                       "--overwrite"]}[command]
+    lock = OutputLock(out) if command == "train" else OutputLock.for_file(out)
+    with lock:  # this test process is the live run
+        proc = subprocess.run([sys.executable, "-m", "uniada_sim.cli", *argv], capture_output=True, text=True,
+                              timeout=120, cwd=tmp_path)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"in use by another run (host {os.uname().nodename}, PID {os.getpid()})" in proc.stderr.splitlines()[-1]
+    assert not (out / "model.safetensors").exists() and not (out.is_file())
+
+
+def test_force_takes_another_hosts_lock_from_the_command_line(tmp_path):
+    import subprocess
+    import sys
+
+    import cv2
+    import numpy as np
+
+    (tmp_path / "clip").mkdir()
+    cv2.imwrite(str(tmp_path / "clip" / "0.png"), np.full((88, 200, 3), 90, np.uint8))
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / ".lock").write_text("gone-host 4242\n")
+    argv = ["offline", "--victim", "cilrs:random", "--dataset", f"frames:{tmp_path / 'clip'}", "--methods", "fgsm",
+            "--runs", "1", "--out", str(out)]
+    proc = subprocess.run([sys.executable, "-m", "uniada_sim.cli", *argv], capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+    assert proc.returncode != 0 and "pass --force (or remove" in proc.stderr.splitlines()[-1], proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "uniada_sim.cli", *argv, "--force"], capture_output=True, text=True,
+                          timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "--force: taking the lock of host 'gone-host' (PID 4242)" in proc.stderr
+    assert not (out / ".lock").exists() and (out / "settings.json").is_file()

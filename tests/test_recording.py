@@ -182,7 +182,31 @@ def test_a_lock_from_another_host_is_never_taken(tmp_path):
 
     (tmp_path / ".lock").write_text("other-host 12345\n")
     with pytest.raises(LockError, match=r"locked by a run on host 'other-host' \(PID 12345\); if that run is gone, "
-                                        r"remove .*\.lock"):
+                                        r"pass --force \(or remove .*\.lock\)"):
         with OutputLock(tmp_path):
             pass
     assert (tmp_path / ".lock").read_text() == "other-host 12345\n"
+
+
+def test_force_takes_a_lock_from_another_host_and_says_so(tmp_path, capsys, monkeypatch):
+    from uniada_sim.atomic import OutputLock
+
+    (tmp_path / ".lock").write_text("other-host 12345\n")
+    monkeypatch.setattr(OutputLock, "force", True)
+    with OutputLock(tmp_path):
+        assert (tmp_path / ".lock").read_text().split()[1] == str(__import__("os").getpid())
+    assert "--force: taking the lock of host 'other-host' (PID 12345)" in capsys.readouterr().err
+    assert not (tmp_path / ".lock").exists()
+
+
+def test_force_never_takes_a_live_lock_on_this_host(tmp_path, monkeypatch):
+    import os
+    import socket
+
+    from uniada_sim.atomic import LockError, OutputLock
+
+    (tmp_path / ".lock").write_text(f"{socket.gethostname()} {os.getppid()}\n")
+    monkeypatch.setattr(OutputLock, "force", True)
+    with pytest.raises(LockError, match=r"in use by another run"):
+        with OutputLock(tmp_path):
+            pass

@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import socket
+import sys
 from pathlib import Path
 
 from uniada_sim.errors import UserError
@@ -120,8 +121,12 @@ class LockError(RuntimeError, UserError):
 class OutputLock:
     """One run per output: ``<folder>/.lock`` (or ``<file>.lock`` for a single output file, :meth:`for_file`)
     holds the owner's host and PID. A lock whose process on this host is gone (killed) is stale and taken
-    over; a lock from another host is never taken (that run may be alive on a shared filesystem): the
-    message names the host and PID and the file to remove once that run is known to be gone."""
+    over; a lock from another host is taken only when ``OutputLock.force`` is set (the commands' ``--force``):
+    that run may be alive on a shared filesystem, so the message names its host and PID and asks for that
+    explicit act once the run is known to be gone."""
+
+    #: take a lock held by another host (``--force``); set once per process by the CLI
+    force: bool = False
 
     def __init__(self, folder: str | Path, lock: Path | None = None):
         self.path = Path(lock) if lock is not None else Path(folder) / ".lock"
@@ -143,10 +148,12 @@ class OutputLock:
                 if host == socket.gethostname() and pid.isdigit() and _alive(int(pid)):
                     raise LockError(f"{self.what}: in use by another run (host {host}, PID {pid}); wait for it "
                                     "or choose another output") from None
-                if host != socket.gethostname():
+                if host != socket.gethostname() and not OutputLock.force:
                     raise LockError(f"{self.what}: locked by a run on host {host!r} (PID {pid}); if that run is "
-                                    f"gone, remove {self.path}") from None
-                self.path.unlink(missing_ok=True)  # stale: its owner on this host is gone
+                                    f"gone, pass --force (or remove {self.path})") from None
+                if host != socket.gethostname():
+                    print(f"{self.what}: --force: taking the lock of host {host!r} (PID {pid})", file=sys.stderr)
+                self.path.unlink(missing_ok=True)  # stale: its owner on this host is gone, or --force
                 continue
             with os.fdopen(fd, "w") as fh:
                 fh.write(me)

@@ -418,6 +418,11 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--publish", action="store_true",
                    help="also write the card into docs/leaderboard/ and regenerate docs/leaderboard.md")
     p.add_argument("--overwrite", action="store_true", help="replace the card of other settings in --out")
+    for command in sub.choices.values():  # every command that writes takes its output's lock
+        if any("--overwrite" in a.option_strings for a in command._actions):
+            command.add_argument("--force", action="store_true",
+                                 help="take an output lock held by a run on another host (only once that run is "
+                                      "known to be gone; a lock of a live run on this host is never taken)")
     return parser
 
 

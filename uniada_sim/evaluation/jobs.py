@@ -522,7 +522,13 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
 def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, device: str = "cpu", directions=None,
            preset: str | None = None, params: dict | None = None, recording: Path | None = None,
            plot: Path | None = None):
-    """One perturbation from one clip, measured and saved as an artifact; returns the AttackResult."""
+    """One perturbation from one clip, measured and saved as an artifact (holding ``<out>.lock`` while it
+    runs: one writer per artifact); returns the AttackResult."""
+    with OutputLock.for_file(out):
+        return _attack(victim, clip, method, eps, out, seed, device, directions, preset, params, recording, plot)
+
+
+def _attack(victim, clip, method, eps, out, seed, device, directions, preset, params, recording, plot):
     import numpy as np
 
     from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, plot_traces, run_attack

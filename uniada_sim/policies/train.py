@@ -265,12 +265,20 @@ def load_checkpoint(path: Path):
 # -- the run ------------------------------------------------------------------
 
 def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
+    """Train an agent into ``cfg.out``, holding the folder's lock (one writer per agent folder)."""
+    from uniada_sim.atomic import OutputLock
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with OutputLock(out):
+        return _train(cfg, out, resume, log)
+
+
+def _train(cfg: TrainConfig, out: Path, resume: bool, log) -> dict:
     from uniada_sim.policies.agents import save_agent
     from uniada_sim.sim.env import CameraDrivingEnv
     from uniada_sim.storage.recording import package_versions
 
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     data_path = out / "train_data.pt"
     torch.manual_seed(cfg.seed)
