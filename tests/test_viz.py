@@ -126,7 +126,7 @@ def test_video_shows_every_condition_side_by_side_and_marks_the_failure(tmp_path
     ok, first = cap.read()
     assert ok and n >= 2 and w == 2 * 128 * 2 + 6 and h == 34 + 64 * 2 + 22
     assert first[:, : 128 * 2].std() > 5 and first[:, -128 * 2:].std() > 5  # two real camera panels
-    assert not (tmp_path / "v.partial.mp4").exists()
+    assert not list(tmp_path.glob("v.partial*"))
     try:
         import imageio_ffmpeg  # noqa: F401  (the video extra)
         assert b"avc1" in path.read_bytes()                   # H.264, which browsers play

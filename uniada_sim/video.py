@@ -106,7 +106,7 @@ def write_video(path: str | Path, victim, scenario: str, seed: int, conds, direc
     scale = scale or max(1, round(360 / max(h, 1)))
     length = max(len(r[2]) for r in runs)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".partial.mp4")
+    tmp = path.with_name(f"{path.stem}.partial-{os.getpid()}.mp4")  # per process: two runs never share one
     writer = None
     try:
         for t in range(length):
@@ -126,9 +126,12 @@ def write_video(path: str | Path, victim, scenario: str, seed: int, conds, direc
             if writer is None:
                 writer = _Writer(tmp, path, float(freq), frame.shape[1], frame.shape[0])
             writer.write(frame)
-    finally:
+    except BaseException:
         if writer is not None:
             writer.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    writer.close()
     os.replace(tmp, path)
     return path
 
