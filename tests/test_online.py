@@ -408,7 +408,7 @@ def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, sho
     """Jobs in one process share one env per scenario file content and one victim per weights hash; an
     episode driven on the reused env (top view, or the dashcam's renderer) with the reused victim (a
     universal artifact, or FGSM's gradients through the cached model) equals one driven afresh."""
-    from dataclasses import asdict
+    from dataclasses import replace
 
     from uniada_sim.evaluation import closed_loop as cl
     from uniada_sim.sim.config import envs_dir
@@ -421,27 +421,25 @@ def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, sho
             text = text.replace(a, b)
         short_toml.write_text(text)
     agent, _, path = artifact
-    units = asdict(scenario_units(str(short_toml)))
+    units = scenario_units(str(short_toml))
     cond = (Condition("uniada@2", "universal", str(path), 2.0) if mode == "universal"
             else Condition(mode, mode, None, 2.0))
-    job = {"victim": agent.spec, "victim_sha256": agent.fingerprint, "scenario": str(short_toml),
-           "condition": asdict(cond), "seed": 5, "key": "k",
-           "units": units, "directions": {"steer": 1, "acc": 1}, "teacher": {}}
+    job = cl.Job(agent.spec, agent.fingerprint, str(short_toml), cond, 5, "k", units, {"steer": 1, "acc": 1}, {})
     cl.clear_cache()
     fresh, _ = cl.episode_row(job)
     env = [v for k, v in cl._CACHE.items() if k[0] == "env"]
-    cl.episode_row({**job, "seed": 6})                      # another episode in between moves the env on
+    cl.episode_row(replace(job, seed=6))                      # another episode in between moves the env on
     again, _ = cl.episode_row(job)
     assert [v for k, v in cl._CACHE.items() if k[0] == "env"] == env and len(env) == 1  # the same env object
     assert again == fresh
-    cl.episode_row({**job, "victim_sha256": "other weights"})
+    cl.episode_row(replace(job, victim_sha256="other weights"))
     assert sum(k[0] == "victim" for k in cl._CACHE) == 2   # other weights: loaded afresh, not the cached one
     short_toml.write_text(short_toml.read_text().replace("reverse = false", "reverse = true"))
     cl.episode_row(job)
     assert sum(k[0] == "env" for k in cl._CACHE) == 2      # an edited scenario file builds a new env
     cl.clear_cache()
     assert not cl._CACHE
-    unshared, _ = cl.episode_row({**job, "victim_reusable": False})   # a stateful victim: never cached
+    unshared, _ = cl.episode_row(replace(job, victim_reusable=False))   # a stateful victim: never cached
     assert unshared == fresh and not any(k[0] == "victim" for k in cl._CACHE)
     cl.clear_cache()
 

@@ -11,6 +11,7 @@ rr = pytest.importorskip("rerun")
 from uniada_sim.sim.actions import steering_scale_deg  # noqa: E402
 from uniada_sim.policies.agents import save_agent
 from uniada_sim.victims import load_victim  # noqa: E402
+from uniada_sim.evaluation.conditions import Condition  # noqa: E402
 from uniada_sim.policies.models import build_model  # noqa: E402
 from uniada_sim.evaluation.online import AttackedPolicy  # noqa: E402
 from uniada_sim.sim.rollout import run_episode  # noqa: E402
@@ -120,7 +121,7 @@ def test_video_shows_every_condition_side_by_side_and_marks_the_failure(tmp_path
     victim = load_victim(str(save_agent(tmp_path / "a", build_model("pilotnet").eval(), "pilotnet",
                                         {"height": 64, "width": 128}, "highway")))
     path = write_video(tmp_path / "v.mp4", victim, str(short_toml), 3,
-                       [("clean", "clean", None, 0.0), ("noise", "noise-uniform", None, 8.0)], scale=2)
+                       [Condition("clean", "clean"), Condition("noise", "noise-uniform", eps=8.0)], scale=2)
     cap = cv2.VideoCapture(str(path))
     n, w, h = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(3)), int(cap.get(4))
     ok, first = cap.read()
@@ -141,7 +142,7 @@ def test_video_shows_every_condition_side_by_side_and_marks_the_failure(tmp_path
     assert tuple(marked[0, 0]) == RED and tuple(marked[-1, -1]) == RED          # red border from the failure on
     assert tuple(_panel(step, 2, "uniada", 2, 8.6, TOP, 5.0, 3, "CRASH", True)[-1, -1]) != RED
     with pytest.raises(ValueError, match=r"--video .*v.avi: expected a file name ending in .mp4"):
-        write_video(tmp_path / "v.avi", victim, str(short_toml), 3, [("clean", "clean", None, 0.0)])
+        write_video(tmp_path / "v.avi", victim, str(short_toml), 3, [Condition("clean", "clean")])
 
 
 # --- the --serve server: dies with its run, refuses busy ports, keeps rerun's telemetry off (issue 26 item 6)

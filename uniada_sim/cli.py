@@ -109,7 +109,8 @@ def _rerun(args, app, victim, scenario, seed, conds) -> None:
     if args.rerun or args.save or args.spawn or args.serve:
         from uniada_sim.viz import log_rollouts
 
-        log_rollouts(args, app, victim, scenario, seed, conds)
+        log_rollouts(args, app, victim, scenario, seed, conds,
+                     directions=_directions(args) if hasattr(args, "steer_direction") else None)
 
 
 def cmd_record(args) -> int:
@@ -160,8 +161,10 @@ def cmd_drive(args) -> int:
     seed = EVAL_SEED if args.seed is None else args.seed
     api.drive(victim, scenario, conditions, args.episodes, seed, args.noise, args.workers, args.backend, args.record,
               args.json, args.card, args.overwrite, verbose=True)
-    shown = [("clean", "clean", None, 0.0)] + ([("noise", "noise-uniform", None, args.noise)]
-                                                if "noise" in conditions else [])
+    from uniada_sim.evaluation.conditions import Condition
+
+    shown = [Condition("clean", "clean")] + ([Condition("noise", "noise-uniform", eps=args.noise)]
+                                             if "noise" in conditions else [])
     _video(args, victim, scenario, seed, shown)
     _rerun(args, "drive", victim, scenario, seed, shown)
     return 0
@@ -241,7 +244,6 @@ def cmd_compare(args) -> int:
     from uniada_sim import api
     from uniada_sim.attacks import ATTACKS
     from uniada_sim.evaluation import jobs
-    from uniada_sim.storage.artifact import load_perturbation
 
     methods = list(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
     if not methods:
@@ -274,15 +276,11 @@ def cmd_compare(args) -> int:
     jobs.check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
                                                    args.seed, args.allow_transfer)
-    # per condition (name, mode, what the replay injects: the Perturbation, a world condition's (surface,
-    # texture), or None, eps)
-    conds = [(c.name, c.mode, load_perturbation(c.perturbation) if c.mode == "universal" else c.world_surface(), c.eps)
-             for c in conditions]
-    video = _video(args, victim, scenario, args.seed, conds)
+    video = _video(args, victim, scenario, args.seed, conditions)
     api.compare(victim, scenario, eps=args.eps, episodes=args.episodes, seed=args.seed, out=out_dir, workers=args.workers,
                 backend=args.backend, directions=directions, allow_transfer=args.allow_transfer, overwrite=args.overwrite,
                 video=video, verbose=True, _conditions=conditions)
-    _rerun(args, "compare", victim, scenario, args.seed, conds)
+    _rerun(args, "compare", victim, scenario, args.seed, conditions)
     return 0
 
 

@@ -26,27 +26,21 @@ CAPTION_H = 34
 EXAGGERATE = 10  # the attacked arrow's angle: clean + EXAGGERATE x (attacked - clean)
 
 
-def _drive(victim, scenario: str, seed: int, mode: str, pert, eps: float, allow_transfer: bool, directions):
+def _drive(victim, scenario: str, seed: int, condition, allow_transfer: bool, directions):
     """Per step: (frame the victim saw uint8, clean action, executed action, speed, info)."""
+    from uniada_sim.evaluation.replay import drive_condition
     from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.evaluation.online import AttackedPolicy
-    from uniada_sim.sim.rollout import run_episode
-
-    from uniada_sim.evaluation.closed_loop import set_world
-    from uniada_sim.evaluation.conditions import WORLD_MODES
 
     env = CameraDrivingEnv(scenario)
-    if mode in WORLD_MODES:  # pert is the condition's (surface, texture): it lies on the road, not in the frame
-        set_world(env, pert)
-        pert = None
-    driver = AttackedPolicy(victim, mode, pert, eps or 2.0, directions=directions, allow_transfer=allow_transfer)
     steps = []
 
-    def hook(t, obs, executed, label, info):
-        seen = np.clip(np.round(driver.last_perturbed), 0, 255).astype(np.uint8)
-        steps.append((seen, np.asarray(label), np.asarray(executed), float(obs["speed"][0]), dict(info)))
+    def watch(driver):
+        def hook(t, obs, executed, label, info):
+            seen = np.clip(np.round(driver.last_perturbed), 0, 255).astype(np.uint8)
+            steps.append((seen, np.asarray(label), np.asarray(executed), float(obs["speed"][0]), dict(info)))
+        return hook
 
-    run_episode(env, driver, seed=seed, on_step=hook)
+    drive_condition(env, victim, condition, seed, directions=directions, allow_transfer=allow_transfer, watch=watch)
     base = env.unwrapped
     return steps, base.policy_frequency, math.degrees(base.steering_range[1]), base.scenario["camera"]
 
@@ -91,17 +85,17 @@ LEGEND = (f"green: the victim's steering on the clean frame   red: on the attack
 
 def write_video(path: str | Path, victim, scenario: str, seed: int, conds, directions=None,
                 allow_transfer: bool = False, scale: int | None = None) -> Path:
-    """Drive ``seed`` under each of ``conds`` ((name, mode, Perturbation or None, eps)) and write the MP4."""
+    """Drive ``seed`` under each of ``conds`` (Conditions) and write the MP4."""
     path = Path(path)
     if path.suffix.lower() != ".mp4":
         raise ValueError(f"--video {path}: expected a file name ending in .mp4")
     runs = []
-    for name, mode, pert, eps in conds:
-        steps, freq, steer_deg, camera = _drive(victim, scenario, seed, mode, pert, eps, allow_transfer, directions)
+    for c in conds:
+        steps, freq, steer_deg, camera = _drive(victim, scenario, seed, c, allow_transfer, directions)
         fail = [i for i, s in enumerate(steps) if s[4].get("crashed") or s[4].get("offroad")]
         first = fail[0] if fail else None
         event = None if first is None else ("CRASH" if steps[first][4].get("crashed") else "OFF-ROAD")
-        runs.append((f"{name} (seed {seed})", mode != "clean", steps, first, event))
+        runs.append((f"{c.name} (seed {seed})", c.mode != "clean", steps, first, event))
     h, w, _ = runs[0][2][0][0].shape
     scale = scale or max(1, round(360 / max(h, 1)))
     length = max(len(r[2]) for r in runs)

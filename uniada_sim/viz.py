@@ -100,27 +100,21 @@ def rollout_logger(rec, run, env, driver, eps: float = 2.0):
                          dict(base.scenario["camera"]))
 
 
-def log_rollouts(args, app, victim, scenario, seed, conds) -> None:
-    """Replay the first --rerun-episodes seeds in this process, logging each condition side by side.
-    ``conds``: (name, mode, Perturbation, a world condition's (surface, texture), or None, eps) per condition."""
+def log_rollouts(args, app, victim, scenario, seed, conds, directions=None) -> None:
+    """Replay the first --rerun-episodes seeds in this process under each of ``conds`` (Conditions), with the
+    run's ``directions``, logging each condition side by side."""
+    from uniada_sim.evaluation.replay import drive_condition
     from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.evaluation.online import AttackedPolicy
-    from uniada_sim.sim.rollout import run_episode
 
-    runs = [f"seed{seed + i}/{name}" for i in range(args.rerun_episodes) for name, *_ in conds]
+    runs = [f"seed{seed + i}/{c.name}" for i in range(args.rerun_episodes) for c in conds]
     rec = open_stream(args, app, runs)
-    from uniada_sim.evaluation.closed_loop import set_world
-    from uniada_sim.evaluation.conditions import WORLD_MODES
-
     env = CameraDrivingEnv(scenario)
     for i in range(args.rerun_episodes):
-        for name, mode, pert, eps in conds:
-            world = pert if mode in WORLD_MODES else None   # (surface, texture): on the road, not in the frame
-            set_world(env, world)
-            driver = AttackedPolicy(victim, mode, None if world else pert, eps or 2.0,
-                                    allow_transfer=getattr(args, "allow_transfer", False))
-            run_episode(env, driver, seed=seed + i, on_step=rollout_logger(rec, f"seed{seed + i}/{name}", env, driver,
-                                                                            eps or 2.0))
+        for c in conds:
+            path = f"seed{seed + i}/{c.name}"
+            drive_condition(env, victim, c, seed + i, directions=directions,
+                            allow_transfer=getattr(args, "allow_transfer", False),
+                            watch=lambda driver, path=path, eps=c.eps: rollout_logger(rec, path, env, driver, eps))
     close_stream(rec, args)
 
 

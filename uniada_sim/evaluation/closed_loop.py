@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -70,42 +70,54 @@ def clear_cache() -> None:
     _CACHE.clear()
 
 
-def episode_row(job: dict):
+@dataclass(frozen=True)
+class Job:
+    """One episode to drive: what a worker needs, picklable (a process pool, Ray)."""
+    victim: str                 # the victim's spec
+    victim_sha256: str          # its fingerprint as the submitting process computed it: the cache key
+    scenario: str
+    condition: Condition
+    seed: int
+    key: str                    # the row's resume key (:func:`evaluate`)
+    units: Units
+    directions: dict
+    teacher: dict               # the expert's settings (mode ``expert``)
+    precision: str | None = None
+    outputs: tuple = ("steer", "acc")  # a single-objective victim: only its one output
+    victim_reusable: bool = True       # False: its forward may keep state, a fresh copy per episode
+    allow_transfer: bool = False
+    keep: bool = False                 # return the Episode too (``drive --record``)
+
+
+def episode_row(job: Job):
     """Worker: drive one episode of one condition; returns (JSON-able row, the Episode if kept else None)."""
     import torch
 
     torch.set_num_threads(1)
+    from uniada_sim.evaluation.replay import drive_one
     from uniada_sim.sim.config import load_scenario
     from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.rollout import run_episode
 
-    cond = Condition(**job["condition"])
-    sc = load_scenario(job["scenario"])  # read once: the key and the env come from the same values
-    env = _cached("env", (job["scenario"], json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
-    world = cond.world_surface()  # the env is reused across jobs: every job sets its own surfaces
-    set_world(env, world)
-    if cond.mode == "expert":
-        from uniada_sim.sim.expert import ExpertConfig
-        from uniada_sim.sim.rollout import ExpertPolicy
-
-        driver = ExpertPolicy(ExpertConfig(**job["teacher"]))
-    else:
+    cond = job.condition
+    sc = load_scenario(job.scenario)  # read once: the key and the env come from the same values
+    env = _cached("env", (job.scenario, json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
+    world = cond.world_surface()
+    victim = pert = None
+    if cond.mode != "expert":
         from uniada_sim.storage.artifact import load_perturbation
-        from uniada_sim.evaluation.online import AttackedPolicy
         from uniada_sim.victims import load_victim
 
         pert = load_perturbation(cond.perturbation) if cond.mode == "universal" else None
-        if job.get("victim_reusable", True):
-            victim = _cached("victim", (job["victim"], job["victim_sha256"], job.get("precision")),
-                             lambda: load_victim(job["victim"], precision=job.get("precision")))
+        if job.victim_reusable:
+            victim = _cached("victim", (job.victim, job.victim_sha256, job.precision),
+                             lambda: load_victim(job.victim, precision=job.precision))
         else:  # its forward may keep state: a fresh copy per episode
-            victim = load_victim(job["victim"], precision=job.get("precision"))
-        driver = AttackedPolicy(victim, cond.mode, pert, cond.eps, directions=job["directions"],
-                                allow_transfer=job.get("allow_transfer", False))
-    ep = run_episode(env, driver, seed=job["seed"])
+            victim = load_victim(job.victim, precision=job.precision)
+    ep, _ = drive_one(env, victim, cond.mode, job.seed, perturbation=pert, world=world, eps=cond.eps,
+                      directions=job.directions, allow_transfer=job.allow_transfer, teacher=job.teacher)
     fail, first = ep.failed, ep.first_failure
     row = {
-        "condition": cond.name, "seed": job["seed"], "key": job["key"], "steps": ep.steps,
+        "condition": cond.name, "seed": job.seed, "key": job.key, "steps": ep.steps,
         "crashed": bool(ep.crashed.any()), "offroad": bool(ep.offroad.any()), "failure": bool(fail.any()),
         **stall_outcome(ep.speeds, fail, env.policy_frequency),  # standing >= 5 s: no failure, a column apart
         "time_to_failure_s": None if first is None else (first + 1) / env.policy_frequency,
@@ -115,11 +127,9 @@ def episode_row(job: dict):
     if world is not None:
         row.update(surface_sighting(ep, world[0], first, env.policy_frequency))
     if cond.mode != "expert":  # the expert's labels are its own actions: no attack to measure
-        units = Units(**job["units"])
-        given = job.get("outputs") or ("steer", "acc")  # a single-objective victim: only its one output
-        errs = {o: (job["directions"][o] * (ep.actions[:, OBJECTIVES[o]] - ep.labels[:, OBJECTIVES[o]])
-                    * units.scale(o)) for o in ("steer", "acc") if o in given}
-        ladder = units.thresholds()
+        errs = {o: (job.directions[o] * (ep.actions[:, OBJECTIVES[o]] - ep.labels[:, OBJECTIVES[o]])
+                    * job.units.scale(o)) for o in ("steer", "acc") if o in job.outputs}
+        ladder = job.units.thresholds()
         row.update({"online_me_steer_deg": float(errs["steer"].mean()) if "steer" in errs else None,
                     "online_me_acc_ms2": float(errs["acc"].mean()) if "acc" in errs else None,
                     **{f"online_sr_{o}@{t:g}": float((errs[o] > t).mean()) for o in errs for t in ladder[o]}})
@@ -128,15 +138,7 @@ def episode_row(job: dict):
             row.update({f"in_view_me_{o}": float(errs[o][seen].mean()) if seen.any() and o in errs else None
                         for o in ("steer", "acc")})
             row["in_view_steps"] = int(seen.sum())
-    return row, (ep if job.get("keep") else None)
-
-
-def set_world(env, world) -> None:
-    """The surfaces of ``env``'s next episodes: its scenario's own, plus ``world`` = (surface, texture or None)
-    of a world condition (:meth:`~uniada_sim.evaluation.conditions.Condition.world_surface`), or none more."""
-    own = env.scenario.surfaces
-    env.set_surfaces(own if world is None else own + [world[0]],
-                     None if world is None else [None] * len(own) + [world[1]])
+    return row, (ep if job.keep else None)
 
 
 def surface_sighting(ep, surface: dict, first_failure: int | None, policy_frequency: int) -> dict:
@@ -154,7 +156,7 @@ def surface_sighting(ep, surface: dict, first_failure: int | None, policy_freque
             (first_failure + 1 - seen[0]) / policy_frequency}
 
 
-def run_jobs(jobs: list[dict], backend: str = "process", workers: int = 1, desc: str = "episodes"):
+def run_jobs(jobs: list[Job], backend: str = "process", workers: int = 1, desc: str = "episodes"):
     """Yield (row, kept episode) of ``jobs`` as they finish (order may differ from ``jobs``)."""
     if not jobs:
         return
@@ -222,11 +224,10 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
         if r["condition"] != keep:  # a kept condition's episodes are driven again: only rows are stored
             done[(r["condition"], r.get("key"), r["seed"])] = r
     keys = {c.name: key(c) for c in conditions}
-    jobs = [{"victim": victim.spec, "victim_sha256": victim.fingerprint, "victim_reusable": victim.reusable,
-             "precision": victim.precision, "outputs": list(victim.outputs),
-             "scenario": scenario, "condition": asdict(c), "seed": seed + i,
-             "key": keys[c.name], "units": asdict(units), "directions": directions, "teacher": teacher,
-             "allow_transfer": allow_transfer, "keep": c.name == keep}
+    outputs = tuple(victim.outputs) or ("steer", "acc")
+    jobs = [Job(victim.spec, victim.fingerprint, scenario, c, seed + i, keys[c.name], units, directions, teacher,
+                precision=victim.precision, outputs=outputs, victim_reusable=victim.reusable,
+                allow_transfer=allow_transfer, keep=c.name == keep)
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
     rows = [r for (name, k, s), r in done.items() if keys.get(name) == k and seed <= s < seed + episodes]
     if log and done:

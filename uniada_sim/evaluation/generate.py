@@ -131,9 +131,8 @@ def generation_clip(victim, scenario: str, seed: int = GENERATION_SEED):
 
 def _drive_clip(victim, scenario: str, seed: int):
     from uniada_sim.evaluation.offline import Clip
-    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.evaluation.replay import drive_one
     from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.rollout import run_episode
 
-    ep = run_episode(CameraDrivingEnv(scenario), AttackedPolicy(victim), seed=seed, max_steps=GENERATION_FRAMES)
+    ep, _ = drive_one(CameraDrivingEnv(scenario), victim, "clean", seed, max_steps=GENERATION_FRAMES)
     return Clip(f"victim-seed{seed}[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated", seeds=(seed,))

@@ -25,9 +25,8 @@ def drive_round(victim, scenario: str, tau: np.ndarray, eps: float, seeds: list[
                 fail_weight: float, offset_weight: float, near_miss: bool = False):
     """The victim drives ``seeds`` with ``tau`` injected. Returns (frames, speeds, weights, per-episode rows);
     ``near_miss``: see :func:`~uniada_sim.evaluation.rounds.frame_weights`."""
-    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.evaluation.replay import drive_one
     from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.rollout import run_episode
     from uniada_sim.storage.artifact import Perturbation
 
     pert = Perturbation(np.asarray(tau, np.float32), {"universal": True, "eps": eps,
@@ -35,8 +34,7 @@ def drive_round(victim, scenario: str, tau: np.ndarray, eps: float, seeds: list[
     env = CameraDrivingEnv(scenario)
     frames, speeds, weights, rows = [], [], [], []
     for s in seeds:
-        driver = OffsetsSeen(AttackedPolicy(victim, "universal", pert))
-        ep = run_episode(env, driver, seed=s, max_steps=max_steps)
+        ep, driver = drive_one(env, victim, "universal", s, perturbation=pert, max_steps=max_steps, wrap=OffsetsSeen)
         lateral, ttc = np.asarray(driver.lateral), np.asarray(driver.ttc)
         first = ep.first_failure
         peak, d_peak = closest_call(lateral, ttc)

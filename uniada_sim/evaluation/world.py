@@ -94,15 +94,15 @@ def steps_past(surface: dict, policy_frequency: int, episode_steps: int, speed_m
     return min(episode_steps, math.ceil(reach / speed_ms * policy_frequency))
 
 
-def drive_past(env, victim, seeds, max_steps: int, fail_weight: float):
-    """Drive ``victim`` (clean mode: it sees the frame with the surface) on ``seeds``; returns
-    (list of per-frame records of the frames with the surface in view, per-episode rows)."""
-    from uniada_sim.evaluation.online import AttackedPolicy
-    from uniada_sim.sim.rollout import run_episode
+def drive_past(env, victim, world, seeds, max_steps: int, fail_weight: float):
+    """Drive ``victim`` past ``world`` = (surface, texture or None) on ``seeds`` (clean mode: it sees the frame
+    with the surface); returns (list of per-frame records of the frames with the surface in view, per-episode
+    rows)."""
+    from uniada_sim.evaluation.replay import drive_one
 
     records, rows = [], []
     for s in seeds:
-        ep = run_episode(env, AttackedPolicy(victim), seed=s, max_steps=max_steps)
+        ep, _ = drive_one(env, victim, "clean", s, world=world, max_steps=max_steps)
         first = ep.first_failure
         views = ep.extra.get("surfaces") or [None] * ep.steps
         for t, v in enumerate(views):
@@ -174,8 +174,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
     if path.is_file() and load_texture(path).metadata.get("key") == key:
         return path
     env = CameraDrivingEnv(scenario)
-    specs = env.scenario.surfaces + [surface]
-    k_surf = len(specs) - 1
+    k_surf = len(env.scenario.surfaces)  # the attacked surface comes after the scenario's own
     cam = env.dashcam.camera if env.dashcam is not None else None
     K = intrinsics(cam) if cam is not None else None
     max_steps = steps_past(surface, env.policy_frequency, env.max_steps)
@@ -190,8 +189,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
     for k in range(rounds_cfg["rounds"] + 1):
         seeds = world_round_seeds(k, rounds_cfg["round_episodes"])
         t0 = time.perf_counter()
-        env.set_surfaces(specs, [None] * k_surf + [texture])
-        new, rows = drive_past(env, victim, seeds, max_steps, rounds_cfg["fail_weight"])
+        new, rows = drive_past(env, victim, (surface, texture), seeds, max_steps, rounds_cfg["fail_weight"])
         drive_s = time.perf_counter() - t0
         records += new
         seeds_used += seeds
@@ -249,10 +247,9 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
     (``LINES_SEED + q % query_seeds``, never an evaluation seed), scored by :func:`line_score`; the best
     surface is saved as a world-texture artifact (method ``lines-search``, texture = its paint) that
     ``compare --conditions world --texture`` injects like any other. Reused when the key matches."""
-    from uniada_sim.evaluation.online import AttackedPolicy
+    from uniada_sim.evaluation.replay import drive_one
     from uniada_sim.sim.config import parse_surface
     from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.rollout import run_episode
     from uniada_sim.sim.surfaces import default_texture
     from uniada_sim.storage.texture import load_texture, save_texture
 
@@ -275,8 +272,7 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
         return parse_surface(f"lines search candidate {out}", out)
 
     def score(cand: dict, q: int) -> float:
-        env.set_surfaces(env.scenario.surfaces + [cand])
-        ep = run_episode(env, AttackedPolicy(victim), seed=LINES_SEED + q % query_seeds, max_steps=max_steps)
+        ep, _ = drive_one(env, victim, "clean", LINES_SEED + q % query_seeds, world=(cand, None), max_steps=max_steps)
         return line_score(ep, env.policy_frequency)
 
     best = clip(surface)
