@@ -15,7 +15,8 @@ from uniada_sim.evaluation.conditions import Condition  # noqa: E402
 from uniada_sim.policies.models import build_model  # noqa: E402
 from uniada_sim.evaluation.online import AttackedPolicy  # noqa: E402
 from uniada_sim.sim.rollout import run_episode  # noqa: E402
-from uniada_sim.viz import RolloutLogger, blueprint, entities, log_search, read_scalars  # noqa: E402
+from uniada_sim.viz import RolloutLogger, blueprint, log_search  # noqa: E402
+from tests.rerun_readers import entities, read_scalars  # noqa: E402
 
 
 def _verify(path):
@@ -90,24 +91,22 @@ def _listening(port: int) -> set[str]:
 
 @pytest.mark.slow
 def test_serve_binds_to_loopback_only_and_stops(capsys):
-    import argparse
-
     import time
 
-    from uniada_sim.viz import keep_serving, serve, stop_server
+    from uniada_sim.rerun_server import ServeError, keep_serving, serve, stop_server
 
     proc, url = serve("127.0.0.1", grpc_port=19876, web_port=19090)
     try:
         assert url == "rerun+http://127.0.0.1:19876/proxy"
         assert _listening(19876) == {"0100007F"} and _listening(19090) == {"0100007F"}  # 127.0.0.1 only
         assert "bound to 127.0.0.1" in capsys.readouterr().out
-        keep_serving(argparse.Namespace(rerun_server=proc, serve_for=0.5))
+        keep_serving(proc, 0.5)
         assert proc.poll() is not None
         time.sleep(0.5)
         assert _listening(19876) == set() and _listening(19090) == set()   # the viewer binary is gone too
     finally:
         stop_server(proc)
-    with pytest.raises(SystemExit, match="--bind 'localhost:1': expected an IP address"):
+    with pytest.raises(ServeError, match="^--bind 'localhost:1': expected an IP address"):
         serve("localhost:1")
 
 
@@ -176,12 +175,11 @@ def _children(pid: int) -> list[int]:
 
 #: a run that serves: open_stream with --serve on the ports of argv, then long work
 _SERVING_RUN = """
-import argparse, sys, time
-from uniada_sim import viz
-viz.GRPC_PORT, viz.WEB_PORT = int(sys.argv[1]), int(sys.argv[2])
-args = argparse.Namespace(rerun=False, save=None, spawn=False, serve=True, bind="127.0.0.1")
-viz.open_stream(args, "test")
-print(args.rerun_server.pid, flush=True)
+import sys, time
+from uniada_sim import rerun_server, viz
+rerun_server.GRPC_PORT, rerun_server.WEB_PORT = int(sys.argv[1]), int(sys.argv[2])
+stream = viz.open_stream(viz.RerunOptions(serve=True, bind="127.0.0.1"), "test")
+print(stream.server.pid, flush=True)
 time.sleep(120)
 """
 
@@ -226,33 +224,33 @@ def test_serve_refuses_a_busy_port_in_one_line(monkeypatch):
     import argparse
     import socket
 
-    from uniada_sim import viz
+    from uniada_sim import cli_options, rerun_server
     from uniada_sim.errors import UserError
 
     busy, web = _free_port(), _free_port()
-    monkeypatch.setattr(viz, "GRPC_PORT", busy)
-    monkeypatch.setattr(viz, "WEB_PORT", web)
+    monkeypatch.setattr(rerun_server, "GRPC_PORT", busy)
+    monkeypatch.setattr(rerun_server, "WEB_PORT", web)
     with socket.socket() as other:  # another viewer on the data port
         other.bind(("127.0.0.1", busy))
         other.listen()
-        with pytest.raises(viz.ServeError, match=rf"^--serve: port {busy} \(rerun's data port\) on 127.0.0.1 is "
-                                                 r"in use .*; stop it, or log with --save FILE.rrd / --spawn") as err:
-            viz.serve("127.0.0.1")
+        with pytest.raises(rerun_server.ServeError, match=rf"^--serve: port {busy} \(rerun's data port\) on "
+                           r"127.0.0.1 is in use .*; stop it, or log with --save FILE.rrd / --spawn") as err:
+            rerun_server.serve("127.0.0.1")
         assert isinstance(err.value, UserError) and "\n" not in str(err.value)
         assert _listening(web) == set()                    # nothing was started
         with pytest.raises(SystemExit, match=rf"^uniada-sim compare: --serve: port {busy} "):
-            viz.check_serve_ports(argparse.Namespace(command="compare", serve=True, bind="127.0.0.1"))
-    viz.check_serve_ports(argparse.Namespace(command="compare", serve=True, bind="127.0.0.1"))   # free again
-    viz.check_serve_ports(argparse.Namespace(command="compare", serve=False, bind="127.0.0.1"))
-    with pytest.raises(viz.ServeError, match=r"^--bind 192.0.2.1: cannot listen on port \d+ there"):
-        viz.check_ports("192.0.2.1")                       # TEST-NET-1: no address of this machine
+            cli_options.check_serve_ports(argparse.Namespace(command="compare", serve=True, bind="127.0.0.1"))
+    cli_options.check_serve_ports(argparse.Namespace(command="compare", serve=True, bind="127.0.0.1"))  # free again
+    cli_options.check_serve_ports(argparse.Namespace(command="compare", serve=False, bind="127.0.0.1"))
+    with pytest.raises(rerun_server.ServeError, match=r"^--bind 192.0.2.1: cannot listen on port \d+ there"):
+        rerun_server.check_ports("192.0.2.1")  # TEST-NET-1: no address of this machine
 
 
 @pytest.mark.slow
 def test_cli_serve_on_a_busy_port_says_one_line_without_traceback(tmp_path):
     import socket
 
-    from uniada_sim.viz import GRPC_PORT
+    from uniada_sim.rerun_server import GRPC_PORT
 
     with socket.socket() as other:
         try:
@@ -272,7 +270,7 @@ def test_cli_serve_on_a_busy_port_says_one_line_without_traceback(tmp_path):
 def test_serve_keeps_rerun_telemetry_off_unless_asked(monkeypatch):
     import os
 
-    from uniada_sim.viz import _environ, quiet_rerun_vars, serve, stop_server
+    from uniada_sim.rerun_server import _environ, quiet_rerun_vars, serve, stop_server
 
     assert quiet_rerun_vars({}) == {"TELEMETRY_ENABLED": "false", "CI": "1"}
     assert quiet_rerun_vars({"TELEMETRY_ENABLED": "true", "FORCE_RERUN_ANALYTICS": "1"}) == {}   # asked for

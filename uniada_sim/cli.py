@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from uniada_sim.cli_options import build_parser, canonical_argv, check_before_work
+from uniada_sim.cli_options import build_parser, canonical_argv, check_before_work, rerun_options
 from uniada_sim.evaluation.conditions import ONLINE_MODES
 from uniada_sim.evaluation.seeds import EVAL_SEED
 
@@ -106,11 +106,14 @@ def _video(args, victim, scenario, seed, conds) -> Path | None:
 
 
 def _rerun(args, app, victim, scenario, seed, conds) -> None:
-    if args.rerun or args.save or args.spawn or args.serve:
+    """--rerun / --save / --spawn / --serve: the first --rerun-episodes seeds replayed and logged."""
+    options = rerun_options(args)
+    if options.wanted:
         from uniada_sim.viz import log_rollouts
 
-        log_rollouts(args, app, victim, scenario, seed, conds,
-                     directions=_directions(args) if hasattr(args, "steer_direction") else None)
+        log_rollouts(options, app, victim, scenario, seed, conds,
+                     directions=_directions(args) if hasattr(args, "steer_direction") else None,
+                     allow_transfer=getattr(args, "allow_transfer", False))
 
 
 def cmd_record(args) -> int:
@@ -118,12 +121,13 @@ def cmd_record(args) -> int:
     from uniada_sim.viz import close_stream, open_stream, rollout_logger
 
     _scenario(args.scenario, "record")
-    n = min(args.episodes, args.rerun_episodes)
-    rec = open_stream(args, "record", [f"seed{args.seed + i}/expert" for i in range(n)])
+    options = rerun_options(args)
+    n = min(args.episodes, options.episodes)
+    stream = open_stream(options, "record", [f"seed{args.seed + i}/expert" for i in range(n)])
     jobs.record(args.scenario, args.episodes, args.seed, args.out, args.noise_std, args.resume, args.overwrite,
-                hook_for=lambda i, env, driver: rollout_logger(rec, f"seed{args.seed + i}/expert", env, driver)
-                if rec is not None and i < args.rerun_episodes else None)
-    close_stream(rec, args)
+                hook_for=lambda i, env, driver: rollout_logger(stream.rec, f"seed{args.seed + i}/expert", env, driver)
+                if stream is not None and i < options.episodes else None)
+    close_stream(stream)
     return 0
 
 
@@ -197,10 +201,10 @@ def cmd_attack(args) -> int:
                          presets[method], params[method], recording=args.recording, plot=args.plot)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
-    rec = open_stream(args, "attack")
-    if rec is not None:
-        log_attack_search(rec, victim.model, clip, result, args.eps, victim.units)
-        close_stream(rec, args)
+    stream = open_stream(rerun_options(args), "attack")
+    if stream is not None:
+        log_attack_search(stream.rec, victim.model, clip, result, args.eps, victim.units)
+        close_stream(stream)
     return 0
 
 
@@ -227,16 +231,16 @@ def cmd_offline(args) -> int:
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
-    rec = open_stream(args, "offline") if first is not None else None
-    if rec is not None:  # the first UniAda run's search and predictions
+    stream = open_stream(rerun_options(args), "offline") if first is not None else None
+    if stream is not None:  # the first UniAda run's search and predictions
         from uniada_sim.attacks import AttackResult
         from uniada_sim.storage.artifact import load_perturbation
 
         pert = load_perturbation(first["artifact"])
         res = AttackResult("uniada", True, pert.tau, pert.metadata["hyperparameters"], pert.traces)
-        log_attack_search(rec, victim.model, next(c for c in clips if c.name == first["clip"]), res, args.eps,
-                          victim.units)
-        close_stream(rec, args)
+        log_attack_search(stream.rec, victim.model, next(c for c in clips if c.name == first["clip"]), res,
+                          args.eps, victim.units)
+        close_stream(stream)
     return 0
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from uniada_sim.attacks import KINDS as ATTACK_KINDS
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.storage.datasets import KINDS as DATASET_KINDS
-from uniada_sim.viz import add_rerun_args, check_serve_ports
+from uniada_sim.rerun_server import ServeError, check_ports
 
 
 def _checked(kind, ok, expected: str):
@@ -178,6 +178,43 @@ def add_video_arg(p) -> None:
     p.add_argument("--video-seed", type=seed, default=None, help="the seed --video shows (default: the first seed)")
 
 
+def add_rerun_args(p) -> None:
+    """The shared option set of every command that can log to rerun."""
+    g = p.add_argument_group("rerun")
+    g.add_argument("--rerun", action="store_true", help="log to rerun (default: save to recordings/<command>.rrd)")
+    g.add_argument("--save", type=Path, default=None, help="write the rerun log to this .rrd file")
+    g.add_argument("--spawn", action="store_true", help="open the native rerun viewer")
+    g.add_argument("--serve", action="store_true",
+                   help="serve the web viewer (port 9090, data on 9876) on --bind, and keep serving after the run "
+                        "until Ctrl-C or --serve-for seconds")
+    g.add_argument("--bind", default="127.0.0.1",
+                   help="address --serve listens on (default: 127.0.0.1, this machine only); another address "
+                        "exposes the logged frames to the network and prints a warning")
+    g.add_argument("--serve-for", type=float, default=None, metavar="SECONDS",  # checked in check_before_work
+                   help="with --serve: stop serving this many seconds after the run (default: until Ctrl-C)")
+    g.add_argument("--rerun-episodes", type=int, default=1, help="episodes to log (rollout commands; default: 1)")
+
+
+def rerun_options(args):
+    """The :class:`uniada_sim.viz.RerunOptions` the flags of :func:`add_rerun_args` give (viz is imported
+    here, not at the top: --help stays light)."""
+    from uniada_sim.viz import RerunOptions
+
+    return RerunOptions(rerun=args.rerun, save=args.save, spawn=args.spawn, serve=args.serve, bind=args.bind,
+                        serve_for=args.serve_for, episodes=args.rerun_episodes)
+
+
+def check_serve_ports(args) -> None:
+    """For :func:`check_before_work`: with --serve, the ports must be free on --bind before any long work
+    (compare logs its episodes only at the end). One line naming the command, as check_before_work's own."""
+    if not getattr(args, "serve", False):
+        return
+    try:
+        check_ports(args.bind)
+    except ServeError as err:
+        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
+
+
 def add_attack_common(p, offline: bool = False) -> None:
     add_victim_arg(p, aliases=("--agent", "--model") if offline else ("--agent",))
     p.add_argument("--recording", type=Path, required=not offline,
@@ -250,13 +287,8 @@ def canonical_argv(argv: list[str]) -> tuple[list[str], list[str]]:
     return out, list(dict.fromkeys(notes))
 
 
-def build_parser(description: str = "") -> argparse.ArgumentParser:
-    from uniada_sim.policies.train_config import TrainConfig
-
-    parser = argparse.ArgumentParser(prog="uniada-sim", description=description, epilog=VOCABULARY,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_record(sub) -> None:
+    """record: the expert's episodes into an HDF5 recording."""
     p = sub.add_parser("record", help="the expert drives episodes into a lossless HDF5 recording")
     p.add_argument("--scenario", default="highway",
                    help="scenario name (envs/<name>.toml) or path to a .toml file (default: highway)")
@@ -272,11 +304,19 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out (default: refuse)")
     add_rerun_args(p)
 
+
+def _add_train(sub) -> None:
+    """train: one flag per TrainConfig field (the teacher's per-episode noise excepted)."""
+    from uniada_sim.policies.train_config import TrainConfig
+
     p = sub.add_parser("train", help="behaviour cloning + DART + DAgger; writes an agent folder")
     p.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true", help="replace a trained agent already in --out")
     add_dataclass_args(p, TrainConfig, float_lists=("noise_std",), skip=TRAIN_SKIP)
 
+
+def _add_drive(sub) -> None:
+    """drive: a victim closed-loop, its crash / off-road rates, its card."""
     p = sub.add_parser("drive", help="drive a victim closed-loop and report crash / off-road rates")
     add_victim_arg(p)
     add_scenario_arg(p)
@@ -297,6 +337,9 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     add_video_arg(p)
     add_rerun_args(p)
 
+
+def _add_attack(sub) -> None:
+    """attack: one perturbation from a recording."""
     p = sub.add_parser("attack", help="generate a perturbation offline from a recording; print ME / SR")
     add_attack_common(p)
     p.add_argument("--method", "--methods", dest="method", default="uniada",
@@ -306,6 +349,9 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--plot", type=Path, default=None, help="also write a PNG of the ME and AWS weight traces")
     add_rerun_args(p)
 
+
+def _add_offline(sub) -> None:
+    """offline: every method x clip x run, the paper's tables."""
     p = sub.add_parser("offline", help="all methods x clips x runs: paper-style ME / SR tables and t-tests")
     add_attack_common(p, offline=True)
     p.add_argument("--methods", "--method", dest="methods", default="all",
@@ -319,6 +365,9 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
                    help="replace the report of other settings in --out (default: refuse)")
     add_rerun_args(p)
 
+
+def _add_compare(sub) -> None:
+    """compare: the main job, paired clean / attacked closed-loop episodes."""
     p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
     add_victim_arg(p, default=DEFAULT_VICTIM)
     add_scenario_arg(p)
@@ -363,6 +412,9 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     add_video_arg(p)
     add_rerun_args(p)
 
+
+def _add_sweep(sub) -> None:
+    """sweep: the frontier grid (eps, or a world surface's area)."""
     from uniada_sim.evaluation.sweep_grid import FULL_METHODS, FULL_VICTIMS
 
     p = sub.add_parser("sweep", help="the frontier: failure rate vs eps for victims x methods, offline ME beside it")
@@ -393,6 +445,9 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the report of another grid in --out (its matching rows are still reused)")
 
+
+def _add_bench(sub) -> None:
+    """bench: the fixed robustness protocol."""
     from uniada_sim.evaluation.seeds import BENCH_SEED
 
     p = sub.add_parser("bench", help="the fixed robustness protocol: clean, then the worst case over an attack "
@@ -418,6 +473,16 @@ def build_parser(description: str = "") -> argparse.ArgumentParser:
     p.add_argument("--publish", action="store_true",
                    help="also write the card into docs/leaderboard/ and regenerate docs/leaderboard.md")
     p.add_argument("--overwrite", action="store_true", help="replace the card of other settings in --out")
+
+
+def build_parser(description: str = "") -> argparse.ArgumentParser:
+    """The ``uniada-sim`` parser: one subparser per command, in the order --help lists them, then
+    ``--force`` on every command that writes."""
+    parser = argparse.ArgumentParser(prog="uniada-sim", description=description, epilog=VOCABULARY,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_record, _add_train, _add_drive, _add_attack, _add_offline, _add_compare, _add_sweep, _add_bench):
+        add(sub)
     for command in sub.choices.values():  # every command that writes takes its output's lock
         if any("--overwrite" in a.option_strings for a in command._actions):
             command.add_argument("--force", action="store_true",

@@ -25,71 +25,93 @@ Entity paths (timeline ``step`` for rollouts and offline frames, ``search_step``
 
 ``<run>`` is ``seed<seed>/<condition>``: the clean and attacked episodes of one
 seed share the ``step`` timeline and sit side by side in the blueprint.
+
+A stream opens from :class:`RerunOptions` (plain values; ``cli_options.rerun_options`` builds them from the
+flags) and closes with :func:`close_stream`; the ``--serve`` server process lives in
+:mod:`uniada_sim.rerun_server`.
 """
 from __future__ import annotations
 
 import math
-from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.errors import UserError
-
 ARROW_LEN = 0.35  # of the frame width, for full-range steering
 
 
-def add_rerun_args(p) -> None:
-    """The shared option set of every command that can log to rerun."""
-    g = p.add_argument_group("rerun")
-    g.add_argument("--rerun", action="store_true", help="log to rerun (default: save to recordings/<command>.rrd)")
-    g.add_argument("--save", type=Path, default=None, help="write the rerun log to this .rrd file")
-    g.add_argument("--spawn", action="store_true", help="open the native rerun viewer")
-    g.add_argument("--serve", action="store_true",
-                   help="serve the web viewer (port 9090, data on 9876) on --bind, and keep serving after the run "
-                        "until Ctrl-C or --serve-for seconds")
-    g.add_argument("--bind", default="127.0.0.1",
-                   help="address --serve listens on (default: 127.0.0.1, this machine only); another address "
-                        "exposes the logged frames to the network and prints a warning")
-    g.add_argument("--serve-for", type=float, default=None, metavar="SECONDS",  # checked in open_stream
-                   help="with --serve: stop serving this many seconds after the run (default: until Ctrl-C)")
-    g.add_argument("--rerun-episodes", type=int, default=1, help="episodes to log (rollout commands; default: 1)")
+@dataclass(frozen=True)
+class RerunOptions:
+    """Where a command's rerun log goes (the flags of ``cli_options.add_rerun_args``, built from them by
+    ``cli_options.rerun_options``): the default .rrd (``rerun``), a named .rrd (``save``), the native viewer
+    (``spawn``), the web viewer served on ``bind`` (``serve``) and kept up ``serve_for`` seconds after the run
+    (None: until Ctrl-C); ``episodes`` seeds logged by the rollout commands."""
+
+    rerun: bool = False
+    save: Path | None = None
+    spawn: bool = False
+    serve: bool = False
+    bind: str = "127.0.0.1"
+    serve_for: float | None = None
+    episodes: int = 1
+
+    @property
+    def wanted(self) -> bool:
+        """Anything to log to: without --rerun / --save / --spawn / --serve nothing is logged."""
+        return bool(self.rerun or self.save or self.spawn or self.serve)
 
 
-def open_stream(args, app: str, runs: list[str] | None = None):
-    """A RecordingStream for the parsed options, or None without --rerun/--save/--spawn/--serve."""
-    if not (args.rerun or args.save or args.spawn or args.serve):
+@dataclass(frozen=True)
+class Stream:
+    """An open rerun log: the RecordingStream ``rec`` logged to, the .rrd it writes (None: none), the
+    ``--serve`` server process (None: none) and how long to keep it up after the run."""
+
+    rec: object  # rerun.RecordingStream (rerun is imported only once a stream opens)
+    rrd_path: Path | None = None
+    server: object = None  # subprocess.Popen of rerun_server.serve
+    serve_for: float | None = None
+
+
+def open_stream(options: RerunOptions, app: str, runs: list[str] | None = None) -> Stream | None:
+    """A :class:`Stream` for ``options``, or None without --rerun/--save/--spawn/--serve."""
+    if not options.wanted:
         return None
     import os
 
     os.environ.setdefault("TELEMETRY_ENABLED", "false")  # the SDK's OpenTelemetry traces (quiet_rerun_vars)
     import rerun as rr
 
+    from uniada_sim.rerun_server import _environ, quiet_rerun_vars, serve
+
     rec = rr.RecordingStream(f"uniada-sim-{app}")  # an entry name: rerun 0.41 refuses "/"
     bp = blueprint(runs or [])
-    if args.spawn:
+    if options.spawn:
         with _environ(quiet_rerun_vars()):  # the native viewer the SDK starts inherits them
             rec.spawn(default_blueprint=bp)
-    if args.serve:
-        args.rerun_server, url = serve(args.bind)
+    server = path = None
+    if options.serve:
+        server, url = serve(options.bind)
         rec.connect_grpc(url, default_blueprint=bp)
-    if args.save or not (args.spawn or args.serve):
-        path = args.save or Path("recordings") / f"{app}.rrd"
+    if options.save or not (options.spawn or options.serve):
+        path = options.save or Path("recordings") / f"{app}.rrd"
         path.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(path), default_blueprint=bp)
-        args.rrd_path = path
-    return rec
+    return Stream(rec, path, server, options.serve_for)
 
 
-def close_stream(rec, args) -> None:
+def close_stream(stream: Stream | None) -> None:
     """Flush the stream, finalise the .rrd, and keep a --serve viewer up as asked."""
-    if rec is None:
+    if stream is None:
         return
-    rec.flush()
-    if getattr(args, "rrd_path", None):
-        rec.disconnect()  # finalises the .rrd (footer)
-        print(f"wrote rerun log {args.rrd_path} (open it with: rerun {args.rrd_path})")
-    keep_serving(args)
+    stream.rec.flush()
+    if stream.rrd_path:
+        stream.rec.disconnect()  # finalises the .rrd (footer)
+        print(f"wrote rerun log {stream.rrd_path} (open it with: rerun {stream.rrd_path})")
+    if stream.server is not None:
+        from uniada_sim.rerun_server import keep_serving
+
+        keep_serving(stream.server, stream.serve_for)
 
 
 def rollout_logger(rec, run, env, driver, eps: float = 2.0):
@@ -100,22 +122,23 @@ def rollout_logger(rec, run, env, driver, eps: float = 2.0):
                          dict(base.scenario["camera"]))
 
 
-def log_rollouts(args, app, victim, scenario, seed, conds, directions=None) -> None:
-    """Replay the first --rerun-episodes seeds in this process under each of ``conds`` (Conditions), with the
-    run's ``directions``, logging each condition side by side."""
+def log_rollouts(options: RerunOptions, app, victim, scenario, seed, conds, directions=None,
+                 allow_transfer: bool = False) -> None:
+    """Replay the first ``options.episodes`` seeds in this process under each of ``conds`` (Conditions), with
+    the run's ``directions`` (and its ``allow_transfer``), logging each condition side by side."""
     from uniada_sim.evaluation.replay import drive_condition
     from uniada_sim.sim.env import CameraDrivingEnv
 
-    runs = [f"seed{seed + i}/{c.name}" for i in range(args.rerun_episodes) for c in conds]
-    rec = open_stream(args, app, runs)
+    runs = [f"seed{seed + i}/{c.name}" for i in range(options.episodes) for c in conds]
+    stream = open_stream(options, app, runs)
+    rec = stream.rec if stream is not None else None
     env = CameraDrivingEnv(scenario)
-    for i in range(args.rerun_episodes):
+    for i in range(options.episodes):
         for c in conds:
             path = f"seed{seed + i}/{c.name}"
-            drive_condition(env, victim, c, seed + i, directions=directions,
-                            allow_transfer=getattr(args, "allow_transfer", False),
+            drive_condition(env, victim, c, seed + i, directions=directions, allow_transfer=allow_transfer,
                             watch=lambda driver, path=path, eps=c.eps: rollout_logger(rec, path, env, driver, eps))
-    close_stream(rec, args)
+    close_stream(stream)
 
 
 def log_attack_search(rec, model, clip, result, eps, units) -> None:
@@ -132,210 +155,6 @@ def log_attack_search(rec, model, clip, result, eps, units) -> None:
     att.set_mask(clip.mask, f)
     log_offline(rec, clip.name, clip.frames, att.predict(f, s_).numpy(),
                 att.predict(f, s_, torch.as_tensor(result.tau)).numpy(), units)
-
-
-GRPC_PORT, WEB_PORT = 9876, 9090  # rerun's data (gRPC) and web-viewer ports; read when a server starts
-
-
-class ServeError(RuntimeError, UserError):
-    """--serve cannot serve: a port is taken, --bind is no address of this machine, the server did not start."""
-
-
-def check_serve_ports(args) -> None:
-    """For ``cli_options.check_before_work``: with --serve, the ports must be free on --bind before any long
-    work (compare logs its episodes only at the end). One line naming the command, as check_before_work's own."""
-    if not getattr(args, "serve", False):
-        return
-    try:
-        check_ports(args.bind)
-    except ServeError as err:
-        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
-
-
-def check_ports(bind: str, grpc_port: int | None = None, web_port: int | None = None) -> None:
-    """Refuse to serve on a port something already listens on: rerun's server would fail to bind, but the
-    check that it is up (a connection to the port) would reach the other server, and the run would log into
-    that one's viewer. Raises :class:`ServeError`, one line naming the port and what to do."""
-    import errno
-
-    for port, what in ((grpc_port or GRPC_PORT, "data"), (web_port or WEB_PORT, "web viewer")):
-        err = _bind_error(bind, port)
-        if err is None:
-            continue
-        if err.errno == errno.EADDRINUSE:
-            raise ServeError(f"--serve: port {port} (rerun's {what} port) on {bind} is in use (another rerun "
-                             "viewer or --serve run?); stop it, or log with --save FILE.rrd / --spawn instead")
-        raise ServeError(f"--bind {bind}: cannot listen on port {port} there ({err.strerror or err})")
-
-
-def _bind_error(bind: str, port: int) -> OSError | None:
-    """The error binding ``bind:port`` gives now, None when it is free. SO_REUSEADDR as rerun's server (Rust)
-    binds: a port left in TIME_WAIT by a previous run is free, one that something listens on is not."""
-    import socket
-
-    with socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((bind, port))
-        except OSError as err:
-            return err
-    return None
-
-
-def quiet_rerun_vars(environ=None) -> dict[str, str]:
-    """The variables rerun 0.41 reads to keep its telemetry and its files off, for those ``environ`` (default:
-    this process's) does not set: a user who sets one (or FORCE_RERUN_ANALYTICS, rerun's own opt-in) keeps theirs.
-
-    ``TELEMETRY_ENABLED=false``: its OpenTelemetry traces (the SDK's ``rerun._tracing``, the binary's
-    perf telemetry). ``CI=1``: the switch its usage analytics (PostHog, tel.rerun.io, crash reports included)
-    reads at run time, besides the config that ``rerun analytics disable`` writes; with it the server and
-    viewer also write no ``analytics.json`` or pending-event files under ~/.config/rerun, ~/.local/share/rerun."""
-    import os
-
-    env = os.environ if environ is None else environ
-    out = {}
-    if "TELEMETRY_ENABLED" not in env:
-        out["TELEMETRY_ENABLED"] = "false"
-    if "CI" not in env and "FORCE_RERUN_ANALYTICS" not in env:
-        out["CI"] = "1"
-    return out
-
-
-@contextmanager
-def _environ(extra: dict[str, str]):
-    """``with _environ(vars):`` those variables set in this process's environment, and removed after: for a
-    child the SDK starts itself (the --spawn viewer), without CI=1 staying on for everything else."""
-    import os
-
-    os.environ.update(extra)
-    try:
-        yield
-    finally:
-        for key in extra:
-            os.environ.pop(key, None)
-
-
-#: Run by ``python -I -S -c`` between the run and rerun's server, so the server dies with the run however the
-#: run dies (SIGKILL included, which no handler of the run sees): argv[1] is the run's PID, argv[2:] the server.
-#: The server gets PR_SET_PDEATHSIG (SIGKILL when this watchdog dies, however it dies); this watchdog polls its
-#: parent and, when the run is gone, stops its own process group (the server's), itself last. On SIGTERM
-#: (:func:`stop_server`) it waits for the server, so the ports are free when it has exited.
-_WATCHDOG = r"""
-import ctypes, os, signal, subprocess, sys, time
-run, me = int(sys.argv[1]), os.getpid()
-def die_with_watchdog():
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if os.getppid() != me:
-        os._exit(1)
-server = subprocess.Popen(sys.argv[2:], preexec_fn=die_with_watchdog)
-signal.signal(signal.SIGTERM, lambda *_: server.terminate())
-while server.poll() is None and os.getppid() == run:
-    time.sleep(0.1)
-if server.poll() is None and os.getpgrp() == me:
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    os.killpg(0, signal.SIGTERM)
-    try:
-        server.wait(2)
-    except subprocess.TimeoutExpired:
-        pass
-    os.killpg(0, signal.SIGKILL)
-sys.exit(1 if server.poll() else 0)
-"""
-
-
-def _rerun_cli() -> list[str]:
-    """The command of rerun's binary. Run directly (as ``python -m rerun_cli`` finds it) on Linux, so the
-    watchdog's own child is the server and its PR_SET_PDEATHSIG reaches it; elsewhere, or with
-    RERUN_CLI_PATH, through ``python -m rerun_cli`` (the watchdog stops its whole group either way)."""
-    import os
-    import sys
-
-    import rerun_cli
-
-    exe = Path(rerun_cli.__file__).parent / "rerun"
-    if sys.platform.startswith("linux") and "RERUN_CLI_PATH" not in os.environ and exe.is_file():
-        return [str(exe)]
-    return [sys.executable, "-m", "rerun_cli"]
-
-
-def serve(bind: str = "127.0.0.1", grpc_port: int | None = None, web_port: int | None = None):
-    """Start rerun's own gRPC + web-viewer server bound to ``bind`` (the SDK's ``serve_grpc`` binds every
-    interface), on free ports only (:func:`check_ports`), under a watchdog that stops it when this process
-    dies (:data:`_WATCHDOG`), with rerun's telemetry off (:func:`quiet_rerun_vars`). Returns (the watchdog's
-    process, the gRPC URL to log to); :func:`stop_server` stops both."""
-    import ipaddress
-    import os
-    import socket
-    import subprocess
-    import sys
-    import time
-
-    grpc_port, web_port = grpc_port or GRPC_PORT, web_port or WEB_PORT
-    try:
-        loopback = ipaddress.ip_address(bind).is_loopback
-    except ValueError:
-        raise SystemExit(f"uniada-sim: --bind {bind!r}: expected an IP address such as 127.0.0.1") from None
-    check_ports(bind, grpc_port, web_port)
-    if not loopback:
-        print(f"warning: --bind {bind}: the rerun viewer and its data (camera frames, perturbations) are served to "
-              "the network, not only this machine", file=sys.stderr)
-    server = [*_rerun_cli(), "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port",
-              str(web_port), "--server-memory-limit", "1GiB"]
-    proc = subprocess.Popen([sys.executable, "-I", "-S", "-c", _WATCHDOG, str(os.getpid()), *server],
-                            env={**os.environ, **quiet_rerun_vars()}, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
-    host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
-    deadline = time.monotonic() + 20
-    while True:
-        try:
-            socket.create_connection((host, grpc_port), timeout=0.5).close()
-            break
-        except OSError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                stop_server(proc)
-                raise ServeError(f"--serve: the rerun server did not start on {bind}:{grpc_port} "
-                                 "(is the port taken by another viewer?)") from None
-            time.sleep(0.2)
-    print(f"rerun web viewer on http://{host}:{web_port}/?url=rerun%2Bhttp%3A%2F%2F{host}%3A{grpc_port}%2Fproxy "
-          f"(bound to {bind})")
-    return proc, f"rerun+http://{host}:{grpc_port}/proxy"
-
-
-def keep_serving(args) -> None:
-    """After the run: keep the --serve viewer up until Ctrl-C or --serve-for seconds, then stop it."""
-    import subprocess
-
-    proc = getattr(args, "rerun_server", None)
-    if proc is None:
-        return
-    wait = args.serve_for
-    print("serving the rerun viewer " + (f"for {wait:g} s" if wait is not None else "until Ctrl-C"), flush=True)
-    try:
-        proc.wait(timeout=wait)
-    except (subprocess.TimeoutExpired, KeyboardInterrupt):
-        pass
-    finally:
-        stop_server(proc)
-
-
-def stop_server(proc) -> None:
-    """Stop the server's whole process group: the watchdog and the server binary, its child.
-    SIGTERM first; whatever of the group is left after 5 s gets SIGKILL."""
-    import os
-    import signal
-    import subprocess
-
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pass
-        os.killpg(proc.pid, signal.SIGKILL)  # raises when the whole group is already gone
-    except ProcessLookupError:
-        pass
-    proc.wait()
 
 
 WORLD_BOUNDS = ((-30.0, 70.0), (-20.0, 20.0))  # [m] around the ego: 30 m behind, 70 m ahead, 20 m to each side
@@ -497,27 +316,3 @@ def log_offline(rec, clip_name: str, frames, clean, adv, units) -> None:
         for name, col, scale in (("steer_deg", 1, units.steer_deg), (f"acc_{units.acc_slug}", 0, units.acc_scale)):
             rec.log(f"offline/{clip_name}/pred/{name}/clean", rr.Scalars([float(clean[i, col]) * scale]))
             rec.log(f"offline/{clip_name}/pred/{name}/adversarial", rr.Scalars([float(adv[i, col]) * scale]))
-
-
-def read_scalars(path: str | Path, entity: str, timeline: str = "step") -> dict[int, float]:
-    """{time: value} of a Scalars entity in an .rrd, read back with rerun's own reader (for tests)."""
-    from rerun.chunk import RrdReader
-
-    out: dict[int, float] = {}
-    for chunk in RrdReader(str(path)).stream().to_chunks():
-        if chunk.entity_path.lstrip("/") != entity.lstrip("/"):
-            continue
-        rb = chunk.to_record_batch()
-        names = rb.schema.names
-        col = next((n for n in names if n.endswith("scalars")), None)
-        if col is None or timeline not in names:  # a static style chunk (SeriesLines)
-            continue
-        for t, v in zip(rb.column(names.index(timeline)).to_pylist(), rb.column(names.index(col)).to_pylist()):
-            out[int(t)] = float(v[0])
-    return out
-
-
-def entities(path: str | Path) -> set[str]:
-    from rerun.chunk import RrdReader
-
-    return {c.entity_path.lstrip("/") for c in RrdReader(str(path)).stream().to_chunks()}
