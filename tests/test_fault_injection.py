@@ -1,6 +1,7 @@
 """Kill `record`, `offline` and `compare` part-way (SIGINT and SIGKILL), resume, and compare with an
 uninterrupted run: the same result, no duplicates, nothing finished recomputed."""
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -39,7 +40,7 @@ def _killed(args, cwd, sig, when: float):
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert "Traceback" not in err, err
-    return proc.returncode
+    return proc.returncode, err
 
 
 def _frames(path):
@@ -61,7 +62,10 @@ def test_record_resumes_to_the_uninterrupted_recording(short, sig, when):
     if not full.exists():
         _run(["record", "--scenario", scenario, "--episodes", 12, "--out", full], tmp)
     out = tmp / f"cut-{sig.name}-{when}.h5"
-    _killed(["record", "--scenario", scenario, "--episodes", 12, "--out", out], tmp, sig, when)
+    rc, err = _killed(["record", "--scenario", scenario, "--episodes", 12, "--out", out], tmp, sig, when)
+    if sig == signal.SIGINT:  # one line: what the recording kept and how to go on
+        assert rc == 130 and re.search(r"^uniada-sim record: interrupted: .*cut-SIGINT-4.5.h5 keeps its \d+ completed "
+                                       r"episodes; rerun with --resume to finish$", err.strip().splitlines()[-1]), err
     _run(["record", "--scenario", scenario, "--episodes", 12, "--out", out, "--resume"], tmp)
     got, complete = _frames(out)
     want, _ = _frames(full)

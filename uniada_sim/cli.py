@@ -401,8 +401,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)  # the console script kept Ctrl-C quiet until here
     try:
         return run(args)
-    except KeyboardInterrupt:
-        print(f"uniada-sim {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as err:  # an Interrupted says what the run kept
+        print(f"uniada-sim {args.command}: {str(err) or 'interrupted'}", file=sys.stderr)
         return 130
     except Exception as err:  # a bug, not bad input: one line, the traceback in a file
         import tempfile

@@ -10,6 +10,11 @@ class UserError(Exception):
     """Mixed into each domain's error (``ScenarioError``, ``VictimError``, ``ArtifactError``, ...)."""
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, after the run kept what it finished: the message says what is kept and how to go on (the
+    command line prints it as one line and exits 130)."""
+
+
 def warn(msg: str) -> None:
     """A result that is no measurement (a perturbation that rounds away, an ME of exactly 0), on stderr."""
     print(f"warning: {msg}", file=sys.stderr)

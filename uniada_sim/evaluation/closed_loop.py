@@ -33,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from uniada_sim.atomic import append_jsonl, read_jsonl
+from uniada_sim.errors import UserError
 from uniada_sim.evaluation.conditions import MODES, Condition, directions_or_default  # noqa: F401  (MODES re-exported)
 from uniada_sim.evaluation.seeds import EVAL_SEED, SeedOverlapError, check_disjoint_seeds  # noqa: F401  (re-exported)
 from uniada_sim.metrics import OBJECTIVES, Units
@@ -172,7 +173,7 @@ def run_jobs(jobs: list[Job], backend: str = "process", workers: int = 1, desc: 
         try:
             import ray
         except ImportError:
-            raise SystemExit("--backend ray needs Ray: pip install -e '.[ray]'") from None
+            raise UserError("--backend ray needs Ray: pip install -e '.[ray]'") from None
         if not ray.is_initialized():
             ray.init(include_dashboard=False, log_to_driver=False)  # honours RAY_ADDRESS
         remote = ray.remote(episode_row)

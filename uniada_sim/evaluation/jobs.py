@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_digest, write_json, write_text
-from uniada_sim.errors import warn
+from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default, named_twice
 from uniada_sim.evaluation.reliability import check_line
@@ -32,10 +32,9 @@ class UsageError(ValueError, UserError):
     """A job's arguments do not fit together (a condition, a file that exists, a victim without a folder)."""
 
 
-def _interrupted(log: Path, what: str):
+def _interrupted(log: Path, what: str) -> Interrupted:
     n = len(read_jsonl(log))
-    print(f"interrupted: {log} keeps {n} finished {what}; rerun the same command to resume", file=sys.stderr)
-    return SystemExit(130)
+    return Interrupted(f"interrupted: {log} keeps {n} finished {what}; rerun the same command to resume")
 
 
 def settings_line(method: str, preset, params: dict) -> str:
@@ -664,8 +663,8 @@ def record(scenario: str, episodes: int, seed: int = 0, out: Path | None = None,
     except KeyboardInterrupt:
         n = writer.episodes_written
         writer.close(complete=False)
-        print(f"interrupted: {out} keeps its {n} completed episodes; rerun with --resume to finish", file=sys.stderr)
-        raise SystemExit(130) from None
+        raise Interrupted(f"interrupted: {out} keeps its {n} completed episodes; rerun with --resume to finish") \
+            from None
     except BaseException:  # any other failure: the finished episodes stay resumable and the lock is released
         writer.close(complete=False)
         raise
