@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -274,33 +274,78 @@ def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
         return _train(cfg, out, resume, log)
 
 
-def _train(cfg: TrainConfig, out: Path, resume: bool, log) -> dict:
-    from uniada_sim.policies.agents import save_agent
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.storage.recording import package_versions
+@dataclass
+class _Run:
+    """What one training run carries from stage to stage (and what a checkpoint keeps of it)."""
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    g: torch.Generator
+    average: WeightAverage | None
+    adversary: "UniversalAdversary | None"
+    t0: float
+    log_rows: list = field(default_factory=list)
+    selection: list = field(default_factory=list)  # per stage: validation failures (select_episodes > 0)
+    best: dict | None = None                       # the weights of the best stage so far
 
-    ckpt_path = out / "checkpoint.pt"
-    data_path = out / "train_data.pt"
+
+def _train(cfg: TrainConfig, out: Path, resume: bool, log) -> dict:
+    from uniada_sim.sim.env import CameraDrivingEnv
+
+    ckpt_path, data_path = out / "checkpoint.pt", out / "train_data.pt"
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True)
     g = torch.Generator().manual_seed(cfg.seed)
-    env = CameraDrivingEnv(cfg.scenario)
-    h, w, _ = env.frame_shape
+    h, w, _ = CameraDrivingEnv(cfg.scenario).frame_shape
+    model, arch_kwargs = _model(cfg, h, w)
+    run = _Run(model, _adam(model, cfg), g, WeightAverage(model, cfg.ema) if cfg.ema != 0 else None,
+               UniversalAdversary((h, w, 3), cfg) if cfg.adv_eps > 0 else None, time.time())
+    ckpt = _checkpoint_to_resume(cfg, out, ckpt_path, resume)
+    if ckpt is not None:
+        _restore(run, ckpt, cfg, out, (h, w, 3))
+        log(f"resuming from {ckpt_path}: stage {ckpt['stage']} epoch {ckpt['epoch']}")
+    data = _demonstrations(cfg, data_path, log) if ckpt is None or not data_path.is_file() else \
+        _load_data(data_path)
+    done_stage, done_epoch = (ckpt["stage"], ckpt["epoch"]) if ckpt is not None else (None, 0)
+    skipping = done_stage is not None
+    for k, (stage, epochs) in enumerate(_stages(cfg)):
+        if skipping and stage != done_stage:
+            continue
+        start, resumed_here = 0, skipping
+        if skipping:
+            skipping, start = False, done_epoch
+        elif stage.startswith("dagger"):
+            data = _dagger_round(cfg, run, arch_kwargs, k, stage, data, data_path, log)
+        if not resumed_here and stage != "bc":  # a DAgger round or the final pass starts a fresh optimiser
+            run.opt = _adam(model, cfg)
+        _fit_stage(cfg, run, ckpt_path, arch_kwargs, stage, epochs, start, data, log)
+    _ship(cfg, out, run, arch_kwargs, data, log)
+    return {"frames": int(len(data[0])), "log": run.log_rows}
+
+
+def _model(cfg: TrainConfig, h: int, w: int):
+    """The untrained model of ``cfg`` for (h, w) frames, and its architecture's keyword arguments."""
     arch_kwargs = {"height": h, "width": w}
     if cfg.speed_features:
         if cfg.arch != "pilotnet":
             raise ValueError(f"TrainConfig.speed_features = {cfg.speed_features} applies to arch 'pilotnet' only "
                              f"(got {cfg.arch!r}; CILRS has its own speed branch)")
         arch_kwargs["speed_features"] = cfg.speed_features
-    model = build_model(cfg.arch, **arch_kwargs)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    average = WeightAverage(model, cfg.ema) if cfg.ema != 0 else None
-    adversary = UniversalAdversary((h, w, 3), cfg) if cfg.adv_eps > 0 else None
-    t0 = time.time()
-    log_rows: list[dict] = []
-    selection: list[dict] = []  # per stage: validation failures (select_episodes > 0)
-    best = None                 # the weights of the best stage so far
+    return build_model(cfg.arch, **arch_kwargs), arch_kwargs
 
+
+def _adam(model, cfg: TrainConfig):
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def _stages(cfg: TrainConfig) -> list[tuple[str, int]]:
+    """(stage, epochs): behaviour cloning, the DAgger rounds, and the optional final pass."""
+    stages = [("bc", cfg.epochs)] + [(f"dagger{k + 1}", cfg.dagger_epochs) for k in range(cfg.dagger_iters)]
+    return stages + ([("final", cfg.final_epochs)] if cfg.final_epochs > 0 else [])
+
+
+def _checkpoint_to_resume(cfg: TrainConfig, out: Path, ckpt_path: Path, resume: bool) -> dict | None:
+    """The checkpoint ``--resume`` continues from, or None; refuses a resume that would replace a trained agent
+    or mix settings."""
     if resume and not ckpt_path.is_file() and (out / "model.safetensors").is_file():
         raise TrainResumeError(f"{out}: --resume: no checkpoint.pt to resume from, and the folder holds a trained "
                                "agent (its weights would be replaced by a run from scratch); --overwrite retrains it")
@@ -310,115 +355,120 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, log) -> dict:
         changed = [f"{k} {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
         raise TrainResumeError(f"{ckpt_path}: --resume with other settings than the interrupted run "
                                f"({'; '.join(changed)}); run again with the same settings, or --overwrite to start afresh")
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["opt"])
-        g.set_state(ckpt["rng"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        if average is not None:
-            average = WeightAverage(model, cfg.ema, state=dict(ckpt["average"]))
-        selection = json.loads(ckpt.get("selection", "[]"))
-        if adversary is not None and "adv_delta" in ckpt:
-            adversary = UniversalAdversary((h, w, 3), cfg, delta=ckpt["adv_delta"])
-        best = ckpt.get("best")
-        log(f"resuming from {ckpt_path}: stage {ckpt['stage']} epoch {ckpt['epoch']}")
-        # the log and time of the interrupted run (checkpoints of older runs: the agent's train_log.json)
-        if "log" in ckpt:
-            log_rows = json.loads(ckpt["log"])
-        elif (out / "train_log.json").is_file():
-            log_rows = json.loads((out / "train_log.json").read_text())
-        if "elapsed_s" in ckpt:
-            t0 -= float(ckpt["elapsed_s"])
-        elif (out / "config.json").is_file():
-            t0 -= float(json.loads((out / "config.json").read_text()).get("train_seconds", 0.0))
-    if ckpt is not None and data_path.is_file():
-        d = torch.load(data_path, weights_only=True)
-        data = (d["frames"], d["speeds"], d["labels"])
-    else:
-        teacher = teacher_kwargs(cfg)
-        jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0), teacher) for i in range(cfg.clean_episodes)]
-        jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std), teacher)
-                 for i in range(cfg.noisy_episodes)]
-        f, s, lab, fails = collect(jobs, cfg.workers, "demonstrations")
-        log(f"demonstrations: {len(f)} frames from {len(jobs)} episodes ({fails} ended in a failure)")
-        if cfg.recordings:
-            rf, rs, rl = load_recordings(cfg.recordings)
-            f, s, lab = torch.cat([f, rf]), torch.cat([s, rs]), torch.cat([lab, rl])
-        data = (f, s, lab)
-        _save_data(data_path, data)
+    return ckpt
 
-    stages = [("bc", cfg.epochs)] + [(f"dagger{k + 1}", cfg.dagger_epochs) for k in range(cfg.dagger_iters)]
-    if cfg.final_epochs > 0:
-        stages.append(("final", cfg.final_epochs))
-    done_stage = ckpt["stage"] if ckpt is not None else None
-    done_epoch = ckpt["epoch"] if ckpt is not None else 0
-    skipping = done_stage is not None
-    for k, (stage, epochs) in enumerate(stages):
-        if skipping and stage != done_stage:
-            continue
-        start = 0
-        if skipping:
-            skipping, start = False, done_epoch
-        elif stage.startswith("dagger"):
-            state = shipped_state(model, average)
-            jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger",
-                     (cfg.arch, arch_kwargs, state, cfg.dagger_noise if k >= cfg.dagger_noise_from else 0.0),
-                     teacher_kwargs(cfg))
-                    for i in range(cfg.dagger_episodes)]
-            f, s, lab, fails = collect(jobs, cfg.workers, f"{stage} rollouts")
-            log(f"{stage}: policy drove {len(jobs)} episodes, {fails} failed; +{len(f)} expert-labelled frames")
-            log_rows.append({"stage": stage, "rollout_failures": fails, "episodes": len(jobs)})
-            data = tuple(torch.cat([a, b]) for a, b in zip(data, (f, s, lab)))
-            _save_data(data_path, data)
-            opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        elif stage == "final":
-            opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
-        def checkpoint(epoch, opt_, stage=stage):
-            extra = {"log": json.dumps(log_rows), "elapsed_s": time.time() - t0, "selection": json.dumps(selection),
-                     "config": _settings(cfg)}
-            if average is not None:
-                extra["average"] = average.state_dict()
-            if best is not None:
-                extra["best"] = best
-            if adversary is not None:
-                extra["adv_delta"] = adversary.delta
-            save_checkpoint(ckpt_path, model, opt_, g, stage, epoch, extra=extra)
+def _restore(run: _Run, ckpt: dict, cfg: TrainConfig, out: Path, frame_shape) -> None:
+    """Put the interrupted run's model, optimiser, random state, averages, adversary, log and time back."""
+    run.model.load_state_dict(ckpt["model"])
+    run.opt.load_state_dict(ckpt["opt"])
+    run.g.set_state(ckpt["rng"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    if run.average is not None:
+        run.average = WeightAverage(run.model, cfg.ema, state=dict(ckpt["average"]))
+    run.selection = json.loads(ckpt.get("selection", "[]"))
+    if run.adversary is not None and "adv_delta" in ckpt:
+        run.adversary = UniversalAdversary(frame_shape, cfg, delta=ckpt["adv_delta"])
+    run.best = ckpt.get("best")
+    # the log and time of the interrupted run (checkpoints of older runs: the agent's train_log.json)
+    if "log" in ckpt:
+        run.log_rows = json.loads(ckpt["log"])
+    elif (out / "train_log.json").is_file():
+        run.log_rows = json.loads((out / "train_log.json").read_text())
+    if "elapsed_s" in ckpt:
+        run.t0 -= float(ckpt["elapsed_s"])
+    elif (out / "config.json").is_file():
+        run.t0 -= float(json.loads((out / "config.json").read_text()).get("train_seconds", 0.0))
 
-        def on_epoch(epoch, opt_, loss, stage=stage):
-            log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss,
-                             **(adversary.stats() if adversary is not None else {})})
-            checkpoint(epoch, opt_)
 
-        hist = fit(model, data, epochs, cfg, g, stage, on_epoch=on_epoch, start_epoch=start, opt=opt,
-                   average=average, adversary=adversary)
-        if hist:
-            log(f"{stage}: train loss {hist[0]:.4f} -> {hist[-1]:.4f} on {len(data[0])} frames")
-        if cfg.select_episodes > 0 and stage not in {r["stage"] for r in selection}:
-            state = shipped_state(model, average)
-            fails = validate(cfg, arch_kwargs, state)
-            selection.append({"stage": stage, "validation_failures": fails, "episodes": cfg.select_episodes})
-            log(f"{stage}: validation {fails} of {cfg.select_episodes} episodes failed (crash, off-road or stall)"
-                f" (seeds {cfg.select_seed}-{cfg.select_seed + cfg.select_episodes - 1})")
-            if chosen_stage(selection)["stage"] == stage:
-                best = state
-            checkpoint(epochs, opt)
+def _load_data(path: Path):
+    d = torch.load(path, weights_only=True)
+    return d["frames"], d["speeds"], d["labels"]
 
-    if best is not None:
-        chosen = chosen_stage(selection)
+
+def _demonstrations(cfg: TrainConfig, data_path: Path, log):
+    """The teacher's clean and DART episodes (plus any recordings), saved beside the checkpoint."""
+    teacher = teacher_kwargs(cfg)
+    jobs = [(cfg.scenario, cfg.data_seed + i, "expert", (0.0, 0.0), teacher) for i in range(cfg.clean_episodes)]
+    jobs += [(cfg.scenario, cfg.data_seed + 1000 + i, "expert", tuple(cfg.noise_std), teacher)
+             for i in range(cfg.noisy_episodes)]
+    f, s, lab, fails = collect(jobs, cfg.workers, "demonstrations")
+    log(f"demonstrations: {len(f)} frames from {len(jobs)} episodes ({fails} ended in a failure)")
+    if cfg.recordings:
+        rf, rs, rl = load_recordings(cfg.recordings)
+        f, s, lab = torch.cat([f, rf]), torch.cat([s, rs]), torch.cat([lab, rl])
+    _save_data(data_path, (f, s, lab))
+    return f, s, lab
+
+
+def _dagger_round(cfg: TrainConfig, run: _Run, arch_kwargs: dict, k: int, stage: str, data, data_path: Path, log):
+    """The policy drives, the expert labels what it saw; returns the data grown by those frames."""
+    state = shipped_state(run.model, run.average)
+    jobs = [(cfg.scenario, cfg.data_seed + 2000 + 100 * k + i, "dagger",
+             (cfg.arch, arch_kwargs, state, cfg.dagger_noise if k >= cfg.dagger_noise_from else 0.0),
+             teacher_kwargs(cfg))
+            for i in range(cfg.dagger_episodes)]
+    f, s, lab, fails = collect(jobs, cfg.workers, f"{stage} rollouts")
+    log(f"{stage}: policy drove {len(jobs)} episodes, {fails} failed; +{len(f)} expert-labelled frames")
+    run.log_rows.append({"stage": stage, "rollout_failures": fails, "episodes": len(jobs)})
+    data = tuple(torch.cat([a, b]) for a, b in zip(data, (f, s, lab)))
+    _save_data(data_path, data)
+    return data
+
+
+def _fit_stage(cfg: TrainConfig, run: _Run, ckpt_path: Path, arch_kwargs: dict, stage: str, epochs: int,
+               start: int, data, log) -> None:
+    """Train one stage from epoch ``start`` (a checkpoint after every epoch), then validate it if asked."""
+    def checkpoint(epoch, opt_):
+        extra = {"log": json.dumps(run.log_rows), "elapsed_s": time.time() - run.t0,
+                 "selection": json.dumps(run.selection), "config": _settings(cfg)}
+        if run.average is not None:
+            extra["average"] = run.average.state_dict()
+        if run.best is not None:
+            extra["best"] = run.best
+        if run.adversary is not None:
+            extra["adv_delta"] = run.adversary.delta
+        save_checkpoint(ckpt_path, run.model, opt_, run.g, stage, epoch, extra=extra)
+
+    def on_epoch(epoch, opt_, loss):
+        run.log_rows.append({"stage": stage, "epoch": epoch, "train_loss": loss,
+                             **(run.adversary.stats() if run.adversary is not None else {})})
+        checkpoint(epoch, opt_)
+
+    hist = fit(run.model, data, epochs, cfg, run.g, stage, on_epoch=on_epoch, start_epoch=start, opt=run.opt,
+               average=run.average, adversary=run.adversary)
+    if hist:
+        log(f"{stage}: train loss {hist[0]:.4f} -> {hist[-1]:.4f} on {len(data[0])} frames")
+    if cfg.select_episodes > 0 and stage not in {r["stage"] for r in run.selection}:
+        state = shipped_state(run.model, run.average)
+        fails = validate(cfg, arch_kwargs, state)
+        run.selection.append({"stage": stage, "validation_failures": fails, "episodes": cfg.select_episodes})
+        log(f"{stage}: validation {fails} of {cfg.select_episodes} episodes failed (crash, off-road or stall)"
+            f" (seeds {cfg.select_seed}-{cfg.select_seed + cfg.select_episodes - 1})")
+        if chosen_stage(run.selection)["stage"] == stage:
+            run.best = state
+        checkpoint(epochs, run.opt)
+
+
+def _ship(cfg: TrainConfig, out: Path, run: _Run, arch_kwargs: dict, data, log) -> None:
+    """The chosen stage's weights (else the averaged ones) into the agent folder, with config, versions, log."""
+    from uniada_sim.policies.agents import save_agent
+    from uniada_sim.storage.recording import package_versions
+
+    if run.best is not None:
+        chosen = chosen_stage(run.selection)
         log(f"shipping the weights after {chosen['stage']} ({chosen['validation_failures']} of "
             f"{chosen['episodes']} validation episodes failed)")
-        model.load_state_dict(best)
+        run.model.load_state_dict(run.best)
     else:
-        model.load_state_dict(shipped_state(model, average))
-    model.eval()
-    save_agent(out, model, cfg.arch, arch_kwargs, cfg.scenario,
+        run.model.load_state_dict(shipped_state(run.model, run.average))
+    run.model.eval()
+    save_agent(out, run.model, cfg.arch, arch_kwargs, cfg.scenario,
                extra={"train_config": _jsonable(asdict(cfg)), "frames_trained": int(len(data[0])),
-                      "train_seconds": round(time.time() - t0, 1),
-                      **({"selection": selection} if selection else {})})
+                      "train_seconds": round(time.time() - run.t0, 1),
+                      **({"selection": run.selection} if run.selection else {})})
     (out / "versions.json").write_text(json.dumps(package_versions(), indent=2) + "\n")
-    (out / "train_log.json").write_text(json.dumps(log_rows, indent=1) + "\n")
-    return {"frames": int(len(data[0])), "log": log_rows}
+    (out / "train_log.json").write_text(json.dumps(run.log_rows, indent=1) + "\n")
 
 
 def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
