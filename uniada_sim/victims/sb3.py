@@ -76,6 +76,27 @@ def load(spec: str, kind: str, rest: str) -> Victim:
         raise VictimError(f"{spec}: needs Stable-Baselines3: pip install -e '.[sb3]'") from None
     if not where.is_file():
         raise VictimError(f"{spec}: no such file {path!r}")
+    data, state = _read_zip(where)
+    cls, kwargs = _policy_class(where, data)
+    obs_space, image_key, speed_key, channels_first, frame = _observation_space(where, data.get("observation_space", {}))
+    action_space, idx = _action_columns(spec, where, data.get("action_space", {}), options)
+    try:
+        policy = cls(obs_space, action_space, lambda _: 0.0, **kwargs)
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+    except (TypeError, ValueError, RuntimeError) as err:
+        first = str(err).strip().splitlines()[0]
+        raise VictimError(f"{where}: weights do not fit {cls.__name__} on {obs_space}: {first}") from None
+    if missing or unexpected:
+        raise VictimError(f"{where}: weights do not fit {cls.__name__}: missing {list(missing)[:3]}, "
+                          f"unexpected {list(unexpected)[:3]}")
+    policy.set_training_mode(False)
+    model = SB3Victim(policy, image_key, speed_key, channels_first, **idx)
+    return Victim(model.eval(), Units(), where.stem, f"Stable-Baselines3 {cls.__name__} {where.name}", spec,
+                  file_sha256(where), frame_shape=frame)
+
+
+def _read_zip(where: Path) -> tuple[dict, dict]:
+    """The model zip's ``data`` (JSON) and ``policy.pth`` (tensors only: never unpickled)."""
     try:
         with zipfile.ZipFile(where) as z:
             data = json.loads(z.read("data"))
@@ -85,6 +106,11 @@ def load(spec: str, kind: str, rest: str) -> Victim:
         raise VictimError(f"{where}: not a Stable-Baselines3 model zip (data + policy.pth): {err}") from None
     except Exception as err:  # torch refuses anything but tensors
         raise VictimError(f"{where}: policy.pth cannot be loaded with weights_only=True: {err}") from None
+    return data, state
+
+
+def _policy_class(where: Path, data: dict):
+    """The stable_baselines3 policy class the zip names, and its plain-JSON keyword arguments."""
     pc = data.get("policy_class", {})
     m = re.match(r"<function (\w+)\.__init__", str(pc.get("__init__", "")))
     module = str(pc.get("__module__", ""))
@@ -97,9 +123,14 @@ def load(spec: str, kind: str, rest: str) -> Victim:
     if not isinstance(kwargs, dict) or ":serialized:" in kwargs:
         raise VictimError(f"{where}: policy_kwargs hold Python objects ({kwargs.get(':type:', '?')}); only plain-JSON "
                           "policy_kwargs (net_arch, ...) can be rebuilt without unpickling")
+    return cls, kwargs
+
+
+def _observation_space(where: Path, obs_entry: dict):
+    """(observation space, image key, speed key, channels first, camera frame shape (H, W, 3)) of the zip's
+    observation space: a Dict of image (and speed), or an image Box."""
     from gymnasium import spaces
 
-    obs_entry = data.get("observation_space", {})
     if "Dict" in str(obs_entry.get(":type:", "")):
         items = re.findall(r"'(\w+)': (Box\([^)]*\)[^)]*\))", str(obs_entry.get("spaces", "")))
         sub = {k: _box(v, f"{where}: observation_space.{k}") for k, v in items}
@@ -121,9 +152,14 @@ def load(spec: str, kind: str, rest: str) -> Victim:
         raise VictimError(f"{where}: image space {img.shape}: expected (3, H, W) or (H, W, 3)")
     channels_first = img.shape[0] == 3 and img.shape[-1] != 3
     frame = (img.shape[1], img.shape[2], 3) if channels_first else tuple(img.shape)
-    act = data.get("action_space", {})
+    return obs_space, image_key, speed_key, channels_first, frame
+
+
+def _action_columns(spec: str, where: Path, act: dict, options: dict):
+    """The action space to rebuild the policy with, and the columns of acceleration and steering in it."""
+    from gymnasium import spaces
+
     n_act = (act.get("_shape") or [0])[0]
-    action_space = spaces.Box(-1.0, 1.0, (n_act,), "float32")
     try:
         idx = {k: int(options.get(k, d)) for k, d in (("acc_index", 0), ("steer_index", 1))}
     except ValueError:
@@ -131,16 +167,4 @@ def load(spec: str, kind: str, rest: str) -> Victim:
     if n_act < 2 or max(idx.values()) >= n_act or min(idx.values()) < 0:
         raise VictimError(f"{where}: action space of {n_act} columns; acc_index {idx['acc_index']} and steer_index "
                           f"{idx['steer_index']} must be columns of it")
-    try:
-        policy = cls(obs_space, action_space, lambda _: 0.0, **kwargs)
-        missing, unexpected = policy.load_state_dict(state, strict=False)
-    except (TypeError, ValueError, RuntimeError) as err:
-        first = str(err).strip().splitlines()[0]
-        raise VictimError(f"{where}: weights do not fit {cls.__name__} on {obs_space}: {first}") from None
-    if missing or unexpected:
-        raise VictimError(f"{where}: weights do not fit {cls.__name__}: missing {list(missing)[:3]}, "
-                          f"unexpected {list(unexpected)[:3]}")
-    policy.set_training_mode(False)
-    model = SB3Victim(policy, image_key, speed_key, channels_first, **idx)
-    return Victim(model.eval(), Units(), where.stem, f"Stable-Baselines3 {cls.__name__} {where.name}", spec,
-                  file_sha256(where), frame_shape=frame)
+    return spaces.Box(-1.0, 1.0, (n_act,), "float32"), idx
