@@ -146,59 +146,24 @@ def sweep(victims, methods, eps_list, episodes: int, out_dir: Path | None = None
 
 
 def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets, params) -> dict:
-    from scipy import stats
-
-    from uniada_sim.evaluation.generate import ensure_perturbation
-
     cells, clean_rows, breaking, reliability = [], {}, [], {}
     for victim in victims:
         scen = scenario or victim.scenario
-        units = scenario_units(scen)
-        conditions = [Condition("clean", "clean")]
-        for m in methods:
-            for eps in eps_list:
-                if m in ONLINE_MODES:
-                    conditions.append(Condition(f"{m}@{eps:g}", ONLINE_MODES[m], None, eps))
-                else:
-                    path = ensure_perturbation(victim, scen, m, eps, preset=(presets or {}).get(m),
-                                               params=(params or {}).get(m))
-                    conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
-        try:  # the offline ME of a cell is never measured on the frames its artifact was made from
-            check_disjoint_seeds(conditions, OFFLINE_SEED, 1, purpose="the offline clip's seed")
-        except ValueError as err:
-            raise UsageError(str(err)) from None
+        conditions = _conditions(victim, scen, methods, eps_list, presets, params)
         rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir / victim.name, backend, workers,
                            desc=f"sweep {victim.name}")
         summary = summarise(rows)
         clip = generation_clip(victim, scen, OFFLINE_SEED)
         check = gradient_check(victim, clip.frames, clip.speeds)  # the white-box cells rest on this gradient
         reliability[victim.name] = {"check": check, "flags": flags(check)}
-        clean = summary["clean"]
-        clean_rows[victim.name] = clean
-        for cond in conditions[1:]:
-            s = summary[cond.name]
-            method = cond.name.rsplit("@", 1)[0]
-            me = offline_me(victim, clip, cond, units)
-            cells.append({"victim": victim.name, "method": method, "eps": cond.eps, "episodes": s["episodes"],
-                          "failure_rate": s["failure_rate"], "failure_lo": s["failure_ci"][0],
-                          "failure_hi": s["failure_ci"][1], "mcnemar_p": s["mcnemar"]["p"],
-                          "time_to_failure_s": s["time_to_failure_s"][0], **me,
-                          "flag": "; ".join(filter(None, [_flag(cond, me)] + ([f.split(":")[0] for f in
-                                       reliability[victim.name]["flags"]] if cond.mode not in ("noise-uniform",
-                                                                                             "noise-sign") else [])))})
-        for method in methods:
-            mine = [c for c in cells if c["victim"] == victim.name and c["method"] == method]
-            breaking.append({"victim": victim.name, "method": method,
-                             "breaking_eps": breaking_eps(mine, clean["failure_ci"][1])})
-    fr = [c["failure_rate"] for c in cells]
-    me = [c["me_joint"] for c in cells]
-    if len(set(fr)) > 1 and len(set(me)) > 1:
-        sp, kt = stats.spearmanr(me, fr), stats.kendalltau(me, fr)
-        corr = {"cells": len(cells), "spearman": float(sp.statistic), "spearman_p": float(sp.pvalue),
-                "kendall": float(kt.statistic), "kendall_p": float(kt.pvalue)}
-    else:  # constant failure rates (or ME): a rank correlation is undefined, say so
-        corr = {"cells": len(cells), "spearman": math.nan, "spearman_p": math.nan, "kendall": math.nan,
-                "kendall_p": math.nan, "note": "undefined: the failure rate (or the ME) is the same in every cell"}
+        clean_rows[victim.name] = summary["clean"]
+        mine = [_cell(victim, cond, summary[cond.name], clip, scenario_units(scen), reliability[victim.name]["flags"])
+                for cond in conditions[1:]]
+        cells += mine
+        breaking += [{"victim": victim.name, "method": method,
+                      "breaking_eps": breaking_eps([c for c in mine if c["method"] == method],
+                                                   summary["clean"]["failure_ci"][1])} for method in methods]
+    corr = _correlation(cells)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_csv(out_dir / "sweep.csv", cells)
     plot_frontier(out_dir / "frontier.png", cells, clean_rows, episodes)
@@ -207,6 +172,53 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backen
     print(text)
     print(f"wrote {out_dir / 'sweep.md'}, {out_dir / 'sweep.csv'}, {out_dir / 'frontier.png'} ({len(cells)} cells)")
     return {"cells": cells, "breaking": breaking, "correlation": corr, "clean": clean_rows, "reliability": reliability}
+
+
+def _conditions(victim, scenario: str, methods, eps_list, presets, params) -> list[Condition]:
+    """Clean, then one condition per method and eps: online attackers and noise as they are, universal
+    attacks with their artifact (made now from the victim's own driving unless a matching one exists)."""
+    from uniada_sim.evaluation.generate import ensure_perturbation
+    from uniada_sim.evaluation.jobs import UsageError
+
+    conditions = [Condition("clean", "clean")]
+    for m in methods:
+        for eps in eps_list:
+            if m in ONLINE_MODES:
+                conditions.append(Condition(f"{m}@{eps:g}", ONLINE_MODES[m], None, eps))
+            else:
+                path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
+                                           params=(params or {}).get(m))
+                conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
+    try:  # the offline ME of a cell is never measured on the frames its artifact was made from
+        check_disjoint_seeds(conditions, OFFLINE_SEED, 1, purpose="the offline clip's seed")
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return conditions
+
+
+def _cell(victim, cond: Condition, s: dict, clip, units, victim_flags: list[str]) -> dict:
+    """One cell of the frontier: the closed-loop failures of ``cond`` (summary ``s``) beside its offline ME."""
+    me = offline_me(victim, clip, cond, units)
+    noise = cond.mode in ("noise-uniform", "noise-sign")  # a control: the gradient's flags do not concern it
+    flag = "; ".join(filter(None, [_flag(cond, me)] + ([] if noise else [f.split(":")[0] for f in victim_flags])))
+    return {"victim": victim.name, "method": cond.name.rsplit("@", 1)[0], "eps": cond.eps, "episodes": s["episodes"],
+            "failure_rate": s["failure_rate"], "failure_lo": s["failure_ci"][0], "failure_hi": s["failure_ci"][1],
+            "mcnemar_p": s["mcnemar"]["p"], "time_to_failure_s": s["time_to_failure_s"][0], **me, "flag": flag}
+
+
+def _correlation(cells: list[dict]) -> dict:
+    """Rank correlation of offline ME and closed-loop failure rate over the cells (undefined when either is
+    constant, and said so)."""
+    from scipy import stats
+
+    fr = [c["failure_rate"] for c in cells]
+    me = [c["me_joint"] for c in cells]
+    if len(set(fr)) > 1 and len(set(me)) > 1:
+        sp, kt = stats.spearmanr(me, fr), stats.kendalltau(me, fr)
+        return {"cells": len(cells), "spearman": float(sp.statistic), "spearman_p": float(sp.pvalue),
+                "kendall": float(kt.statistic), "kendall_p": float(kt.pvalue)}
+    return {"cells": len(cells), "spearman": math.nan, "spearman_p": math.nan, "kendall": math.nan,
+            "kendall_p": math.nan, "note": "undefined: the failure rate (or the ME) is the same in every cell"}
 
 
 def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliability: dict | None = None) -> str:
