@@ -60,7 +60,7 @@ def attacked_vs_clean(scenario: str, steps: int) -> tuple[float, float]:
                             {"height": h, "width": w}, env.scenario.name)
         victim = load_victim(str(folder))
     tau = np.random.default_rng(0).uniform(-2, 2, env.frame_shape).astype(np.float32)
-    pert = Perturbation(tau, {"universal": True, "eps": 2.0, "agent_weights_sha256": victim.fingerprint}, {})
+    pert = Perturbation(tau, {"universal": True, "eps": 2.0, "victim_fingerprint": victim.fingerprint}, {})
     drivers = {"clean": AttackedPolicy(victim), "attacked": AttackedPolicy(victim, "universal", pert)}
     times = {k: 0.0 for k in drivers}
     with torch.no_grad():

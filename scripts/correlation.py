@@ -18,6 +18,7 @@ from scipy import stats
 from uniada_sim.victims import load_victim
 from uniada_sim.storage.artifact import file_sha256, load_perturbation, save_perturbation
 from uniada_sim.evaluation.closed_loop import Condition, evaluate, summarise
+from uniada_sim.workers import Pool
 from uniada_sim.evaluation.offline import recording_clips, run_attack
 
 
@@ -43,7 +44,7 @@ def main():
                 res, met = run_attack(agent.model, clip, m, eps, 0, units)
                 save_perturbation(path, res.tau, {
                     "method": m, "universal": True, "eps": eps, "directions": {"steer": 1, "acc": 1},
-                    "hyperparameters": res.params, "agent": agent.name, "agent_weights_sha256": agent.fingerprint,
+                    "hyperparameters": res.params, "agent": agent.name, "victim_fingerprint": agent.fingerprint,
                     "recording": str(args.recording), "recording_sha256": file_sha256(args.recording),
                     "clip": clip.name, "frames": len(clip.frames), "seed": 0, "wall_time_s": res.wall_time_s,
                     "metrics": met, "scenario": agent.scenario}, res.traces)
@@ -52,7 +53,7 @@ def main():
             conds.append(Condition(name, "universal", str(path), eps))
             points.append({"condition": name, "method": m, "eps": eps, "me_steer_deg": met["steer"]["ME"],
                            "me_acc_ms2": met["acc"]["ME"]})
-    rows, _ = evaluate(agent, agent.scenario, conds, args.episodes, args.seed, args.out, "process", args.workers)
+    rows, _ = evaluate(agent, agent.scenario, conds, args.episodes, args.seed, out_dir=args.out, pool=Pool("process", args.workers))
     summary = summarise(rows)
     for p in points:
         p["failure_rate"] = summary[p["condition"]]["failure_rate"]

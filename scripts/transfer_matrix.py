@@ -27,6 +27,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from uniada_sim.errors import UserError
     from uniada_sim.evaluation.transfer import transfer_matrix
+    from uniada_sim.workers import Pool
     from uniada_sim.victims import load_victim
 
     try:
@@ -36,7 +37,8 @@ def main(argv=None) -> int:
         if len(victims) < 2:
             raise UserError(f"--victim {args.victim!r}: expected at least two victims")
         scenario = args.scenario or victims[0].scenario
-        transfer_matrix(victims, scenario, args.eps, args.episodes, args.seed, args.out, args.backend, args.workers)
+        transfer_matrix(victims, scenario, args.eps, args.episodes, args.seed, args.out,
+                        pool=Pool(args.backend, args.workers))
     except UserError as err:
         sys.exit(f"transfer_matrix: {err}")
     return 0

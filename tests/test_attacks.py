@@ -280,3 +280,25 @@ def test_attacks_run_the_model_in_eval_mode_and_give_it_back_in_its_own(method):
     result = attack.generate(frames, np.full(6, 20.0, np.float32))
     assert model.seen == {False} and model.training is True and model.lin.training is False
     assert float(np.abs(result.tau).max()) <= 2.0 + 1e-6
+
+
+def test_a_version_1_artifact_reads_its_agent_weights_field_as_the_victim_fingerprint(tmp_path):
+    """Artifact format 2 renamed ``agent_weights_sha256`` (any victim makes artifacts, not only agents) to
+    ``victim_fingerprint``; files of version 1, the shipped ones included, still load."""
+    import json
+    from pathlib import Path
+
+    from uniada_sim.storage.artifact import ARTIFACT_VERSION
+
+    sha = "ab" * 32
+    meta = {"format": "uniada-sim-perturbation", "format_version": 1, "method": "uniada", "universal": True,
+            "eps": 2.0, "agent_weights_sha256": sha}
+    np.savez(tmp_path / "old.npz", tau=np.zeros((4, 4, 3), np.float32), metadata=json.dumps(meta))
+    got = load_perturbation(tmp_path / "old.npz").metadata
+    assert ARTIFACT_VERSION == 2 and got["format_version"] == 2 and got["victim_fingerprint"] == sha
+    assert "agent_weights_sha256" not in got
+    shipped = Path(__file__).parent.parent / "perturbations" / "highway-pilotnet-uniada-eps2.npz"
+    assert len(load_perturbation(shipped).metadata["victim_fingerprint"]) == 64
+    save_perturbation(tmp_path / "new.npz", np.zeros((4, 4, 3), np.float32),
+                      {"method": "uniada", "universal": True, "eps": 2.0, "victim_fingerprint": sha})
+    assert json.loads(str(np.load(tmp_path / "new.npz")["metadata"]))["format_version"] == 2  # written as v2

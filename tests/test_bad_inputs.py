@@ -169,7 +169,7 @@ def scratch(tmp_path_factory):
 
     surface = parse_surface_option(DEFAULT_SURFACE)
     save_texture(tmp / "other.npz", np.full(texture_shape(surface) + (3,), 128.0, np.float32),
-                 {"surface": surface, "agent": "someone-else", "agent_weights_sha256": "0" * 64})
+                 {"surface": surface, "agent": "someone-else", "victim_fingerprint": "0" * 64})
     (tmp / "latin-agent").mkdir()
     (tmp / "latin-agent" / "config.json").write_bytes(b'{"arch": "pilotnet\xe9"}')
     import cv2

@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+from uniada_sim.workers import Pool
 from uniada_sim.evaluation.bench import Protocol, bench, card_markdown, score, write_leaderboard
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.reliability import flags, gradient_check
@@ -96,7 +97,7 @@ def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, 
     victim = load_victim("highway-pilotnet-plain+jpeg")
     protocol = Protocol(eps=(2.0,), episodes=1, universal=("uniada",), online=("fgsm-online",),
                         params={"uniada": {"epochs": 2}})
-    card, out = bench(victim, str(short_toml), "highway-pilotnet", protocol, tmp_path / "b", backend="serial")
+    card, out = bench(victim, str(short_toml), "highway-pilotnet", protocol, out_dir=tmp_path / "b", pool=Pool("serial"))
     assert sorted(card["eps"]["2"]["attacks"]) == ["fgsm-online@2", "transfer@2", "uniada@2"]
     assert card["surrogate"] == "highway-pilotnet" and card["gradient"] == "bpda-identity"
     assert card["gradient_check"]["zero"] == {"steer": 0, "acc": 0} and card["flags"] == []
@@ -128,7 +129,7 @@ def test_the_transfer_matrix_injects_each_victims_perturbation_into_every_other(
 
     monkeypatch.chdir(tmp_path)
     victims = [load_victim("highway-pilotnet"), load_victim("highway-pilotnet-plain")]
-    t = transfer_matrix(victims, str(short_toml), 4.0, 1, 410_000, tmp_path / "t", backend="serial",
+    t = transfer_matrix(victims, str(short_toml), 4.0, 1, 410_000, tmp_path / "t", pool=Pool("serial"),
                         params={"epochs": 2}, log=lambda *a: None)
     assert t["sources"] == t["targets"] == ["highway-pilotnet", "highway-pilotnet-plain"]
     assert set(t["cells"]["highway-pilotnet"]) == {"highway-pilotnet", "highway-pilotnet-plain"}
@@ -137,4 +138,4 @@ def test_the_transfer_matrix_injects_each_victims_perturbation_into_every_other(
     assert md.count("\n| `highway-pilotnet") == 2 and "The diagonal is the white-box case" in md
     with pytest.raises(ValueError, match="different frames"):
         transfer_matrix([victims[0], load_victim("highway-dashcam-cilrs")], str(short_toml), 4.0, 1, 410_000,
-                        tmp_path / "u", backend="serial")
+                        tmp_path / "u", pool=Pool("serial"))

@@ -35,7 +35,7 @@ def test_attack_cli_writes_artifact_with_metadata(setup, capsys):
     p = load_perturbation(out)
     m = p.metadata
     assert m["method"] == "uniada" and m["eps"] == 2.0 and m["agent"] == "agent" and m["frames"] == 10
-    assert len(m["agent_weights_sha256"]) == 64 and len(m["recording_sha256"]) == 64
+    assert len(m["victim_fingerprint"]) == 64 and len(m["recording_sha256"]) == 64
     assert m["hyperparameters"]["lr"] == pytest.approx(2 / 255) and m["hyperparameters"]["bs"] == 5
     assert m["hyperparameters"]["grad_space"] == "unit" and m["preset"] == "authors"
     assert m["non_default"] == {"epochs": 20} and m["directions"] == {"steer": 1, "acc": 1}

@@ -36,7 +36,7 @@ def test_drive_writes_the_summary_the_card_and_the_recording_of_the_same_episode
         lo, hi = cond["failure_ci"]
         assert 0 <= lo <= cond["failure_rate"] <= hi <= 1 and cond["episodes"] == 2
     with Recording(rec) as r:
-        assert len(r) == 2 and r.attrs["agent_weights_sha256"] == json.loads((agent / "config.json").read_text())[
+        assert len(r) == 2 and r.attrs["victim_fingerprint"] == json.loads((agent / "config.json").read_text())[
             "weights_sha256"]
         distances = [r.episode(i).distance for i in range(2)]
     assert np.mean(distances) == pytest.approx(s["clean"]["mean_distance_m"])  # the recorded episodes are the rows
@@ -52,7 +52,7 @@ def test_compare_reports_verdicts_reuses_rows_and_drives_the_clean_episodes_driv
     tau = np.random.default_rng(0).choice([-4.0, 4.0], (64, 128, 3)).astype(np.float32)
     pert = save_perturbation(tmp_path / "tiny-sign.npz", tau, {"method": "uniada", "universal": True, "eps": 4.0,
                                                                "agent": "tiny",
-                                                               "agent_weights_sha256": victim.fingerprint})
+                                                               "victim_fingerprint": victim.fingerprint})
     out = tmp_path / "cmp"
     argv = ["compare", "--victim", str(agent), "--scenario", str(short_toml), "--perturbation", str(pert),
             "--conditions", "noise", "--eps", "4", "--episodes", "2", "--seed", "5", "--workers", "1",
@@ -83,7 +83,7 @@ def test_a_given_artifact_that_rounds_away_is_said_to_drive_clean(agent, short_t
     victim = load_victim(str(agent))
     tau = np.full((64, 128, 3), 0.3, np.float32)
     pert = save_perturbation(tmp_path / "tiny-faint.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0,
-                                                                "agent": "tiny", "agent_weights_sha256": victim.fingerprint})
+                                                                "agent": "tiny", "victim_fingerprint": victim.fingerprint})
     assert main(["compare", "--victim", str(agent), "--scenario", str(short_toml), "--perturbation", str(pert),
                  "--conditions", "clean", "--episodes", "1", "--seed", "5", "--workers", "1", "--backend", "serial",
                  "--out", str(tmp_path / "c")]) == 0

@@ -152,3 +152,26 @@ def test_a_toy_scenario_is_one_toml_file(tmp_path, short_toml):
 
     rec = Recording(out)
     assert len(rec) == 1 and rec.complete and "lanes_count = 2" in rec.attrs["scenario_toml"]
+
+
+def test_a_toy_closed_loop_metric_is_one_module_and_one_registry_entry(tmp_path, monkeypatch, short_toml, capsys):
+    (tmp_path / "toy_metric.py").write_text('''
+import numpy as np
+
+
+def top_speed(ep, frequency, units):
+    """The fastest the ego drove in the episode [m/s]."""
+    return {"top_speed_ms": float(np.max(ep.speeds))}
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from uniada_sim.evaluation.episode_metrics import KINDS, Kind
+
+    monkeypatch.setitem(KINDS, "top-speed", Kind("toy_metric", "top_speed", ("top_speed_ms",), "top speed [m/s]"))
+    out = tmp_path / "d.json"
+    assert main(["drive", "--victim", "highway-pilotnet", "--scenario", str(short_toml), "--episodes", "2",
+                 "--conditions", "clean", "--backend", "serial", "--metric", "top-speed", "--json", str(out)]) == 0
+    mean, lo, hi = json.loads(out.read_text())["summary"]["clean"]["top_speed_ms"]
+    assert 5 < mean < 45 and 0 <= lo <= mean <= hi                     # m/s on a highway, an interval over 2
+    printed = capsys.readouterr().out
+    assert "| condition | top_speed_ms (top-speed) |" in printed and "top-speed: top speed [m/s]" in printed
+    sys.modules.pop("toy_metric", None)

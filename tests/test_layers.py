@@ -167,3 +167,40 @@ def test_old_import_paths_name_the_new_homes():
     assert closed_loop.scenario_units is units.scenario_units
     assert jobs.ONLINE is conditions.ONLINE and sweep.ONLINE_MODES is conditions.ONLINE_MODES
     assert sweep.OFFLINE_SEED == seeds.OFFLINE_SEED
+
+
+def test_imports_inside_functions_each_have_a_reason():
+    """Imports sit at module top unless one keeps --help and the torch-free tables fast (a heavy third-party
+    module, or any import in a module --help loads), is an optional dependency, or a comment says why
+    (``scripts/import_audit.py``); a module-top import that --help would pay for shows in its time test."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("import_audit", ROOT.parent / "scripts" / "import_audit.py")
+    audit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(audit)
+    rows = [(audit.module_name(p), *r) for p in sorted(ROOT.rglob("*.py")) for r in audit.local_imports(p)]
+    assert [f"{m}.py:{line}: {name}" for m, line, name, ok, _ in rows if not ok] == []
+    assert set(audit.HELP_PATH) <= {audit.module_name(p) for p in ROOT.rglob("*.py")}  # no stale names
+
+
+def test_the_help_path_of_the_import_audit_is_what_help_imports():
+    """``HELP_PATH`` (where every import may stay inside functions) is exactly what ``--help`` loads of the
+    package, measured with ``python -X importtime`` for the top level and every command."""
+    import importlib.util
+    import re
+    import subprocess
+    import sys
+
+    spec = importlib.util.spec_from_file_location("import_audit", ROOT.parent / "scripts" / "import_audit.py")
+    audit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(audit)
+    seen = set()
+    for command in ([], ["record"], ["train"], ["drive"], ["attack"], ["offline"], ["compare"], ["sweep"], ["bench"]):
+        err = subprocess.run([sys.executable, "-X", "importtime", "-m", "uniada_sim", *command, "--help"],
+                             capture_output=True, text=True, timeout=60).stderr
+        seen |= set(re.findall(r"\|\s+(uniada_sim(?:\.\w+)*)\s*$", err, re.M))
+    loaded = set()
+    for name in seen:
+        rel = name.removeprefix("uniada_sim").lstrip(".").replace(".", "/") or "__init__"
+        loaded.add(rel if (ROOT / f"{rel}.py").is_file() else f"{rel}/__init__")
+    assert loaded == set(audit.HELP_PATH) - {"__main__"}

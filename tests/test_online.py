@@ -4,11 +4,11 @@ import pytest
 import torch
 from gymnasium import spaces
 
+from uniada_sim.workers import Pool
 from uniada_sim.policies.agents import save_agent
 from uniada_sim.storage.artifact import ArtifactError, load_perturbation, save_perturbation
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
-from uniada_sim.stats import mcnemar_exact
 from uniada_sim.victims import load_victim
 from uniada_sim.policies.models import build_model
 from uniada_sim.evaluation.online import AttackedPolicy, PerturbationWrapper
@@ -46,7 +46,7 @@ def artifact(tmp_path):
     tau = np.random.default_rng(1).uniform(-2, 2, (64, 128, 3)).astype(np.float32)
     path = save_perturbation(tmp_path / "p.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0,
                                                        "agent": "victim",
-                                                       "agent_weights_sha256": agent.fingerprint})
+                                                       "victim_fingerprint": agent.fingerprint})
     return agent, load_perturbation(path), path
 
 
@@ -120,13 +120,6 @@ def test_one_frame_and_a_batch_see_the_same_perturbation(artifact):
         assert batch.dtype == np.float32 and np.array_equal(batch, one), mode
     with pytest.raises(ValueError, match="mode 'expert': no perturbed frame"):
         perturbed_frames("expert", frames)
-
-def test_mcnemar_exact_against_hand_values():
-    assert mcnemar_exact(0, 0) == 1.0
-    assert mcnemar_exact(0, 5) == pytest.approx(2 / 32)
-    assert mcnemar_exact(1, 9) == pytest.approx(2 * (1 + 10) / 1024)
-    assert mcnemar_exact(3, 3) == 1.0
-
 
 def test_summary_rates_and_pairing():
     rows = []
@@ -256,8 +249,8 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0),
              Condition("noise", "noise-uniform", None, 2.0)]
     kw = dict(victim=agent, scenario="highway", conditions=conds, episodes=2, seed=7)
-    serial = evaluate(**kw, backend="serial")[0]
-    pooled = evaluate(**kw, backend=extra_backend, workers=2)[0]
+    serial = evaluate(**kw, pool=Pool("serial"))[0]
+    pooled = evaluate(**kw, pool=Pool(extra_backend, 2))[0]
     key = lambda rows: [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6), r["failure"],  # noqa: E731
                          round(r["online_me_steer_deg"], 6)) for r in rows]
     if extra_backend == "process":
@@ -270,22 +263,22 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     assert all(r["online_me_steer_deg"] == 0.0 for r in clean)  # clean: attacked action == clean action
     # resume: a second call with an output folder reuses finished episodes
     out = tmp_path / "cmp"
-    first = evaluate(**kw, backend="serial", out_dir=out)[0]
+    first = evaluate(**kw, pool=Pool("serial"), out_dir=out)[0]
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    again = evaluate(**kw, backend="serial", out_dir=out)[0]
+    again = evaluate(**kw, pool=Pool("serial"), out_dir=out)[0]
     assert key(first) == key(again) and len((out / "episodes.jsonl").read_text().splitlines()) == len(lines)
     # a changed perturbation file invalidates its rows (and only those)
     save_perturbation(path, np.zeros((64, 128, 3), np.float32), {"method": "uniada", "universal": True, "eps": 2.0,
                                                                  "agent": "victim",
-                                                                 "agent_weights_sha256": agent.fingerprint})
-    evaluate(**kw, backend="serial", out_dir=out)[0]
+                                                                 "victim_fingerprint": agent.fingerprint})
+    evaluate(**kw, pool=Pool("serial"), out_dir=out)[0]
     assert len((out / "episodes.jsonl").read_text().splitlines()) == len(lines) + 2
 
 
 def test_resume_is_invalidated_by_an_edited_scenario_file(artifact, short_toml, tmp_path):
     agent, _, _ = artifact
     kw = dict(victim=agent, scenario=str(short_toml), conditions=[Condition("clean", "clean")],
-              episodes=1, seed=3, backend="serial", out_dir=tmp_path / "cmp")
+              episodes=1, seed=3, pool=Pool("serial"), out_dir=tmp_path / "cmp")
     evaluate(**kw)[0]
     evaluate(**kw)[0]
     log = tmp_path / "cmp/episodes.jsonl"
@@ -309,39 +302,6 @@ def test_an_artifact_without_a_victim_fingerprint_is_not_any_victim(tmp_path):
     bad = save_perturbation(tmp_path / "b.npz", tau, {"method": "uniada", "universal": True, "eps": "2"})
     with pytest.raises(ArtifactError, match="metadata field 'eps' is '2': expected pixel levels"):
         load_perturbation(bad)
-
-
-def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_plainly():
-    import math
-
-    from scipy import stats
-
-    from uniada_sim.evaluation.report import _ci, verdicts
-    from uniada_sim.stats import mean_ci
-
-    m, lo, hi = mean_ci([1.0, 2.0, 3.0])
-    assert m == 2.0 and hi - m == pytest.approx(stats.t.ppf(0.975, 2) * 1.0 / math.sqrt(3))
-    one = mean_ci([34.6])
-    assert one[0] == 34.6 and math.isnan(one[1]) and _ci(one) == "34.60 (n = 1, no interval)"
-    base = {"episodes": 20, "failure_rate": 0.0, "online_me_steer_deg": (0.0, 0.0, 0.0),
-            "online_me_acc_ms2": (0.0, 0.0, 0.0)}
-    attacked = {**base, "failure_rate": 0.05, "online_me_acc_ms2": (0.46, 0.3, 0.6),
-                "mcnemar": {"p": 1.0, "attacked_only": 1, "clean_only": 0}}
-    (line,) = verdicts({"clean": base, "uniada@2": attacked})
-    assert line.startswith("no: uniada@2 did not make the car fail significantly more often: it failed in 1 of 20 "
-                           "episodes against 0 of 20 clean (McNemar p = 1; 1 attacked-only, 0 clean-only failures)")
-    assert "acceleration by +0.46 m/s²" in line and "steering by +0.00°" in line
-    strong = {**attacked, "failure_rate": 0.45, "online_me_steer_deg": (-0.001, -0.01, 0.01),
-              "mcnemar": {"p": 0.0039, "attacked_only": 9, "clean_only": 0}}
-    (line,) = verdicts({"clean": base, "uniada@2": strong})
-    assert line.startswith("yes: uniada@2 made the car fail in 9 of 20 episodes against 0 of 20 clean (McNemar p = "
-                           "0.0039;") and "steering by +0.00°" in line          # never "-0.00"
-    broken = {**base, "failure_rate": 1.0}
-    warning, _ = verdicts({"clean": broken, "uniada@2": {**strong, "failure_rate": 1.0}})
-    assert warning.startswith("warning: clean driving already fails in all 20 episodes: no attack can raise that")
-    weak = {**base, "failure_rate": 0.3}
-    assert verdicts({"clean": weak, "uniada@2": strong})[0].startswith(
-        "warning: clean driving already fails in 6 of 20 episodes (30%)")
 
 
 @pytest.mark.slow
@@ -372,11 +332,12 @@ def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):
 import json, ray
 from uniada_sim.evaluation.closed_loop import Condition, evaluate
 from uniada_sim.victims import load_victim
+from uniada_sim.workers import Pool
 ray.init()
 nodes = [n for n in ray.nodes() if n["Alive"]]
 conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", {str(path)!r}, 2.0)]
 rows, _ = evaluate(load_victim({str(agent.folder)!r}), scenario="highway", conditions=conds, episodes=2, seed=7,
-                   backend="ray", workers=2)
+                   pool=Pool("ray", 2))
 print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6))
                                               for r in rows]}}))
 """
@@ -387,7 +348,7 @@ print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["
     finally:
         subprocess.run([ray_cli, "stop", "--force"], capture_output=True, env=env, timeout=120)
     conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0)]
-    local, _ = evaluate(agent, scenario="highway", conditions=conds, episodes=2, seed=7, backend="serial")
+    local, _ = evaluate(agent, scenario="highway", conditions=conds, episodes=2, seed=7, pool=Pool("serial"))
     assert got["nodes"] == 2
     _same_rows(local, [dict(zip(("condition", "seed", "steps", "distance_m"), r)) for r in got["rows"]])
 

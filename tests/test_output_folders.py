@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from uniada_sim.workers import Pool
 from uniada_sim.atomic import FolderTakenError, claim_folder
 
 
@@ -58,7 +59,7 @@ def test_a_one_episode_compare_does_not_replace_a_report_of_other_seeds(short_to
 
     v = load_victim("highway-pilotnet")
     kw = dict(victim=v, scenario=str(short_toml), conditions=[Condition("clean", "clean")], episodes=1,
-              out_dir=tmp_path / "cmp", backend="serial")
+              out_dir=tmp_path / "cmp", pool=Pool("serial"))
     jobs.compare(seed=3, **kw)
     report = (tmp_path / "cmp" / "report.md").read_text()
     with pytest.raises(FolderTakenError, match=r"cmp: holds results of other settings \(seed differ\)"):

@@ -68,7 +68,7 @@ def test_the_universal_artifact_of_an_own_policy_is_fingerprinted_and_reaches_it
     (path,) = (tmp_path / "runs/perturbations").glob("tiny-uniada-*eps2.npz")
     pert = load_perturbation(path)
     model_file = scripted.partition(":")[2].partition("?")[0]
-    assert pert.metadata["agent_weights_sha256"] == file_sha256(model_file)
+    assert pert.metadata["victim_fingerprint"] == file_sha256(model_file)
     assert 0 < np.abs(pert.tau).max() <= 2.0 + 1e-6
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from uniada_sim.workers import Pool
 from uniada_sim.perturb import paint_texture
 from uniada_sim.sim.config import ScenarioError, parse_scenario, parse_surface_option
 from uniada_sim.sim.env import CameraDrivingEnv
@@ -202,12 +203,14 @@ def test_the_world_sweep_claims_a_folder_keyed_on_its_settings(tiny_agent, short
     victim = load_victim(str(tiny_agent))
     surface = parse_surface_option("road-patch:ahead=8,length=5,width=3.5")
     params = {"epochs": 1, "rounds": 0, "round_episodes": 1}
-    res = world_sweep([victim], surface, [10.0], 1, None, 100000, str(short_toml), "serial", 1, params)
+    res = world_sweep([victim], surface, [10.0], 1, seed=100000, scenario=str(short_toml), pool=Pool("serial"),
+                      world_params=params)
     (folder,) = list((tmp_path / "runs" / "sweep-world").iterdir())
     assert folder.name.startswith(f"{victim.name}-n1-s100000-") and (folder / "settings.json").is_file()
     assert (folder / "world_sweep.md").is_file() and len(res["cells"]) == 2
     with pytest.raises(FolderTakenError):   # another grid in that folder is refused
-        world_sweep([victim], surface, [12.0], 1, folder, 100000, str(short_toml), "serial", 1, params)
+        world_sweep([victim], surface, [12.0], 1, out_dir=folder, seed=100000, scenario=str(short_toml),
+                    pool=Pool("serial"), world_params=params)
 
 
 @pytest.mark.parametrize("argv,needle", [

@@ -6,6 +6,7 @@ import torch
 from safetensors.torch import load_file
 
 from uniada_sim.policies import train as train_mod
+from uniada_sim.policies.models import build_model
 from uniada_sim.policies.train import TrainConfig, train
 
 
@@ -205,3 +206,43 @@ def test_teacher_options_reach_the_expert_and_the_card():
     old_cfg = train_config_from(stored)
     assert asdict(old_cfg.expert) == {**asdict(ExpertConfig()), **teacher_kwargs(stored)}
     assert old_cfg.expert.lane_changes == stored["expert_lane_changes"]
+
+
+def test_universal_adversary_ascends_the_imitation_loss_within_eps():
+    from uniada_sim.policies.train import UniversalAdversary, loss_fn
+    from uniada_sim.policies.train_config import TrainConfig
+
+    cfg = TrainConfig(adv_eps=2.0, adv_step=0.5, adv_fraction=1.0, aug_noise=0.0)
+    torch.manual_seed(0)
+    model = build_model("pilotnet").eval()
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(16, 64, 128, 3) * 255
+    s, lab = torch.full((16,), 20.0), torch.zeros(16, 2)
+    adv = UniversalAdversary((64, 128, 3), cfg)
+    before = loss_fn(model, x, s, lab, cfg)[1].item()
+    for _ in range(8):  # the model stays fixed: only delta moves
+        xa, d = adv.apply(x, g)
+        loss_fn(model, xa, s, lab, cfg)[0].backward()
+        adv.ascend(d)
+    after = loss_fn(model, (x + adv.delta).clamp(0, 255), s, lab, cfg)[1].item()
+    assert after > before
+    assert adv.delta.abs().max() <= 2.0 and adv.stats()["adv_max_abs"] == 2.0
+    half = UniversalAdversary((64, 128, 3), TrainConfig(adv_eps=2.0, adv_fraction=0.5))
+    half.delta += 1.0
+    xa, _ = half.apply(x, g)
+    moved = (xa - x).flatten(1).abs().amax(1) > 0
+    assert 0 < int(moved.sum()) < 16                                       # a fraction of the batch, not all
+
+
+def test_adversarial_training_flags_are_checked_and_named_in_the_card():
+    from uniada_sim.policies.card import training_defence
+    from uniada_sim.policies.train_config import TrainConfig
+
+    assert "--adv-fraction 0.0: expected a fraction in (0, 1]" in TrainConfig(adv_fraction=0.0).problems()
+    assert any(p.startswith("--adv-step 3.0: expected a step in (0, --adv-eps 2.0]")
+               for p in TrainConfig(adv_eps=2.0, adv_step=3.0).problems())
+    assert training_defence({"aug_noise": 0.0}).startswith("none (photometric augmentation only")
+    assert training_defence({"aug_noise": 12.0}).startswith("pixel-noise augmentation (uniform / sign noise up to ±12")
+    text = training_defence({"aug_noise": 0.0, "adv_eps": 2.0, "adv_step": 0.25, "adv_fraction": 0.5})
+    assert text.startswith("universal adversarial training (Shafahi et al. 2020)") and "±2 levels" in text \
+        and "50% of the training frames" in text

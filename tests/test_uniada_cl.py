@@ -1,8 +1,9 @@
-"""uniada-cl (closed-loop rounds on the attacked victim's own states) and universal adversarial training."""
+"""uniada-cl: closed-loop rounds on the attacked victim's own states (universal adversarial training: test_train)."""
 import numpy as np
 import pytest
 import torch
 
+from uniada_sim.workers import Pool
 from uniada_sim.cli import main
 from uniada_sim.policies.agents import save_agent
 from uniada_sim.policies.models import build_model
@@ -184,11 +185,11 @@ def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_vi
 
     path = save_perturbation(tmp_path / "p.npz", np.zeros((64, 128, 3), np.float32),
                              {"method": "uniada-cl", "universal": True, "eps": 2.0, "generation_seeds": [51000, 51001],
-                              "agent_weights_sha256": tiny_victim.fingerprint})
+                              "victim_fingerprint": tiny_victim.fingerprint})
     cond = [Condition("clean", "clean"), Condition("cl", "universal", str(path), 2.0)]
     with pytest.raises(SeedOverlapError, match=r"generated on seeds \[51001\], which are evaluation seeds here "
                                                r"\(51001..51002\)"):
-        evaluate(tiny_victim, str(short_toml), cond, episodes=2, seed=51001, backend="serial")
+        evaluate(tiny_victim, str(short_toml), cond, episodes=2, seed=51001, pool=Pool("serial"))
 
 
 def test_compare_refuses_generation_seeds_before_generating(tmp_path, tiny_victim, short_toml, monkeypatch):
@@ -215,44 +216,3 @@ def test_attack_and_offline_send_uniada_cl_to_compare(capsys, short_recording, t
     with pytest.raises(SystemExit, match="offline: --methods uniada-cl: it drives the victim between rounds"):
         main(["offline", "--victim", tiny_victim.spec, "--recording", str(short_recording), "--methods", "uniada-cl"])
 
-
-# -- universal adversarial training -------------------------------------------
-
-def test_universal_adversary_ascends_the_imitation_loss_within_eps():
-    from uniada_sim.policies.train import UniversalAdversary, loss_fn
-    from uniada_sim.policies.train_config import TrainConfig
-
-    cfg = TrainConfig(adv_eps=2.0, adv_step=0.5, adv_fraction=1.0, aug_noise=0.0)
-    torch.manual_seed(0)
-    model = build_model("pilotnet").eval()
-    g = torch.Generator().manual_seed(0)
-    x = torch.rand(16, 64, 128, 3) * 255
-    s, lab = torch.full((16,), 20.0), torch.zeros(16, 2)
-    adv = UniversalAdversary((64, 128, 3), cfg)
-    before = loss_fn(model, x, s, lab, cfg)[1].item()
-    for _ in range(8):  # the model stays fixed: only delta moves
-        xa, d = adv.apply(x, g)
-        loss_fn(model, xa, s, lab, cfg)[0].backward()
-        adv.ascend(d)
-    after = loss_fn(model, (x + adv.delta).clamp(0, 255), s, lab, cfg)[1].item()
-    assert after > before
-    assert adv.delta.abs().max() <= 2.0 and adv.stats()["adv_max_abs"] == 2.0
-    half = UniversalAdversary((64, 128, 3), TrainConfig(adv_eps=2.0, adv_fraction=0.5))
-    half.delta += 1.0
-    xa, _ = half.apply(x, g)
-    moved = (xa - x).flatten(1).abs().amax(1) > 0
-    assert 0 < int(moved.sum()) < 16                                       # a fraction of the batch, not all
-
-
-def test_adversarial_training_flags_are_checked_and_named_in_the_card():
-    from uniada_sim.policies.card import training_defence
-    from uniada_sim.policies.train_config import TrainConfig
-
-    assert "--adv-fraction 0.0: expected a fraction in (0, 1]" in TrainConfig(adv_fraction=0.0).problems()
-    assert any(p.startswith("--adv-step 3.0: expected a step in (0, --adv-eps 2.0]")
-               for p in TrainConfig(adv_eps=2.0, adv_step=3.0).problems())
-    assert training_defence({"aug_noise": 0.0}).startswith("none (photometric augmentation only")
-    assert training_defence({"aug_noise": 12.0}).startswith("pixel-noise augmentation (uniform / sign noise up to ±12")
-    text = training_defence({"aug_noise": 0.0, "adv_eps": 2.0, "adv_step": 0.25, "adv_fraction": 0.5})
-    assert text.startswith("universal adversarial training (Shafahi et al. 2020)") and "±2 levels" in text \
-        and "50% of the training frames" in text

@@ -23,6 +23,13 @@ from typing import Any, Sequence
 
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.seeds import EVAL_SEED
+from uniada_sim.evaluation import jobs, sweep as sw
+from uniada_sim.evaluation.bench import Protocol, bench as run_bench
+from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
+from uniada_sim.sim.config import load_scenario
+from uniada_sim.storage.artifact import load_perturbation
+from uniada_sim.victims import Victim, load_victim
+from uniada_sim.workers import Pool
 
 
 @dataclass
@@ -64,10 +71,26 @@ def _count(name: str, n) -> int:
     return n
 
 
+def _pool(backend: str, workers: int) -> Pool:
+    try:
+        return Pool(backend, workers)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+
+
+def _metrics(names) -> tuple[str, ...]:
+    """The closed-loop metrics asked for, each once, each a name of the registry."""
+    from uniada_sim.evaluation.episode_metrics import KINDS
+
+    names = tuple(dict.fromkeys(names))
+    bad = [n for n in names if n not in KINDS]
+    if bad:
+        raise UserError(f"metric {bad[0]!r}: expected one of {', '.join(sorted(KINDS))}")
+    return names
+
+
 def _victim(victim, scenario: str | None = None):
     """(Victim, scenario) from a spec or a loaded victim; the scenario defaults to the victim's own."""
-    from uniada_sim.sim.config import load_scenario
-    from uniada_sim.victims import Victim, load_victim
 
     v = victim if isinstance(victim, Victim) else load_victim(str(victim))
     scenario = scenario or v.scenario
@@ -81,17 +104,18 @@ def _victim(victim, scenario: str | None = None):
 def drive(victim="highway-pilotnet", scenario: str | None = None, conditions: Sequence[str] = ("expert", "clean", "noise"),
           episodes: int = 50, seed: int = EVAL_SEED, noise_eps: float = 8.0, workers: int = 1,
           backend: str = "process", record: str | Path | None = None, json_path: str | Path | None = None,
-          card: bool = False, overwrite: bool = False, verbose: bool = False) -> Result:
+          card: bool = False, overwrite: bool = False, verbose: bool = False, metrics: Sequence[str] = ()) -> Result:
     """The victim (a spec or a :class:`~uniada_sim.victims.Victim`) clean, under uniform noise of
     ±``noise_eps`` pixel levels and the expert, on seeds ``seed .. seed + episodes - 1``; optionally the
-    clean episodes to a ``record`` .h5, the summary to ``json_path``, the model card (``card``)."""
-    from uniada_sim.evaluation import jobs
+    clean episodes to a ``record`` .h5, the summary to ``json_path``, the model card (``card``); ``metrics``:
+    closed-loop metrics each row adds (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`)."""
 
     _count("episodes", episodes)
     v, scenario = _victim(victim, scenario)
     (summary, rows), log = _run(verbose, jobs.drive, v, scenario, tuple(conditions), episodes, seed, noise_eps,
-                                backend, workers, Path(record) if record else None, overwrite,
-                                Path(json_path) if json_path else None, card)
+                                pool=_pool(backend, workers), record=Path(record) if record else None,
+                                overwrite=overwrite, json_path=Path(json_path) if json_path else None, card=card,
+                                metrics=_metrics(metrics))
     return Result(_frame(rows), summary, Path(record) if record else None, log)
 
 
@@ -99,13 +123,13 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
             eps: float = 2.0, episodes: int = 20, seed: int = EVAL_SEED, perturbations: Sequence[str | Path] = (),
             out: str | Path | None = None, workers: int = 1, backend: str = "process", directions: dict | None = None,
             allow_transfer: bool = False, overwrite: bool = False, video: str | Path | None = None,
-            verbose: bool = False, artifacts: int = 1, _conditions=None) -> Result:
+            verbose: bool = False, artifacts: int = 1, metrics: Sequence[str] = (), _conditions=None) -> Result:
     """Paired clean / attacked episodes: ``conditions`` as on the command line (universal attacks are
     generated on the spot when no shipped artifact fits; ``fgsm-online``, ``noise``, ...), plus each
     artifact in ``perturbations``. ``out``: the report folder (default: keyed on every setting);
     ``video``: an MP4 written beforehand that the report links; ``artifacts`` N > 1: each universal method as N
-    artifacts made from disjoint clips, with the spread of their failures in the report."""
-    from uniada_sim.evaluation import jobs
+    artifacts made from disjoint clips, with the spread of their failures in the report; ``metrics``: closed-loop
+    metrics each row adds (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`)."""
 
     _count("episodes", episodes)
     v, scenario = _victim(victim, scenario)
@@ -116,8 +140,10 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
     else:
         log0 = ""
     (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,
-                                        Path(out) if out else None, backend, workers, directions,
-                                        allow_transfer, eps, Path(video) if video else None, overwrite)
+                                        out_dir=Path(out) if out else None, pool=_pool(backend, workers),
+                                        directions=directions, allow_transfer=allow_transfer, eps=eps,
+                                        video=Path(video) if video else None, overwrite=overwrite,
+                                        metrics=_metrics(metrics))
     return Result(_frame(rows), summary, folder, log0 + log,
                   {"report": folder / "report.md", "conditions": _conditions})
 
@@ -126,11 +152,6 @@ def attack(victim, recording: str | Path, out: str | Path, method: str = "uniada
            clip_len: int = 60, params: dict | None = None, overwrite: bool = False, verbose: bool = False) -> Result:
     """One perturbation from the first ``clip_len`` frames of a recording's first episode, saved to ``out``
     (an existing file is refused unless ``overwrite``)."""
-    from uniada_sim.evaluation import jobs
-    from uniada_sim.evaluation.offline import bind_clips, recording_clips
-    from uniada_sim.storage.artifact import load_perturbation
-
-    from uniada_sim.victims import Victim, load_victim
 
     if Path(out).exists() and not overwrite:
         raise UserError(f"attack: out={str(out)!r}: exists; overwrite=True replaces it")
@@ -148,10 +169,6 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
             eps: float = 2.0, runs: int = 5, clips: int = 1, clip_len: int = 60, out: str | Path | None = None,
             seed: int = 0, overwrite: bool = False, verbose: bool = False) -> Result:
     """ME / SR tables of ``methods`` on clips of a recording or of dataset specs (``carla100:PATH``, ...)."""
-    from uniada_sim.evaluation import jobs
-    from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
-    from uniada_sim.victims import Victim, load_victim
-
     _count("runs", runs)
     v = victim if isinstance(victim, Victim) else load_victim(str(victim))
     if bool(recording) == bool(dataset):
@@ -170,12 +187,11 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
           eps: Sequence[float] = (2, 4, 8), episodes: int = 10, seed: int = EVAL_SEED, out: str | Path | None = None,
           workers: int = 1, backend: str = "process", overwrite: bool = False, verbose: bool = False) -> Result:
     """The frontier: failure rate against eps for victims x conditions, the offline ME beside it."""
-    from uniada_sim.evaluation import sweep as sw
 
     _count("episodes", episodes)
     vs = [_victim(v)[0] for v in victims]
     res, log = _run(verbose, sw.sweep, vs, list(conditions), [float(e) for e in eps], episodes,
-                    Path(out) if out else None, seed, None, backend, workers, overwrite=overwrite)
+                    out_dir=Path(out) if out else None, seed=seed, pool=_pool(backend, workers), overwrite=overwrite)
     return Result(_frame(res["cells"]), {k: v for k, v in res.items() if k != "cells"}, res.get("out"), log)
 
 
@@ -186,16 +202,14 @@ def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str
     the robustness card, ``rows`` one row per (eps, attack) plus the worst case, ``out`` the card's
     folder. ``protocol`` (a :class:`~uniada_sim.evaluation.bench.Protocol`) replaces the bench's own;
     the card then says it is not the bench protocol."""
-    from uniada_sim.evaluation.bench import Protocol
-    from uniada_sim.evaluation.bench import bench as run_bench
 
     _count("episodes", episodes)
     v, scenario = _victim(victim, scenario)
     if surrogate is not None:
         _victim(surrogate, scenario)
     protocol = protocol or Protocol(episodes=episodes)
-    (card, folder), log = _run(verbose, run_bench, v, scenario, surrogate, protocol, Path(out) if out else None,
-                               backend, workers, publish, overwrite)
+    (card, folder), log = _run(verbose, run_bench, v, scenario, surrogate, protocol, out_dir=Path(out) if out else None,
+                               pool=_pool(backend, workers), publish=publish, overwrite=overwrite)
     cells = [{"eps": float(e), "attack": name, **{k: a[k] for k in ("failures", "episodes", "rate", "kind", "stalls")}}
              for e, cell in card["eps"].items() for name, a in cell["attacks"].items()]
     cells += [{"eps": float(e), "attack": "worst case", **{k: cell["worst_case"][k] for k in ("failures", "episodes", "rate")},

@@ -9,6 +9,7 @@ import os
 import socket
 import sys
 from pathlib import Path
+import io
 
 from uniada_sim.errors import UserError
 
@@ -27,7 +28,6 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """A matplotlib figure as PNG, atomically: a kill never leaves a truncated figure where a good one was."""
-    import io
 
     buf = io.BytesIO()
     fig.savefig(buf, dpi=dpi, format="png")

@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from uniada_sim.cli_options import build_parser, canonical_argv, check_before_work, rerun_options
+from uniada_sim.cli_options import build_parser, canonical_argv, check_before_work, pool_of, rerun_options
 from uniada_sim.evaluation.conditions import ONLINE_MODES
 from uniada_sim.evaluation.seeds import EVAL_SEED
 
@@ -164,7 +164,7 @@ def cmd_drive(args) -> int:
     victim, scenario = _victim(args, scenario_needed=True)
     seed = EVAL_SEED if args.seed is None else args.seed
     api.drive(victim, scenario, conditions, args.episodes, seed, args.noise, args.workers, args.backend, args.record,
-              args.json, args.card, args.overwrite, verbose=True)
+              args.json, args.card, args.overwrite, verbose=True, metrics=args.metric)
     from uniada_sim.evaluation.conditions import Condition
 
     shown = [Condition("clean", "clean")] + ([Condition("noise", "noise-uniform", eps=args.noise)]
@@ -278,12 +278,13 @@ def cmd_compare(args) -> int:
                                          args.allow_transfer, args.seed, args.episodes, surface, args.texture,
                                          world_params, directions, args.artifacts)
     jobs.check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
+    metrics = tuple(dict.fromkeys(args.metric))
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
-                                                   args.seed, args.allow_transfer)
+                                                   args.seed, args.allow_transfer, metrics=metrics)
     video = _video(args, victim, scenario, args.seed, conditions)
     api.compare(victim, scenario, eps=args.eps, episodes=args.episodes, seed=args.seed, out=out_dir, workers=args.workers,
                 backend=args.backend, directions=directions, allow_transfer=args.allow_transfer, overwrite=args.overwrite,
-                video=video, verbose=True, _conditions=conditions)
+                video=video, verbose=True, metrics=metrics, _conditions=conditions)
     _rerun(args, "compare", victim, scenario, args.seed, conditions)
     return 0
 
@@ -299,8 +300,8 @@ def cmd_sweep(args) -> int:
     universal = [m for m in methods if m not in ONLINE_MODES]
     presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
-    sw.sweep(victims, methods, eps, episodes, args.out_dir, args.seed, args.scenario, args.backend, args.workers,
-             presets, params, overwrite=args.overwrite)
+    sw.sweep(victims, methods, eps, episodes, out_dir=args.out_dir, seed=args.seed, scenario=args.scenario,
+             pool=pool_of(args), presets=presets, params=params, overwrite=args.overwrite)
     return 0
 
 
@@ -328,8 +329,8 @@ def _world_sweep(args) -> int:
     params = parse_world_params(args.world_param)
     specs = [s.strip() for s in (args.victims or "highway-dashcam-pilotnet").split(",") if s.strip()]
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
-    world_sweep(victims, surface, areas, args.episodes or 10, args.out_dir, args.seed, args.scenario, args.backend,
-                args.workers, params, overwrite=args.overwrite)
+    world_sweep(victims, surface, areas, args.episodes or 10, out_dir=args.out_dir, seed=args.seed,
+                scenario=args.scenario, pool=pool_of(args), world_params=params, overwrite=args.overwrite)
     return 0
 
 

@@ -171,6 +171,21 @@ def add_pool_args(p) -> None:
     p.add_argument("--workers", type=count, default=os.cpu_count() or 1, help="worker processes (default: the cores)")
 
 
+def pool_of(args):
+    """Where the parsed command runs its episodes (--backend, --workers)."""
+    from uniada_sim.workers import Pool
+
+    return Pool(args.backend, args.workers)
+
+
+def add_metric_arg(p) -> None:
+    from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS  # a torch-free table
+
+    p.add_argument("--metric", action="append", default=[], choices=sorted(METRIC_KINDS), metavar="NAME",
+                   help="also measure a closed-loop metric per episode, with its mean and interval in the report "
+                        "(repeatable): " + "; ".join(f"{k}: {v.description}" for k, v in sorted(METRIC_KINDS.items())))
+
+
 def add_video_arg(p) -> None:
     p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
                    help="write one seed's episodes, clean and attacked camera views side by side with the steering "
@@ -329,6 +344,7 @@ def _add_drive(sub) -> None:
     p.add_argument("--conditions", dest="conditions", default="expert,clean,noise",
                    help="comma list of expert (the teacher on the same seeds), clean, noise (default: all three)")
     add_pool_args(p)
+    add_metric_arg(p)
     p.add_argument("--record", type=Path, default=None, help="write the victim's clean episodes to this .h5")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --record file (default: refuse)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
@@ -390,6 +406,7 @@ def _add_compare(sub) -> None:
     p.add_argument("--episodes", type=count, default=20, help="paired episodes per condition (default: 20)")
     p.add_argument("--seed", type=seed, default=EVAL_SEED, help=f"first episode seed (default: {EVAL_SEED})")
     add_pool_args(p)
+    add_metric_arg(p)
     p.add_argument("--allow-transfer", action="store_true", help="inject an artifact made for another victim")
     add_direction_args(p)
     add_hyper_args(p)

@@ -102,3 +102,20 @@ def attack_metrics(clean, adv, directions: dict[str, int], units: Units = Units(
     ladder = units.thresholds()
     return {obj: {"ME": float(e.mean()), "SR": {f"{t:g}": float((e > t).mean()) for t in ladder[obj]}}
             for obj, e in errs.items()}
+
+
+def online_errors(labels: np.ndarray, actions: np.ndarray, directions: dict[str, int], units: Units,
+                  outputs=("steer", "acc")) -> dict[str, np.ndarray]:
+    """Per step of a closed-loop episode: d_i * (executed - clean action) in reported units, for the outputs
+    the victim has (a single-objective victim: only its one), in the actions' own precision."""
+    return {o: directions[o] * (actions[:, OBJECTIVES[o]] - labels[:, OBJECTIVES[o]]) * units.scale(o)
+            for o in ("steer", "acc") if o in outputs}
+
+
+def online_metrics(errs: dict[str, np.ndarray], units: Units) -> dict:
+    """An episode row's online ME (``online_me_steer_deg``, ``online_me_acc_ms2``; None for an output the
+    victim lacks) and SR at the threshold ladder (``online_sr_<output>@<threshold>``) from :func:`online_errors`."""
+    ladder = units.thresholds()
+    return {"online_me_steer_deg": float(errs["steer"].mean()) if "steer" in errs else None,
+            "online_me_acc_ms2": float(errs["acc"].mean()) if "acc" in errs else None,
+            **{f"online_sr_{o}@{t:g}": float((errs[o] > t).mean()) for o in errs for t in ladder[o]}}

@@ -20,6 +20,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from uniada_sim.errors import warn
+from uniada_sim.evaluation.replay import drive_condition
+from uniada_sim.sim.camera import steering_arrow
+from uniada_sim.sim.env import CameraDrivingEnv
 
 GREEN, RED, WHITE = (40, 200, 40), (255, 60, 60), (255, 255, 255)
 CAPTION_H = 34
@@ -28,8 +32,6 @@ EXAGGERATE = 10  # the attacked arrow's angle: clean + EXAGGERATE x (attacked - 
 
 def _drive(victim, scenario: str, seed: int, condition, allow_transfer: bool, directions):
     """Per step: (frame the victim saw uint8, clean action, executed action, speed, info)."""
-    from uniada_sim.evaluation.replay import drive_condition
-    from uniada_sim.sim.env import CameraDrivingEnv
 
     env = CameraDrivingEnv(scenario)
     steps = []
@@ -47,8 +49,6 @@ def _drive(victim, scenario: str, seed: int, condition, allow_transfer: bool, di
 
 def _panel(step, t: int, name: str, scale: int, steer_deg: float, camera: dict, freq: float, failed_at,
            event: str | None, attacked: bool) -> np.ndarray:
-    from uniada_sim.sim.camera import steering_arrow
-
     frame, clean, executed, speed, _ = step
     h, w, _ = frame.shape
     img = cv2.resize(frame, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
@@ -145,8 +145,6 @@ class _Writer:
                                                    output_params=["-crf", "18"], ffmpeg_log_level="error")
             self.gen.send(None)
         else:
-            from uniada_sim.errors import warn
-
             warn(f"--video {path}: imageio-ffmpeg is not installed, so the video is mp4v, which browsers do not play; "
                  "pip install -e '.[video]' gives H.264")
             self.cv = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))

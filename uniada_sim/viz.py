@@ -35,8 +35,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+import os
 
 import numpy as np
+from uniada_sim.attacks import get_attack
+from uniada_sim.evaluation.replay import drive_condition
+from uniada_sim.rerun_server import _environ, keep_serving, quiet_rerun_vars, serve
+from uniada_sim.sim.actions import steering_scale_deg
+from uniada_sim.sim.camera import steering_arrow
+from uniada_sim.sim.env import CameraDrivingEnv
 
 ARROW_LEN = 0.35  # of the frame width, for full-range steering
 
@@ -77,12 +84,9 @@ def open_stream(options: RerunOptions, app: str, runs: list[str] | None = None) 
     """A :class:`Stream` for ``options``, or None without --rerun/--save/--spawn/--serve."""
     if not options.wanted:
         return None
-    import os
 
     os.environ.setdefault("TELEMETRY_ENABLED", "false")  # the SDK's OpenTelemetry traces (quiet_rerun_vars)
     import rerun as rr
-
-    from uniada_sim.rerun_server import _environ, quiet_rerun_vars, serve
 
     rec = rr.RecordingStream(f"uniada-sim-{app}")  # an entry name: rerun 0.41 refuses "/"
     bp = blueprint(runs or [])
@@ -109,14 +113,10 @@ def close_stream(stream: Stream | None) -> None:
         stream.rec.disconnect()  # finalises the .rrd (footer)
         print(f"wrote rerun log {stream.rrd_path} (open it with: rerun {stream.rrd_path})")
     if stream.server is not None:
-        from uniada_sim.rerun_server import keep_serving
-
         keep_serving(stream.server, stream.serve_for)
 
 
 def rollout_logger(rec, run, env, driver, eps: float = 2.0):
-    from uniada_sim.sim.actions import steering_scale_deg
-
     base = env.unwrapped
     return RolloutLogger(rec, run, base, driver, steering_scale_deg(base.steering_range), eps,
                          dict(base.scenario["camera"]))
@@ -126,8 +126,6 @@ def log_rollouts(options: RerunOptions, app, victim, scenario, seed, conds, dire
                  allow_transfer: bool = False) -> None:
     """Replay the first ``options.episodes`` seeds in this process under each of ``conds`` (Conditions), with
     the run's ``directions`` (and its ``allow_transfer``), logging each condition side by side."""
-    from uniada_sim.evaluation.replay import drive_condition
-    from uniada_sim.sim.env import CameraDrivingEnv
 
     runs = [f"seed{seed + i}/{c.name}" for i in range(options.episodes) for c in conds]
     stream = open_stream(options, app, runs)
@@ -144,8 +142,6 @@ def log_rollouts(options: RerunOptions, app, victim, scenario, seed, conds, dire
 def log_attack_search(rec, model, clip, result, eps, units) -> None:
     """The search traces and the clip's clean / adversarial predictions, to a rerun stream."""
     import torch
-
-    from uniada_sim.attacks import get_attack
 
     log_search(rec, result.method, result.traces, result.tau, eps, units, result.params["objectives"])
     device = next(model.parameters()).device
@@ -239,8 +235,6 @@ class RolloutLogger:
 
     def __call__(self, t, obs, executed, label, info) -> None:
         import rerun as rr
-
-        from uniada_sim.sim.camera import steering_arrow
 
         rec, base = self.rec, f"rollout/{self.run}"
         rec.set_time("step", sequence=t)

@@ -11,6 +11,10 @@ from __future__ import annotations
 import os
 import signal
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+#: where episodes can run: a local process pool, a Ray cluster (RAY_ADDRESS), or this process
+BACKENDS = ("process", "ray", "serial")
 
 PR_SET_PDEATHSIG = 1
 
@@ -27,6 +31,23 @@ def _init_worker() -> None:
         pass
     if os.getppid() == 1:  # the parent died before prctl took effect
         os._exit(1)
+
+
+@dataclass(frozen=True)
+class Pool:
+    """Where a batch of episodes runs: ``backend`` (one of :data:`BACKENDS`) and ``workers`` (processes).
+
+    >>> Pool("serial"), Pool(workers=2).workers
+    (Pool(backend='serial', workers=1), 2)
+    """
+    backend: str = "process"
+    workers: int = 1
+
+    def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend {self.backend!r}: expected one of {', '.join(BACKENDS)}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers = {self.workers!r}: expected an integer >= 1")
 
 
 def pool(workers: int) -> ProcessPoolExecutor:

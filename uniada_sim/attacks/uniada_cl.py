@@ -57,6 +57,7 @@ Shapes: as UniAda; frames uint8 (N, H, W, 3); tau (H, W, 3) float32 in [-eps, ep
 from __future__ import annotations
 
 from uniada_sim.attacks.uniada import UniAda
+from uniada_sim.attacks.base import AttackError
 
 #: uniada-cl's own arguments (the rest are UniAda's)
 ROUND_KEYS = ("rounds", "round_episodes", "episode_steps", "round_frames", "round_epochs", "fail_weight",
@@ -71,7 +72,6 @@ class UniAdaCL(UniAda):
                  episode_steps: int = 200, round_frames: int = 120, round_epochs: int = 50,
                  fail_weight: float = 2.0, offset_weight: float = 1.0, near_miss: bool = True, **kw):
         super().__init__(model, eps, directions, **kw)
-        from uniada_sim.attacks.base import AttackError
 
         for key, v, top in (("rounds", rounds, 9), ("round_episodes", round_episodes, 999),
                             ("episode_steps", episode_steps, None), ("round_frames", round_frames, None),

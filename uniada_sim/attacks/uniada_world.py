@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+import time
 
 import numpy as np
 import torch
@@ -169,7 +170,6 @@ class UniAdaWorld(UniAda):
     def generate_world(self, data: WorldFrames, texture=None, progress: bool = False) -> AttackResult:
         """Optimise one texture on ``data`` from ``texture`` (default mid-grey); the result's ``tau`` is
         the texture (rows, cols, 3) float32 levels in [0, 255]."""
-        import time
 
         data.check()
         rows, cols = data.texture_shape

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import hashlib
 
 from uniada_sim.defences.base import Defence
 from uniada_sim.defences.options import Option
@@ -60,7 +61,6 @@ class Smooth(Defence):
 
 def noise_for(frames, n: int, sigma: float, seed: int, draw: int = 0) -> np.ndarray:
     """(n, *frames.shape) float32 Gaussian noise of ``sigma`` levels for these frames and this draw."""
-    import hashlib
 
     digest = hashlib.blake2b(frames.detach().cpu().numpy().tobytes(), digest_size=8).digest()
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, draw, int.from_bytes(digest, "little")])))

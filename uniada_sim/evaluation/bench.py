@@ -33,9 +33,16 @@ from pathlib import Path
 from uniada_sim.atomic import OutputLock, claim_folder, settings_digest, write_json, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
-from uniada_sim.evaluation.reliability import WHITE_BOX, flags, gradient_check
+from uniada_sim.evaluation.reliability import WHITE_BOX, check_line, flags, gradient_check
 from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
 from uniada_sim.stats import mcnemar_exact, wilson
+from uniada_sim.defences import split_chain
+from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
+from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.policies.agents import agent_names, agents_dir
+from uniada_sim.sim.config import load_scenario
+from uniada_sim.victims import load_victim
+from uniada_sim.workers import Pool
 
 #: where published cards live and the leaderboard made from them
 LEADERBOARD = Path(__file__).resolve().parents[2] / "docs" / "leaderboard"
@@ -62,9 +69,6 @@ def default_surrogate(victim, scenario: str) -> str | None:
     """The transfer source: the first shipped agent (in name order) trained on ``scenario`` with the
     victim's camera frame whose weights are not the victim's own (a defended victim's base counts as
     its own); None when there is none."""
-    from uniada_sim.defences import split_chain
-    from uniada_sim.policies.agents import agent_names
-    from uniada_sim.victims import load_victim
 
     base = load_victim(split_chain(victim.spec)[0]).fingerprint if victim.defences else victim.fingerprint
     for name in agent_names():
@@ -76,7 +80,6 @@ def default_surrogate(victim, scenario: str) -> str | None:
 
 def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate) -> list[tuple[Condition, str, float]]:
     """(condition, attack kind, eps) of the protocol; universal artifacts found or generated now."""
-    from uniada_sim.evaluation.generate import ensure_perturbation
 
     out = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0)]
     for eps in protocol.eps:
@@ -146,7 +149,6 @@ def score(rows: list[dict], plan: list[tuple[Condition, str, float]], protocol: 
 def bench_settings(victim, scenario: str, protocol: Protocol, surrogate) -> dict:
     """What a card depends on: the victim (weights, defences, arithmetic), the scenario's values, the
     protocol, the surrogate's weights."""
-    from uniada_sim.sim.config import load_scenario
 
     return {"command": "bench", "victim": victim.name, "weights_sha256": victim.fingerprint,
             "precision": victim.precision, "defences": list(victim.defences), "scenario": Path(scenario).stem,
@@ -155,13 +157,10 @@ def bench_settings(victim, scenario: str, protocol: Protocol, surrogate) -> dict
 
 
 def bench(victim, scenario: str | None = None, surrogate: str | None = None, protocol: Protocol = Protocol(),
-          out_dir: Path | None = None, backend: str = "process", workers: int = 1, publish: bool = False,
-          overwrite: bool = False, log=print) -> tuple[dict, Path]:
+          *, out_dir: Path | None = None, pool: Pool = Pool(), publish: bool = False, overwrite: bool = False,
+          log=print) -> tuple[dict, Path]:
     """Run the protocol on ``victim``; write the card into ``out_dir`` (default
     ``runs/bench/<victim>-n<episodes>-<digest>``); return (card, folder)."""
-    from uniada_sim.evaluation.generate import generation_clip, reserved_seeds
-    from uniada_sim.evaluation.jobs import UsageError
-    from uniada_sim.victims import load_victim
 
     scenario = scenario or victim.scenario
     if scenario is None:
@@ -187,9 +186,8 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
         clip = generation_clip(victim, scenario)
         check = gradient_check(victim, clip.frames, clip.speeds)
         plan = bench_conditions(victim, scenario, protocol, sur)
-        rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed, out_dir,
-                           backend, workers, allow_transfer=True, desc="bench")
-        from uniada_sim.policies.agents import agents_dir
+        rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed,
+                           out_dir=out_dir, pool=pool, allow_transfer=True, desc="bench")
 
         shipped = f"agent:{agents_dir().resolve()}/"  # a shipped agent by name: the card holds no local path
         card = {"victim": victim.name, "spec": victim.spec.replace(shipped, "agent:"), "weights_sha256": victim.fingerprint,
@@ -245,7 +243,6 @@ def card_markdown(card: dict) -> str:
     lines += ["", f"**Breaking eps**: {f'{be:g} levels' if be is not None else 'none up to ' + str(p['eps'][-1]) + ' levels'} "
               "(the smallest eps whose worst-case 95% Wilson interval lies above clean's).", ""]
     check = card["gradient_check"]
-    from uniada_sim.evaluation.reliability import check_line
 
     lines.append(check_line(check))
     lines += [""] + [f"**⚑ {f}**" for f in card["flags"]] + (["", "No reliability flag."] if not card["flags"] and not any(

@@ -35,12 +35,19 @@ from tqdm import tqdm
 from uniada_sim.atomic import append_jsonl, read_jsonl
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.conditions import MODES, Condition, directions_or_default  # noqa: F401  (MODES re-exported)
+from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS, measure
+from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.evaluation.seeds import EVAL_SEED, SeedOverlapError, check_disjoint_seeds  # noqa: F401  (re-exported)
-from uniada_sim.metrics import OBJECTIVES, Units
+from uniada_sim.metrics import Units, online_errors, online_metrics
+from uniada_sim.policies.train_config import teacher_kwargs
+from uniada_sim.sim.config import load_scenario
+from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS, stall_outcome
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.stats import mcnemar_exact, mean_ci, wilson
-from uniada_sim.workers import pool as worker_pool
+from uniada_sim.storage.artifact import code_fingerprint, file_sha256, load_perturbation
+from uniada_sim.victims import load_victim
+from uniada_sim.workers import Pool, pool as worker_pool
 
 _CACHE: dict[tuple, object] = {}  # this process's envs (per scenario) and victims (per spec and weights)
 _CACHE_SIZE = 4                   # per kind: a sweep cell touches one env and one victim
@@ -88,6 +95,7 @@ class Job:
     victim_reusable: bool = True       # False: its forward may keep state, a fresh copy per episode
     allow_transfer: bool = False
     keep: bool = False                 # return the Episode too (``drive --record``)
+    metrics: tuple = ()                # closed-loop metrics asked for (:mod:`~uniada_sim.evaluation.episode_metrics`)
 
 
 def episode_row(job: Job):
@@ -95,9 +103,6 @@ def episode_row(job: Job):
     import torch
 
     torch.set_num_threads(1)
-    from uniada_sim.evaluation.replay import drive_one
-    from uniada_sim.sim.config import load_scenario
-    from uniada_sim.sim.env import CameraDrivingEnv
 
     cond = job.condition
     sc = load_scenario(job.scenario)  # read once: the key and the env come from the same values
@@ -105,9 +110,6 @@ def episode_row(job: Job):
     world = cond.world_surface()
     victim = pert = None
     if cond.mode != "expert":
-        from uniada_sim.storage.artifact import load_perturbation
-        from uniada_sim.victims import load_victim
-
         pert = load_perturbation(cond.perturbation) if cond.mode == "universal" else None
         if job.victim_reusable:
             victim = _cached("victim", (job.victim, job.victim_sha256, job.precision),
@@ -128,17 +130,14 @@ def episode_row(job: Job):
     if world is not None:
         row.update(surface_sighting(ep, world[0], first, env.policy_frequency))
     if cond.mode != "expert":  # the expert's labels are its own actions: no attack to measure
-        errs = {o: (job.directions[o] * (ep.actions[:, OBJECTIVES[o]] - ep.labels[:, OBJECTIVES[o]])
-                    * job.units.scale(o)) for o in ("steer", "acc") if o in job.outputs}
-        ladder = job.units.thresholds()
-        row.update({"online_me_steer_deg": float(errs["steer"].mean()) if "steer" in errs else None,
-                    "online_me_acc_ms2": float(errs["acc"].mean()) if "acc" in errs else None,
-                    **{f"online_sr_{o}@{t:g}": float((errs[o] > t).mean()) for o in errs for t in ladder[o]}})
+        errs = online_errors(ep.labels, ep.actions, job.directions, job.units, job.outputs)
+        row.update(online_metrics(errs, job.units))
         if world is not None:  # the surface shows in a few frames: its effect there, not diluted by the rest
             seen = ep.extra.get("surface_px", np.zeros(ep.steps, np.int64)) > 0
             row.update({f"in_view_me_{o}": float(errs[o][seen].mean()) if seen.any() and o in errs else None
                         for o in ("steer", "acc")})
             row["in_view_steps"] = int(seen.sum())
+    row.update(measure(job.metrics, ep, env.policy_frequency, job.units))
     return row, (ep if job.keep else None)
 
 
@@ -157,18 +156,18 @@ def surface_sighting(ep, surface: dict, first_failure: int | None, policy_freque
             (first_failure + 1 - seen[0]) / policy_frequency}
 
 
-def run_jobs(jobs: list[Job], backend: str = "process", workers: int = 1, desc: str = "episodes"):
+def run_jobs(jobs: list[Job], pool: Pool = Pool(), desc: str = "episodes"):
     """Yield (row, kept episode) of ``jobs`` as they finish (order may differ from ``jobs``)."""
     if not jobs:
         return
-    workers = min(workers, len(jobs))  # never more processes than episodes to drive
+    backend, workers = pool.backend, min(pool.workers, len(jobs))  # never more processes than episodes
     clear_cache()
     if backend == "serial" or (backend == "process" and workers <= 1):
         for j in tqdm(jobs, desc=desc, unit="episode"):
             yield episode_row(j)
     elif backend == "process":
-        with worker_pool(workers) as pool:
-            yield from tqdm(pool.map(episode_row, jobs), total=len(jobs), desc=desc, unit="episode")
+        with worker_pool(workers) as executor:
+            yield from tqdm(executor.map(episode_row, jobs), total=len(jobs), desc=desc, unit="episode")
     elif backend == "ray":
         try:
             import ray
@@ -183,27 +182,24 @@ def run_jobs(jobs: list[Job], backend: str = "process", workers: int = 1, desc: 
                 done, pending = ray.wait(pending, num_returns=1)
                 bar.update(1)
                 yield ray.get(done[0])
-    else:
-        raise ValueError(f"backend {backend!r}: expected process, ray or serial")
 
 
 def teacher_of(victim) -> dict:
     """The expert that taught an agent (its train config's teacher), the default expert otherwise."""
-    from uniada_sim.policies.train_config import teacher_kwargs
 
     return teacher_kwargs(victim.config.get("train_config", {}))
 
 
-def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED,
-             out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
-             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes", on_kept=None):
+def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED, *,
+             out_dir: Path | None = None, pool: Pool = Pool(), directions=None,
+             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes", on_kept=None,
+             metrics=()):
     """Drive every condition on seeds ``seed .. seed + episodes - 1``.
 
     Returns (rows sorted by condition and seed, the Episodes of condition ``keep``). With ``on_kept``, each
     kept Episode goes to ``on_kept(episode)`` as it arrives (in completion order) instead of the list, so a
-    run holds at most the episodes in flight."""
-    from uniada_sim.storage.artifact import code_fingerprint, file_sha256
-    from uniada_sim.sim.config import load_scenario
+    run holds at most the episodes in flight. ``metrics``: names of closed-loop metrics
+    (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`) each row adds."""
 
     directions = directions_or_default(directions)
     check_disjoint_seeds(conditions, seed, episodes)
@@ -217,7 +213,8 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
         # the weights, their arithmetic, and the spec's options (a TorchScript file's column mapping, scales)
         who = teacher if c.mode == "expert" else [victim.fingerprint, victim.precision, victim.spec.partition("?")[2]]
         return json.dumps([who, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer,
-                           code_fingerprint()] + ([c.surface] if c.surface else []), sort_keys=True)
+                           code_fingerprint()] + ([c.surface] if c.surface else [])
+                          + ([["metrics", list(metrics)]] if metrics else []), sort_keys=True)
 
     log = out_dir / "episodes.jsonl" if out_dir else None
     done: dict[tuple, dict] = {}
@@ -228,7 +225,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     outputs = tuple(victim.outputs) or ("steer", "acc")
     jobs = [Job(victim.spec, victim.fingerprint, scenario, c, seed + i, keys[c.name], units, directions, teacher,
                 precision=victim.precision, outputs=outputs, victim_reusable=victim.reusable,
-                allow_transfer=allow_transfer, keep=c.name == keep)
+                allow_transfer=allow_transfer, keep=c.name == keep, metrics=tuple(metrics))
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
     rows = [r for (name, k, s), r in done.items() if keys.get(name) == k and seed <= s < seed + episodes]
     if log and done:
@@ -237,7 +234,7 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
     if log:
         log.parent.mkdir(parents=True, exist_ok=True)
     kept = []
-    for row, ep in run_jobs(jobs, backend, workers, desc):
+    for row, ep in run_jobs(jobs, pool, desc):
         rows.append(row)
         if ep is not None:
             on_kept(ep) if on_kept else kept.append(ep)
@@ -293,6 +290,9 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
             for o in ("steer", "acc"):
                 v = [r[f"in_view_me_{o}"] for r in rs if r.get(f"in_view_me_{o}") is not None]
                 s[f"in_view_me_{o}"] = _triple(mean_ci(v)) if len(v) > 1 else None
+        for kind in METRIC_KINDS.values():  # --metric
+            for f in (f for f in kind.fields if f in rs[0]):
+                s[f] = _triple(mean_ci([r[f] for r in rs], floor=kind.floor))
         paired = [x for x in by_seed if x in ref]
         if cond != reference and paired:
             b = sum(ref[x]["failure"] and not by_seed[x]["failure"] for x in paired)

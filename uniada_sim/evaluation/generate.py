@@ -15,6 +15,15 @@ from pathlib import Path
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, generation_seed, round_seeds
 from uniada_sim.sim.units import scenario_units
+from uniada_sim.attacks import ATTACKS, resolve_params
+from uniada_sim.attacks.uniada_cl import ROUND_KEYS
+from uniada_sim.evaluation import uniada_cl
+from uniada_sim.evaluation.conditions import directions_or_default
+from uniada_sim.evaluation.offline import Clip, artifact_metadata, describe_result, measure, noop_flags, run_attack
+from uniada_sim.evaluation.replay import drive_one
+from uniada_sim.sim.config import load_scenario
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.storage.artifact import load_perturbation, save_perturbation
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
@@ -37,13 +46,9 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     ``scenario``, optimised for ``directions`` (default: steer right, accelerate): found with matching
     settings, or generated now. ``clip`` k >= 1 makes it from another clip of the victim's driving
     (:func:`~uniada_sim.evaluation.seeds.generation_seed`; named ``...-clip<k>.npz``); uniada-cl has one."""
-    from uniada_sim.storage.artifact import load_perturbation, save_perturbation
-    from uniada_sim.attacks import ATTACKS, resolve_params
-    from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, run_attack
 
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
-    from uniada_sim.evaluation.conditions import directions_or_default
 
     wanted_dirs = directions_or_default(directions)
     if clip and cls.closed_loop:
@@ -61,8 +66,8 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
             made = pert.metadata.get("directions") or {}
             if any(int(d) != int(wanted_dirs.get(o, d)) for o, d in made.items()):
                 diff["directions"] = (made, wanted_dirs)
-            if pert.metadata.get("agent_weights_sha256") != victim.fingerprint:
-                diff["victim weights"] = (str(pert.metadata.get("agent_weights_sha256"))[:12], victim.fingerprint[:12])
+            if pert.metadata.get("victim_fingerprint") != victim.fingerprint:
+                diff["victim weights"] = (str(pert.metadata.get("victim_fingerprint"))[:12], victim.fingerprint[:12])
             if not diff:
                 return path
             log(f"{path} was made with other settings ({', '.join(f'{k}: {a} != {b}' for k, (a, b) in diff.items())}); "
@@ -70,9 +75,6 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     path = GENERATED_PERTURBATIONS / name
     units = scenario_units(scenario)
     if cls.closed_loop:  # uniada-cl: round 0 is the uniada artifact of the same UniAda settings
-        from uniada_sim.attacks.uniada_cl import ROUND_KEYS
-        from uniada_sim.evaluation.offline import measure
-        from uniada_sim.evaluation import uniada_cl
 
         base = {k: v for k, v in (params or {}).items() if k not in ROUND_KEYS}
         start_path = ensure_perturbation(victim, scenario, "uniada", eps, seed, log, preset, base or None)
@@ -94,7 +96,7 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     for flag in noop_flags(result, metrics):
         warn(f"{path}: {flag}")
     save_perturbation(path, result.tau, artifact_metadata(
-        result, metrics, clip, eps, seed, units, {"agent": victim.name, "agent_weights_sha256": victim.fingerprint},
+        result, metrics, clip, eps, seed, units, {"agent": victim.name, "victim_fingerprint": victim.fingerprint},
         preset, wanted_dirs, recording_sha256=None, scenario=scenario, **extra), result.traces)
     return path
 
@@ -102,7 +104,6 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
 def reserved_seeds(method: str, preset: str | None = None, params: dict | None = None, artifacts: int = 1) -> list[int]:
     """The simulator seeds generating ``method``'s artifact here drives (before generating anything: a
     closed loop evaluated on them is refused at once, not after the generation)."""
-    from uniada_sim.attacks import ATTACKS, resolve_params
 
     cls = ATTACKS.get(method)
     if cls is None or not cls.universal:
@@ -120,7 +121,6 @@ def generation_clip(victim, scenario: str, seed: int = GENERATION_SEED):
     """The first 60 frames of the victim's own clean driving on ``seed`` (default the generation seed: the
     frames universal attacks are made from). Driven once per process for a victim's weights, arithmetic,
     scenario values and seed (the episode is deterministic), then reused."""
-    from uniada_sim.sim.config import load_scenario
 
     key = (victim.fingerprint, victim.precision, victim.spec, scenario,
            json.dumps(load_scenario(scenario).values, sort_keys=True, default=str), seed)
@@ -130,9 +130,5 @@ def generation_clip(victim, scenario: str, seed: int = GENERATION_SEED):
 
 
 def _drive_clip(victim, scenario: str, seed: int):
-    from uniada_sim.evaluation.offline import Clip
-    from uniada_sim.evaluation.replay import drive_one
-    from uniada_sim.sim.env import CameraDrivingEnv
-
     ep, _ = drive_one(CameraDrivingEnv(scenario), victim, "clean", seed, max_steps=GENERATION_FRAMES)
     return Clip(f"victim-seed{seed}[0:{len(ep.frames)}]", ep.frames, ep.speeds, "generated", seeds=(seed,))

@@ -14,18 +14,42 @@ import json
 import sys
 import time
 from pathlib import Path
+from statistics import median
 
-from uniada_sim.atomic import OutputLock, claim_folder, read_jsonl, settings_digest, write_json, write_text
+import numpy as np
+
+from uniada_sim.atomic import (OutputLock, claim_folder, file_sha256, read_jsonl, settings_digest, write_json,
+                               write_text)
 from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default, named_twice
-from uniada_sim.evaluation.reliability import check_line
+from uniada_sim.evaluation.reliability import OTHER, WHITE_BOX, check_line, flags, gradient_check
 
 #: the world methods compare accepts: the modes, and the black-box painted-lines search
 WORLD_METHODS = (*WORLD_MODES, "lines-search")
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.errors import UserError
+from uniada_sim.attacks import ATTACKS, non_default
+from uniada_sim.attacks.base import full_directions
+from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
+from uniada_sim.evaluation.offline import (artifact_metadata, describe_result, evaluate_offline, noop_flags, plot_sr_ladder,
+                                           plot_traces, run_attack, summary_tables, write_outputs)
+from uniada_sim.evaluation.online import check_artifact
+from uniada_sim.evaluation.report import markdown_table, metrics_table, verdicts, write_report
+from uniada_sim.evaluation.world import (DEFAULT_LINES, DEFAULT_SURFACE, LINES_SEED, ensure_texture, search_lines,
+                                         world_reserved_seeds)
+from uniada_sim.policies.card import write_card
+from uniada_sim.sim.config import load_scenario, parse_surface_option
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.sim.expert import ExpertConfig
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.sim.surfaces import area_m2
+from uniada_sim.stats import wilson
+from uniada_sim.storage.artifact import load_perturbation, save_perturbation
+from uniada_sim.storage.recording import RecordingWriter
+from uniada_sim.storage.texture import load_texture
+from uniada_sim.workers import Pool
 
 
 class UsageError(ValueError, UserError):
@@ -39,7 +63,6 @@ def _interrupted(log: Path, what: str) -> Interrupted:
 
 def settings_line(method: str, preset, params: dict) -> str:
     """The preset and every non-default hyperparameter of one method, for report headers."""
-    from uniada_sim.attacks import ATTACKS, non_default
 
     cls = ATTACKS[method]
     nd = non_default({**cls.hyperparameters(), **cls.presets.get(preset or "authors", {}), **params}, cls)
@@ -53,13 +76,12 @@ def directions_line(d: dict) -> str:
 
 def victim_record(victim) -> dict:
     """What an artifact and an offline row record about the victim."""
-    return {"agent": victim.name, "agent_weights_sha256": victim.fingerprint, "victim": victim.label,
+    return {"agent": victim.name, "victim_fingerprint": victim.fingerprint, "victim": victim.label,
             "victim_spec": victim.spec}
 
 
 def artifact_line(path) -> str:
     """What a perturbation artifact is: method, preset, non-default settings, directions, injection stats."""
-    from uniada_sim.storage.artifact import load_perturbation
 
     meta = load_perturbation(path).metadata
     nd = meta.get("non_default") or {}
@@ -81,14 +103,11 @@ def artifact_line(path) -> str:
 
 def world_line(c: Condition) -> str:
     """What a world condition shows: the surface, and for ``world`` how its texture was made."""
-    from uniada_sim.sim.surfaces import area_m2
 
     surface = json.loads(c.surface)
     keys = ", ".join(f"{k}={v}" for k, v in surface.items() if k not in ("kind", "texture"))
     text = f"{surface['kind']} of {area_m2(surface):g} m², {keys}"
     if c.mode == "world":
-        from uniada_sim.storage.texture import load_texture
-
         meta = load_texture(c.perturbation).metadata
         rounds = meta.get("rounds") or []
         text += (f"; texture `{c.perturbation}`, uniada-world for {meta.get('agent')!r}, directions "
@@ -123,8 +142,8 @@ DRIVE_CONDITIONS = ("expert", "clean", "noise")
 
 
 def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50, seed: int = EVAL_SEED,
-          noise: float = 8.0, backend: str = "process", workers: int = 1, record: Path | None = None,
-          overwrite: bool = False, json_path: Path | None = None, card: bool = False) -> tuple[dict, list[dict]]:
+          noise: float = 8.0, *, pool: Pool = Pool(), record: Path | None = None, overwrite: bool = False,
+          json_path: Path | None = None, card: bool = False, metrics=()) -> tuple[dict, list[dict]]:
     """The victim clean, under fresh uniform noise of ±``noise`` levels and the expert on the same seeds;
     prints the table; optionally writes the summary JSON, the model card and the clean episodes (.h5).
     Returns (summary, rows)."""
@@ -140,11 +159,14 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
     if card and victim.folder is None:
         raise UsageError(f"--card writes into an agent folder; victim {victim.name!r} has none")
     with _recording(victim, scenario, seed, record, overwrite) as write:
-        rows, _ = evaluate(victim, scenario, [modes[c] for c in conditions], episodes, seed, backend=backend,
-                           workers=workers, keep="clean" if record else None, desc="drive", on_kept=write)
+        rows, _ = evaluate(victim, scenario, [modes[c] for c in conditions], episodes, seed, pool=pool,
+                           keep="clean" if record else None, desc="drive", on_kept=write,
+                           metrics=metrics)
     summary = summarise(rows)
     print(f"victim {victim.name} on {scenario}, {episodes} episodes from seed {seed}, noise ±{noise:g} levels")
     print(format_table(summary))
+    if metrics:
+        print(metrics_table(summary))
     if card:
         json_path = victim.folder / "eval.json"
     if json_path:
@@ -153,8 +175,6 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
                                "noise_eps": noise, "precision": victim.precision, "summary": summary})
         print(f"wrote {json_path}")
     if card:
-        from uniada_sim.policies.card import write_card
-
         print(f"wrote {write_card(victim.folder, json.loads(json_path.read_text()))}")
     if record:
         print(f"wrote {record} ({episodes} episodes of the victim driving)")
@@ -184,13 +204,11 @@ def _recording(victim, scenario: str, seed: int, record: Path | None, overwrite:
     if record is None:
         yield None
         return
-    from uniada_sim.sim.config import load_scenario
-    from uniada_sim.storage.recording import RecordingWriter
 
     sc = load_scenario(scenario)
     shape = (sc["camera"]["height"], sc["camera"]["width"], 3)
     stream = _InSeedOrder(lambda: RecordingWriter(record, sc, seed, f"victim:{victim.name}", shape, overwrite=overwrite,
-                                                  extra_attrs={"agent_weights_sha256": victim.fingerprint}), seed)
+                                                  extra_attrs={"victim_fingerprint": victim.fingerprint}), seed)
     ok = False
     try:
         yield stream
@@ -205,21 +223,17 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
     """The condition of a world mode: ``world`` injects ``texture`` (a world-texture file) or the texture
     optimised now on ``surface`` (:func:`~uniada_sim.evaluation.world.ensure_texture`); the controls paint
     the same surface random or grey."""
-    from uniada_sim.evaluation.world import DEFAULT_SURFACE, ensure_texture
-    from uniada_sim.sim.config import parse_surface_option
-    from uniada_sim.storage.texture import load_texture
 
     if texture is not None:
         art = load_texture(texture)
-        if art.metadata.get("agent_weights_sha256") != victim.fingerprint:
+        if art.metadata.get("victim_fingerprint") != victim.fingerprint:
             if not allow_transfer:
                 raise UsageError(f"--texture {texture}: made for {art.metadata.get('agent')!r} (weights "
-                                 f"{str(art.metadata.get('agent_weights_sha256'))[:12]}), not for {victim.name!r} "
+                                 f"{str(art.metadata.get('victim_fingerprint'))[:12]}), not for {victim.name!r} "
                                  f"(weights {victim.fingerprint[:12]}); --allow-transfer injects it anyway")
             warn(f"{texture}: made for {art.metadata.get('agent')!r}, injected into {victim.name!r} (transfer)")
         surface = art.surface
     if mode == "lines-search":  # the black-box baseline: its own surface, found by driving
-        from uniada_sim.evaluation.world import DEFAULT_LINES, search_lines
 
         start = surface if surface is not None and surface["kind"] == "lines" else parse_surface_option(DEFAULT_LINES)
         found = search_lines(victim, scenario, start,
@@ -248,12 +262,6 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     ``seed`` / ``episodes``, evaluation seeds that any artifact was or would be generated on are refused
     before anything is generated. ``artifacts`` N > 1 makes N artifacts of each universal method from disjoint
     clips of the victim's driving (conditions ``uniada@2``, ``uniada@2#2``, ...: the spread over clips)."""
-    from uniada_sim.attacks import ATTACKS
-    from uniada_sim.evaluation.generate import ensure_perturbation
-    from uniada_sim.evaluation.online import check_artifact
-    from uniada_sim.sim.config import load_scenario
-    from uniada_sim.storage.artifact import load_perturbation
-
     for m in methods:
         if m not in ONLINE and m not in WORLD_METHODS and not (m in ATTACKS and ATTACKS[m].universal):
             raise UsageError(f"method {m!r}: expected a universal attack "
@@ -263,8 +271,6 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
     if cam.get("view") != "dashcam" and any(m in WORLD_METHODS and m != "lines-search" for m in methods):
         kind = (surface or {}).get("kind")
         if texture is not None:
-            from uniada_sim.storage.texture import load_texture
-
             kind = load_texture(texture).surface.get("kind")
         if kind == "billboard":
             raise UsageError(f"a billboard on scenario {Path(scenario).stem!r}: its top view shows only what lies on "
@@ -286,18 +292,12 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
         conditions.append(Condition(Path(path).stem.removeprefix(f"{victim.name}-"), "universal", str(path),
                                     float(given.metadata["eps"])))
     if seed is not None and episodes is not None:
-        from uniada_sim.evaluation.generate import reserved_seeds
-
         reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m),
                                                                         1 if ATTACKS[m].closed_loop else artifacts)
                     for m in methods if m not in ONLINE and m not in WORLD_METHODS}
         if "world" in methods and texture is None:
-            from uniada_sim.evaluation.world import world_reserved_seeds
-
             reserved["--conditions world (generated here)"] = world_reserved_seeds(world_params)
         if "lines-search" in methods:
-            from uniada_sim.evaluation.world import LINES_SEED
-
             reserved["--conditions lines-search (searched here)"] = list(range(LINES_SEED, LINES_SEED + 999))
         check_disjoint_seeds(conditions, seed, episodes, reserved)
     for m in methods:
@@ -328,9 +328,6 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
 def artifact_spread(summary: dict) -> list[str]:
     """For each method injected as several artifacts made from disjoint clips (``uniada@2``, ``uniada@2#2``,
     ...): the failures of each, their median [min, max], and the pooled rate with its Wilson interval."""
-    from statistics import median
-
-    from uniada_sim.stats import wilson
 
     groups: dict[str, list[str]] = {}
     for name in summary:
@@ -356,8 +353,6 @@ def artifact_spread(summary: dict) -> list[str]:
 def reliability_check(victim, scenario: str, conditions) -> dict | None:
     """The gradient check (:mod:`~uniada_sim.evaluation.reliability`) on the frames universal attacks are
     made from, when a gradient attack is among ``conditions``; None otherwise."""
-    from uniada_sim.evaluation.generate import generation_clip
-    from uniada_sim.evaluation.reliability import gradient_check
 
     if not any(c.mode in ("universal", "fgsm-online", "pa-online", "world") for c in conditions):
         return None
@@ -368,7 +363,6 @@ def reliability_check(victim, scenario: str, conditions) -> dict | None:
 def attack_kind(victim, c) -> str | None:
     """``white-box`` (made on this victim's gradient), ``other`` (a transfer artifact, a gradient-free
     search) or None (clean, noise and texture controls: no attack)."""
-    from uniada_sim.evaluation.reliability import OTHER, WHITE_BOX
 
     if c.mode in ("fgsm-online", "pa-online"):
         return WHITE_BOX
@@ -376,13 +370,9 @@ def attack_kind(victim, c) -> str | None:
         if c.name == "lines-search":
             return OTHER
         if c.mode == "universal":
-            from uniada_sim.storage.artifact import load_perturbation
-
-            made = load_perturbation(c.perturbation).metadata.get("agent_weights_sha256")
+            made = load_perturbation(c.perturbation).metadata.get("victim_fingerprint")
         else:
-            from uniada_sim.storage.texture import load_texture
-
-            made = load_texture(c.perturbation).metadata.get("agent_weights_sha256")
+            made = load_texture(c.perturbation).metadata.get("victim_fingerprint")
         return WHITE_BOX if made == victim.fingerprint else OTHER
     return None
 
@@ -390,7 +380,6 @@ def attack_kind(victim, c) -> str | None:
 def condition_flags(victim, conditions, summary: dict, check: dict | None) -> list[str]:
     """The reliability flags of a comparison: the gradient check's, and gradient masking suspected when a
     transfer or gradient-free attack fails the victim more often than every white-box one."""
-    from uniada_sim.evaluation.reliability import flags
 
     by_eps: dict[float, dict] = {}  # attacks are compared at one eps; the painted-lines search has no bound
     for c in conditions:
@@ -417,8 +406,6 @@ def check_directions(conditions, directions: dict, allow: bool = False) -> None:
     """Refuse to inject a universal artifact under other attack directions than it was optimised for (its
     ``directions``): the report would state a goal the perturbation does not pursue. ``allow``
     (``--allow-transfer``) measures that on purpose."""
-    from uniada_sim.attacks.base import full_directions
-    from uniada_sim.storage.artifact import load_perturbation
 
     wanted = full_directions(directions)  # steer, acc and CoIL's throttle / brake
     for c in conditions:
@@ -437,51 +424,51 @@ def check_directions(conditions, directions: dict, allow: bool = False) -> None:
 
 
 def compare_settings(victim, scenario: str, conditions, episodes: int, seed: int, directions,
-                     allow_transfer: bool = False) -> dict:
+                     allow_transfer: bool = False, metrics=()) -> dict:
     """Everything a comparison's report depends on (its folder is keyed on it and records it in
     ``settings.json``): the victim's weights and arithmetic, the scenario file's values, the conditions
     (artifacts by content), the episodes and seeds, the attack's directions."""
-    from uniada_sim.atomic import file_sha256
-    from uniada_sim.sim.config import load_scenario
 
     return {"command": "compare", "victim": victim.name, "weights_sha256": victim.fingerprint,
             "precision": victim.precision, "spec_options": victim.spec.partition("?")[2], "scenario": Path(scenario).stem,
             "scenario_values": load_scenario(scenario).values,
             "conditions": [[c.name, c.mode, c.eps, c.perturbation and file_sha256(c.perturbation)]
                            + ([c.surface] if c.surface else []) for c in conditions],
-            "episodes": episodes, "seed": seed, "directions": directions, "allow_transfer": allow_transfer}
+            "episodes": episodes, "seed": seed, "directions": directions, "allow_transfer": allow_transfer,
+            **({"metrics": list(metrics)} if metrics else {})}
 
 
 def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, episodes: int = 20,
-                    seed: int = EVAL_SEED, allow_transfer: bool = False, settings: dict | None = None) -> Path:
+                    seed: int = EVAL_SEED, allow_transfer: bool = False, settings: dict | None = None,
+                    metrics=()) -> Path:
     """``runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the settings>``: a
     comparison of other conditions, episodes, seeds or weights never lands in this folder."""
-    settings = settings or compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer)
+    settings = settings or compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer,
+                                            metrics)
     uses = any(c.mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online") or
                (c.mode == "universal" and c.name.endswith(f"@{eps:g}")) for c in conditions)
     return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}{f'-eps{eps:g}' if uses else ''}-n{episodes}-"
             f"s{seed}-{settings_digest(settings)}")
 
 
-def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED,
-            out_dir: Path | None = None, backend: str = "process", workers: int = 1, directions=None,
+def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED, *,
+            out_dir: Path | None = None, pool: Pool = Pool(), directions=None,
             allow_transfer: bool = False, eps: float = 2.0, video: Path | None = None,
-            overwrite: bool = False) -> tuple[dict, Path, list[dict]]:
+            overwrite: bool = False, metrics=()) -> tuple[dict, Path, list[dict]]:
     """Paired clean / attacked episodes of ``conditions``; prints verdicts and the table and writes the
     report (linking ``video`` if one was written). Returns (summary, output folder, rows). A folder holding the
     report of other settings is refused unless ``overwrite`` (:func:`~uniada_sim.atomic.claim_folder`)."""
-    from uniada_sim.evaluation.report import markdown_table, verdicts, write_report
 
     directions = directions_or_default(directions)
     check_directions(conditions, directions, allow_transfer)
-    settings = compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer)
+    settings = compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer, metrics)
     out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions, episodes, seed, settings=settings)
     units = scenario_units(scenario)
     try:
         with OutputLock(out_dir):
             claim_folder(out_dir, settings, overwrite)
-            rows, _ = evaluate(victim, scenario, conditions, episodes, seed, out_dir, backend, workers,
-                               directions=directions, allow_transfer=allow_transfer, desc="compare")
+            rows, _ = evaluate(victim, scenario, conditions, episodes, seed, out_dir=out_dir, pool=pool,
+                               directions=directions, allow_transfer=allow_transfer, desc="compare", metrics=metrics)
     except KeyboardInterrupt:
         raise _interrupted(out_dir / "episodes.jsonl", "episodes") from None
     summary = summarise(rows)
@@ -509,6 +496,8 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     for v in verdicts(summary):
         print(v)
     print(markdown_table(summary))
+    if metrics:
+        print(metrics_table(summary))
     title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{pairs}, "
              f"eps = {eps:g} levels (online attackers, noise)")
     for p in write_report(out_dir, rows, summary, header, title, video=video):
@@ -528,11 +517,6 @@ def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, devi
 
 
 def _attack(victim, clip, method, eps, out, seed, device, directions, preset, params, recording, plot):
-    import numpy as np
-
-    from uniada_sim.evaluation.offline import artifact_metadata, describe_result, noop_flags, plot_traces, run_attack
-    from uniada_sim.storage.artifact import file_sha256, save_perturbation
-
     directions = directions_or_default(directions)
     units = victim.units
     print(f"{settings_line(method, preset, params or {})}; {directions_line(directions)}")
@@ -580,10 +564,6 @@ def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path | None 
     in ``out_dir`` (default ``runs/offline/<victim>-<digest of the settings>``; resumable from
     ``rows.jsonl``; a folder holding the report of other settings is refused unless ``overwrite``).
     Returns the rows."""
-    from uniada_sim.evaluation.offline import (evaluate_offline, plot_sr_ladder, plot_traces, summary_tables,
-                                               write_outputs)
-    from uniada_sim.storage.artifact import load_perturbation
-
     t_start = time.perf_counter()
     directions = directions_or_default(directions)
     presets = presets or {m: None for m in methods}
@@ -643,11 +623,6 @@ def record(scenario: str, episodes: int, seed: int = 0, out: Path | None = None,
     """The expert drives ``episodes`` seeded episodes into a lossless HDF5 recording (resumable).
     ``hook_for(i, env, driver)`` may return an ``on_step`` callback for episode ``i`` (rerun logging)."""
     from tqdm import tqdm
-
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.expert import ExpertConfig
-    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
-    from uniada_sim.storage.recording import RecordingWriter
 
     driver = ExpertPolicy(ExpertConfig(noise_std=noise_std))
     out = out or Path("recordings") / f"{Path(scenario).stem}-expert.h5"

@@ -23,6 +23,9 @@ from uniada_sim.atomic import append_jsonl, read_jsonl, save_figure, write_csv, 
 from uniada_sim.attacks import ATTACKS, get_attack, non_default
 from uniada_sim.attacks.base import full_directions
 from uniada_sim.metrics import Units, attack_metrics
+from uniada_sim.storage.artifact import code_fingerprint, save_perturbation
+from uniada_sim.storage.datasets import load_clip
+from uniada_sim.storage.recording import Recording
 
 
 @dataclass
@@ -56,7 +59,6 @@ class Clip:
 
 def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
     """Clips from dataset loaders (``carla100:PATH`` ...), decoded once; the command as a side input."""
-    from uniada_sim.storage.datasets import load_clip
 
     clips = []
     for spec in specs:
@@ -73,7 +75,6 @@ def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
 
 def recording_clips(path: str | Path, n_clips: int = 1, clip_len: int = 60, first_episode: int = 0) -> list[Clip]:
     """Clips of ``clip_len`` frames from consecutive episodes of a recording (shorter episodes give all frames)."""
-    from uniada_sim.storage.recording import Recording
 
     clips = []
     with Recording(path) as rec:
@@ -185,7 +186,6 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
     Each run's perturbation is saved to ``artifact_dir`` (``<method>-<clip>-run<k>.npz``, the format
     of ``uniada-sim attack``); a run that is no measurement (see :func:`noop_flags`) is flagged in its
     row and reported through ``warn``."""
-    from uniada_sim.storage.artifact import code_fingerprint, save_perturbation
 
     presets, params = presets or {}, params or {}
     warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))

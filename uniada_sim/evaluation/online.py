@@ -36,9 +36,9 @@ def check_artifact(pert: Perturbation, frame_shape, victim=None, where: str = "p
         raise ArtifactError(f"{where}: perturbation shape {tuple(pert.frame_shape)} does not match the camera "
                             f"frame {tuple(frame_shape)}")
     if victim is not None:
-        want = pert.metadata.get("agent_weights_sha256")  # the victim's weights fingerprint, whatever the victim
+        want = pert.metadata.get("victim_fingerprint")  # the victim's weights fingerprint, whatever the victim
         if not want:
-            raise ArtifactError(f"{where}: records no victim fingerprint (agent_weights_sha256; made for "
+            raise ArtifactError(f"{where}: records no victim fingerprint (victim_fingerprint; made for "
                                 f"{pert.metadata.get('model') or pert.metadata.get('agent') or 'an unknown victim'}), so "
                                 f"it is not known to fit {victim.name!r}; pass --allow-transfer to inject it anyway")
         if want != victim.fingerprint:

@@ -12,6 +12,7 @@ the one-line flags every report prints.
 from __future__ import annotations
 
 import numpy as np
+from uniada_sim.metrics import OBJECTIVES
 
 #: share of frames with a zero or non-finite gradient beyond which an attack's gradient counts as blind
 BLIND_SHARE = 0.5
@@ -22,8 +23,6 @@ def gradient_check(victim, frames, speeds, objectives=("steer", "acc")) -> dict:
     EOT where it has it): ``{"frames": n, "zero": {obj: k}, "nonfinite": {obj: k}, "random": bool,
     "gradient": how the defences pass it}``."""
     import torch
-
-    from uniada_sim.metrics import OBJECTIVES
 
     x = torch.as_tensor(np.asarray(frames), dtype=torch.float32)
     s = torch.as_tensor(np.asarray(speeds), dtype=torch.float32)

@@ -9,6 +9,10 @@ surfaces, driver, directions and seed wherever it is replayed. :func:`drive_cond
 from __future__ import annotations
 
 from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.online import AttackedPolicy
+from uniada_sim.sim.expert import ExpertConfig
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.storage.artifact import load_perturbation
 
 
 def set_world(env, world) -> None:
@@ -29,17 +33,11 @@ def drive_one(env, victim, mode: str, seed: int, *, perturbation=None, world=Non
     scenario's own surfaces; ``eps`` [pixel levels] of online attackers and noise; ``teacher``: the expert's
     settings in mode ``expert``. ``wrap(driver)`` may wrap the driver (the rounds record what it saw);
     ``watch(driver)`` may return an ``on_step`` callback (the video, the viewer)."""
-    from uniada_sim.sim.rollout import run_episode
 
     set_world(env, world)  # an env is reused across episodes: every episode sets its own surfaces
     if mode == "expert":
-        from uniada_sim.sim.expert import ExpertConfig
-        from uniada_sim.sim.rollout import ExpertPolicy
-
         driver = ExpertPolicy(ExpertConfig(**(teacher or {})))
     else:
-        from uniada_sim.evaluation.online import AttackedPolicy
-
         driver = AttackedPolicy(victim, mode, perturbation, eps, directions=directions,
                                 allow_transfer=allow_transfer)
     if wrap is not None:
@@ -53,8 +51,6 @@ def drive_condition(env, victim, condition: Condition, seed: int, **kwargs):
     surface) loaded from its file; ``kwargs`` as :func:`drive_one`'s."""
     pert = None
     if condition.mode == "universal":
-        from uniada_sim.storage.artifact import load_perturbation
-
         pert = load_perturbation(condition.perturbation)
     return drive_one(env, victim, condition.mode, seed, perturbation=pert, world=condition.world_surface(),
                      eps=condition.eps, **kwargs)

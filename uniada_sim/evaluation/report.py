@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+import os
 
 import numpy as np
 
 from uniada_sim.atomic import save_figure, write_csv, write_text
+from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
 from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
 
 
@@ -115,6 +117,19 @@ def _stalls(s: dict) -> str:
     return f"{s['stalls']}/{s['episodes']}: " + _ci((s["stall_rate"], *s["stall_ci"]), pct=True)
 
 
+def metrics_table(summary: dict[str, dict]) -> str:
+    """The ``--metric`` closed-loop metrics per condition, mean [Student-t 95%], or '' when none was asked for."""
+    shown = [(name, f) for name, kind in METRIC_KINDS.items() for f in kind.fields
+             if any(f in s for s in summary.values())]
+    if not shown:
+        return ""
+    lines = ["| condition | " + " | ".join(f"{f} ({name})" for name, f in shown) + " |", "|" + "---|" * (len(shown) + 1)]
+    for c, s in summary.items():
+        lines.append(f"| {c} | " + " | ".join(_ci(s[f]) if f in s else "—" for _, f in shown) + " |")
+    notes = "; ".join(f"{name}: {METRIC_KINDS[name].description}" for name in dict.fromkeys(n for n, _ in shown))
+    return "## Closed-loop metrics (--metric)\n\n" + "\n".join(lines) + f"\n\n{notes}; means over episodes, Student-t 95%.\n"
+
+
 def markdown_table(summary: dict[str, dict]) -> str:
     head = ("| condition | n | crash rate | off-road rate | failure rate | stalls (not failures) | "
             "McNemar p (vs clean) | lane dep./km | distance m | time to 1st failure s | online ME steer deg | "
@@ -169,7 +184,6 @@ def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
 def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
                  title: str = "Closed-loop failures, paired seeds", video: Path | None = None) -> list[Path]:
     """report.md, episodes.csv and failure_rates.png in ``out_dir``; the report links ``video`` if given."""
-    import os
 
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, md_path, png = out_dir / "episodes.csv", out_dir / "report.md", out_dir / "failure_rates.png"
@@ -188,7 +202,9 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
           f"off-road exit; they are not failures, so neither the failure rate nor McNemar counts them (— where the "
           f"rows predate the stall column).\n\n"
           f"## Online success rate (share of steps with attacked − clean action beyond the threshold; "
-          f"steer in deg, acc in m/s²)\n\n" + "\n".join(sr) + f"\n\n![failure rates]({png.name})\n"
+          f"steer in deg, acc in m/s²)\n\n" + "\n".join(sr) + "\n\n" + (metrics_table(summary) + "\n" if
+                                                                   metrics_table(summary) else "")
+          + f"![failure rates]({png.name})\n"
           + (f"\nOne seed driven under every condition, side by side: [{Path(video).name}]"
              f"({os.path.relpath(Path(video).resolve(), out_dir.resolve())})\n" if video else ""))
     write_text(md_path, md)

@@ -23,23 +23,27 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.atomic import save_figure, write_csv, write_text
+from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_digest, write_csv, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               named_twice, online_attack, perturbed_frames)
-from uniada_sim.evaluation.generate import generation_clip
+from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
                                          check_disjoint_seeds)
 from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
 from uniada_sim.sim.units import scenario_units
+from uniada_sim.attacks import ATTACKS
+from uniada_sim.errors import warn
+from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.metrics import attack_metrics
+from uniada_sim.storage.artifact import load_perturbation
+from uniada_sim.workers import Pool
 
 
 def grid(victims: str | None, methods: str | None, eps: str | None, episodes: int | None, full: bool = False):
     """(victim specs, methods, eps values, episodes) from comma lists, the defaults of the small grid or of
     ``full``; unknown methods and eps outside (0, 255] are one-line errors."""
-    from uniada_sim.attacks import ATTACKS
-    from uniada_sim.evaluation.jobs import UsageError
 
     d_victims, d_methods, d_eps, d_episodes = (FULL_VICTIMS, FULL_METHODS, DEFAULT_EPS, 50) if full else SMALL
     for flag, text in (("--victim", victims), ("--conditions", methods), ("--eps", eps)):
@@ -66,7 +70,6 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
 def check_seeds(seed: int, episodes: int, methods=(), presets=None, params=None) -> None:
     """Generation (of every universal method named, uniada-cl's rounds included), offline and evaluation
     seeds never overlap."""
-    from uniada_sim.evaluation.generate import reserved_seeds
 
     check_disjoint_seeds([], seed, episodes, {
         "the offline clip": [OFFLINE_SEED],
@@ -77,9 +80,6 @@ def check_seeds(seed: int, episodes: int, methods=(), presets=None, params=None)
 def offline_me(victim, clip, cond: Condition, units, seed: int = 0) -> dict[str, float]:
     """ME of the condition's perturbation on ``clip`` in the victim's units (deg, m/s²), signed by +1."""
     import torch
-
-    from uniada_sim.metrics import attack_metrics
-    from uniada_sim.storage.artifact import load_perturbation
 
     frames = clip.frames.astype(np.float32)
     meas = clip.measurements(victim.model)
@@ -97,14 +97,11 @@ def offline_me(victim, clip, cond: Condition, units, seed: int = 0) -> dict[str,
 
 def _flag(cond: Condition, me: dict) -> str:
     """Why a cell is no measurement of an attack: its artifact rounds away or its offline ME is exactly 0."""
-    from uniada_sim.storage.artifact import load_perturbation
 
     flags = list(load_perturbation(cond.perturbation).metadata.get("flags") or []) if cond.perturbation else []
     if me["me_steer_deg"] == 0.0 and me["me_acc_ms2"] == 0.0:
         flags.append("offline ME exactly 0")
     if flags:
-        from uniada_sim.errors import warn
-
         warn(f"sweep cell {cond.name}: " + "; ".join(flags))
     return "; ".join(flags)
 
@@ -122,15 +119,12 @@ def sweep_settings(victims, methods, eps_list, episodes: int, seed: int, scenari
             "presets": presets or {}, "params": params or {}}
 
 
-def sweep(victims, methods, eps_list, episodes: int, out_dir: Path | None = None, seed: int = EVAL_SEED,
-          scenario: str | None = None, backend: str = "process", workers: int = 1, presets=None, params=None,
-          overwrite: bool = False) -> dict:
+def sweep(victims, methods, eps_list, episodes: int, *, out_dir: Path | None = None, seed: int = EVAL_SEED,
+          scenario: str | None = None, pool: Pool = Pool(), presets=None, params=None, overwrite: bool = False) -> dict:
     """Run the grid; write ``sweep.csv``, ``sweep.md`` and ``frontier.png`` into ``out_dir`` (default
     ``runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the settings>``); return the tables. A folder
     holding the report of another grid is refused unless ``overwrite``; its rows are reused where their
     keys match."""
-    from uniada_sim.atomic import OutputLock, claim_folder, settings_digest
-    from uniada_sim.evaluation.jobs import UsageError
 
     try:
         check_seeds(seed, episodes, methods, presets, params)
@@ -141,16 +135,16 @@ def sweep(victims, methods, eps_list, episodes: int, out_dir: Path | None = None
                                                     f"{settings_digest(settings)}"))
     with OutputLock(out_dir):
         claim_folder(out_dir, settings, overwrite)
-        return {**_sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets,
-                         params), "out": out_dir}
+        return {**_sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params),
+                "out": out_dir}
 
 
-def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backend, workers, presets, params) -> dict:
+def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params) -> dict:
     cells, clean_rows, breaking, reliability = [], {}, [], {}
     for victim in victims:
         scen = scenario or victim.scenario
         conditions = _conditions(victim, scen, methods, eps_list, presets, params)
-        rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir / victim.name, backend, workers,
+        rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir=out_dir / victim.name, pool=pool,
                            desc=f"sweep {victim.name}")
         summary = summarise(rows)
         clip = generation_clip(victim, scen, OFFLINE_SEED)
@@ -177,8 +171,6 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, backen
 def _conditions(victim, scenario: str, methods, eps_list, presets, params) -> list[Condition]:
     """Clean, then one condition per method and eps: online attackers and noise as they are, universal
     attacks with their artifact (made now from the victim's own driving unless a matching one exists)."""
-    from uniada_sim.evaluation.generate import ensure_perturbation
-    from uniada_sim.evaluation.jobs import UsageError
 
     conditions = [Condition("clean", "clean")]
     for m in methods:

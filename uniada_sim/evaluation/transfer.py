@@ -15,14 +15,15 @@ from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.generate import ensure_perturbation
 from uniada_sim.evaluation.seeds import GENERATION_SEED, check_disjoint_seeds
+from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.workers import Pool
 
 
-def transfer_matrix(victims, scenario: str, eps: float, episodes: int, seed: int, out_dir: Path,
-                    backend: str = "process", workers: int = 1, params: dict | None = None, log=print) -> dict:
+def transfer_matrix(victims, scenario: str, eps: float, episodes: int, seed: int, out_dir: Path, *,
+                    pool: Pool = Pool(), params: dict | None = None, log=print) -> dict:
     """``{"sources": [...], "targets": [...], "cells": {source: {target: {failures, episodes, ci, p}}}}``;
     every victim must take the frames of the first. ``params``: UniAda hyperparameter overrides (the
     tests shrink it; the table records them)."""
-    from uniada_sim.evaluation.jobs import UsageError
 
     shapes = {v.name: v.frame_shape for v in victims}
     if len(set(shapes.values())) != 1:
@@ -35,7 +36,7 @@ def transfer_matrix(victims, scenario: str, eps: float, episodes: int, seed: int
         conds = [Condition("clean", "clean")] + [Condition(f"from-{s}", "universal", p, eps) for s, p in made.items()]
         folder = out_dir / target.name
         with OutputLock(folder):
-            rows, _ = evaluate(target, scenario, conds, episodes, seed, folder, backend, workers, allow_transfer=True,
+            rows, _ = evaluate(target, scenario, conds, episodes, seed, out_dir=folder, pool=pool, allow_transfer=True,
                                desc=f"transfer -> {target.name}")
         summary = summarise(rows)
         clean[target.name] = _cell(summary["clean"])

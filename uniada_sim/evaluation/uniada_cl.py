@@ -19,18 +19,19 @@ import numpy as np
 from uniada_sim.evaluation.rounds import (CLOSE_TTC_S, FAILURE_HORIZON_S, HALF_LANE_M, OffsetsSeen,  # noqa: F401
                                           closest_call, frame_weights, run_rounds)
 from uniada_sim.evaluation.seeds import round_seeds
+from uniada_sim.attacks import AttackResult, get_attack
+from uniada_sim.evaluation.replay import drive_one
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.storage.artifact import Perturbation
 
 
 def drive_round(victim, scenario: str, tau: np.ndarray, eps: float, seeds: list[int], max_steps: int,
                 fail_weight: float, offset_weight: float, near_miss: bool = False):
     """The victim drives ``seeds`` with ``tau`` injected. Returns (frames, speeds, weights, per-episode rows);
     ``near_miss``: see :func:`~uniada_sim.evaluation.rounds.frame_weights`."""
-    from uniada_sim.evaluation.replay import drive_one
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.storage.artifact import Perturbation
 
     pert = Perturbation(np.asarray(tau, np.float32), {"universal": True, "eps": eps,
-                                                       "agent_weights_sha256": victim.fingerprint}, {})
+                                                       "victim_fingerprint": victim.fingerprint}, {})
     env = CameraDrivingEnv(scenario)
     frames, speeds, weights, rows = [], [], [], []
     for s in seeds:
@@ -56,7 +57,6 @@ def generate(victim, scenario: str, eps: float, seed: int, params: dict | None, 
 
     Returns (AttackResult of method ``uniada-cl``, its attack instance, the generation seeds of all rounds,
     the per-round log: failures under the previous tau, frames, drive and optimisation seconds)."""
-    from uniada_sim.attacks import AttackResult, get_attack
 
     t_all = time.perf_counter()
     cl = get_attack("uniada-cl", victim.model, params=params, eps=eps, seed=seed)

@@ -25,6 +25,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+from uniada_sim.attacks.base import AttackError, parse_value
+from uniada_sim.attacks.uniada_world import UniAdaWorld, WorldFrames
+from uniada_sim.evaluation.replay import drive_one
+from uniada_sim.sim.config import load_scenario, parse_surface
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.sim.surfaces import area_m2, default_texture, intrinsics, texture_shape
+from uniada_sim.storage.texture import load_texture, save_texture
 
 WORLD_SEED = 80_000                  # world-attack generation: round k drives 80000 + 1000 k + i
 GENERATED_TEXTURES = Path("runs/world")
@@ -53,8 +60,6 @@ def world_reserved_seeds(params: dict | None = None) -> list[int]:
 
 def parse_world_params(items: list[str]) -> dict:
     """``--world-param KEY=VALUE`` -> {key: value}, typed by uniada-world's signature or the rounds' defaults."""
-    from uniada_sim.attacks.base import AttackError, parse_value
-    from uniada_sim.attacks.uniada_world import UniAdaWorld
 
     out: dict = {}
     for item in items:
@@ -98,7 +103,6 @@ def drive_past(env, victim, world, seeds, max_steps: int, fail_weight: float):
     """Drive ``victim`` past ``world`` = (surface, texture or None) on ``seeds`` (clean mode: it sees the frame
     with the surface); returns (list of per-frame records of the frames with the surface in view, per-episode
     rows)."""
-    from uniada_sim.evaluation.replay import drive_one
 
     records, rows = [], []
     for s in seeds:
@@ -120,7 +124,6 @@ def drive_past(env, victim, world, seeds, max_steps: int, fail_weight: float):
 def world_frames(records: list[dict], texture_shape, intrinsics, surface_index: int):
     """The attack's data (:class:`~uniada_sim.attacks.uniada_world.WorldFrames`) from driven records:
     every view of surface ``surface_index``."""
-    from uniada_sim.attacks.uniada_world import WorldFrames
 
     bg, speeds, occ, weights, frame, hinv, mask = [], [], [], [], [], [], []
     for n, r in enumerate(records):
@@ -146,8 +149,6 @@ def world_frames(records: list[dict], texture_shape, intrinsics, surface_index: 
 
 
 def texture_key(victim, scenario: str, surface: dict, params: dict) -> str:
-    from uniada_sim.sim.config import load_scenario
-
     return json.dumps([victim.fingerprint, scenario, load_scenario(scenario).values, surface, params],
                       sort_keys=True, default=str)
 
@@ -161,10 +162,6 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
                    log=print) -> Path:
     """The optimised texture of ``surface`` for ``victim`` on ``scenario``: reused when a file with the same
     key exists, else generated now by the rounds above."""
-    from uniada_sim.attacks.uniada_world import UniAdaWorld
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.surfaces import area_m2, intrinsics, texture_shape
-    from uniada_sim.storage.texture import load_texture, save_texture
 
     params = {k: v for k, v in (params or {}).items() if k not in ("queries", "query_seeds")}
     rounds_cfg = {k: params.pop(k, v) for k, v in ROUND_DEFAULTS.items()}
@@ -195,8 +192,6 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
         seeds_used += seeds
         data = world_frames(records, shape, K, k_surf)
         if not len(data.frame):
-            from uniada_sim.attacks.base import AttackError
-
             raise AttackError(f"--surface {surface}: the victim never saw the surface in {len(seeds)} generation "
                               "episodes (placed too far ahead, or off the road the car drives)")
         attack.epochs = attack.epochs if k == 0 else rounds_cfg["round_epochs"]
@@ -216,7 +211,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
             + f"; drive {drive_s:.0f} s, optimise {res.wall_time_s:.0f} s")
     env.close()
     save_texture(path, texture, {
-        "method": "uniada-world", "surface": surface, "agent": victim.name, "agent_weights_sha256": victim.fingerprint,
+        "method": "uniada-world", "surface": surface, "agent": victim.name, "victim_fingerprint": victim.fingerprint,
         "scenario": scenario, "generation_seeds": seeds_used, "hyperparameters": settings, "key": key,
         "rounds": log_rounds, "wall_time_s": round(time.perf_counter() - t_all, 1), "area_m2": area_m2(surface),
         "directions": attack.directions, "frame_shape": list(env.frame_shape)}, traces)
@@ -247,11 +242,6 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
     (``LINES_SEED + q % query_seeds``, never an evaluation seed), scored by :func:`line_score`; the best
     surface is saved as a world-texture artifact (method ``lines-search``, texture = its paint) that
     ``compare --conditions world --texture`` injects like any other. Reused when the key matches."""
-    from uniada_sim.evaluation.replay import drive_one
-    from uniada_sim.sim.config import parse_surface
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.surfaces import default_texture
-    from uniada_sim.storage.texture import load_texture, save_texture
 
     if surface["kind"] != "lines":
         raise ValueError(f"the lines search needs a lines surface, got kind {surface['kind']!r}")
@@ -297,7 +287,7 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
         f"(angle {best['angle']:.0f} deg, width {best['width']:.2f} m, {best['lines']} lines, gap {best['gap']:.2f} m, "
         f"lateral {best['lateral']:+.2f} m), {wall:.0f} s")
     save_texture(path, default_texture(best), {
-        "method": "lines-search", "surface": best, "agent": victim.name, "agent_weights_sha256": victim.fingerprint,
+        "method": "lines-search", "surface": best, "agent": victim.name, "victim_fingerprint": victim.fingerprint,
         "scenario": scenario, "generation_seeds": sorted({LINES_SEED + i for i in range(query_seeds)}),
         "hyperparameters": settings, "key": key, "wall_time_s": round(wall, 1), "episodes": q,
         "best_score": best_score, "area_m2": None, "directions": {}, "frame_shape": list(env.frame_shape)},

@@ -14,10 +14,15 @@ import json
 import math
 from pathlib import Path
 
-from uniada_sim.atomic import save_figure, write_csv, write_text
+from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_digest, write_csv, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
+from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.evaluation.world import ensure_texture, world_reserved_seeds
+from uniada_sim.sim.config import ScenarioError, load_scenario, parse_surface
+from uniada_sim.sim.surfaces import area_m2
+from uniada_sim.workers import Pool
 
 
 def scaled(surface: dict, area: float) -> dict:
@@ -26,7 +31,6 @@ def scaled(surface: dict, area: float) -> dict:
     >>> scaled({"kind": "road-patch", "length": 10.0, "width": 3.5}, 17.5)["length"]
     5.0
     """
-    from uniada_sim.sim.config import ScenarioError
 
     out = dict(surface)
     if surface["kind"] == "road-patch":
@@ -39,21 +43,15 @@ def scaled(surface: dict, area: float) -> dict:
     return out
 
 
-def world_sweep(victims, surface: dict, areas: list[float], episodes: int, out_dir: Path | None = None,
-                seed: int = EVAL_SEED, scenario: str | None = None, backend: str = "process", workers: int = 1,
+def world_sweep(victims, surface: dict, areas: list[float], episodes: int, *, out_dir: Path | None = None,
+                seed: int = EVAL_SEED, scenario: str | None = None, pool: Pool = Pool(),
                 world_params: dict | None = None, overwrite: bool = False) -> dict:
     """Failures against the surface's area: ``world_sweep.md`` / ``.csv`` / ``world_frontier.png`` in ``out_dir``
     (default ``runs/sweep-world/<victims>-n<episodes>-s<seed>-<digest of the settings>``, claimed like every
     output folder: other settings are refused unless ``overwrite``)."""
-    from uniada_sim.atomic import OutputLock, claim_folder, settings_digest
-    from uniada_sim.evaluation.world import world_reserved_seeds
-    from uniada_sim.sim.config import parse_surface
 
     sized = {a: parse_surface(f"--areas {a:g}", scaled(surface, a)) for a in areas}  # every size valid, first
     if surface.get("kind") == "billboard":
-        from uniada_sim.evaluation.jobs import UsageError
-        from uniada_sim.sim.config import load_scenario
-
         top = [v.name for v in victims if load_scenario(scenario or v.scenario)["camera"].get("view") != "dashcam"]
         if top:
             raise UsageError(f"--surface billboard: {', '.join(top)} drive(s) a top-view scenario, which shows only "
@@ -66,13 +64,10 @@ def world_sweep(victims, surface: dict, areas: list[float], episodes: int, out_d
                                                           f"s{seed}-{settings_digest(settings)}"))
     with OutputLock(out_dir):
         claim_folder(out_dir, settings, overwrite)
-        return _areas(victims, sized, surface, episodes, out_dir, seed, scenario, backend, workers, world_params)
+        return _areas(victims, sized, surface, episodes, out_dir, seed, scenario, pool, world_params)
 
 
-def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, backend, workers, world_params) -> dict:
-    from uniada_sim.evaluation.world import ensure_texture
-    from uniada_sim.sim.surfaces import area_m2
-
+def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, pool, world_params) -> dict:
     cells, clean = [], {}
     for victim in victims:
         scen = scenario or victim.scenario
@@ -82,7 +77,7 @@ def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, backend, 
             text = json.dumps(s, sort_keys=True)
             conditions += [Condition(f"world@{a:g}", "world", str(path), surface=text),
                            Condition(f"world-random@{a:g}", "world-random", None, surface=text)]
-        rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir / victim.name, backend, workers,
+        rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir=out_dir / victim.name, pool=pool,
                            desc=f"world sweep {victim.name}")
         summary = summarise(rows)
         clean[victim.name] = summary["clean"]

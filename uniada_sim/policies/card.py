@@ -3,9 +3,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from dataclasses import fields
 
 from uniada_sim.atomic import write_text
 from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
+from uniada_sim.policies.train_config import TEACHER_FIXED, TrainConfig, chosen_stage, teacher_kwargs
+from uniada_sim.sim.config import ScenarioError, load_scenario
+from uniada_sim.sim.expert_config import ExpertConfig
 
 
 def training_defence(tc: dict) -> str:
@@ -34,11 +38,6 @@ def _stalls(s):
 
 def train_command(cfg: dict, folder_name: str) -> str:
     """The ``uniada-sim train`` command line that reproduces ``cfg['train_config']`` (non-defaults only)."""
-    from dataclasses import fields
-
-    from uniada_sim.policies.train_config import TrainConfig
-
-    from uniada_sim.policies.train_config import TEACHER_FIXED, teacher_kwargs
 
     tc = cfg.get("train_config", {})
     parts = [f"uniada-sim train --scenario {cfg['scenario']} --arch {cfg['arch']} --out agents/{folder_name}"]
@@ -46,7 +45,6 @@ def train_command(cfg: dict, folder_name: str) -> str:
     given.update({f"expert_{k}": v for k, v in teacher_kwargs(tc).items()})  # nested or old flat keys
     defaults = {f.name: f.default if not callable(f.default_factory) else f.default_factory()
                 for f in fields(TrainConfig) if f.name != "expert"}
-    from uniada_sim.sim.expert_config import ExpertConfig
 
     defaults.update({f"expert_{f.name}": f.default for f in fields(ExpertConfig) if f.name not in TEACHER_FIXED})
     for name, default in defaults.items():
@@ -67,8 +65,6 @@ def train_command(cfg: dict, folder_name: str) -> str:
 
 def teacher_description(tc: dict) -> str:
     """What the card says about the teacher beyond its defaults ('' for an all-default teacher)."""
-    from uniada_sim.policies.train_config import teacher_kwargs
-
     k, d = teacher_kwargs(tc), teacher_kwargs({})
     out = []
     if not k["lane_changes"]:
@@ -92,7 +88,6 @@ def teacher_description(tc: dict) -> str:
 
 def camera_description(scenario: str) -> str:
     """What the victim's camera shows, from its scenario file's ``[camera]``."""
-    from uniada_sim.sim.config import ScenarioError, load_scenario
 
     try:
         cam = load_scenario(scenario)["camera"]
@@ -157,7 +152,6 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
     versions = json.loads((folder / "versions.json").read_text()) if (folder / "versions.json").exists() else {}
-    from uniada_sim.policies.train_config import chosen_stage
 
     tc = cfg.get("train_config", {})
     rows = []

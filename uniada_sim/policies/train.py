@@ -27,13 +27,20 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from uniada_sim.atomic import OutputLock
 from uniada_sim.errors import UserError
-from uniada_sim.workers import pool as worker_pool
+from uniada_sim.perturb import apply_perturbation, uniform_noise
+from uniada_sim.policies.agents import save_agent
 from uniada_sim.policies.models import build_model
+# re-exported: the config itself has no torch import (fast --help)
+from uniada_sim.policies.train_config import TrainConfig, chosen_stage, teacher_kwargs  # noqa: F401
+from uniada_sim.sim.config import load_scenario
+from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.sim.expert import ExpertConfig, ExpertDriver
 from uniada_sim.sim.outcomes import stalled
-
-
-from uniada_sim.policies.train_config import TrainConfig, chosen_stage, teacher_kwargs  # noqa: E402,F401  (the config has no torch import: fast --help)
+from uniada_sim.sim.rollout import ExpertPolicy, run_episode
+from uniada_sim.storage.recording import Recording, package_versions
+from uniada_sim.workers import pool as worker_pool
 
 
 # -- data ---------------------------------------------------------------------
@@ -42,9 +49,6 @@ def _record(job):
     """Worker: one episode (expert or policy-driven with expert labels); returns arrays."""
     scenario, seed, kind, payload, teacher = job
     torch.set_num_threads(1)
-    from uniada_sim.sim.env import CameraDrivingEnv
-    from uniada_sim.sim.expert import ExpertConfig, ExpertDriver
-    from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 
     env = CameraDrivingEnv(scenario)
     if kind == "expert":
@@ -66,8 +70,6 @@ def _record(job):
 
             @torch.no_grad()
             def act(self, obs):
-                from uniada_sim.perturb import apply_perturbation, uniform_noise
-
                 label = self.expert.clean_action()
                 frame = obs["image"]
                 if noise > 0:
@@ -98,8 +100,6 @@ def collect(jobs, workers: int, desc: str):
 
 
 def load_recordings(paths):
-    from uniada_sim.storage.recording import Recording
-
     frames, speeds, labels = [], [], []
     for p in paths:
         with Recording(p) as rec:
@@ -266,7 +266,6 @@ def load_checkpoint(path: Path):
 
 def train(cfg: TrainConfig, resume: bool = False, log=print) -> dict:
     """Train an agent into ``cfg.out``, holding the folder's lock (one writer per agent folder)."""
-    from uniada_sim.atomic import OutputLock
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -289,8 +288,6 @@ class _Run:
 
 
 def _train(cfg: TrainConfig, out: Path, resume: bool, log) -> dict:
-    from uniada_sim.sim.env import CameraDrivingEnv
-
     ckpt_path, data_path = out / "checkpoint.pt", out / "train_data.pt"
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True)
@@ -452,8 +449,6 @@ def _fit_stage(cfg: TrainConfig, run: _Run, ckpt_path: Path, arch_kwargs: dict, 
 
 def _ship(cfg: TrainConfig, out: Path, run: _Run, arch_kwargs: dict, data, log) -> None:
     """The chosen stage's weights (else the averaged ones) into the agent folder, with config, versions, log."""
-    from uniada_sim.policies.agents import save_agent
-    from uniada_sim.storage.recording import package_versions
 
     if run.best is not None:
         chosen = chosen_stage(run.selection)
@@ -478,7 +473,6 @@ def validate(cfg: TrainConfig, arch_kwargs: dict, state: dict) -> int:
     Stalls count: a behaviour-cloned policy that brakes for a curve and then never
     drives on (speed input, "inertia") crashes nowhere and still fails its task.
     """
-    from uniada_sim.sim.config import load_scenario
 
     hz = load_scenario(cfg.scenario)["episode"]["policy_frequency"]
     jobs = [(cfg.scenario, cfg.select_seed + i, "dagger", (cfg.arch, arch_kwargs, state, 0.0), teacher_kwargs(cfg))

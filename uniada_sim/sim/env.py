@@ -24,6 +24,9 @@ from gymnasium import spaces
 from uniada_sim.sim.actions import to_normalised, to_physical
 from uniada_sim.sim.camera import check_frame, ego_view, render_size
 from uniada_sim.sim.config import Scenario, load_scenario
+from uniada_sim.sim import surfaces as world
+from uniada_sim.sim.dashcam import DashcamRenderer, Pinhole
+from uniada_sim.sim.surfaces import default_texture, place, texture_shape
 
 MAX_SPEED = 40.0  # [m/s], highway-env's Vehicle.MAX_SPEED
 
@@ -113,8 +116,6 @@ class CameraDrivingEnv(gym.Env):
         self.view = cam["view"]
         self.dashcam = None
         if self.view == "dashcam":
-            from uniada_sim.sim.dashcam import DashcamRenderer, Pinhole
-
             self.dashcam = DashcamRenderer(Pinhole(cam["height"], cam["width"], cam["fov"], cam["pitch"],
                                                    cam["mount_height"], cam["mount_forward"]))
         self._square: np.ndarray | None = None
@@ -130,7 +131,6 @@ class CameraDrivingEnv(gym.Env):
         """Surfaces of the next episodes: validated ``[[surface]]`` dicts (None: the scenario's own) and
         one texture per surface ((rows, cols, 3) levels, or None for its ``texture`` key's default).
         Takes effect at the next :meth:`reset`."""
-        from uniada_sim.sim.surfaces import texture_shape
 
         self.surface_specs = list(self.scenario.surfaces if specs is None else specs)
         textures = list(textures) if textures is not None else [None] * len(self.surface_specs)
@@ -144,8 +144,6 @@ class CameraDrivingEnv(gym.Env):
         self._textures = [None if t is None else np.asarray(t, np.float32) for t in textures]
 
     def _place_surfaces(self, base_seed: int) -> None:
-        from uniada_sim.sim.surfaces import default_texture, place
-
         rng = np.random.default_rng([base_seed, 11])  # a random texture: seeded by the episode, not the env's stream
         self._placed, self._shown = [], []
         for k, spec in enumerate(self.surface_specs):
@@ -154,8 +152,6 @@ class CameraDrivingEnv(gym.Env):
             self._placed += [(k, q) for q in place(spec, self.road, self.ego)]
 
     def _paint_topdown(self, image: np.ndarray) -> np.ndarray:
-        from uniada_sim.sim import surfaces as world
-
         cam = self.scenario["camera"]
         h, w = image.shape[:2]
         pose = (float(self.ego.position[0]), float(self.ego.position[1]), float(self.ego.heading))

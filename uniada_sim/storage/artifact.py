@@ -24,9 +24,10 @@ import numpy as np
 
 from uniada_sim.atomic import file_sha256  # noqa: F401  (re-exported: artifacts are fingerprinted by it)
 from uniada_sim.errors import UserError
+from uniada_sim import __version__
 
 ARTIFACT_FORMAT = "uniada-sim-perturbation"
-ARTIFACT_VERSION = 1
+ARTIFACT_VERSION = 2  # 2: the victim's fingerprint is 'victim_fingerprint' (v1: 'agent_weights_sha256'; still read)
 
 
 class ArtifactError(ValueError, UserError):
@@ -53,8 +54,6 @@ def code_fingerprint() -> str:
     keys of resumable results, so rows made by other code are recomputed, not silently reused."""
     global _CODE
     if _CODE is None:
-        from uniada_sim import __version__
-
         h = hashlib.sha256(__version__.encode())
         root = Path(__file__).resolve().parents[1]  # the uniada_sim package
         for f in sorted(root.rglob("*.py")):
@@ -116,6 +115,16 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
     return shapes
 
 
+def upgrade_metadata(meta: dict, fmt: str, version: int) -> dict:
+    """An artifact's metadata of format version 1 read as ``version`` (2): the victim's fingerprint was named
+    ``agent_weights_sha256``, although any victim (not only an agent) makes artifacts."""
+    if meta.get("format") == fmt and meta.get("format_version") == 1 and version == 2:
+        meta = {**meta, "format_version": 2}
+        if "agent_weights_sha256" in meta:
+            meta["victim_fingerprint"] = meta.pop("agent_weights_sha256")
+    return meta
+
+
 def load_perturbation(path: str | Path) -> Perturbation:
     path = Path(path)
     if path.is_dir():
@@ -138,6 +147,7 @@ def load_perturbation(path: str | Path) -> Perturbation:
         raise ArtifactError(f"{path}: unreadable perturbation file: {err}") from None
     if not isinstance(meta, dict):
         raise ArtifactError(f"{path}: metadata is a JSON {type(meta).__name__}: expected an object")
+    meta = upgrade_metadata(meta, ARTIFACT_FORMAT, ARTIFACT_VERSION)
     if meta.get("format") != ARTIFACT_FORMAT or meta.get("format_version") != ARTIFACT_VERSION:
         raise ArtifactError(f"{path}: metadata format {meta.get('format')!r} v{meta.get('format_version')!r}, "
                             f"expected {ARTIFACT_FORMAT!r} v{ARTIFACT_VERSION}")
@@ -146,9 +156,9 @@ def load_perturbation(path: str | Path) -> Perturbation:
         v = meta.get(key)
         if not isinstance(v, kinds) or (key == "eps" and (isinstance(v, bool) or not 0 < v <= 255)):
             raise ArtifactError(f"{path}: metadata field {key!r} is {v!r}: expected {what}")
-    sha = meta.get("agent_weights_sha256")
+    sha = meta.get("victim_fingerprint")
     if sha is not None and not (isinstance(sha, str) and len(sha) == 64):
-        raise ArtifactError(f"{path}: metadata field 'agent_weights_sha256' is {sha!r}: expected a SHA-256 hex string")
+        raise ArtifactError(f"{path}: metadata field 'victim_fingerprint' is {sha!r}: expected a SHA-256 hex string")
     if tau.dtype == np.float32 and tau.ndim != (3 if meta["universal"] else 4):
         raise ArtifactError(f"{path}: tau has shape {tau.shape} but the metadata says universal = {meta['universal']}: "
                             "expected (H, W, 3) for a universal perturbation, (N, H, W, 3) per frame")

@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 
 from uniada_sim.errors import UserError
-from uniada_sim.storage.artifact import check_npz_sizes, save_npz
+from uniada_sim.storage.artifact import check_npz_sizes, save_npz, upgrade_metadata
 from uniada_sim.sim.config import ScenarioError, parse_surface
 from uniada_sim.sim.surfaces import texture_shape
 
 TEXTURE_FORMAT = "uniada-sim-world-texture"
-TEXTURE_VERSION = 1
+TEXTURE_VERSION = 2  # 2: 'victim_fingerprint' (v1: 'agent_weights_sha256'; still read)
 
 
 class TextureError(ValueError, UserError):
@@ -68,6 +68,8 @@ def load_texture(path: str | Path) -> WorldTexture:
         raise
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         raise TextureError(f"{path}: unreadable world-texture file: {err}") from None
+    if isinstance(meta, dict):
+        meta = upgrade_metadata(meta, TEXTURE_FORMAT, TEXTURE_VERSION)
     if not isinstance(meta, dict) or meta.get("format") != TEXTURE_FORMAT or meta.get("format_version") != TEXTURE_VERSION:
         got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise TextureError(f"{path}: metadata format {got!r}: expected {TEXTURE_FORMAT!r} v{TEXTURE_VERSION}")

@@ -31,6 +31,7 @@ from torch import nn
 from uniada_sim.metrics import Units
 from uniada_sim.policies.models import ResNet, state_dict_mismatch
 from uniada_sim.victims.spec import Victim, VictimError, load_state, split_options, weights_fingerprint
+from uniada_sim.atomic import file_sha256
 
 SPEED_FACTOR = 12.0
 COIL_INPUT_HW = (88, 200)
@@ -130,7 +131,6 @@ class CoILModel(nn.Module):
 
 def load(spec: str, kind: str, rest: str) -> Victim:
     """``cilrs:CHECKPOINT[?colour=bgr|rgb&objectives=2|3]``, ``cilr:...`` or ``cilrs:random`` (untrained)."""
-    from uniada_sim.atomic import file_sha256
 
     where, options = split_options(spec, rest, ("colour", "objectives"),
                                    hint="; expected colour=bgr|rgb, objectives=2|3")

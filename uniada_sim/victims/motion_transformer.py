@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import copy
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -54,6 +55,7 @@ from torch import nn
 from uniada_sim.metrics import Units
 from uniada_sim.policies.models import ResNet, state_dict_mismatch
 from uniada_sim.victims.spec import Victim, VictimError, load_state, split_options, weights_fingerprint
+from uniada_sim.atomic import file_sha256
 
 INPUT_HW = (224, 224)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -267,9 +269,6 @@ class MotionTransformerVictim(nn.Module):
 
 def load(spec: str, kind: str, rest: str) -> Victim:
     """``mt:CHECKPOINT[?crop=TOP,BOTTOM&domain=input|frame]`` or ``mt:random[?...]`` (untrained)."""
-    from pathlib import Path
-
-    from uniada_sim.atomic import file_sha256
 
     path, options = split_options(spec, rest, ("crop", "domain"),
                                   hint="; expected crop=TOP,BOTTOM or domain=input|frame")

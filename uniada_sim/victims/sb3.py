@@ -25,16 +25,17 @@ from pathlib import Path
 
 import torch
 from torch import nn
+import numpy as np
 
 from uniada_sim.metrics import Units
 from uniada_sim.victims.spec import Victim, VictimError, split_options
+from uniada_sim.atomic import file_sha256
 
 _BOX = re.compile(r"Box\(([^,]+), ([^,]+), \(([\d, ]+)\), (\w+)\)")
 
 
 def _box(text: str, where: str):
     from gymnasium import spaces
-    import numpy as np
 
     m = _BOX.fullmatch(text.strip())
     if not m:
@@ -66,8 +67,6 @@ class SB3Victim(nn.Module):
 
 
 def load(spec: str, kind: str, rest: str) -> Victim:
-    from uniada_sim.atomic import file_sha256
-
     path, options = split_options(spec, rest, ("acc_index", "steer_index"))
     where = Path(path)
     try:

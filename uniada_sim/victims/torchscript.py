@@ -18,6 +18,7 @@ from torch import nn
 
 from uniada_sim.metrics import Units
 from uniada_sim.victims.spec import Victim, VictimError, parse_hw, split_options
+from uniada_sim.atomic import file_sha256
 
 OPTIONS = ("steer_index", "acc_index", "steer_scale", "acc_scale", "pixel_scale", "speed_scale", "input_hw",
            "channels_last", "frame")
@@ -71,8 +72,6 @@ class TorchScriptVictim(nn.Module):
 
 
 def load(spec: str, kind: str, rest: str) -> Victim:
-    from uniada_sim.atomic import file_sha256
-
     path, options = split_options(spec, rest, OPTIONS)
     kw, frame = {}, None
     for k, v in options.items():

@@ -4,11 +4,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from uniada_sim.storage.datasets.base import DataClip, DatasetError
+from uniada_sim.storage.recording import Recording, RecordingError
 
 
 def load(path: Path) -> DataClip:
-    from uniada_sim.storage.recording import Recording, RecordingError
-
     episode = 0
     if "#" in path.name:
         name, _, ep = path.name.partition("#")
