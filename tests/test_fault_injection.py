@@ -166,10 +166,13 @@ def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path, wh
     """Ctrl-C during the imports (torch, gymnasium) once gave a traceback from inside an import, or an abort from
     torch's C++ side; the console script keeps it quiet until the command's own handling takes over."""
     script = Path(sys.executable).with_name("uniada-sim")
+    t0 = time.perf_counter()  # the interpreter's own start (site, before any code of ours) is not ours to handle:
+    subprocess.run([sys.executable, "-c", "pass"], check=True)  # ``when`` counts from the end of it, measured now
+    startup = time.perf_counter() - t0
     proc = subprocess.Popen([str(script), "drive", "--victim", "highway-pilotnet", "--episodes", "1", "--conditions",
                              "clean", "--workers", "1"], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    time.sleep(when)
+    time.sleep(startup + when)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     lines = [ln for ln in err.splitlines() if ln.strip() and "%|" not in ln and "XDG_RUNTIME_DIR" not in ln]

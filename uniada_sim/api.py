@@ -25,6 +25,7 @@ from uniada_sim.errors import UserError
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.evaluation import jobs, sweep as sw
 from uniada_sim.evaluation.bench import Protocol, bench as run_bench
+from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
 from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.storage.artifact import load_perturbation
@@ -80,12 +81,10 @@ def _pool(backend: str, workers: int) -> Pool:
 
 def _metrics(names) -> tuple[str, ...]:
     """The closed-loop metrics asked for, each once, each a name of the registry."""
-    from uniada_sim.evaluation.episode_metrics import KINDS
-
     names = tuple(dict.fromkeys(names))
-    bad = [n for n in names if n not in KINDS]
+    bad = [n for n in names if n not in METRIC_KINDS]
     if bad:
-        raise UserError(f"metric {bad[0]!r}: expected one of {', '.join(sorted(KINDS))}")
+        raise UserError(f"metric {bad[0]!r}: expected one of {', '.join(sorted(METRIC_KINDS))}")
     return names
 
 
