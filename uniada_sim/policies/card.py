@@ -159,7 +159,7 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
         rows.append(f"| {cond} | {s['episodes']} | {_rate(s, 'crash')} | {_rate(s, 'offroad')} | "
                     f"{_rate(s, 'failure')} | {_stalls(s)} | {s['mean_distance_m']:.1f} | "
                     f"{100 * s.get('distance_vs_expert', float('nan')):.1f}% | {s['lane_departures_per_km']:.2f} |")
-    stall_missing = ("; — where the evaluation predates the stall column"
+    stall_missing = (" (— in the stalled column: this evaluation predates the stall column)"
                      if any(s.get("stalls") is None for s in evaluation["summary"].values()) else "")
     k = cfg["arch_kwargs"].get("speed_features", 0)
     speed_note = (f" The speed enters through a two-layer encoder ({k} features) that joins the image features"
