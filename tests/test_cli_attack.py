@@ -106,7 +106,7 @@ def test_param_and_preset_are_validated_in_one_line(setup, tmp_path, capsys):
         main(base + ["--preset", "nope"])
     off = ["offline", "--agent", str(agent), "--recording", str(rec), "--methods", "fgsm,pa", "--out",
            str(tmp_path / "o")]
-    with pytest.raises(SystemExit, match=r"unknown parameter 'epochs' for fgsm, pa; valid keys: alpha, batch, beta"):
+    with pytest.raises(SystemExit, match=r"unknown parameter 'epochs' for fgsm, pa; valid keys: alpha, beta, iterations"):
         main(off + ["--param", "epochs=3"])
     with pytest.raises(SystemExit, match=r"method 'uniada' is not among the methods run"):
         main(off + ["--param", "uniada.epochs=3"])

@@ -194,14 +194,16 @@ def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_vi
 
 def test_compare_refuses_generation_seeds_before_generating(tmp_path, tiny_victim, short_toml, monkeypatch):
     from uniada_sim.attacks import AttackError, get_attack
+    from uniada_sim.attacks.settings import AttackSettings
     from uniada_sim.evaluation.jobs import compare_conditions
     from uniada_sim.evaluation.seeds import SeedOverlapError
 
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SeedOverlapError, match=r"--conditions uniada-cl \(generated here\): generated on seeds "
                                                r"\[52000, 52001\]"):
-        compare_conditions(tiny_victim, str(short_toml), [], ["uniada-cl"], 2.0, params={"uniada-cl": TINY_CL | {
-            "round_episodes": 2}}, seed=52000, episodes=2)
+        compare_conditions(tiny_victim, str(short_toml), [], ["uniada-cl"],
+                           AttackSettings(2.0, params={"uniada-cl": TINY_CL | {"round_episodes": 2}}), seed=52000,
+                           episodes=2)
     assert not (tmp_path / "runs").exists()                                # nothing generated first
     with pytest.raises(AttackError, match="rounds = 10: expected a whole number >= 1 and <= 9"):
         get_attack("uniada-cl", tiny_victim.model, params={"rounds": 10})

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.evaluation import jobs, sweep as sw
@@ -134,8 +135,9 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
     v, scenario = _victim(victim, scenario)
     if _conditions is None:  # the command line passes the conditions it has built and checked itself
         _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
-                                 list(conditions), eps, None, None, allow_transfer, seed, episodes, None, None, None,
-                                 directions, _count("artifacts", artifacts))
+                                 list(conditions), AttackSettings(eps, directions=directions),
+                                 allow_transfer=allow_transfer, seed=seed, episodes=episodes,
+                                 artifacts=_count("artifacts", artifacts))
     else:
         log0 = ""
     (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,
@@ -159,7 +161,8 @@ def attack(victim, recording: str | Path, out: str | Path, method: str = "uniada
         clip = bind_clips(v.model, recording_clips(recording, 1, clip_len))[0]
     except ValueError as err:
         raise UserError(str(err)) from None
-    result, log = _run(verbose, jobs.attack, v, clip, method, eps, Path(out), seed, params=params)
+    result, log = _run(verbose, jobs.attack, v, clip, method,
+                       AttackSettings(eps, params={method: params} if params else {}, seed=seed), Path(out))
     pert = load_perturbation(out)
     return Result(None, pert.metadata.get("metrics", {}), Path(out), log, {"tau": result.tau, "result": result})
 
@@ -177,8 +180,8 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
     except ValueError as err:
         raise UserError(str(err)) from None
     found = bind_clips(v.model, found)
-    (rows, folder), log = _run(verbose, jobs.offline, v, found, list(methods), eps, runs, Path(out) if out else None,
-                               seed, overwrite=overwrite)
+    (rows, folder), log = _run(verbose, jobs.offline, v, found, list(methods), AttackSettings(eps, seed=seed), runs,
+                               out_dir=Path(out) if out else None, overwrite=overwrite)
     return Result(_frame(rows), {}, folder, log)
 
 

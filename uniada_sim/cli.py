@@ -76,6 +76,15 @@ def _hyper(args, methods: list[str]) -> tuple[dict, dict]:
     return presets, params
 
 
+def _attack_settings(args, presets: dict, params: dict):
+    """How this command's attacks are made: --eps, --preset / --param per method, the directions, --seed
+    (the attack's random start; compare's --seed is the episodes', so its attacks start from 0), --device."""
+    from uniada_sim.attacks.settings import AttackSettings
+
+    seed = args.seed if args.command in ("attack", "offline") else 0
+    return AttackSettings(args.eps, presets, params, _directions(args), seed, getattr(args, "device", "cpu"))
+
+
 def _clips(args, victim):
     """The clips of --recording / --dataset for a victim, side inputs bound, probed with one forward pass."""
     from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
@@ -197,8 +206,8 @@ def cmd_attack(args) -> int:
                          "(episode 0); offline runs several")
     victim, _ = _victim(args)
     clip = _clips(args, victim)[0]
-    result = jobs.attack(victim, clip, method, args.eps, args.out, args.seed, args.device, _directions(args),
-                         presets[method], params[method], recording=args.recording, plot=args.plot)
+    result = jobs.attack(victim, clip, method, _attack_settings(args, presets, params), args.out,
+                         recording=args.recording, plot=args.plot)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
     stream = open_stream(rerun_options(args), "attack")
@@ -226,8 +235,8 @@ def cmd_offline(args) -> int:
         raise SystemExit("uniada-sim offline: no data: give --recording FILE.h5 or --dataset PREFIX:PATH")
     victim, _ = _victim(args)
     clips = _clips(args, victim)
-    rows, _ = jobs.offline(victim, clips, methods, args.eps, args.runs, args.out_dir, args.seed, args.device,
-                           _directions(args), presets, params, overwrite=args.overwrite)
+    rows, _ = jobs.offline(victim, clips, methods, _attack_settings(args, presets, params), args.runs,
+                           out_dir=args.out_dir, overwrite=args.overwrite)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
@@ -274,9 +283,10 @@ def cmd_compare(args) -> int:
                              "the default road patch)")
         surface = parse_surface_option(args.surface) if args.surface else None
         world_params = parse_world_params(args.world_param)
-    conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods, args.eps, presets, params,
-                                         args.allow_transfer, args.seed, args.episodes, surface, args.texture,
-                                         world_params, directions, args.artifacts)
+    conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods,
+                                         _attack_settings(args, presets, params), allow_transfer=args.allow_transfer,
+                                         seed=args.seed, episodes=args.episodes, surface=surface, texture=args.texture,
+                                         world_params=world_params, artifacts=args.artifacts)
     jobs.check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
     metrics = tuple(dict.fromkeys(args.metric))
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,

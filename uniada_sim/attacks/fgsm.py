@@ -3,7 +3,8 @@
 Paper: Goodfellow et al., "Explaining and Harnessing Adversarial Examples" (2015);
 configured as in UniAda's comparison (equal weights 1/C over steer and acc).
 Distance measure: L-infinity, ||delta_n||_inf <= eps (pixel levels).
-Arguments: eps=2.0, beta=2.0 (loss sharpness, as UniAda), batch=32 frames per pass.
+Arguments: eps=2.0, beta=2.0 (loss sharpness, as UniAda). Gradients are taken :data:`GRAD_FRAMES` frames at a
+time (per-frame gradients: a memory bound, not a setting of the attack).
 Shapes: frames uint8 (N, H, W, 3) -> delta float32 (N, H, W, 3), one per frame.
     delta_n = -eps * sign(d/dx O(x_n)),  O = sum_i (1/C) L_i
 """
@@ -13,6 +14,10 @@ import torch
 
 from uniada_sim.metrics import OBJECTIVES
 from uniada_sim.attacks.base import Attack, AttackError, exp_loss
+
+
+#: frames per gradient pass of FGSM and PA (each frame's gradient is its own: this bounds memory only)
+GRAD_FRAMES = 32
 
 
 def joint_loss(out, clean, directions, beta):
@@ -25,11 +30,11 @@ class FGSM(Attack):
     name = "fgsm"
     universal = False
 
-    def __init__(self, model, eps: float = 2.0, directions=None, beta: float = 2.0, batch: int = 32, **kw):
+    def __init__(self, model, eps: float = 2.0, directions=None, beta: float = 2.0, **kw):
         super().__init__(model, eps, directions, **kw)
-        if not beta > 0 or batch < 1:
-            raise AttackError(f"beta = {beta!r}, batch = {batch!r}: expected beta > 0 and batch >= 1")
-        self.beta, self.batch = beta, int(batch)
+        if not beta > 0:
+            raise AttackError(f"beta = {beta!r}: expected beta > 0")
+        self.beta = beta
 
     def _step_sign(self, x, clean, s):
         x = x.clone().requires_grad_(True)
@@ -40,7 +45,8 @@ class FGSM(Attack):
     def _run(self, frames, speeds, progress):
         clean = self.predict(frames, speeds)
         deltas = []
-        for i in range(0, frames.shape[0], self.batch):
-            x = frames[i:i + self.batch].float()
-            deltas.append(-self.eps * self._step_sign(x, clean[i:i + self.batch], speeds[i:i + self.batch]))
+        n = GRAD_FRAMES
+        for i in range(0, frames.shape[0], n):
+            x = frames[i:i + n].float()
+            deltas.append(-self.eps * self._step_sign(x, clean[i:i + n], speeds[i:i + n]))
         return torch.cat(deltas), {}

@@ -5,7 +5,7 @@ Vision-Based Autonomous Vehicles" (2021).
 Distance measure: L-infinity, ||delta_n||_inf <= eps (pixel levels).
 Arguments (defaults = preset ``authors``, the UniAda authors' ``MT/PA.py``: 4 iterations of
 step 1/255, i.e. 1 level, at every eps — so at eps > 4 the bound is never reached):
-    eps=2.0, alpha=1.0 (step, levels), iterations=4, beta=2.0, batch=32.
+    eps=2.0, alpha=1.0 (step, levels), iterations=4, beta=2.0; gradients GRAD_FRAMES frames at a time, as FGSM.
 Preset ``reach-bound``: iterations = max(4, ceil(1.25 eps / alpha)), enough steps to reach eps.
 The authors record the outputs of the step before the last update (a quirk of their loop); here
 the result is the perturbation after the last step.
@@ -19,7 +19,7 @@ import math
 import torch
 
 from uniada_sim.attacks.base import AttackError
-from uniada_sim.attacks.fgsm import FGSM
+from uniada_sim.attacks.fgsm import FGSM, GRAD_FRAMES
 
 
 class PerturbationAttack(FGSM):
@@ -28,8 +28,8 @@ class PerturbationAttack(FGSM):
     presets = {"authors": {}, "reach-bound": {"iterations": None}}
 
     def __init__(self, model, eps: float = 2.0, directions=None, alpha: float = 1.0, iterations: int | None = 4,
-                 beta: float = 2.0, batch: int = 32, **kw):
-        super().__init__(model, eps, directions, beta=beta, batch=batch, **kw)
+                 beta: float = 2.0, **kw):
+        super().__init__(model, eps, directions, beta=beta, **kw)
         if not alpha > 0 or (iterations is not None and iterations < 1):
             raise AttackError(f"alpha = {alpha!r}, iterations = {iterations!r}: expected alpha > 0, iterations >= 1")
         self.alpha = alpha
@@ -41,9 +41,10 @@ class PerturbationAttack(FGSM):
     def _run(self, frames, speeds, progress):
         clean = self.predict(frames, speeds)
         deltas = []
-        for i in range(0, frames.shape[0], self.batch):
-            x0 = frames[i:i + self.batch].float()
-            s, c = speeds[i:i + self.batch], clean[i:i + self.batch]
+        n = GRAD_FRAMES
+        for i in range(0, frames.shape[0], n):
+            x0 = frames[i:i + n].float()
+            s, c = speeds[i:i + n], clean[i:i + n]
             delta = torch.zeros_like(x0)
             for _ in range(self.steps()):
                 x = (x0 + delta).clamp(0, 255)

@@ -32,6 +32,7 @@ from uniada_sim.sim.units import scenario_units
 from uniada_sim.errors import UserError
 from uniada_sim.attacks import ATTACKS, non_default
 from uniada_sim.attacks.base import full_directions
+from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
 from uniada_sim.evaluation.offline import (artifact_metadata, describe_result, evaluate_offline, noop_flags, plot_sr_ladder,
                                            plot_traces, run_attack, summary_tables, write_outputs)
@@ -253,15 +254,17 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
     return Condition("world", "world", str(texture), eps, surface=json.dumps(surface, sort_keys=True))
 
 
-def compare_conditions(victim, scenario: str, perturbations, methods, eps: float, presets=None, params=None,
+def compare_conditions(victim, scenario: str, perturbations, methods, settings: AttackSettings = AttackSettings(), *,
                        allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None,
                        surface: dict | None = None, texture=None, world_params: dict | None = None,
-                       directions: dict | None = None, artifacts: int = 1) -> list[Condition]:
+                       artifacts: int = 1) -> list[Condition]:
     """clean, each given artifact (checked against the victim and the camera), then each method: an
     online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``. With
     ``seed`` / ``episodes``, evaluation seeds that any artifact was or would be generated on are refused
     before anything is generated. ``artifacts`` N > 1 makes N artifacts of each universal method from disjoint
-    clips of the victim's driving (conditions ``uniada@2``, ``uniada@2#2``, ...: the spread over clips)."""
+    clips of the victim's driving (conditions ``uniada@2``, ``uniada@2#2``, ...: the spread over clips).
+    ``settings``: eps, each universal method's preset and params, and the directions it is made for."""
+    eps, directions = settings.eps, settings.directions
     for m in methods:
         if m not in ONLINE and m not in WORLD_METHODS and not (m in ATTACKS and ATTACKS[m].universal):
             raise UsageError(f"method {m!r}: expected a universal attack "
@@ -292,7 +295,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
         conditions.append(Condition(Path(path).stem.removeprefix(f"{victim.name}-"), "universal", str(path),
                                     float(given.metadata["eps"])))
     if seed is not None and episodes is not None:
-        reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m),
+        reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, settings.preset(m), settings.params_of(m),
                                                                         1 if ATTACKS[m].closed_loop else artifacts)
                     for m in methods if m not in ONLINE and m not in WORLD_METHODS}
         if "world" in methods and texture is None:
@@ -311,8 +314,8 @@ def compare_conditions(victim, scenario: str, perturbations, methods, eps: float
             continue
         for k in range(1 if ATTACKS[m].closed_loop else artifacts):
             try:
-                path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
-                                           params=(params or {}).get(m),
+                path = ensure_perturbation(victim, scenario, m, eps, preset=settings.preset(m),
+                                           params=settings.params_of(m),
                                            directions=None if ATTACKS[m].closed_loop else directions, clip=k)
             except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
                 raise UsageError(str(err)) from None
@@ -507,17 +510,18 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
 
 # ---------------------------------------------------------------- offline
 
-def attack(victim, clip, method: str, eps: float, out: Path, seed: int = 0, device: str = "cpu", directions=None,
-           preset: str | None = None, params: dict | None = None, recording: Path | None = None,
+def attack(victim, clip, method: str, settings: AttackSettings, out: Path, *, recording: Path | None = None,
            plot: Path | None = None):
-    """One perturbation from one clip, measured and saved as an artifact (holding ``<out>.lock`` while it
-    runs: one writer per artifact); returns the AttackResult."""
+    """One perturbation of ``method`` from one clip, made as ``settings`` say, measured and saved as an artifact
+    (holding ``<out>.lock`` while it runs: one writer per artifact); returns the AttackResult."""
     with OutputLock.for_file(out):
-        return _attack(victim, clip, method, eps, out, seed, device, directions, preset, params, recording, plot)
+        return _attack(victim, clip, method, settings, out, recording, plot)
 
 
-def _attack(victim, clip, method, eps, out, seed, device, directions, preset, params, recording, plot):
-    directions = directions_or_default(directions)
+def _attack(victim, clip, method: str, settings: AttackSettings, out: Path, recording, plot):
+    eps, seed, device = settings.eps, settings.seed, settings.device
+    preset, params = settings.preset(method), settings.params_of(method)
+    directions = directions_or_default(settings.directions)
     units = victim.units
     print(f"{settings_line(method, preset, params or {})}; {directions_line(directions)}")
     if victim.defences:
@@ -558,16 +562,17 @@ def offline_settings(victim, clips, methods, eps: float, runs: int, seed: int, d
             "directions": directions, "presets": presets, "params": params}
 
 
-def offline(victim, clips, methods, eps: float, runs: int, out_dir: Path | None = None, seed: int = 0,
-            device: str = "cpu", directions=None, presets=None, params=None, overwrite: bool = False) -> list[dict]:
+def offline(victim, clips, methods, settings: AttackSettings, runs: int, *, out_dir: Path | None = None,
+            overwrite: bool = False) -> list[dict]:
     """Every method × clip × run: the paper's ME / SR tables, t-tests, figures and every run's artifact
     in ``out_dir`` (default ``runs/offline/<victim>-<digest of the settings>``; resumable from
     ``rows.jsonl``; a folder holding the report of other settings is refused unless ``overwrite``).
     Returns the rows."""
     t_start = time.perf_counter()
-    directions = directions_or_default(directions)
-    presets = presets or {m: None for m in methods}
-    params = params or {m: {} for m in methods}
+    eps, seed, device = settings.eps, settings.seed, settings.device
+    directions = directions_or_default(settings.directions)
+    presets = {m: settings.preset(m) for m in methods}
+    params = {m: settings.params_of(m) or {} for m in methods}
     units, label = victim.units, victim.label
     claimed = offline_settings(victim, clips, methods, eps, runs, seed, directions, presets, params)
     out_dir = Path(out_dir or Path("runs/offline") / f"{victim.name}-{settings_digest(claimed)}")
