@@ -63,7 +63,7 @@ def test_record_resumes_to_the_uninterrupted_recording(short, sig, when):
         _run(["record", "--scenario", scenario, "--episodes", 12, "--out", full], tmp)
     out = tmp / f"cut-{sig.name}-{when}.h5"
     rc, err = _killed(["record", "--scenario", scenario, "--episodes", 12, "--out", out], tmp, sig, when)
-    if sig == signal.SIGINT:  # one line: what the recording kept and how to go on
+    if sig == signal.SIGINT and rc != 0:  # cut (not already done): one line, what it kept and how to go on
         assert rc == 130 and re.search(r"^uniada-sim record: interrupted: .*cut-SIGINT-4.5.h5 keeps its \d+ completed "
                                        r"episodes; rerun with --resume to finish$", err.strip().splitlines()[-1]), err
     _run(["record", "--scenario", scenario, "--episodes", 12, "--out", out, "--resume"], tmp)

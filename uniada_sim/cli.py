@@ -425,6 +425,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"uniada-sim {args.command}: internal error: {type(err).__name__}: {err} (traceback in {path})",
               file=sys.stderr)
         return 1
+    finally:  # the work is done, or its end reported: a Ctrl-C while the interpreter shuts down (torch's exit
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # handlers) changes nothing and must print no traceback
 
 
 if __name__ == "__main__":

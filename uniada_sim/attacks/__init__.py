@@ -12,7 +12,7 @@ importing each module when first asked. A new attack is one module and one line 
 >>> resolve_params(ATTACKS["fgsm"], None, {"lr": 0.1})
 Traceback (most recent call last):
 ...
-uniada_sim.attacks.base.AttackError: fgsm: unknown parameter 'lr'; valid keys: batch, beta
+uniada_sim.attacks.base.AttackError: fgsm: unknown parameter 'lr'; valid keys: beta
 >>> attack = get_attack("uniada", model, eps=2.0)          # doctest: +SKIP
 >>> result = attack.generate(frames_uint8, speeds_ms)      # doctest: +SKIP
 >>> result.tau.shape, result.stats["survival"]             # doctest: +SKIP
