@@ -161,15 +161,17 @@ def test_a_full_disk_refuses_the_episode_before_hdf5_writes_it(tmp_path, monkeyp
     assert len(kept) == 1 and complete and np.array_equal(kept[0], ep.frames)
 
 
+@pytest.mark.parametrize("how", ["script", "module"])
 @pytest.mark.parametrize("when", [0.05, 0.3, 0.8, 1.5])
-def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path, when):
+def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path, when, how):
     """Ctrl-C during the imports (torch, gymnasium) once gave a traceback from inside an import, or an abort from
     torch's C++ side; the console script keeps it quiet until the command's own handling takes over."""
     script = Path(sys.executable).with_name("uniada-sim")
     t0 = time.perf_counter()  # the interpreter's own start (site, before any code of ours) is not ours to handle:
     subprocess.run([sys.executable, "-c", "pass"], check=True)  # ``when`` counts from the end of it, measured now
     startup = time.perf_counter() - t0
-    proc = subprocess.Popen([str(script), "drive", "--victim", "highway-pilotnet", "--episodes", "1", "--conditions",
+    command = [str(script)] if how == "script" else [sys.executable, "-m", "uniada_sim"]
+    proc = subprocess.Popen([*command, "drive", "--victim", "highway-pilotnet", "--episodes", "1", "--conditions",
                              "clean", "--workers", "1"], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     time.sleep(startup + when)

@@ -10,7 +10,6 @@ import os
 import sys as _sys
 
 
-
 def _interrupted_while_starting(signum, frame):  # pragma: no cover - exercised through a subprocess
     """Ctrl-C before the command's own handling: one line and status 130 (``uniada_sim.entry``)."""
     _sys.stderr.write("uniada-sim: interrupted while starting\n")
@@ -18,8 +17,15 @@ def _interrupted_while_starting(signum, frame):  # pragma: no cover - exercised 
     os._exit(130)
 
 
-if _sys.argv and os.path.basename(_sys.argv[0]) == "uniada-sim":  # the console script: Ctrl-C while starting
-    import signal as _signal                                       # (importing gymnasium, torch) is one line
+def _run_as_the_command() -> bool:
+    """This process is ``uniada-sim ...`` or ``python -m uniada_sim ...`` (not a program that imports us)."""
+    argv = list(getattr(_sys, "orig_argv", []))
+    as_module = "-m" in argv[1:] and argv[argv.index("-m", 1) + 1:argv.index("-m", 1) + 2] == ["uniada_sim"]
+    return bool(_sys.argv) and os.path.basename(_sys.argv[0]) == "uniada-sim" or as_module
+
+
+if _run_as_the_command():  # Ctrl-C while starting (importing gymnasium, torch) is one line
+    import signal as _signal
 
     _signal.signal(_signal.SIGINT, _interrupted_while_starting)
 
