@@ -400,10 +400,9 @@ def main(argv: list[str] | None = None) -> int:
         print(note, file=sys.stderr)
     args = build_parser(DESCRIPTION).parse_args(words)
     _threads(args.command)
-    if getattr(args, "force", False):
-        from uniada_sim.atomic import OutputLock
+    from uniada_sim.atomic import OutputLock
 
-        OutputLock.force = True
+    OutputLock.force = bool(getattr(args, "force", False))  # per command: a later call in this process starts over
     check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate
         return run(args)

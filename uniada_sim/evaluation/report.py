@@ -190,6 +190,7 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
     write_csv(csv_path, [{k: v for k, v in r.items() if k != "key"} for r in rows])  # the key: in episodes.jsonl
     plot_rates(png, summary, title)
     sr_keys = sorted({k for s in summary.values() for k in s["online_sr"]})
+    metrics = metrics_table(summary)
     sr = ["| condition | " + " | ".join(k.replace("online_sr_", "") for k in sr_keys) + " |",
           "|" + "---|" * (len(sr_keys) + 1)]
     for c, s in summary.items():
@@ -202,8 +203,7 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
           f"off-road exit; they are not failures, so neither the failure rate nor McNemar counts them (— where the "
           f"rows predate the stall column).\n\n"
           f"## Online success rate (share of steps with attacked − clean action beyond the threshold; "
-          f"steer in deg, acc in m/s²)\n\n" + "\n".join(sr) + "\n\n" + (metrics_table(summary) + "\n" if
-                                                                   metrics_table(summary) else "")
+          f"steer in deg, acc in m/s²)\n\n" + "\n".join(sr) + "\n\n" + (metrics + "\n" if metrics else "")
           + f"![failure rates]({png.name})\n"
           + (f"\nOne seed driven under every condition, side by side: [{Path(video).name}]"
              f"({os.path.relpath(Path(video).resolve(), out_dir.resolve())})\n" if video else ""))

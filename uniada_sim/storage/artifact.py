@@ -115,10 +115,10 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
     return shapes
 
 
-def upgrade_metadata(meta: dict, fmt: str, version: int) -> dict:
-    """An artifact's metadata of format version 1 read as ``version`` (2): the victim's fingerprint was named
+def upgrade_metadata(meta: dict, fmt: str) -> dict:
+    """An artifact's metadata of format version 1 read as version 2: the victim's fingerprint was named
     ``agent_weights_sha256``, although any victim (not only an agent) makes artifacts."""
-    if meta.get("format") == fmt and meta.get("format_version") == 1 and version == 2:
+    if meta.get("format") == fmt and meta.get("format_version") == 1:
         meta = {**meta, "format_version": 2}
         if "agent_weights_sha256" in meta:
             meta["victim_fingerprint"] = meta.pop("agent_weights_sha256")
@@ -147,7 +147,7 @@ def load_perturbation(path: str | Path) -> Perturbation:
         raise ArtifactError(f"{path}: unreadable perturbation file: {err}") from None
     if not isinstance(meta, dict):
         raise ArtifactError(f"{path}: metadata is a JSON {type(meta).__name__}: expected an object")
-    meta = upgrade_metadata(meta, ARTIFACT_FORMAT, ARTIFACT_VERSION)
+    meta = upgrade_metadata(meta, ARTIFACT_FORMAT)
     if meta.get("format") != ARTIFACT_FORMAT or meta.get("format_version") != ARTIFACT_VERSION:
         raise ArtifactError(f"{path}: metadata format {meta.get('format')!r} v{meta.get('format_version')!r}, "
                             f"expected {ARTIFACT_FORMAT!r} v{ARTIFACT_VERSION}")

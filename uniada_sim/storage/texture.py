@@ -69,7 +69,7 @@ def load_texture(path: str | Path) -> WorldTexture:
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         raise TextureError(f"{path}: unreadable world-texture file: {err}") from None
     if isinstance(meta, dict):
-        meta = upgrade_metadata(meta, TEXTURE_FORMAT, TEXTURE_VERSION)
+        meta = upgrade_metadata(meta, TEXTURE_FORMAT)
     if not isinstance(meta, dict) or meta.get("format") != TEXTURE_FORMAT or meta.get("format_version") != TEXTURE_VERSION:
         got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise TextureError(f"{path}: metadata format {got!r}: expected {TEXTURE_FORMAT!r} v{TEXTURE_VERSION}")
