@@ -180,6 +180,9 @@ def test_compare_drives_the_world_conditions_and_reports_the_sightings(tiny_agen
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "| world | 2/2 |" in text and "road-patch of 17.5 m²" in text and "generation episodes failed" in text
+    # the shared rounds loop ran both rounds, the first under the grey start texture
+    assert "uniada-world round 0/1: under the grey texture" in text
+    assert "uniada-world round 1/1: under the texture of round 0" in text
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     world = [r for r in rows if r["condition"] != "clean"]
     assert len(world) == 6 and all(r["surface_max_px"] > 0 for r in world)
@@ -213,12 +216,37 @@ def test_the_world_sweep_claims_a_folder_keyed_on_its_settings(tiny_agent, short
                     pool=Pool("serial"), world_params=params)
 
 
+def test_the_world_rounds_weight_frames_as_uniada_cl_does(tiny_agent, short_toml):
+    """drive_past weights its frames with the rounds' frame_weights: 1 + fail_weight (1 - time before the
+    failure / 3 s)^+ (the tiny untrained agent leaves the road in both passes); near_miss changes nothing
+    for a pass that failed (it keeps the full failure term); the offset weight adds |offset| / 2 m."""
+    from uniada_sim.evaluation.world import drive_past
+    from uniada_sim.victims import load_victim
+
+    victim = load_victim(str(tiny_agent))
+    env = CameraDrivingEnv(str(short_toml))
+    world = (parse_surface_option("road-patch:ahead=8,length=5,width=3.5"), None)
+    plain, rows = drive_past(env, victim, world, [80000, 80001], 20, fail_weight=2.0)
+    near, _ = drive_past(env, victim, world, [80000, 80001], 20, fail_weight=2.0, near_miss=True)
+    offset, _ = drive_past(env, victim, world, [80000, 80001], 20, fail_weight=2.0, offset_weight=1.0)
+    env.close()
+    assert all(r["failure"] for r in rows), rows
+    assert len(plain) == len(near) == len(offset) == sum(r["frames_in_view"] for r in rows) > 0
+    wp, wn, wo = (np.array([r["weight"] for r in recs]) for recs in (plain, near, offset))
+    per_pass = np.split(wp, np.cumsum([r["frames_in_view"] for r in rows])[:-1])
+    # within 3 s of the failure every frame gains the failure term, more the closer it is
+    assert all((w > 1.0).all() and (np.diff(w) > 0).all() and w.max() <= 3.0 for w in per_pass), per_pass
+    assert (wn == wp).all()
+    assert (wo >= wp).all() and (wo > wp).any()        # the frames off the lane's centre count more
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["--surface", "road-patch:ahead=40,length=10,width=3.5"], "names none (world, world-random, world-grey"),
     (["--conditions", "world", "--surface", "road-patch:ahead=40,width=3.5"], "missing key 'length'"),
     (["--conditions", "world", "--world-param", "lr=fast"], "parameter lr='fast': expected float"),
     (["--conditions", "world", "--world-param", "rounds=12"], "expected rounds in 0..9"),
     (["--conditions", "world", "--world-param", "hue=1"], "unknown parameter 'hue'"),
+    (["--conditions", "world", "--world-param", "near_miss=maybe"], "'near_miss=maybe': expected true or false"),
 ])
 def test_world_options_fail_with_one_line_before_any_work(tiny_agent, short_toml, capsys, argv, needle):
     code, err = _cli(["compare", "--victim", str(tiny_agent), "--scenario", str(short_toml), "--episodes", "1", *argv],

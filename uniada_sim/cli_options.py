@@ -255,7 +255,8 @@ UNIVERSAL_ATTACK_NAMES = tuple(n for n, k in ATTACK_KINDS.items() if k.universal
 #: the --world-param keys, written out so --help imports no torch (tests check them against uniada-world's
 #: signature and the rounds' defaults)
 WORLD_ATTACK_KEYS = ("lr", "epochs", "bs", "jitter_lateral", "jitter_heading", "brightness", "contrast", "blur", "tv")
-WORLD_ROUND_KEYS = ("rounds", "round_episodes", "round_epochs", "fail_weight", "round_frames")
+WORLD_ROUND_KEYS = ("rounds", "round_episodes", "round_epochs", "fail_weight", "round_frames", "offset_weight",
+                    "near_miss")
 #: universal attacks that drive the victim to generate (compare and sweep only, not attack / offline)
 CLOSED_LOOP_ATTACK_NAMES = tuple(n for n, k in ATTACK_KINDS.items() if k.closed_loop)
 FRAME_ATTACK_NAMES = tuple(n for n in ATTACK_NAMES if n not in CLOSED_LOOP_ATTACK_NAMES)

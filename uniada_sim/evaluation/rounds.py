@@ -114,7 +114,7 @@ class OffsetsSeen:
 def run_rounds(rounds: int, seeds_of: Callable[[int], list[int]],
                drive: Callable[[int, list[int]], tuple[list, list[dict]]],
                optimise: Callable[[int, list], dict | None], log: Callable[[str], Any] = print, first: int = 1,
-               name: str = "rounds", under: str = "the attack of round {prev}") -> list[dict]:
+               name: str = "rounds", under: str | Callable[[int], str] = "the attack of round {prev}") -> list[dict]:
     """Rounds ``first .. first + rounds - 1`` of drive, aggregate, re-optimise; returns one log row per round.
 
     Per round k:
@@ -130,7 +130,8 @@ def run_rounds(rounds: int, seeds_of: Callable[[int], list[int]],
     The row of round k: ``round``, ``seeds``, ``episodes``, ``failures`` (episodes that failed under the
     attack as it stood before this round's optimisation), ``frames_aggregated`` (len(seen)), ``drive_s`` and
     ``optimise_s`` (wall seconds of the two calls, to 0.1 s), then everything ``optimise`` returned. Each
-    round also logs a line: ``name``, and ``under`` (formatted with ``prev`` = k - 1) naming the attack driven.
+    round also logs a line: ``name``, and ``under`` naming the attack driven (a string formatted with
+``prev`` = k - 1, or a function of k).
 
     >>> calls = []
     >>> def drive(k, seeds):
@@ -162,6 +163,7 @@ def run_rounds(rounds: int, seeds_of: Callable[[int], list[int]],
                      "frames_aggregated": len(seen), "drive_s": round(drive_s, 1),
                      "optimise_s": round(optimise_s, 1), **extra})
         span = f"seeds {seeds[0]}-{seeds[-1]}" if seeds else "no seeds"
-        log(f"  {name} round {k}/{last}: under {under.format(prev=k - 1)} {fails}/{len(seeds)} generation episodes "
+        driven = under(k) if callable(under) else under.format(prev=k - 1)
+        log(f"  {name} round {k}/{last}: under {driven} {fails}/{len(seeds)} generation episodes "
             f"failed ({span}); {len(seen)} frames aggregated; drive {drive_s:.0f} s, optimise {optimise_s:.0f} s")
     return rows

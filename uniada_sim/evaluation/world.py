@@ -1,16 +1,20 @@
 """World attacks in the closed loop: drive the victim past a surface, keep what it saw, optimise the
-surface's texture, drive again (:class:`~uniada_sim.attacks.uniada_world.UniAdaWorld`).
+surface's texture, drive again (:class:`~uniada_sim.attacks.uniada_world.UniAdaWorld`), on the rounds
+machinery uniada-cl runs on (:func:`~uniada_sim.evaluation.rounds.run_rounds`, whose
+:func:`~uniada_sim.evaluation.rounds.frame_weights` weight the frames of both).
 
 Rounds (the texture starts mid-grey):
     round k = 0..K: drive ``round_episodes`` generation episodes (seeds :func:`world_round_seeds`, never
         evaluation seeds) past the surface showing the current texture, each until the last copy of the
         surface is behind the car; keep every frame the surface is in view, with its geometry (the frame
         without the surface, the homography and visible pixels of each view, the pixels vehicles cover),
-        weighted 1 + fail_weight (1 - dt_to_failure / 3 s)^+ (the frames just before a failure count
-        more), times the square root of the surface's pixels in the frame (relative to the mean); aggregate
-        them with every earlier round's; optimise the texture on the aggregate (batches drawn by weight),
-        from the current texture (round 0: ``epochs``, later rounds ``round_epochs``; an epoch draws
-        ``round_frames`` frames, so a round's cost stays flat as the aggregate grows).
+        weighted by :func:`~uniada_sim.evaluation.rounds.frame_weights`: 1 + offset_weight |offset| / 2 m
+        + fail_weight (1 - dt_to_failure / 3 s)^+ (the frames just before a failure count more; with
+        ``near_miss``, a pass that did not fail gets that term at its closest call), times the square root
+        of the surface's pixels in the frame (relative to the mean); aggregate them with every earlier
+        round's; optimise the texture on the aggregate (batches drawn by weight), from the current texture
+        (round 0: ``epochs``, later rounds ``round_epochs``; an epoch draws ``round_frames`` frames, so a
+        round's cost stays flat as the aggregate grows).
 The artifact (``runs/world/...npz``, :mod:`uniada_sim.storage.texture`) holds the texture, the surface,
 the generation seeds, and per round its failures under the previous texture and its drive and
 optimisation seconds. A file made with the same victim weights, scenario values, surface and settings
@@ -28,6 +32,7 @@ import numpy as np
 from uniada_sim.attacks.base import AttackError, parse_value
 from uniada_sim.attacks.uniada_world import UniAdaWorld, WorldFrames
 from uniada_sim.evaluation.replay import drive_one
+from uniada_sim.evaluation.rounds import OffsetsSeen, frame_weights, run_rounds
 from uniada_sim.sim.config import load_scenario, parse_surface
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.sim.surfaces import area_m2, default_texture, intrinsics, texture_shape
@@ -36,7 +41,9 @@ from uniada_sim.storage.texture import load_texture, save_texture
 WORLD_SEED = 80_000                  # world-attack generation: round k drives 80000 + 1000 k + i
 GENERATED_TEXTURES = Path("runs/world")
 #: the generation rounds' own settings (the rest are the attack's hyperparameters)
-ROUND_DEFAULTS = {"rounds": 2, "round_episodes": 16, "round_epochs": 20, "fail_weight": 2.0, "round_frames": 160}
+#: (``offset_weight`` 0 and ``near_miss`` off: the weighting the measured textures were made with)
+ROUND_DEFAULTS = {"rounds": 2, "round_episodes": 16, "round_epochs": 20, "fail_weight": 2.0, "round_frames": 160,
+                  "offset_weight": 0.0, "near_miss": False}
 #: one lane wide by 10 m, 50 m ahead of the start, centred on the right marking of the ego's lane (as the
 #: Dirty Road Patch lies over a lane line): on generation seeds it moved the steering 3x as much on unseen
 #: frames as the same patch centred in the lane (0.12 against 0.04 normalised, frames the patch covers >= 600 px)
@@ -75,6 +82,12 @@ def parse_world_params(items: list[str]) -> dict:
             if not 1 <= out[key] <= 999:
                 raise AttackError(f"--world-param {item!r}: expected 1..999")
             continue
+        if key in ROUND_DEFAULTS and isinstance(ROUND_DEFAULTS[key], bool):
+            flag = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}.get(value.strip().lower())
+            if flag is None:
+                raise AttackError(f"--world-param {item!r}: expected true or false")
+            out[key] = flag
+            continue
         if key in ROUND_DEFAULTS:
             try:
                 v = type(ROUND_DEFAULTS[key])(float(value)) if isinstance(ROUND_DEFAULTS[key], float) else int(value)
@@ -99,23 +112,22 @@ def steps_past(surface: dict, policy_frequency: int, episode_steps: int, speed_m
     return min(episode_steps, math.ceil(reach / speed_ms * policy_frequency))
 
 
-def drive_past(env, victim, world, seeds, max_steps: int, fail_weight: float):
+def drive_past(env, victim, world, seeds, max_steps: int, fail_weight: float, offset_weight: float = 0.0,
+               near_miss: bool = False):
     """Drive ``victim`` past ``world`` = (surface, texture or None) on ``seeds`` (clean mode: it sees the frame
-    with the surface); returns (list of per-frame records of the frames with the surface in view, per-episode
-    rows)."""
+    with the surface); returns (list of per-frame records of the frames with the surface in view, each
+    weighted by :func:`~uniada_sim.evaluation.rounds.frame_weights`, per-episode rows)."""
 
     records, rows = [], []
     for s in seeds:
-        ep, _ = drive_one(env, victim, "clean", s, world=world, max_steps=max_steps)
+        ep, driver = drive_one(env, victim, "clean", s, world=world, max_steps=max_steps, wrap=OffsetsSeen)
         first = ep.first_failure
+        w = frame_weights(np.asarray(driver.lateral), first, env.policy_frequency, fail_weight, offset_weight,
+                          ttc=np.asarray(driver.ttc), near_miss=near_miss)
         views = ep.extra.get("surfaces") or [None] * ep.steps
         for t, v in enumerate(views):
-            if v is None:
-                continue
-            w = 1.0
-            if first is not None and t <= first:
-                w += fail_weight * max(0.0, 1.0 - (first - t) / env.policy_frequency / 3.0)
-            records.append({"view": v, "speed": float(ep.speeds[t]), "weight": w})
+            if v is not None:
+                records.append({"view": v, "speed": float(ep.speeds[t]), "weight": float(w[t])})
         rows.append({"seed": s, "steps": ep.steps, "failure": first is not None,
                      "frames_in_view": int(sum(v is not None for v in views))})
     return records, rows
@@ -177,38 +189,39 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
     max_steps = steps_past(surface, env.policy_frequency, env.max_steps)
     attack = UniAdaWorld(victim.model, seed=seed, **params)
     shape = texture_shape(surface)
-    texture = None
-    records: list[dict] = []
-    log_rounds, seeds_used, traces = [], [], {}
+    state = {"texture": None}
+    epochs0 = attack.epochs
+    traces: dict = {}
     t_all = time.perf_counter()
     log(f"generating {path}: uniada-world on a {surface['kind']} of {area_m2(surface):g} m² "
         f"({shape[0]}x{shape[1]} texels), {rounds_cfg['rounds'] + 1} round(s) of {rounds_cfg['round_episodes']} episodes")
-    for k in range(rounds_cfg["rounds"] + 1):
-        seeds = world_round_seeds(k, rounds_cfg["round_episodes"])
-        t0 = time.perf_counter()
-        new, rows = drive_past(env, victim, (surface, texture), seeds, max_steps, rounds_cfg["fail_weight"])
-        drive_s = time.perf_counter() - t0
-        records += new
-        seeds_used += seeds
-        data = world_frames(records, shape, K, k_surf)
+
+    def drive(k: int, seeds: list[int]):
+        return drive_past(env, victim, (surface, state["texture"]), seeds, max_steps, rounds_cfg["fail_weight"],
+                          rounds_cfg["offset_weight"], rounds_cfg["near_miss"])
+
+    def optimise(k: int, seen: list) -> dict:
+        data = world_frames(seen, shape, K, k_surf)
         if not len(data.frame):
-            raise AttackError(f"--surface {surface}: the victim never saw the surface in {len(seeds)} generation "
-                              "episodes (placed too far ahead, or off the road the car drives)")
-        attack.epochs = attack.epochs if k == 0 else rounds_cfg["round_epochs"]
+            raise AttackError(f"--surface {surface}: the victim never saw the surface in "
+                              f"{rounds_cfg['round_episodes']} generation episodes (placed too far ahead, or off "
+                              "the road the car drives)")
+        attack.epochs = epochs0 if k == 0 else rounds_cfg["round_epochs"]
         attack.frames_per_epoch = rounds_cfg["round_frames"]   # the aggregate grows; an epoch's cost does not
         attack.seed = seed + k
-        res = attack.generate_world(data, texture)
-        texture = res.tau
-        fails = sum(r["failure"] for r in rows)
+        res = attack.generate_world(data, state["texture"])
+        state["texture"] = res.tau
         traces.update({f"round{k}_{name}": v for name, v in res.traces.items() if name in ("loss", "clip_me")})
-        log_rounds.append({"round": k, "seeds": seeds, "failures": fails, "episodes": rows,
-                           "frames_aggregated": len(data), "views": int(len(data.frame)),
-                           "drive_s": round(drive_s, 1), "optimise_s": round(res.wall_time_s, 1),
-                           "view_me": {o: round(res.stats[f"me_{o}"], 4) for o in attack.objectives}})
-        log(f"  round {k}: under the {'grey' if k == 0 else 'previous'} texture {fails}/{len(seeds)} generation "
-            f"episodes failed; {len(data)} frames with the surface in view; ME on them "
-            + ", ".join(f"{o} {res.stats[f'me_{o}']:+.3f}" for o in attack.objectives)
-            + f"; drive {drive_s:.0f} s, optimise {res.wall_time_s:.0f} s")
+        me = {o: round(res.stats[f"me_{o}"], 4) for o in attack.objectives}
+        log(f"  world round {k}: ME on the {len(data)} frames with the surface in view "
+            + ", ".join(f"{o} {v:+.3f}" for o, v in me.items()))
+        return {"views": int(len(data.frame)), "view_me": me}
+
+    log_rounds = run_rounds(rounds_cfg["rounds"] + 1, lambda k: world_round_seeds(k, rounds_cfg["round_episodes"]),
+                            drive, optimise, log, first=0, name="uniada-world",
+                            under=lambda k: "the grey texture" if k == 0 else f"the texture of round {k - 1}")
+    seeds_used = [s for r in log_rounds for s in r["seeds"]]
+    texture = state["texture"]
     env.close()
     save_texture(path, texture, {
         "method": "uniada-world", "surface": surface, "agent": victim.name, "victim_fingerprint": victim.fingerprint,
