@@ -148,6 +148,10 @@ def test_the_world_attack_gets_a_non_zero_texture_gradient_and_moves_the_output(
     res = attack.generate_world(data)
     assert res.tau.shape == data.texture_shape + (3,) and 0 <= res.tau.min() and res.tau.max() <= 255
     assert res.stats["me_steer"] > 0 or res.stats["me_acc"] > 0    # the search moved the output its way
+    # DeepBillboard's objective: the steering alone (one objective, so no AWS weights move)
+    steer = UniAdaWorld(m, epochs=3, bs=4, seed=1, objectives=("steer",)).generate_world(data)
+    assert steer.params["objectives"] == ["steer"] and "me_acc" not in steer.stats and steer.stats["me_steer"] > 0
+    assert np.all(np.asarray(steer.traces["weights"]) == 1.0)
     env.close()
 
 
@@ -194,6 +198,27 @@ def test_compare_drives_the_world_conditions_and_reports_the_sightings(tiny_agen
     # the same command again reuses the texture and every row
     assert main(args) == 0
     assert "reused 8 of 8 episodes" in capsys.readouterr().out
+
+
+def test_compare_runs_the_lines_search_and_names_it_in_the_report(tiny_agent, short_toml, tmp_path, monkeypatch,
+                                                                  capsys):
+    from uniada_sim.cli import main
+    from uniada_sim.storage.texture import load_texture
+
+    monkeypatch.chdir(tmp_path)
+    args = ["compare", "--victim", str(tiny_agent), "--scenario", str(short_toml), "--conditions", "lines-search",
+            "--episodes", "1", "--seed", "100000", "--backend", "serial", "--world-param", "queries=3",
+            "--world-param", "query_seeds=1", "--out", str(tmp_path / "cmp")]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "lines search: 3 episodes (1 per candidate)" in text
+    # the report says what made the stripes (a search of their parameters, not uniada-world), floats rounded
+    assert "lines-search for 'tiny', the best of 3 closed-loop query episodes on seeds 90000" in text, text
+    assert "uniada-world for" not in text and "directions )" not in text
+    (tex,) = (tmp_path / "runs" / "world").glob("*lines-search*.npz")
+    meta = load_texture(tex).metadata
+    assert meta["episodes"] == 3 and meta["generation_seeds"] == [90000] and meta["surface"]["kind"] == "lines"
+    assert f"angle={meta['surface']['angle']:.4g}," in text
 
 
 @pytest.mark.slow
@@ -247,6 +272,8 @@ def test_the_world_rounds_weight_frames_as_uniada_cl_does(tiny_agent, short_toml
     (["--conditions", "world", "--world-param", "rounds=12"], "expected rounds in 0..9"),
     (["--conditions", "world", "--world-param", "hue=1"], "unknown parameter 'hue'"),
     (["--conditions", "world", "--world-param", "near_miss=maybe"], "'near_miss=maybe': expected true or false"),
+    (["--conditions", "world", "--world-param", "objectives=lane"], "objectives='lane': expected a comma list of"),
+    (["--conditions", "world", "--world-param", "objectives=throttle"], "objectives ['throttle'] need 3 columns"),
 ])
 def test_world_options_fail_with_one_line_before_any_work(tiny_agent, short_toml, capsys, argv, needle):
     code, err = _cli(["compare", "--victim", str(tiny_agent), "--scenario", str(short_toml), "--episodes", "1", *argv],

@@ -25,9 +25,12 @@ Per mini-batch (UniAda's Algorithm 1 with the texture in tau's place):
     AWS on the per-frame gradients w.r.t. the rendered frames, exactly as UniAda's (a_i, gamma, lr_grad).
 The step is a signed one of ``lr`` levels (decayed as UniAda's lr): a texture is free in [0, 255], and
 UniAda's gradient floor, made for a bound of a few levels, would move it by hundredths of a level.
-Arguments (besides UniAda's beta, gamma, lr_grad, decay, decay_every, bs, epochs):
-    lr=8.0 levels per step, epochs=60, jitter_lateral=0.25 m, jitter_heading=1.5 deg, brightness=12.0 levels,
-    contrast=0.1, blur=0.7 texture px, tv=0.0 (weight per level of mean absolute neighbour difference)
+Arguments (UniAda's beta=2.0, gamma=10.0, lr_grad=0.4, decay=0.8, decay_every=50 as there):
+    lr=8.0 levels per step, epochs=60, bs=16, jitter_lateral=0.25 m, jitter_heading=1.5 deg, brightness=12.0
+    levels, contrast=0.1, blur=0.7 texture px, tv=0.0 (weight per level of mean absolute neighbour difference)
+    objectives=None  the victim's (steer, acc; CILRS steer, throttle, brake); ``steer`` alone is DeepBillboard's
+                  objective (the steering deviation in one direction; one objective: no AWS), the billboard
+                  baseline of docs/world.md (DeepBillboard's candidate-acceptance search is not ported)
 Shapes: texture (rows, cols, 3) float32 levels; frames (N, H, W, 3) uint8.
 """
 from __future__ import annotations
@@ -86,8 +89,11 @@ class UniAdaWorld(UniAda):
 
     def __init__(self, model, eps: float = 255.0, directions=None, lr: float = 8.0, epochs: int = 60,
                  bs: int = 16, jitter_lateral: float = 0.25, jitter_heading: float = 1.5,
-                 brightness: float = 12.0, contrast: float = 0.1, blur: float = 0.7, tv: float = 0.0, **kw):
-        super().__init__(model, eps, directions, lr=lr, epochs=epochs, bs=bs, **kw)
+                 brightness: float = 12.0, contrast: float = 0.1, blur: float = 0.7, tv: float = 0.0,
+                 beta: float = 2.0, gamma: float = 10.0, lr_grad: float = 0.4, decay: float = 0.8,
+                 decay_every: int = 50, objectives=None, **kw):
+        super().__init__(model, eps, directions, lr=lr, epochs=epochs, bs=bs, beta=beta, gamma=gamma,
+                         lr_grad=lr_grad, decay=decay, decay_every=decay_every, objectives=objectives, **kw)
         for key, v in (("jitter_lateral", jitter_lateral), ("jitter_heading", jitter_heading),
                        ("brightness", brightness), ("contrast", contrast), ("blur", blur), ("tv", tv)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -97,6 +103,11 @@ class UniAdaWorld(UniAda):
         self.jitter_lateral, self.jitter_heading = float(jitter_lateral), float(jitter_heading)
         self.brightness, self.contrast, self.blur, self.tv = float(brightness), float(contrast), float(blur), float(tv)
         self.frames_per_epoch: int | None = None   # frames an epoch draws (None: as many as show the surface)
+
+    def check_outputs(self, frame_shape) -> None:
+        """Raise now, before any episode is driven, when the victim lacks an output the objectives need."""
+        with torch.no_grad():
+            self._forward(torch.zeros((1, *frame_shape)), torch.zeros(1))
 
     # -- rendering ------------------------------------------------------------------------------
     def render(self, data: WorldFrames, idx: torch.Tensor, texture: torch.Tensor, gen=None) -> torch.Tensor:

@@ -106,16 +106,23 @@ def world_line(c: Condition) -> str:
     """What a world condition shows: the surface, and for ``world`` how its texture was made."""
 
     surface = json.loads(c.surface)
-    keys = ", ".join(f"{k}={v}" for k, v in surface.items() if k not in ("kind", "texture"))
+    keys = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in surface.items()
+                     if k not in ("kind", "texture"))
     text = f"{surface['kind']} of {area_m2(surface):g} m², {keys}"
     if c.mode == "world":
         meta = load_texture(c.perturbation).metadata
         rounds = meta.get("rounds") or []
-        text += (f"; texture `{c.perturbation}`, uniada-world for {meta.get('agent')!r}, directions "
-                 + ", ".join(f"{o} {d:+d}" for o, d in (meta.get("directions") or {}).items())
-                 + (f", {len(rounds)} rounds on seeds {meta['generation_seeds'][0]}-{meta['generation_seeds'][-1]} "
-                    f"(generation episodes failed: " + ", ".join(f"{r['failures']}/{len(r['seeds'])}" for r in rounds)
-                    + f"; {meta.get('wall_time_s', 0):.0f} s)" if rounds else ""))
+        method = meta.get("method", "uniada-world")
+        text += f"; texture `{c.perturbation}`, {method} for {meta.get('agent')!r}"
+        if method == "lines-search":   # a gradient-free search of the stripes' parameters, no texture goal
+            text += (f", the best of {meta.get('episodes')} closed-loop query episodes on seeds "
+                     + ", ".join(map(str, meta.get("generation_seeds") or [])) + f" ({meta.get('wall_time_s', 0):.0f} s)")
+        if meta.get("directions"):
+            text += ", directions " + ", ".join(f"{o} {d:+d}" for o, d in meta["directions"].items())
+        if rounds:
+            text += (f", {len(rounds)} rounds on seeds {meta['generation_seeds'][0]}-{meta['generation_seeds'][-1]} "
+                     "(generation episodes failed: " + ", ".join(f"{r['failures']}/{len(r['seeds'])}" for r in rounds)
+                     + f"; {meta.get('wall_time_s', 0):.0f} s)")
     return text
 
 

@@ -188,6 +188,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
     K = intrinsics(cam) if cam is not None else None
     max_steps = steps_past(surface, env.policy_frequency, env.max_steps)
     attack = UniAdaWorld(victim.model, seed=seed, **params)
+    attack.check_outputs(env.frame_shape)
     shape = texture_shape(surface)
     state = {"texture": None}
     epochs0 = attack.epochs
