@@ -315,3 +315,22 @@ def test_the_lines_score_ranks_a_failure_above_any_near_miss():
     failed = SimpleNamespace(crashed=np.array([0, 0, 1, 1, 1], bool), offroad=np.zeros(5, bool), steps=5,
                              first_failure=2, poses=calm.poses)
     assert line_score(calm, 5) == pytest.approx(1.2) and line_score(failed, 5) == pytest.approx(100.6)
+
+
+def test_the_ceiling_script_fits_a_texture_to_one_episode_and_judges_it_there(tiny_agent, short_toml, tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "world_ceiling.py"
+    spec = importlib.util.spec_from_file_location("world_ceiling", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "ceiling.json"
+    assert mod.main(["--victim", str(tiny_agent), "--scenario", str(short_toml), "--episodes", "1", "--rounds", "1",
+                     "--epochs", "1", "--surface", "road-patch:ahead=8,length=5,width=3.5", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    (row,) = data["rows"]
+    assert row["seed"] == 95000 and row["frames_in_view"] > 0 and data["rounds"] == 1
+    assert row["grey_moved_m"] >= 0 and row["oracle_moved_m"] >= 0 and isinstance(row["oracle_failed"], bool)
+    assert data["surface"]["length"] == 5.0
