@@ -334,3 +334,16 @@ def test_the_ceiling_script_fits_a_texture_to_one_episode_and_judges_it_there(ti
     assert row["seed"] == 95000 and row["frames_in_view"] > 0 and data["rounds"] == 1
     assert row["grey_moved_m"] >= 0 and row["oracle_moved_m"] >= 0 and isinstance(row["oracle_failed"], bool)
     assert data["surface"]["length"] == 5.0
+
+
+def test_the_report_line_of_a_repeated_surface_counts_its_copies():
+    import json
+
+    from uniada_sim.evaluation.conditions import Condition
+    from uniada_sim.evaluation.jobs import world_line
+
+    one = parse_surface_option("road-patch:ahead=50,length=10,width=3.5,lateral=2")
+    five = parse_surface_option("road-patch:ahead=50,length=10,width=3.5,lateral=2,count=5,repeat_every=30")
+    line = world_line(Condition("world-grey", "world-grey", surface=json.dumps(five)))
+    assert line.startswith("5 copies of road-patch of 35 m², ") and "repeat_every=30," in line, line
+    assert world_line(Condition("world-grey", "world-grey", surface=json.dumps(one))).startswith("road-patch of 35 m², ")

@@ -108,7 +108,8 @@ def world_line(c: Condition) -> str:
     surface = json.loads(c.surface)
     keys = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in surface.items()
                      if k not in ("kind", "texture"))
-    text = f"{surface['kind']} of {area_m2(surface):g} m², {keys}"
+    copies = int(surface.get("count", 1))
+    text = (f"{copies} copies of " if copies > 1 else "") + f"{surface['kind']} of {area_m2(surface):g} m², {keys}"
     if c.mode == "world":
         meta = load_texture(c.perturbation).metadata
         rounds = meta.get("rounds") or []
