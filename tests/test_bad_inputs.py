@@ -277,10 +277,13 @@ def test_help_lists_match_the_registries():
     from uniada_sim.cli_options import WORLD_ATTACK_KEYS, WORLD_ROUND_KEYS
     from uniada_sim.evaluation.world import ROUND_DEFAULTS
 
-    assert sorted(WORLD_ATTACK_KEYS) == sorted(k for k in UniAdaWorld.hyperparameters() if k != "objectives")
+    from uniada_sim.evaluation.world import DEFAULT_SURFACE
+
+    assert sorted(WORLD_ATTACK_KEYS) == sorted(UniAdaWorld.hyperparameters())
     assert sorted(WORLD_ROUND_KEYS) == sorted(ROUND_DEFAULTS)
     out = subprocess.run([sys.executable, "-m", "uniada_sim.cli", "compare", "--help"], capture_output=True,
                          text=True, timeout=60).stdout
     text = "".join(out.split())  # argparse wraps lines, also at hyphens
+    assert f"default:{DEFAULT_SURFACE}(" in text               # the help states the default surface as it is
     for name in [*UNIVERSAL_ATTACK_NAMES, *ONLINE]:
         assert name in text, name

@@ -254,7 +254,8 @@ DATASET_PREFIXES = tuple(DATASET_KINDS)
 UNIVERSAL_ATTACK_NAMES = tuple(n for n, k in ATTACK_KINDS.items() if k.universal)
 #: the --world-param keys, written out so --help imports no torch (tests check them against uniada-world's
 #: signature and the rounds' defaults)
-WORLD_ATTACK_KEYS = ("lr", "epochs", "bs", "jitter_lateral", "jitter_heading", "brightness", "contrast", "blur", "tv")
+WORLD_ATTACK_KEYS = ("lr", "epochs", "bs", "jitter_lateral", "jitter_heading", "brightness", "contrast", "blur", "tv",
+                     "beta", "gamma", "lr_grad", "decay", "decay_every", "objectives")
 WORLD_ROUND_KEYS = ("rounds", "round_episodes", "round_epochs", "fail_weight", "round_frames", "offset_weight",
                     "near_miss")
 #: universal attacks that drive the victim to generate (compare and sweep only, not attack / offline)
@@ -415,13 +416,15 @@ def _add_compare(sub) -> None:
                    help="the world surface of the world conditions, keys as a scenario's [[surface]] table (e.g. "
                         "road-patch:ahead=50,length=10,width=3.5; billboard:ahead=60,width=6,height=3; "
                         "lines:ahead=40,width=0.5,lines=3,gap=2,angle=30); default: "
-                        "road-patch:ahead=50,length=10,width=3.5 (one lane by 10 m)")
+                        "road-patch:ahead=50,length=10,width=3.5,lateral=2 (one lane by 10 m, centred on the right "
+                        "marking of the ego's lane)")
     p.add_argument("--texture", type=Path, default=None,
                    help="a world-texture .npz to inject as the world condition (its own surface) instead of "
                         "optimising one")
     p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
-                   help=f"uniada-world hyperparameters ({', '.join(WORLD_ATTACK_KEYS)}) and its rounds "
-                        f"({', '.join(WORLD_ROUND_KEYS)}); the lines search's queries, query_seeds; repeatable")
+                   help=f"uniada-world hyperparameters ({', '.join(WORLD_ATTACK_KEYS)}; objectives=steer is "
+                        f"DeepBillboard's objective) and its rounds ({', '.join(WORLD_ROUND_KEYS)}); the lines "
+                        "search's queries, query_seeds; repeatable")
     p.add_argument("--out", dest="out_dir", type=Path, default=None,
                    help="default: runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the "
                         "settings>; a folder holding the report of other settings is refused")
