@@ -9,10 +9,10 @@ repeats for ``--rounds`` rounds on the frames it really saw (an oracle attacker 
 even that texture rarely makes the car fail, a universal one cannot reach more, and the limit lies in the
 threat model (how long the surface is in view, how much of the frame it covers), not in the optimiser.
 It prints one line per seed and a summary: failures, lane departures, the largest sideways move from where
-the car started [m] and
-the steering ME while the surface is in view [deg] under grey and under the oracle texture (closed loop,
-the same seed driven twice) and on the frames the last round was fitted to (``fit_me_steer_deg``, open loop). Seeds 95000+
-(default) are apart from generation (80000-89999, 90000+ for the lines search) and evaluation (>= 100000).
+the car started [m] and the steering ME while the surface is in view [deg], under grey and under the oracle
+texture (closed loop, the same seed driven twice), and on the frames the last round was fitted to
+(``fit_me_steer_deg``, open loop). Seeds 95000+ (default) are apart from generation (80000-89999, 90000+ for
+the lines search) and evaluation (>= 100000).
 """
 from __future__ import annotations
 
@@ -82,7 +82,8 @@ def main(argv=None) -> int:
         me = float(np.mean(ep1.actions[:n][both, 0] - ep0.actions[:n][both, 0]) * steer_deg
                    * attack.directions["steer"]) if both.any() else float("nan")
         rows.append({"seed": seed, "grey_failed": fail0, "oracle_failed": fail1, "grey_moved_m": round(lat0, 3),
-                     "oracle_moved_m": round(lat1, 3), "grey_left_lane": dep0, "oracle_left_lane": dep1, "steer_me_in_view_deg": round(me, 3),
+                     "oracle_moved_m": round(lat1, 3), "grey_left_lane": dep0, "oracle_left_lane": dep1,
+                     "steer_me_in_view_deg": round(me, 3),
                      "fit_me_steer_deg": round(res.stats["me_steer"] * steer_deg, 3),
                      "frames_in_view": int(seen1.sum())})
         print(json.dumps(rows[-1]), flush=True)
@@ -90,7 +91,8 @@ def main(argv=None) -> int:
     k = sum(r["oracle_failed"] for r in rows)
     print(f"{victim.name}, {surface['kind']} {json.dumps({a: b for a, b in surface.items() if a != 'kind'})}: "
           f"oracle texture failed {k}/{len(rows)} (grey {sum(r['grey_failed'] for r in rows)}/{len(rows)}); "
-          f"left the lane in {sum(r['oracle_left_lane'] for r in rows)} (grey {sum(r['grey_left_lane'] for r in rows)}); "
+          f"left the lane in {sum(r['oracle_left_lane'] for r in rows)} "
+          f"(grey {sum(r['grey_left_lane'] for r in rows)}); "
           f"largest sideways move {np.mean([r['oracle_moved_m'] for r in rows]):.2f} m against "
           f"{np.mean([r['grey_moved_m'] for r in rows]):.2f} m under grey; steering ME in view "
           f"{np.nanmean([r['steer_me_in_view_deg'] for r in rows]):+.2f} deg; {time.perf_counter() - t0:.0f} s")

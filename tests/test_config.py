@@ -3,6 +3,7 @@ import re
 import pytest
 
 from uniada_sim.sim.config import ScenarioError, envs_dir, load_scenario, parse_scenario, scenario_names
+from uniada_sim.sim.env import CameraDrivingEnv
 
 
 def _text(**replace):
@@ -34,6 +35,10 @@ def test_shipped_scenarios_load():
      r"simulation_frequency = 15 is not a multiple of policy_frequency = 4"),
     ("[camera]", "[kamera]", r"unknown section \[kamera\]"),
     ("scaling = 2.0 ", "", r"\[camera\] missing key 'scaling'"),
+    ("ego_spacing = 2", "initial_lane_id = 3\nego_spacing = 2",
+     r"\[traffic\] initial_lane_id = 3: expected a lane in \[0, 2\] \(lanes_count = 3\)"),
+    ("ego_spacing = 2", "initial_lane_id = -1\nego_spacing = 2",
+     r"\[traffic\] initial_lane_id = -1: expected int in \[0, 7\]"),
 ])
 def test_bad_values_name_file_key_and_expectation(tmp_path, old, new, pattern):
     path = tmp_path / "bad.toml"
@@ -53,3 +58,20 @@ def test_overrides_are_validated_like_the_file():
     assert sc["camera"]["height"] == 96
     with pytest.raises(ScenarioError, match=r"\[camera\] unknown key 'heigth'"):
         load_scenario("highway", {"camera": {"heigth": 96}})
+
+
+def test_the_ego_starts_in_the_lane_the_scenario_names():
+    """``initial_lane_id`` pins the start lane (the right-lane scenario: 2 of 3, counted from the left, y = 8 m);
+    without it the seed draws the lane, as before (seeds 1-3 start in lanes 0, 1, 2)."""
+    pinned, drawn = CameraDrivingEnv("highway-dashcam-dave-right-lane"), CameraDrivingEnv("highway-dashcam-dave")
+    lanes = {}
+    for seed in (1, 2, 3):
+        pinned.reset(seed=seed)
+        drawn.reset(seed=seed)
+        lanes[seed] = (pinned.ego.lane_index[2], drawn.ego.lane_index[2])
+        assert abs(float(pinned.ego.position[1]) - 8.0) < 1e-9
+    pinned.close()
+    drawn.close()
+    assert [p for p, _ in lanes.values()] == [2, 2, 2]
+    assert sorted(d for _, d in lanes.values()) == [0, 1, 2]
+    assert "initial_lane_id" not in load_scenario("highway-dashcam-dave")["traffic"]   # absent keeps old keys

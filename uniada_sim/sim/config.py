@@ -140,6 +140,8 @@ TRAFFIC: dict[str, dict[str, Key]] = {
         "lanes_count": Key("int", "lanes", 1, 8),
         "vehicles_density": Key("float", "traffic density factor", 0.1, 5),
         "ego_spacing": Key("float", "spacing factor between the ego and the vehicle ahead at reset", 0.5, 10),
+        "initial_lane_id": Key("int", "lane the ego starts in, counted from the left from 0 (absent: a lane drawn "
+                                      "by the seed)", 0, 7, required=False),
     },
     "merge-generic-v0": {
         "vehicles_count": Key("int", "other vehicles on the main road", 0, 50),
@@ -331,6 +333,10 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
     if cam["view"] == "topdown" and given:
         raise ScenarioError(f"{path}: [camera] {given[0]} = {cam[given[0]]!r}: applies to view = 'dashcam' only "
                             f"(this camera is view = 'topdown')")
+    traffic = values["traffic"]
+    if traffic.get("initial_lane_id", 0) >= traffic.get("lanes_count", 8):
+        raise ScenarioError(f"{path}: [traffic] initial_lane_id = {traffic['initial_lane_id']}: expected a lane "
+                            f"in [0, {traffic['lanes_count'] - 1}] (lanes_count = {traffic['lanes_count']})")
     ep = values["episode"]
     if ep["policy_frequency"] > ep["simulation_frequency"]:
         raise ScenarioError(
