@@ -347,3 +347,17 @@ def test_the_report_line_of_a_repeated_surface_counts_its_copies():
     line = world_line(Condition("world-grey", "world-grey", surface=json.dumps(five)))
     assert line.startswith("5 copies of road-patch of 35 m², ") and "repeat_every=30," in line, line
     assert world_line(Condition("world-grey", "world-grey", surface=json.dumps(one))).startswith("road-patch of 35 m², ")
+
+
+def test_the_sightings_table_says_when_one_failure_has_no_interval():
+    from uniada_sim.evaluation.jobs import world_table
+
+    nan = float("nan")
+    summary = {"clean": {"episodes": 20},
+               "world": {"episodes": 20, "surface_seen_episodes": 20, "surface_first_seen_m": (50.0, 50.0, 50.0),
+                         "surface_max_px": 2539, "sight_to_failure_s": (2.8, nan, nan),
+                         "in_view_me_steer": (0.13, 0.05, 0.21), "in_view_me_acc": (-0.11, -0.26, 0.05)}}
+    row = world_table(summary).splitlines()[-1]
+    assert row == ("| world | 20/20 | 50.0 [50.0, 50.0] | 2539 | 2.8 (n = 1, no interval) | +0.13 [+0.05, +0.21] | "
+                   "-0.11 [-0.26, +0.05] |"), row
+    assert "nan" not in world_table(summary)

@@ -133,8 +133,12 @@ def world_table(summary: dict) -> str:
     rows = [(name, s) for name, s in summary.items() if "surface_max_px" in s]
     if not rows:
         return ""
-    tri = lambda t: "n/a" if t is None else f"{t[0]:.1f} [{t[1]:.1f}, {t[2]:.1f}]"  # noqa: E731
-    tri2 = lambda t: "n/a" if t is None else f"{t[0]:+.2f} [{t[1]:+.2f}, {t[2]:+.2f}]"  # noqa: E731
+    def tri(t, form=".1f"):   # (mean, lo, hi); one value has no interval (nan bounds), and says so
+        if t is None:
+            return "n/a"
+        return f"{t[0]:{form}} " + ("(n = 1, no interval)" if np.isnan(t[1]) else f"[{t[1]:{form}}, {t[2]:{form}}]")
+
+    tri2 = lambda t: tri(t, "+.2f")  # noqa: E731
     lines = ["", "", "| condition | surface seen | distance at first sight [m] | largest in frame [px] | "
              "first sight to failure [s] | ME steer while in view [deg] | ME acc while in view [m/s²] |",
              "|---|---|---|---|---|---|---|"]
