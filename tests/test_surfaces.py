@@ -361,3 +361,15 @@ def test_the_sightings_table_says_when_one_failure_has_no_interval():
     assert row == ("| world | 20/20 | 50.0 [50.0, 50.0] | 2539 | 2.8 (n = 1, no interval) | +0.13 [+0.05, +0.21] | "
                    "-0.11 [-0.26, +0.05] |"), row
     assert "nan" not in world_table(summary)
+
+
+def test_a_world_only_comparison_does_not_claim_an_eps():
+    """The figure title and the folder name carry eps only where a condition attacks at it."""
+    from uniada_sim.evaluation.conditions import Condition
+    from uniada_sim.evaluation.jobs import uses_eps
+
+    world = [Condition("clean", "clean"), Condition("world-grey", "world-grey", surface="{}")]
+    assert not uses_eps(world, 2.0)
+    assert uses_eps(world + [Condition("noise", "noise-uniform")], 2.0)
+    assert uses_eps([Condition("uniada@4", "universal", "x.npz")], 4.0)
+    assert not uses_eps([Condition("uniada@4", "universal", "x.npz")], 2.0)

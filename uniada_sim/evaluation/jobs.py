@@ -460,10 +460,15 @@ def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, e
     comparison of other conditions, episodes, seeds or weights never lands in this folder."""
     settings = settings or compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer,
                                             metrics)
-    uses = any(c.mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online") or
+    return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}"
+            f"{f'-eps{eps:g}' if uses_eps(conditions, eps) else ''}-n{episodes}-s{seed}-{settings_digest(settings)}")
+
+
+def uses_eps(conditions, eps: float) -> bool:
+    """Whether any condition attacks at ``eps`` (noise, the online attackers, a universal one made for it);
+    world conditions and given artifacts do not."""
+    return any(c.mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online") or
                (c.mode == "universal" and c.name.endswith(f"@{eps:g}")) for c in conditions)
-    return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}{f'-eps{eps:g}' if uses else ''}-n{episodes}-"
-            f"s{seed}-{settings_digest(settings)}")
 
 
 def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED, *,
@@ -513,8 +518,8 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     print(markdown_table(summary))
     if metrics:
         print(metrics_table(summary))
-    title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{pairs}, "
-             f"eps = {eps:g} levels (online attackers, noise)")
+    title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{pairs}"
+             + (f", eps = {eps:g} levels (online attackers, noise)" if uses_eps(conditions, eps) else ""))
     for p in write_report(out_dir, rows, summary, header, title, video=video):
         print(f"wrote {p}")
     return summary, out_dir, rows
