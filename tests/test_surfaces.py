@@ -212,6 +212,7 @@ def test_compare_runs_the_lines_search_and_names_it_in_the_report(tiny_agent, sh
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "lines search: 3 episodes (1 per candidate)" in text
+    assert "lines search: 2/3 query episodes, best score" in text and "3/3 query episodes" in text   # progress
     # the report says what made the stripes (a search of their parameters, not uniada-world), floats rounded
     assert "lines-search for 'tiny', the best of 3 closed-loop query episodes on seeds 90000" in text, text
     assert "uniada-world for" not in text and "directions )" not in text

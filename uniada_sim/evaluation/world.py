@@ -295,6 +295,9 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
             sigma = {k: v * 1.5 for k, v in sigma.items()}
         else:
             sigma = {k: v * 0.85 for k, v in sigma.items()}
+        if q % max(query_seeds, queries // 10 // query_seeds * query_seeds) == 0:   # about ten progress lines
+            log(f"  lines search: {q}/{queries} query episodes, best score {best_score:.2f} "
+                f"({time.perf_counter() - t0:.0f} s)")
     wall = time.perf_counter() - t0
     env.close()
     log(f"lines search: {q} episodes ({query_seeds} per candidate), best score {best_score:.2f} "
