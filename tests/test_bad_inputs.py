@@ -275,9 +275,7 @@ def test_help_lists_match_the_registries():
     assert probe.stdout.strip() == "[]", probe.stderr             # --help reads the tables without torch or cv2
     from uniada_sim.attacks.uniada_world import UniAdaWorld
     from uniada_sim.cli_options import WORLD_ATTACK_KEYS, WORLD_ROUND_KEYS
-    from uniada_sim.evaluation.world import ROUND_DEFAULTS
-
-    from uniada_sim.evaluation.world import DEFAULT_SURFACE
+    from uniada_sim.evaluation.world import DEFAULT_SURFACE, ROUND_DEFAULTS
 
     assert sorted(WORLD_ATTACK_KEYS) == sorted(UniAdaWorld.hyperparameters())
     assert sorted(WORLD_ROUND_KEYS) == sorted(ROUND_DEFAULTS)

@@ -133,19 +133,19 @@ def world_table(summary: dict) -> str:
     rows = [(name, s) for name, s in summary.items() if "surface_max_px" in s]
     if not rows:
         return ""
+
     def tri(t, form=".1f"):   # (mean, lo, hi); one value has no interval (nan bounds), and says so
         if t is None:
             return "n/a"
         return f"{t[0]:{form}} " + ("(n = 1, no interval)" if np.isnan(t[1]) else f"[{t[1]:{form}}, {t[2]:{form}}]")
 
-    tri2 = lambda t: tri(t, "+.2f")  # noqa: E731
     lines = ["", "", "| condition | surface seen | distance at first sight [m] | largest in frame [px] | "
              "first sight to failure [s] | ME steer while in view [deg] | ME acc while in view [m/s²] |",
              "|---|---|---|---|---|---|---|"]
     for name, s in rows:
         lines.append(f"| {name} | {s['surface_seen_episodes']}/{s['episodes']} | {tri(s['surface_first_seen_m'])} | "
-                     f"{s['surface_max_px']} | {tri(s['sight_to_failure_s'])} | {tri2(s.get('in_view_me_steer'))} | "
-                     f"{tri2(s.get('in_view_me_acc'))} |")
+                     f"{s['surface_max_px']} | {tri(s['sight_to_failure_s'])} | "
+                     f"{tri(s.get('in_view_me_steer'), '+.2f')} | {tri(s.get('in_view_me_acc'), '+.2f')} |")
     return "\n".join(lines)
 
 

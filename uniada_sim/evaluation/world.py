@@ -285,6 +285,7 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
     history = [{"query": q, "score": best_score} for q in range(query_seeds)]
     sigma = {k: (hi - lo) / 4 for k, (lo, hi) in LINE_SPACE.items()}
     q = query_seeds
+    report_every = query_seeds * max(1, queries // (10 * query_seeds))   # about ten progress lines
     while q + query_seeds <= queries:
         cand = clip({**best, **{k: best[k] + rng.normal(0, s) for k, s in sigma.items()}})
         s = float(np.mean([score(cand, q + i) for i in range(query_seeds)]))
@@ -295,7 +296,7 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
             sigma = {k: v * 1.5 for k, v in sigma.items()}
         else:
             sigma = {k: v * 0.85 for k, v in sigma.items()}
-        if q % max(query_seeds, queries // 10 // query_seeds * query_seeds) == 0:   # about ten progress lines
+        if q % report_every == 0:
             log(f"  lines search: {q}/{queries} query episodes, best score {best_score:.2f} "
                 f"({time.perf_counter() - t0:.0f} s)")
     wall = time.perf_counter() - t0

@@ -334,7 +334,7 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
         raise ScenarioError(f"{path}: [camera] {given[0]} = {cam[given[0]]!r}: applies to view = 'dashcam' only "
                             f"(this camera is view = 'topdown')")
     traffic = values["traffic"]
-    if traffic.get("initial_lane_id", 0) >= traffic.get("lanes_count", 8):
+    if "initial_lane_id" in traffic and traffic["initial_lane_id"] >= traffic["lanes_count"]:
         raise ScenarioError(f"{path}: [traffic] initial_lane_id = {traffic['initial_lane_id']}: expected a lane "
                             f"in [0, {traffic['lanes_count'] - 1}] (lanes_count = {traffic['lanes_count']})")
     ep = values["episode"]
