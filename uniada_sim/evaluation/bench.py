@@ -35,6 +35,7 @@ from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.reliability import WHITE_BOX, check_line, flags, gradient_check
 from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
+from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.defences import split_chain
 from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
@@ -253,8 +254,9 @@ def card_markdown(card: dict) -> str:
 
 def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
     """``docs/leaderboard.md`` from every card in ``folder``: one row per victim and defence, sorted by
-    breaking eps (the most robust first), then by the worst case at the largest eps."""
-    cards = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+    breaking eps (the most robust first), then by the worst case at the largest eps; then the section on
+    training seeds when ``folder`` holds ``training-seeds.json`` (:mod:`uniada_sim.evaluation.training_seeds`)."""
+    cards = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json")) if p.name != SEEDS_FILE]
 
     def key(c):
         be = c["breaking_eps"]
@@ -279,6 +281,8 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
                      + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
                      + f" | {breaking}"
                      + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {'⚑ ' + str(len(fl)) if fl else ''} |")
+    if (folder / SEEDS_FILE).is_file():
+        lines += [""] + seeds_markdown(json.loads((folder / SEEDS_FILE).read_text()))
     path = folder.parent / "leaderboard.md"
     write_text(path, "\n".join(lines) + "\n")
     return path

@@ -1,0 +1,121 @@
+"""Training-seed variance of the victim ladder: each rung trained with several seeds, the same UniAda sweep on
+each, the breaking eps per rung as median [min, max] over the seeds.
+
+A rung is one training recipe (plain, noise-augmented, universal adversarial training); training seed 0 is the
+shipped agent (``agents/<rung>``), seed s > 0 lives in ``agents/seeds/<rung>-seed<s>`` and was trained with
+``--seed s --data-seed 1000 s`` (demonstration seeds stay below 10000, evaluation seeds start at 100000).
+``scripts/training_seeds.py`` runs the sweeps and writes ``docs/leaderboard/training-seeds.json``, which
+``write_leaderboard`` turns into the leaderboard's section on training seeds.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+#: rung -> (the shipped agent of training seed 0, the `uniada-sim train` flags of its recipe beyond the defaults)
+RUNGS = {
+    "plain": ("highway-pilotnet-plain", "--aug-noise 0.0"),
+    "noise-augmented": ("highway-pilotnet", ""),
+    "uat": ("highway-pilotnet-uat", "--aug-noise 0.0 --adv-eps 2.0"),
+}
+SEEDS_DIR = "seeds"  # under agents/
+FILE = "training-seeds.json"  # in docs/leaderboard/, beside the robustness cards
+
+
+def agent_folder(agents: Path, rung: str, seed: int) -> Path:
+    """Where the agent of ``rung`` trained with ``seed`` lives (seed 0: the shipped one)."""
+    if rung not in RUNGS:
+        raise ValueError(f"rung {rung!r}: expected one of {sorted(RUNGS)}")
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"training seed {seed!r}: expected an integer >= 0")
+    name = RUNGS[rung][0]
+    return agents / name if seed == 0 else agents / SEEDS_DIR / f"{name}-seed{seed}"
+
+
+def train_command(rung: str, seed: int) -> str:
+    """The command that trained (or trains) the rung's agent with ``seed``."""
+    name, extra = RUNGS[rung]
+    out = f"agents/{name}" if seed == 0 else f"agents/{SEEDS_DIR}/{name}-seed{seed}"
+    seeds = "" if seed == 0 else f" --seed {seed} --data-seed {1000 * seed}"
+    return (f"uniada-sim train --scenario highway --arch pilotnet --out {out}"
+            f"{' ' + extra if extra else ''} --expert-lane-changes false{seeds}")
+
+
+def _order(be: float | None) -> float:
+    return math.inf if be is None else float(be)
+
+
+def spread(values: list[float | None]) -> dict:
+    """Median, min and max of breaking eps values, None (not broken at any eps of the grid) ranking above all."""
+    if not values:
+        raise ValueError("spread of no breaking eps")
+    ranked = sorted(values, key=_order)
+    n = len(ranked)
+    if n % 2:
+        median = ranked[n // 2]
+    else:  # the mean of the middle two, None when either is unbroken
+        lo, hi = ranked[n // 2 - 1], ranked[n // 2]
+        median = None if lo is None or hi is None else (lo + hi) / 2
+    return {"median": median, "min": ranked[0], "max": ranked[-1], "seeds": n,
+            "unbroken": sum(v is None for v in values)}
+
+
+def fmt_eps(be: float | None, top: float) -> str:
+    return f"> {top:g}" if be is None else f"{be:g}"
+
+
+def rung_rows(rung: str, per_seed: dict[int, dict]) -> dict:
+    """One rung's entry: ``per_seed[s]`` holds ``agent``, ``weights_sha256``, ``clean`` and ``eps`` (each
+    ``{"failures", "episodes"}``) and ``breaking_eps``."""
+    if not per_seed:
+        raise ValueError(f"rung {rung!r}: no training seeds")
+    seeds = [{"training_seed": s, **per_seed[s]} for s in sorted(per_seed)]
+    return {"rung": rung, "seeds": seeds, "breaking_eps": spread([s["breaking_eps"] for s in seeds])}
+
+
+def markdown(doc: dict) -> list[str]:
+    """The leaderboard's section on training seeds (lines)."""
+    p = doc["protocol"]
+    eps = [float(e) for e in p["eps"]]
+    top = eps[-1]
+    lines = ["## Training seeds", "",
+             f"Each rung of the victim ladder trained with {len(doc['rungs'][0]['seeds'])} seeds (seed 0 is the shipped "
+             f"agent; `agents/seeds/` holds the others), then `uniada-sim sweep --conditions {','.join(p['conditions'])} "
+             f"--eps {','.join(f'{e:g}' for e in eps)} --episodes {p['episodes']} --seed {p['seed']}` on each "
+             f"(`python scripts/training_seeds.py`). Failures out of {p['episodes']} paired episodes; the breaking eps "
+             "is the smallest eps whose failure interval lies above clean's.", "",
+             "| rung | breaking eps, median [min, max] | training seed | clean | "
+             + " | ".join(f"eps {e:g}" for e in eps) + " | breaking eps |",
+             "|---|---|---|---|" + "---|" * len(eps) + "---|"]
+    for r in doc["rungs"]:
+        b = r["breaking_eps"]
+        head = f"{fmt_eps(b['median'], top)} [{fmt_eps(b['min'], top)}, {fmt_eps(b['max'], top)}]"
+        for i, s in enumerate(r["seeds"]):
+            cells = " | ".join(f"{s['eps'][f'{e:g}']['failures']}/{s['eps'][f'{e:g}']['episodes']}" for e in eps)
+            lines.append(f"| {r['rung'] if i == 0 else ''} | {head if i == 0 else ''} | {s['training_seed']} "
+                         f"(`{s['agent']}`) | {s['clean']['failures']}/{s['clean']['episodes']} | {cells} | "
+                         f"{fmt_eps(s['breaking_eps'], top)} |")
+    return lines
+
+
+def seeds_readme(doc: dict) -> str:
+    """``agents/seeds/README.md``: what each replica is, the command that trained it and how it drove clean."""
+    p = doc["protocol"]
+    lines = ["# Training-seed replicas of the victim ladder", "",
+             "Each rung of the ladder (`highway-pilotnet-plain`, `highway-pilotnet`, `highway-pilotnet-uat`) trained "
+             "again with other seeds, the recipe otherwise unchanged, to tell the rung's effect from the seed's. "
+             "They are measurement replicas, not shipped victims: `agent_names()` does not list them (pass the "
+             "folder, e.g. `--victim agents/seeds/highway-pilotnet-plain-seed1`), and their clean driving was "
+             f"measured on {p['episodes']} episodes (seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}) inside the "
+             "sweep, not on the cards' two ranges of 50. Results: the leaderboard's section on training seeds "
+             "(`docs/leaderboard.md`), made by `python scripts/training_seeds.py --publish`.", "",
+             "| folder | rung | training seed | command | clean failures (stalls) |", "|---|---|---|---|---|"]
+    for r in doc["rungs"]:
+        for s in r["seeds"]:
+            if s["training_seed"] == 0:
+                continue
+            c = s["clean"]
+            stalls = "?" if c.get("stalls") is None else c["stalls"]
+            lines.append(f"| `{Path(s['agent']).name}` | {r['rung']} | {s['training_seed']} | `{s['train_command']}` | "
+                         f"{c['failures']}/{c['episodes']} ({stalls}) |")
+    return "\n".join(lines) + "\n"
