@@ -79,6 +79,9 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
     md = card_markdown(_card("a", 8.0, 9))
     assert "# Robustness card: `a`" in md and "(**not the default size of 20**)" in md
     assert "| 8 | 9/10 (90% [0, 50]) |" in md and "**Breaking eps**: 8 levels" in md and "No reliability flag." in md
+    one = _card("a", 8.0, 9)
+    one["protocol"]["episodes"] = 1
+    assert "1 paired episode per condition on bench seeds 400000..400000" in card_markdown(one)
     cards = tmp_path / "leaderboard"
     cards.mkdir()
     for c in (_card("weak", 8.0, 9), _card("strong", None, 1, ["jpeg?quality=75&bpda=identity"]), _card("mid", None, 4)):

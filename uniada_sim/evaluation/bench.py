@@ -218,7 +218,7 @@ def card_markdown(card: dict) -> str:
     columns = [a.split("@")[0] for a in next(iter(card["eps"].values()))["attacks"]]
     lines = [f"# Robustness card: `{card['victim']}`", "",
              f"`{card['spec']}` (weights `{card['weights_sha256'][:12]}`, {card['precision']}) on `{card['scenario']}`; "
-             f"{p['episodes']} paired episodes per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
+             f"{p['episodes']} paired episode{'s' if p['episodes'] != 1 else ''} per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
              + ("" if card["default_size"] else f" (**not the default size of {Protocol.episodes}**)")
              + ("" if card.get("default_protocol", True) else " (**not the bench protocol**: "
                 + json.dumps({k: v for k, v in p.items() if k not in ("episodes", "seed")}) + ")") + ". "

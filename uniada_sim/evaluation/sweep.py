@@ -273,7 +273,7 @@ def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:
         ax.set_xlabel("eps [pixel levels out of 255], log scale")
         ax.set_ylabel("episodes failed (%), 95% Wilson band")
         ax.set_ylim(-2, 102)
-        ax.set_title(f"{v}: {episodes} paired seeds per point", fontsize=10)
+        ax.set_title(f"{v}: {episodes} paired seed{'s' if episodes != 1 else ''} per point", fontsize=10)
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -82,7 +82,7 @@ def markdown(doc: dict) -> list[str]:
              f"Each rung of the victim ladder trained with {len(doc['rungs'][0]['seeds'])} seeds (seed 0 is the shipped "
              f"agent; `agents/seeds/` holds the others), then `uniada-sim sweep --conditions {','.join(p['conditions'])} "
              f"--eps {','.join(f'{e:g}' for e in eps)} --episodes {p['episodes']} --seed {p['seed']}` on each "
-             f"(`python scripts/training_seeds.py`). Failures out of {p['episodes']} paired episodes; the breaking eps "
+             f"(`python scripts/training_seeds.py`). Failures out of {p['episodes']} paired episode{'s' if p['episodes'] != 1 else ''}; the breaking eps "
              "is the smallest eps whose failure interval lies above clean's.", "",
              "| rung | breaking eps, median [min, max] | training seed | clean | "
              + " | ".join(f"eps {e:g}" for e in eps) + " | breaking eps |",

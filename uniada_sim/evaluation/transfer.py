@@ -68,7 +68,7 @@ def _fmt(c: dict) -> str:
 def markdown(t: dict) -> str:
     head = "| made on ↓ / injected into → | " + " | ".join(f"`{x}`" for x in t["targets"]) + " |"
     lines = [f"# Transfer matrix: UniAda at eps {t['eps']:g} levels on `{t['scenario']}`", "",
-             f"Failures (crash or off-road) of each target, {t['episodes']} paired episodes from seed {t['seed']}, "
+             f"Failures (crash or off-road) of each target, {t['episodes']} paired episode{'s' if t['episodes'] != 1 else ''} from seed {t['seed']}, "
              "95% Wilson intervals; bold: more failures than the target's clean driving (exact McNemar p < 0.05); "
              "st.: stalls (not failures). The diagonal is the white-box case.", "", head,
              "|---|" + "---|" * len(t["targets"]),
