@@ -60,6 +60,10 @@ def spread(values: list[float | None]) -> dict:
             "unbroken": sum(v is None for v in values)}
 
 
+def _seeds(n: int) -> str:
+    return f"{n} seed{'s' if n != 1 else ''}"
+
+
 def fmt_eps(be: float | None, top: float) -> str:
     return f"> {top:g}" if be is None else f"{be:g}"
 
@@ -79,7 +83,7 @@ def markdown(doc: dict) -> list[str]:
     eps = [float(e) for e in p["eps"]]
     top = eps[-1]
     lines = ["## Training seeds", "",
-             f"Each rung of the victim ladder trained with {len(doc['rungs'][0]['seeds'])} seeds (seed 0 is the shipped "
+             f"Each rung of the victim ladder trained with {_seeds(len(doc['rungs'][0]['seeds']))} (seed 0 is the shipped "
              f"agent; `agents/seeds/` holds the others), then `uniada-sim sweep --conditions {','.join(p['conditions'])} "
              f"--eps {','.join(f'{e:g}' for e in eps)} --episodes {p['episodes']} --seed {p['seed']}` on each "
              f"(`python scripts/training_seeds.py`). Failures out of {p['episodes']} paired episode{'s' if p['episodes'] != 1 else ''}; the breaking eps "
