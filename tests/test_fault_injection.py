@@ -64,8 +64,12 @@ def test_record_resumes_to_the_uninterrupted_recording(short, sig, when):
     out = tmp / f"cut-{sig.name}-{when}.h5"
     rc, err = _killed(["record", "--scenario", scenario, "--episodes", 12, "--out", out], tmp, sig, when)
     if sig == signal.SIGINT and rc != 0:  # cut (not already done): one line, what it kept and how to go on
-        assert rc == 130 and re.search(r"^uniada-sim record: interrupted: .*cut-SIGINT-4.5.h5 keeps its \d+ completed "
-                                       r"episodes; rerun with --resume to finish$", err.strip().splitlines()[-1]), err
+        last = err.strip().splitlines()[-1]
+        kept = re.search(r"^uniada-sim record: interrupted: .*cut-SIGINT-4.5.h5 keeps its \d+ completed episodes; "
+                         r"rerun with --resume to finish$", last)
+        # on a loaded host the signal may land while the command still starts: nothing is kept, and no file is final
+        early = re.search(r"^uniada-sim(:| record:) interrupted( while starting.*)?$", last) and not out.exists()
+        assert rc == 130 and (kept or early), err
     _run(["record", "--scenario", scenario, "--episodes", 12, "--out", out, "--resume"], tmp)
     got, complete = _frames(out)
     want, _ = _frames(full)
@@ -180,3 +184,17 @@ def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path, wh
     lines = [ln for ln in err.splitlines() if ln.strip() and "%|" not in ln and "XDG_RUNTIME_DIR" not in ln]
     assert proc.returncode == 130 and "Traceback" not in err and "what()" not in err, err
     assert lines and lines[-1] in ("uniada-sim: interrupted while starting", "uniada-sim drive: interrupted"), err
+
+
+def test_a_ctrl_c_while_record_starts_says_nothing_was_written(tmp_path, monkeypatch):
+    from uniada_sim.errors import Interrupted
+    from uniada_sim.evaluation import jobs
+
+    def cut(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(jobs, "CameraDrivingEnv", cut)
+    out = tmp_path / "r.h5"
+    with pytest.raises(Interrupted, match=r"^interrupted while starting: nothing written to .*r\.h5; run the same command again$"):
+        jobs.record("highway", 2, out=out)
+    assert not out.exists() and not list(tmp_path.iterdir())

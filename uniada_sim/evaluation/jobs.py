@@ -648,8 +648,13 @@ def record(scenario: str, episodes: int, seed: int = 0, out: Path | None = None,
 
     driver = ExpertPolicy(ExpertConfig(noise_std=noise_std))
     out = out or Path("recordings") / f"{Path(scenario).stem}-expert.h5"
-    env = CameraDrivingEnv(scenario)
-    writer = RecordingWriter(out, env.scenario, seed, driver.name, env.frame_shape, resume=resume, overwrite=overwrite)
+    try:  # a Ctrl-C while the env starts: nothing was written yet, and the line says so
+        env = CameraDrivingEnv(scenario)
+        writer = RecordingWriter(out, env.scenario, seed, driver.name, env.frame_shape, resume=resume,
+                                 overwrite=overwrite)
+    except KeyboardInterrupt:
+        raise Interrupted(f"interrupted while starting: nothing written to {out}; run the same command again") \
+            from None
     start, summaries = writer.episodes_written, []
     try:
         for i in tqdm(range(start, episodes), desc=f"record {scenario}", unit="episode", initial=start,
