@@ -92,3 +92,21 @@ def test_the_script_refuses_bad_seeds_and_missing_replicas_in_one_line(tmp_path,
     monkeypatch.setenv("UNIADA_SIM_AGENTS", str(tmp_path))  # no shipped agents there: seed 0 is never trained
     with pytest.raises(SystemExit, match="no agent folder for plain seed 0.*seed 0 is the shipped agent"):
         script.main(["--seeds", "0", "--train", "--out", str(tmp_path)])
+
+
+def test_every_replica_loads_and_was_trained_by_its_rung_recipe_with_its_seed():
+    """The shipped replicas (seeds 1 and 2 of each rung): weights verified by load_agent, and the stored training
+    config differs from the shipped rung's only by the seeds and the folder."""
+    from uniada_sim.policies.agents import agents_dir, load_agent
+
+    agents = agents_dir()
+    for rung, (name, _) in ts.RUNGS.items():
+        shipped = json.loads((agents / name / "config.json").read_text())["train_config"]
+        for seed in (1, 2):
+            folder = ts.agent_folder(agents, rung, seed)
+            agent = load_agent(folder)  # raises on a tampered or mismatched file
+            tc = agent.config["train_config"]
+            assert (tc["seed"], tc["data_seed"], tc["out"]) == (seed, 1000 * seed, f"agents/seeds/{folder.name}")
+            same = {k for k in shipped if k in tc and k not in ("seed", "data_seed", "out", "workers")}
+            assert {k: tc[k] for k in same} == {k: shipped[k] for k in same}, folder.name
+            assert ts.train_command(rung, seed).split("--out ")[1].startswith(f"agents/seeds/{folder.name} ")
