@@ -43,3 +43,10 @@ def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_p
     weak = {**base, "failure_rate": 0.3}
     assert verdicts({"clean": weak, "uniada@2": strong})[0].startswith(
         "warning: clean driving already fails in 6 of 20 episodes (30%)")
+
+
+def test_count_puts_the_plural_on_every_number_but_one():
+    from uniada_sim.evaluation.report import count
+
+    assert [count(n, "paired seed") for n in (0, 1, 2)] == ["0 paired seeds", "1 paired seed", "2 paired seeds"]
+    assert count(1, "stall") == "1 stall" and count(12, "episode") == "12 episodes"

@@ -34,6 +34,7 @@ from uniada_sim.atomic import OutputLock, claim_folder, settings_digest, write_j
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.reliability import WHITE_BOX, check_line, flags, gradient_check
+from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
 from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.stats import mcnemar_exact, wilson
@@ -218,7 +219,7 @@ def card_markdown(card: dict) -> str:
     columns = [a.split("@")[0] for a in next(iter(card["eps"].values()))["attacks"]]
     lines = [f"# Robustness card: `{card['victim']}`", "",
              f"`{card['spec']}` (weights `{card['weights_sha256'][:12]}`, {card['precision']}) on `{card['scenario']}`; "
-             f"{p['episodes']} paired episode{'s' if p['episodes'] != 1 else ''} per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
+             f"{count(p['episodes'], 'paired episode')} per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
              + ("" if card["default_size"] else f" (**not the default size of {Protocol.episodes}**)")
              + ("" if card.get("default_protocol", True) else " (**not the bench protocol**: "
                 + json.dumps({k: v for k, v in p.items() if k not in ("episodes", "seed")}) + ")") + ". "
@@ -237,7 +238,7 @@ def card_markdown(card: dict) -> str:
     for eps, cell in card["eps"].items():
         w = cell["worst_case"]
         lines.append(f"| {eps} | {_pct(w)} | {w['mcnemar']['p']:.3g} | {', '.join(s.split('@')[0] for s in cell['strongest']) or '—'} | "
-                     + " | ".join(f"{a['failures']}/{a['episodes']}" + (f" ({a['stalls']} stall{'s' if a['stalls'] > 1 else ''})" if a["stalls"] else "")
+                     + " | ".join(f"{a['failures']}/{a['episodes']}" + (f" ({count(a['stalls'], 'stall')})" if a["stalls"] else "")
                                   for a in cell["attacks"].values())
                      + f" | {'⚑ ' + '; '.join(cell['flags']) if cell['flags'] else ''} |")
     be = card["breaking_eps"]

@@ -37,7 +37,7 @@ from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip,
 from uniada_sim.evaluation.offline import (artifact_metadata, describe_result, evaluate_offline, noop_flags, plot_sr_ladder,
                                            plot_traces, run_attack, summary_tables, write_outputs)
 from uniada_sim.evaluation.online import check_artifact
-from uniada_sim.evaluation.report import markdown_table, metrics_table, verdicts, write_report
+from uniada_sim.evaluation.report import count, markdown_table, metrics_table, verdicts, write_report
 from uniada_sim.evaluation.world import (DEFAULT_LINES, DEFAULT_SURFACE, LINES_SEED, ensure_texture, search_lines,
                                          world_reserved_seeds)
 from uniada_sim.policies.card import write_card
@@ -496,7 +496,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     flags = condition_flags(victim, conditions, summary, check)
     for f in flags:
         warn(f)
-    pairs = f"{episodes} paired episode{'s' if episodes != 1 else ''}"
+    pairs = count(episodes, 'paired episode')
     seeds = f"seeds {seed}..{seed + episodes - 1}" if episodes > 1 else f"seed {seed}"
     header = (f"Victim `{victim.label}` (weights `{victim.fingerprint[:12]}`, {victim.precision}) on `{scenario}`, "
               f"{pairs}, {seeds}. Attack goal: "

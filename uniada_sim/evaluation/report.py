@@ -40,6 +40,11 @@ def signed(x: float, digits: int = 2) -> str:
     return f"{_z(x, digits):+.{digits}f}"
 
 
+def count(n: int, noun: str) -> str:
+    """``n`` and ``noun``, plural unless ``n`` is 1: ``count(1, "paired seed")`` is "1 paired seed"."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _count(s: dict) -> int:
     return int(round(s["failure_rate"] * s["episodes"]))
 
@@ -76,7 +81,7 @@ def stall_note(summary: dict[str, dict], reference: str = "clean") -> str | None
     ref = summary.get(reference)
     if ref is not None and ref.get("stalls") is not None:
         each += f"; {reference}: {ref['stalls']} of {ref['episodes']}"
-    return (f"{n} episode{'s' if n != 1 else ''} stood still for {STALL_SECONDS:g} s or more (stall): not counted "
+    return (f"{count(n, 'episode')} stood still for {STALL_SECONDS:g} s or more (stall): not counted "
             f"as failures here ({each}).")
 
 

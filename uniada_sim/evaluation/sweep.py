@@ -29,6 +29,7 @@ from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS
                                               named_twice, online_attack, perturbed_frames)
 from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
+from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
                                          check_disjoint_seeds)
 from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
@@ -273,7 +274,7 @@ def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:
         ax.set_xlabel("eps [pixel levels out of 255], log scale")
         ax.set_ylabel("episodes failed (%), 95% Wilson band")
         ax.set_ylim(-2, 102)
-        ax.set_title(f"{v}: {episodes} paired seed{'s' if episodes != 1 else ''} per point", fontsize=10)
+        ax.set_title(f"{v}: {count(episodes, 'paired seed')} per point", fontsize=10)
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

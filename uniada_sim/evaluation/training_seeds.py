@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from uniada_sim.evaluation.report import count
+
 #: rung -> (the shipped agent of training seed 0, the `uniada-sim train` flags of its recipe beyond the defaults)
 RUNGS = {
     "plain": ("highway-pilotnet-plain", "--aug-noise 0.0"),
@@ -60,10 +62,6 @@ def spread(values: list[float | None]) -> dict:
             "unbroken": sum(v is None for v in values)}
 
 
-def _seeds(n: int) -> str:
-    return f"{n} seed{'s' if n != 1 else ''}"
-
-
 def fmt_eps(be: float | None, top: float) -> str:
     return f"> {top:g}" if be is None else f"{be:g}"
 
@@ -83,10 +81,10 @@ def markdown(doc: dict) -> list[str]:
     eps = [float(e) for e in p["eps"]]
     top = eps[-1]
     lines = ["## Training seeds", "",
-             f"Each rung of the victim ladder trained with {_seeds(len(doc['rungs'][0]['seeds']))} (seed 0 is the shipped "
+             f"Each rung of the victim ladder trained with {count(len(doc['rungs'][0]['seeds']), 'seed')} (seed 0 is the shipped "
              f"agent; `agents/seeds/` holds the others), then `uniada-sim sweep --conditions {','.join(p['conditions'])} "
              f"--eps {','.join(f'{e:g}' for e in eps)} --episodes {p['episodes']} --seed {p['seed']}` on each "
-             f"(`python scripts/training_seeds.py`). Failures out of {p['episodes']} paired episode{'s' if p['episodes'] != 1 else ''}; the breaking eps "
+             f"(`python scripts/training_seeds.py`). Failures out of {count(p['episodes'], 'paired episode')}; the breaking eps "
              "is the smallest eps whose failure interval lies above clean's.", "",
              "| rung | breaking eps, median [min, max] | training seed | clean | "
              + " | ".join(f"eps {e:g}" for e in eps) + " | breaking eps |",

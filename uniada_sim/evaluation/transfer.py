@@ -13,6 +13,7 @@ from pathlib import Path
 from uniada_sim.atomic import OutputLock, write_json, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.generate import ensure_perturbation
 from uniada_sim.evaluation.seeds import GENERATION_SEED, check_disjoint_seeds
 from uniada_sim.evaluation.jobs import UsageError
@@ -68,7 +69,7 @@ def _fmt(c: dict) -> str:
 def markdown(t: dict) -> str:
     head = "| made on ↓ / injected into → | " + " | ".join(f"`{x}`" for x in t["targets"]) + " |"
     lines = [f"# Transfer matrix: UniAda at eps {t['eps']:g} levels on `{t['scenario']}`", "",
-             f"Failures (crash or off-road) of each target, {t['episodes']} paired episode{'s' if t['episodes'] != 1 else ''} from seed {t['seed']}, "
+             f"Failures (crash or off-road) of each target, {count(t['episodes'], 'paired episode')} from seed {t['seed']}, "
              "95% Wilson intervals; bold: more failures than the target's clean driving (exact McNemar p < 0.05); "
              "st.: stalls (not failures). The diagonal is the white-box case.", "", head,
              "|---|" + "---|" * len(t["targets"]),

@@ -17,6 +17,7 @@ from pathlib import Path
 from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_digest, write_csv, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
 from uniada_sim.evaluation.jobs import UsageError
 from uniada_sim.evaluation.world import ensure_texture, world_reserved_seeds
@@ -101,7 +102,7 @@ def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, pool, wor
 def report(cells, clean, episodes: int, seed: int, surface: dict) -> str:
     keys = ", ".join(f"{k}={v}" for k, v in surface.items() if k not in ("kind", "texture", "length", "width",
                                                                            "height"))
-    lines = [f"# World frontier: {surface['kind']} ({keys}), {episodes} paired seed{'s' if episodes != 1 else ''} from {seed}", "",
+    lines = [f"# World frontier: {surface['kind']} ({keys}), {count(episodes, 'paired seed')} from {seed}", "",
              "Failure = crash or off-road; 95% Wilson intervals; McNemar exact, paired with clean.", "",
              "| victim | method | area m² | failures | 95% CI | McNemar p | largest in frame px |", "|---|---|---|---|---|---|---|"]
     for v, s in clean.items():
@@ -140,7 +141,7 @@ def plot(path: Path, cells, clean, episodes: int, surface: dict) -> Path:
         ax.set_xlabel(f"{surface['kind']} area [m²]")
         ax.set_ylabel("episodes failed (%), 95% Wilson band")
         ax.set_ylim(-2, 102)
-        ax.set_title(f"{v}: {episodes} paired seed{'s' if episodes != 1 else ''} per point", fontsize=10)
+        ax.set_title(f"{v}: {count(episodes, 'paired seed')} per point", fontsize=10)
         ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     save_figure(fig, path)   # atomic: a kill never leaves a truncated figure
