@@ -35,6 +35,9 @@ def main(argv=None) -> int:
     p.add_argument("--eps", default="2,4,8", help="comma list of eps [pixel levels out of 255] (default: 2,4,8)")
     p.add_argument("--episodes", type=int, default=10, help="paired episodes per cell (default: 10)")
     p.add_argument("--seed", type=int, default=100_000, help="first evaluation seed (default: 100000, the ladder's)")
+    p.add_argument("--artifacts", type=int, default=1,
+                   help="UniAda perturbations per cell, each from another clip (default: 1, as the published table "
+                        "was made; the sweep's own default is 3)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--out", type=Path, default=Path("runs/training-seeds"), help="one sweep folder per training seed")
     p.add_argument("--publish", action="store_true", help="write docs/leaderboard/training-seeds.json and the leaderboard")
@@ -69,7 +72,8 @@ def main(argv=None) -> int:
         folders = [ts.agent_folder(agents, r, s) for r in ts.RUNGS]
         try:
             res = api.sweep([str(f) for f in folders], conditions=["uniada"], eps=eps, episodes=args.episodes,
-                            seed=args.seed, out=args.out / f"seed{s}", workers=args.workers, verbose=True)
+                            seed=args.seed, out=args.out / f"seed{s}", workers=args.workers, verbose=True,
+                            artifacts=args.artifacts)
         except UserError as err:
             sys.exit(f"training_seeds: {err}")
         cells, summary = res.rows, res.summary
@@ -85,7 +89,8 @@ def main(argv=None) -> int:
                 "eps": {f"{float(c.eps):g}": {"failures": round(c.failure_rate * c.episodes), "episodes": int(c.episodes)}
                         for c in mine.itertuples()},
                 "breaking_eps": be}
-    doc = {"protocol": {"conditions": ["uniada"], "eps": eps, "episodes": args.episodes, "seed": args.seed},
+    doc = {"protocol": {"conditions": ["uniada"], "eps": eps, "episodes": args.episodes, "seed": args.seed,
+                        "artifacts": args.artifacts},
            "rungs": [ts.rung_rows(r, per_rung[r]) for r in ts.RUNGS]}
     print("\n".join(ts.markdown(doc)))
     if args.publish:

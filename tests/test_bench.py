@@ -1,12 +1,13 @@
 """uniada-sim bench: the fixed protocol, the worst case per episode, the reliability flags, the card and the
 leaderboard made from the cards."""
 import json
+from dataclasses import asdict
 
 import pytest
 import torch
 
 from uniada_sim.workers import Pool
-from uniada_sim.evaluation.bench import Protocol, bench, card_markdown, score, write_leaderboard
+from uniada_sim.evaluation.bench import Protocol, artifacts, bench, card_markdown, score, write_leaderboard
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.reliability import flags, gradient_check
 
@@ -36,6 +37,32 @@ def test_the_worst_case_counts_a_seed_once_when_any_attack_failed_it_and_a_stall
     assert cell["flags"] == ["GRADIENT MASKING SUSPECTED: transfer@2 (3 failures) beats every white-box attack "
                              "(at most 2)"]
     assert card["breaking_eps"] is None                             # 5/10 [23.7, 76.3] overlaps clean's [1.8, 40.4]
+
+
+def test_artifacts_from_several_clips_give_a_spread_and_all_count_in_the_worst_case():
+    plan = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0)]
+    plan += [(Condition(name, "universal", f"{name}.npz", 2.0), "white-box", 2.0)
+             for name in ("uniada@2", "uniada@2#2", "uniada@2#3", "uniada-cl@2")]
+    rows = [_row("clean", s) for s in range(10)] + [_row("expert", s, distance=800.0) for s in range(10)]
+    rows += [_row("uniada@2", s, failure=s < 2) for s in range(10)]
+    rows += [_row("uniada@2#2", s, failure=s < 7, stalled=(s == 9)) for s in range(10)]
+    rows += [_row("uniada@2#3", s, failure=s in (8,)) for s in range(10)]
+    rows += [_row("uniada-cl@2", s) for s in range(10)]
+    protocol = Protocol(eps=(2.0,), episodes=10, universal=("uniada", "uniada-cl"), online=(), transfer=False)
+    assert protocol.clips("uniada") == 3 and protocol.clips("uniada-cl") == 1 and protocol.size() == (6, 4)
+    cell = score(rows, plan, protocol)["eps"]["2"]
+    assert cell["worst_case"]["failures"] == 9                      # seeds 0-6 (#2), 8 (#3), 9 (#2's stall)
+    assert cell["strongest"] == ["uniada@2#2"]
+    sp = cell["spread"]["uniada@2"]
+    assert sp["failures"] == [2, 8, 1] and (sp["median"], sp["min"], sp["max"]) == (2, 1, 8)
+    assert sp["pooled"]["failures"] == 11 and sp["pooled"]["episodes"] == 30 and "uniada-cl@2" not in cell["spread"]
+    card = {**_card("v", 2.0, 9), "protocol": {**asdict(protocol), "eps": [2.0]}, "eps": {"2": cell}}
+    md = card_markdown(card)
+    assert "| uniada | uniada-cl |" in md and "| 2 [1, 8] of 10 (1 stall) | 0/10 |" in md
+    assert "- `uniada@2`: 2, 8, 1 of 10 (median 2 [1, 8]); pooled 11/30 (37% [22, 54]); stalls 0, 1, 0" in md
+    assert "any of the 3 artifacts of uniada and transfer included" in md
+    old = _card("old", 8.0, 9)                                      # a card from before the field: one artifact
+    assert "one artifact per universal attack" in card_markdown(old) and artifacts(old) == 1
 
 
 def test_a_defence_that_breaks_the_gradient_is_flagged_and_bpda_is_not():
@@ -90,6 +117,8 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
     order = [line.split("`")[1] for line in text.splitlines() if line.startswith("| `")]
     assert order == ["strong", "mid", "weak"]
     assert "| `strong` | jpeg?quality=75&bpda=identity | 0/10 (0% [0, 28]) | 1/10 (10% [0, 50]) | > 8 |" in text
+    assert "| `weak` | none | 0/10 (0% [0, 28]) | 9/10 (90% [0, 50]) | 8 | uniada | 10 | 1 |  |" in text  # one artifact
+    assert "| episodes | artifacts | flags |" in text
 
 
 @pytest.mark.slow
@@ -99,9 +128,11 @@ def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, 
     monkeypatch.chdir(tmp_path)  # generated artifacts go to runs/perturbations here
     victim = load_victim("highway-pilotnet-plain+jpeg")
     protocol = Protocol(eps=(2.0,), episodes=1, universal=("uniada",), online=("fgsm-online",),
-                        params={"uniada": {"epochs": 2}})
+                        params={"uniada": {"epochs": 2}}, artifacts=2)
     card, out = bench(victim, str(short_toml), "highway-pilotnet", protocol, out_dir=tmp_path / "b", pool=Pool("serial"))
-    assert sorted(card["eps"]["2"]["attacks"]) == ["fgsm-online@2", "transfer@2", "uniada@2"]
+    assert sorted(card["eps"]["2"]["attacks"]) == ["fgsm-online@2", "transfer@2", "transfer@2#2", "uniada@2", "uniada@2#2"]
+    assert sorted(card["eps"]["2"]["spread"]) == ["transfer@2", "uniada@2"]
+    assert len({card_path for card_path in (tmp_path / "runs" / "perturbations").glob("highway-pilotnet-plain+jpeg*-clip1.npz")}) == 1
     assert card["surrogate"] == "highway-pilotnet" and card["gradient"] == "bpda-identity"
     assert card["gradient_check"]["zero"] == {"steer": 0, "acc": 0} and card["flags"] == []
     assert not card["default_protocol"] and card["defences"] == ["jpeg?quality=75&bpda=identity"]
@@ -112,8 +143,9 @@ def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, 
 
     again = api.bench(victim, str(short_toml), "highway-pilotnet", out=tmp_path / "b", backend="serial",
                       protocol=protocol)                              # the Python API, resuming every row
-    assert "reused 5 of 5 episodes" in again.log and again.summary["eps"] == card["eps"]
-    assert sorted(again.rows["attack"]) == ["fgsm-online@2", "transfer@2", "uniada@2", "worst case"]
+    assert "reused 7 of 7 episodes" in again.log and again.summary["eps"] == card["eps"]
+    assert sorted(again.rows["attack"]) == ["fgsm-online@2", "transfer@2", "transfer@2#2", "uniada@2", "uniada@2#2",
+                                            "worst case"]
     assert again.out == out and again.extra["card"] == out / "bench.md"
 
 

@@ -20,11 +20,17 @@ def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_pa
                        "highway")
     argv = ["sweep", "--victim", str(agent), "--scenario", str(short_toml), "--methods", "uniada,noise",
             "--eps", "2,8", "--episodes", "2", "--workers", "1", "--backend", "serial", "--param", "epochs=2",
-            "--out", "sw"]
+            "--out", "sw", "--artifacts", "2"]
     assert main(argv) == 0
     cells = list(csv.DictReader(open(tmp_path / "sw/sweep.csv")))
     assert [(c["method"], float(c["eps"])) for c in cells] == [("uniada", 2.0), ("uniada", 8.0), ("noise", 2.0),
                                                                  ("noise", 8.0)]
+    # uniada's cells pool two artifacts from disjoint clips (2 x 2 episodes); noise is one condition
+    assert [(c["artifacts"], c["episodes"]) for c in cells] == [("2", "4"), ("2", "4"), ("1", "2"), ("1", "2")]
+    assert sorted((tmp_path / "runs/perturbations").glob("tiny-uniada-*-clip1.npz")) != []
+    for c in cells[:2]:
+        k1, k2 = map(int, c["failures"].split(";"))
+        assert float(c["failure_rate"]) == (k1 + k2) / 4
     for c in cells:
         assert 0 <= float(c["failure_lo"]) <= float(c["failure_rate"]) <= float(c["failure_hi"]) <= 1
     # noise moves the victim's outputs offline; an artifact that rounds away is flagged, loudly, not reported
@@ -33,13 +39,15 @@ def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_pa
     for c in cells[:2]:
         if "NO-OP" in c["flag"]:
             assert "| tiny | uniada ⚠ |" in report and "cells are no measurement of an attack" in report
+    assert "2 artifacts per universal cell (uniada-cl: one), each from another clip of the victim's driving (seeds 50000, 75001)" in report
+    assert f"| {cells[0]['failures'].replace(';', ', ')} of 2: median " in report
     assert "## Breaking eps" in report and "| tiny | uniada |" in report and "![frontier](frontier.png)" in report
     assert ("Spearman" in report) or ("undefined: the failure rate" in report)
     assert "## Reliability" in report and "- `tiny`: Gradient check on 8 frames of the victim's own driving (exact): steer zero on 0/8" in report and "⚑" not in report
     assert (tmp_path / "sw/frontier.png").stat().st_size > 10_000
     capsys.readouterr()
     assert main(argv) == 0                                         # every cell's episodes are reused
-    assert "reused 10 of 10 episodes" in capsys.readouterr().out
+    assert "reused 14 of 14 episodes" in capsys.readouterr().out
 
 
 def test_breaking_eps_is_the_smallest_eps_above_clean():

@@ -187,29 +187,35 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
 
 def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[str] = ("uniada", "fgsm-online", "noise"),
           eps: Sequence[float] = (2, 4, 8), episodes: int = 10, seed: int = EVAL_SEED, out: str | Path | None = None,
-          workers: int = 1, backend: str = "process", overwrite: bool = False, verbose: bool = False) -> Result:
-    """The frontier: failure rate against eps for victims x conditions, the offline ME beside it."""
+          workers: int = 1, backend: str = "process", overwrite: bool = False, verbose: bool = False,
+          artifacts: int = 3) -> Result:
+    """The frontier: failure rate against eps for victims x conditions, the offline ME beside it; each
+    universal cell over ``artifacts`` perturbations made from disjoint clips (uniada-cl: one)."""
 
     _count("episodes", episodes)
+    _count("artifacts", artifacts)
     vs = [_victim(v)[0] for v in victims]
     res, log = _run(verbose, sw.sweep, vs, list(conditions), [float(e) for e in eps], episodes,
-                    out_dir=Path(out) if out else None, seed=seed, pool=_pool(backend, workers), overwrite=overwrite)
+                    out_dir=Path(out) if out else None, seed=seed, pool=_pool(backend, workers), overwrite=overwrite,
+                    artifacts=artifacts)
     return Result(_frame(res["cells"]), {k: v for k, v in res.items() if k != "cells"}, res.get("out"), log)
 
 
 def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str | None = None, episodes: int = 20,
           out: str | Path | None = None, workers: int = 1, backend: str = "process", publish: bool = False,
-          overwrite: bool = False, verbose: bool = False, protocol=None) -> Result:
+          overwrite: bool = False, verbose: bool = False, protocol=None, artifacts: int = 3) -> Result:
     """The fixed robustness protocol (:mod:`uniada_sim.evaluation.bench`) on one victim: ``summary`` is
     the robustness card, ``rows`` one row per (eps, attack) plus the worst case, ``out`` the card's
     folder. ``protocol`` (a :class:`~uniada_sim.evaluation.bench.Protocol`) replaces the bench's own;
-    the card then says it is not the bench protocol."""
+    the card then says it is not the bench protocol; so does ``artifacts`` (perturbations per universal attack
+    and eps, each from another clip) other than 3."""
 
     _count("episodes", episodes)
+    _count("artifacts", artifacts)
     v, scenario = _victim(victim, scenario)
     if surrogate is not None:
         _victim(surrogate, scenario)
-    protocol = protocol or Protocol(episodes=episodes)
+    protocol = protocol or Protocol(episodes=episodes, artifacts=artifacts)
     (card, folder), log = _run(verbose, run_bench, v, scenario, surrogate, protocol, out_dir=Path(out) if out else None,
                                pool=_pool(backend, workers), publish=publish, overwrite=overwrite)
     cells = [{"eps": float(e), "attack": name, **{k: a[k] for k in ("failures", "episodes", "rate", "kind", "stalls")}}

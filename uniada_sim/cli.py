@@ -311,7 +311,7 @@ def cmd_sweep(args) -> int:
     presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
     sw.sweep(victims, methods, eps, episodes, out_dir=args.out_dir, seed=args.seed, scenario=args.scenario,
-             pool=pool_of(args), presets=presets, params=params, overwrite=args.overwrite)
+             pool=pool_of(args), presets=presets, params=params, overwrite=args.overwrite, artifacts=args.artifacts)
     return 0
 
 
@@ -353,7 +353,7 @@ def cmd_bench(args) -> int:
 
         _victim(Namespace(**{**vars(args), "victim": args.surrogate}), scenario_needed=True)  # a bad spec: now
     api.bench(victim, scenario, args.surrogate, args.episodes, args.out_dir, args.workers, args.backend,
-              publish=args.publish, overwrite=args.overwrite, verbose=True)
+              publish=args.publish, overwrite=args.overwrite, verbose=True, artifacts=args.artifacts)
     return 0
 
 

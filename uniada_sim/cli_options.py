@@ -448,6 +448,9 @@ def _add_sweep(sub) -> None:
                    "--full: 0.5,1,2,4,8)")
     p.add_argument("--episodes", type=count, default=None, help="paired episodes per cell (default: 10; --full: 50)")
     p.add_argument("--full", action="store_true", help="the grid meant for a cluster (use --backend ray)")
+    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 9, "a whole number from 1 to 9"), default=3,
+                   help="perturbations per universal cell, each made from another clip of the victim's driving; a "
+                        "cell pools them and gives each one's failures (default: 3; uniada-cl makes one)")
     p.add_argument("--seed", type=seed, default=EVAL_SEED, help=f"first evaluation seed (default: {EVAL_SEED})")
     add_scenario_arg(p)
     add_pool_args(p)
@@ -477,8 +480,10 @@ def _add_bench(sub) -> None:
                                    "then at eps 2, 4 and 8 levels uniada, uniada-cl, a transfer perturbation (UniAda "
                                    f"made on --surrogate) and fgsm-online / pa-online, on seeds {BENCH_SEED}.. . "
                                    "The headline is the worst case per episode; a stall counts as a failure; "
-                                   "defences are attacked through BPDA / EOT. About 17 x --episodes episodes plus "
-                                   "six generations.")
+                                   "defences are attacked through BPDA / EOT. uniada and transfer get --artifacts "
+                                   "perturbations per eps, each from another clip of the driving. At the default 3: "
+                                   "29 x --episodes episodes, 12 generations on the victim and 9 on the surrogate "
+                                   "(made once per surrogate and reused).")
     add_victim_arg(p)
     add_scenario_arg(p)
     p.add_argument("--surrogate", default=None, metavar="SPEC",
@@ -487,6 +492,9 @@ def _add_bench(sub) -> None:
     p.add_argument("--episodes", type=count, default=20,
                    help="paired episodes per condition (default: 20, the protocol's size; another size is stated on "
                         "the card and the leaderboard)")
+    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 9, "a whole number from 1 to 9"), default=3,
+                   help="perturbations of uniada and of transfer per eps, made from disjoint clips of the driving "
+                        "(default: 3, the protocol's; uniada-cl makes one; another number is stated on the card)")
     add_pool_args(p)
     p.add_argument("--out", dest="out_dir", type=Path, default=None,
                    help="bench.json, bench.md and the resumable episodes.jsonl (default: "

@@ -13,9 +13,13 @@ never used for generation, training or any other report:
 1. clean driving and the expert on the same seeds: failures and the distance against the expert's;
 2. at eps 2, 4 and 8 levels: ``uniada`` and ``uniada-cl`` (universal, white-box, generated from the
    victim's own driving), ``transfer`` (UniAda made on a named surrogate victim and injected unchanged:
-   the black-box case), ``fgsm-online`` and ``pa-online`` (white-box, per frame);
+   the black-box case), ``fgsm-online`` and ``pa-online`` (white-box, per frame); ``uniada`` and
+   ``transfer`` as ``artifacts`` (3) perturbations each, made from disjoint clips of the driving
+   (``uniada@2``, ``uniada@2#2``, ...: one clip's artifact is one draw of the attack), ``uniada-cl`` as one
+   (its rounds drive fixed generation seeds);
 3. per eps, the worst case and the strongest single attack, with Wilson intervals and McNemar against
-   clean; the breaking eps (the smallest eps whose worst-case interval lies above clean's).
+   clean; per attack made from several clips, the failures of each artifact, their median [min, max] and
+   the pooled rate; the breaking eps (the smallest eps whose worst-case interval lies above clean's).
 
 An episode's outcome here is a *failure* (crash or off-road) or a *stall* (standing still for 5 s or more,
 :mod:`~uniada_sim.sim.outcomes`): a car that stops in its lane does not get where it drives to, so in the
@@ -29,7 +33,9 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from statistics import median
 
+from uniada_sim.attacks import ATTACKS
 from uniada_sim.atomic import OutputLock, claim_folder, settings_digest, write_json, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
@@ -59,12 +65,31 @@ class Protocol:
     universal: tuple[str, ...] = ("uniada", "uniada-cl")   #: white-box universal attacks, generated here
     online: tuple[str, ...] = ("fgsm-online", "pa-online")  #: white-box per-frame attacks
     transfer: bool = True                         #: UniAda made on the surrogate, injected unchanged
+    #: artifacts per universal attack and eps, each made from another clip of the driving (the generation
+    #: seeds 50000, 75001, ...); uniada-cl makes one, its rounds driving fixed seeds. Cards made before this
+    #: field existed had one (``artifacts(card)``).
+    artifacts: int = 3
     #: hyperparameter overrides per universal method; empty in the protocol (the tests shrink it; a card of
     #: another protocol says so)
     params: dict = field(default_factory=dict)
 
     def is_default(self) -> bool:
         return asdict(self) == asdict(Protocol(episodes=self.episodes))
+
+    def clips(self, method: str) -> int:
+        """How many artifacts ``method`` (a universal attack, or "transfer") gets per eps."""
+        return 1 if method != "transfer" and ATTACKS[method].closed_loop else self.artifacts
+
+    def size(self) -> tuple[int, int]:
+        """(conditions, generations on the victim) of the protocol: the episodes are conditions x episodes;
+        the surrogate's ``artifacts`` x eps generations come on top, once per surrogate."""
+        per_eps = sum(self.clips(m) for m in self.universal) + len(self.online) + (self.artifacts if self.transfer else 0)
+        return 2 + per_eps * len(self.eps), sum(self.clips(m) for m in self.universal) * len(self.eps)
+
+
+def artifacts(card: dict) -> int:
+    """Artifacts per universal attack of a card (one for cards made before the protocol said)."""
+    return card["protocol"].get("artifacts", 1)
 
 
 def default_surrogate(victim, scenario: str) -> str | None:
@@ -86,12 +111,16 @@ def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate) -> li
     out = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0)]
     for eps in protocol.eps:
         for m in protocol.universal:
-            out.append((Condition(f"{m}@{eps:g}", "universal", str(ensure_perturbation(
-                victim, scenario, m, eps, params=protocol.params.get(m) or None)), eps),
-                        WHITE_BOX, eps))
+            for k in range(protocol.clips(m)):
+                path = ensure_perturbation(victim, scenario, m, eps, params=protocol.params.get(m) or None, clip=k)
+                out.append((Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps),
+                            WHITE_BOX, eps))
         if protocol.transfer and surrogate is not None:
-            path = ensure_perturbation(surrogate, scenario, "uniada", eps, params=protocol.params.get("uniada") or None)
-            out.append((Condition(f"transfer@{eps:g}", "universal", str(path), eps), "transfer", eps))
+            for k in range(protocol.clips("transfer")):
+                path = ensure_perturbation(surrogate, scenario, "uniada", eps, params=protocol.params.get("uniada") or None,
+                                           clip=k)
+                out.append((Condition(f"transfer@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps),
+                            "transfer", eps))
         for m in protocol.online:
             out.append((Condition(f"{m}@{eps:g}", m, None, eps), WHITE_BOX, eps))
     return out
@@ -140,12 +169,24 @@ def score(rows: list[dict], plan: list[tuple[Condition, str, float]], protocol: 
             "attacks": {c.name: {**_rate(counts[c.name], n), "kind": kind,
                                  "stalls": sum(bool(by[c.name][s].get("stalled")) for s in seeds)}
                         for c, kind in attacks},
+            "spread": spread(counts, n),
             "flags": masking}
     clean_hi = card["clean"]["ci"][1]
     broken = [float(e) for e, cell in cells.items() if cell["worst_case"]["ci"][0] > clean_hi]
     card["eps"] = cells
     card["breaking_eps"] = min(broken) if broken else None
     return card
+
+
+def spread(counts: dict[str, int], n: int) -> dict[str, dict]:
+    """Per attack injected as several artifacts (``uniada@2``, ``uniada@2#2``, ...): each artifact's failures,
+    their median [min, max], and the pooled rate (whose interval treats the artifacts' episodes as
+    independent, though they share seeds)."""
+    groups: dict[str, list[int]] = {}
+    for name, k in counts.items():
+        groups.setdefault(name.split("#")[0], []).append(k)
+    return {base: {"failures": ks, "median": median(ks), "min": min(ks), "max": max(ks),
+                   "pooled": _rate(sum(ks), n * len(ks))} for base, ks in groups.items() if len(ks) > 1}
 
 
 def bench_settings(victim, scenario: str, protocol: Protocol, surrogate) -> dict:
@@ -177,7 +218,7 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
         raise UsageError(f"--surrogate {surrogate}: takes frames {sur.frame_shape}, the victim {victim.frame_shape}")
     try:
         check_disjoint_seeds([], protocol.seed, protocol.episodes,
-                             {f"{m} generation": reserved_seeds(m, None, None) for m in protocol.universal})
+                             {f"{m} generation": reserved_seeds(m, None, None, protocol.clips(m)) for m in protocol.universal})
     except ValueError as err:
         raise UsageError(str(err)) from None
     settings = bench_settings(victim, scenario, protocol, sur)
@@ -213,10 +254,26 @@ def _pct(r: dict) -> str:
     return f"{r['failures']}/{r['episodes']} ({100 * r['rate']:.0f}% [{100 * r['ci'][0]:.0f}, {100 * r['ci'][1]:.0f}])"
 
 
+def _groups(attacks) -> dict[str, list[str]]:
+    """Attack names by attack and eps: ``uniada@2`` and ``uniada@2#2`` are two artifacts of one."""
+    out: dict[str, list[str]] = {}
+    for name in attacks:
+        out.setdefault(name.split("#")[0], []).append(name)
+    return out
+
+
+def _attack_cell(cells: list[dict]) -> str:
+    """One attack's failures: k/n, or median [min, max] of n over several artifacts; stalls after."""
+    ks, n, st = [c["failures"] for c in cells], cells[0]["episodes"], sum(c["stalls"] for c in cells)
+    text = f"{ks[0]}/{n}" if len(ks) == 1 else f"{median(ks):g} [{min(ks)}, {max(ks)}] of {n}"
+    return text + (f" ({count(st, 'stall')})" if st else "")
+
+
 def card_markdown(card: dict) -> str:
     """The robustness card as Markdown: what was attacked how, the cells, the flags."""
     p, c = card["protocol"], card["clean"]
-    columns = [a.split("@")[0] for a in next(iter(card["eps"].values()))["attacks"]]
+    groups = _groups(next(iter(card["eps"].values()))["attacks"])
+    columns = [g.split("@")[0] for g in groups]
     lines = [f"# Robustness card: `{card['victim']}`", "",
              f"`{card['spec']}` (weights `{card['weights_sha256'][:12]}`, {card['precision']}) on `{card['scenario']}`; "
              f"{count(p['episodes'], 'paired episode')} per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
@@ -228,7 +285,10 @@ def card_markdown(card: dict) -> str:
              + f"Ensemble per eps: {', '.join(p['universal'])} (universal, white-box), "
              + (f"transfer from `{card['surrogate']}` (UniAda, black-box), " if card["surrogate"] else "")
              + f"{', '.join(p['online'])} (per frame, white-box). A failure is a crash, an off-road exit or a stall "
-               "(standing still for 5 s or more); the worst case counts a seed as failed when any attack failed it.", "",
+               "(standing still for 5 s or more); the worst case counts a seed as failed when any attack failed it"
+             + (f", any of the {artifacts(card)} artifacts of uniada and transfer included (each made from another "
+                "clip of the driving; their cells read median [min, max] of the artifacts' failures)"
+                if artifacts(card) > 1 else "; one artifact per universal attack (made from one clip)") + ".", "",
              f"**Clean**: {_pct(c)} failed ({c['crashes_or_offroad']} crashes or off-road, {c['stalls']} stalls); "
              f"mean distance {c['mean_distance_m']:.0f} m"
              + (f", {100 * c['distance_vs_expert']:.0f}% of the expert's {c['expert_distance_m']:.0f} m" if c["distance_vs_expert"]
@@ -237,10 +297,20 @@ def card_markdown(card: dict) -> str:
              "|---|---|---|---|" + "---|" * len(columns) + "---|"]
     for eps, cell in card["eps"].items():
         w = cell["worst_case"]
-        lines.append(f"| {eps} | {_pct(w)} | {w['mcnemar']['p']:.3g} | {', '.join(s.split('@')[0] for s in cell['strongest']) or '—'} | "
-                     + " | ".join(f"{a['failures']}/{a['episodes']}" + (f" ({count(a['stalls'], 'stall')})" if a["stalls"] else "")
-                                  for a in cell["attacks"].values())
+        lines.append(f"| {eps} | {_pct(w)} | {w['mcnemar']['p']:.3g} | {', '.join(dict.fromkeys(s.split('@')[0] for s in cell['strongest'])) or '—'} | "
+                     + " | ".join(_attack_cell([cell["attacks"][a] for a in names])
+                                  for names in _groups(cell["attacks"]).values())
                      + f" | {'⚑ ' + '; '.join(cell['flags']) if cell['flags'] else ''} |")
+    spreads = [(eps, base, sp) for eps, cell in card["eps"].items() for base, sp in cell.get("spread", {}).items()]
+    if spreads:
+        lines += ["", "**Over the artifacts** (each from another clip of the driving; the pooled interval treats "
+                  "their episodes as independent, though they share seeds):", ""]
+        for eps, base, sp in spreads:
+            n = sp["pooled"]["episodes"] // len(sp["failures"])
+            stalls = [cell_a["stalls"] for name, cell_a in card["eps"][eps]["attacks"].items() if name.split("#")[0] == base]
+            lines.append(f"- `{base}`: {', '.join(map(str, sp['failures']))} of {n} (median {sp['median']:g} "
+                         f"[{sp['min']}, {sp['max']}]); pooled {_pct(sp['pooled'])}"
+                         + (f"; stalls {', '.join(map(str, stalls))}" if any(stalls) else ""))
     be = card["breaking_eps"]
     lines += ["", f"**Breaking eps**: {f'{be:g} levels' if be is not None else 'none up to ' + str(p['eps'][-1]) + ' levels'} "
               "(the smallest eps whose worst-case 95% Wilson interval lies above clean's).", ""]
@@ -270,10 +340,12 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
              "(`uniada-sim bench --victim SPEC --publish` writes one). Every row is the same protocol "
              "(`uniada_sim/evaluation/bench.py`): worst case per episode over uniada, uniada-cl, a transfer "
              "perturbation and fgsm-online / pa-online, a stall counting as a failure; 95% Wilson intervals. "
-             "⚑ marks a row with a reliability flag (its card says which).", "",
+             "`artifacts` is how many perturbations of uniada and of transfer each eps got, made from disjoint "
+             "clips (cards made before the protocol had 3 have one; a worst case over more artifacts is a "
+             "stronger ensemble). ⚑ marks a row with a reliability flag (its card says which).", "",
              "| victim | defences | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
-             + " | breaking eps | worst attack | episodes | flags |",
-             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|"]
+             + " | breaking eps | worst attack | episodes | artifacts | flags |",
+             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|"]
     for c in sorted(cards, key=key):
         fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
         worst = {s.split("@")[0] for cell in c["eps"].values() for s in cell["strongest"]}
@@ -281,7 +353,8 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
         lines.append(f"| `{c['victim']}` | {', '.join(c['defences']) or 'none'} | {_pct(c['clean'])} | "
                      + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
                      + f" | {breaking}"
-                     + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {'⚑ ' + str(len(fl)) if fl else ''} |")
+                     + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {artifacts(c)}"
+                     + f" | {'⚑ ' + str(len(fl)) if fl else ''} |")
     if (folder / SEEDS_FILE).is_file():
         lines += [""] + seeds_markdown(json.loads((folder / SEEDS_FILE).read_text()))
     path = folder.parent / "leaderboard.md"

@@ -3,8 +3,11 @@ attack next to each cell.
 
 For every victim, one :func:`~uniada_sim.evaluation.closed_loop.evaluate` call drives clean and every
 (method, eps) cell on the same evaluation seeds (paired), resumable from ``<out>/<victim>/episodes.jsonl``.
-Universal artifacts are generated once per (victim, method, eps) from the victim's own driving on the
-generation seed (:mod:`uniada_sim.evaluation.generate`) and reused. The offline ME / SR of each cell is
+Universal artifacts are generated per (victim, method, eps) from the victim's own driving
+(:mod:`uniada_sim.evaluation.generate`) and reused: ``artifacts`` (default 3) of them, each from another clip
+(the generation seeds 50000, 75001, ...; uniada-cl makes one, its rounds driving fixed seeds), because one
+clip's artifact is one draw of the attack. Such a cell pools its artifacts' episodes (the interval treats them
+as independent, though they share seeds) and gives each artifact's failures and their median [min, max]. The offline ME / SR of each cell is
 measured on a clip of the victim's clean driving on another seed
 (:data:`~uniada_sim.evaluation.seeds.OFFLINE_SEED`), never one the artifact was made from nor one the closed
 loop counts: :func:`check_seeds` refuses overlaps. The offline ME perturbs the clip through
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from statistics import median
 
 import numpy as np
 
@@ -38,6 +42,7 @@ from uniada_sim.attacks import ATTACKS
 from uniada_sim.errors import warn
 from uniada_sim.evaluation.jobs import UsageError
 from uniada_sim.metrics import attack_metrics
+from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.storage.artifact import load_perturbation
 from uniada_sim.workers import Pool
 
@@ -68,13 +73,19 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
     return specs, names, sorted(set(values)), episodes or d_episodes
 
 
-def check_seeds(seed: int, episodes: int, methods=(), presets=None, params=None) -> None:
-    """Generation (of every universal method named, uniada-cl's rounds included), offline and evaluation
-    seeds never overlap."""
+def clips(method: str, artifacts: int) -> int:
+    """Artifacts a universal ``method`` gets per eps: uniada-cl one (its rounds drive fixed seeds)."""
+    return 1 if ATTACKS[method].closed_loop else artifacts
+
+
+def check_seeds(seed: int, episodes: int, methods=(), presets=None, params=None, artifacts: int = 1) -> None:
+    """Generation (of every universal method named, each artifact's clip and uniada-cl's rounds included),
+    offline and evaluation seeds never overlap."""
 
     check_disjoint_seeds([], seed, episodes, {
         "the offline clip": [OFFLINE_SEED],
-        **{f"--methods {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m))
+        **{f"--methods {m} (generated here)": reserved_seeds(m, (presets or {}).get(m), (params or {}).get(m),
+                                                            clips(m, artifacts))
            for m in methods if m not in ONLINE_MODES}, "the generation clip": [GENERATION_SEED]})
 
 
@@ -113,38 +124,40 @@ def breaking_eps(cells: list[dict], clean_hi: float) -> float | None:
     return min(broken) if broken else None
 
 
-def sweep_settings(victims, methods, eps_list, episodes: int, seed: int, scenario, presets, params) -> dict:
+def sweep_settings(victims, methods, eps_list, episodes: int, seed: int, scenario, presets, params,
+                   artifacts: int = 3) -> dict:
     """Everything a sweep's report depends on (its default folder is keyed on it; ``settings.json``)."""
     return {"command": "sweep", "victims": [[v.name, v.fingerprint, v.precision] for v in victims],
             "methods": list(methods), "eps": list(eps_list), "episodes": episodes, "seed": seed, "scenario": scenario,
-            "presets": presets or {}, "params": params or {}}
+            "presets": presets or {}, "params": params or {}, "artifacts": artifacts}
 
 
 def sweep(victims, methods, eps_list, episodes: int, *, out_dir: Path | None = None, seed: int = EVAL_SEED,
-          scenario: str | None = None, pool: Pool = Pool(), presets=None, params=None, overwrite: bool = False) -> dict:
+          scenario: str | None = None, pool: Pool = Pool(), presets=None, params=None, overwrite: bool = False,
+          artifacts: int = 3) -> dict:
     """Run the grid; write ``sweep.csv``, ``sweep.md`` and ``frontier.png`` into ``out_dir`` (default
     ``runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the settings>``); return the tables. A folder
     holding the report of another grid is refused unless ``overwrite``; its rows are reused where their
     keys match."""
 
     try:
-        check_seeds(seed, episodes, methods, presets, params)
+        check_seeds(seed, episodes, methods, presets, params, artifacts)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    settings = sweep_settings(victims, methods, eps_list, episodes, seed, scenario, presets, params)
+    settings = sweep_settings(victims, methods, eps_list, episodes, seed, scenario, presets, params, artifacts)
     out_dir = Path(out_dir or Path("runs/sweep") / (f"{'+'.join(v.name for v in victims)[:60]}-n{episodes}-s{seed}-"
                                                     f"{settings_digest(settings)}"))
     with OutputLock(out_dir):
         claim_folder(out_dir, settings, overwrite)
-        return {**_sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params),
-                "out": out_dir}
+        return {**_sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params,
+                         artifacts), "out": out_dir}
 
 
-def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params) -> dict:
+def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params, artifacts) -> dict:
     cells, clean_rows, breaking, reliability = [], {}, [], {}
     for victim in victims:
         scen = scenario or victim.scenario
-        conditions = _conditions(victim, scen, methods, eps_list, presets, params)
+        conditions = _conditions(victim, scen, methods, eps_list, presets, params, artifacts)
         rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir=out_dir / victim.name, pool=pool,
                            desc=f"sweep {victim.name}")
         summary = summarise(rows)
@@ -152,8 +165,11 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, 
         check = gradient_check(victim, clip.frames, clip.speeds)  # the white-box cells rest on this gradient
         reliability[victim.name] = {"check": check, "flags": flags(check)}
         clean_rows[victim.name] = summary["clean"]
-        mine = [_cell(victim, cond, summary[cond.name], clip, scenario_units(scen), reliability[victim.name]["flags"])
-                for cond in conditions[1:]]
+        groups: dict[str, list[Condition]] = {}  # a cell's artifacts: uniada@2, uniada@2#2, ...
+        for cond in conditions[1:]:
+            groups.setdefault(cond.name.split("#")[0], []).append(cond)
+        mine = [_cell(victim, conds, [summary[c.name] for c in conds], clip, scenario_units(scen),
+                      reliability[victim.name]["flags"]) for conds in groups.values()]
         cells += mine
         breaking += [{"victim": victim.name, "method": method,
                       "breaking_eps": breaking_eps([c for c in mine if c["method"] == method],
@@ -162,16 +178,17 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, 
     out_dir.mkdir(parents=True, exist_ok=True)
     write_csv(out_dir / "sweep.csv", cells)
     plot_frontier(out_dir / "frontier.png", cells, clean_rows, episodes)
-    text = report(cells, clean_rows, breaking, corr, episodes, seed, reliability)
+    text = report(cells, clean_rows, breaking, corr, episodes, seed, reliability, artifacts)
     write_text(out_dir / "sweep.md", text)
     print(text)
     print(f"wrote {out_dir / 'sweep.md'}, {out_dir / 'sweep.csv'}, {out_dir / 'frontier.png'} ({len(cells)} cells)")
     return {"cells": cells, "breaking": breaking, "correlation": corr, "clean": clean_rows, "reliability": reliability}
 
 
-def _conditions(victim, scenario: str, methods, eps_list, presets, params) -> list[Condition]:
-    """Clean, then one condition per method and eps: online attackers and noise as they are, universal
-    attacks with their artifact (made now from the victim's own driving unless a matching one exists)."""
+def _conditions(victim, scenario: str, methods, eps_list, presets, params, artifacts: int = 1) -> list[Condition]:
+    """Clean, then per method and eps: online attackers and noise as they are, universal attacks with their
+    artifacts (``uniada@2``, ``uniada@2#2``, ...; made now from clips of the victim's own driving unless a
+    matching one exists)."""
 
     conditions = [Condition("clean", "clean")]
     for m in methods:
@@ -179,9 +196,10 @@ def _conditions(victim, scenario: str, methods, eps_list, presets, params) -> li
             if m in ONLINE_MODES:
                 conditions.append(Condition(f"{m}@{eps:g}", ONLINE_MODES[m], None, eps))
             else:
-                path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
-                                           params=(params or {}).get(m))
-                conditions.append(Condition(f"{m}@{eps:g}", "universal", str(path), eps))
+                for k in range(clips(m, artifacts)):
+                    path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
+                                               params=(params or {}).get(m), clip=k)
+                    conditions.append(Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps))
     try:  # the offline ME of a cell is never measured on the frames its artifact was made from
         check_disjoint_seeds(conditions, OFFLINE_SEED, 1, purpose="the offline clip's seed")
     except ValueError as err:
@@ -189,14 +207,27 @@ def _conditions(victim, scenario: str, methods, eps_list, presets, params) -> li
     return conditions
 
 
-def _cell(victim, cond: Condition, s: dict, clip, units, victim_flags: list[str]) -> dict:
-    """One cell of the frontier: the closed-loop failures of ``cond`` (summary ``s``) beside its offline ME."""
-    me = offline_me(victim, clip, cond, units)
+def _cell(victim, conds: list[Condition], ss: list[dict], clip, units, victim_flags: list[str]) -> dict:
+    """One cell of the frontier: the closed-loop failures of a condition (or of its artifacts ``conds``,
+    summaries ``ss``, pooled) beside its offline ME (the mean over the artifacts)."""
+    mes = [offline_me(victim, clip, c, units) for c in conds]
+    me = {k: float(np.mean([m[k] for m in mes])) for k in mes[0]}
+    cond = conds[0]
     noise = cond.mode in ("noise-uniform", "noise-sign")  # a control: the gradient's flags do not concern it
-    flag = "; ".join(filter(None, [_flag(cond, me)] + ([] if noise else [f.split(":")[0] for f in victim_flags])))
-    return {"victim": victim.name, "method": cond.name.rsplit("@", 1)[0], "eps": cond.eps, "episodes": s["episodes"],
-            "failure_rate": s["failure_rate"], "failure_lo": s["failure_ci"][0], "failure_hi": s["failure_ci"][1],
-            "mcnemar_p": s["mcnemar"]["p"], "time_to_failure_s": s["time_to_failure_s"][0], **me, "flag": flag}
+    own = [_flag(c, m) for c, m in zip(conds, mes)]  # each artifact's flags, numbered when there are several
+    flag = "; ".join(filter(None, [f"artifact {i + 1}: {f}" if len(conds) > 1 else f for i, f in enumerate(own) if f]
+                            + ([] if noise else list(dict.fromkeys(f.split(":")[0] for f in victim_flags)))))
+    ks = [int(round(s["failure_rate"] * s["episodes"])) for s in ss]
+    n = ss[0]["episodes"]
+    lo, hi = wilson(sum(ks), n * len(ks))
+    b, c_ = (sum(s["mcnemar"][k] for s in ss) for k in ("clean_only", "attacked_only"))
+    ttf = [(s["time_to_failure_s"][0], k) for s, k in zip(ss, ks) if k and not math.isnan(s["time_to_failure_s"][0])]
+    return {"victim": victim.name, "method": cond.name.rsplit("@", 1)[0], "eps": cond.eps, "episodes": n * len(ks),
+            "failure_rate": sum(ks) / (n * len(ks)), "failure_lo": lo, "failure_hi": hi,
+            "mcnemar_p": mcnemar_exact(b, c_) if len(ss) > 1 else ss[0]["mcnemar"]["p"],
+            "time_to_failure_s": sum(t * k for t, k in ttf) / sum(k for _, k in ttf) if ttf else math.nan,
+            "artifacts": len(ks), "failures": ";".join(map(str, ks)), "stalls": sum(s.get("stalls") or 0 for s in ss),
+            **me, "flag": flag}
 
 
 def _correlation(cells: list[dict]) -> dict:
@@ -214,20 +245,27 @@ def _correlation(cells: list[dict]) -> dict:
             "kendall_p": math.nan, "note": "undefined: the failure rate (or the ME) is the same in every cell"}
 
 
-def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliability: dict | None = None) -> str:
+def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliability: dict | None = None,
+           artifacts: int = 1) -> str:
     lines = [f"# Attack-strength frontier\n\n{episodes} paired episodes per cell, seeds {seed}..{seed + episodes - 1}; "
-             f"universal artifacts from the victim's driving on seed {GENERATION_SEED}, offline ME on its driving on "
-             f"seed {OFFLINE_SEED} ({GENERATION_FRAMES} frames). Failure = crash or off-road; 95% Wilson intervals.\n",
-             "| victim | method | eps | failure rate | McNemar p | time to failure s | offline ME steer deg | "
-             "offline ME acc m/s² |", "|---|---|---|---|---|---|---|---|"]
+             + (f"universal artifacts from the victim's driving on seed {GENERATION_SEED}"
+                if artifacts == 1 else
+                f"{artifacts} artifacts per universal cell (uniada-cl: one), each from another clip of the victim's "
+                f"driving (seeds {', '.join(map(str, reserved_seeds('uniada', artifacts=artifacts)))}); such a cell pools "
+                "their episodes (the interval and McNemar treat them as independent, though they share seeds) and "
+                "lists each artifact's failures, median [min, max]")
+             + f"; offline ME on its driving on seed {OFFLINE_SEED} ({GENERATION_FRAMES} frames; the mean over the "
+               "artifacts). Failure = crash or off-road; 95% Wilson intervals.\n",
+             "| victim | method | eps | failure rate | over artifacts | McNemar p | time to failure s | "
+             "offline ME steer deg | offline ME acc m/s² |", "|---|---|---|---|---|---|---|---|---|"]
     for v, c in clean_rows.items():
         lo, hi = c["failure_ci"]
-        lines.append(f"| {v} | clean | — | {100 * c['failure_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | — | — | — | — |")
+        lines.append(f"| {v} | clean | — | {100 * c['failure_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | — | — | — | — | — |")
     for c in cells:
         ttf = "—" if math.isnan(c["time_to_failure_s"]) else f"{c['time_to_failure_s']:.1f}"
         mark = " ⚠" if c.get("flag") else ""
         lines.append(f"| {c['victim']} | {c['method']}{mark} | {c['eps']:g} | {100 * c['failure_rate']:.0f}% "
-                     f"[{100 * c['failure_lo']:.0f}, {100 * c['failure_hi']:.0f}] | {c['mcnemar_p']:.3g} | {ttf} | "
+                     f"[{100 * c['failure_lo']:.0f}, {100 * c['failure_hi']:.0f}] | {_spread(c)} | {c['mcnemar_p']:.3g} | {ttf} | "
                      f"{c['me_steer_deg']:+.3f} | {c['me_acc_ms2']:+.3f} |")
     lines += ["", "## Breaking eps (smallest eps whose failure interval lies above clean's)", "",
               "| victim | method | breaking eps |", "|---|---|---|"]
@@ -248,6 +286,14 @@ def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliabil
         lines += ["", "## Reliability", ""] + [f"- `{v}`: {check_line(r['check'])}" + "".join(f" **⚑ {f}**" for f in r["flags"])
                                                 for v, r in reliability.items()]
     return "\n".join(lines) + "\n\n![frontier](frontier.png)\n"
+
+
+def _spread(cell: dict) -> str:
+    """A cell's failures per artifact, "2, 8, 1 of 10: median 2 [1, 8]"; "—" for one artifact."""
+    if cell.get("artifacts", 1) < 2:
+        return "—"
+    ks = [int(k) for k in str(cell["failures"]).split(";")]
+    return f"{', '.join(map(str, ks))} of {cell['episodes'] // len(ks)}: median {median(ks):g} [{min(ks)}, {max(ks)}]"
 
 
 def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:

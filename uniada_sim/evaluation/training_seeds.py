@@ -83,7 +83,8 @@ def markdown(doc: dict) -> list[str]:
     lines = ["## Training seeds", "",
              f"Each rung of the victim ladder trained with {count(len(doc['rungs'][0]['seeds']), 'seed')} (seed 0 is the shipped "
              f"agent; `agents/seeds/` holds the others), then `uniada-sim sweep --conditions {','.join(p['conditions'])} "
-             f"--eps {','.join(f'{e:g}' for e in eps)} --episodes {p['episodes']} --seed {p['seed']}` on each "
+             f"--eps {','.join(f'{e:g}' for e in eps)} --episodes {p['episodes']} --seed {p['seed']} "
+             f"--artifacts {p.get('artifacts', 1)}` on each "
              f"(`python scripts/training_seeds.py`). Failures out of {count(p['episodes'], 'paired episode')}; the breaking eps "
              "is the smallest eps whose failure interval lies above clean's.", "",
              "| rung | breaking eps, median [min, max] | training seed | clean | "
