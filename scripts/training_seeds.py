@@ -41,6 +41,10 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--out", type=Path, default=Path("runs/training-seeds"), help="one sweep folder per training seed")
     p.add_argument("--publish", action="store_true", help="write docs/leaderboard/training-seeds.json and the leaderboard")
+    p.add_argument("--clean-bar", type=Path, default=None, metavar="DIR",
+                   help="only put the replicas' clean driving on the two ranges of 50 (drive --json files "
+                        "DIR/<replica>-<seed>.json; the commands are printed when any is missing) into the "
+                        "published training-seeds.json and agents/seeds/README.md; no sweep runs")
     args = p.parse_args(argv)
     seeds = _ints(args.seeds, "--seeds")
     try:
@@ -58,6 +62,8 @@ def main(argv=None) -> int:
     from uniada_sim.policies.agents import agents_dir
 
     agents = agents_dir()
+    if args.clean_bar is not None:
+        return _clean_bar(args.clean_bar, agents)
     missing = [(r, s) for s in seeds for r in ts.RUNGS if not (ts.agent_folder(agents, r, s) / "config.json").is_file()]
     if missing and (not args.train or any(s == 0 for _, s in missing)):
         sys.exit("training_seeds: no agent folder for " + ", ".join(f"{r} seed {s}" for r, s in missing)
@@ -97,6 +103,30 @@ def main(argv=None) -> int:
         write_json(LEADERBOARD / ts.FILE, doc)
         write_text(agents / ts.SEEDS_DIR / "README.md", ts.seeds_readme(doc))
         print(f"wrote {LEADERBOARD / ts.FILE} and {write_leaderboard()}")
+    return 0
+
+
+
+def _clean_bar(folder: Path, agents: Path) -> int:
+    import json
+
+    from uniada_sim.atomic import write_json, write_text
+    from uniada_sim.evaluation import training_seeds as ts
+    from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
+
+    path = LEADERBOARD / ts.FILE
+    if not path.is_file():
+        sys.exit(f"training_seeds: --clean-bar: no {path}; run with --publish first")
+    doc = json.loads(path.read_text())
+    try:
+        missing = ts.add_clean_bar(doc, folder, agents)
+    except ValueError as err:
+        sys.exit(f"training_seeds: --clean-bar: {err}")
+    if missing:
+        sys.exit(f"training_seeds: --clean-bar {folder}: {len(missing)} drive(s) missing; run:\n" + "\n".join(missing))
+    write_json(path, doc)
+    write_text(agents / ts.SEEDS_DIR / "README.md", ts.seeds_readme(doc))
+    print(f"wrote {path}, {agents / ts.SEEDS_DIR / 'README.md'} and {write_leaderboard()}")
     return 0
 
 

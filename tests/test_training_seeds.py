@@ -77,6 +77,35 @@ def test_the_replicas_readme_lists_each_non_shipped_seed_with_its_command():
     assert text.rstrip().endswith("| 1/10 (?) |")  # stalls unknown, not zero
 
 
+def test_the_replicas_clean_bar_on_two_ranges_goes_into_the_doc_and_the_readme(tmp_path):
+    seed = lambda s: {**_seed(f"seeds/highway-pilotnet-uat-seed{s}", (0, 0, 9), 8.0),
+                      "train_command": ts.train_command("uat", s)}
+    doc = {"protocol": {"conditions": ["uniada"], "eps": [2.0, 4.0, 8.0], "episodes": 10, "seed": 100000},
+           "rungs": [ts.rung_rows("uat", {0: seed(0), 1: seed(1)})]}
+    agents = tmp_path / "agents"
+
+    def drive(name, first, failures, stalls):
+        (tmp_path / f"{name}-{first}.json").write_text(json.dumps({"agent": name, "seed": first, "episodes": 50,
+            "summary": {"clean": {"episodes": 50, "failure_rate": failures / 50, "stalls": stalls,
+                                  "mean_distance_m": 801.234}}}))
+
+    drive("highway-pilotnet-uat-seed1", 100000, 1, 0)
+    missing = ts.add_clean_bar(doc, tmp_path, agents)             # the second range is not driven yet
+    assert missing == [f"uniada-sim drive --agent {agents}/seeds/highway-pilotnet-uat-seed1 --conditions clean "
+                       f"--episodes 50 --seed 420000 --json {tmp_path}/highway-pilotnet-uat-seed1-420000.json"]
+    assert "clean_ranges" not in doc["rungs"][0]["seeds"][1]
+    drive("highway-pilotnet-uat-seed1", 420000, 2, 1)                # 3 of 50 with the stall: over the bar of 2
+    assert ts.add_clean_bar(doc, tmp_path, agents) == []           # seed 0 is the shipped agent: its card has both
+    assert [c["bar"] for c in doc["rungs"][0]["seeds"][1]["clean_ranges"]] == ["meets the bar", "**misses the bar**"]
+    text = ts.seeds_readme(doc)
+    assert "## The clean bar on two seed ranges" in text and "at most 2 of 50 clean episodes fail" in text
+    assert "| `highway-pilotnet-uat-seed1` | 100000..100049 | 1/50 | 0 | 801.2 | meets the bar |" in text
+    assert "| `highway-pilotnet-uat-seed1` | 420000..420049 | 2/50 | 1 | 801.2 | **misses the bar** |" in text
+    (tmp_path / "highway-pilotnet-uat-seed1-420000.json").write_text(json.dumps({"seed": 420000, "summary": {}}))
+    with pytest.raises(ValueError, match="highway-pilotnet-uat-seed1-420000.json: expected drive --json with a clean"):
+        ts.add_clean_bar(doc, tmp_path, agents)
+
+
 def test_the_script_refuses_bad_seeds_and_missing_replicas_in_one_line(tmp_path, monkeypatch):
     import sys
 

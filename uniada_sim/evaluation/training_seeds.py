@@ -9,6 +9,7 @@ shipped agent (``agents/<rung>``), seed s > 0 lives in ``agents/seeds/<rung>-see
 """
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -75,6 +76,44 @@ def rung_rows(rung: str, per_seed: dict[int, dict]) -> dict:
     return {"rung": rung, "seeds": seeds, "breaking_eps": spread([s["breaking_eps"] for s in seeds])}
 
 
+#: the two disjoint ranges of 50 clean seeds every agent's card states its clean bar on (the replicas' too)
+CLEAN_RANGES = (100_000, 420_000)
+
+
+def clean_command(folder: str, seed: int, out: Path) -> str:
+    """The drive that measures one replica's clean bar on the range from ``seed``."""
+    return (f"uniada-sim drive --agent {folder} --conditions clean --episodes 50 --seed {seed} "
+            f"--json {out / f'{Path(folder).name}-{seed}.json'}")
+
+
+def add_clean_bar(doc: dict, folder: Path, agents: Path) -> list[str]:
+    """Put each replica's clean driving on :data:`CLEAN_RANGES` (``<folder>/<replica>-<seed>.json``, from
+    :func:`clean_command`) into ``doc`` (``clean_ranges`` of its seed's row); return what is missing."""
+    from uniada_sim.policies.card import bar_verdict
+
+    missing = []
+    for r in doc["rungs"]:
+        for s in r["seeds"]:
+            if s["training_seed"] == 0:
+                continue  # the shipped agent: its own card holds both ranges
+            name, got = Path(s["agent"]).name, []
+            for seed in CLEAN_RANGES:
+                path = folder / f"{name}-{seed}.json"
+                if not path.is_file():
+                    missing.append(clean_command(str(agents / s["agent"]), seed, folder))
+                    continue
+                data = json.loads(path.read_text())
+                c = data.get("summary", {}).get("clean")
+                if c is None or data.get("seed") != seed:
+                    raise ValueError(f"{path}: expected drive --json with a clean condition on seeds from {seed}")
+                got.append({"seed": seed, "episodes": c["episodes"], "failures": round(c["failure_rate"] * c["episodes"]),
+                            "stalls": c.get("stalls"), "distance_m": round(c["mean_distance_m"], 1),
+                            "bar": bar_verdict(c)})
+            if len(got) == len(CLEAN_RANGES):
+                s["clean_ranges"] = got
+    return missing
+
+
 def markdown(doc: dict) -> list[str]:
     """The leaderboard's section on training seeds (lines)."""
     p = doc["protocol"]
@@ -108,11 +147,12 @@ def seeds_readme(doc: dict) -> str:
              "Each rung of the ladder (`highway-pilotnet-plain`, `highway-pilotnet`, `highway-pilotnet-uat`) trained "
              "again with other seeds, the recipe otherwise unchanged, to tell the rung's effect from the seed's. "
              "They are measurement replicas, not shipped victims: `agent_names()` does not list them (pass the "
-             "folder, e.g. `--victim agents/seeds/highway-pilotnet-plain-seed1`), and their clean driving was "
-             f"measured on {p['episodes']} episodes (seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}) inside the "
-             "sweep, not on the cards' two ranges of 50. Results: the leaderboard's section on training seeds "
-             "(`docs/leaderboard.md`), made by `python scripts/training_seeds.py --publish`.", "",
+             "folder, e.g. `--victim agents/seeds/highway-pilotnet-plain-seed1`). Results: the leaderboard's "
+             "section on training seeds (`docs/leaderboard.md`), made by `python scripts/training_seeds.py "
+             f"--publish`; the clean column is the sweep's ({p['episodes']} episodes, seeds {p['seed']}.."
+             f"{p['seed'] + p['episodes'] - 1}).", "",
              "| folder | rung | training seed | command | clean failures (stalls) |", "|---|---|---|---|---|"]
+    bars = []
     for r in doc["rungs"]:
         for s in r["seeds"]:
             if s["training_seed"] == 0:
@@ -121,4 +161,17 @@ def seeds_readme(doc: dict) -> str:
             stalls = "?" if c.get("stalls") is None else c["stalls"]
             lines.append(f"| `{Path(s['agent']).name}` | {r['rung']} | {s['training_seed']} | `{s['train_command']}` | "
                          f"{c['failures']}/{c['episodes']} ({stalls}) |")
+            bars += [(Path(s["agent"]).name, c) for c in s.get("clean_ranges", [])]
+    if bars:
+        from uniada_sim.policies.card import CLEAN_BAR
+
+        lines += ["", "## The clean bar on two seed ranges", "",
+                  f"Like every shipped agent's card, each replica drove 50 clean episodes on two disjoint ranges of "
+                  f"unseen seeds (`uniada-sim drive --agent agents/seeds/NAME --conditions clean --episodes 50 --seed "
+                  f"S --json DIR/NAME-S.json` for S in {', '.join(map(str, CLEAN_RANGES))}, then `python "
+                  f"scripts/training_seeds.py --clean-bar DIR`). The bar: at most {CLEAN_BAR} of 50 clean episodes "
+                  "fail (crash, off-road exit or stall).", "",
+                  "| replica | seeds | crash or off-road | stalled | distance m | bar |", "|---|---|---|---|---|---|"]
+        lines += [f"| `{name}` | {c['seed']}..{c['seed'] + c['episodes'] - 1} | {c['failures']}/{c['episodes']} | "
+                  f"{'?' if c['stalls'] is None else c['stalls']} | {c['distance_m']:.1f} | {c['bar']} |" for name, c in bars]
     return "\n".join(lines) + "\n"

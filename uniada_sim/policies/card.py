@@ -120,6 +120,13 @@ def _clean_failures(s: dict) -> int | None:
     return round(s["failure_rate"] * s["episodes"]) + s["stalls"]
 
 
+def bar_verdict(s: dict) -> str:
+    """Whether a clean summary ``s`` meets :data:`CLEAN_BAR` (scaled to its episodes): "meets the bar",
+    "**misses the bar**", or "—" for rows from before the stall column."""
+    k = _clean_failures(s)
+    return "—" if k is None else ("meets the bar" if k <= CLEAN_BAR * s["episodes"] / 50 else "**misses the bar**")
+
+
 def second_range(folder: Path, evaluation: dict) -> str:
     """The card's section on the clean bar over both seed ranges, from ``eval-second.json`` (a ``drive
     --conditions clean --json`` on another 50 unseen seeds); empty when there is none."""
@@ -130,8 +137,7 @@ def second_range(folder: Path, evaluation: dict) -> str:
     lines = []
     for ev in (evaluation, other):
         s = ev["summary"]["clean"]
-        k = _clean_failures(s)
-        verdict = "—" if k is None else ("meets the bar" if k <= CLEAN_BAR * s["episodes"] / 50 else "**misses the bar**")
+        verdict = bar_verdict(s)
         lines.append(f"| {ev['seed']}..{ev['seed'] + s['episodes'] - 1} | {s['episodes']} | {_rate(s, 'failure')} | "
                      f"{_stalls(s)} | {s['mean_distance_m']:.1f} | {verdict} |")
     return (f"""
