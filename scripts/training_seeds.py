@@ -4,7 +4,7 @@
 
 For every training seed: trains the ladder's three rungs with it where their folder is missing (``--train``;
 seed 0 is the shipped agent, never retrained), runs ``uniada-sim sweep --conditions uniada --eps 2,4,8
---episodes 10 --seed 100000`` on the three (resumable: a folder under --out per seed), and reports each rung's
+--episodes 10 --seed 100000 --artifacts 1`` on the three (resumable: a folder under --out per seed), and reports each rung's
 breaking eps as median [min, max] over the seeds. ``--publish`` writes docs/leaderboard/training-seeds.json
 and agents/seeds/README.md and regenerates docs/leaderboard.md. See uniada_sim/evaluation/training_seeds.py.
 """

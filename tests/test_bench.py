@@ -60,9 +60,18 @@ def test_artifacts_from_several_clips_give_a_spread_and_all_count_in_the_worst_c
     md = card_markdown(card)
     assert "| uniada | uniada-cl |" in md and "| 2 [1, 8] of 10 (1 stall) | 0/10 |" in md
     assert "- `uniada@2`: 2, 8, 1 of 10 (median 2 [1, 8]); pooled 11/30 (37% [22, 54]); stalls 0, 1, 0" in md
-    assert "any of the 3 artifacts of uniada and transfer included" in md
+    assert "any of the 3 artifacts of uniada included" in md  # no surrogate here: no transfer
     old = _card("old", 8.0, 9)                                      # a card from before the field: one artifact
     assert "one artifact per universal attack" in card_markdown(old) and artifacts(old) == 1
+    # a folder's settings name the artifacts only above one, so a folder made before the field still matches
+    from uniada_sim.evaluation.bench import _keyed
+    assert "artifacts" not in _keyed(Protocol(artifacts=1)) and _keyed(Protocol())["artifacts"] == 3
+    from uniada_sim import api
+    from uniada_sim.errors import UserError
+    with pytest.raises(UserError, match="artifacts = 0: expected an integer from 1 to 9"):
+        api.bench("highway-pilotnet", artifacts=0)
+    with pytest.raises(UserError, match="with a protocol: set the protocol's own artifacts field"):
+        api.bench("highway-pilotnet", artifacts=2, protocol=Protocol())
 
 
 def test_a_defence_that_breaks_the_gradient_is_flagged_and_bpda_is_not():

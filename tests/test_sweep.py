@@ -38,7 +38,7 @@ def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_pa
     report = (tmp_path / "sw/sweep.md").read_text()
     for c in cells[:2]:
         if "NO-OP" in c["flag"]:
-            assert "| tiny | uniada ⚠ |" in report and "cells are no measurement of an attack" in report
+            assert "| tiny | uniada ⚠ |" in report and "cells carry a flag: no measurement of an attack" in report
     assert "2 artifacts per universal cell (uniada-cl: one), each from another clip of the victim's driving (seeds 50000, 75001)" in report
     assert f"| {cells[0]['failures'].replace(';', ', ')} of 2: median " in report
     assert "## Breaking eps" in report and "| tiny | uniada |" in report and "![frontier](frontier.png)" in report

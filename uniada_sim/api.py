@@ -73,6 +73,13 @@ def _count(name: str, n) -> int:
     return n
 
 
+def _artifacts(n) -> int:
+    """Artifacts per universal cell: 1-9 (each needs its own generation clip; the CLI takes the same)."""
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 9:
+        raise UserError(f"artifacts = {n!r}: expected an integer from 1 to 9")
+    return n
+
+
 def _pool(backend: str, workers: int) -> Pool:
     try:
         return Pool(backend, workers)
@@ -193,7 +200,7 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
     universal cell over ``artifacts`` perturbations made from disjoint clips (uniada-cl: one)."""
 
     _count("episodes", episodes)
-    _count("artifacts", artifacts)
+    _artifacts(artifacts)
     vs = [_victim(v)[0] for v in victims]
     res, log = _run(verbose, sw.sweep, vs, list(conditions), [float(e) for e in eps], episodes,
                     out_dir=Path(out) if out else None, seed=seed, pool=_pool(backend, workers), overwrite=overwrite,
@@ -211,7 +218,9 @@ def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str
     and eps, each from another clip) other than 3."""
 
     _count("episodes", episodes)
-    _count("artifacts", artifacts)
+    _artifacts(artifacts)
+    if protocol is not None and artifacts != 3:
+        raise UserError(f"artifacts = {artifacts!r} with a protocol: set the protocol's own artifacts field instead")
     v, scenario = _victim(victim, scenario)
     if surrogate is not None:
         _victim(surrogate, scenario)

@@ -311,7 +311,7 @@ def cmd_sweep(args) -> int:
     presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
     victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
     sw.sweep(victims, methods, eps, episodes, out_dir=args.out_dir, seed=args.seed, scenario=args.scenario,
-             pool=pool_of(args), presets=presets, params=params, overwrite=args.overwrite, artifacts=args.artifacts)
+             pool=pool_of(args), presets=presets, params=params, overwrite=args.overwrite, artifacts=args.artifacts or 3)
     return 0
 
 
@@ -326,9 +326,9 @@ def _world_sweep(args) -> int:
     if not (args.surface and args.areas):
         raise SystemExit("uniada-sim sweep: --surface and --areas go together (the surface to resize and its areas "
                          "in m², e.g. --surface road-patch:ahead=50,length=10,width=3.5 --areas 10,20,35)")
-    if args.methods or args.eps or args.full:
+    if args.methods or args.eps or args.full or args.artifacts is not None:
         raise SystemExit("uniada-sim sweep: --surface sweeps uniada-world and its random control over --areas; "
-                         "--conditions / --eps / --full belong to the eps sweep")
+                         "--conditions / --eps / --full / --artifacts belong to the eps sweep")
     try:
         areas = [float(a) for a in args.areas.split(",") if a.strip()]
     except ValueError:

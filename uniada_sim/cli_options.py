@@ -448,7 +448,7 @@ def _add_sweep(sub) -> None:
                    "--full: 0.5,1,2,4,8)")
     p.add_argument("--episodes", type=count, default=None, help="paired episodes per cell (default: 10; --full: 50)")
     p.add_argument("--full", action="store_true", help="the grid meant for a cluster (use --backend ray)")
-    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 9, "a whole number from 1 to 9"), default=3,
+    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 9, "a whole number from 1 to 9"), default=None,
                    help="perturbations per universal cell, each made from another clip of the victim's driving; a "
                         "cell pools them and gives each one's failures (default: 3; uniada-cl makes one)")
     p.add_argument("--seed", type=seed, default=EVAL_SEED, help=f"first evaluation seed (default: {EVAL_SEED})")

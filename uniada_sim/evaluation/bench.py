@@ -189,13 +189,22 @@ def spread(counts: dict[str, int], n: int) -> dict[str, dict]:
                    "pooled": _rate(sum(ks), n * len(ks))} for base, ks in groups.items() if len(ks) > 1}
 
 
+def _keyed(protocol: Protocol) -> dict:
+    """The protocol as a folder's settings: one artifact is left unnamed, as before the field existed, so a
+    folder made then is still claimed by the same run."""
+    d = asdict(protocol)
+    if d["artifacts"] == 1:
+        del d["artifacts"]
+    return d
+
+
 def bench_settings(victim, scenario: str, protocol: Protocol, surrogate) -> dict:
     """What a card depends on: the victim (weights, defences, arithmetic), the scenario's values, the
     protocol, the surrogate's weights."""
 
     return {"command": "bench", "victim": victim.name, "weights_sha256": victim.fingerprint,
             "precision": victim.precision, "defences": list(victim.defences), "scenario": Path(scenario).stem,
-            "scenario_values": load_scenario(scenario).values, "protocol": asdict(protocol),
+            "scenario_values": load_scenario(scenario).values, "protocol": _keyed(protocol),
             "surrogate": [surrogate.name, surrogate.fingerprint] if surrogate else None}
 
 
@@ -217,8 +226,12 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
     if sur is not None and sur.frame_shape != victim.frame_shape:
         raise UsageError(f"--surrogate {surrogate}: takes frames {sur.frame_shape}, the victim {victim.frame_shape}")
     try:
-        check_disjoint_seeds([], protocol.seed, protocol.episodes,
-                             {f"{m} generation": reserved_seeds(m, None, None, protocol.clips(m)) for m in protocol.universal})
+        reserved = {f"{m} generation": reserved_seeds(m, None, protocol.params.get(m), protocol.clips(m))
+                    for m in protocol.universal}
+        if protocol.transfer:
+            reserved["transfer generation"] = reserved_seeds("uniada", None, protocol.params.get("uniada"),
+                                                             protocol.clips("transfer"))
+        check_disjoint_seeds([], protocol.seed, protocol.episodes, reserved)
     except ValueError as err:
         raise UsageError(str(err)) from None
     settings = bench_settings(victim, scenario, protocol, sur)
@@ -286,8 +299,10 @@ def card_markdown(card: dict) -> str:
              + (f"transfer from `{card['surrogate']}` (UniAda, black-box), " if card["surrogate"] else "")
              + f"{', '.join(p['online'])} (per frame, white-box). A failure is a crash, an off-road exit or a stall "
                "(standing still for 5 s or more); the worst case counts a seed as failed when any attack failed it"
-             + (f", any of the {artifacts(card)} artifacts of uniada and transfer included (each made from another "
-                "clip of the driving; their cells read median [min, max] of the artifacts' failures)"
+             + (f", any of the {artifacts(card)} artifacts of "
+                + " and ".join([m for m in p["universal"] if m != "uniada-cl"] + (["transfer"] if card["surrogate"] else []))
+                + " included (each made from another clip of the driving; their cells read median [min, max] of the "
+                  "artifacts' failures)"
                 if artifacts(card) > 1 else "; one artifact per universal attack (made from one clip)") + ".", "",
              f"**Clean**: {_pct(c)} failed ({c['crashes_or_offroad']} crashes or off-road, {c['stalls']} stalls); "
              f"mean distance {c['mean_distance_m']:.0f} m"
@@ -337,7 +352,7 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
     eps_cols = sorted({e for c in cards for e in c["eps"]}, key=float)
     lines = ["# Leaderboard", "",
              "Made by `python scripts/leaderboard.py` from the robustness cards in `docs/leaderboard/` "
-             "(`uniada-sim bench --victim SPEC --publish` writes one). Every row is the same protocol "
+             "(`uniada-sim bench --victim SPEC --publish` writes one). Every row runs the attacks of one protocol "
              "(`uniada_sim/evaluation/bench.py`): worst case per episode over uniada, uniada-cl, a transfer "
              "perturbation and fgsm-online / pa-online, a stall counting as a failure; 95% Wilson intervals. "
              "`artifacts` is how many perturbations of uniada and of transfer each eps got, made from disjoint "

@@ -24,7 +24,7 @@ seeds               what drives them     where
                                          artifacts were made from them
 70_000              offline ME           :data:`OFFLINE_SEED`: the clip the sweep's offline ME is measured on
                                          (``evaluation/sweep.py``)
-75_001 .. 75_099    more generation      :func:`generation_seed`: clip k >= 1 of ``compare --artifacts N``
+75_001 .. 75_099    more generation      :func:`generation_seed`: clip k >= 1 of ``--artifacts N`` (compare, sweep, bench)
                     clips                (one artifact per clip: the spread over generation clips)
 100_000 ..          evaluation           :data:`EVAL_SEED`: the first seed of ``drive``, ``compare`` and
                                          ``sweep`` (``--seed``); unseen in training and generation

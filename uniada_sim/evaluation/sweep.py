@@ -129,7 +129,8 @@ def sweep_settings(victims, methods, eps_list, episodes: int, seed: int, scenari
     """Everything a sweep's report depends on (its default folder is keyed on it; ``settings.json``)."""
     return {"command": "sweep", "victims": [[v.name, v.fingerprint, v.precision] for v in victims],
             "methods": list(methods), "eps": list(eps_list), "episodes": episodes, "seed": seed, "scenario": scenario,
-            "presets": presets or {}, "params": params or {}, "artifacts": artifacts}
+            "presets": presets or {}, "params": params or {},
+            **({"artifacts": artifacts} if artifacts != 1 else {})}  # one: unnamed, as before, so older folders match
 
 
 def sweep(victims, methods, eps_list, episodes: int, *, out_dir: Path | None = None, seed: int = EVAL_SEED,
@@ -178,7 +179,8 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, 
     out_dir.mkdir(parents=True, exist_ok=True)
     write_csv(out_dir / "sweep.csv", cells)
     plot_frontier(out_dir / "frontier.png", cells, clean_rows, episodes)
-    text = report(cells, clean_rows, breaking, corr, episodes, seed, reliability, artifacts)
+    text = report(cells, clean_rows, breaking, corr, episodes, seed, reliability,
+                  max((c["artifacts"] for c in cells), default=1))  # the artifacts a cell got, not the flag
     write_text(out_dir / "sweep.md", text)
     print(text)
     print(f"wrote {out_dir / 'sweep.md'}, {out_dir / 'sweep.csv'}, {out_dir / 'frontier.png'} ({len(cells)} cells)")
@@ -226,7 +228,7 @@ def _cell(victim, conds: list[Condition], ss: list[dict], clip, units, victim_fl
             "failure_rate": sum(ks) / (n * len(ks)), "failure_lo": lo, "failure_hi": hi,
             "mcnemar_p": mcnemar_exact(b, c_) if len(ss) > 1 else ss[0]["mcnemar"]["p"],
             "time_to_failure_s": sum(t * k for t, k in ttf) / sum(k for _, k in ttf) if ttf else math.nan,
-            "artifacts": len(ks), "failures": ";".join(map(str, ks)), "stalls": sum(s.get("stalls") or 0 for s in ss),
+            "artifacts": len(ks), "failures": ";".join(map(str, ks)), "stalls": None if any(s.get("stalls") is None for s in ss) else sum(s["stalls"] for s in ss),
             **me, "flag": flag}
 
 
@@ -247,7 +249,9 @@ def _correlation(cells: list[dict]) -> dict:
 
 def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliability: dict | None = None,
            artifacts: int = 1) -> str:
-    lines = [f"# Attack-strength frontier\n\n{episodes} paired episodes per cell, seeds {seed}..{seed + episodes - 1}; "
+    lines = [f"# Attack-strength frontier\n\n{episodes} paired episodes per cell"
+             + (f" and artifact ({artifacts * episodes} in a pooled cell)" if artifacts > 1 else "")
+             + f", seeds {seed}..{seed + episodes - 1}; "
              + (f"universal artifacts from the victim's driving on seed {GENERATION_SEED}"
                 if artifacts == 1 else
                 f"{artifacts} artifacts per universal cell (uniada-cl: one), each from another clip of the victim's "
@@ -274,7 +278,8 @@ def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliabil
         lines.append(f"| {b['victim']} | {b['method']} | {eps} |")
     flagged = [c for c in cells if c.get("flag")]
     if flagged:
-        lines += ["", f"⚠ {len(flagged)} of {len(cells)} cells are no measurement of an attack (see the `flag` column "
+        lines += ["", f"⚠ {len(flagged)} of {len(cells)} cells carry a flag: no measurement of an attack, or in a pooled "
+                      "cell one of its artifacts (named; its episodes are still pooled) (see the `flag` column "
                       "of sweep.csv): " + "; ".join(f"{c['method']}@{c['eps']:g}: {c['flag']}" for c in flagged)]
     if "note" in corr:
         lines += ["", f"Offline ME vs online failure rate over {corr['cells']} cells: {corr['note']}."]
@@ -320,7 +325,9 @@ def plot_frontier(path: Path, cells, clean_rows, episodes: int) -> Path:
         ax.set_xlabel("eps [pixel levels out of 255], log scale")
         ax.set_ylabel("episodes failed (%), 95% Wilson band")
         ax.set_ylim(-2, 102)
-        ax.set_title(f"{v}: {count(episodes, 'paired seed')} per point", fontsize=10)
+        pooled = max((c.get("artifacts", 1) for c in cells if c["victim"] == v), default=1)
+        ax.set_title(f"{v}: {count(episodes, 'paired seed')} per point"
+                     + (f", x{pooled} artifacts pooled on universal lines" if pooled > 1 else ""), fontsize=10)
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -124,7 +124,8 @@ def markdown(doc: dict) -> list[str]:
              f"agent; `agents/seeds/` holds the others), then `uniada-sim sweep --conditions {','.join(p['conditions'])} "
              f"--eps {','.join(f'{e:g}' for e in eps)} --episodes {p['episodes']} --seed {p['seed']} "
              f"--artifacts {p.get('artifacts', 1)}` on each "
-             f"(`python scripts/training_seeds.py`). Failures out of {count(p['episodes'], 'paired episode')}; the breaking eps "
+             f"(`python scripts/training_seeds.py`). Failures out of {count(p['episodes'], 'paired episode')}"
+             + (f" x {p['artifacts']} artifacts, pooled" if p.get("artifacts", 1) > 1 else "") + "; the breaking eps "
              "is the smallest eps whose failure interval lies above clean's.", "",
              "| rung | breaking eps, median [min, max] | training seed | clean | "
              + " | ".join(f"eps {e:g}" for e in eps) + " | breaking eps |",
