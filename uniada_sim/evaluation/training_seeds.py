@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 from uniada_sim.evaluation.report import count
+from uniada_sim.policies.card import CLEAN_BAR, bar_verdict
 
 #: rung -> (the shipped agent of training seed 0, the `uniada-sim train` flags of its recipe beyond the defaults)
 RUNGS = {
@@ -89,8 +90,6 @@ def clean_command(folder: str, seed: int, out: Path) -> str:
 def add_clean_bar(doc: dict, folder: Path, agents: Path) -> list[str]:
     """Put each replica's clean driving on :data:`CLEAN_RANGES` (``<folder>/<replica>-<seed>.json``, from
     :func:`clean_command`) into ``doc`` (``clean_ranges`` of its seed's row); return what is missing."""
-    from uniada_sim.policies.card import bar_verdict
-
     missing = []
     for r in doc["rungs"]:
         for s in r["seeds"]:
@@ -164,8 +163,6 @@ def seeds_readme(doc: dict) -> str:
                          f"{c['failures']}/{c['episodes']} ({stalls}) |")
             bars += [(Path(s["agent"]).name, c) for c in s.get("clean_ranges", [])]
     if bars:
-        from uniada_sim.policies.card import CLEAN_BAR
-
         lines += ["", "## The clean bar on two seed ranges", "",
                   f"Like every shipped agent's card, each replica drove 50 clean episodes on two disjoint ranges of "
                   f"unseen seeds (`uniada-sim drive --agent agents/seeds/NAME --conditions clean --episodes 50 --seed "
