@@ -58,7 +58,7 @@ def test_artifacts_from_several_clips_give_a_spread_and_all_count_in_the_worst_c
     assert sp["pooled"]["failures"] == 11 and sp["pooled"]["episodes"] == 30 and "uniada-cl@2" not in cell["spread"]
     card = {**_card("v", 2.0, 9), "protocol": {**asdict(protocol), "eps": [2.0]}, "eps": {"2": cell}}
     md = card_markdown(card)
-    assert "| uniada | uniada-cl |" in md and "| 2 [1, 8] of 10 (1 stall) | 0/10 |" in md
+    assert "| uniada | uniada-cl |" in md and "| 2 [1, 8] of 10 (1 stall in 30) | 0/10 |" in md
     assert "- `uniada@2`: 2, 8, 1 of 10 (median 2 [1, 8]); pooled 11/30 (37% [22, 54]); stalls 0, 1, 0" in md
     assert "any of the 3 artifacts of uniada included" in md  # no surrogate here: no transfer
     old = _card("old", 8.0, 9)                                      # a card from before the field: one artifact

@@ -278,8 +278,9 @@ def _groups(attacks) -> dict[str, list[str]]:
 def _attack_cell(cells: list[dict]) -> str:
     """One attack's failures: k/n, or median [min, max] of n over several artifacts; stalls after."""
     ks, n, st = [c["failures"] for c in cells], cells[0]["episodes"], sum(c["stalls"] for c in cells)
-    text = f"{ks[0]}/{n}" if len(ks) == 1 else f"{median(ks):g} [{min(ks)}, {max(ks)}] of {n}"
-    return text + (f" ({count(st, 'stall')})" if st else "")
+    if len(ks) == 1:
+        return f"{ks[0]}/{n}" + (f" ({count(st, 'stall')})" if st else "")
+    return f"{median(ks):g} [{min(ks)}, {max(ks)}] of {n}" + (f" ({count(st, 'stall')} in {n * len(ks)})" if st else "")
 
 
 def card_markdown(card: dict) -> str:
