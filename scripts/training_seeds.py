@@ -122,9 +122,10 @@ def _clean_bar(folder: Path, agents: Path) -> int:
         missing = ts.add_clean_bar(doc, folder, agents)
     except ValueError as err:
         sys.exit(f"training_seeds: --clean-bar: {err}")
+    write_json(path, doc)  # what is measured is kept; a replica lacking a range is left out and named
     if missing:
-        sys.exit(f"training_seeds: --clean-bar {folder}: {len(missing)} drive(s) missing; run:\n" + "\n".join(missing))
-    write_json(path, doc)
+        print(f"warning: training_seeds: --clean-bar {folder}: {len(missing)} drive(s) missing (those replicas stay "
+              "out of the table); run:\n" + "\n".join(missing), file=sys.stderr)
     write_text(agents / ts.SEEDS_DIR / "README.md", ts.seeds_readme(doc))
     print(f"wrote {path}, {agents / ts.SEEDS_DIR / 'README.md'} and {write_leaderboard()}")
     return 0

@@ -94,6 +94,7 @@ def test_the_replicas_clean_bar_on_two_ranges_goes_into_the_doc_and_the_readme(t
     assert missing == [f"uniada-sim drive --agent {agents}/seeds/highway-pilotnet-uat-seed1 --conditions clean "
                        f"--episodes 50 --seed 420000 --json {tmp_path}/highway-pilotnet-uat-seed1-420000.json"]
     assert "clean_ranges" not in doc["rungs"][0]["seeds"][1]
+    assert "## The clean bar" not in ts.seeds_readme(doc)                 # no replica has both ranges yet
     drive("highway-pilotnet-uat-seed1", 420000, 2, 1)                # 3 of 50 with the stall: over the bar of 2
     assert ts.add_clean_bar(doc, tmp_path, agents) == []           # seed 0 is the shipped agent: its card has both
     assert [c["bar"] for c in doc["rungs"][0]["seeds"][1]["clean_ranges"]] == ["meets the bar", "**misses the bar**"]
@@ -101,6 +102,7 @@ def test_the_replicas_clean_bar_on_two_ranges_goes_into_the_doc_and_the_readme(t
     assert "## The clean bar on two seed ranges" in text and "at most 2 of 50 clean episodes fail" in text
     assert "| `highway-pilotnet-uat-seed1` | 100000..100049 | 1/50 | 0 | 801.2 | meets the bar |" in text
     assert "| `highway-pilotnet-uat-seed1` | 420000..420049 | 2/50 | 1 | 801.2 | **misses the bar** |" in text
+    assert "Not yet driven on both ranges" not in text
     (tmp_path / "highway-pilotnet-uat-seed1-420000.json").write_text(json.dumps({"seed": 420000, "summary": {}}))
     with pytest.raises(ValueError, match="highway-pilotnet-uat-seed1-420000.json: expected drive --json with a clean"):
         ts.add_clean_bar(doc, tmp_path, agents)

@@ -172,4 +172,8 @@ def seeds_readme(doc: dict) -> str:
                   "| replica | seeds | crash or off-road | stalled | distance m | bar |", "|---|---|---|---|---|---|"]
         lines += [f"| `{name}` | {c['seed']}..{c['seed'] + c['episodes'] - 1} | {c['failures']}/{c['episodes']} | "
                   f"{'?' if c['stalls'] is None else c['stalls']} | {c['distance_m']:.1f} | {c['bar']} |" for name, c in bars]
+        lacking = [Path(s["agent"]).name for r in doc["rungs"] for s in r["seeds"]
+                   if s["training_seed"] and "clean_ranges" not in s]
+        if lacking:
+            lines += ["", f"Not yet driven on both ranges: {', '.join(f'`{n}`' for n in lacking)}."]
     return "\n".join(lines) + "\n"
