@@ -35,7 +35,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from statistics import median
 
-from uniada_sim.attacks import ATTACKS
 from uniada_sim.atomic import OutputLock, claim_folder, settings_digest, write_json, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
@@ -45,7 +44,7 @@ from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
 from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.defences import split_chain
-from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
+from uniada_sim.evaluation.generate import clips, ensure_perturbation, generation_clip, reserved_seeds
 from uniada_sim.evaluation.jobs import UsageError
 from uniada_sim.policies.agents import agent_names, agents_dir
 from uniada_sim.sim.config import load_scenario
@@ -78,7 +77,7 @@ class Protocol:
 
     def clips(self, method: str) -> int:
         """How many artifacts ``method`` (a universal attack, or "transfer") gets per eps."""
-        return 1 if method != "transfer" and ATTACKS[method].closed_loop else self.artifacts
+        return self.artifacts if method == "transfer" else clips(method, self.artifacts)
 
     def size(self) -> tuple[int, int]:
         """(conditions, generations on the victim) of the protocol: the episodes are conditions x episodes;
@@ -182,11 +181,13 @@ def spread(counts: dict[str, int], n: int) -> dict[str, dict]:
     """Per attack injected as several artifacts (``uniada@2``, ``uniada@2#2``, ...): each artifact's failures,
     their median [min, max], and the pooled rate (whose interval treats the artifacts' episodes as
     independent, though they share seeds)."""
-    groups: dict[str, list[int]] = {}
-    for name, k in counts.items():
-        groups.setdefault(name.split("#")[0], []).append(k)
-    return {base: {"failures": ks, "median": median(ks), "min": min(ks), "max": max(ks),
-                   "pooled": _rate(sum(ks), n * len(ks))} for base, ks in groups.items() if len(ks) > 1}
+    out = {}
+    for base, names in _groups(counts).items():
+        ks = [counts[name] for name in names]
+        if len(ks) > 1:
+            out[base] = {"failures": ks, "median": median(ks), "min": min(ks), "max": max(ks),
+                         "pooled": _rate(sum(ks), n * len(ks))}
+    return out
 
 
 def _keyed(protocol: Protocol) -> dict:

@@ -101,6 +101,12 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     return path
 
 
+def clips(method: str, artifacts: int) -> int:
+    """Artifacts a universal ``method`` gets per eps under ``--artifacts``: uniada-cl one (its rounds drive
+    fixed generation seeds)."""
+    return 1 if ATTACKS[method].closed_loop else artifacts
+
+
 def reserved_seeds(method: str, preset: str | None = None, params: dict | None = None, artifacts: int = 1) -> list[int]:
     """The simulator seeds generating ``method``'s artifact here drives (before generating anything: a
     closed loop evaluated on them is refused at once, not after the generation)."""

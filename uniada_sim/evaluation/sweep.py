@@ -31,7 +31,7 @@ from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_di
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               named_twice, online_attack, perturbed_frames)
-from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
+from uniada_sim.evaluation.generate import clips, ensure_perturbation, generation_clip, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
@@ -71,11 +71,6 @@ def grid(victims: str | None, methods: str | None, eps: str | None, episodes: in
     if not values or not all(0 < v <= 255 for v in values):
         raise UsageError(f"--eps {eps!r}: expected a comma list of pixel levels out of 255 in (0, 255]")
     return specs, names, sorted(set(values)), episodes or d_episodes
-
-
-def clips(method: str, artifacts: int) -> int:
-    """Artifacts a universal ``method`` gets per eps: uniada-cl one (its rounds drive fixed seeds)."""
-    return 1 if ATTACKS[method].closed_loop else artifacts
 
 
 def check_seeds(seed: int, episodes: int, methods=(), presets=None, params=None, artifacts: int = 1) -> None:
