@@ -218,3 +218,33 @@ def test_attack_and_offline_send_uniada_cl_to_compare(capsys, short_recording, t
     with pytest.raises(SystemExit, match="offline: --methods uniada-cl: it drives the victim between rounds"):
         main(["offline", "--victim", tiny_victim.spec, "--recording", str(short_recording), "--methods", "uniada-cl"])
 
+
+
+@pytest.mark.slow
+def test_make_all_makes_missing_artifacts_side_by_side_and_they_equal_the_ones_made_in_order(
+        tmp_path, tiny_victim, short_toml, monkeypatch):
+    from uniada_sim.evaluation.generate import Generation, make_all
+    from uniada_sim.storage.artifact import load_perturbation
+
+    gens = [Generation(tiny_victim, str(short_toml), "uniada", 2.0, params={"epochs": 2}, clip=k) for k in (0, 1)]
+    gens.append(Generation(tiny_victim, str(short_toml), "uniada-cl", 2.0, params=TINY_CL))
+    made = {}
+    for name, pool in (("side", Pool("process", 2)), ("order", Pool("serial"))):
+        (tmp_path / name).mkdir()
+        monkeypatch.chdir(tmp_path / name)
+        lines = []
+        count = make_all(gens, pool, log=lines.append)
+        made[name] = [g.ensure(log=lambda *a: None, progress=False) for g in gens]
+        if name == "side":  # the two uniada clips at once; uniada-cl, alone in its wave, is the caller's
+            assert count == 2 and lines == ["generating 2 artifacts, 2 at a time"]
+        else:
+            assert count == 0 and lines == []
+    assert [p.name for p in made["side"]] == [p.name for p in made["order"]]
+    assert made["side"][1].name.endswith("-clip1.npz")
+    for a, b in zip(made["side"], made["order"]):
+        ta, tb = load_perturbation(tmp_path / "side" / a).tau, load_perturbation(tmp_path / "order" / b).tau
+        assert np.abs(ta).max() > 0 and np.array_equal(ta, tb)     # the same bits, wherever they were made
+    assert not np.array_equal(load_perturbation(tmp_path / "side" / made["side"][0]).tau,
+                              load_perturbation(tmp_path / "side" / made["side"][1]).tau)  # two clips, two artifacts
+    monkeypatch.chdir(tmp_path / "side")
+    assert make_all(gens, Pool("process", 2), log=print) == 0              # all found: nothing made again

@@ -144,7 +144,7 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
         _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
                                  list(conditions), AttackSettings(eps, directions=directions),
                                  allow_transfer=allow_transfer, seed=seed, episodes=episodes,
-                                 artifacts=_count("artifacts", artifacts))
+                                 artifacts=_count("artifacts", artifacts), pool=_pool(backend, workers))
     else:
         log0 = ""
     (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,

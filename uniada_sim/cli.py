@@ -286,7 +286,8 @@ def cmd_compare(args) -> int:
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods,
                                          _attack_settings(args, presets, params), allow_transfer=args.allow_transfer,
                                          seed=args.seed, episodes=args.episodes, surface=surface, texture=args.texture,
-                                         world_params=world_params, artifacts=args.artifacts)
+                                         world_params=world_params, artifacts=args.artifacts,
+                                         pool=pool_of(args))
     jobs.check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
     metrics = tuple(dict.fromkeys(args.metric))
     out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,

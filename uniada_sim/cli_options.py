@@ -283,7 +283,8 @@ The same flag means the same thing on every command:
   --seed N          the first episode seed on the closed-loop commands (default 100000, never a training
                     or generation seed); the attack's random seed on attack / offline (default 0)
   --workers N       episode processes (default: the cores; each runs torch on 1 thread, so workers x
-                    threads never exceed the cores); UNIADA_SIM_THREADS=N sets the threads of the work
+                    threads never exceed the cores); compare, sweep and bench also make the artifacts they
+                    lack side by side, one per worker (the local pool only); UNIADA_SIM_THREADS=N sets the threads of the work
                     done in the main process (generation, offline attacks; default 1: measured no faster
                     with 2 on an idle host and 4.5x slower on a loaded one; train: the cores)
 Old spellings (--out-dir, --victims, --methods on drive / compare / sweep, drive --eps) still work and

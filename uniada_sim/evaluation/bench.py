@@ -44,7 +44,7 @@ from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
 from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.defences import split_chain
-from uniada_sim.evaluation.generate import clips, ensure_perturbation, generation_clip, reserved_seeds
+from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.jobs import UsageError
 from uniada_sim.policies.agents import agent_names, agents_dir
 from uniada_sim.sim.config import load_scenario
@@ -104,24 +104,30 @@ def default_surrogate(victim, scenario: str) -> str | None:
     return None
 
 
-def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate) -> list[tuple[Condition, str, float]]:
-    """(condition, attack kind, eps) of the protocol; universal artifacts found or generated now."""
+def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate,
+                     pool: Pool = Pool()) -> list[tuple[Condition, str, float]]:
+    """(condition, attack kind, eps) of the protocol; universal artifacts found or generated now (side by
+    side on a local pool: :func:`~uniada_sim.evaluation.generate.make_all`)."""
 
-    out = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0)]
+    wanted = []  # (condition name, kind, eps, the artifact's Generation or None for a per-frame attack)
     for eps in protocol.eps:
         for m in protocol.universal:
             for k in range(protocol.clips(m)):
-                path = ensure_perturbation(victim, scenario, m, eps, params=protocol.params.get(m) or None, clip=k)
-                out.append((Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps),
-                            WHITE_BOX, eps))
+                wanted.append((f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), WHITE_BOX, eps,
+                               Generation(victim, scenario, m, eps, params=protocol.params.get(m) or None, clip=k)))
         if protocol.transfer and surrogate is not None:
             for k in range(protocol.clips("transfer")):
-                path = ensure_perturbation(surrogate, scenario, "uniada", eps, params=protocol.params.get("uniada") or None,
-                                           clip=k)
-                out.append((Condition(f"transfer@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps),
-                            "transfer", eps))
+                wanted.append((f"transfer@{eps:g}" + (f"#{k + 1}" if k else ""), "transfer", eps,
+                               Generation(surrogate, scenario, "uniada", eps,
+                                          params=protocol.params.get("uniada") or None, clip=k)))
         for m in protocol.online:
-            out.append((Condition(f"{m}@{eps:g}", m, None, eps), WHITE_BOX, eps))
+            wanted.append((f"{m}@{eps:g}", WHITE_BOX, eps, None))
+    make_all([g for *_, g in wanted if g], pool)
+    out = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0)]
+    for name, kind, eps, g in wanted:
+        cond = (Condition(name, "universal", str(g.ensure()), eps) if g else
+                Condition(name, name.split("@")[0], None, eps))
+        out.append((cond, kind, eps))
     return out
 
 
@@ -242,7 +248,7 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
         claim_folder(out_dir, settings, overwrite)
         clip = generation_clip(victim, scenario)
         check = gradient_check(victim, clip.frames, clip.speeds)
-        plan = bench_conditions(victim, scenario, protocol, sur)
+        plan = bench_conditions(victim, scenario, protocol, sur, pool)
         rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed,
                            out_dir=out_dir, pool=pool, allow_transfer=True, desc="bench")
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 
 from uniada_sim.errors import warn
@@ -24,6 +26,7 @@ from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.storage.artifact import load_perturbation, save_perturbation
+from uniada_sim.workers import Pool, pool as worker_pool
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
@@ -41,22 +44,66 @@ def artifact_name(victim_name: str, method: str, eps: float, preset: str | None,
 
 def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: int = 0, log=print,
                         preset: str | None = None, params: dict | None = None, directions: dict | None = None,
-                        clip: int = 0) -> Path:
+                        clip: int = 0, progress: bool = True) -> Path:
     """The artifact of ``method`` at ``eps`` for ``victim`` (a :class:`~uniada_sim.victims.Victim`) driving
     ``scenario``, optimised for ``directions`` (default: steer right, accelerate): found with matching
     settings, or generated now. ``clip`` k >= 1 makes it from another clip of the victim's driving
-    (:func:`~uniada_sim.evaluation.seeds.generation_seed`; named ``...-clip<k>.npz``); uniada-cl has one."""
+    (:func:`~uniada_sim.evaluation.seeds.generation_seed`; named ``...-clip<k>.npz``); uniada-cl has one.
+    ``progress``: an epoch bar on stderr while it generates."""
+
+    found = find_perturbation(victim, method, eps, log, preset, params, directions, clip)
+    if found is not None:
+        return found
+    cls = ATTACKS[method]
+    wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
+    wanted_dirs = directions_or_default(directions)
+    path = GENERATED_PERTURBATIONS / _file_name(victim, method, eps, preset, params, wanted_dirs, clip)
+    units = scenario_units(scenario)
+    if cls.closed_loop:  # uniada-cl: round 0 is the uniada artifact of the same UniAda settings
+
+        base = {k: v for k, v in (params or {}).items() if k not in ROUND_KEYS}
+        start_path = ensure_perturbation(victim, scenario, "uniada", eps, seed, log, preset, base or None,
+                                         progress=progress)
+        start = load_perturbation(start_path)
+        clip = generation_clip(victim, scenario)
+        log(f"generating {path}: {method}, closed-loop rounds from {start_path}")
+        result, attack, seeds, rounds = uniada_cl.generate(victim, scenario, eps, seed, {**wanted}, start, clip, log)
+        metrics = measure(attack, clip, result.tau, None, units)
+        extra = {"generation_seeds": seeds, "rounds": rounds,
+                 "recording": f"generated: closed-loop rounds on seeds {seeds[0]}-{seeds[-1]}"}
+    else:
+        drove = generation_seed(clip)
+        clip = generation_clip(victim, scenario, drove)
+        log(f"generating {path}: {method} from the victim's own driving (seed {drove}, {len(clip.frames)} frames)")
+        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, directions=wanted_dirs,
+                                     preset=preset, params=params, progress=progress)  # a bar on stderr: compare does not sit silent while it generates
+        extra = {"recording": f"generated: victim episode seed {drove}"}
+    log(f"  {describe_result(result)}")
+    for flag in noop_flags(result, metrics):
+        warn(f"{path}: {flag}")
+    save_perturbation(path, result.tau, artifact_metadata(
+        result, metrics, clip, eps, seed, units, {"agent": victim.name, "victim_fingerprint": victim.fingerprint},
+        preset, wanted_dirs, recording_sha256=None, scenario=scenario, **extra), result.traces)
+    return path
+
+
+def _file_name(victim, method: str, eps: float, preset, params, directions: dict, clip: int) -> str:
+    name = artifact_name(victim.name, method, eps, preset, params, directions)
+    return name.removesuffix(".npz") + f"-clip{clip}.npz" if clip else name
+
+
+def find_perturbation(victim, method: str, eps: float, log=print, preset: str | None = None,
+                      params: dict | None = None, directions: dict | None = None, clip: int = 0) -> Path | None:
+    """The shipped or generated artifact :func:`ensure_perturbation` would return without generating, or
+    None; one made with other settings or weights is named in ``log`` and not used."""
 
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
-
     wanted_dirs = directions_or_default(directions)
     if clip and cls.closed_loop:
         raise ValueError(f"{method}: one artifact per victim (its rounds drive fixed generation seeds); "
                          "--artifacts applies to the other universal attacks")
-    name = artifact_name(victim.name, method, eps, preset, params, wanted_dirs)
-    if clip:
-        name = name.removesuffix(".npz") + f"-clip{clip}.npz"
+    name = _file_name(victim, method, eps, preset, params, wanted_dirs, clip)
     for path in (SHIPPED_PERTURBATIONS / name, GENERATED_PERTURBATIONS / name):
         if path.is_file():
             pert = load_perturbation(path)
@@ -72,33 +119,79 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
                 return path
             log(f"{path} was made with other settings ({', '.join(f'{k}: {a} != {b}' for k, (a, b) in diff.items())}); "
                 "not used")
-    path = GENERATED_PERTURBATIONS / name
-    units = scenario_units(scenario)
-    if cls.closed_loop:  # uniada-cl: round 0 is the uniada artifact of the same UniAda settings
+    return None
 
-        base = {k: v for k, v in (params or {}).items() if k not in ROUND_KEYS}
-        start_path = ensure_perturbation(victim, scenario, "uniada", eps, seed, log, preset, base or None)
-        start = load_perturbation(start_path)
-        clip = generation_clip(victim, scenario)
-        log(f"generating {path}: {method}, closed-loop rounds from {start_path}")
-        result, attack, seeds, rounds = uniada_cl.generate(victim, scenario, eps, seed, {**wanted}, start, clip, log)
-        metrics = measure(attack, clip, result.tau, None, units)
-        extra = {"generation_seeds": seeds, "rounds": rounds,
-                 "recording": f"generated: closed-loop rounds on seeds {seeds[0]}-{seeds[-1]}"}
-    else:
-        drove = generation_seed(clip)
-        clip = generation_clip(victim, scenario, drove)
-        log(f"generating {path}: {method} from the victim's own driving (seed {drove}, {len(clip.frames)} frames)")
-        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, directions=wanted_dirs,
-                                     preset=preset, params=params, progress=True)  # a bar on stderr: compare does not sit silent while it generates
-        extra = {"recording": f"generated: victim episode seed {drove}"}
-    log(f"  {describe_result(result)}")
-    for flag in noop_flags(result, metrics):
-        warn(f"{path}: {flag}")
-    save_perturbation(path, result.tau, artifact_metadata(
-        result, metrics, clip, eps, seed, units, {"agent": victim.name, "victim_fingerprint": victim.fingerprint},
-        preset, wanted_dirs, recording_sha256=None, scenario=scenario, **extra), result.traces)
-    return path
+
+@dataclass(frozen=True)
+class Generation:
+    """One universal artifact a command needs: :func:`ensure_perturbation`'s arguments."""
+    victim: object                   #: a :class:`~uniada_sim.victims.Victim`; a worker reloads it from its spec
+    scenario: str
+    method: str
+    eps: float                       #: L-inf bound [pixel levels out of 255]
+    preset: str | None = None
+    params: dict | None = None
+    directions: dict | None = None
+    clip: int = 0
+
+    def ensure(self, log=print, progress: bool = True) -> Path:
+        return ensure_perturbation(self.victim, self.scenario, self.method, self.eps, log=log, preset=self.preset,
+                                   params=self.params, directions=self.directions, clip=self.clip, progress=progress)
+
+    def key(self) -> str:
+        return json.dumps([self.victim.spec, self.scenario, self.method, self.eps, self.preset, self.params,
+                           self.directions, self.clip], sort_keys=True, default=str)
+
+
+def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> int:
+    """Make the artifacts of ``generations`` that no file holds yet side by side, one per worker of a local
+    process pool (``pool.workers`` > 1; one torch thread each, as a generation in the main process runs by
+    default, so the files are the same as made one after another). The open-loop ones first, then the
+    closed-loop ones, whose round 0 is an open-loop artifact. A generation is one process's work on one
+    core, so a bench's 21 made in order left the second core idle. Returns how many were made here; the
+    callers' own :func:`ensure_perturbation` then finds them (and makes in order, with its bar, whatever a
+    serial or Ray pool, one worker or a failure here left)."""
+
+    if pool.backend != "process" or pool.workers < 2:
+        return 0
+    todo: dict[str, Generation] = {}
+    for g in generations:
+        if find_perturbation(g.victim, g.method, g.eps, lambda *a: None, g.preset, g.params, g.directions, g.clip):
+            continue
+        if ATTACKS[g.method].closed_loop:  # its round 0 goes into the first wave
+            base = {k: v for k, v in (g.params or {}).items() if k not in ROUND_KEYS} or None
+            start = replace(g, method="uniada", params=base, directions=None)
+            if not find_perturbation(g.victim, "uniada", g.eps, lambda *a: None, g.preset, base):
+                todo.setdefault(start.key(), start)
+        todo.setdefault(g.key(), g)
+    waves = [[g for g in todo.values() if not ATTACKS[g.method].closed_loop],
+             [g for g in todo.values() if ATTACKS[g.method].closed_loop]]
+    made = 0
+    for wave in waves:
+        if len(wave) < 2:  # one generation gains nothing from a pool: the caller makes it with its bar
+            continue
+        log(f"generating {len(wave)} artifacts, {min(pool.workers, len(wave))} at a time")
+        jobs = [(g.victim.spec, g.scenario, g.method, g.eps, g.preset, g.params, g.directions, g.clip) for g in wave]
+        try:
+            with worker_pool(min(pool.workers, len(wave))) as executor:
+                for _ in executor.map(_make, jobs):
+                    made += 1
+        except Exception as err:  # noqa: BLE001 - the caller's own pass makes what is left and raises its error
+            log(f"generating side by side stopped ({type(err).__name__}: {err}); the rest is made one by one")
+            return made
+    return made
+
+
+def _make(job: tuple) -> None:
+    """Worker: one generation on one torch thread, its lines flushed as they come."""
+    import torch
+
+    from uniada_sim.victims import load_victim
+
+    torch.set_num_threads(1)
+    spec, scenario, method, eps, preset, params, directions, clip = job
+    ensure_perturbation(load_victim(spec), scenario, method, eps, log=partial(print, flush=True), preset=preset,
+                        params=params, directions=directions, clip=clip, progress=False)
 
 
 def clips(method: str, artifacts: int) -> int:

@@ -33,7 +33,7 @@ from uniada_sim.errors import UserError
 from uniada_sim.attacks import ATTACKS, non_default
 from uniada_sim.attacks.base import full_directions
 from uniada_sim.attacks.settings import AttackSettings
-from uniada_sim.evaluation.generate import ensure_perturbation, generation_clip, reserved_seeds
+from uniada_sim.evaluation.generate import Generation, ensure_perturbation, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.offline import (artifact_metadata, describe_result, evaluate_offline, noop_flags, plot_sr_ladder,
                                            plot_traces, run_attack, summary_tables, write_outputs)
 from uniada_sim.evaluation.online import check_artifact
@@ -269,13 +269,14 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
 def compare_conditions(victim, scenario: str, perturbations, methods, settings: AttackSettings = AttackSettings(), *,
                        allow_transfer: bool = False, seed: int | None = None, episodes: int | None = None,
                        surface: dict | None = None, texture=None, world_params: dict | None = None,
-                       artifacts: int = 1) -> list[Condition]:
+                       artifacts: int = 1, pool: Pool = Pool()) -> list[Condition]:
     """clean, each given artifact (checked against the victim and the camera), then each method: an
     online attacker or noise at ``eps``, or a universal artifact found or generated at ``eps``. With
     ``seed`` / ``episodes``, evaluation seeds that any artifact was or would be generated on are refused
     before anything is generated. ``artifacts`` N > 1 makes N artifacts of each universal method from disjoint
     clips of the victim's driving (conditions ``uniada@2``, ``uniada@2#2``, ...: the spread over clips).
-    ``settings``: eps, each universal method's preset and params, and the directions it is made for."""
+    ``settings``: eps, each universal method's preset and params, and the directions it is made for. Several
+    artifacts to make are made side by side on a local ``pool`` (:func:`~uniada_sim.evaluation.generate.make_all`)."""
     eps, directions = settings.eps, settings.directions
     for m in methods:
         if m not in ONLINE and m not in WORLD_METHODS and not (m in ATTACKS and ATTACKS[m].universal):
@@ -315,6 +316,16 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
         if "lines-search" in methods:
             reserved["--conditions lines-search (searched here)"] = list(range(LINES_SEED, LINES_SEED + 999))
         check_disjoint_seeds(conditions, seed, episodes, reserved)
+    made = {}  # (method, clip) -> the Generation of a universal artifact, made side by side when several are missing
+    for m in methods:
+        if m not in WORLD_METHODS and m not in ONLINE:
+            for k in range(1 if ATTACKS[m].closed_loop else artifacts):
+                made[m, k] = Generation(victim, scenario, m, eps, settings.preset(m), settings.params_of(m),
+                                        None if ATTACKS[m].closed_loop else directions, k)
+    try:
+        make_all(list(made.values()), pool)
+    except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
+        raise UsageError(str(err)) from None
     for m in methods:
         if m in WORLD_METHODS:
             conditions.append(world_condition(victim, scenario, m, surface, texture, world_params, eps,
@@ -326,9 +337,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
             continue
         for k in range(1 if ATTACKS[m].closed_loop else artifacts):
             try:
-                path = ensure_perturbation(victim, scenario, m, eps, preset=settings.preset(m),
-                                           params=settings.params_of(m),
-                                           directions=None if ATTACKS[m].closed_loop else directions, clip=k)
+                path = made[m, k].ensure()
             except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
                 raise UsageError(str(err)) from None
             conditions.append(Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps))

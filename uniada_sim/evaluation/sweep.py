@@ -31,7 +31,7 @@ from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_di
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               named_twice, online_attack, perturbed_frames)
-from uniada_sim.evaluation.generate import clips, ensure_perturbation, generation_clip, reserved_seeds
+from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
@@ -153,7 +153,7 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, 
     cells, clean_rows, breaking, reliability = [], {}, [], {}
     for victim in victims:
         scen = scenario or victim.scenario
-        conditions = _conditions(victim, scen, methods, eps_list, presets, params, artifacts)
+        conditions = _conditions(victim, scen, methods, eps_list, presets, params, artifacts, pool)
         rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir=out_dir / victim.name, pool=pool,
                            desc=f"sweep {victim.name}")
         summary = summarise(rows)
@@ -182,21 +182,26 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, 
     return {"cells": cells, "breaking": breaking, "correlation": corr, "clean": clean_rows, "reliability": reliability}
 
 
-def _conditions(victim, scenario: str, methods, eps_list, presets, params, artifacts: int = 1) -> list[Condition]:
+def _conditions(victim, scenario: str, methods, eps_list, presets, params, artifacts: int = 1,
+                pool: Pool = Pool()) -> list[Condition]:
     """Clean, then per method and eps: online attackers and noise as they are, universal attacks with their
     artifacts (``uniada@2``, ``uniada@2#2``, ...; made now from clips of the victim's own driving unless a
-    matching one exists)."""
+    matching one exists, side by side on a local pool)."""
 
-    conditions = [Condition("clean", "clean")]
+    wanted = []  # (condition name, online mode or the artifact's Generation, eps)
     for m in methods:
         for eps in eps_list:
             if m in ONLINE_MODES:
-                conditions.append(Condition(f"{m}@{eps:g}", ONLINE_MODES[m], None, eps))
+                wanted.append((f"{m}@{eps:g}", ONLINE_MODES[m], eps))
             else:
-                for k in range(clips(m, artifacts)):
-                    path = ensure_perturbation(victim, scenario, m, eps, preset=(presets or {}).get(m),
-                                               params=(params or {}).get(m), clip=k)
-                    conditions.append(Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps))
+                wanted += [(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""),
+                            Generation(victim, scenario, m, eps, (presets or {}).get(m), (params or {}).get(m), clip=k),
+                            eps) for k in range(clips(m, artifacts))]
+    make_all([g for _, g, _ in wanted if isinstance(g, Generation)], pool)
+    conditions = [Condition("clean", "clean")]
+    for name, g, eps in wanted:
+        conditions.append(Condition(name, "universal", str(g.ensure()), eps) if isinstance(g, Generation)
+                          else Condition(name, g, None, eps))
     try:  # the offline ME of a cell is never measured on the frames its artifact was made from
         check_disjoint_seeds(conditions, OFFLINE_SEED, 1, purpose="the offline clip's seed")
     except ValueError as err:
