@@ -26,6 +26,7 @@ from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.storage.artifact import load_perturbation, save_perturbation
+from uniada_sim.victims import load_victim
 from uniada_sim.workers import Pool, pool as worker_pool
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
@@ -185,8 +186,6 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
 def _make(job: tuple) -> None:
     """Worker: one generation on one torch thread, its lines flushed as they come."""
     import torch
-
-    from uniada_sim.victims import load_victim
 
     torch.set_num_threads(1)
     spec, scenario, method, eps, preset, params, directions, clip = job
