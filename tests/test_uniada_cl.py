@@ -248,3 +248,35 @@ def test_make_all_makes_missing_artifacts_side_by_side_and_they_equal_the_ones_m
                               load_perturbation(tmp_path / "side" / made["side"][1]).tau)  # two clips, two artifacts
     monkeypatch.chdir(tmp_path / "side")
     assert make_all(gens, Pool("process", 2), log=print) == 0              # all found: nothing made again
+
+
+def test_ctrl_c_while_generating_side_by_side_stops_the_workers_and_says_what_is_kept(tiny_victim, short_toml,
+                                                                                     monkeypatch, tmp_path):
+    from uniada_sim.errors import Interrupted
+    from uniada_sim.evaluation import generate
+
+    monkeypatch.chdir(tmp_path)
+    stopped = []
+
+    class Worker:
+        def terminate(self):
+            stopped.append("terminate")
+
+    class Executor:  # the pool as Ctrl-C finds it: one artifact made, a second worker still generating
+        _processes = {1: Worker(), 2: Worker()}
+
+        def map(self, fn, jobs):
+            yield None
+            raise KeyboardInterrupt
+
+        def shutdown(self, wait=True, cancel_futures=False):
+            stopped.append(("shutdown", wait, cancel_futures))
+
+    monkeypatch.setattr(generate, "worker_pool", lambda n: Executor())
+    gens = [generate.Generation(tiny_victim, str(short_toml), "uniada", 2.0, params={"epochs": 2}, clip=k)
+            for k in range(3)]
+    with pytest.raises(Interrupted) as err:
+        generate.make_all(gens, Pool("process", 2), log=lambda *a: None)
+    assert str(err.value) == ("interrupted while generating: 1 of 3 artifacts made side by side are kept in "
+                              "runs/perturbations; run the command again to make the rest")
+    assert stopped[:3] == ["terminate", "terminate", ("shutdown", False, True)]

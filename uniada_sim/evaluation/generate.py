@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
-from uniada_sim.errors import warn
+from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, generation_seed, round_seeds
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.attacks import ATTACKS, resolve_params
@@ -173,13 +173,21 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
             continue
         log(f"generating {len(wave)} artifacts, {min(pool.workers, len(wave))} at a time")
         jobs = [(g.victim.spec, g.scenario, g.method, g.eps, g.preset, g.params, g.directions, g.clip) for g in wave]
+        executor = worker_pool(min(pool.workers, len(wave)))
         try:
-            with worker_pool(min(pool.workers, len(wave))) as executor:
-                for _ in executor.map(_make, jobs):
-                    made += 1
+            for _ in executor.map(_make, jobs):
+                made += 1
+        except KeyboardInterrupt:  # workers ignore SIGINT: stop them now rather than wait out their generations
+            for proc in list((getattr(executor, "_processes", None) or {}).values()):
+                proc.terminate()
+            executor.shutdown(wait=False, cancel_futures=True)
+            raise Interrupted(f"interrupted while generating: {made} of {len(wave)} artifacts made side by side are "
+                              f"kept in {GENERATED_PERTURBATIONS}; run the command again to make the rest") from None
         except Exception as err:  # noqa: BLE001 - the caller's own pass makes what is left and raises its error
             log(f"generating side by side stopped ({type(err).__name__}: {err}); the rest is made one by one")
             return made
+        finally:
+            executor.shutdown(wait=True)
     return made
 
 

@@ -75,14 +75,14 @@ def save_perturbation(path: str | Path, tau: np.ndarray, metadata: dict[str, Any
 def save_npz(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any],
              traces: dict[str, np.ndarray] | None = None) -> Path:
     """Write ``arrays``, ``meta`` as the JSON string ``metadata`` and ``trace_<name>`` float arrays into one
-    compressed ``.npz``, atomically (a ``.partial.npz`` renamed into place). Perturbation and world-texture
-    artifacts share it."""
+    compressed ``.npz``, atomically (a ``.<pid>.partial.npz`` renamed into place: two processes making the same
+    artifact at once never write one temporary file). Perturbation and world-texture artifacts share it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {**arrays, "metadata": np.array(json.dumps(meta, sort_keys=True, default=_jsonable))}
     for k, v in (traces or {}).items():
         arrays[f"trace_{k}"] = np.asarray(v, dtype=np.float64)
-    tmp = path.with_name(path.name + ".partial.npz")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial.npz")
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
     return path
