@@ -236,7 +236,9 @@ def test_make_all_makes_missing_artifacts_side_by_side_and_they_equal_the_ones_m
         count = make_all(gens, pool, log=lines.append)
         made[name] = [g.ensure(log=lambda *a: None, progress=False) for g in gens]
         if name == "side":  # the two uniada clips at once; uniada-cl, alone in its wave, is the caller's
-            assert count == 2 and lines == ["generating 2 artifacts, 2 at a time"]
+            assert count == 2 and lines[0] == "generating 2 artifacts, 2 at a time"
+            made_lines = [line for line in lines if line.startswith("generating runs/perturbations/")]
+            assert len(made_lines) == 2 and "(seed 75001, " in made_lines[1]   # the workers' lines, logged here
         else:
             assert count == 0 and lines == []
     assert [p.name for p in made["side"]] == [p.name for p in made["order"]]
@@ -266,7 +268,7 @@ def test_ctrl_c_while_generating_side_by_side_stops_the_workers_and_says_what_is
         _processes = {1: Worker(), 2: Worker()}
 
         def map(self, fn, jobs):
-            yield None
+            yield []
             raise KeyboardInterrupt
 
         def shutdown(self, wait=True, cancel_futures=False):
@@ -277,6 +279,33 @@ def test_ctrl_c_while_generating_side_by_side_stops_the_workers_and_says_what_is
             for k in range(3)]
     with pytest.raises(Interrupted) as err:
         generate.make_all(gens, Pool("process", 2), log=lambda *a: None)
-    assert str(err.value) == ("interrupted while generating: 1 of 3 artifacts made side by side are kept in "
+    assert str(err.value) == ("interrupted while generating: 1 artifact made side by side kept in "
                               "runs/perturbations; run the command again to make the rest")
     assert stopped[:3] == ["terminate", "terminate", ("shutdown", False, True)]
+
+
+def test_uniada_cls_round_0_is_the_uniada_artifact_asked_with_the_default_goal_spelled_out_made_once(
+        tiny_victim, short_toml, monkeypatch, tmp_path):
+    from uniada_sim.evaluation import generate
+
+    monkeypatch.chdir(tmp_path)
+    sent = []
+
+    class Executor:  # records what would go to the workers; makes nothing
+        def map(self, fn, jobs):
+            for job in jobs:
+                sent.append(job)
+                yield [f"made {job[3]} clip {job[-1]}"]
+
+        def shutdown(self, wait=True, cancel_futures=False):
+            pass
+
+    monkeypatch.setattr(generate, "worker_pool", lambda n: Executor())
+    goal = {"steer": 1, "acc": 1}  # what the command line passes: the default goal, written out
+    gens = [generate.Generation(tiny_victim, str(short_toml), "uniada", 2.0, directions=goal, clip=k) for k in (0, 1)]
+    gens.append(generate.Generation(tiny_victim, str(short_toml), "uniada-cl", 2.0))
+    lines = []
+    assert generate.make_all(gens, Pool("process", 2), log=lines.append) == 2
+    assert [(job[3], job[-1]) for job in sent] == [("uniada", 0), ("uniada", 1)]  # not uniada clip 0 twice
+    assert sent[0][1] == tiny_victim.precision                                   # the victim's own arithmetic
+    assert lines == ["generating 2 artifacts, 2 at a time", "made uniada clip 0", "made uniada clip 1"]

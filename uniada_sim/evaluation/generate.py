@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, replace
-from functools import partial
 from pathlib import Path
 
 from uniada_sim.errors import Interrupted, warn
@@ -23,6 +22,7 @@ from uniada_sim.evaluation import uniada_cl
 from uniada_sim.evaluation.conditions import directions_or_default
 from uniada_sim.evaluation.offline import Clip, artifact_metadata, describe_result, measure, noop_flags, run_attack
 from uniada_sim.evaluation.replay import drive_one
+from uniada_sim.evaluation.report import count
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.storage.artifact import load_perturbation, save_perturbation
@@ -140,20 +140,23 @@ class Generation:
                                    params=self.params, directions=self.directions, clip=self.clip, progress=progress)
 
     def key(self) -> str:
-        return json.dumps([self.victim.spec, self.scenario, self.method, self.eps, self.preset, self.params,
-                           self.directions, self.clip], sort_keys=True, default=str)
+        """What names the file it makes (an omitted goal is the default one), and whose weights it is for."""
+        name = _file_name(self.victim, self.method, self.eps, self.preset, self.params,
+                          directions_or_default(self.directions), self.clip)
+        return json.dumps([name, self.victim.spec, self.victim.fingerprint, self.scenario])
 
 
 def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> int:
     """Make the artifacts of ``generations`` that no file holds yet side by side, one per worker of a local
-    process pool (``pool.workers`` > 1; one torch thread each, as a generation in the main process runs by
-    default, so the files are the same as made one after another). The open-loop ones first, then the
-    closed-loop ones, whose round 0 is an open-loop artifact. A generation is one process's work on one
-    core, so a bench's 21 made in order left the second core idle. Returns how many were made here; the
+    process pool (``pool.workers`` > 1; one torch thread each, as a generation in the main process runs unless
+    ``UNIADA_SIM_THREADS`` says otherwise, in the victim's own precision, so the files are the same as made one
+    after another). The open-loop ones first, then the closed-loop ones, whose round 0 is an open-loop
+    artifact. A generation is one process's work on one core, so a bench's 21 made in order left the second
+    core idle. Each artifact's lines are logged here as it is done. Returns how many were made here; the
     callers' own :func:`ensure_perturbation` then finds them (and makes in order, with its bar, whatever a
-    serial or Ray pool, one worker or a failure here left)."""
+    serial or Ray pool, one worker, a victim off the CPU or a failure here left)."""
 
-    if pool.backend != "process" or pool.workers < 2:
+    if pool.backend != "process" or pool.workers < 2 or not all(_on_cpu(g.victim) for g in generations):
         return 0
     todo: dict[str, Generation] = {}
     for g in generations:
@@ -172,33 +175,45 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
         if len(wave) < 2:  # one generation gains nothing from a pool: the caller makes it with its bar
             continue
         log(f"generating {len(wave)} artifacts, {min(pool.workers, len(wave))} at a time")
-        jobs = [(g.victim.spec, g.scenario, g.method, g.eps, g.preset, g.params, g.directions, g.clip) for g in wave]
-        executor = worker_pool(min(pool.workers, len(wave)))
+        jobs = [(g.victim.spec, g.victim.precision, g.scenario, g.method, g.eps, g.preset, g.params, g.directions,
+                 g.clip) for g in wave]
+        executor, done = worker_pool(min(pool.workers, len(wave))), 0
         try:
-            for _ in executor.map(_make, jobs):
-                made += 1
+            for lines in executor.map(_make, jobs):
+                done += 1
+                for line in lines:
+                    log(line)
         except KeyboardInterrupt:  # workers ignore SIGINT: stop them now rather than wait out their generations
             for proc in list((getattr(executor, "_processes", None) or {}).values()):
                 proc.terminate()
             executor.shutdown(wait=False, cancel_futures=True)
-            raise Interrupted(f"interrupted while generating: {made} of {len(wave)} artifacts made side by side are "
-                              f"kept in {GENERATED_PERTURBATIONS}; run the command again to make the rest") from None
+            raise Interrupted(f"interrupted while generating: {count(made + done, 'artifact')} made side by side kept in "
+                              f"{GENERATED_PERTURBATIONS}; run the command again to make the rest") from None
         except Exception as err:  # noqa: BLE001 - the caller's own pass makes what is left and raises its error
-            log(f"generating side by side stopped ({type(err).__name__}: {err}); the rest is made one by one")
-            return made
-        finally:
             executor.shutdown(wait=True)
+            log(f"generating side by side stopped ({type(err).__name__}: {err}); the rest is made one by one")
+            return made + done
+        executor.shutdown(wait=True)
+        made += done
     return made
 
 
-def _make(job: tuple) -> None:
-    """Worker: one generation on one torch thread, its lines flushed as they come."""
+def _on_cpu(victim) -> bool:
+    """Whether a worker reloading ``victim`` from its spec gets it where it is (workers load on the CPU)."""
+    params = getattr(victim.model, "parameters", None)
+    return all(t.device.type == "cpu" for t in params()) if callable(params) else True
+
+
+def _make(job: tuple) -> list[str]:
+    """Worker: one generation on one torch thread; returns its lines for the parent to log."""
     import torch
 
     torch.set_num_threads(1)
-    spec, scenario, method, eps, preset, params, directions, clip = job
-    ensure_perturbation(load_victim(spec), scenario, method, eps, log=partial(print, flush=True), preset=preset,
-                        params=params, directions=directions, clip=clip, progress=False)
+    spec, precision, scenario, method, eps, preset, params, directions, clip = job
+    lines: list[str] = []
+    ensure_perturbation(load_victim(spec, precision=precision), scenario, method, eps, log=lines.append,
+                        preset=preset, params=params, directions=directions, clip=clip, progress=False)
+    return lines
 
 
 def clips(method: str, artifacts: int) -> int:

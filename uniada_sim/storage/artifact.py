@@ -83,8 +83,12 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, An
     for k, v in (traces or {}).items():
         arrays[f"trace_{k}"] = np.asarray(v, dtype=np.float64)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.partial.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, Ctrl-C, a terminated worker: no temporary file left behind
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
