@@ -209,10 +209,9 @@ def _make(job: tuple) -> list[str]:
     import torch
 
     torch.set_num_threads(1)
-    spec, precision, scenario, method, eps, preset, params, directions, clip = job
+    spec, precision, *args = job
     lines: list[str] = []
-    ensure_perturbation(load_victim(spec, precision=precision), scenario, method, eps, log=lines.append,
-                        preset=preset, params=params, directions=directions, clip=clip, progress=False)
+    Generation(load_victim(spec, precision=precision), *args).ensure(log=lines.append, progress=False)
     return lines
 
 

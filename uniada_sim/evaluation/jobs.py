@@ -33,7 +33,7 @@ from uniada_sim.errors import UserError
 from uniada_sim.attacks import ATTACKS, non_default
 from uniada_sim.attacks.base import full_directions
 from uniada_sim.attacks.settings import AttackSettings
-from uniada_sim.evaluation.generate import Generation, ensure_perturbation, generation_clip, make_all, reserved_seeds
+from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.offline import (artifact_metadata, describe_result, evaluate_offline, noop_flags, plot_sr_ladder,
                                            plot_traces, run_attack, summary_tables, write_outputs)
 from uniada_sim.evaluation.online import check_artifact
@@ -309,21 +309,18 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
                                     float(given.metadata["eps"])))
     if seed is not None and episodes is not None:
         reserved = {f"--conditions {m} (generated here)": reserved_seeds(m, settings.preset(m), settings.params_of(m),
-                                                                        1 if ATTACKS[m].closed_loop else artifacts)
+                                                                        clips(m, artifacts))
                     for m in methods if m not in ONLINE and m not in WORLD_METHODS}
         if "world" in methods and texture is None:
             reserved["--conditions world (generated here)"] = world_reserved_seeds(world_params)
         if "lines-search" in methods:
             reserved["--conditions lines-search (searched here)"] = list(range(LINES_SEED, LINES_SEED + 999))
         check_disjoint_seeds(conditions, seed, episodes, reserved)
-    made = {}  # (method, clip) -> the Generation of a universal artifact, made side by side when several are missing
-    for m in methods:
-        if m not in WORLD_METHODS and m not in ONLINE:
-            for k in range(1 if ATTACKS[m].closed_loop else artifacts):
-                made[m, k] = Generation(victim, scenario, m, eps, settings.preset(m), settings.params_of(m),
-                                        None if ATTACKS[m].closed_loop else directions, k)
+    wanted = {m: [Generation(victim, scenario, m, eps, settings.preset(m), settings.params_of(m),
+                             None if ATTACKS[m].closed_loop else directions, k) for k in range(clips(m, artifacts))]
+              for m in methods if m not in WORLD_METHODS and m not in ONLINE}  # universal: each one's artifacts
     try:
-        make_all(list(made.values()), pool)
+        make_all([g for gens in wanted.values() for g in gens], pool)
     except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
         raise UsageError(str(err)) from None
     for m in methods:
@@ -335,9 +332,9 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
             if m != "clean":
                 conditions.append(Condition(m, ONLINE[m], None, eps))
             continue
-        for k in range(1 if ATTACKS[m].closed_loop else artifacts):
+        for k, g in enumerate(wanted[m]):
             try:
-                path = made[m, k].ensure()
+                path = g.ensure()
             except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
                 raise UsageError(str(err)) from None
             conditions.append(Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps))
