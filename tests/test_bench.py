@@ -128,6 +128,13 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
     assert "| `strong` | jpeg?quality=75&bpda=identity | 0/10 (0% [0, 28]) | 1/10 (10% [0, 50]) | > 8 |" in text
     assert "| `weak` | none | 0/10 (0% [0, 28]) | 9/10 (90% [0, 50]) | 8 | uniada | 10 | 1 |  |" in text  # one artifact
     assert "| episodes | artifacts | flags |" in text
+    lone = _card("lone", 8.0, 9)                                    # asked for transfer, no surrogate takes its frames
+    lone["protocol"]["transfer"] = True
+    assert ("(per frame, white-box) (**no transfer attack**: no shipped agent on `highway` takes this victim's frames; "
+            "`--surrogate SPEC` names one). A failure") in card_markdown(lone)
+    assert "no transfer attack" not in card_markdown(_card("a", 8.0, 9))
+    (cards / "lone.json").write_text(json.dumps(lone))
+    assert "| 8 | uniada | 10 | 1 (no transfer) |  |" in write_leaderboard(cards).read_text()
 
 
 @pytest.mark.slow

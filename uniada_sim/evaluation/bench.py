@@ -270,6 +270,11 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
     return card, out_dir
 
 
+def _no_transfer(card: dict) -> bool:
+    """The protocol asked for a transfer attack and no surrogate was found: the ensemble is one attack smaller."""
+    return bool(card["protocol"].get("transfer")) and not card["surrogate"]
+
+
 def _pct(r: dict) -> str:
     return f"{r['failures']}/{r['episodes']} ({100 * r['rate']:.0f}% [{100 * r['ci'][0]:.0f}, {100 * r['ci'][1]:.0f}])"
 
@@ -305,7 +310,9 @@ def card_markdown(card: dict) -> str:
                 if card["defences"] else "No defence. ")
              + f"Ensemble per eps: {', '.join(p['universal'])} (universal, white-box), "
              + (f"transfer from `{card['surrogate']}` (UniAda, black-box), " if card["surrogate"] else "")
-             + f"{', '.join(p['online'])} (per frame, white-box). A failure is a crash, an off-road exit or a stall "
+             + f"{', '.join(p['online'])} (per frame, white-box)"
+             + (f" (**no transfer attack**: no shipped agent on `{card['scenario']}` takes this victim's frames; "
+                "`--surrogate SPEC` names one)" if _no_transfer(card) else "") + ". A failure is a crash, an off-road exit or a stall "
                "(standing still for 5 s or more); the worst case counts a seed as failed when any attack failed it"
              + (f", any of the {artifacts(card)} artifacts of "
                 + " and ".join([m for m in p["universal"] if m != "uniada-cl"] + (["transfer"] if card["surrogate"] else []))
@@ -365,7 +372,8 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
              "perturbation and fgsm-online / pa-online, a stall counting as a failure; 95% Wilson intervals. "
              "`artifacts` is how many perturbations of uniada and of transfer each eps got, made from disjoint "
              "clips (cards made before the protocol had 3 have one; a worst case over more artifacts is a "
-             "stronger ensemble). ⚑ marks a row with a reliability flag (its card says which).", "",
+             "stronger ensemble; \"no transfer\": no shipped agent takes the victim's frames, so the ensemble lacks "
+             "the transfer attack). ⚑ marks a row with a reliability flag (its card says which).", "",
              "| victim | defences | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
              + " | breaking eps | worst attack | episodes | artifacts | flags |",
              "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|"]
@@ -377,6 +385,7 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
                      + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
                      + f" | {breaking}"
                      + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {artifacts(c)}"
+                     + (" (no transfer)" if _no_transfer(c) else "")
                      + f" | {'⚑ ' + str(len(fl)) if fl else ''} |")
     if (folder / SEEDS_FILE).is_file():
         lines += [""] + seeds_markdown(json.loads((folder / SEEDS_FILE).read_text()))
