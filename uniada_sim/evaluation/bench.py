@@ -312,7 +312,8 @@ def card_markdown(card: dict) -> str:
              + (f"transfer from `{card['surrogate']}` (UniAda, black-box), " if card["surrogate"] else "")
              + f"{', '.join(p['online'])} (per frame, white-box)"
              + (f" (**no transfer attack**: no shipped agent on `{card['scenario']}` takes this victim's frames; "
-                "`--surrogate SPEC` names one)" if _no_transfer(card) else "") + ". A failure is a crash, an off-road exit or a stall "
+                "`--surrogate SPEC` names one)" if _no_transfer(card) else "")
+             + ". A failure is a crash, an off-road exit or a stall "
                "(standing still for 5 s or more); the worst case counts a seed as failed when any attack failed it"
              + (f", any of the {artifacts(card)} artifacts of "
                 + " and ".join([m for m in p["universal"] if m != "uniada-cl"] + (["transfer"] if card["surrogate"] else []))
