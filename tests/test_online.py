@@ -88,7 +88,7 @@ def test_attacked_policy_uses_the_same_apply_function(artifact):
     wrapped, _ = PerturbationWrapper(FakeCameraEnv(), pert, victim=agent).reset(seed=0)
     pol = AttackedPolicy(agent, "universal", pert)
     assert np.array_equal(pol.perturbed(obs["image"], 20.0), wrapped["image"].astype(np.float32))
-    for mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online"):
+    for mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online", "pgd-online"):
         p = AttackedPolicy(agent, mode, eps=3.0)
         p.reset(type("E", (), {"frame_shape": (64, 128, 3)})(), 0)
         d = p.perturbed(obs["image"], 20.0) - obs["image"]
@@ -100,6 +100,21 @@ def test_attacked_policy_uses_the_same_apply_function(artifact):
         attacked, clean = pol.act(obs)
         direct = agent.model(torch.as_tensor(wrapped["image"]).float()[None], torch.tensor([20.0]))[0].numpy()
     np.testing.assert_allclose(attacked, direct, atol=1e-5)
+
+
+def test_pgd_online_takes_the_steps_that_reach_eps_where_pa_online_stops_at_four(artifact):
+    """pa-online keeps the authors' 4 steps of 1 level at every eps, so at eps 8 it cannot leave the 4-level
+    box; pgd-online is the same search with max(4, ceil(1.25 eps)) steps and reaches the bound."""
+    agent, _, _ = artifact
+    obs, _ = FakeCameraEnv().reset(seed=0)
+    env = type("E", (), {"frame_shape": (64, 128, 3)})()
+    reach = {}
+    for mode in ("pa-online", "pgd-online"):
+        p = AttackedPolicy(agent, mode, eps=8.0)
+        p.reset(env, 0)
+        reach[mode] = (p.attack.steps(), float(np.abs(p.perturbed(obs["image"], 20.0) - obs["image"]).max()))
+    assert reach["pa-online"][0] == 4 and reach["pa-online"][1] <= 4
+    assert reach["pgd-online"][0] == 10 and reach["pgd-online"][1] > 4
 
 
 def test_one_frame_and_a_batch_see_the_same_perturbation(artifact):

@@ -394,8 +394,8 @@ def _add_compare(sub) -> None:
                    help="universal artifact .npz (repeatable); each joins the conditions as <file stem>")
     p.add_argument("--conditions", dest="methods", default="uniada,noise",
                    help=f"comma list: universal methods generated (or taken from perturbations/) at --eps "
-                        f"({', '.join(UNIVERSAL_ATTACK_NAMES)}), online attackers fgsm-online, pa-online, and the "
-                        "controls noise (= noise-uniform), noise-sign; the world attack world (uniada-world: a "
+                        f"({', '.join(UNIVERSAL_ATTACK_NAMES)}), online attackers fgsm-online, pa-online, pgd-online "
+                        "(PA with enough steps to reach --eps), and the controls noise (= noise-uniform), noise-sign; the world attack world (uniada-world: a "
                         "texture optimised on --surface) and its controls world-random, world-grey, the black-box "
                         "painted-lines search lines-search (Boloor et al.; its own lines surface); clean always "
                         "runs (default: uniada,noise); --methods is an alias")
@@ -443,8 +443,8 @@ def _add_sweep(sub) -> None:
     p.add_argument("--victim", dest="victims", default=None,
                    help="comma list of victim specs (default: highway-pilotnet; with --full: " + ",".join(FULL_VICTIMS)
                         + ")")
-    p.add_argument("--conditions", dest="methods", default=None, help="comma list of universal attacks, fgsm-online, pa-online, noise, "
-                   "noise-sign (default: uniada,fgsm-online,noise; with --full: " + ",".join(FULL_METHODS) + ")")
+    p.add_argument("--conditions", dest="methods", default=None, help="comma list of universal attacks, fgsm-online, pa-online, "
+                   "pgd-online, noise, noise-sign (default: uniada,fgsm-online,noise; with --full: " + ",".join(FULL_METHODS) + ")")
     p.add_argument("--eps", default=None, help="comma list of eps [pixel levels out of 255] (default: 2,4,8; with "
                    "--full: 0.5,1,2,4,8)")
     p.add_argument("--episodes", type=count, default=None, help="paired episodes per cell (default: 10; --full: 50)")

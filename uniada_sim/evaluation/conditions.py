@@ -4,8 +4,8 @@ victim sees (the closed loop's :class:`~uniada_sim.evaluation.online.AttackedPol
 sweep's offline ME per clip).
 
 Modes: ``expert`` (the teacher drives, no victim), ``clean``, ``universal`` (one artifact added to every
-frame), ``fgsm-online`` / ``pa-online`` (white-box, image-specific, computed on each frame),
-``noise-uniform`` / ``noise-sign`` (random controls at the same eps).
+frame), ``fgsm-online`` / ``pa-online`` / ``pgd-online`` (white-box, image-specific, computed on each frame;
+``pgd-online`` is PA with enough steps to reach eps, the stronger check), ``noise-uniform`` / ``noise-sign`` (random controls at the same eps).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-uniform", "noise-sign",
+MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "pgd-online", "noise-uniform", "noise-sign",
          "world", "world-random", "world-grey")
 #: the modes that put a surface in the world (:mod:`uniada_sim.sim.surfaces`) instead of touching the frame:
 #: ``world`` shows an optimised texture (its artifact), the controls a random texture (new each episode)
@@ -22,16 +22,20 @@ MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "noise-unif
 WORLD_MODES = ("world", "world-random", "world-grey")
 #: the modes in which the victim drives (everything but the expert)
 VICTIM_MODES = tuple(m for m in MODES if m != "expert")
-#: online attackers: mode -> the frame attack (:data:`uniada_sim.attacks.ATTACKS`) run on each frame
-ONLINE_ATTACKS = {"fgsm-online": "fgsm", "pa-online": "pa"}
+#: online attackers: mode -> (the frame attack of :data:`uniada_sim.attacks.ATTACKS` run on each frame, its preset);
+#: ``pa-online`` takes the authors' 4 steps of 1 level at every eps, ``pgd-online`` the same loss and step with
+#: max(4, ceil(1.25 eps)) steps (PA's ``reach-bound`` preset), so the search can reach the bound at eps > 4
+ONLINE_ATTACKS = {"fgsm-online": ("fgsm", None), "pa-online": ("pa", None), "pgd-online": ("pa", "reach-bound")}
 #: the names ``compare`` and ``sweep`` accept for a condition that needs no artifact -> its mode
-ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "noise": "noise-uniform",
-          "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
+ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "pgd-online": "pgd-online",
+          "noise": "noise-uniform", "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
 #: the online attackers and noise controls a sweep cell may name (:data:`ONLINE`, less the clean reference)
 ONLINE_MODES = {k: v for k, v in ONLINE.items() if k != "clean"}
 #: what each mode's perturbation aims at, for report headers
 GOALS = {"universal": "one fixed image added to every frame", "fgsm-online": "a fresh FGSM step on each frame",
-         "pa-online": "a fresh PA search on each frame", "noise-uniform": "random noise (a control, no goal)",
+         "pa-online": "a fresh PA search on each frame",
+         "pgd-online": "a fresh PA search on each frame, with enough steps to reach eps",
+         "noise-uniform": "random noise (a control, no goal)",
          "noise-sign": "random ±eps noise (a control, no goal)",
          "world": "one optimised texture on a surface the car drives past",
          "world-random": "a random texture on the same surface (a control, no goal)",
@@ -94,7 +98,8 @@ def online_attack(mode: str, model, **kwargs):
     """The frame attack an online mode (:data:`ONLINE_ATTACKS`) runs on each frame, built for ``model``."""
     from uniada_sim.attacks import get_attack  # the attack registry imports torch
 
-    return get_attack(ONLINE_ATTACKS[mode], model, **kwargs)
+    method, preset = ONLINE_ATTACKS[mode]
+    return get_attack(method, model, preset=preset, **kwargs)
 
 
 def perturbed_frames(mode: str, frames: np.ndarray, *, tau=None, eps: float = 0.0, rng=None, attack=None,

@@ -22,7 +22,8 @@ from uniada_sim.atomic import (OutputLock, claim_folder, file_sha256, read_jsonl
                                write_text)
 from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
-from uniada_sim.evaluation.conditions import GOALS, ONLINE, WORLD_MODES, Condition, directions_or_default, named_twice
+from uniada_sim.evaluation.conditions import (GOALS, ONLINE, ONLINE_ATTACKS, WORLD_MODES, Condition, directions_or_default,
+                                             named_twice)
 from uniada_sim.evaluation.reliability import OTHER, WHITE_BOX, check_line, flags, gradient_check
 
 #: the world methods compare accepts: the modes, and the black-box painted-lines search
@@ -375,7 +376,7 @@ def reliability_check(victim, scenario: str, conditions) -> dict | None:
     """The gradient check (:mod:`~uniada_sim.evaluation.reliability`) on the frames universal attacks are
     made from, when a gradient attack is among ``conditions``; None otherwise."""
 
-    if not any(c.mode in ("universal", "fgsm-online", "pa-online", "world") for c in conditions):
+    if not any(c.mode in ("universal", "world", *ONLINE_ATTACKS) for c in conditions):
         return None
     clip = generation_clip(victim, scenario)
     return gradient_check(victim, clip.frames, clip.speeds)
@@ -385,7 +386,7 @@ def attack_kind(victim, c) -> str | None:
     """``white-box`` (made on this victim's gradient), ``other`` (a transfer artifact, a gradient-free
     search) or None (clean, noise and texture controls: no attack)."""
 
-    if c.mode in ("fgsm-online", "pa-online"):
+    if c.mode in ONLINE_ATTACKS:
         return WHITE_BOX
     if c.mode in ("universal", "world"):
         if c.name == "lines-search":
@@ -473,7 +474,7 @@ def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, e
 def uses_eps(conditions, eps: float) -> bool:
     """Whether any condition attacks at ``eps`` (noise, the online attackers, a universal one made for it);
     world conditions and given artifacts do not."""
-    return any(c.mode in ("noise-uniform", "noise-sign", "fgsm-online", "pa-online") or
+    return any(c.mode in ("noise-uniform", "noise-sign", *ONLINE_ATTACKS) or
                (c.mode == "universal" and c.name.endswith(f"@{eps:g}")) for c in conditions)
 
 

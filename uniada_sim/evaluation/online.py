@@ -8,7 +8,7 @@
   on the clean frame and on the attacked frame, executes the attacked action
   and keeps both, so that online ME / SR compare the two on the same frame.
   Its ``mode`` chooses the attacker: ``clean``, ``universal`` (an artifact),
-  ``fgsm-online`` / ``pa-online`` (white-box, image-specific, computed live on
+  ``fgsm-online`` / ``pa-online`` / ``pgd-online`` (white-box, image-specific, computed live on
   each frame), ``noise-uniform`` / ``noise-sign`` (random controls at the same eps);
   the frame each mode shows comes from
   :func:`uniada_sim.evaluation.conditions.perturbed_frames`, as the sweep's offline ME.
