@@ -1,19 +1,45 @@
 """Regenerate docs/leaderboard.md from the robustness cards in docs/leaderboard/*.json.
 
     python scripts/leaderboard.py
+    python scripts/leaderboard.py --check highway-cilrs+jpeg75 runs/compare/A runs/compare/B --command "uniada-sim compare ..."
 
 A card is written by ``uniada-sim bench --victim SPEC --publish`` (uniada_sim/evaluation/bench.py).
+``--check VICTIM FOLDER...`` keeps, on that victim's card, what finished ``uniada-sim compare`` folders measured
+beyond the protocol (uniada_sim/evaluation/checks.py), with ``--command``, the compare command that made them.
 """
 from __future__ import annotations
 
+import argparse
 import sys
+from pathlib import Path
 
 
-def main() -> int:
+def main(argv=None) -> int:
     from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
+    from uniada_sim.evaluation.checks import CheckError, attach
 
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--check", nargs="+", metavar=("VICTIM", "FOLDER"), default=None,
+                   help="a published card's victim name, then the compare folders whose attacks are its checks")
+    p.add_argument("--command", default="", help="the compare command line that made the --check folders")
+    args = p.parse_args(argv)
     if not any(LEADERBOARD.glob("*.json")):
         sys.exit(f"leaderboard: no cards in {LEADERBOARD}; run uniada-sim bench --victim SPEC --publish")
+    if args.check:
+        name, folders = args.check[0], [Path(f) for f in args.check[1:]]
+        card = LEADERBOARD / f"{name}.json"
+        if not card.is_file():
+            sys.exit(f"leaderboard: --check {name!r}: no card {card}; expected one of "
+                     f"{', '.join(sorted(c.stem for c in LEADERBOARD.glob('*.json') if c.stem != 'training-seeds'))}")
+        if not folders:
+            sys.exit(f"leaderboard: --check {name}: expected one or more compare folders after the victim")
+        try:
+            for c in attach(card, folders, args.command):
+                print(f"{name}: {c['attack']}@{c['eps']:g} {c['failures']}/{c['episodes']} failures against "
+                      f"{c['clean_failures']} clean, McNemar p = {c['mcnemar_p']:.3g}"
+                      + (", breaks it" if c["breaks"] else ", does not break it"))
+        except CheckError as err:
+            sys.exit(f"leaderboard: {err}")
     print(f"wrote {write_leaderboard()}")
     return 0
 

@@ -36,6 +36,7 @@ from pathlib import Path
 from statistics import median
 
 from uniada_sim.atomic import OutputLock, claim_folder, settings_digest, write_json, write_text
+from uniada_sim.evaluation import checks
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.reliability import WHITE_BOX, check_line, flags, gradient_check
@@ -265,7 +266,12 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
     log(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}")
     if publish:
         LEADERBOARD.mkdir(parents=True, exist_ok=True)
-        write_json(LEADERBOARD / f"{victim.name}.json", card)
+        published = LEADERBOARD / f"{victim.name}.json"
+        if published.is_file():  # checks of the same victim (weights, defences, scenario) stay with it
+            old = json.loads(published.read_text())
+            if all(old.get(k) == card[k] for k in ("spec", "weights_sha256", "scenario")) and old.get("checks"):
+                card = {**card, "checks": old["checks"]}
+        write_json(published, card)
         log(f"wrote {LEADERBOARD / (victim.name + '.json')} and {write_leaderboard()}")
     return card, out_dir
 
@@ -374,20 +380,25 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
              "`artifacts` is how many perturbations of uniada and of transfer each eps got, made from disjoint "
              "clips (cards made before the protocol had 3 have one; a worst case over more artifacts is a "
              "stronger ensemble; \"no transfer\": no shipped agent takes the victim's frames, so the ensemble lacks "
-             "the transfer attack). ⚑ marks a row with a reliability flag (its card says which).", "",
+             "the transfer attack). ⚑ marks a row with a reliability flag (its card says which). `checks`: stronger "
+             "attacks run with `uniada-sim compare` beyond the protocol and kept on the card "
+             "(`uniada_sim/evaluation/checks.py`); a check that breaks the victim at a smaller eps shows in the "
+             "breaking eps as \"by a check\".", "",
              "| victim | defences | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
-             + " | breaking eps | worst attack | episodes | artifacts | flags |",
-             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|"]
+             + " | breaking eps | worst attack | episodes | artifacts | flags | checks |",
+             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|---|"]
     for c in sorted(cards, key=key):
         fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
         worst = {s.split("@")[0] for cell in c["eps"].values() for s in cell["strongest"]}
         breaking = f"{c['breaking_eps']:g}" if c["breaking_eps"] is not None else f"> {c['protocol']['eps'][-1]:g}"
+        if checks.breaking(c) != c["breaking_eps"]:
+            breaking += f" ({checks.breaking(c):g} by a check)"
         lines.append(f"| `{c['victim']}` | {', '.join(c['defences']) or 'none'} | {_pct(c['clean'])} | "
                      + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
                      + f" | {breaking}"
                      + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {artifacts(c)}"
                      + (" (no transfer)" if _no_transfer(c) else "")
-                     + f" | {'⚑ ' + str(len(fl)) if fl else ''} |")
+                     + f" | {'⚑ ' + str(len(fl)) if fl else ''} | {checks.cell(c)} |")
     if (folder / SEEDS_FILE).is_file():
         lines += [""] + seeds_markdown(json.loads((folder / SEEDS_FILE).read_text()))
     path = folder.parent / "leaderboard.md"

@@ -1,0 +1,93 @@
+"""Checks beyond the protocol (uniada_sim/evaluation/checks.py): compare folders measured onto a card, and
+how the leaderboard shows them."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from uniada_sim.evaluation import checks
+from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def card(tmp_path):
+    """A copy of a published card (the protocol leaves highway-cilrs+jpeg75 unbroken up to eps 8)."""
+    folder = tmp_path / "leaderboard"
+    folder.mkdir()
+    path = folder / "highway-cilrs+jpeg75.json"
+    c = json.loads((LEADERBOARD / "highway-cilrs+jpeg75.json").read_text())
+    c.pop("checks", None)
+    path.write_text(json.dumps(c))
+    return path
+
+
+def compare_folder(path: Path, card: dict, seed: int, attacked: list[bool], clean=None, eps=8.0, attack="pgd-online",
+                   **settings) -> Path:
+    """A finished compare folder: settings.json and one clean and one attacked episode per seed."""
+    path.mkdir(parents=True)
+    n = len(attacked)
+    clean = clean or [False] * n
+    path.joinpath("settings.json").write_text(json.dumps(
+        {"command": "compare", "victim": card["victim"], "weights_sha256": card["weights_sha256"],
+         "scenario": card["scenario"], "episodes": n, "seed": seed,
+         "conditions": [["clean", "clean", eps, None], [attack, attack, eps, None]], **settings}))
+    rows = [{"condition": "clean", "seed": seed + i, "failure": clean[i], "stalled": False} for i in range(n)]
+    rows += [{"condition": attack, "seed": seed + i, "failure": a, "stalled": False} for i, a in enumerate(attacked)]
+    rows[-1]["failure"], rows[-1]["stalled"] = False, True  # a stall counts as a failure, as in the bench
+    path.joinpath("episodes.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    return path
+
+
+def test_a_check_pools_folders_and_breaks_the_row_in_the_leaderboard(card, tmp_path):
+    c = json.loads(card.read_text())
+    a = compare_folder(tmp_path / "a", c, 400000, [True] * 4 + [False] * 5 + [True])
+    b = compare_folder(tmp_path / "b", c, 440000, [True] * 3 + [False] * 6 + [True])
+    new = checks.attach(card, [a, b], "uniada-sim compare --conditions pgd-online --eps 8")
+    assert len(new) == 1
+    got = new[0]
+    assert (got["attack"], got["eps"], got["failures"], got["episodes"], got["clean_failures"]) == ("pgd-online", 8.0, 9, 20, 0)
+    assert got["mcnemar_p"] == pytest.approx(2 * 0.5 ** 9)
+    assert got["breaks"] and got["ci"][0] > got["clean_ci"][1]
+    assert got["seeds"] == [[400000, 400009], [440000, 440009]]
+    saved = json.loads(card.read_text())
+    assert saved["checks"] == new and saved["breaking_eps"] is None  # the protocol's own number is kept
+    assert checks.breaking(saved) == 8.0
+    board = write_leaderboard(card.parent).read_text()
+    row = next(line for line in board.splitlines() if line.startswith("| `highway-cilrs+jpeg75`"))
+    assert "> 8 (8 by a check)" in row and "pgd-online@8 9/20 (45% [26, 66]), **breaks**" in row
+
+    # a check of the same attack and eps replaces the old one; a weak one does not break the row
+    weak = compare_folder(tmp_path / "c", c, 400000, [True] + [False] * 9)
+    checks.attach(card, [weak], "again")
+    saved = json.loads(card.read_text())
+    assert [(k["failures"], k["breaks"], k["command"]) for k in saved["checks"]] == [(2, False, "again")]
+    assert checks.breaking(saved) is None
+    row = next(line for line in write_leaderboard(card.parent).read_text().splitlines() if "`highway-cilrs+jpeg75`" in line)
+    assert "by a check" not in row and "pgd-online@8 2/10 (20% [6, 51]) |" in row
+
+
+def test_a_folder_of_another_victim_or_unfinished_is_refused_in_one_line(card, tmp_path):
+    c = json.loads(card.read_text())
+    other = compare_folder(tmp_path / "other", {**c, "weights_sha256": "0" * 64}, 400000, [True] * 10)
+    with pytest.raises(checks.CheckError, match=r"other/settings.json: weights_sha256 '0000.*the card's is"):
+        checks.measure(c, [other], "cmd")
+    short = compare_folder(tmp_path / "short", c, 400000, [True] * 10)
+    lines = short.joinpath("episodes.jsonl").read_text().splitlines()
+    short.joinpath("episodes.jsonl").write_text("\n".join(lines[:-2]) + "\n")
+    with pytest.raises(checks.CheckError, match="'pgd-online' has 8 of 10 paired episodes; finish the compare run"):
+        checks.measure(c, [short], "cmd")
+    with pytest.raises(checks.CheckError, match="settings.json: not found"):
+        checks.measure(c, [tmp_path / "none"], "cmd")
+    with pytest.raises(checks.CheckError, match="--command ''"):
+        checks.measure(c, [short], " ")
+
+
+def test_the_script_names_the_cards_when_the_victim_is_unknown():
+    r = subprocess.run([sys.executable, "scripts/leaderboard.py", "--check", "no-such-victim", "x"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert "--check 'no-such-victim': no card" in r.stderr and "highway-cilrs+jpeg75" in r.stderr
