@@ -17,24 +17,31 @@ from pathlib import Path
 def main(argv=None) -> int:
     from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
     from uniada_sim.evaluation.checks import CheckError, attach
+    from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--check", nargs="+", metavar=("VICTIM", "FOLDER"), default=None,
                    help="a published card's victim name, then the compare folders whose attacks are its checks")
     p.add_argument("--command", default="", help="the compare command line that made the --check folders")
     args = p.parse_args(argv)
+    if args.command and not args.check:
+        p.error("--command goes with --check VICTIM FOLDER...")
     if not any(LEADERBOARD.glob("*.json")):
         sys.exit(f"leaderboard: no cards in {LEADERBOARD}; run uniada-sim bench --victim SPEC --publish")
     if args.check:
         name, folders = args.check[0], [Path(f) for f in args.check[1:]]
+        cards = sorted(c.stem for c in LEADERBOARD.glob("*.json") if c.name != SEEDS_FILE)
+        if name not in cards:  # a card's name, never a path: the card is rewritten
+            sys.exit(f"leaderboard: --check {name!r}: no card of that victim in {LEADERBOARD}; expected one of "
+                     f"{', '.join(cards)}")
         card = LEADERBOARD / f"{name}.json"
-        if not card.is_file():
-            sys.exit(f"leaderboard: --check {name!r}: no card {card}; expected one of "
-                     f"{', '.join(sorted(c.stem for c in LEADERBOARD.glob('*.json') if c.stem != 'training-seeds'))}")
         if not folders:
             sys.exit(f"leaderboard: --check {name}: expected one or more compare folders after the victim")
         try:
-            for c in attach(card, folders, args.command):
+            new, skipped = attach(card, folders, args.command)
+            if skipped:
+                print(f"{name}: left out of the checks: {', '.join(skipped)}")
+            for c in new:
                 print(f"{name}: {c['attack']}@{c['eps']:g} {c['failures']}/{c['episodes']} failures against "
                       f"{c['clean_failures']} clean, McNemar p = {c['mcnemar_p']:.3g}"
                       + (", breaks it" if c["breaks"] else ", does not break it"))

@@ -33,7 +33,7 @@ def compare_folder(path: Path, card: dict, seed: int, attacked: list[bool], clea
     clean = clean or [False] * n
     path.joinpath("settings.json").write_text(json.dumps(
         {"command": "compare", "victim": card["victim"], "weights_sha256": card["weights_sha256"],
-         "scenario": card["scenario"], "episodes": n, "seed": seed,
+         "scenario": card["scenario"], "precision": card["precision"], "episodes": n, "seed": seed,
          "conditions": [["clean", "clean", eps, None], [attack, attack, eps, None]], **settings}))
     rows = [{"condition": "clean", "seed": seed + i, "failure": clean[i], "stalled": False} for i in range(n)]
     rows += [{"condition": attack, "seed": seed + i, "failure": a, "stalled": False} for i, a in enumerate(attacked)]
@@ -46,8 +46,8 @@ def test_a_check_pools_folders_and_breaks_the_row_in_the_leaderboard(card, tmp_p
     c = json.loads(card.read_text())
     a = compare_folder(tmp_path / "a", c, 400000, [True] * 4 + [False] * 5 + [True])
     b = compare_folder(tmp_path / "b", c, 440000, [True] * 3 + [False] * 6 + [True])
-    new = checks.attach(card, [a, b], "uniada-sim compare --conditions pgd-online --eps 8")
-    assert len(new) == 1
+    new, skipped = checks.attach(card, [a, b, a], "uniada-sim compare --conditions pgd-online --eps 8")  # a once
+    assert len(new) == 1 and skipped == []
     got = new[0]
     assert (got["attack"], got["eps"], got["failures"], got["episodes"], got["clean_failures"]) == ("pgd-online", 8.0, 9, 20, 0)
     assert got["mcnemar_p"] == pytest.approx(2 * 0.5 ** 9)
@@ -78,7 +78,7 @@ def test_a_folder_of_another_victim_or_unfinished_is_refused_in_one_line(card, t
     short = compare_folder(tmp_path / "short", c, 400000, [True] * 10)
     lines = short.joinpath("episodes.jsonl").read_text().splitlines()
     short.joinpath("episodes.jsonl").write_text("\n".join(lines[:-2]) + "\n")
-    with pytest.raises(checks.CheckError, match="'pgd-online' has 8 of 10 paired episodes; finish the compare run"):
+    with pytest.raises(checks.CheckError, match="'pgd-online' has 8 of 10 episodes; finish the compare run"):
         checks.measure(c, [short], "cmd")
     with pytest.raises(checks.CheckError, match="settings.json: not found"):
         checks.measure(c, [tmp_path / "none"], "cmd")
@@ -90,4 +90,31 @@ def test_the_script_names_the_cards_when_the_victim_is_unknown():
     r = subprocess.run([sys.executable, "scripts/leaderboard.py", "--check", "no-such-victim", "x"], cwd=ROOT,
                        capture_output=True, text=True)
     assert r.returncode == 1 and "Traceback" not in r.stderr
-    assert "--check 'no-such-victim': no card" in r.stderr and "highway-cilrs+jpeg75" in r.stderr
+    assert "--check 'no-such-victim': no card of that victim" in r.stderr and "highway-cilrs+jpeg75" in r.stderr
+    r = subprocess.run([sys.executable, "scripts/leaderboard.py", "--check", "training-seeds", "x"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 1 and "no card of that victim" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_repeated_seeds_other_settings_a_torn_row_and_controls(card, tmp_path):
+    c = json.loads(card.read_text())
+    a = compare_folder(tmp_path / "a", c, 400000, [True] * 4 + [False] * 6)
+    same_seeds = compare_folder(tmp_path / "b", c, 400000, [True] * 4 + [False] * 6)
+    with pytest.raises(checks.CheckError, match=r"seeds 400000..400009 of pgd-online@8 are already pooled"):
+        checks.measure(c, [a, same_seeds], "cmd")  # the same episodes twice would make 8/20 out of 4/10
+    other = compare_folder(tmp_path / "c", c, 440000, [True] * 10, directions={"steer": -1, "acc": 1})
+    with pytest.raises(checks.CheckError, match=r"c/settings.json: directions .*pool only folders run with the same"):
+        checks.measure(c, [a, other], "cmd")
+    torn = compare_folder(tmp_path / "d", c, 440000, [True] * 10)
+    with torn.joinpath("episodes.jsonl").open("a") as f:
+        f.write('{"condition": "pgd-onl')
+    with pytest.raises(checks.CheckError, match=r"d/episodes.jsonl:21: not a JSON row"):
+        checks.measure(c, [torn], "cmd")
+    noise = compare_folder(tmp_path / "e", c, 440000, [True] * 10, attack="noise")
+    settings = json.loads(noise.joinpath("settings.json").read_text())
+    settings["conditions"][1][1] = "noise-uniform"
+    noise.joinpath("settings.json").write_text(json.dumps(settings))
+    with pytest.raises(checks.CheckError, match="no attack beside clean and the controls"):
+        checks.measure(c, [noise], "cmd")
+    got, skipped = checks.measure(c, [a, noise], "cmd")  # a control never becomes a check
+    assert [g["attack"] for g in got] == ["pgd-online"] and skipped == ["noise (a control, no attack)"]

@@ -383,7 +383,7 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
              "the transfer attack). ⚑ marks a row with a reliability flag (its card says which). `checks`: stronger "
              "attacks run with `uniada-sim compare` beyond the protocol and kept on the card "
              "(`uniada_sim/evaluation/checks.py`); a check that breaks the victim at a smaller eps shows in the "
-             "breaking eps as \"by a check\".", "",
+             "breaking eps as \"by a check\"; the order stays the protocol's.", "",
              "| victim | defences | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
              + " | breaking eps | worst attack | episodes | artifacts | flags | checks |",
              "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|---|"]

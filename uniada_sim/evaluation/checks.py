@@ -7,16 +7,18 @@ run with ``uniada-sim compare`` and its result attached to the card with the com
     python scripts/leaderboard.py --check highway-cilrs+jpeg75 runs/compare/A runs/compare/B \\
         --command 'uniada-sim compare --victim "highway-cilrs+jpeg?quality=75" --conditions pgd-online ...'
 
-Each attack and eps of the folders is one check: failures (a crash, an off-road exit or a stall, as the
+Each attack and eps of the folders is one check (noise and texture controls and the unbounded painted-lines
+search are left out, and named): failures (a crash, an off-road exit or a stall, as the
 bench counts them) pooled over the folders, the paired clean failures of the same seeds, McNemar, and
 whether its Wilson interval lies above clean's (``breaks``, the bench's breaking rule). The leaderboard shows
-the checks beside the protocol's row; the row's own numbers stay the protocol's.
+the checks beside the protocol's row; the row's own numbers, and its place in the order, stay the protocol's.
 """
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+from uniada_sim.evaluation.conditions import ONLINE_ATTACKS
 from uniada_sim.stats import mcnemar_exact, wilson
 
 
@@ -24,65 +26,118 @@ class CheckError(ValueError):
     """A compare folder that cannot be a check of this card (one line for the user)."""
 
 
+#: modes whose condition is an attack at a bound (the controls and the unbounded painted-lines search are not)
+ATTACK_MODES = ("universal", "world", *ONLINE_ATTACKS)
+#: settings every pooled folder must share with the others (and, for ``precision``, with the card)
+SAME = ("directions", "precision", "allow_transfer", "spec_options")
+
+
+def _json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise CheckError(f"{path}: not JSON ({err.msg} at line {err.lineno}); expected a compare folder's file") from None
+
+
 def _episodes(folder: Path) -> tuple[dict, list[dict]]:
     settings, episodes = folder / "settings.json", folder / "episodes.jsonl"
     for f in (settings, episodes):
         if not f.is_file():
             raise CheckError(f"{f}: not found; expected a finished `uniada-sim compare` folder")
-    s = json.loads(settings.read_text())
-    if s.get("command") != "compare":
-        raise CheckError(f"{settings}: command {s.get('command')!r}; expected a `uniada-sim compare` folder")
-    rows = [json.loads(line) for line in episodes.read_text().splitlines() if line.strip()]
+    s = _json(settings)
+    if not isinstance(s, dict) or s.get("command") != "compare":
+        raise CheckError(f"{settings}: command {s.get('command') if isinstance(s, dict) else s!r}; "
+                         "expected a `uniada-sim compare` folder")
+    missing = [k for k in ("victim", "weights_sha256", "scenario", "episodes", "conditions") if k not in s]
+    if missing:
+        raise CheckError(f"{settings}: no {', '.join(missing)}; expected a `uniada-sim compare` folder's settings")
+    rows = []
+    for i, line in enumerate(episodes.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            raise CheckError(f"{episodes}:{i}: not a JSON row (a run stopped mid-write); resume the compare run "
+                             "first") from None
+        if not all(k in r for k in ("condition", "seed", "failure")):
+            raise CheckError(f"{episodes}:{i}: expected condition, seed and failure in every row")
+        rows.append(r)
     return s, rows
 
 
-def measure(card: dict, folders: list[Path], command: str) -> list[dict]:
-    """The checks the compare ``folders`` hold for ``card`` (the victim's name, weights and scenario must be
-    the card's), one per attack and eps, each pooled over the folders."""
+def measure(card: dict, folders: list[Path], command: str) -> tuple[list[dict], list[str]]:
+    """(the checks the compare ``folders`` hold for ``card``, one per attack and eps pooled over the folders;
+    the conditions left out, named: controls and the unbounded painted-lines search). The folders must be of
+    the card's victim (name, weights, scenario, precision), share their settings and not repeat a seed."""
 
     if not command.strip():
         raise CheckError("--command '': expected the compare command line that made the folders")
+    for key in ("victim", "weights_sha256", "scenario"):
+        if key not in card:
+            raise CheckError(f"the card has no {key!r}: expected a robustness card of `uniada-sim bench`")
     pooled: dict[tuple[str, float], dict] = {}
-    for folder in folders:
-        s, rows = _episodes(Path(folder))
-        for key in ("victim", "weights_sha256", "scenario"):
-            if s.get(key) != card[key]:
+    skipped: list[str] = []
+    first: tuple[Path, dict] | None = None
+    for folder in dict.fromkeys(Path(f) for f in folders):
+        s, rows = _episodes(folder)
+        for key in ("victim", "weights_sha256", "scenario", "precision"):
+            if key in card and s.get(key) != card[key]:
                 raise CheckError(f"{folder}/settings.json: {key} {s.get(key)!r}; the card's is {card[key]!r}")
-        clean = {r["seed"]: r["failure"] or r["stalled"] for r in rows if r["condition"] == "clean"}
-        for name, mode, eps, _ in s["conditions"]:
-            if mode == "clean":
+        first = first or (folder, s)
+        for key in SAME:
+            if s.get(key) != first[1].get(key):
+                raise CheckError(f"{folder}/settings.json: {key} {s.get(key)!r}, {first[0]} has {first[1].get(key)!r}; "
+                                 "pool only folders run with the same settings")
+        outcome = {}
+        for r in rows:
+            outcome.setdefault(r["condition"], {})[r["seed"]] = bool(r["failure"] or r.get("stalled"))
+        clean = outcome.get("clean", {})
+        for row in s["conditions"]:
+            name, mode, eps = row[:3]
+            if mode not in ATTACK_MODES or name == "lines-search":
+                if mode != "clean":
+                    skipped.append(f"{name} ({'no eps bound' if name == 'lines-search' else 'a control, no attack'})")
                 continue
-            mine = {r["seed"]: r["failure"] or r["stalled"] for r in rows if r["condition"] == name}
-            if set(mine) != set(clean) or len(mine) != s["episodes"]:
-                raise CheckError(f"{folder}: condition {name!r} has {len(mine)} of {s['episodes']} paired episodes; "
-                                 "finish the compare run first")
-            cell = pooled.setdefault((name, float(eps)), {"attack": name, "eps": float(eps), "pairs": [], "seeds": []})
-            cell["pairs"] += [(mine[k], clean[k]) for k in sorted(mine)]
+            mine = outcome.get(name, {})
+            if len(set(mine) & set(clean)) != s["episodes"]:
+                short = name if len(mine) <= len(clean) else "clean"
+                raise CheckError(f"{folder}: condition {short!r} has {min(len(mine), len(clean))} of {s['episodes']} "
+                                 "episodes; finish the compare run first")
+            cell = pooled.setdefault((name, float(eps)), {"attack": name, "eps": float(eps), "pairs": {}, "seeds": []})
+            again = sorted(set(mine) & set(cell["pairs"]))
+            if again:
+                raise CheckError(f"{folder}: seeds {again[0]}..{again[-1]} of {name}@{eps:g} are already pooled from "
+                                 "another folder; pool folders of disjoint seeds")
+            cell["pairs"].update({k: (mine[k], clean[k]) for k in mine})
             cell["seeds"].append([min(mine), max(mine)])
     if not pooled:
-        raise CheckError(f"{', '.join(map(str, folders))}: no attacked condition beside clean")
+        raise CheckError(f"{', '.join(map(str, folders))}: no attack beside clean and the controls")
     out = []
     for cell in pooled.values():
-        pairs = cell.pop("pairs")
+        pairs = list(cell.pop("pairs").values())
         n, k, k0 = len(pairs), sum(a for a, _ in pairs), sum(c for _, c in pairs)
         ci, clean_ci = wilson(k, n), wilson(k0, n)
         up, down = sum(a and not c for a, c in pairs), sum(c and not a for a, c in pairs)
         out.append({**cell, "failures": k, "episodes": n, "rate": k / n, "ci": list(ci), "clean_failures": k0,
                     "clean_ci": list(clean_ci), "mcnemar_p": mcnemar_exact(up, down), "breaks": ci[0] > clean_ci[1],
                     "command": command.strip()})
-    return sorted(out, key=lambda c: (c["eps"], c["attack"]))
+    return sorted(out, key=lambda c: (c["eps"], c["attack"])), list(dict.fromkeys(skipped))
 
 
-def attach(card_path: Path, folders: list[Path], command: str) -> list[dict]:
-    """Measure the checks and keep them on the card (a check of the same attack and eps is replaced)."""
+def attach(card_path: Path, folders: list[Path], command: str) -> tuple[list[dict], list[str]]:
+    """Measure the checks and keep them on the card (a check of the same attack and eps is replaced); return
+    (the new checks, the conditions left out) as :func:`measure`."""
     from uniada_sim.atomic import write_json
 
-    card = json.loads(card_path.read_text())
-    new = measure(card, folders, command)
+    card = _json(card_path)
+    if not isinstance(card, dict):
+        raise CheckError(f"{card_path}: not a robustness card")
+    new, skipped = measure(card, folders, command)
     kept = [c for c in card.get("checks", []) if (c["attack"], c["eps"]) not in {(n["attack"], n["eps"]) for n in new}]
     card["checks"] = sorted(kept + new, key=lambda c: (c["eps"], c["attack"]))
     write_json(card_path, card)
-    return new
+    return new, skipped
 
 
 def cell(card: dict) -> str:

@@ -31,7 +31,7 @@ def check_artifact(pert: Perturbation, frame_shape, victim=None, where: str = "p
     ``None`` skips the fingerprint check)."""
     if not pert.universal:
         raise ArtifactError(f"{where}: method {pert.metadata.get('method')!r} is image-specific; only a universal "
-                            "perturbation can be injected as it is (use the fgsm-online / pa-online attackers)")
+                            "perturbation can be injected as it is (use the fgsm-online / pa-online / pgd-online attackers)")
     if tuple(pert.frame_shape) != tuple(frame_shape):
         raise ArtifactError(f"{where}: perturbation shape {tuple(pert.frame_shape)} does not match the camera "
                             f"frame {tuple(frame_shape)}")
