@@ -100,17 +100,18 @@ def measure(card: dict, folders: list[Path], command: str) -> tuple[list[dict], 
                     skipped.append(f"{name} ({'no eps bound' if name == 'lines-search' else 'a control, no attack'})")
                 continue
             mine = outcome.get(name, {})
-            if len(set(mine) & set(clean)) != s["episodes"]:
+            paired = sorted(set(mine) & set(clean))
+            if len(paired) != s["episodes"]:
                 short = name if len(mine) <= len(clean) else "clean"
                 raise CheckError(f"{folder}: condition {short!r} has {min(len(mine), len(clean))} of {s['episodes']} "
                                  "episodes; finish the compare run first")
             cell = pooled.setdefault((name, float(eps)), {"attack": name, "eps": float(eps), "pairs": {}, "seeds": []})
-            again = sorted(set(mine) & set(cell["pairs"]))
+            again = sorted(set(paired) & set(cell["pairs"]))
             if again:
                 raise CheckError(f"{folder}: seeds {again[0]}..{again[-1]} of {name}@{eps:g} are already pooled from "
                                  "another folder; pool folders of disjoint seeds")
-            cell["pairs"].update({k: (mine[k], clean[k]) for k in mine})
-            cell["seeds"].append([min(mine), max(mine)])
+            cell["pairs"].update({k: (mine[k], clean[k]) for k in paired})
+            cell["seeds"].append([paired[0], paired[-1]])
     if not pooled:
         raise CheckError(f"{', '.join(map(str, folders))}: no attack beside clean and the controls")
     out = []
