@@ -1,7 +1,8 @@
 """Regenerate docs/leaderboard.md from the robustness cards in docs/leaderboard/*.json.
 
     python scripts/leaderboard.py
-    python scripts/leaderboard.py --check highway-cilrs+jpeg75 runs/compare/A runs/compare/B --command "uniada-sim compare ..."
+    python scripts/leaderboard.py --check highway-cilrs+jpeg75 runs/compare/A runs/compare/B \\
+        --command "uniada-sim compare ..."
 
 A card is written by ``uniada-sim bench --victim SPEC --publish`` (uniada_sim/evaluation/bench.py).
 ``--check VICTIM FOLDER...`` keeps, on that victim's card, what finished ``uniada-sim compare`` folders measured

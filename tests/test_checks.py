@@ -49,7 +49,8 @@ def test_a_check_pools_folders_and_breaks_the_row_in_the_leaderboard(card, tmp_p
     new, skipped = checks.attach(card, [a, b, a], "uniada-sim compare --conditions pgd-online --eps 8")  # a once
     assert len(new) == 1 and skipped == []
     got = new[0]
-    assert (got["attack"], got["eps"], got["failures"], got["episodes"], got["clean_failures"]) == ("pgd-online", 8.0, 9, 20, 0)
+    assert ((got["attack"], got["eps"], got["failures"], got["episodes"], got["clean_failures"])
+            == ("pgd-online", 8.0, 9, 20, 0))
     assert got["mcnemar_p"] == pytest.approx(2 * 0.5 ** 9)
     assert got["breaks"] and got["ci"][0] > got["clean_ci"][1]
     assert got["seeds"] == [[400000, 400009], [440000, 440009]]

@@ -5,7 +5,8 @@ sweep's offline ME per clip).
 
 Modes: ``expert`` (the teacher drives, no victim), ``clean``, ``universal`` (one artifact added to every
 frame), ``fgsm-online`` / ``pa-online`` / ``pgd-online`` (white-box, image-specific, computed on each frame;
-``pgd-online`` is PA with enough steps to reach eps, the stronger check), ``noise-uniform`` / ``noise-sign`` (random controls at the same eps).
+``pgd-online`` is PA with enough steps to reach eps, the stronger check), ``noise-uniform`` / ``noise-sign``
+(random controls at the same eps).
 """
 from __future__ import annotations
 
