@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from uniada_sim.atomic import write_json
 from uniada_sim.evaluation.conditions import ONLINE_ATTACKS
 from uniada_sim.stats import mcnemar_exact, wilson
 
@@ -129,8 +130,6 @@ def measure(card: dict, folders: list[Path], command: str) -> tuple[list[dict], 
 def attach(card_path: Path, folders: list[Path], command: str) -> tuple[list[dict], list[str]]:
     """Measure the checks and keep them on the card (a check of the same attack and eps is replaced); return
     (the new checks, the conditions left out) as :func:`measure`."""
-    from uniada_sim.atomic import write_json
-
     card = _json(card_path)
     if not isinstance(card, dict):
         raise CheckError(f"{card_path}: not a robustness card")
