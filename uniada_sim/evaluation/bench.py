@@ -49,6 +49,7 @@ from uniada_sim.evaluation.generate import Generation, clips, generation_clip, m
 from uniada_sim.evaluation.jobs import UsageError
 from uniada_sim.policies.agents import agent_names, agents_dir
 from uniada_sim.sim.config import load_scenario
+from uniada_sim.sim.outcomes import failed_or_stalled
 from uniada_sim.victims import load_victim
 from uniada_sim.workers import Pool
 
@@ -132,11 +133,6 @@ def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate,
     return out
 
 
-def _failed(row: dict) -> bool:
-    """The bench's outcome: a crash, an off-road exit or a stall."""
-    return bool(row["failure"] or row.get("stalled"))
-
-
 def _rate(k: int, n: int) -> dict:
     lo, hi = wilson(k, n)
     return {"failures": k, "episodes": n, "rate": k / n if n else None, "ci": [lo, hi]}
@@ -149,7 +145,7 @@ def score(rows: list[dict], plan: list[tuple[Condition, str, float]], protocol: 
         by.setdefault(r["condition"], {})[r["seed"]] = r
     seeds = sorted(by["clean"])
     n = len(seeds)
-    clean = {s: _failed(by["clean"][s]) for s in seeds}
+    clean = {s: failed_or_stalled(by["clean"][s]) for s in seeds}
     summary = summarise(rows)
     expert_m = summary.get("expert", {}).get("mean_distance_m")
     card = {"clean": {**_rate(sum(clean.values()), n),
@@ -160,7 +156,7 @@ def score(rows: list[dict], plan: list[tuple[Condition, str, float]], protocol: 
     cells = {}
     for eps in protocol.eps:
         attacks = [(c, kind) for c, kind, e in plan if e == eps and kind]
-        per = {c.name: {s: _failed(by[c.name][s]) for s in seeds} for c, _ in attacks}
+        per = {c.name: {s: failed_or_stalled(by[c.name][s]) for s in seeds} for c, _ in attacks}
         worst = {s: any(per[name][s] for name in per) for s in seeds}
         b = sum(clean[s] and not worst[s] for s in seeds)
         c_ = sum(worst[s] and not clean[s] for s in seeds)
@@ -392,8 +388,9 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
         fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
         worst = {s.split("@")[0] for cell in c["eps"].values() for s in cell["strongest"]}
         breaking = f"{c['breaking_eps']:g}" if c["breaking_eps"] is not None else f"> {c['protocol']['eps'][-1]:g}"
-        if checks.breaking(c) != c["breaking_eps"]:
-            breaking += f" ({checks.breaking(c):g} by a check)"
+        by_check = checks.breaking(c)
+        if by_check != c["breaking_eps"]:
+            breaking += f" ({by_check:g} by a check)"
         lines.append(f"| `{c['victim']}` | {', '.join(c['defences']) or 'none'} | {_pct(c['clean'])} | "
                      + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
                      + f" | {breaking}"

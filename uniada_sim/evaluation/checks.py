@@ -20,6 +20,7 @@ from pathlib import Path
 
 from uniada_sim.atomic import write_json
 from uniada_sim.evaluation.conditions import ONLINE_ATTACKS
+from uniada_sim.sim.outcomes import failed_or_stalled
 from uniada_sim.stats import mcnemar_exact, wilson
 
 
@@ -92,7 +93,7 @@ def measure(card: dict, folders: list[Path], command: str) -> tuple[list[dict], 
                                  "pool only folders run with the same settings")
         outcome = {}
         for r in rows:
-            outcome.setdefault(r["condition"], {})[r["seed"]] = bool(r["failure"] or r.get("stalled"))
+            outcome.setdefault(r["condition"], {})[r["seed"]] = failed_or_stalled(r)
         clean = outcome.get("clean", {})
         for row in s["conditions"]:
             name, mode, eps = row[:3]
@@ -134,17 +135,18 @@ def attach(card_path: Path, folders: list[Path], command: str) -> tuple[list[dic
     if not isinstance(card, dict):
         raise CheckError(f"{card_path}: not a robustness card")
     new, skipped = measure(card, folders, command)
-    kept = [c for c in card.get("checks", []) if (c["attack"], c["eps"]) not in {(n["attack"], n["eps"]) for n in new}]
+    replaced = {(n["attack"], n["eps"]) for n in new}
+    kept = [c for c in card.get("checks", []) if (c["attack"], c["eps"]) not in replaced]
     card["checks"] = sorted(kept + new, key=lambda c: (c["eps"], c["attack"]))
     write_json(card_path, card)
     return new, skipped
 
 
 def cell(card: dict) -> str:
-    """The leaderboard's cell for a card's checks: ``pgd-online@8 9/20 (45% [26, 66]), breaks``."""
+    """The leaderboard's cell for a card's checks (empty without): ``pgd-online@8 9/20 (45% [26, 66]), breaks``."""
     return "; ".join(f"{c['attack']}@{c['eps']:g} {c['failures']}/{c['episodes']} ({100 * c['rate']:.0f}% "
                      f"[{100 * c['ci'][0]:.0f}, {100 * c['ci'][1]:.0f}])" + (", **breaks**" if c["breaks"] else "")
-                     for c in card.get("checks", [])) or ""
+                     for c in card.get("checks", []))
 
 
 def breaking(card: dict) -> float | None:

@@ -59,3 +59,9 @@ def stall_outcome(speeds, failed, policy_frequency: float) -> dict:
     failed = np.asarray(failed, dtype=bool)
     before = np.asarray(speeds)[:int(np.argmax(failed)) + 1] if failed.any() else np.asarray(speeds)
     return {"stalled": stalled(before, policy_frequency), "longest_stop_s": longest_stop_s(before, policy_frequency)}
+
+
+def failed_or_stalled(row: dict) -> bool:
+    """The bench's outcome of a closed-loop row: a crash, an off-road exit or a stall (rows written before the
+    stall field existed count their failure only)."""
+    return bool(row["failure"] or row.get("stalled"))
