@@ -71,6 +71,17 @@ def test_a_check_pools_folders_and_breaks_the_row_in_the_leaderboard(card, tmp_p
     assert "by a check" not in row and "pgd-online@8 2/10 (20% [6, 51]) |" in row
 
 
+def test_a_universal_condition_is_named_by_its_attack_not_twice_by_its_eps(card, tmp_path):
+    c = json.loads(card.read_text())
+    folder = compare_folder(tmp_path / "u", c, 440000, [True] * 5 + [False] * 5, eps=2.0, attack="uniada-cl@2")
+    settings = json.loads(folder.joinpath("settings.json").read_text())
+    settings["conditions"][1] = ["uniada-cl@2", "universal", 2.0, "ab" * 32]  # as compare writes it
+    folder.joinpath("settings.json").write_text(json.dumps(settings))
+    new, _ = checks.attach(card, [folder], "uniada-sim compare --conditions uniada-cl --eps 2")
+    assert [(k["attack"], k["eps"], k["failures"]) for k in new] == [("uniada-cl", 2.0, 6)]
+    assert checks.cell(json.loads(card.read_text())).startswith("uniada-cl@2 6/10 (60% [31, 83])")
+
+
 def test_a_folder_of_another_victim_or_unfinished_is_refused_in_one_line(card, tmp_path):
     c = json.loads(card.read_text())
     other = compare_folder(tmp_path / "other", {**c, "weights_sha256": "0" * 64}, 400000, [True] * 10)

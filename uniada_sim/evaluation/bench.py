@@ -377,8 +377,8 @@ def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
              "`artifacts` is how many perturbations of uniada and of transfer each eps got, made from disjoint "
              "clips (cards made before the protocol had 3 have one; a worst case over more artifacts is a "
              "stronger ensemble; \"no transfer\": no shipped agent takes the victim's frames, so the ensemble lacks "
-             "the transfer attack). ⚑ marks a row with a reliability flag (its card says which). `checks`: stronger "
-             "attacks run with `uniada-sim compare` beyond the protocol and kept on the card "
+             "the transfer attack). ⚑ marks a row with a reliability flag (its card says which). `checks`: attacks "
+             "run with `uniada-sim compare` beyond the protocol (a stronger search, other seeds) and kept on the card "
              "(`uniada_sim/evaluation/checks.py`); a check that breaks the victim at a smaller eps shows in the "
              "breaking eps as \"by a check\"; the order stays the protocol's.", "",
              "| victim | defences | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)

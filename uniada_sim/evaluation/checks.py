@@ -1,8 +1,9 @@
-"""Checks beyond the protocol: stronger attacks run with ``compare`` on a benched victim, kept on its card.
+"""Checks beyond the protocol: attacks run with ``compare`` on a benched victim, kept on its card.
 
 The bench's ensemble is fixed (:mod:`~uniada_sim.evaluation.bench`); a row it does not break is where an
 evaluation is most often wrong, so a stronger attack (``pgd-online``, another gradient, a larger eps) is
-run with ``uniada-sim compare`` and its result attached to the card with the command that measured it::
+run with ``uniada-sim compare``, or the ensemble's attacks on a second seed range, and the result attached to
+the card with the command that measured it::
 
     python scripts/leaderboard.py --check highway-cilrs+jpeg75 runs/compare/A runs/compare/B \\
         --command 'uniada-sim compare --victim "highway-cilrs+jpeg?quality=75" --conditions pgd-online ...'
@@ -101,16 +102,18 @@ def measure(card: dict, folders: list[Path], command: str) -> tuple[list[dict], 
                 if mode != "clean":
                     skipped.append(f"{name} ({'no eps bound' if name == 'lines-search' else 'a control, no attack'})")
                 continue
+            attack = name.removesuffix(f"@{float(eps):g}")  # compare names a universal condition "uniada-cl@2"
             mine = outcome.get(name, {})
             paired = sorted(set(mine) & set(clean))
             if len(paired) != s["episodes"]:
                 short = name if len(mine) <= len(clean) else "clean"
                 raise CheckError(f"{folder}: condition {short!r} has {min(len(mine), len(clean))} of {s['episodes']} "
                                  "episodes; finish the compare run first")
-            cell = pooled.setdefault((name, float(eps)), {"attack": name, "eps": float(eps), "pairs": {}, "seeds": []})
+            cell = pooled.setdefault((attack, float(eps)),
+                                     {"attack": attack, "eps": float(eps), "pairs": {}, "seeds": []})
             again = sorted(set(paired) & set(cell["pairs"]))
             if again:
-                raise CheckError(f"{folder}: seeds {again[0]}..{again[-1]} of {name}@{eps:g} are already pooled from "
+                raise CheckError(f"{folder}: seeds {again[0]}..{again[-1]} of {attack}@{eps:g} are already pooled from "
                                  "another folder; pool folders of disjoint seeds")
             cell["pairs"].update({k: (mine[k], clean[k]) for k in paired})
             cell["seeds"].append([paired[0], paired[-1]])
