@@ -365,12 +365,14 @@ def test_the_sightings_table_says_when_one_failure_has_no_interval():
 
 
 def test_a_world_only_comparison_does_not_claim_an_eps():
-    """The figure title and the folder name carry eps only where a condition attacks at it."""
+    """The figure title and the folder name carry eps only where a condition attacks at it, and the title
+    names those conditions."""
     from uniada_sim.evaluation.conditions import Condition
-    from uniada_sim.evaluation.jobs import uses_eps
+    from uniada_sim.evaluation.jobs import at_eps
 
     world = [Condition("clean", "clean"), Condition("world-grey", "world-grey", surface="{}")]
-    assert not uses_eps(world, 2.0)
-    assert uses_eps(world + [Condition("noise", "noise-uniform")], 2.0)
-    assert uses_eps([Condition("uniada@4", "universal", "x.npz")], 4.0)
-    assert not uses_eps([Condition("uniada@4", "universal", "x.npz")], 2.0)
+    assert at_eps(world, 2.0) == []
+    assert at_eps(world + [Condition("noise", "noise-uniform"), Condition("pgd-online", "pgd-online")], 2.0) == [
+        "noise", "pgd-online"]
+    assert at_eps([Condition("uniada@4", "universal", "x.npz")], 4.0) == ["uniada@4"]
+    assert at_eps([Condition("uniada@4", "universal", "x.npz")], 2.0) == []

@@ -468,14 +468,14 @@ def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, e
     settings = settings or compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer,
                                             metrics)
     return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}"
-            f"{f'-eps{eps:g}' if uses_eps(conditions, eps) else ''}-n{episodes}-s{seed}-{settings_digest(settings)}")
+            f"{f'-eps{eps:g}' if at_eps(conditions, eps) else ''}-n{episodes}-s{seed}-{settings_digest(settings)}")
 
 
-def uses_eps(conditions, eps: float) -> bool:
-    """Whether any condition attacks at ``eps`` (noise, the online attackers, a universal one made for it);
-    world conditions and given artifacts do not."""
-    return any(c.mode in ("noise-uniform", "noise-sign", *ONLINE_ATTACKS) or
-               (c.mode == "universal" and c.name.endswith(f"@{eps:g}")) for c in conditions)
+def at_eps(conditions, eps: float) -> list[str]:
+    """The names of the conditions that attack at ``eps`` (noise, the online attackers, a universal one made
+    for it); world conditions and given artifacts do not."""
+    return [c.name for c in conditions if c.mode in ("noise-uniform", "noise-sign", *ONLINE_ATTACKS) or
+            (c.mode == "universal" and c.name.endswith(f"@{eps:g}"))]
 
 
 def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED, *,
@@ -525,8 +525,9 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     print(markdown_table(summary))
     if metrics:
         print(metrics_table(summary))
+    attacking = at_eps(conditions, eps)
     title = (f"{victim.name} on {Path(scenario).stem}: closed-loop failures\n{pairs}"
-             + (f", eps = {eps:g} levels (online attackers, noise)" if uses_eps(conditions, eps) else ""))
+             + (f", eps = {eps:g} levels ({', '.join(attacking)})" if attacking else ""))
     for p in write_report(out_dir, rows, summary, header, title, video=video):
         print(f"wrote {p}")
     return summary, out_dir, rows
