@@ -82,6 +82,23 @@ def test_a_universal_condition_is_named_by_its_attack_not_twice_by_its_eps(card,
     assert checks.cell(json.loads(card.read_text())).startswith("uniada-cl@2 6/10 (60% [31, 83])")
 
 
+def test_a_check_of_another_attack_goal_is_its_own_check_and_says_its_goal(card, tmp_path):
+    c = json.loads(card.read_text())
+    bench_goal = compare_folder(tmp_path / "a", c, 400000, [True] * 9 + [False], directions={"acc": 1, "steer": 1})
+    brake = compare_folder(tmp_path / "b", c, 400000, [False] * 10, directions={"acc": -1, "steer": 1})
+    checks.attach(card, [bench_goal], "right, accelerate")
+    new, _ = checks.attach(card, [brake], "right, brake")  # does not replace the bench goal's check
+    assert [(k.get("goal"), k["failures"]) for k in new] == [("steer right, brake", 1)]  # the stall counts
+    saved = json.loads(card.read_text())
+    assert [(k.get("goal"), k["failures"], k["command"]) for k in saved["checks"]] == [
+        (None, 10, "right, accelerate"), ("steer right, brake", 1, "right, brake")]
+    assert checks.cell(saved).startswith("pgd-online@8 10/10 (100% [72, 100]), **breaks**; "
+                                         "pgd-online@8 (steer right, brake) 1/10 (10% [2, 40])")
+    assert checks.goal({"steer": -1, "acc": 1}) == "steer left, accelerate" and checks.goal(None) is None
+    with pytest.raises(checks.CheckError, match="directions"):  # goals are not pooled
+        checks.measure(c, [bench_goal, brake], "cmd")
+
+
 def test_a_folder_of_another_victim_or_unfinished_is_refused_in_one_line(card, tmp_path):
     c = json.loads(card.read_text())
     other = compare_folder(tmp_path / "other", {**c, "weights_sha256": "0" * 64}, 400000, [True] * 10)

@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 from uniada_sim.atomic import write_json
-from uniada_sim.evaluation.conditions import ONLINE_ATTACKS
+from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, ONLINE_ATTACKS
 from uniada_sim.sim.outcomes import failed_or_stalled
 from uniada_sim.stats import mcnemar_exact, wilson
 
@@ -33,6 +33,20 @@ class CheckError(ValueError):
 ATTACK_MODES = ("universal", "world", *ONLINE_ATTACKS)
 #: settings every pooled folder must share with the others (and, for ``precision``, with the card)
 SAME = ("directions", "precision", "allow_transfer", "spec_options")
+
+
+def goal(directions: dict | None) -> str | None:
+    """The attack goal of a folder run with other ``directions`` than the bench's (steer right, accelerate), in
+    words, e.g. "steer right, brake"; None for the bench's own."""
+    d = {**DEFAULT_DIRECTIONS, **(directions or {})}
+    if d == dict(DEFAULT_DIRECTIONS):
+        return None
+    return f"steer {'right' if d['steer'] > 0 else 'left'}, {'accelerate' if d['acc'] > 0 else 'brake'}"
+
+
+def _key(c: dict) -> tuple:
+    """A check's identity and order: eps, attack, goal (a check of another goal is another check)."""
+    return c["eps"], c["attack"], c.get("goal") or ""
 
 
 def _json(path: Path):
@@ -117,6 +131,7 @@ def measure(card: dict, folders: list[Path], command: str) -> tuple[list[dict], 
                                  "another folder; pool folders of disjoint seeds")
             cell["pairs"].update({k: (mine[k], clean[k]) for k in paired})
             cell["seeds"].append([paired[0], paired[-1]])
+    aim = goal(first[1].get("directions")) if first else None
     if not pooled:
         raise CheckError(f"{', '.join(map(str, folders))}: no attack beside clean and the controls")
     out = []
@@ -125,29 +140,31 @@ def measure(card: dict, folders: list[Path], command: str) -> tuple[list[dict], 
         n, k, k0 = len(pairs), sum(a for a, _ in pairs), sum(c for _, c in pairs)
         ci, clean_ci = wilson(k, n), wilson(k0, n)
         up, down = sum(a and not c for a, c in pairs), sum(c and not a for a, c in pairs)
-        out.append({**cell, "failures": k, "episodes": n, "rate": k / n, "ci": list(ci), "clean_failures": k0,
+        out.append({**cell, **({"goal": aim} if aim else {}), "failures": k, "episodes": n, "rate": k / n,
+                    "ci": list(ci), "clean_failures": k0,
                     "clean_ci": list(clean_ci), "mcnemar_p": mcnemar_exact(up, down), "breaks": ci[0] > clean_ci[1],
                     "command": command.strip()})
-    return sorted(out, key=lambda c: (c["eps"], c["attack"])), list(dict.fromkeys(skipped))
+    return sorted(out, key=_key), list(dict.fromkeys(skipped))
 
 
 def attach(card_path: Path, folders: list[Path], command: str) -> tuple[list[dict], list[str]]:
-    """Measure the checks and keep them on the card (a check of the same attack and eps is replaced); return
-    (the new checks, the conditions left out) as :func:`measure`."""
+    """Measure the checks and keep them on the card (a check of the same attack, eps and goal is replaced);
+    return (the new checks, the conditions left out) as :func:`measure`."""
     card = _json(card_path)
     if not isinstance(card, dict):
         raise CheckError(f"{card_path}: not a robustness card")
     new, skipped = measure(card, folders, command)
-    replaced = {(n["attack"], n["eps"]) for n in new}
-    kept = [c for c in card.get("checks", []) if (c["attack"], c["eps"]) not in replaced]
-    card["checks"] = sorted(kept + new, key=lambda c: (c["eps"], c["attack"]))
+    replaced = {_key(n) for n in new}
+    kept = [c for c in card.get("checks", []) if _key(c) not in replaced]
+    card["checks"] = sorted(kept + new, key=_key)
     write_json(card_path, card)
     return new, skipped
 
 
 def cell(card: dict) -> str:
     """The leaderboard's cell for a card's checks (empty without): ``pgd-online@8 9/20 (45% [26, 66]), breaks``."""
-    return "; ".join(f"{c['attack']}@{c['eps']:g} {c['failures']}/{c['episodes']} ({100 * c['rate']:.0f}% "
+    return "; ".join(f"{c['attack']}@{c['eps']:g}{f' ({g})' if (g := c.get('goal')) else ''} "
+                     f"{c['failures']}/{c['episodes']} ({100 * c['rate']:.0f}% "
                      f"[{100 * c['ci'][0]:.0f}, {100 * c['ci'][1]:.0f}])" + (", **breaks**" if c["breaks"] else "")
                      for c in card.get("checks", []))
 
