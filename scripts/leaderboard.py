@@ -43,7 +43,8 @@ def main(argv=None) -> int:
             if skipped:
                 print(f"{name}: left out of the checks: {', '.join(skipped)}")
             for c in new:
-                print(f"{name}: {c['attack']}@{c['eps']:g} {c['failures']}/{c['episodes']} failures against "
+                aim = f" ({c['goal']})" if c.get("goal") else ""
+                print(f"{name}: {c['attack']}@{c['eps']:g}{aim} {c['failures']}/{c['episodes']} failures against "
                       f"{c['clean_failures']} clean, McNemar p = {c['mcnemar_p']:.3g}"
                       + (", breaks it" if c["breaks"] else ", does not break it"))
         except CheckError as err:
