@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 from uniada_sim.atomic import write_json
-from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, ONLINE_ATTACKS
+from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, ONLINE_ATTACKS, goal_words
 from uniada_sim.sim.outcomes import failed_or_stalled
 from uniada_sim.stats import mcnemar_exact, wilson
 
@@ -38,10 +38,8 @@ SAME = ("directions", "precision", "allow_transfer", "spec_options")
 def goal(directions: dict | None) -> str | None:
     """The attack goal of a folder run with other ``directions`` than the bench's (steer right, accelerate), in
     words, e.g. "steer right, brake"; None for the bench's own."""
-    d = {**DEFAULT_DIRECTIONS, **(directions or {})}
-    if d == dict(DEFAULT_DIRECTIONS):
-        return None
-    return f"steer {'right' if d['steer'] > 0 else 'left'}, {'accelerate' if d['acc'] > 0 else 'brake'}"
+    words = goal_words(directions)
+    return None if words == goal_words(DEFAULT_DIRECTIONS) else ", ".join(words)
 
 
 def _key(c: dict) -> tuple:

@@ -90,6 +90,12 @@ def named_twice(names) -> list[str] | None:
     return next((group for group in same.values() if len(set(group)) > 1), None)
 
 
+def goal_words(directions: dict | None) -> tuple[str, str]:
+    """The attack goal of ``directions`` (missing keys: the default's) in words: ("steer right", "accelerate")."""
+    d = {**DEFAULT_DIRECTIONS, **(directions or {})}
+    return f"steer {'right' if d['steer'] > 0 else 'left'}", "accelerate" if d["acc"] > 0 else "brake"
+
+
 def directions_or_default(directions: dict | None) -> dict:
     """``directions``, or a fresh copy of :data:`DEFAULT_DIRECTIONS` when none (or an empty one) is given."""
     return directions or dict(DEFAULT_DIRECTIONS)

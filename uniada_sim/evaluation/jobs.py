@@ -23,7 +23,7 @@ from uniada_sim.atomic import (OutputLock, claim_folder, file_sha256, read_jsonl
 from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import (GOALS, ONLINE, ONLINE_ATTACKS, WORLD_MODES, Condition, directions_or_default,
-                                             named_twice)
+                                             goal_words, named_twice)
 from uniada_sim.evaluation.reliability import OTHER, WHITE_BOX, check_line, flags, gradient_check
 
 #: the world methods compare accepts: the modes, and the black-box painted-lines search
@@ -507,8 +507,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
     seeds = f"seeds {seed}..{seed + episodes - 1}" if episodes > 1 else f"seed {seed}"
     header = (f"Victim `{victim.label}` (weights `{victim.fingerprint[:12]}`, {victim.precision}) on `{scenario}`, "
               f"{pairs}, {seeds}. Attack goal: "
-              f"{'steer right' if directions['steer'] > 0 else 'steer left'} and "
-              f"{'accelerate' if directions['acc'] > 0 else 'brake'} (the online ME counts the victim's attacked "
+              f"{' and '.join(goal_words(directions))} (the online ME counts the victim's attacked "
               "minus clean action in those directions; a crash or an off-road exit is a failure). Conditions: "
               + ", ".join(f"{c.name} — {GOALS.get(c.mode, 'no attack')}"
                           + (f" (`{c.perturbation}`: {artifact_line(c.perturbation)})" if c.mode == "universal" else "")
