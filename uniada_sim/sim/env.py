@@ -24,7 +24,7 @@ from gymnasium import spaces
 from uniada_sim.sim.actions import to_normalised, to_physical
 from uniada_sim.sim.camera import check_frame, ego_view, render_size
 from uniada_sim.sim.config import Scenario, load_scenario
-from uniada_sim.sim import surfaces as world
+from uniada_sim.sim import lean, surfaces as world
 from uniada_sim.sim.dashcam import DashcamRenderer, Pinhole
 from uniada_sim.sim.surfaces import default_texture, place, texture_shape
 
@@ -32,18 +32,26 @@ MAX_SPEED = 40.0  # [m/s], highway-env's Vehicle.MAX_SPEED
 
 
 def _base_class(base_id: str) -> type:
-    """highway-env's class for ``base_id`` with its reward terms switched off.
+    """highway-env's class for ``base_id`` with its reward terms, its info and its observation switched off.
 
     Its rewards assume discrete actions (merge's ``action in [0, 2]`` fails on
-    a continuous action) and this env reports events instead of rewards.
+    a continuous action) and this env reports events instead of rewards; its
+    info and its Kinematics observation are read by nobody here (:mod:`uniada_sim.sim.lean`).
     """
     cls = gym.spec(base_id).entry_point
     if isinstance(cls, str):
         module, name = cls.split(":")
         cls = getattr(__import__(module, fromlist=[name]), name)
+
+    def define_spaces(self) -> None:
+        cls.define_spaces(self)
+        self.observation_type = lean.Unread(self.observation_type)
+
     return type(f"Continuous{cls.__name__}", (cls,), {
         "_reward": lambda self, action: 0.0,
         "_rewards": lambda self, action: (_ for _ in ()).throw(NotImplementedError()),
+        "_info": lambda self, obs, action=None: {},   # read by nobody: the camera env builds its own info
+        "define_spaces": define_spaces,
     })
 
 
@@ -174,6 +182,11 @@ class CameraDrivingEnv(gym.Env):
         self._views["mask"].append(mask)
 
     # -- helpers -------------------------------------------------------------
+    def kinematics(self) -> np.ndarray:
+        """highway-env's own observation of this state (its Kinematics table: a row of presence, x, y,
+        vx, vy, normalised, for the ego and its nearest vehicles), computed on demand: steps skip it."""
+        return self.base.observation_type.real.observe()
+
     @property
     def ego(self):
         return self.base.vehicle
@@ -206,12 +219,19 @@ class CameraDrivingEnv(gym.Env):
         ttc = max(gap, 0.0) / closing if closing > 1e-6 else math.inf
         return float(gap), float(ttc)
 
+    def _render_topdown(self) -> np.ndarray:
+        square = check_frame(self.base.render())
+        # highway-env's render() arms its automatic rendering, which would draw the next step's intermediate
+        # simulation frames (2 more top views per decision, 15% of a step) for a viewer nobody reads
+        self.base.enable_auto_render = False
+        return square
+
     def _observe(self) -> dict[str, np.ndarray]:
         cam = self.scenario["camera"]
         self._views = None
         if self.dashcam is not None:
             # the top view only when asked for (render_mode="rgb_array_topdown"): it costs a pygame render
-            self._square = check_frame(self.base.render()) if self.render_mode == "rgb_array_topdown" else None
+            self._square = self._render_topdown() if self.render_mode == "rgb_array_topdown" else None
             shown = [(q, self._shown[k]) for k, q in self._placed]
             image = check_frame(self.dashcam.render(self.road, self.ego, shown))
             if shown:
@@ -221,7 +241,7 @@ class CameraDrivingEnv(gym.Env):
                 for (k, _), (hom, mask) in zip(self._placed, d.last_surfaces):
                     self._add_view(k, hom, mask)
         else:
-            self._square = check_frame(self.base.render())
+            self._square = self._render_topdown()
             image = check_frame(ego_view(self._square, self.ego.heading, cam["height"], cam["width"],
                                          cam["ego_position"]))
             if self._placed:
@@ -268,6 +288,7 @@ class CameraDrivingEnv(gym.Env):
             self.base.config["destination"] = self.destination
         base_seed = int(self.np_random.integers(0, 2**31 - 1))
         self.base.reset(seed=base_seed)
+        lean.install(self.base.road)   # the same trajectories, less repeated geometry (sim/lean.py)
         self._place_surfaces(base_seed)
         self._steps = 0
         self._distance = 0.0
