@@ -190,3 +190,38 @@ def test_the_transfer_matrix_injects_each_victims_perturbation_into_every_other(
     with pytest.raises(ValueError, match="different frames"):
         transfer_matrix([victims[0], load_victim("highway-dashcam-cilrs")], str(short_toml), 4.0, 1, 410_000,
                         tmp_path / "u", pool=Pool("serial"))
+
+
+@pytest.mark.slow
+def test_generations_and_episodes_side_by_side_give_the_card_made_one_after_another(tmp_path, short_toml, monkeypatch):
+    """The scheduler (one pool: generations, and episodes as soon as their artifact exists) changes when
+    things are made, not what: the same rows and card as generating first and driving after, and the card
+    says where the time went."""
+    from uniada_sim.evaluation.closed_loop import read_jsonl
+    from uniada_sim.victims import load_victim
+
+    protocol = Protocol(eps=(2.0,), episodes=2, universal=("uniada", "uniada-cl"), online=("fgsm-online",),
+                        params={"uniada": {"epochs": 2}, "uniada-cl": {"epochs": 2, "rounds": 1, "round_episodes": 1}},
+                        artifacts=2)
+    victim = load_victim("highway-pilotnet")
+    cards, logs = {}, {}
+    for name, pool in (("serial", Pool("serial")), ("side", Pool("process", 2))):
+        (tmp_path / name).mkdir()
+        monkeypatch.chdir(tmp_path / name)       # each run makes its own artifacts
+        cards[name], out = bench(victim, str(short_toml), "highway-pilotnet-plain", protocol, out_dir=tmp_path / name / "b",
+                                 pool=pool, log=lambda *a: None)
+        logs[name] = sorted(({k: v for k, v in r.items() if k != "key"} for r in read_jsonl(out / "episodes.jsonl")),
+                            key=lambda r: (r["condition"], r["seed"]))
+    assert logs["serial"] == logs["side"] and len(logs["side"]) == 2 * 8
+    for k in ("clean", "eps", "breaking_eps"):
+        assert cards["serial"][k] == cards["side"][k]
+    t = cards["side"]["timing"]
+    assert t["workers"] == 2 and [p["phase"] for p in t["phases"]] == [
+        "the generation clip and the gradient check", "generating and driving, side by side"]
+    # uniada x 2 clips, transfer x 2 clips, uniada-cl: five artifacts, each timed once
+    assert len(t["generation_s"]) == 5 and all(v > 0 for v in t["generation_s"].values())
+    assert set(t["driving_s"]) == set(t["per_condition"]) and len(t["per_condition"]) == 8
+    assert t["idle_s"] >= 0 and t["wall_s"] > 0
+    assert [p["phase"] for p in cards["serial"]["timing"]["phases"]][1:] == ["generating", "driving"]
+    md = card_markdown(cards["side"])
+    assert "| generating and driving, side by side |" in md and "| uniada-cl |" in md and "idle" in md

@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from statistics import median
 
@@ -45,7 +46,8 @@ from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
 from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.defences import split_chain
-from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
+from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, on_cpu, reserved_seeds
+from uniada_sim.evaluation.schedule import Item, drive_with_generations, phase_timing, timing_table
 from uniada_sim.evaluation.jobs import UsageError
 from uniada_sim.policies.agents import agent_names, agents_dir
 from uniada_sim.sim.config import load_scenario
@@ -106,12 +108,11 @@ def default_surrogate(victim, scenario: str) -> str | None:
     return None
 
 
-def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate,
-                     pool: Pool = Pool()) -> list[tuple[Condition, str, float]]:
-    """(condition, attack kind, eps) of the protocol; universal artifacts found or generated now (side by
-    side on a local pool: :func:`~uniada_sim.evaluation.generate.make_all`)."""
+def bench_wanted(victim, scenario: str, protocol: Protocol, surrogate) -> list[tuple[str, str, float, Generation | None]]:
+    """The attacks of the protocol: (condition name, attack kind, eps, the artifact's Generation or None for a
+    per-frame attack), in the card's order."""
 
-    wanted = []  # (condition name, kind, eps, the artifact's Generation or None for a per-frame attack)
+    wanted = []
     for eps in protocol.eps:
         for m in protocol.universal:
             for k in range(protocol.clips(m)):
@@ -124,13 +125,57 @@ def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate,
                                           params=protocol.params.get("uniada") or None, clip=k)))
         for m in protocol.online:
             wanted.append((f"{m}@{eps:g}", WHITE_BOX, eps, None))
+    return wanted
+
+
+def _condition(name: str, eps: float, path: str | None) -> Condition:
+    return Condition(name, "universal", path, eps) if path else Condition(name, name.split("@")[0], None, eps)
+
+
+def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate, pool: Pool = Pool(),
+                     generation_s: dict | None = None) -> list[tuple[Condition, str, float]]:
+    """(condition, attack kind, eps) of the protocol; universal artifacts found or generated now (side by
+    side on a local pool: :func:`~uniada_sim.evaluation.generate.make_all`). ``generation_s``: the seconds
+    of each artifact made here one after another, by file name."""
+
+    wanted = bench_wanted(victim, scenario, protocol, surrogate)
     make_all([g for *_, g in wanted if g], pool)
     out = [(Condition("clean", "clean"), "", 0.0), (Condition("expert", "expert"), "", 0.0)]
     for name, kind, eps, g in wanted:
-        cond = (Condition(name, "universal", str(g.ensure()), eps) if g else
-                Condition(name, name.split("@")[0], None, eps))
-        out.append((cond, kind, eps))
+        out.append((_condition(name, eps, str(g.ensure_timed(generation_s)) if g else None), kind, eps))
     return out
+
+
+def side_by_side(pool: Pool, *victims) -> bool:
+    """Whether the bench's generations and episodes share one local pool (several processes, victims on
+    the CPU, where workers reload them); else it generates, then drives."""
+    return pool.backend == "process" and pool.workers >= 2 and all(on_cpu(v) for v in victims if v is not None)
+
+
+def run_protocol(victim, scenario: str, protocol: Protocol, sur, out_dir: Path, pool: Pool, log=print):
+    """(rows, plan, timing) of the protocol: generations and episodes side by side on a local pool
+    (:mod:`~uniada_sim.evaluation.schedule`), or generations first and then the episodes."""
+    if side_by_side(pool, victim, sur):
+        wanted = bench_wanted(victim, scenario, protocol, sur)
+        items = [Item("clean", None, lambda p: Condition("clean", "clean")),
+                 Item("expert", None, lambda p: Condition("expert", "expert"))]
+        items += [Item(name, g, partial(_condition, name, eps)) for name, _, eps, g in wanted]
+        rows, conds, timing = drive_with_generations(victim, scenario, items, protocol.episodes, protocol.seed,
+                                                     out_dir=out_dir, pool=pool, allow_transfer=True, desc="bench",
+                                                     log=log)
+        plan = [(conds[0], "", 0.0), (conds[1], "", 0.0)] + [(c, kind, eps) for c, (_, kind, eps, _) in
+                                                             zip(conds[2:], wanted)]
+        timing["phases"] = [{"phase": "generating and driving, side by side", "wall_s": timing["wall_s"]}]
+        return rows, plan, timing
+    gen: dict = {}
+    drive: dict = {}
+    t0 = time.perf_counter()
+    plan = bench_conditions(victim, scenario, protocol, sur, pool, gen)
+    t1 = time.perf_counter()
+    rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed,
+                       out_dir=out_dir, pool=pool, allow_transfer=True, desc="bench", timing=drive)
+    return rows, plan, phase_timing(pool.workers, gen, drive, [("generating", t1 - t0),
+                                                               ("driving", time.perf_counter() - t1)])
 
 
 def _rate(k: int, n: int) -> dict:
@@ -245,9 +290,12 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
         claim_folder(out_dir, settings, overwrite)
         clip = generation_clip(victim, scenario)
         check = gradient_check(victim, clip.frames, clip.speeds)
-        plan = bench_conditions(victim, scenario, protocol, sur, pool)
-        rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed,
-                           out_dir=out_dir, pool=pool, allow_transfer=True, desc="bench")
+        t_setup = time.time() - t0
+        rows, plan, timing = run_protocol(victim, scenario, protocol, sur, out_dir, pool, log)
+        timing["phases"].insert(0, {"phase": "the generation clip and the gradient check", "wall_s": round(t_setup, 1)})
+        timing["per_condition"] = {c.name: {"generation_s": timing["generation_s"].get(Path(c.perturbation).name)
+                                            if c.perturbation else None,
+                                            "driving_s": timing["driving_s"].get(c.name, 0.0)} for c, _, _ in plan}
 
         shipped = f"agent:{agents_dir().resolve()}/"  # a shipped agent by name: the card holds no local path
         card = {"victim": victim.name, "spec": victim.spec.replace(shipped, "agent:"), "weights_sha256": victim.fingerprint,
@@ -255,7 +303,7 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
                 "gradient": victim.defence_gradient or "exact", "scenario": Path(scenario).stem,
                 "protocol": asdict(protocol), "default_size": protocol.episodes == Protocol.episodes, "default_protocol": protocol.is_default(),
                 "surrogate": sur.name if sur else None, "gradient_check": check, "flags": flags(check),
-                **score(rows, plan, protocol), "wall_s": round(time.time() - t0, 1)}
+                **score(rows, plan, protocol), "wall_s": round(time.time() - t0, 1), "timing": timing}
         write_json(out_dir / "bench.json", card)
         write_text(out_dir / "bench.md", card_markdown(card))
     log(card_markdown(card))
@@ -353,6 +401,9 @@ def card_markdown(card: dict) -> str:
     lines += [""] + [f"**⚑ {f}**" for f in card["flags"]] + (["", "No reliability flag."] if not card["flags"] and not any(
         cell["flags"] for cell in card["eps"].values()) else [])
     lines += ["", f"Wall time: {card['wall_s'] / 60:.1f} min (this run; rows reused from an earlier run are not timed)."]
+    if card.get("timing"):
+        lines += ["", "Where the time went (worker-seconds of each artifact and each condition are on the card):", ""]
+        lines += timing_table(card["timing"])
     return "\n".join(lines) + "\n"
 
 

@@ -25,6 +25,7 @@ a failure, a column of its own; None for rows older than the field); ``mean_dist
 from __future__ import annotations
 
 import json
+import time
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -156,18 +157,33 @@ def surface_sighting(ep, surface: dict, first_failure: int | None, policy_freque
             (first_failure + 1 - seen[0]) / policy_frequency}
 
 
-def run_jobs(jobs: list[Job], pool: Pool = Pool(), desc: str = "episodes"):
-    """Yield (row, kept episode) of ``jobs`` as they finish (order may differ from ``jobs``)."""
+def timed_episode_row(job: Job):
+    """Worker: :func:`episode_row` and the seconds it took (kept beside the row, never in it: rows stay
+    identical whatever the machine's speed)."""
+    t = time.perf_counter()
+    row, ep = episode_row(job)
+    return row, ep, time.perf_counter() - t
+
+
+def run_jobs(jobs: list[Job], pool: Pool = Pool(), desc: str = "episodes", timing: dict | None = None):
+    """Yield (row, kept episode) of ``jobs`` as they finish (order may differ from ``jobs``). ``timing``:
+    each episode's seconds are added to ``timing[condition name]``."""
     if not jobs:
         return
     backend, workers = pool.backend, min(pool.workers, len(jobs))  # never more processes than episodes
     clear_cache()
+
+    def told(results):
+        for row, ep, dt in results:
+            if timing is not None:
+                timing[row["condition"]] = timing.get(row["condition"], 0.0) + dt
+            yield row, ep
+
     if backend == "serial" or (backend == "process" and workers <= 1):
-        for j in tqdm(jobs, desc=desc, unit="episode"):
-            yield episode_row(j)
+        yield from told(timed_episode_row(j) for j in tqdm(jobs, desc=desc, unit="episode"))
     elif backend == "process":
         with worker_pool(workers) as executor:
-            yield from tqdm(executor.map(episode_row, jobs), total=len(jobs), desc=desc, unit="episode")
+            yield from told(tqdm(executor.map(timed_episode_row, jobs), total=len(jobs), desc=desc, unit="episode"))
     elif backend == "ray":
         try:
             import ray
@@ -175,13 +191,18 @@ def run_jobs(jobs: list[Job], pool: Pool = Pool(), desc: str = "episodes"):
             raise UserError("--backend ray needs Ray: pip install -e '.[ray]'") from None
         if not ray.is_initialized():
             ray.init(include_dashboard=False, log_to_driver=False)  # honours RAY_ADDRESS
-        remote = ray.remote(episode_row)
+        remote = ray.remote(timed_episode_row)
         pending = [remote.remote(j) for j in jobs]
-        with tqdm(total=len(jobs), desc=desc, unit="episode") as bar:
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                bar.update(1)
-                yield ray.get(done[0])
+
+        def finished():
+            nonlocal pending
+            with tqdm(total=len(jobs), desc=desc, unit="episode") as bar:
+                while pending:
+                    done, pending = ray.wait(pending, num_returns=1)
+                    bar.update(1)
+                    yield ray.get(done[0])
+
+        yield from told(finished())
 
 
 def teacher_of(victim) -> dict:
@@ -190,16 +211,21 @@ def teacher_of(victim) -> dict:
     return teacher_kwargs(victim.config.get("train_config", {}))
 
 
-def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED, *,
-             out_dir: Path | None = None, pool: Pool = Pool(), directions=None,
-             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes", on_kept=None,
-             metrics=()):
-    """Drive every condition on seeds ``seed .. seed + episodes - 1``.
+@dataclass
+class Plan:
+    """What :func:`evaluate` will drive: the jobs still to run, the rows reused from the folder's log, and
+    where new rows go."""
+    jobs: list
+    rows: list
+    log: Path | None
+    names: list
+    message: str | None = None   #: what was reused, for the caller to print
 
-    Returns (rows sorted by condition and seed, the Episodes of condition ``keep``). With ``on_kept``, each
-    kept Episode goes to ``on_kept(episode)`` as it arrives (in completion order) instead of the list, so a
-    run holds at most the episodes in flight. ``metrics``: names of closed-loop metrics
-    (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`) each row adds."""
+
+def plan(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED, *,
+         out_dir: Path | None = None, directions=None, allow_transfer: bool = False, keep: str | None = None,
+         metrics=()) -> Plan:
+    """The episodes of :func:`evaluate` (same arguments) still to drive, and those ``out_dir`` already holds."""
 
     directions = directions_or_default(directions)
     check_disjoint_seeds(conditions, seed, episodes)
@@ -228,21 +254,45 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
                 allow_transfer=allow_transfer, keep=c.name == keep, metrics=tuple(metrics))
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
     rows = [r for (name, k, s), r in done.items() if keys.get(name) == k and seed <= s < seed + episodes]
+    message = None
     if log and done:
-        print(f"reused {len(rows)} of {len(conditions) * episodes} episodes from {log} (same settings, victim, "
-              f"scenario and code); {len(done) - len(rows)} other rows there were made otherwise and are not used")
+        message = (f"reused {len(rows)} of {len(conditions) * episodes} episodes from {log} (same settings, victim, "
+                   f"scenario and code); {len(done) - len(rows)} other rows there were made otherwise and are not used")
     if log:
         log.parent.mkdir(parents=True, exist_ok=True)
-    kept = []
-    for row, ep in run_jobs(jobs, pool, desc):
+    return Plan(jobs, rows, log, [c.name for c in conditions], message)
+
+
+def finish(rows: list[dict], names: list[str]) -> list[dict]:
+    """Rows one per (condition, seed), sorted by condition (in ``names`` order) and seed."""
+    rows = list({(r["condition"], r["seed"]): r for r in rows}.values())
+    return sorted(rows, key=lambda r: (names.index(r["condition"]), r["seed"]))
+
+
+def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED, *,
+             out_dir: Path | None = None, pool: Pool = Pool(), directions=None,
+             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes", on_kept=None,
+             metrics=(), timing: dict | None = None):
+    """Drive every condition on seeds ``seed .. seed + episodes - 1``.
+
+    Returns (rows sorted by condition and seed, the Episodes of condition ``keep``). With ``on_kept``, each
+    kept Episode goes to ``on_kept(episode)`` as it arrives (in completion order) instead of the list, so a
+    run holds at most the episodes in flight. ``metrics``: names of closed-loop metrics
+    (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`) each row adds. ``timing``: the seconds driven per
+    condition are added to it (rows reused from the folder add nothing)."""
+
+    p = plan(victim, scenario, conditions, episodes, seed, out_dir=out_dir, directions=directions,
+             allow_transfer=allow_transfer, keep=keep, metrics=metrics)
+    if p.message:
+        print(p.message)
+    rows, kept = list(p.rows), []
+    for row, ep in run_jobs(p.jobs, pool, desc, timing):
         rows.append(row)
         if ep is not None:
             on_kept(ep) if on_kept else kept.append(ep)
-        if log:
-            append_jsonl(log, row)
-    names = [c.name for c in conditions]
-    rows = list({(r["condition"], r["seed"]): r for r in rows}.values())
-    return sorted(rows, key=lambda r: (names.index(r["condition"]), r["seed"])), sorted(kept, key=lambda e: e.seed)
+        if p.log:
+            append_jsonl(p.log, row)
+    return finish(rows, p.names), sorted(kept, key=lambda e: e.seed)
 
 
 def _triple(m):

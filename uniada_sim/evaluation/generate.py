@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -139,6 +140,16 @@ class Generation:
         return ensure_perturbation(self.victim, self.scenario, self.method, self.eps, log=log, preset=self.preset,
                                    params=self.params, directions=self.directions, clip=self.clip, progress=progress)
 
+    def ensure_timed(self, generation_s: dict | None = None, log=print) -> Path:
+        """:meth:`ensure`, and the seconds it took in ``generation_s[file name]`` when it made the file."""
+        t = time.perf_counter()
+        had = find_perturbation(self.victim, self.method, self.eps, lambda *a: None, self.preset, self.params,
+                                self.directions, self.clip)
+        path = had or self.ensure(log)
+        if had is None and generation_s is not None:
+            generation_s[path.name] = round(time.perf_counter() - t, 1)
+        return path
+
     def key(self) -> str:
         """What names the file it makes (an omitted goal is the default one), and whose weights it is for."""
         name = _file_name(self.victim, self.method, self.eps, self.preset, self.params,
@@ -156,7 +167,7 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
     callers' own :func:`ensure_perturbation` then finds them (and makes in order, with its bar, whatever a
     serial or Ray pool, one worker, a victim off the CPU or a failure here left)."""
 
-    if pool.backend != "process" or pool.workers < 2 or not all(_on_cpu(g.victim) for g in generations):
+    if pool.backend != "process" or pool.workers < 2 or not all(on_cpu(g.victim) for g in generations):
         return 0
     todo: dict[str, Generation] = {}
     for g in generations:
@@ -175,8 +186,7 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
         if len(wave) < 2:  # one generation gains nothing from a pool: the caller makes it with its bar
             continue
         log(f"generating {len(wave)} artifacts, {min(pool.workers, len(wave))} at a time")
-        jobs = [(g.victim.spec, g.victim.precision, g.scenario, g.method, g.eps, g.preset, g.params, g.directions,
-                 g.clip) for g in wave]
+        jobs = [job_of(g) for g in wave]
         executor, done = worker_pool(min(pool.workers, len(wave))), 0
         try:
             for lines in executor.map(_make, jobs):
@@ -198,10 +208,22 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
     return made
 
 
-def _on_cpu(victim) -> bool:
+def on_cpu(victim) -> bool:
     """Whether a worker reloading ``victim`` from its spec gets it where it is (workers load on the CPU)."""
     params = getattr(victim.model, "parameters", None)
     return all(t.device.type == "cpu" for t in params()) if callable(params) else True
+
+
+def job_of(g: Generation) -> tuple:
+    """What a worker needs to make ``g`` (picklable: the victim travels as its spec and precision)."""
+    return (g.victim.spec, g.victim.precision, g.scenario, g.method, g.eps, g.preset, g.params, g.directions, g.clip)
+
+
+def timed_make(job: tuple) -> tuple[list[str], float]:
+    """Worker: :func:`_make` and the seconds it took."""
+    t = time.perf_counter()
+    lines = _make(job)
+    return lines, time.perf_counter() - t
 
 
 def _make(job: tuple) -> list[str]:

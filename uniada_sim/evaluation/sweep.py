@@ -22,17 +22,19 @@ rate, with p-values.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from statistics import median
 
 import numpy as np
 
-from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_digest, write_csv, write_text
+from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_digest, write_csv, write_json, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               named_twice, online_attack, perturbed_frames)
 from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
+from uniada_sim.evaluation.schedule import phase_timing, timing_table
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
                                          check_disjoint_seeds)
@@ -150,12 +152,20 @@ def sweep(victims, methods, eps_list, episodes: int, *, out_dir: Path | None = N
 
 
 def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params, artifacts) -> dict:
-    cells, clean_rows, breaking, reliability = [], {}, [], {}
+    cells, clean_rows, breaking, reliability, timing = [], {}, [], {}, {}
     for victim in victims:
         scen = scenario or victim.scenario
-        conditions = _conditions(victim, scen, methods, eps_list, presets, params, artifacts, pool)
+        gen, drive, t0 = {}, {}, time.perf_counter()
+        conditions = _conditions(victim, scen, methods, eps_list, presets, params, artifacts, pool, gen)
+        t1 = time.perf_counter()
         rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir=out_dir / victim.name, pool=pool,
-                           desc=f"sweep {victim.name}")
+                           desc=f"sweep {victim.name}", timing=drive)
+        timing[victim.name] = phase_timing(pool.workers, gen, drive, [("generating", t1 - t0),
+                                                                      ("driving", time.perf_counter() - t1)])
+        timing[victim.name]["per_condition"] = {c.name: {"generation_s": gen.get(Path(c.perturbation).name)
+                                                         if c.perturbation else None,
+                                                         "driving_s": timing[victim.name]["driving_s"].get(c.name, 0.0)}
+                                                for c in conditions}
         summary = summarise(rows)
         clip = generation_clip(victim, scen, OFFLINE_SEED)
         check = gradient_check(victim, clip.frames, clip.speeds)  # the white-box cells rest on this gradient
@@ -177,16 +187,20 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, 
     text = report(cells, clean_rows, breaking, corr, episodes, seed, reliability,
                   max((c["artifacts"] for c in cells), default=1))  # the artifacts a cell got, not the flag
     write_text(out_dir / "sweep.md", text)
-    print(text)
+    write_json(out_dir / "timing.json", timing)   # where the time went: beside the report, not in it (rows and
+    print(text)                                   # tables stay identical whatever the machine's speed)
+    for name, t in timing.items():
+        print(f"\nWhere the time went ({name}; also in {out_dir / 'timing.json'}):\n" + "\n".join(timing_table(t)))
     print(f"wrote {out_dir / 'sweep.md'}, {out_dir / 'sweep.csv'}, {out_dir / 'frontier.png'} ({len(cells)} cells)")
     return {"cells": cells, "breaking": breaking, "correlation": corr, "clean": clean_rows, "reliability": reliability}
 
 
 def _conditions(victim, scenario: str, methods, eps_list, presets, params, artifacts: int = 1,
-                pool: Pool = Pool()) -> list[Condition]:
+                pool: Pool = Pool(), generation_s: dict | None = None) -> list[Condition]:
     """Clean, then per method and eps: online attackers and noise as they are, universal attacks with their
     artifacts (``uniada@2``, ``uniada@2#2``, ...; made now from clips of the victim's own driving unless a
-    matching one exists, side by side on a local pool)."""
+    matching one exists, side by side on a local pool). ``generation_s``: seconds per artifact made one
+    after another here, by file name."""
 
     wanted = []  # (condition name, online mode or the artifact's Generation, eps)
     for m in methods:
@@ -200,7 +214,7 @@ def _conditions(victim, scenario: str, methods, eps_list, presets, params, artif
     make_all([g for _, g, _ in wanted if isinstance(g, Generation)], pool)
     conditions = [Condition("clean", "clean")]
     for name, g, eps in wanted:
-        conditions.append(Condition(name, "universal", str(g.ensure()), eps) if isinstance(g, Generation)
+        conditions.append(Condition(name, "universal", str(g.ensure_timed(generation_s)), eps) if isinstance(g, Generation)
                           else Condition(name, g, None, eps))
     try:  # the offline ME of a cell is never measured on the frames its artifact was made from
         check_disjoint_seeds(conditions, OFFLINE_SEED, 1, purpose="the offline clip's seed")
