@@ -225,3 +225,8 @@ def test_generations_and_episodes_side_by_side_give_the_card_made_one_after_anot
     assert [p["phase"] for p in cards["serial"]["timing"]["phases"]][1:] == ["generating", "driving"]
     md = card_markdown(cards["side"])
     assert "| generating and driving, side by side |" in md and "| uniada-cl |" in md and "idle" in md
+    lines: list[str] = []                        # a rerun on the pool resumes: every artifact found, every row reused
+    again, _ = bench(victim, str(short_toml), "highway-pilotnet-plain", protocol, out_dir=tmp_path / "side" / "b",
+                     pool=Pool("process", 2), log=lines.append)
+    assert any("reused 16 of 16 episodes" in line for line in lines) and again["eps"] == cards["side"]["eps"]
+    assert again["timing"]["generation_s"] == {} and again["timing"]["driving_s"] == {}

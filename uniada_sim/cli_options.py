@@ -484,9 +484,11 @@ def _add_bench(sub) -> None:
                                    "defences are attacked through BPDA / EOT. uniada and transfer get --artifacts "
                                    "perturbations per eps, each from another clip of the driving. At the default 3: "
                                    "29 x --episodes episodes, 12 generations on the victim and 9 on the surrogate "
-                                   "(made once per surrogate and reused; side by side, one per worker). Measured: "
-                                   "highway-pilotnet at the default size, 100 min on 2 cores with the generations "
-                                   "made one after another (68 min of it generating).")
+                                   "(made once per surrogate and reused). On a local pool the generations and the "
+                                   "episodes share the workers (an episode waits only for the artifact it injects); "
+                                   "the card's timing table says where the time went (generating, driving, idle, "
+                                   "per attack). Measured before they shared it: highway-pilotnet at the default "
+                                   "size, 100 min on 2 cores (68 min of it generating).")
     add_victim_arg(p)
     add_scenario_arg(p)
     p.add_argument("--surrogate", default=None, metavar="SPEC",
