@@ -10,6 +10,8 @@ each in a fresh working folder (no artifact or row carried over):
 - ``drive-dashcam``: the same for highway-dashcam-pilotnet (the dashcam renderer);
 - ``generate``: one UniAda generation (``attack``, eps 2, the authors' settings) on a recording of the
   victim's own clean episode;
+- ``compare``: the main job as the README runs it (``uniada-sim compare``: 20 paired episodes, clean,
+  the shipped UniAda artifact, noise; 2 workers);
 - ``bench``: ``bench`` on 2 workers at ``--episodes`` episodes, one artifact, the default protocol
   (every attack and eps; the generations are the bulk of it) on the scenario cut to 10 s.
 
@@ -40,6 +42,7 @@ def phases(work: Path, episodes: int) -> dict[str, list[list[str]]]:
                       "777001", "--workers", "1", "--backend", "serial", "--record", str(work / "rec.h5")],
                      ["attack", "--victim", "highway-pilotnet", "--recording", str(work / "rec.h5"), "--method",
                       "uniada", "--eps", "2", "--clips", "1", "--clip-len", "60", "--out", str(work / "attack")]],
+        "compare": [["compare", "--out", str(work / "compare")]],
         "bench": [["bench", "--victim", "highway-pilotnet", "--scenario", str(short), "--episodes", str(episodes),
                    "--artifacts", "1", "--workers", "2", "--out", str(work / "bench")]],
     }
