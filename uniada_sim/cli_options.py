@@ -487,8 +487,9 @@ def _add_bench(sub) -> None:
                                    "(made once per surrogate and reused). On a local pool the generations and the "
                                    "episodes share the workers (an episode waits only for the artifact it injects); "
                                    "the card's timing table says where the time went (generating, driving, idle, "
-                                   "per attack). Measured before they shared it: highway-pilotnet at the default "
-                                   "size, 100 min on 2 cores (68 min of it generating).")
+                                   "per attack). Measured: highway-pilotnet at the default size on 2 cores, 45 min "
+                                   "from nothing generated (100 min before the lean step and the shared pool), 22 "
+                                   "min when the surrogate's artifacts exist (results/bench-highway-pilotnet*).")
     add_victim_arg(p)
     add_scenario_arg(p)
     p.add_argument("--surrogate", default=None, metavar="SPEC",

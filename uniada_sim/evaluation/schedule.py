@@ -84,7 +84,10 @@ def drive_with_generations(victim, scenario: str, items: list[Item], episodes: i
         rows.extend(p.rows)
         reused += len(p.rows)
         jobs.extend(p.jobs)
+        bar.total -= len(p.rows)   # the bar counts the episodes still to drive
+        bar.refresh()
 
+    bar = tqdm(total=total, desc=desc, unit="episode")
     release()
     log_path = out_dir / "episodes.jsonl" if out_dir else None
     if gens:
@@ -93,7 +96,6 @@ def drive_with_generations(victim, scenario: str, items: list[Item], episodes: i
     t0 = time.perf_counter()
     executor = worker_pool(pool.workers)
     running: dict = {}                         # future -> ("gen", key, generation) | ("episode", None, None)
-    bar = tqdm(total=total - reused, desc=desc, unit="episode")
     try:
         while gens or jobs or running:
             while len(running) < pool.workers:
