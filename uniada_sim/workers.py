@@ -53,3 +53,10 @@ class Pool:
 def pool(workers: int) -> ProcessPoolExecutor:
     """A process pool of ``workers`` whose workers die with this process."""
     return ProcessPoolExecutor(workers, initializer=_init_worker)
+
+
+def stop(executor: ProcessPoolExecutor) -> None:
+    """Stop a pool's workers now (they ignore SIGINT) instead of waiting out their jobs; drop what is queued."""
+    for proc in list((getattr(executor, "_processes", None) or {}).values()):
+        proc.terminate()
+    executor.shutdown(wait=False, cancel_futures=True)

@@ -28,7 +28,7 @@ from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.storage.artifact import load_perturbation, save_perturbation
 from uniada_sim.victims import load_victim
-from uniada_sim.workers import Pool, pool as worker_pool
+from uniada_sim.workers import Pool, pool as worker_pool, stop
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
@@ -140,11 +140,22 @@ class Generation:
         return ensure_perturbation(self.victim, self.scenario, self.method, self.eps, log=log, preset=self.preset,
                                    params=self.params, directions=self.directions, clip=self.clip, progress=progress)
 
+    def find(self) -> Path | None:
+        """The file :meth:`ensure` would return without generating, or None (quietly)."""
+        return find_perturbation(self.victim, self.method, self.eps, lambda *a: None, self.preset, self.params,
+                                 self.directions, self.clip)
+
+    def start(self) -> "Generation | None":
+        """The open-loop artifact a closed-loop generation starts from (uniada-cl's round 0), else None."""
+        if not ATTACKS[self.method].closed_loop:
+            return None
+        base = {k: v for k, v in (self.params or {}).items() if k not in ROUND_KEYS} or None
+        return replace(self, method="uniada", params=base, directions=None, clip=0)
+
     def ensure_timed(self, generation_s: dict | None = None, log=print) -> Path:
         """:meth:`ensure`, and the seconds it took in ``generation_s[file name]`` when it made the file."""
         t = time.perf_counter()
-        had = find_perturbation(self.victim, self.method, self.eps, lambda *a: None, self.preset, self.params,
-                                self.directions, self.clip)
+        had = self.find()
         path = had or self.ensure(log)
         if had is None and generation_s is not None:
             generation_s[path.name] = round(time.perf_counter() - t, 1)
@@ -171,13 +182,11 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
         return 0
     todo: dict[str, Generation] = {}
     for g in generations:
-        if find_perturbation(g.victim, g.method, g.eps, lambda *a: None, g.preset, g.params, g.directions, g.clip):
+        if g.find():
             continue
-        if ATTACKS[g.method].closed_loop:  # its round 0 goes into the first wave
-            base = {k: v for k, v in (g.params or {}).items() if k not in ROUND_KEYS} or None
-            start = replace(g, method="uniada", params=base, directions=None)
-            if not find_perturbation(g.victim, "uniada", g.eps, lambda *a: None, g.preset, base):
-                todo.setdefault(start.key(), start)
+        start = g.start()  # a closed-loop generation's round 0 goes into the first wave
+        if start is not None and not start.find():
+            todo.setdefault(start.key(), start)
         todo.setdefault(g.key(), g)
     waves = [[g for g in todo.values() if not ATTACKS[g.method].closed_loop],
              [g for g in todo.values() if ATTACKS[g.method].closed_loop]]
@@ -194,9 +203,7 @@ def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> i
                 for line in lines:
                     log(line)
         except KeyboardInterrupt:  # workers ignore SIGINT: stop them now rather than wait out their generations
-            for proc in list((getattr(executor, "_processes", None) or {}).values()):
-                proc.terminate()
-            executor.shutdown(wait=False, cancel_futures=True)
+            stop(executor)
             raise Interrupted(f"interrupted while generating: {count(made + done, 'artifact')} made side by side kept in "
                               f"{GENERATED_PERTURBATIONS}; run the command again to make the rest") from None
         except Exception as err:  # noqa: BLE001 - the caller's own pass makes what is left and raises its error

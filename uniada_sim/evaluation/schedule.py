@@ -15,19 +15,18 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import FIRST_COMPLETED, wait
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 from tqdm import tqdm
 
 from uniada_sim.atomic import append_jsonl
 from uniada_sim.errors import Interrupted
-from uniada_sim.attacks import ATTACKS
-from uniada_sim.attacks.uniada_cl import ROUND_KEYS
 from uniada_sim.evaluation.closed_loop import clear_cache, finish, plan, timed_episode_row
 from uniada_sim.evaluation.conditions import Condition
-from uniada_sim.evaluation.generate import Generation, find_perturbation, job_of, timed_make
-from uniada_sim.workers import Pool, pool as worker_pool
+from uniada_sim.evaluation.generate import Generation, job_of, timed_make
+from uniada_sim.workers import Pool, pool as worker_pool, stop
 
 
 @dataclass
@@ -38,18 +37,6 @@ class Item:
     build: Callable[[str | None], Condition]
 
 
-def _found(g: Generation):
-    return find_perturbation(g.victim, g.method, g.eps, lambda *a: None, g.preset, g.params, g.directions, g.clip)
-
-
-def _start_of(g: Generation) -> Generation | None:
-    """The open-loop artifact a closed-loop generation starts from (uniada-cl's round 0), else None."""
-    if not ATTACKS[g.method].closed_loop:
-        return None
-    base = {k: v for k, v in (g.params or {}).items() if k not in ROUND_KEYS} or None
-    return replace(g, method="uniada", params=base, directions=None, clip=0)
-
-
 def drive_with_generations(victim, scenario: str, items: list[Item], episodes: int, seed: int, *, out_dir,
                            pool: Pool, allow_transfer: bool = False, desc: str = "episodes", log=print):
     """Make the artifacts ``items`` need and drive every item's episodes, all on one pool of
@@ -58,27 +45,31 @@ def drive_with_generations(victim, scenario: str, items: list[Item], episodes: i
     per artifact name, ``driving_s`` per condition, ``idle_s``)."""
 
     gens: dict[str, Generation] = {}          # key -> generation still to make
-    made: dict[str, bool] = {}                # key -> made or found
+    made: dict[str, Path | None] = {}         # key -> its file once made or found
+    start: dict[str, str | None] = {}         # key -> the key of the artifact it starts from
     for it in items:
-        for g in filter(None, (it.needs, _start_of(it.needs) if it.needs else None)):
+        for g in filter(None, (it.needs, it.needs.start() if it.needs else None)):
             k = g.key()
             if k not in made:
-                made[k] = _found(g) is not None
-                if not made[k]:
+                made[k] = g.find()
+                s = g.start()
+                start[k] = s.key() if s else None
+                if made[k] is None:
                     gens[k] = g
+    need = {it.name: it.needs.key() if it.needs else None for it in items}
     conds: dict[str, Condition] = {}
-    rows, reused, others, total = [], 0, 0, len(items) * episodes
+    rows, reused, total = [], 0, len(items) * episodes
     timing = {"workers": pool.workers, "generation_s": {}, "driving_s": {}}
     jobs: list = []
 
     def release():
         """Plan the episodes of every item whose artifact is made now."""
-        nonlocal reused, others
-        ready = [it for it in items if it.name not in conds and (it.needs is None or made[it.needs.key()])]
+        nonlocal reused
+        ready = [it for it in items if it.name not in conds and (need[it.name] is None or made[need[it.name]])]
         if not ready:
             return
         for it in ready:
-            conds[it.name] = it.build(None if it.needs is None else str(_found(it.needs)))
+            conds[it.name] = it.build(None if need[it.name] is None else str(made[need[it.name]]))
         p = plan(victim, scenario, [conds[it.name] for it in ready], episodes, seed, out_dir=out_dir,
                  allow_transfer=allow_transfer)
         rows.extend(p.rows)
@@ -99,7 +90,7 @@ def drive_with_generations(victim, scenario: str, items: list[Item], episodes: i
     try:
         while gens or jobs or running:
             while len(running) < pool.workers:
-                ready = [k for k, g in gens.items() if _start_of(g) is None or made[_start_of(g).key()]]
+                ready = [k for k in gens if start[k] is None or made[start[k]]]
                 if ready:
                     k = ready[0]
                     g = gens.pop(k)
@@ -117,8 +108,8 @@ def drive_with_generations(victim, scenario: str, items: list[Item], episodes: i
                     lines, dt = fut.result()
                     for line in lines:
                         log(line)
-                    made[k] = True
-                    timing["generation_s"][_found(g).name] = round(dt, 1)
+                    made[k] = g.find()
+                    timing["generation_s"][made[k].name] = round(dt, 1)
                     release()
                 else:
                     row, _, dt = fut.result()
@@ -128,9 +119,7 @@ def drive_with_generations(victim, scenario: str, items: list[Item], episodes: i
                     timing["driving_s"][row["condition"]] = timing["driving_s"].get(row["condition"], 0.0) + dt
                     bar.update(1)
     except KeyboardInterrupt:  # workers ignore SIGINT: stop them now rather than wait out their work
-        for proc in list((getattr(executor, "_processes", None) or {}).values()):
-            proc.terminate()
-        executor.shutdown(wait=False, cancel_futures=True)
+        stop(executor)
         raise Interrupted(f"interrupted: {len(rows) - reused} episodes kept in {log_path} and the artifacts made "
                           "so far kept; run the command again to go on") from None
     except BaseException:
