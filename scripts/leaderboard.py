@@ -2,7 +2,7 @@
 
     python scripts/leaderboard.py
     python scripts/leaderboard.py --check highway-cilrs+jpeg75 runs/compare/A runs/compare/B \\
-        --command "uniada-sim compare ..."
+        --command "uniada-sim compare ..." [--protocol standard-v1]
 
 A card is written by ``uniada-sim bench --victim SPEC --publish`` (uniada_sim/evaluation/bench.py).
 ``--check VICTIM FOLDER...`` keeps, on that victim's card, what finished ``uniada-sim compare`` folders measured
@@ -16,26 +16,32 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
+    from uniada_sim.evaluation.bench import LEADERBOARD, published_cards, write_leaderboard
     from uniada_sim.evaluation.checks import CheckError, attach
-    from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--check", nargs="+", metavar=("VICTIM", "FOLDER"), default=None,
                    help="a published card's victim name, then the compare folders whose attacks are its checks")
     p.add_argument("--command", default="", help="the compare command line that made the --check folders")
+    p.add_argument("--protocol", default=None, help="the protocol whose card --check VICTIM names (default: the "
+                   "newest protocol that has a card of that victim)")
     args = p.parse_args(argv)
     if args.command and not args.check:
         p.error("--command goes with --check VICTIM FOLDER...")
-    if not any(LEADERBOARD.glob("*.json")):
-        sys.exit(f"leaderboard: no cards in {LEADERBOARD}; run uniada-sim bench --victim SPEC --publish")
+    by = published_cards()
+    if not by:
+        sys.exit(f"leaderboard: no cards in {LEADERBOARD}/<protocol>/; run uniada-sim bench --victim SPEC --publish")
+    if args.protocol and args.protocol not in by:
+        sys.exit(f"leaderboard: --protocol {args.protocol!r}: no cards of it; expected one of {', '.join(by)}")
     if args.check:
         name, folders = args.check[0], [Path(f) for f in args.check[1:]]
-        cards = sorted(c.stem for c in LEADERBOARD.glob("*.json") if c.name != SEEDS_FILE)
-        if name not in cards:  # a card's name, never a path: the card is rewritten
-            sys.exit(f"leaderboard: --check {name!r}: no card of that victim in {LEADERBOARD}; expected one of "
-                     f"{', '.join(cards)}")
-        card = LEADERBOARD / f"{name}.json"
+        homes = [label for label in by if (args.protocol in (None, label))
+                 and any(path.stem == name for path, _ in by[label])]
+        if not homes:  # a card's name, never a path: the card is rewritten
+            names = sorted({path.stem for label in by for path, _ in by[label] if args.protocol in (None, label)})
+            sys.exit(f"leaderboard: --check {name!r}: no card of that victim in {LEADERBOARD}"
+                     f"{'/' + args.protocol if args.protocol else ''}; expected one of {', '.join(names)}")
+        card = LEADERBOARD / homes[0] / f"{name}.json"
         if not folders:
             sys.exit(f"leaderboard: --check {name}: expected one or more compare folders after the victim")
         try:

@@ -93,48 +93,85 @@ def test_a_defence_that_breaks_the_gradient_is_flagged_and_bpda_is_not():
         load_victim("highway-pilotnet+smooth?n=3&eot=2"), frames[:2], speeds[:2])))
 
 
-def _card(name, breaking, worst8, defences=()):
-    cell = lambda k: {"worst_case": {"failures": k, "episodes": 10, "rate": k / 10, "ci": [0.0, 0.5],
-                                     "mcnemar": {"clean_only": 0, "attacked_only": k, "p": 0.5}},
+def _rate(k, n):
+    from uniada_sim.stats import wilson
+
+    return {"failures": k, "episodes": n, "rate": k / n, "ci": list(wilson(k, n))}
+
+
+def _card(name, breaking, worst8, defences=(), version=None):
+    cell = lambda k: {"worst_case": {**_rate(k, 10), "mcnemar": {"clean_only": 0, "attacked_only": k, "p": 0.5}},
                       "strongest": ["uniada@8"] if k else [], "flags": [],
-                      "attacks": {"uniada@8": {"failures": k, "episodes": 10, "rate": k / 10, "ci": [0, 1],
-                                               "kind": "white-box", "stalls": 0}}}
+                      "attacks": {"uniada@8": {**_rate(k, 10), "kind": "white-box", "stalls": 0}}}
+    protocol = {"eps": [8.0], "episodes": 10, "seed": 400000, "universal": ["uniada"], "online": [],
+                "transfer": False, "params": {}}
+    if version:
+        protocol.update(name="standard", version=version)
     return {"victim": name, "spec": f"agent:{name}", "weights_sha256": "0" * 64, "precision": "float64",
             "defences": list(defences), "gradient": "exact", "scenario": "highway", "default_size": False,
-            "protocol": {"eps": [8.0], "episodes": 10, "seed": 400000, "universal": ["uniada"], "online": [],
-                         "transfer": False, "params": {}},
+            "protocol": protocol,
             "surrogate": None, "gradient_check": {"frames": 4, "zero": {"steer": 0}, "nonfinite": {"steer": 0},
                                                   "random": False, "eot": 1, "gradient": "exact"},
-            "flags": [], "clean": {"failures": 0, "episodes": 10, "rate": 0.0, "ci": [0.0, 0.28],
-                                   "crashes_or_offroad": 0, "stalls": 0, "mean_distance_m": 800.0,
+            "flags": [], "clean": {**_rate(0, 10), "crashes_or_offroad": 0, "stalls": 0, "mean_distance_m": 800.0,
                                    "expert_distance_m": 820.0, "distance_vs_expert": 800 / 820},
             "eps": {"8": cell(worst8)}, "breaking_eps": breaking, "wall_s": 60.0}
 
 
 def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path):
     md = card_markdown(_card("a", 8.0, 9))
-    assert "# Robustness card: `a`" in md and "(**not the default size of 20**)" in md
-    assert "| 8 | 9/10 (90% [0, 50]) |" in md and "**Breaking eps**: 8 levels" in md and "No reliability flag." in md
+    assert "# Robustness card: `a`, protocol `standard-v1`" in md and "(**not the default size of 20**)" in md
+    # 9/10: Wilson [59.6, 98.2] %, shown rounded; the interval is computed from the counts, not typed here
+    assert "| 8 | 9/10 (90% [60, 98]) |" in md and "**Breaking eps**: 8 levels" in md and "No reliability flag." in md
     one = _card("a", 8.0, 9)
     one["protocol"]["episodes"] = 1
     assert "1 paired episode per condition on bench seeds 400000..400000" in card_markdown(one)
     cards = tmp_path / "leaderboard"
-    cards.mkdir()
+    (cards / "standard-v1").mkdir(parents=True)
+    (cards / "standard-v2").mkdir()
     for c in (_card("weak", 8.0, 9), _card("strong", None, 1, ["jpeg?quality=75&bpda=identity"]), _card("mid", None, 4)):
-        (cards / f"{c['victim']}.json").write_text(json.dumps(c))
+        (cards / "standard-v1" / f"{c['victim']}.json").write_text(json.dumps(c))
+    (cards / "standard-v2" / "new.json").write_text(json.dumps(_card("new", 8.0, 10, version=2)))
     text = write_leaderboard(cards).read_text()
-    order = [line.split("`")[1] for line in text.splitlines() if line.startswith("| `")]
-    assert order == ["strong", "mid", "weak"]
-    assert "| `strong` | jpeg?quality=75&bpda=identity | 0/10 (0% [0, 28]) | 1/10 (10% [0, 50]) | > 8 |" in text
-    assert "| `weak` | none | 0/10 (0% [0, 28]) | 9/10 (90% [0, 50]) | 8 | uniada | 10 | 1 |  |" in text  # one artifact
-    assert "| episodes | artifacts | flags |" in text
+    v2, v1 = text.split("## `standard-v2` (the default)")[1].split("## `standard-v1` (an earlier version)")
+    order = [line.split("`")[1] for line in v1.splitlines() if line.startswith("| `")]
+    assert order == ["strong", "mid", "weak"] and [line.split("`")[1] for line in v2.splitlines()
+                                                   if line.startswith("| `")] == ["new"]
+    assert ("| `strong` | `strong` | 0/10 (0% [0, 28]) | 1/10 (10% [2, 40]) | > 8 | uniada | 10 | 1 | 1.0 |  |  |"
+            in v1)
+    assert "| `weak` | `weak` | 0/10 (0% [0, 28]) | 9/10 (90% [60, 98]) | 8 | uniada | 10 | 1 | 1.0 |  |  |" in v1
+    assert "| episodes | artifacts | wall [min] | flags |" in text
+    assert "> 8: `strong`, `mid`; 8: `weak`." in v1 and "3 of 3 rows ran below the protocol's 20 episodes" in v1
     lone = _card("lone", 8.0, 9)                                    # asked for transfer, no surrogate takes its frames
     lone["protocol"]["transfer"] = True
     assert ("(per frame, white-box) (**no transfer attack**: no shipped agent on `highway` takes this victim's frames; "
             "`--surrogate SPEC` names one). A failure") in card_markdown(lone)
     assert "no transfer attack" not in card_markdown(_card("a", 8.0, 9))
-    (cards / "lone.json").write_text(json.dumps(lone))
-    assert "| 8 | uniada | 10 | 1 (no transfer) |  |" in write_leaderboard(cards).read_text()
+    (cards / "standard-v1" / "lone.json").write_text(json.dumps(lone))
+    assert "| 8 | uniada | 10 | 1 (no transfer) | 1.0 |  |" in write_leaderboard(cards).read_text()
+    (cards / "standard-v1" / "misfiled.json").write_text(json.dumps(_card("misfiled", 8.0, 9, version=2)))
+    with pytest.raises(ValueError, match="misfiled.json: a card of protocol 'standard-v2' in the folder of 'standard-v1'"):
+        write_leaderboard(cards)
+
+
+def test_protocols_are_named_versioned_and_the_cli_offers_each():
+    from uniada_sim.cli_options import build_parser
+    from uniada_sim.evaluation.bench import DEFAULT_PROTOCOL, PROTOCOLS, protocol_named
+    from uniada_sim.evaluation.jobs import UsageError
+
+    assert list(PROTOCOLS) == ["standard-v1", "standard-v2"] and DEFAULT_PROTOCOL == "standard-v2"
+    assert PROTOCOLS["standard-v1"].online == ("fgsm-online", "pa-online")
+    assert PROTOCOLS["standard-v2"].online == ("fgsm-online", "pgd-online") and Protocol().label == "standard-v2"
+    assert all(p.label == label and p.is_default() for label, p in PROTOCOLS.items())
+    assert not Protocol(online=("fgsm-online",)).is_default() and Protocol(episodes=3).is_default()
+    bench_parser = build_parser()._subparsers._group_actions[0].choices["bench"]
+    action = next(a for a in bench_parser._actions if a.dest == "protocol")
+    assert tuple(action.choices) == tuple(PROTOCOLS) and action.default == DEFAULT_PROTOCOL
+    with pytest.raises(UsageError, match="--protocol 'standard-v9': expected one of standard-v1, standard-v2"):
+        protocol_named("standard-v9")
+    from uniada_sim import api
+    from uniada_sim.errors import UserError
+    with pytest.raises(UserError, match="--protocol 'v2': expected one of standard-v1, standard-v2"):
+        api.bench("highway-pilotnet", protocol="v2")
 
 
 @pytest.mark.slow
@@ -154,7 +191,13 @@ def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, 
     assert not card["default_protocol"] and card["defences"] == ["jpeg?quality=75&bpda=identity"]
     saved = json.loads((out / "bench.json").read_text())
     assert saved["eps"] == card["eps"] and (out / "bench.md").read_text().startswith("# Robustness card")
-    assert "not the bench protocol" in (out / "bench.md").read_text()
+    assert "(**not the registered protocol `standard-v2`**:" in (out / "bench.md").read_text()
+    pv = saved["provenance"]  # where the card came from: commit, code, packages, host, seeds
+    from uniada_sim.storage.artifact import code_fingerprint
+    assert pv["code_fingerprint"] == code_fingerprint() and pv["seeds"] == [400000, 400000]
+    assert pv["packages"]["torch"].startswith("2.13") and pv["cpu"] and pv["version"] == __import__("uniada_sim").__version__
+    assert len(pv["commit"]) == 40 and f"at commit `{pv['commit'][:12]}" in (out / "bench.md").read_text()
+    assert saved["protocol"]["name"] == "standard" and saved["protocol"]["version"] == 2
     from uniada_sim import api
 
     again = api.bench(victim, str(short_toml), "highway-pilotnet", out=tmp_path / "b", backend="serial",
@@ -163,6 +206,17 @@ def test_bench_runs_the_protocol_and_resumes(tmp_path, short_toml, monkeypatch, 
     assert sorted(again.rows["attack"]) == ["fgsm-online@2", "transfer@2", "transfer@2#2", "uniada@2", "uniada@2#2",
                                             "worst case"]
     assert again.out == out and again.extra["card"] == out / "bench.md"
+    # rows of other code are recomputed, and the message names what changed
+    log = out / "episodes.jsonl"
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    for r in rows:
+        k = json.loads(r["key"])
+        r["key"] = json.dumps({**k, "code": "0" * 16} if r["condition"] != "clean" else k, sort_keys=True)
+    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    third = api.bench(victim, str(short_toml), "highway-pilotnet", out=tmp_path / "b", backend="serial",
+                      protocol=protocol)
+    assert "reused 1 of 7 episodes" in third.log and "6 other rows there were made otherwise" in third.log
+    assert "what changed: code" in third.log and third.summary["eps"] == card["eps"]
 
 
 def test_bench_refuses_a_surrogate_of_other_frames_in_one_line(capsys):

@@ -16,10 +16,10 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture
 def card(tmp_path):
     """A copy of a published card (the protocol leaves highway-cilrs+jpeg75 unbroken up to eps 8)."""
-    folder = tmp_path / "leaderboard"
-    folder.mkdir()
+    folder = tmp_path / "leaderboard" / "standard-v1"
+    folder.mkdir(parents=True)
     path = folder / "highway-cilrs+jpeg75.json"
-    c = json.loads((LEADERBOARD / "highway-cilrs+jpeg75.json").read_text())
+    c = json.loads((LEADERBOARD / "standard-v1" / "highway-cilrs+jpeg75.json").read_text())
     c.pop("checks", None)
     path.write_text(json.dumps(c))
     return path
@@ -57,7 +57,7 @@ def test_a_check_pools_folders_and_breaks_the_row_in_the_leaderboard(card, tmp_p
     saved = json.loads(card.read_text())
     assert saved["checks"] == new and saved["breaking_eps"] is None  # the protocol's own number is kept
     assert checks.breaking(saved) == 8.0
-    board = write_leaderboard(card.parent).read_text()
+    board = write_leaderboard(card.parent.parent).read_text()
     row = next(line for line in board.splitlines() if line.startswith("| `highway-cilrs+jpeg75`"))
     assert "> 8 (8 by a check)" in row and "pgd-online@8 9/20 (45% [26, 66]), **breaks**" in row
 
@@ -67,7 +67,7 @@ def test_a_check_pools_folders_and_breaks_the_row_in_the_leaderboard(card, tmp_p
     saved = json.loads(card.read_text())
     assert [(k["failures"], k["breaks"], k["command"]) for k in saved["checks"]] == [(2, False, "again")]
     assert checks.breaking(saved) is None
-    row = next(line for line in write_leaderboard(card.parent).read_text().splitlines() if "`highway-cilrs+jpeg75`" in line)
+    row = next(line for line in write_leaderboard(card.parent.parent).read_text().splitlines() if line.startswith("| `highway-cilrs+jpeg75`"))
     assert "by a check" not in row and "pgd-online@8 2/10 (20% [6, 51]) |" in row
 
 

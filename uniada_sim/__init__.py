@@ -53,7 +53,7 @@ if not os.environ.get("XDG_RUNTIME_DIR"):
     except OSError:
         pass
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 FORMAT_VERSION = 1
 

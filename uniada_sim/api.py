@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -25,7 +25,7 @@ from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.evaluation import jobs, sweep as sw
-from uniada_sim.evaluation.bench import Protocol, bench as run_bench
+from uniada_sim.evaluation.bench import PROTOCOLS, Protocol, bench as run_bench, protocol_named
 from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
 from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
 from uniada_sim.sim.config import load_scenario
@@ -210,21 +210,25 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
 
 def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str | None = None, episodes: int = 20,
           out: str | Path | None = None, workers: int = 1, backend: str = "process", publish: bool = False,
-          overwrite: bool = False, verbose: bool = False, protocol=None, artifacts: int = 3) -> Result:
-    """The fixed robustness protocol (:mod:`uniada_sim.evaluation.bench`) on one victim: ``summary`` is
+          overwrite: bool = False, verbose: bool = False, protocol="standard-v2", artifacts: int = 3) -> Result:
+    """A robustness protocol (:mod:`uniada_sim.evaluation.bench`) on one victim: ``summary`` is
     the robustness card, ``rows`` one row per (eps, attack) plus the worst case, ``out`` the card's
-    folder. ``protocol`` (a :class:`~uniada_sim.evaluation.bench.Protocol`) replaces the bench's own;
-    the card then says it is not the bench protocol; so does ``artifacts`` (perturbations per universal attack
-    and eps, each from another clip) other than 3."""
+    folder. ``protocol``: a registered protocol's label (:data:`~uniada_sim.evaluation.bench.PROTOCOLS`,
+    run at ``episodes`` and ``artifacts``), or a :class:`~uniada_sim.evaluation.bench.Protocol` used as it
+    is; the card says when it is not a registered protocol, or not at its size (20 episodes, 3 artifacts)."""
 
     _count("episodes", episodes)
     _artifacts(artifacts)
-    if protocol is not None and artifacts != 3:
-        raise UserError(f"artifacts = {artifacts!r} with a protocol: set the protocol's own artifacts field instead")
+    if isinstance(protocol, Protocol):
+        if artifacts != 3:
+            raise UserError(f"artifacts = {artifacts!r} with a protocol: set the protocol's own artifacts field instead")
+    elif isinstance(protocol, str):
+        protocol = replace(protocol_named(protocol), episodes=episodes, artifacts=artifacts)
+    else:
+        raise UserError(f"protocol = {protocol!r}: expected one of {', '.join(PROTOCOLS)} or a Protocol")
     v, scenario = _victim(victim, scenario)
     if surrogate is not None:
         _victim(surrogate, scenario)
-    protocol = protocol or Protocol(episodes=episodes, artifacts=artifacts)
     (card, folder), log = _run(verbose, run_bench, v, scenario, surrogate, protocol, out_dir=Path(out) if out else None,
                                pool=_pool(backend, workers), publish=publish, overwrite=overwrite)
     cells = [{"eps": float(e), "attack": name, **{k: a[k] for k in ("failures", "episodes", "rate", "kind", "stalls")}}

@@ -354,7 +354,8 @@ def cmd_bench(args) -> int:
 
         _victim(Namespace(**{**vars(args), "victim": args.surrogate}), scenario_needed=True)  # a bad spec: now
     api.bench(victim, scenario, args.surrogate, args.episodes, args.out_dir, args.workers, args.backend,
-              publish=args.publish, overwrite=args.overwrite, verbose=True, artifacts=args.artifacts)
+              publish=args.publish, overwrite=args.overwrite, verbose=True, artifacts=args.artifacts,
+              protocol=args.protocol)
     return 0
 
 

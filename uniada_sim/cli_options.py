@@ -475,11 +475,12 @@ def _add_bench(sub) -> None:
     """bench: the fixed robustness protocol."""
     from uniada_sim.evaluation.seeds import BENCH_SEED
 
-    p = sub.add_parser("bench", help="the fixed robustness protocol: clean, then the worst case over an attack "
-                                     "ensemble at eps 2, 4, 8; a robustness card and a leaderboard row",
+    p = sub.add_parser("bench", help="a named, versioned robustness protocol: clean, then the worst case over an "
+                                     "attack ensemble at eps 2, 4, 8; a robustness card and a leaderboard row",
                        description="One protocol for every victim, never tuned to one: clean driving and the expert, "
                                    "then at eps 2, 4 and 8 levels uniada, uniada-cl, a transfer perturbation (UniAda "
-                                   f"made on --surrogate) and fgsm-online / pa-online, on seeds {BENCH_SEED}.. . "
+                                   f"made on --surrogate) and fgsm-online / pgd-online, on seeds {BENCH_SEED}.. "
+                                   "(standard-v2; standard-v1 had pa-online, 4 steps of 1 level at every eps). "
                                    "The headline is the worst case per episode; a stall counts as a failure; "
                                    "defences are attacked through BPDA / EOT. uniada and transfer get --artifacts "
                                    "perturbations per eps, each from another clip of the driving. At the default 3: "
@@ -492,6 +493,9 @@ def _add_bench(sub) -> None:
                                    "min when the surrogate's artifacts exist (results/bench-highway-pilotnet*).")
     add_victim_arg(p)
     add_scenario_arg(p)
+    p.add_argument("--protocol", default="standard-v2", choices=("standard-v1", "standard-v2"),
+                   help="the protocol and its version (default: standard-v2); the card records it and the "
+                        "leaderboard has one table per protocol")
     p.add_argument("--surrogate", default=None, metavar="SPEC",
                    help="the victim the transfer perturbation is made on (default: the first shipped agent, in name "
                         "order, of the same scenario and camera with other weights)")

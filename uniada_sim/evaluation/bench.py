@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from statistics import median
@@ -50,6 +50,7 @@ from uniada_sim.evaluation.generate import Generation, clips, generation_clip, m
 from uniada_sim.evaluation.schedule import Item, drive_with_generations, phase_timing, timing_table
 from uniada_sim.evaluation.jobs import UsageError
 from uniada_sim.policies.agents import agent_names, agents_dir
+from uniada_sim.provenance import provenance
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.outcomes import failed_or_stalled
 from uniada_sim.victims import load_victim
@@ -61,12 +62,18 @@ LEADERBOARD = Path(__file__).resolve().parents[2] / "docs" / "leaderboard"
 
 @dataclass(frozen=True)
 class Protocol:
-    """The bench, the same for every victim (only its size may change, and the card says so)."""
+    """The bench, the same for every victim (only its size may change, and the card says so). Named and
+    versioned (:data:`PROTOCOLS`): a change to the ensemble is a new version, never a silently different
+    leaderboard; a card records the ``name`` and ``version`` it ran."""
+    name: str = "standard"                        #: the protocol's name (with ``version``: :attr:`label`)
+    version: int = 2                              #: bumped whenever the ensemble, eps or rules change
     eps: tuple[float, ...] = (2.0, 4.0, 8.0)      #: L-inf bounds [pixel levels out of 255]
     episodes: int = 20                            #: paired episodes per condition
     seed: int = BENCH_SEED                        #: the first bench seed
     universal: tuple[str, ...] = ("uniada", "uniada-cl")   #: white-box universal attacks, generated here
-    online: tuple[str, ...] = ("fgsm-online", "pa-online")  #: white-box per-frame attacks
+    #: white-box per-frame attacks; v2's pgd-online reaches eps (PA's ``reach-bound``: max(4, ceil(1.25 eps))
+    #: steps of 1 level), no random restarts (``benchmarks/pgd_restarts.py``: results/pgd-restarts.json)
+    online: tuple[str, ...] = ("fgsm-online", "pgd-online")
     transfer: bool = True                         #: UniAda made on the surrogate, injected unchanged
     #: artifacts per universal attack and eps, each made from another clip of the driving (the generation
     #: seeds 50000, 75001, ...); uniada-cl makes one, its rounds driving fixed seeds. Cards made before this
@@ -76,8 +83,15 @@ class Protocol:
     #: another protocol says so)
     params: dict = field(default_factory=dict)
 
+    @property
+    def label(self) -> str:
+        """``standard-v2``: what ``bench --protocol`` takes and the leaderboard's folder and table are named."""
+        return f"{self.name}-v{self.version}"
+
     def is_default(self) -> bool:
-        return asdict(self) == asdict(Protocol(episodes=self.episodes))
+        """Whether this is a registered protocol as registered (its size aside)."""
+        ref = PROTOCOLS.get(self.label)
+        return ref is not None and asdict(self) == asdict(replace(ref, episodes=self.episodes))
 
     def clips(self, method: str) -> int:
         """How many artifacts ``method`` (a universal attack, or "transfer") gets per eps."""
@@ -88,6 +102,43 @@ class Protocol:
         the surrogate's ``artifacts`` x eps generations come on top, once per surrogate."""
         per_eps = sum(self.clips(m) for m in self.universal) + len(self.online) + (self.artifacts if self.transfer else 0)
         return 2 + per_eps * len(self.eps), sum(self.clips(m) for m in self.universal) * len(self.eps)
+
+    def describe(self) -> str:
+        """The ensemble in words, for the leaderboard's table heading."""
+        return (f"worst case per episode over {', '.join(self.universal)}"
+                + (", a transfer perturbation" if self.transfer else "") + f" and {' / '.join(self.online)} "
+                f"at eps {', '.join(f'{e:g}' for e in self.eps)}; {self.episodes} paired episodes from seed "
+                f"{self.seed}; {self.artifacts} artifacts per universal attack and eps")
+
+
+#: the registered protocols by label, oldest first; the last is the default of ``bench``
+PROTOCOLS = {
+    "standard-v1": Protocol(version=1, online=("fgsm-online", "pa-online")),
+    "standard-v2": Protocol(),
+}
+DEFAULT_PROTOCOL = "standard-v2"
+#: what changed in each version, for the leaderboard (one line each)
+CHANGES = {
+    "standard-v1": "pa-online takes the UniAda authors' 4 steps of 1 level at every eps, so at eps 8 it moves at "
+                   "most 4 levels; most rows ran at half size (10 episodes, 1 artifact).",
+    "standard-v2": "pgd-online (PA with enough steps of 1 level to reach eps: 4, 5 and 10 at eps 2, 4, 8; no "
+                   "random restarts: `benchmarks/pgd_restarts.py` found they add under 5% mean error) replaces "
+                   "pa-online; every card records its commit, code fingerprint, packages and host.",
+}
+
+
+def protocol_named(label: str) -> Protocol:
+    """The registered protocol ``label``; a ``UsageError`` naming the choices otherwise."""
+    if label not in PROTOCOLS:
+        raise UsageError(f"--protocol {label!r}: expected one of {', '.join(PROTOCOLS)}")
+    return PROTOCOLS[label]
+
+
+def protocol_label(card: dict) -> str:
+    """The protocol a card ran: its recorded name and version (cards made before protocols were named are
+    ``standard-v1``)."""
+    p = card["protocol"]
+    return f"{p.get('name', 'standard')}-v{p.get('version', 1)}"
 
 
 def artifacts(card: dict) -> int:
@@ -301,22 +352,25 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
         card = {"victim": victim.name, "spec": victim.spec.replace(shipped, "agent:"), "weights_sha256": victim.fingerprint,
                 "precision": victim.precision, "defences": list(victim.defences),
                 "gradient": victim.defence_gradient or "exact", "scenario": Path(scenario).stem,
-                "protocol": asdict(protocol), "default_size": protocol.episodes == Protocol.episodes, "default_protocol": protocol.is_default(),
+                "protocol": asdict(protocol), "protocol_label": protocol.label,
+                "default_size": protocol.episodes == Protocol.episodes, "default_protocol": protocol.is_default(),
                 "surrogate": sur.name if sur else None, "gradient_check": check, "flags": flags(check),
-                **score(rows, plan, protocol), "wall_s": round(time.time() - t0, 1), "timing": timing}
+                **score(rows, plan, protocol), "wall_s": round(time.time() - t0, 1), "timing": timing,
+                "provenance": provenance(seeds=[protocol.seed, protocol.seed + protocol.episodes - 1])}
         write_json(out_dir / "bench.json", card)
         write_text(out_dir / "bench.md", card_markdown(card))
     log(card_markdown(card))
     log(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}")
     if publish:
-        LEADERBOARD.mkdir(parents=True, exist_ok=True)
-        published = LEADERBOARD / f"{victim.name}.json"
+        home = LEADERBOARD / protocol.label
+        home.mkdir(parents=True, exist_ok=True)
+        published = home / f"{victim.name}.json"
         if published.is_file():  # checks of the same victim (weights, defences, scenario) stay with it
             old = json.loads(published.read_text())
             if all(old.get(k) == card[k] for k in ("spec", "weights_sha256", "scenario")) and old.get("checks"):
                 card = {**card, "checks": old["checks"]}
         write_json(published, card)
-        log(f"wrote {LEADERBOARD / (victim.name + '.json')} and {write_leaderboard()}")
+        log(f"wrote {published} and {write_leaderboard()}")
     return card, out_dir
 
 
@@ -350,11 +404,11 @@ def card_markdown(card: dict) -> str:
     p, c = card["protocol"], card["clean"]
     groups = _groups(next(iter(card["eps"].values()))["attacks"])
     columns = [g.split("@")[0] for g in groups]
-    lines = [f"# Robustness card: `{card['victim']}`", "",
+    lines = [f"# Robustness card: `{card['victim']}`, protocol `{protocol_label(card)}`", "",
              f"`{card['spec']}` (weights `{card['weights_sha256'][:12]}`, {card['precision']}) on `{card['scenario']}`; "
              f"{count(p['episodes'], 'paired episode')} per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
              + ("" if card["default_size"] else f" (**not the default size of {Protocol.episodes}**)")
-             + ("" if card.get("default_protocol", True) else " (**not the bench protocol**: "
+             + ("" if card.get("default_protocol", True) else f" (**not the registered protocol `{protocol_label(card)}`**: "
                 + json.dumps({k: v for k, v in p.items() if k not in ("episodes", "seed")}) + ")") + ". "
              + (f"Defences: {', '.join(f'`{d}`' for d in card['defences'])}; gradients by {card['gradient']}. "
                 if card["defences"] else "No defence. ")
@@ -401,53 +455,111 @@ def card_markdown(card: dict) -> str:
     lines += [""] + [f"**⚑ {f}**" for f in card["flags"]] + (["", "No reliability flag."] if not card["flags"] and not any(
         cell["flags"] for cell in card["eps"].values()) else [])
     lines += ["", f"Wall time: {card['wall_s'] / 60:.1f} min (this run; rows reused from an earlier run are not timed)."]
+    if card.get("provenance"):
+        lines += ["", provenance_line(card["provenance"])]
     if card.get("timing"):
         lines += ["", "Where the time went (worker-seconds of each artifact and each condition are on the card):", ""]
         lines += timing_table(card["timing"])
     return "\n".join(lines) + "\n"
 
 
-def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
-    """``docs/leaderboard.md`` from every card in ``folder``: one row per victim and defence, sorted by
-    breaking eps (the most robust first), then by the worst case at the largest eps; then the section on
-    training seeds when ``folder`` holds ``training-seeds.json`` (:mod:`uniada_sim.evaluation.training_seeds`)."""
-    cards = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json")) if p.name != SEEDS_FILE]
+def provenance_line(pv: dict) -> str:
+    """Where a card came from, in one line: commit, code, version, packages, host."""
+    commit = (pv["commit"] or "no git checkout")[:12] + (" with local changes" if pv.get("dirty") else "")
+    pk = pv.get("packages") or {}
+    return (f"Made by `{pv['command']}` at commit `{commit}` (code `{pv['code_fingerprint']}`, uniada-sim "
+            f"{pv['version']}); torch {pk.get('torch')}, numpy {pk.get('numpy')}, highway-env {pk.get('highway-env')}, "
+            f"Python {pv['python']}; {pv['cpu']} (ATen {pv['aten_capability']}).")
+
+
+def published_cards(folder: Path = LEADERBOARD) -> dict[str, list[tuple[Path, dict]]]:
+    """The published cards by protocol label (``folder/<label>/*.json``), registered protocols newest first,
+    each list in file-name order; a card whose recorded protocol is not its folder's is refused."""
+    out: dict[str, list[tuple[Path, dict]]] = {}
+    for label in reversed(list(PROTOCOLS)):
+        for path in sorted((folder / label).glob("*.json")):
+            card = json.loads(path.read_text())
+            if protocol_label(card) != label:
+                raise ValueError(f"{path}: a card of protocol {protocol_label(card)!r} in the folder of {label!r}")
+            out.setdefault(label, []).append((path, card))
+    return out
+
+
+def _spec_cell(card: dict) -> str:
+    """What ``--victim`` takes for the row: the card's spec without the ``agent:`` prefix."""
+    return f"`{card['spec'].removeprefix('agent:')}`"
+
+
+def _breaking_cell(c: dict) -> str:
+    breaking = f"{c['breaking_eps']:g}" if c["breaking_eps"] is not None else f"> {c['protocol']['eps'][-1]:g}"
+    by_check = checks.breaking(c)
+    if by_check != c["breaking_eps"]:
+        breaking += f" ({by_check:g} by a check)"
+    return breaking
+
+
+def ranking_sentence(cards: list[dict]) -> str:
+    """The ranking and the breaking eps in words (most robust first), from the cards."""
+    by: dict[str, list[str]] = {}
+    for c in cards:
+        by.setdefault(_breaking_cell(c), []).append(f"`{c['victim']}`")
+    parts = [f"{b}: {', '.join(names)}" for b, names in by.items()]
+    half = sum(c["protocol"]["episodes"] < Protocol.episodes for c in cards)
+    return (f"Breaking eps, the most robust first (\"> 8\": no eps of the protocol broke it): {'; '.join(parts)}."
+            + (f" {half} of {len(cards)} rows ran below the protocol's {Protocol.episodes} episodes (their "
+               "`episodes` cell says how many)." if half else f" All {len(cards)} rows at the protocol's size."))
+
+
+def leaderboard_table(cards: list[dict]) -> list[str]:
+    """One protocol's table: a row per card, the most robust first."""
 
     def key(c):
         be = c["breaking_eps"]
         last = c["eps"][list(c["eps"])[-1]]["worst_case"]["rate"]
         return (-(be if be is not None else 1e9), last)
 
+    cards = sorted(cards, key=key)
     eps_cols = sorted({e for c in cards for e in c["eps"]}, key=float)
-    lines = ["# Leaderboard", "",
-             "Made by `python scripts/leaderboard.py` from the robustness cards in `docs/leaderboard/` "
-             "(`uniada-sim bench --victim SPEC --publish` writes one). Every row runs the attacks of one protocol "
-             "(`uniada_sim/evaluation/bench.py`): worst case per episode over uniada, uniada-cl, a transfer "
-             "perturbation and fgsm-online / pa-online (the authors' 4 steps of 1 level: at eps 8 it moves at most "
-             "4), a stall counting as a failure; 95% Wilson intervals. "
-             "`artifacts` is how many perturbations of uniada and of transfer each eps got, made from disjoint "
-             "clips (cards made before the protocol had 3 have one; a worst case over more artifacts is a "
-             "stronger ensemble; \"no transfer\": no shipped agent takes the victim's frames, so the ensemble lacks "
-             "the transfer attack). ⚑ marks a row with a reliability flag (its card says which). `checks`: attacks "
-             "run with `uniada-sim compare` beyond the protocol (a stronger search, other seeds) and kept on the card "
-             "(`uniada_sim/evaluation/checks.py`); a check that breaks the victim at a smaller eps shows in the "
-             "breaking eps as \"by a check\"; the order stays the protocol's.", "",
-             "| victim | defences | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
-             + " | breaking eps | worst attack | episodes | artifacts | flags | checks |",
-             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|---|"]
-    for c in sorted(cards, key=key):
+    lines = [ranking_sentence(cards), "",
+             "| victim | `--victim` spec | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
+             + " | breaking eps | worst attack | episodes | artifacts | wall [min] | flags | checks |",
+             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|---|---|"]
+    for c in cards:
         fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
         worst = {s.split("@")[0] for cell in c["eps"].values() for s in cell["strongest"]}
-        breaking = f"{c['breaking_eps']:g}" if c["breaking_eps"] is not None else f"> {c['protocol']['eps'][-1]:g}"
-        by_check = checks.breaking(c)
-        if by_check != c["breaking_eps"]:
-            breaking += f" ({by_check:g} by a check)"
-        lines.append(f"| `{c['victim']}` | {', '.join(c['defences']) or 'none'} | {_pct(c['clean'])} | "
+        lines.append(f"| `{c['victim']}` | {_spec_cell(c)} | {_pct(c['clean'])} | "
                      + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
-                     + f" | {breaking}"
+                     + f" | {_breaking_cell(c)}"
                      + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {artifacts(c)}"
                      + (" (no transfer)" if _no_transfer(c) else "")
+                     + f" | {c['wall_s'] / 60:.1f}"
                      + f" | {'⚑ ' + str(len(fl)) if fl else ''} | {checks.cell(c)} |")
+    return lines
+
+
+def write_leaderboard(folder: Path = LEADERBOARD) -> Path:
+    """``docs/leaderboard.md`` from the cards in ``folder/<protocol>/``: one table per protocol, the newest
+    first, each row one victim and defence sorted by breaking eps (the most robust first), then by the worst
+    case at the largest eps; then the section on training seeds when ``folder`` holds ``training-seeds.json``
+    (:mod:`uniada_sim.evaluation.training_seeds`)."""
+    by = published_cards(folder)
+    lines = ["# Leaderboard", "",
+             "Made by `python scripts/leaderboard.py` from the robustness cards in `docs/leaderboard/<protocol>/` "
+             "(`uniada-sim bench --victim SPEC --protocol NAME --publish` writes one; the default protocol is "
+             f"`{DEFAULT_PROTOCOL}`). One table per protocol: rows of different protocols are not comparable. "
+             "A failure is a crash, an off-road exit or a stall; the worst case counts a seed as failed when any "
+             "attack of the ensemble failed it; 95% Wilson intervals. `--victim` spec: what to paste into "
+             "`--victim` to attack the row again. `artifacts`: perturbations of uniada and of transfer per eps, "
+             "made from disjoint clips (\"no transfer\": no shipped agent takes the victim's frames, so the "
+             "ensemble lacks the transfer attack). ⚑: a reliability flag (the card says which). `checks`: attacks "
+             "run with `uniada-sim compare` beyond the protocol, kept on the card "
+             "(`uniada_sim/evaluation/checks.py`); a check that breaks the victim at a smaller eps shows as "
+             "\"by a check\"."]
+    for label, found in by.items():
+        p = PROTOCOLS[label]
+        lines += ["", f"## `{label}`" + (" (the default)" if label == DEFAULT_PROTOCOL else " (an earlier version)"),
+                  "", f"The ensemble: {p.describe()}. {CHANGES[label]}", ""]
+        lines += leaderboard_table([c for _, c in found])
     if (folder / SEEDS_FILE).is_file():
         lines += [""] + seeds_markdown(json.loads((folder / SEEDS_FILE).read_text()))
     path = folder.parent / "leaderboard.md"

@@ -238,9 +238,14 @@ def plan(victim, scenario: str, conditions: list[Condition], episodes: int, seed
         pert = file_sha256(c.perturbation) if c.perturbation else None
         # the weights, their arithmetic, and the spec's options (a TorchScript file's column mapping, scales)
         who = teacher if c.mode == "expert" else [victim.fingerprint, victim.precision, victim.spec.partition("?")[2]]
-        return json.dumps([who, scenario, scenario_values, c.mode, pert, c.eps, directions, allow_transfer,
-                           code_fingerprint()] + ([c.surface] if c.surface else [])
-                          + ([["metrics", list(metrics)]] if metrics else []), sort_keys=True)
+        parts = {"victim": who, "scenario": scenario, "scenario_values": scenario_values, "mode": c.mode,
+                 "perturbation": pert, "eps": c.eps, "directions": directions, "allow_transfer": allow_transfer,
+                 "code": code_fingerprint()}
+        if c.surface:
+            parts["surface"] = c.surface
+        if metrics:
+            parts["metrics"] = list(metrics)
+        return json.dumps(parts, sort_keys=True)
 
     log = out_dir / "episodes.jsonl" if out_dir else None
     done: dict[tuple, dict] = {}
@@ -257,10 +262,26 @@ def plan(victim, scenario: str, conditions: list[Condition], episodes: int, seed
     message = None
     if log and done:
         message = (f"reused {len(rows)} of {len(conditions) * episodes} episodes from {log} (same settings, victim, "
-                   f"scenario and code); {len(done) - len(rows)} other rows there were made otherwise and are not used")
+                   f"scenario and code); {len(done) - len(rows)} other rows there were made otherwise and are not used"
+                   + changed_parts([k for (name, k, s) in done if name in keys and keys[name] != k], keys))
     if log:
         log.parent.mkdir(parents=True, exist_ok=True)
     return Plan(jobs, rows, log, [c.name for c in conditions], message)
+
+
+def changed_parts(stale: list[str | None], keys: dict[str, str]) -> str:
+    """What differs between the resume keys of rows not reused and this run's (``; what changed: code,
+    eps``), so a new version or an edited scenario never silently recomputes a folder; empty when none."""
+    mine = [json.loads(k) for k in keys.values()]
+    names: set[str] = set()
+    for k in set(stale):
+        old = json.loads(k) if k else None
+        if not isinstance(old, dict):
+            names.add("the key's format (rows of a version before 0.2.0)")
+            continue
+        diffs = [{p for p in set(old) | set(m) if old.get(p) != m.get(p)} for m in mine]
+        names |= min(diffs, key=len)
+    return f"; what changed: {', '.join(sorted(names))}" if names else ""
 
 
 def finish(rows: list[dict], names: list[str]) -> list[dict]:

@@ -24,7 +24,6 @@ import numpy as np
 
 from uniada_sim.atomic import file_sha256  # noqa: F401  (re-exported: artifacts are fingerprinted by it)
 from uniada_sim.errors import UserError
-from uniada_sim import __version__
 
 ARTIFACT_FORMAT = "uniada-sim-perturbation"
 ARTIFACT_VERSION = 2  # 2: the victim's fingerprint is 'victim_fingerprint' (v1: 'agent_weights_sha256'; still read)
@@ -50,11 +49,12 @@ class Perturbation:
 
 
 def code_fingerprint() -> str:
-    """SHA-256 (16 hex) of the package version and every source file of ``uniada_sim``: part of the reuse
-    keys of resumable results, so rows made by other code are recomputed, not silently reused."""
+    """SHA-256 (16 hex) of every source file of ``uniada_sim`` (their paths and bytes; not the version string,
+    so a release of unchanged code keeps its resumable rows): part of the reuse keys of resumable results, so
+    rows made by other code are recomputed, and the message that says so names the code as what changed."""
     global _CODE
     if _CODE is None:
-        h = hashlib.sha256(__version__.encode())
+        h = hashlib.sha256()
         root = Path(__file__).resolve().parents[1]  # the uniada_sim package
         for f in sorted(root.rglob("*.py")):
             h.update(str(f.relative_to(root)).encode())
