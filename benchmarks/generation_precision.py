@@ -112,9 +112,10 @@ def main() -> int:
         if a.json:
             from uniada_sim.atomic import write_json
 
-            commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-            cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                        if ln.startswith("model name")), "unknown")
+            from uniada_sim.provenance import commit as head_commit, cpu as host_cpu
+
+            commit = head_commit()
+            cpu = host_cpu()
             write_json(a.json, {"command": "python benchmarks/generation_precision.py " + " ".join(sys.argv[1:]),
                                 "commit": commit, "cpu": cpu, "victim": a.victim, "epochs": a.epochs,
                                 "runs": [{k: v for k, v in r.items() if k != "path"} for r in res],

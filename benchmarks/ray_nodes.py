@@ -84,7 +84,9 @@ def main() -> int:
     if a.json:
         from uniada_sim.atomic import write_json
 
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        from uniada_sim.provenance import commit as head_commit
+
+        commit = head_commit()
         write_json(a.json, {"command": "python benchmarks/ray_nodes.py " + " ".join(sys.argv[1:]), "commit": commit,
                             "seeds": [480000, 480000 + a.episodes - 1], "episodes": n,
                             "runs": {k: {"nodes": v["nodes"], "s": round(v["s"], 1),

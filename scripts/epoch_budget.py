@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import subprocess
 import sys
 import tempfile
 import time
@@ -133,7 +132,9 @@ def main() -> int:
               f"{row['mcnemar_vs_full_p']:.3g})"
               + (f"  offline ME steer {me[k]['steer_deg']:+.2f} deg, acc {me[k]['acc_ms2']:+.2f} m/s²" if k else ""))
     if a.json:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        from uniada_sim.provenance import commit as head_commit
+
+        commit = head_commit()
         write_json(a.json, {"command": "python scripts/epoch_budget.py " + " ".join(sys.argv[1:]), "commit": commit,
                             "victim": a.victim, "weights_sha256": victim.fingerprint, "eps": a.eps,
                             "seeds": [a.seed, a.seed + a.episodes - 1], "generation_s": round(gen_s, 1),

@@ -1,6 +1,7 @@
 """Kill `record`, `offline` and `compare` part-way (SIGINT and SIGKILL), resume, and compare with an
 uninterrupted run: the same result, no duplicates, nothing finished recomputed."""
 import json
+import os
 import re
 import signal
 import subprocess
@@ -43,6 +44,32 @@ def _killed(args, cwd, sig, when: float):
     return proc.returncode, err
 
 
+def _killed_after(args, cwd, sig, episodes: int, total: int):
+    """Send ``sig`` once the command's progress bar shows ``episodes`` of ``total`` done (not after a fixed
+    time, which on a loaded host may land before it starts or after it ends): the cut always falls mid-run."""
+    import threading
+
+    proc = subprocess.Popen(_cli(*args, cwd=cwd), cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    seen, err = threading.Event(), bytearray()
+
+    def read():
+        while chunk := os.read(proc.stderr.fileno(), 4096):
+            err.extend(chunk)
+            if f" {episodes}/{total} ".encode() in err or f"| {episodes}/{total} ".encode() in err:
+                seen.set()
+        seen.set()
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    assert seen.wait(300), "the command showed no progress"
+    proc.send_signal(sig)
+    proc.wait(timeout=60)
+    t.join(10)
+    text = err.decode(errors="replace")
+    assert "Traceback" not in text, text
+    return proc.returncode, text
+
+
 def _frames(path):
     with Recording(path) as rec:
         return [ep.frames[()] for ep in rec], rec.complete
@@ -54,22 +81,22 @@ def short(tmp_path_factory):
     return tmp, _short_scenario(tmp)
 
 
-@pytest.mark.parametrize("sig,when", [(signal.SIGINT, 4.5), (signal.SIGKILL, 4.5), (signal.SIGKILL, 6.0)])
+@pytest.mark.parametrize("sig,after", [(signal.SIGINT, 2), (signal.SIGKILL, 2), (signal.SIGKILL, 6)])
 @pytest.mark.slow
-def test_record_resumes_to_the_uninterrupted_recording(short, sig, when):
+def test_record_resumes_to_the_uninterrupted_recording(short, sig, after):
     tmp, scenario = short
     full = tmp / "full.h5"
     if not full.exists():
         _run(["record", "--scenario", scenario, "--episodes", 12, "--out", full], tmp)
-    out = tmp / f"cut-{sig.name}-{when}.h5"
-    rc, err = _killed(["record", "--scenario", scenario, "--episodes", 12, "--out", out], tmp, sig, when)
-    if sig == signal.SIGINT and rc != 0:  # cut (not already done): one line, what it kept and how to go on
+    out = tmp / f"cut-{sig.name}-{after}.h5"
+    rc, err = _killed_after(["record", "--scenario", scenario, "--episodes", 12, "--out", out], tmp, sig, after, 12)
+    assert rc == (130 if sig == signal.SIGINT else -signal.SIGKILL), err   # the cut fell mid-run, always
+    assert not out.exists() or sig == signal.SIGINT                     # a killed run leaves no final file
+    if sig == signal.SIGINT:  # one line: what it kept and how to go on
         last = err.strip().splitlines()[-1]
-        kept = re.search(r"^uniada-sim record: interrupted: .*cut-SIGINT-4.5.h5 keeps its \d+ completed episodes; "
+        kept = re.search(r"^uniada-sim record: interrupted: .*cut-SIGINT-2.h5 keeps its (\d+) completed episodes; "
                          r"rerun with --resume to finish$", last)
-        # on a loaded host the signal may land while the command still starts: nothing is kept, and no file is final
-        early = re.search(r"^uniada-sim(:| record:) interrupted( while starting.*)?$", last) and not out.exists()
-        assert rc == 130 and (kept or early), err
+        assert kept and after <= int(kept[1]) < 12, err
     _run(["record", "--scenario", scenario, "--episodes", 12, "--out", out, "--resume"], tmp)
     got, complete = _frames(out)
     want, _ = _frames(full)

@@ -108,7 +108,22 @@ def test_figures_are_written_atomically(tmp_path):
 
     fig, _ = plt.subplots()
     path = save_figure(fig, tmp_path / "f.png")
-    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "f.png.partial").exists()
+    good = path.read_bytes()
+    assert good[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "f.png.partial").exists()
+
+    # a render that dies half way (a kill, a full disk) leaves the good figure untouched: a plain
+    # fig.savefig(path) would have truncated it to the bytes written so far
+    def dies(target, **kw):
+        if isinstance(target, (str, Path)):
+            Path(target).write_bytes(b"\x89PNG half")
+        else:
+            target.write(b"\x89PNG half")
+        raise OSError("disk full")
+
+    fig.savefig = dies
+    with pytest.raises(OSError, match="disk full"):
+        save_figure(fig, path)
+    assert path.read_bytes() == good and sorted(p.name for p in tmp_path.iterdir()) == ["f.png"]
 
 
 def test_offline_resume_is_keyed_on_the_frames_not_the_path(tmp_path):

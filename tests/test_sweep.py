@@ -36,13 +36,20 @@ def test_a_small_sweep_writes_cells_frontier_and_breaking_eps_and_resumes(tmp_pa
     # noise moves the victim's outputs offline; an artifact that rounds away is flagged, loudly, not reported
     assert float(cells[3]["me_joint"]) != 0.0 and not cells[3]["flag"]
     report = (tmp_path / "sw/sweep.md").read_text()
+    # two epochs leave both uniada artifacts below half a level: every pixel rounds back (a deterministic
+    # NO-OP on this tiny victim), so both cells are flagged and the report says so before any number
     for c in cells[:2]:
-        if "NO-OP" in c["flag"]:
-            assert "| tiny | uniada ⚠ |" in report and "cells carry a flag: no measurement of an attack" in report
+        assert c["flag"].startswith("artifact 1: NO-OP: the quantised perturbation changes no pixel (max |tau| 0.12 levels)")
+        assert "artifact 2: NO-OP" in c["flag"] and "offline ME exactly 0" in c["flag"]
+    assert report.count("| tiny | uniada ⚠ |") == 2 and "⚠ 2 of 4 cells carry a flag: no measurement of an attack" in report
     assert "2 artifacts per universal cell (uniada-cl: one), each from another clip of the victim's driving (seeds 50000, 75001)" in report
     assert f"| {cells[0]['failures'].replace(';', ', ')} of 2: median " in report
     assert "## Breaking eps" in report and "| tiny | uniada |" in report and "![frontier](frontier.png)" in report
-    assert ("Spearman" in report) or ("undefined: the failure rate" in report)
+    # the tiny victim fails every episode under every condition: no rank correlation exists, and the report says
+    # why instead of printing one
+    assert [c["failure_rate"] for c in cells] == ["1.0"] * 4
+    assert ("Offline ME vs online failure rate over 4 cells: undefined: the failure rate (or the ME) is the same in "
+            "every cell.") in report and "Spearman" not in report
     assert "## Reliability" in report and "- `tiny`: Gradient check on 8 frames of the victim's own driving (exact): steer zero on 0/8" in report and "⚑" not in report
     assert (tmp_path / "sw/frontier.png").stat().st_size > 10_000
     capsys.readouterr()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-rr = pytest.importorskip("rerun")
+import rerun as rr  # a hard dependency (pyproject): a missing rerun is a broken install, not a skip
 
 from uniada_sim.sim.actions import steering_scale_deg  # noqa: E402
 from uniada_sim.policies.agents import save_agent
