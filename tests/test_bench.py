@@ -284,3 +284,35 @@ def test_generations_and_episodes_side_by_side_give_the_card_made_one_after_anot
                      pool=Pool("process", 2), log=lines.append)
     assert any("reused 16 of 16 episodes" in line for line in lines) and again["eps"] == cards["side"]["eps"]
     assert again["timing"]["generation_s"] == {} and again["timing"]["driving_s"] == {}
+
+
+def test_publishing_never_replaces_a_better_or_another_card_without_overwrite(tmp_path, monkeypatch):
+    import uniada_sim.evaluation.bench as b
+    from uniada_sim.evaluation.jobs import UsageError
+    from uniada_sim.victims import load_victim
+
+    monkeypatch.setattr(b, "LEADERBOARD", tmp_path)
+    v = load_victim("highway-pilotnet")
+    b.publish_check(v, "highway", Protocol(), overwrite=False)           # nothing published yet: fine
+    home = tmp_path / "standard-v2"
+    home.mkdir()
+    card = {"victim": v.name, "spec": "agent:highway-pilotnet", "weights_sha256": v.fingerprint, "scenario": "highway",
+            "protocol": {**asdict(Protocol())}, "default_protocol": True}
+    (home / "highway-pilotnet.json").write_text(json.dumps(card))
+    b.publish_check(v, "highway", Protocol(), overwrite=False)           # the same size again: fine
+    with pytest.raises(UsageError, match=r"would be replaced: it has 20 episodes and 3 artifacts, this run 2 and 3\. "
+                                         r"Pass --overwrite to replace it"):
+        b.publish_check(v, "highway", Protocol(episodes=2), overwrite=False)
+    b.publish_check(v, "highway", Protocol(episodes=2), overwrite=True)
+    (home / "highway-pilotnet.json").write_text(json.dumps({**card, "weights_sha256": "f" * 64}))
+    with pytest.raises(UsageError, match=r"it holds another victim of that name \(weights ffffffffffff, not "):
+        b.publish_check(v, "highway", Protocol(), overwrite=False)
+    (home / "highway-pilotnet.json").write_text(json.dumps({**card, "scenario": "merge"}))
+    with pytest.raises(UsageError, match="it was run on 'merge', not 'highway'"):
+        b.publish_check(v, "highway", Protocol(), overwrite=False)
+    from uniada_sim.policies.agents import save_agent
+    from uniada_sim.policies.models import build_model
+
+    agent = save_agent(tmp_path / "mine", build_model("pilotnet"), "pilotnet", {"height": 64, "width": 128}, "highway")
+    with pytest.raises(UsageError, match="is not a shipped agent .*a path of this machine"):
+        b.publish_check(load_victim(str(agent)), "highway", Protocol(), overwrite=True)

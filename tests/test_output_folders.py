@@ -3,6 +3,7 @@ folder holding the results of other settings is refused unless --overwrite (issu
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -259,3 +260,40 @@ def test_force_takes_another_hosts_lock_from_the_command_line(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "--force: taking the lock of host 'gone-host' (PID 4242)" in proc.stderr
     assert not (out / ".lock").exists() and (out / "settings.json").is_file()
+
+
+def test_no_writer_follows_a_planted_link_or_writes_into_a_linked_folder(tmp_path):
+    """A link at a writer's temporary name is removed, never written through; a folder that is a link is
+    refused in one line; a target that is a link is replaced by the file, its old target untouched."""
+    import numpy as np
+
+    from uniada_sim.atomic import UnsafePathError, write_csv, write_json, write_text
+    from uniada_sim.storage.artifact import save_npz
+
+    victim_file = tmp_path / "precious.txt"
+    victim_file.write_text("keep me")
+    out = tmp_path / "out"
+    out.mkdir()
+    for name, write in (("a.json", lambda p: write_json(p, {"x": 1})), ("b.md", lambda p: write_text(p, "hi")),
+                        ("c.csv", lambda p: write_csv(p, [{"x": 1}]))):
+        (out / f"{name}.partial").symlink_to(victim_file)
+        write(out / name)
+        assert victim_file.read_text() == "keep me" and not (out / name).is_symlink()
+        assert not (out / f"{name}.partial").exists()
+    link = out / "d.json"
+    link.symlink_to(victim_file)                          # the target itself a link: replaced, not written through
+    write_json(link, {"y": 2})
+    assert victim_file.read_text() == "keep me" and json.loads(link.read_text()) == {"y": 2} and not link.is_symlink()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (out / "artifacts").symlink_to(elsewhere)
+    with pytest.raises(UnsafePathError, match=r"artifacts: is a symbolic link \(to .*elsewhere\); a run writes only "
+                                              "into real folders"):
+        save_npz(out / "artifacts" / "x.npz", {"tau": np.zeros(3)}, {})
+    with pytest.raises(UnsafePathError, match="is a symbolic link"):
+        write_text(out / "artifacts" / "y.md", "no")
+    assert list(elsewhere.iterdir()) == []
+    import os
+    (out / f"e.npz.{os.getpid()}.partial.npz").symlink_to(victim_file)  # the artifact writer's own temporary name
+    save_npz(out / "e.npz", {"tau": np.zeros(3)}, {})
+    assert victim_file.read_text() == "keep me" and np.load(out / "e.npz")["tau"].shape == (3,)

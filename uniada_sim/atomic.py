@@ -18,10 +18,34 @@ def write_text(path: str | Path, text: str) -> Path:
     return write_bytes(path, text.encode("utf-8"))
 
 
+def partial_path(path: str | Path, name: str | None = None) -> Path:
+    """The temporary file a writer fills before renaming it onto ``path``: ``name`` (default
+    ``<name>.partial``) beside it, in a folder that is not a symbolic link. A link planted at the temporary
+    name is removed (only the link: the file it points to is never opened), so a write can never be
+    redirected outside the output folder; the rename then replaces ``path`` itself, even when ``path`` is a
+    link."""
+    path = Path(path)
+    if path.parent.is_symlink():
+        raise UnsafePathError(f"{path.parent}: is a symbolic link (to {os.readlink(path.parent)}); a run writes "
+                              "only into real folders: remove the link, or choose another output folder")
+    tmp = path.with_name(name or path.name + ".partial")
+    if tmp.is_symlink():
+        tmp.unlink()
+    return tmp
+
+
+def open_new(tmp: Path, mode: str = "wb", **kw):
+    """``tmp`` opened for writing without following a link (``O_NOFOLLOW``): a link planted between
+    :func:`partial_path` and here makes the open fail instead of writing through it."""
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    return os.fdopen(fd, mode, **kw)
+
+
 def write_bytes(path: str | Path, data: bytes) -> Path:
     path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(data)
+    tmp = partial_path(path)
+    with open_new(tmp) as fh:
+        fh.write(data)
     os.replace(tmp, path)
     return path
 
@@ -53,8 +77,8 @@ def write_json(path: str | Path, obj, indent: int = 2) -> Path:
 
 def write_csv(path: str | Path, rows: list[dict]) -> Path:
     path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "w", newline="") as fh:
+    tmp = partial_path(path)
+    with open_new(tmp, "w", newline="") as fh:
         # every column of any row, in first-seen order (world conditions add columns the others lack)
         w = csv.DictWriter(fh, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         w.writeheader()

@@ -510,8 +510,11 @@ def _add_bench(sub) -> None:
                    help="bench.json, bench.md and the resumable episodes.jsonl (default: "
                         "runs/bench/<victim>-n<episodes>-<digest of the settings>)")
     p.add_argument("--publish", action="store_true",
-                   help="also write the card into docs/leaderboard/ and regenerate docs/leaderboard.md")
-    p.add_argument("--overwrite", action="store_true", help="replace the card of other settings in --out")
+                   help="also write the card into docs/leaderboard/<protocol>/ and regenerate docs/leaderboard.md "
+                        "(refused before the run for a victim that is not a shipped agent, or when it would "
+                        "replace a card of other weights, another scenario or a larger run)")
+    p.add_argument("--overwrite", action="store_true", help="replace the card of other settings in --out, and "
+                   "with --publish a published card the new one may not replace otherwise")
 
 
 def build_parser(description: str = "") -> argparse.ArgumentParser:

@@ -24,6 +24,7 @@ from uniada_sim.errors import warn
 from uniada_sim.evaluation.replay import drive_condition
 from uniada_sim.sim.camera import steering_arrow
 from uniada_sim.sim.env import CameraDrivingEnv
+from uniada_sim.atomic import partial_path
 
 GREEN, RED, WHITE = (40, 200, 40), (255, 60, 60), (255, 255, 255)
 CAPTION_H = 34
@@ -100,7 +101,7 @@ def write_video(path: str | Path, victim, scenario: str, seed: int, conds, direc
     scale = scale or max(1, round(360 / max(h, 1)))
     length = max(len(r[2]) for r in runs)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.partial-{os.getpid()}.mp4")  # per process: two runs never share one
+    tmp = partial_path(path, f"{path.stem}.partial-{os.getpid()}.mp4")  # per process: two runs never share one
     writer = None
     try:
         for t in range(length):

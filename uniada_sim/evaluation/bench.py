@@ -317,6 +317,8 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
     scenario = scenario or victim.scenario
     if scenario is None:
         raise UsageError(f"bench: victim {victim.name!r} names no scenario of its own; pass --scenario")
+    if publish:  # refused now, in one line, not after an hour of driving
+        publish_check(victim, scenario, protocol, overwrite)
     if protocol.transfer:
         surrogate = surrogate or default_surrogate(victim, scenario)
         if surrogate is None:
@@ -348,8 +350,7 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
                                             if c.perturbation else None,
                                             "driving_s": timing["driving_s"].get(c.name, 0.0)} for c, _, _ in plan}
 
-        shipped = f"agent:{agents_dir().resolve()}/"  # a shipped agent by name: the card holds no local path
-        card = {"victim": victim.name, "spec": victim.spec.replace(shipped, "agent:"), "weights_sha256": victim.fingerprint,
+        card = {"victim": victim.name, "spec": public_spec(victim), "weights_sha256": victim.fingerprint,
                 "precision": victim.precision, "defences": list(victim.defences),
                 "gradient": victim.defence_gradient or "exact", "scenario": Path(scenario).stem,
                 "protocol": asdict(protocol), "protocol_label": protocol.label,
@@ -372,6 +373,39 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
         write_json(published, card)
         log(f"wrote {published} and {write_leaderboard()}")
     return card, out_dir
+
+
+def public_spec(victim) -> str:
+    """The victim's spec with a shipped agent named by name (``agent:highway-pilotnet+jpeg?...``): what a card
+    holds, so no path of this machine is published."""
+    return victim.spec.replace(f"agent:{agents_dir().resolve()}/", "agent:")
+
+
+def publish_check(victim, scenario: str, protocol: Protocol, overwrite: bool) -> None:
+    """Refuse, before the run, a card the leaderboard must not take: a victim that is not a shipped agent (its
+    spec names a path of this machine), or one that would replace a published card of other weights, another
+    scenario, or a smaller run (fewer episodes or artifacts, not the registered protocol) without ``overwrite``."""
+    spec = public_spec(victim)
+    if spec.startswith("agent:/") or spec.startswith("/") or ":/" in spec.split("+")[0]:
+        raise UsageError(f"--publish: {victim.name!r} is not a shipped agent (its spec names {spec.split('+')[0]!r}, "
+                         "a path of this machine); the leaderboard takes agents under agents/")
+    path = LEADERBOARD / protocol.label / f"{victim.name}.json"
+    if not path.is_file() or overwrite:
+        return
+    old = json.loads(path.read_text())
+    why = []
+    if old.get("weights_sha256") != victim.fingerprint or old.get("spec") != spec:
+        why.append(f"it holds another victim of that name (weights {str(old.get('weights_sha256'))[:12]}, "
+                   f"not {victim.fingerprint[:12]})")
+    if old.get("scenario") != Path(scenario).stem:
+        why.append(f"it was run on {old.get('scenario')!r}, not {Path(scenario).stem!r}")
+    if protocol.episodes < old["protocol"]["episodes"] or protocol.artifacts < artifacts(old):
+        why.append(f"it has {old['protocol']['episodes']} episodes and {artifacts(old)} artifacts, this run "
+                   f"{protocol.episodes} and {protocol.artifacts}")
+    if old.get("default_protocol", True) and not protocol.is_default():
+        why.append(f"it ran the registered {protocol.label}, this run changes it")
+    if why:
+        raise UsageError(f"--publish: {path} would be replaced: {'; '.join(why)}. Pass --overwrite to replace it")
 
 
 def _no_transfer(card: dict) -> bool:

@@ -16,7 +16,7 @@ from typing import Any
 
 from typing import TYPE_CHECKING
 
-from uniada_sim.atomic import file_sha256 as sha256, write_text
+from uniada_sim.atomic import file_sha256 as sha256, partial_path, write_text
 from uniada_sim.errors import UserError
 
 if TYPE_CHECKING:  # torch is imported where weights are read or written: finding a folder stays light
@@ -50,7 +50,7 @@ def save_agent(folder: str | Path, model: torch.nn.Module, arch: str, arch_kwarg
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / (WEIGHTS + ".partial")
+    tmp = partial_path(folder / WEIGHTS)
     save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(tmp))
     os.replace(tmp, folder / WEIGHTS)
     cfg = {"arch": arch, "arch_kwargs": arch_kwargs, "scenario": scenario,

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from uniada_sim.atomic import OutputLock
+from uniada_sim.atomic import OutputLock, open_new, partial_path
 from uniada_sim.errors import UserError
 from uniada_sim.perturb import apply_perturbation, uniform_noise
 from uniada_sim.policies.agents import save_agent
@@ -251,10 +251,11 @@ def _settings(cfg) -> str:
 
 
 def save_checkpoint(path: Path, model, opt, g, stage: str, epoch: int, extra: dict | None = None) -> None:
-    tmp = path.with_name(path.name + ".partial")
+    tmp = partial_path(path)
     state = {"model": model.state_dict(), "opt": opt.state_dict(), "rng": g.get_state(),
              "torch_rng": torch.get_rng_state(), "stage": stage, "epoch": epoch, **(extra or {})}
-    torch.save(state, tmp)
+    with open_new(tmp) as fh:
+        torch.save(state, fh)
     os.replace(tmp, path)
 
 
@@ -489,8 +490,9 @@ def shipped_state(model, average: WeightAverage | None) -> dict:
 
 
 def _save_data(path: Path, data) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    torch.save({"frames": data[0], "speeds": data[1], "labels": data[2]}, tmp)
+    tmp = partial_path(path)
+    with open_new(tmp) as fh:
+        torch.save({"frames": data[0], "speeds": data[1], "labels": data[2]}, fh)
     os.replace(tmp, path)
 
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from uniada_sim.atomic import file_sha256  # noqa: F401  (re-exported: artifacts are fingerprinted by it)
+from uniada_sim.atomic import file_sha256, open_new, partial_path  # file_sha256 re-exported: artifacts are fingerprinted by it
 from uniada_sim.errors import UserError
 
 ARTIFACT_FORMAT = "uniada-sim-perturbation"
@@ -82,9 +82,10 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, An
     arrays = {**arrays, "metadata": np.array(json.dumps(meta, sort_keys=True, default=_jsonable))}
     for k, v in (traces or {}).items():
         arrays[f"trace_{k}"] = np.asarray(v, dtype=np.float64)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial.npz")
+    tmp = partial_path(path, f"{path.name}.{os.getpid()}.partial.npz")
     try:
-        np.savez_compressed(tmp, **arrays)
+        with open_new(tmp) as fh:
+            np.savez_compressed(fh, **arrays)
         os.replace(tmp, path)
     except BaseException:  # a full disk, Ctrl-C, a terminated worker: no temporary file left behind
         tmp.unlink(missing_ok=True)

@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 
 from uniada_sim import FORMAT_VERSION
-from uniada_sim.atomic import OutputLock
+from uniada_sim.atomic import OutputLock, partial_path
 from uniada_sim.sim.rollout import Episode
 from uniada_sim.errors import UserError
 
@@ -82,7 +82,7 @@ class RecordingWriter:
                  frame_shape: tuple[int, int, int], resume: bool = False,
                  extra_attrs: dict[str, Any] | None = None, overwrite: bool = False):
         self.path = Path(path)
-        self.tmp = self.path.with_name(self.path.name + ".partial")
+        self.tmp = partial_path(self.path)  # a link planted there is removed, never written through
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # one writer per recording: a second run (even with --overwrite) fails while this one lives
         self.lock = OutputLock.for_file(self.path).__enter__()
