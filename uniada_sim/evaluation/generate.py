@@ -53,13 +53,13 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     (:func:`~uniada_sim.evaluation.seeds.generation_seed`; named ``...-clip<k>.npz``); uniada-cl has one.
     ``progress``: an epoch bar on stderr while it generates."""
 
-    found = find_perturbation(victim, method, eps, log, preset, params, directions, clip)
+    found = find_perturbation(victim, method, eps, log, preset, params, directions, clip, scenario)
     if found is not None:
         return found
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
     wanted_dirs = directions_or_default(directions)
-    path = GENERATED_PERTURBATIONS / _file_name(victim, method, eps, preset, params, wanted_dirs, clip)
+    path = GENERATED_PERTURBATIONS / _file_name(victim, method, eps, preset, params, wanted_dirs, clip, scenario)
     units = scenario_units(scenario)
     if cls.closed_loop:  # uniada-cl: round 0 is the uniada artifact of the same UniAda settings
 
@@ -85,19 +85,38 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
         warn(f"{path}: {flag}")
     save_perturbation(path, result.tau, artifact_metadata(
         result, metrics, clip, eps, seed, units, {"agent": victim.name, "victim_fingerprint": victim.fingerprint},
-        preset, wanted_dirs, recording_sha256=None, scenario=scenario, **extra), result.traces)
+        preset, wanted_dirs, recording_sha256=None, scenario=scenario, scenario_sha256=scenario_digest(scenario),
+        **extra), result.traces)
     return path
 
 
-def _file_name(victim, method: str, eps: float, preset, params, directions: dict, clip: int) -> str:
-    name = artifact_name(victim.name, method, eps, preset, params, directions)
-    return name.removesuffix(".npz") + f"-clip{clip}.npz" if clip else name
+def scenario_digest(scenario: str) -> str:
+    """SHA-256 (16 hex) of a scenario's values: what an artifact generated from driving it depends on."""
+    return hashlib.sha256(json.dumps(load_scenario(scenario).values, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _scenario_tag(victim, scenario: str) -> str:
+    """Empty on the victim's own scenario file (so shipped names stay); else ``-on-<name>-<digest>``: an
+    artifact made from driving another road, or the same name with other values, is another file."""
+    own = getattr(victim, "scenario", None)
+    if own is not None and scenario_digest(scenario) == scenario_digest(own):
+        return ""
+    return f"-on-{Path(scenario).stem}-{scenario_digest(scenario)[:8]}"
+
+
+def _file_name(victim, method: str, eps: float, preset, params, directions: dict, clip: int,
+               scenario: str | None = None) -> str:
+    name = artifact_name(victim.name, method, eps, preset, params, directions).removesuffix(f"-eps{eps:g}.npz")
+    name += _scenario_tag(victim, scenario) if scenario is not None else ""
+    return name + f"-eps{eps:g}" + (f"-clip{clip}" if clip else "") + ".npz"
 
 
 def find_perturbation(victim, method: str, eps: float, log=print, preset: str | None = None,
-                      params: dict | None = None, directions: dict | None = None, clip: int = 0) -> Path | None:
+                      params: dict | None = None, directions: dict | None = None, clip: int = 0,
+                      scenario: str | None = None) -> Path | None:
     """The shipped or generated artifact :func:`ensure_perturbation` would return without generating, or
-    None; one made with other settings or weights is named in ``log`` and not used."""
+    None; one made with other settings, weights or (``scenario`` given) on another road is named in ``log``
+    and not used."""
 
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
@@ -105,7 +124,7 @@ def find_perturbation(victim, method: str, eps: float, log=print, preset: str | 
     if clip and cls.closed_loop:
         raise ValueError(f"{method}: one artifact per victim (its rounds drive fixed generation seeds); "
                          "--artifacts applies to the other universal attacks")
-    name = _file_name(victim, method, eps, preset, params, wanted_dirs, clip)
+    name = _file_name(victim, method, eps, preset, params, wanted_dirs, clip, scenario)
     for path in (SHIPPED_PERTURBATIONS / name, GENERATED_PERTURBATIONS / name):
         if path.is_file():
             pert = load_perturbation(path)
@@ -117,6 +136,12 @@ def find_perturbation(victim, method: str, eps: float, log=print, preset: str | 
                 diff["directions"] = (made, wanted_dirs)
             if pert.metadata.get("victim_fingerprint") != victim.fingerprint:
                 diff["victim weights"] = (str(pert.metadata.get("victim_fingerprint"))[:12], victim.fingerprint[:12])
+            if scenario is not None:  # made from driving another road (or the same name with other values)
+                made_on = pert.metadata.get("scenario_sha256")
+                if made_on is not None and made_on != scenario_digest(scenario):
+                    diff["scenario values"] = (made_on[:8], scenario_digest(scenario)[:8])
+                elif made_on is None and Path(str(pert.metadata.get("scenario"))).stem != Path(scenario).stem:
+                    diff["scenario"] = (pert.metadata.get("scenario"), Path(scenario).stem)
             if not diff:
                 return path
             log(f"{path} was made with other settings ({', '.join(f'{k}: {a} != {b}' for k, (a, b) in diff.items())}); "
@@ -143,7 +168,7 @@ class Generation:
     def find(self) -> Path | None:
         """The file :meth:`ensure` would return without generating, or None (quietly)."""
         return find_perturbation(self.victim, self.method, self.eps, lambda *a: None, self.preset, self.params,
-                                 self.directions, self.clip)
+                                 self.directions, self.clip, self.scenario)
 
     def start(self) -> "Generation | None":
         """The open-loop artifact a closed-loop generation starts from (uniada-cl's round 0), else None."""
@@ -164,7 +189,7 @@ class Generation:
     def key(self) -> str:
         """What names the file it makes (an omitted goal is the default one), and whose weights it is for."""
         name = _file_name(self.victim, self.method, self.eps, self.preset, self.params,
-                          directions_or_default(self.directions), self.clip)
+                          directions_or_default(self.directions), self.clip, self.scenario)
         return json.dumps([name, self.victim.spec, self.victim.fingerprint, self.scenario])
 
 
