@@ -68,7 +68,7 @@ def test_artifacts_from_several_clips_give_a_spread_and_all_count_in_the_worst_c
     assert "artifacts" not in _keyed(Protocol(artifacts=1)) and _keyed(Protocol())["artifacts"] == 3
     from uniada_sim import api
     from uniada_sim.errors import UserError
-    with pytest.raises(UserError, match="artifacts = 0: expected an integer from 1 to 9"):
+    with pytest.raises(UserError, match="artifacts = 0: expected a whole number from 1 to 9"):
         api.bench("highway-pilotnet", artifacts=0)
     with pytest.raises(UserError, match="with a protocol: set the protocol's own artifacts field"):
         api.bench("highway-pilotnet", artifacts=2, protocol=Protocol())

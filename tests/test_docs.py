@@ -19,7 +19,7 @@ def test_the_api_page_runs_block_by_block(tmp_path, capsys):
     for block in blocks:
         exec(compile(block, "docs/api.md", "exec"), scope)
     out = capsys.readouterr().out
-    assert "episodes = 0: expected an integer >= 1" in out and "steering ME" in out
+    assert "episodes = 0: expected a whole number from 1 to 100000" in out and "steering ME" in out
     res = scope["res"]
     assert res.summary["clean"]["episodes"] == 2 and res.out == tmp_path / "cmp"
 

@@ -1,7 +1,7 @@
 """The package's layers: every import inside uniada_sim points to its own layer or one below.
 
     0  atomic, workers, stats, metrics,  foundations (import nothing of the package)
-       lazy, perturb
+       lazy, perturb, inputs
     1  sim/                              scenario files, camera env, actions, expert, rollout
     2  storage/, provenance              recordings, perturbation artifacts, dataset loaders; where a result
                                          came from (commit, code fingerprint, packages, host)
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import uniada_sim
 
-LAYERS = {"errors": 0, "lazy": 0, "atomic": 0, "workers": 0, "stats": 0, "metrics": 0, "perturb": 0, "sim": 1, "storage": 2, "provenance": 2, "policies": 3,
+LAYERS = {"errors": 0, "inputs": 0, "lazy": 0, "atomic": 0, "workers": 0, "stats": 0, "metrics": 0, "perturb": 0, "sim": 1, "storage": 2, "provenance": 2, "policies": 3,
           "victims": 4, "defences": 4, "attacks": 4, "evaluation": 5, "viz": 6, "rerun_server": 6, "video": 6, "api": 6, "cli": 7, "cli_options": 7, "entry": 7, "__main__": 7}
 ROOT = Path(uniada_sim.__file__).parent
 

@@ -3,13 +3,14 @@
 
 The command line calls these same functions with ``verbose=True``. With the default ``verbose=False``
 what a command would print is kept in :attr:`Result.log`; progress bars still go to stderr. Bad input
-raises :class:`~uniada_sim.errors.UserError` with the command line's one-line message.
+raises :class:`~uniada_sim.errors.UserError` in one line; the values both take are checked by one layer
+(:mod:`uniada_sim.inputs`), so the API refuses what the command line refuses, with the same expectation.
 
 >>> from uniada_sim import api
 >>> api.drive("highway-pilotnet", conditions=["clean"], episodes=0)
 Traceback (most recent call last):
 ...
-uniada_sim.errors.UserError: episodes = 0: expected an integer >= 1
+uniada_sim.inputs.InputError: episodes = 0: expected a whole number from 1 to 100000
 
 A notebook-style walk through, run by the tests: ``docs/api.md``.
 """
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from uniada_sim.attacks.settings import AttackSettings
+from uniada_sim import inputs
+from uniada_sim.attacks import ATTACKS
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.evaluation import jobs, sweep as sw
@@ -68,16 +71,26 @@ def _frame(rows: list[dict]):
 
 
 def _count(name: str, n) -> int:
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise UserError(f"{name} = {n!r}: expected an integer >= 1")
-    return n
+    return inputs.checked(inputs.COUNT, n, name)
 
 
 def _artifacts(n) -> int:
     """Artifacts per universal cell: 1-9 (each needs its own generation clip; the CLI takes the same)."""
-    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 9:
-        raise UserError(f"artifacts = {n!r}: expected an integer from 1 to 9")
-    return n
+    return inputs.checked(inputs.ARTIFACTS, n, "artifacts")
+
+
+def _common(episodes=None, seed=None, eps=None, workers=None, **counts):
+    """The values every command shares, checked as the command line checks them."""
+    if episodes is not None:
+        inputs.checked(inputs.COUNT, episodes, "episodes")
+    if seed is not None:
+        inputs.checked(inputs.SEED, seed, "seed")
+    if eps is not None:
+        inputs.checked(inputs.LEVELS, eps, "eps")
+    if workers is not None:
+        inputs.checked(inputs.COUNT, workers, "workers")
+    for name, v in counts.items():
+        inputs.checked(inputs.COUNT, v, name)
 
 
 def _pool(backend: str, workers: int) -> Pool:
@@ -117,7 +130,9 @@ def drive(victim="highway-pilotnet", scenario: str | None = None, conditions: Se
     clean episodes to a ``record`` .h5, the summary to ``json_path``, the model card (``card``); ``metrics``:
     closed-loop metrics each row adds (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`)."""
 
-    _count("episodes", episodes)
+    _common(episodes=episodes, seed=seed, workers=workers)
+    inputs.checked(inputs.LEVELS, noise_eps, "noise_eps")
+    conditions = inputs.names(conditions, "conditions")
     v, scenario = _victim(victim, scenario)
     (summary, rows), log = _run(verbose, jobs.drive, v, scenario, tuple(conditions), episodes, seed, noise_eps,
                                 pool=_pool(backend, workers), record=Path(record) if record else None,
@@ -138,7 +153,8 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
     artifacts made from disjoint clips, with the spread of their failures in the report; ``metrics``: closed-loop
     metrics each row adds (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`)."""
 
-    _count("episodes", episodes)
+    _common(episodes=episodes, seed=seed, eps=eps, workers=workers)
+    conditions = inputs.names(conditions, "conditions") if conditions or not perturbations else []
     v, scenario = _victim(victim, scenario)
     if _conditions is None:  # the command line passes the conditions it has built and checked itself
         _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
@@ -161,6 +177,8 @@ def attack(victim, recording: str | Path, out: str | Path, method: str = "uniada
     """One perturbation from the first ``clip_len`` frames of a recording's first episode, saved to ``out``
     (an existing file is refused unless ``overwrite``)."""
 
+    _common(seed=seed, eps=eps, clip_len=clip_len)
+    inputs.names([method], "method", set(ATTACKS))
     if Path(out).exists() and not overwrite:
         raise UserError(f"attack: out={str(out)!r}: exists; overwrite=True replaces it")
     v = victim if isinstance(victim, Victim) else load_victim(str(victim))
@@ -178,7 +196,8 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
             eps: float = 2.0, runs: int = 5, clips: int = 1, clip_len: int = 60, out: str | Path | None = None,
             seed: int = 0, overwrite: bool = False, verbose: bool = False) -> Result:
     """ME / SR tables of ``methods`` on clips of a recording or of dataset specs (``carla100:PATH``, ...)."""
-    _count("runs", runs)
+    _common(seed=seed, eps=eps, runs=runs, clips=clips, clip_len=clip_len)
+    methods = inputs.names(methods, "methods", set(ATTACKS))
     v = victim if isinstance(victim, Victim) else load_victim(str(victim))
     if bool(recording) == bool(dataset):
         raise UserError("offline: give exactly one of recording= and dataset=")
@@ -199,9 +218,11 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
     """The frontier: failure rate against eps for victims x conditions, the offline ME beside it; each
     universal cell over ``artifacts`` perturbations made from disjoint clips (uniada-cl: one)."""
 
-    _count("episodes", episodes)
+    _common(episodes=episodes, seed=seed, workers=workers)
     _artifacts(artifacts)
-    vs = [_victim(v)[0] for v in victims]
+    eps = inputs.checked_list(inputs.LEVELS, eps, "eps")
+    conditions = inputs.names(conditions, "conditions")
+    vs = [_victim(v)[0] for v in inputs.names(victims, "victims")]
     res, log = _run(verbose, sw.sweep, vs, list(conditions), [float(e) for e in eps], episodes,
                     out_dir=Path(out) if out else None, seed=seed, pool=_pool(backend, workers), overwrite=overwrite,
                     artifacts=artifacts)
@@ -217,7 +238,7 @@ def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str
     run at ``episodes`` and ``artifacts``), or a :class:`~uniada_sim.evaluation.bench.Protocol` used as it
     is; the card says when it is not a registered protocol, or not at its size (20 episodes, 3 artifacts)."""
 
-    _count("episodes", episodes)
+    _common(episodes=episodes, workers=workers)
     _artifacts(artifacts)
     if isinstance(protocol, Protocol):
         if artifacts != 3:

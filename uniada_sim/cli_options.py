@@ -15,6 +15,7 @@ import re
 from dataclasses import fields
 from pathlib import Path
 
+from uniada_sim import inputs
 from uniada_sim.attacks import KINDS as ATTACK_KINDS
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.storage.datasets import KINDS as DATASET_KINDS
@@ -35,18 +36,18 @@ def _checked(kind, ok, expected: str):
     return parse
 
 
-#: the largest count a flag takes: counts are checked before anything is allocated for them
-MAX_COUNT = 100_000
-#: the largest seed: episode seeds are seed + i, and numpy / gymnasium take seeds below 2**32
-MAX_SEED = 2**31 - 1
+#: the checked values the API takes too (:mod:`uniada_sim.inputs`): one check, one refusal, both entry points
+MAX_COUNT, MAX_SEED = inputs.MAX_COUNT, inputs.MAX_SEED
 #: a whole number from 1 to MAX_COUNT (episodes, runs, clips, frames, workers)
-count = _checked(int, lambda v: 1 <= v <= MAX_COUNT, f"a whole number from 1 to {MAX_COUNT}")
+count = inputs.parser(inputs.COUNT)
 #: an episode / run seed (highway-env refuses negative seeds)
-seed = _checked(int, lambda v: 0 <= v <= MAX_SEED, f"a whole number from 0 to {MAX_SEED}")
+seed = inputs.parser(inputs.SEED)
 #: an L-inf bound or noise amplitude in pixel levels out of 255 (refuses nan)
-levels = _checked(float, lambda v: 0 < v <= 255, "pixel levels out of 255 in (0, 255]")
+levels = inputs.parser(inputs.LEVELS)
 #: a finite number >= 0
-non_negative = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
+non_negative = inputs.parser(inputs.NON_NEGATIVE)
+#: perturbations per universal attack and eps in sweep and bench
+artifacts_per_cell = inputs.parser(inputs.ARTIFACTS)
 
 
 def boolean(text: str) -> bool:
@@ -449,7 +450,7 @@ def _add_sweep(sub) -> None:
                    "--full: 0.5,1,2,4,8)")
     p.add_argument("--episodes", type=count, default=None, help="paired episodes per cell (default: 10; --full: 50)")
     p.add_argument("--full", action="store_true", help="the grid meant for a cluster (use --backend ray)")
-    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 9, "a whole number from 1 to 9"), default=None,
+    p.add_argument("--artifacts", type=artifacts_per_cell, default=None,
                    help="perturbations per universal cell, each made from another clip of the victim's driving; a "
                         "cell pools them and gives each one's failures (default: 3; uniada-cl makes one)")
     p.add_argument("--seed", type=seed, default=EVAL_SEED, help=f"first evaluation seed (default: {EVAL_SEED})")
@@ -502,7 +503,7 @@ def _add_bench(sub) -> None:
     p.add_argument("--episodes", type=count, default=20,
                    help="paired episodes per condition (default: 20, the protocol's size; another size is stated on "
                         "the card and the leaderboard)")
-    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 9, "a whole number from 1 to 9"), default=3,
+    p.add_argument("--artifacts", type=artifacts_per_cell, default=3,
                    help="perturbations of uniada and of transfer per eps, made from disjoint clips of the driving "
                         "(default: 3, the protocol's; uniada-cl makes one; another number is stated on the card)")
     add_pool_args(p)
