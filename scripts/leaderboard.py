@@ -7,6 +7,10 @@
 A card is written by ``uniada-sim bench --victim SPEC --publish`` (uniada_sim/evaluation/bench.py).
 ``--check VICTIM FOLDER...`` keeps, on that victim's card, what finished ``uniada-sim compare`` folders measured
 beyond the protocol (uniada_sim/evaluation/checks.py), with ``--command``, the compare command that made them.
+``--import BENCH.json...`` publishes cards a bench wrote elsewhere (another machine, a pinned worktree) under
+the rules of ``bench --publish``: the card must follow from its counts, its protocol be registered, its victim
+a shipped agent; a better or another card is not replaced without ``--overwrite``; local paths are cut from
+its command.
 """
 from __future__ import annotations
 
@@ -23,11 +27,30 @@ def main(argv=None) -> int:
     p.add_argument("--check", nargs="+", metavar=("VICTIM", "FOLDER"), default=None,
                    help="a published card's victim name, then the compare folders whose attacks are its checks")
     p.add_argument("--command", default="", help="the compare command line that made the --check folders")
+    p.add_argument("--import", dest="imports", nargs="+", type=Path, default=None, metavar="BENCH.json",
+                   help="publish these finished cards (bench.json files) as bench --publish would")
+    p.add_argument("--overwrite", action="store_true", help="with --import: replace a card the rules keep")
     p.add_argument("--protocol", default=None, help="the protocol whose card --check VICTIM names (default: the "
                    "newest protocol that has a card of that victim)")
     args = p.parse_args(argv)
     if args.command and not args.check:
         p.error("--command goes with --check VICTIM FOLDER...")
+    if args.imports:
+        import json
+
+        from uniada_sim.evaluation.bench import publish_card
+        from uniada_sim.evaluation.jobs import UsageError
+
+        for path in args.imports:
+            try:
+                card = json.loads(path.read_text())
+            except (OSError, ValueError) as err:
+                sys.exit(f"leaderboard: --import {path}: {err}")
+            try:
+                publish_card(card, overwrite=args.overwrite)
+            except UsageError as err:
+                sys.exit(f"leaderboard: --import {path}: {err}")
+        return 0
     by = published_cards()
     if not by:
         sys.exit(f"leaderboard: no cards in {LEADERBOARD}/<protocol>/; run uniada-sim bench --victim SPEC --publish")

@@ -139,7 +139,7 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
     assert ("| `strong` | `strong` | 0/10 (0% [0, 28]) | 1/10 (10% [2, 40]) | > 8 | uniada | 10 | 1 | 1.0 |  |  |"
             in v1)
     assert "| `weak` | `weak` | 0/10 (0% [0, 28]) | 9/10 (90% [60, 98]) | 8 | uniada | 10 | 1 | 1.0 |  |  |" in v1
-    assert "| episodes | artifacts | wall [min] | flags |" in text
+    assert "| episodes | artifacts | wall [min] (artifacts made here) | flags |" in text
     assert "> 8: `strong`, `mid`; 8: `weak`." in v1 and "3 of 3 rows ran below the protocol's 20 episodes" in v1
     lone = _card("lone", 8.0, 9)                                    # asked for transfer, no surrogate takes its frames
     lone["protocol"]["transfer"] = True

@@ -2,22 +2,11 @@
 the committed cards make: a card edited by hand, or a leaderboard not regenerated, fails here."""
 import json
 import math
-from statistics import median
-
 import pytest
 
-from uniada_sim.evaluation.bench import LEADERBOARD, PROTOCOLS, protocol_label, published_cards, write_leaderboard
-from uniada_sim.stats import mcnemar_exact, wilson
+from uniada_sim.evaluation.bench import LEADERBOARD, PROTOCOLS, card_problems, protocol_label, published_cards, write_leaderboard
 
 CARDS = [(label, path, card) for label, found in published_cards().items() for path, card in found]
-
-
-def _rate_ok(r: dict, where: str):
-    k, n = r["failures"], r["episodes"]
-    assert 0 <= k <= n and n > 0, where
-    assert r["rate"] == pytest.approx(k / n), f"{where}: rate {r['rate']} is not {k}/{n}"
-    lo, hi = wilson(k, n)
-    assert r["ci"] == [pytest.approx(lo, abs=1e-12), pytest.approx(hi, abs=1e-12)], f"{where}: not Wilson({k}, {n})"
 
 
 def test_the_published_cards_are_found_in_their_protocol_folders():
@@ -30,38 +19,23 @@ def test_the_published_cards_are_found_in_their_protocol_folders():
 
 @pytest.mark.parametrize("label,path,card", CARDS, ids=[f"{label}/{p.stem}" for label, p, _ in CARDS])
 def test_every_number_on_a_card_follows_from_its_counts(label, path, card):
-    where = f"{label}/{path.name}"
-    _rate_ok(card["clean"], f"{where} clean")
-    n = card["clean"]["episodes"]
-    assert n == card["protocol"]["episodes"], where
-    clean_k = card["clean"]["failures"]
-    assert card["clean"]["crashes_or_offroad"] + card["clean"]["stalls"] >= clean_k, where
-    broken = []
-    for eps, cell in card["eps"].items():
-        w = cell["worst_case"]
-        _rate_ok(w, f"{where} eps {eps} worst case")
-        counts = {}
-        for name, a in cell["attacks"].items():
-            _rate_ok(a, f"{where} {name}")
-            assert a["episodes"] == n and name.split("@")[1].split("#")[0] == eps, f"{where} {name}"
-            counts[name] = a["failures"]
-        # the worst case counts a seed once when any attack failed it: at least the strongest, at most all
-        assert max(counts.values()) <= w["failures"] <= min(n, sum(counts.values())), f"{where} eps {eps}"
-        top = max(counts.values())
-        assert cell["strongest"] == ([k for k, v in counts.items() if v == top] if top else []), f"{where} eps {eps}"
-        m = w["mcnemar"]
-        assert w["failures"] == clean_k - m["clean_only"] + m["attacked_only"], f"{where} eps {eps}: McNemar pairs"
-        assert m["p"] == pytest.approx(mcnemar_exact(m["clean_only"], m["attacked_only"])), f"{where} eps {eps}"
-        for base, sp in cell.get("spread", {}).items():
-            ks = [counts[k] for k in counts if k.split("#")[0] == base]
-            assert sp["failures"] == ks and sp["median"] == median(ks), f"{where} {base}"
-            assert (sp["min"], sp["max"]) == (min(ks), max(ks)), f"{where} {base}"
-            assert sp["pooled"]["failures"] == sum(ks) and sp["pooled"]["episodes"] == n * len(ks)
-            _rate_ok(sp["pooled"], f"{where} {base} pooled")
-        if w["ci"][0] > card["clean"]["ci"][1]:
-            broken.append(float(eps))
-    assert card["breaking_eps"] == (min(broken) if broken else None), f"{where}: breaking eps"
-    assert math.isfinite(card["wall_s"]) and card["wall_s"] > 0, where
+    assert card_problems(card) == []
+    assert math.isfinite(card["wall_s"]) and card["wall_s"] > 0
+
+
+def test_a_card_edited_by_hand_is_caught():
+    _, _, card = CARDS[0]
+    eps = next(iter(card["eps"]))
+    edited = json.loads(json.dumps(card))
+    edited["eps"][eps]["worst_case"]["ci"] = [0.0, 0.5]
+    assert card_problems(edited)[0].startswith(f"eps {eps} worst case: ") and "is not Wilson(" in card_problems(edited)[0]
+    edited = json.loads(json.dumps(card))
+    edited["breaking_eps"] = 99.0
+    assert card_problems(edited) == [f"breaking eps 99.0, the cells give {card['breaking_eps']}"]
+    edited = json.loads(json.dumps(card))
+    first = next(iter(edited["eps"][eps]["attacks"]))
+    edited["eps"][eps]["attacks"][first]["failures"] += 1
+    assert card_problems(edited)
 
 
 def test_the_v2_cards_record_where_they_came_from():

@@ -363,16 +363,91 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
     log(card_markdown(card))
     log(f"wrote {out_dir / 'bench.json'} and {out_dir / 'bench.md'}")
     if publish:
-        home = LEADERBOARD / protocol.label
-        home.mkdir(parents=True, exist_ok=True)
-        published = home / f"{victim.name}.json"
-        if published.is_file():  # checks of the same victim (weights, defences, scenario) stay with it
-            old = json.loads(published.read_text())
-            if all(old.get(k) == card[k] for k in ("spec", "weights_sha256", "scenario")) and old.get("checks"):
-                card = {**card, "checks": old["checks"]}
-        write_json(published, card)
-        log(f"wrote {published} and {write_leaderboard()}")
+        publish_card(card, overwrite=True, log=log)  # checked before the run
     return card, out_dir
+
+
+def card_problems(card: dict) -> list[str]:
+    """What on a card does not follow from its own counts (empty for a consistent card): each rate and Wilson
+    interval, the worst case between its strongest attack and the sum, McNemar's pairs and p, the spread
+    over artifacts, the strongest attacks, the breaking eps. A card edited by hand shows here."""
+    bad = []
+
+    def rate(r, where):
+        k, n = r["failures"], r["episodes"]
+        lo, hi = wilson(k, n)
+        if not (0 <= k <= n and n > 0 and abs(r["rate"] - k / n) < 1e-12
+                and abs(r["ci"][0] - lo) < 1e-9 and abs(r["ci"][1] - hi) < 1e-9):
+            bad.append(f"{where}: {k}/{n}, rate {r['rate']}, interval {r['ci']} is not Wilson({k}, {n})")
+
+    try:
+        rate(card["clean"], "clean")
+        n, clean_k = card["clean"]["episodes"], card["clean"]["failures"]
+        if n != card["protocol"]["episodes"]:
+            bad.append(f"clean: {n} episodes, the protocol {card['protocol']['episodes']}")
+        broken = []
+        for eps, cell in card["eps"].items():
+            w = cell["worst_case"]
+            rate(w, f"eps {eps} worst case")
+            counts = {}
+            for name, a in cell["attacks"].items():
+                rate(a, name)
+                counts[name] = a["failures"]
+            top = max(counts.values())
+            if not top <= w["failures"] <= min(n, sum(counts.values())):
+                bad.append(f"eps {eps}: worst case {w['failures']} outside [{top}, {min(n, sum(counts.values()))}]")
+            if cell["strongest"] != ([k for k, v in counts.items() if v == top] if top else []):
+                bad.append(f"eps {eps}: strongest {cell['strongest']} is not the attacks with {top} failures")
+            m = w["mcnemar"]
+            if w["failures"] != clean_k - m["clean_only"] + m["attacked_only"] or \
+                    abs(m["p"] - mcnemar_exact(m["clean_only"], m["attacked_only"])) > 1e-12:
+                bad.append(f"eps {eps}: McNemar {m} does not fit {clean_k} clean and {w['failures']} worst-case failures")
+            for base, sp in cell.get("spread", {}).items():
+                ks = [counts[k] for k in counts if k.split("#")[0] == base]
+                if sp["failures"] != ks or sp["pooled"]["failures"] != sum(ks) or sp["pooled"]["episodes"] != n * len(ks):
+                    bad.append(f"eps {eps}: the spread of {base} is not its artifacts' {ks}")
+            if w["ci"][0] > card["clean"]["ci"][1]:
+                broken.append(float(eps))
+        if card["breaking_eps"] != (min(broken) if broken else None):
+            bad.append(f"breaking eps {card['breaking_eps']}, the cells give {min(broken) if broken else None}")
+    except (KeyError, TypeError, ValueError) as err:
+        bad.append(f"not a robustness card: {type(err).__name__} {err}")
+    return bad
+
+
+def public_command(command: str) -> str:
+    """A command line with every absolute path cut to ``.../<name>``: a published card names no folder of
+    the machine that made it."""
+    return " ".join(f".../{Path(t).name}" if t.startswith("/") else t for t in command.split(" "))
+
+
+def publish_card(card: dict, overwrite: bool = False, log=print) -> Path:
+    """Put a finished card (this run's, or one made on another machine: ``scripts/leaderboard.py --import``)
+    into ``docs/leaderboard/<protocol>/`` and regenerate the leaderboard: refused, in one line, for a card of
+    a protocol not registered, a victim that is not a shipped agent, or one that would replace a better or
+    another card without ``overwrite``; checks kept on the old card of the same victim stay."""
+    problems = card_problems(card)
+    if problems:
+        raise UsageError(f"--publish: the card of {card.get('victim')!r} does not follow from its counts: {problems[0]}"
+                         + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+    label = protocol_label(card)
+    if label not in PROTOCOLS:
+        raise UsageError(f"--publish: the card's protocol {label!r} is not registered (expected one of "
+                         f"{', '.join(PROTOCOLS)})")
+    _refuse(card["victim"], card["spec"], card["weights_sha256"], card["scenario"], label, card["protocol"]["episodes"],
+            artifacts(card), card.get("default_protocol", True), overwrite)
+    home = LEADERBOARD / label
+    home.mkdir(parents=True, exist_ok=True)
+    published = home / f"{card['victim']}.json"
+    if published.is_file():  # checks of the same victim (weights, defences, scenario) stay with it
+        old = json.loads(published.read_text())
+        if all(old.get(k) == card[k] for k in ("spec", "weights_sha256", "scenario")) and old.get("checks"):
+            card = {**card, "checks": old["checks"]}
+    if card.get("provenance"):
+        card = {**card, "provenance": {**card["provenance"], "command": public_command(card["provenance"]["command"])}}
+    write_json(published, card)
+    log(f"wrote {published} and {write_leaderboard()}")
+    return published
 
 
 def public_spec(victim) -> str:
@@ -382,28 +457,34 @@ def public_spec(victim) -> str:
 
 
 def publish_check(victim, scenario: str, protocol: Protocol, overwrite: bool) -> None:
-    """Refuse, before the run, a card the leaderboard must not take: a victim that is not a shipped agent (its
-    spec names a path of this machine), or one that would replace a published card of other weights, another
-    scenario, or a smaller run (fewer episodes or artifacts, not the registered protocol) without ``overwrite``."""
-    spec = public_spec(victim)
-    if spec.startswith("agent:/") or spec.startswith("/") or ":/" in spec.split("+")[0]:
-        raise UsageError(f"--publish: {victim.name!r} is not a shipped agent (its spec names {spec.split('+')[0]!r}, "
+    """Refuse, before the run, a card the leaderboard must not take (:func:`_refuse`)."""
+    _refuse(victim.name, public_spec(victim), victim.fingerprint, Path(scenario).stem, protocol.label,
+            protocol.episodes, protocol.artifacts, protocol.is_default(), overwrite)
+
+
+def _refuse(name: str, spec: str, fingerprint: str, scenario: str, label: str, episodes: int, n_artifacts: int,
+            registered: bool, overwrite: bool) -> None:
+    """A victim that is not a shipped agent (its spec names a path of this machine) is refused; so is a card
+    that would replace a published one of other weights, another scenario, or a larger or registered run
+    without ``overwrite``."""
+    if spec.startswith(("agent:/", "/")) or ":/" in spec.split("+")[0]:
+        raise UsageError(f"--publish: {name!r} is not a shipped agent (its spec names {spec.split('+')[0]!r}, "
                          "a path of this machine); the leaderboard takes agents under agents/")
-    path = LEADERBOARD / protocol.label / f"{victim.name}.json"
+    path = LEADERBOARD / label / f"{name}.json"
     if not path.is_file() or overwrite:
         return
     old = json.loads(path.read_text())
     why = []
-    if old.get("weights_sha256") != victim.fingerprint or old.get("spec") != spec:
+    if old.get("weights_sha256") != fingerprint or old.get("spec") != spec:
         why.append(f"it holds another victim of that name (weights {str(old.get('weights_sha256'))[:12]}, "
-                   f"not {victim.fingerprint[:12]})")
-    if old.get("scenario") != Path(scenario).stem:
-        why.append(f"it was run on {old.get('scenario')!r}, not {Path(scenario).stem!r}")
-    if protocol.episodes < old["protocol"]["episodes"] or protocol.artifacts < artifacts(old):
+                   f"not {fingerprint[:12]})")
+    if old.get("scenario") != scenario:
+        why.append(f"it was run on {old.get('scenario')!r}, not {scenario!r}")
+    if episodes < old["protocol"]["episodes"] or n_artifacts < artifacts(old):
         why.append(f"it has {old['protocol']['episodes']} episodes and {artifacts(old)} artifacts, this run "
-                   f"{protocol.episodes} and {protocol.artifacts}")
-    if old.get("default_protocol", True) and not protocol.is_default():
-        why.append(f"it ran the registered {protocol.label}, this run changes it")
+                   f"{episodes} and {n_artifacts}")
+    if old.get("default_protocol", True) and not registered:
+        why.append(f"it ran the registered {label}, this run changes it")
     if why:
         raise UsageError(f"--publish: {path} would be replaced: {'; '.join(why)}. Pass --overwrite to replace it")
 
@@ -541,7 +622,21 @@ def ranking_sentence(cards: list[dict]) -> str:
     half = sum(c["protocol"]["episodes"] < Protocol.episodes for c in cards)
     return (f"Breaking eps, the most robust first (\"> 8\": no eps of the protocol broke it): {'; '.join(parts)}."
             + (f" {half} of {len(cards)} rows ran below the protocol's {Protocol.episodes} episodes (their "
-               "`episodes` cell says how many)." if half else f" All {len(cards)} rows at the protocol's size."))
+               "`episodes` cell says how many)." if half else
+               f" {'Every one of the ' + str(len(cards)) + ' rows' if len(cards) > 1 else 'The row'} at the "
+               "protocol's size."))
+
+
+def _wall_cell(card: dict) -> str:
+    """The run's wall time [min], and how many of the victim's artifacts it made (the rest existed)."""
+    wall = f"{card['wall_s'] / 60:.1f}"
+    t = card.get("timing")
+    if not t or "generation_s" not in t:
+        return wall
+    p = card["protocol"]
+    needed = sum(min(p.get("artifacts", 1), 1 if m == "uniada-cl" else 9) for m in p["universal"]) * len(p["eps"])
+    mine = [n for n in t["generation_s"] if any(n.startswith(f"{card['victim']}-{m}-") for m in p["universal"])]
+    return f"{wall} ({len(mine)} of {needed} artifacts made)"
 
 
 def leaderboard_table(cards: list[dict]) -> list[str]:
@@ -556,7 +651,7 @@ def leaderboard_table(cards: list[dict]) -> list[str]:
     eps_cols = sorted({e for c in cards for e in c["eps"]}, key=float)
     lines = [ranking_sentence(cards), "",
              "| victim | `--victim` spec | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
-             + " | breaking eps | worst attack | episodes | artifacts | wall [min] | flags | checks |",
+             + " | breaking eps | worst attack | episodes | artifacts | wall [min] (artifacts made here) | flags | checks |",
              "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|---|---|"]
     for c in cards:
         fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
@@ -566,7 +661,7 @@ def leaderboard_table(cards: list[dict]) -> list[str]:
                      + f" | {_breaking_cell(c)}"
                      + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {artifacts(c)}"
                      + (" (no transfer)" if _no_transfer(c) else "")
-                     + f" | {c['wall_s'] / 60:.1f}"
+                     + f" | {_wall_cell(c)}"
                      + f" | {'⚑ ' + str(len(fl)) if fl else ''} | {checks.cell(c)} |")
     return lines
 
