@@ -202,8 +202,9 @@ def test_artifact_roundtrip_and_rejections(tmp_path):
     tau = np.random.default_rng(0).uniform(-2, 2, (16, 32, 3)).astype(np.float32)
     path = save_perturbation(tmp_path / "p.npz", tau, {"method": "uniada", "universal": True, "eps": 2.0},
                              {"loss": [0.5, 0.4]})
-    p = load_perturbation(path)
+    p = load_perturbation(path, traces=True)
     assert np.array_equal(p.tau, tau) and p.universal and p.traces["loss"].tolist() == [0.5, 0.4]
+    assert load_perturbation(path).traces == {}                     # an injection reads tau alone
     save_perturbation(tmp_path / "big.npz", tau * 2, {"method": "x", "universal": True, "eps": 2.0})
     with pytest.raises(ArtifactError, match="exceeds its eps"):
         load_perturbation(tmp_path / "big.npz")

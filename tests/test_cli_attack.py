@@ -32,7 +32,7 @@ def test_attack_cli_writes_artifact_with_metadata(setup, capsys):
     assert "steer ME" in printed and "acc   ME" in printed and "m/s²" in printed
     assert "uniada (preset authors; epochs=20)" in printed and "directions steer +1" in printed
     assert "x eps;" in printed and "survive uint8 quantisation" in printed and "AWS weights: a_steer" in printed
-    p = load_perturbation(out)
+    p = load_perturbation(out, traces=True)
     m = p.metadata
     assert m["method"] == "uniada" and m["eps"] == 2.0 and m["agent"] == "agent" and m["frames"] == 10
     assert len(m["victim_fingerprint"]) == 64 and len(m["recording_sha256"]) == 64

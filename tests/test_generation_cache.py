@@ -35,3 +35,46 @@ def test_an_artifact_made_on_one_road_is_not_found_for_another(tiny, short_toml,
     assert _file_name(tiny, "uniada", 2.0, None, None, {}, 0, "highway") == "tiny-uniada-eps2.npz"
     assert _file_name(tiny, "uniada", 2.0, None, None, {}, 1, str(other)) == \
         f"tiny-uniada-on-other-{scenario_digest(str(other))[:8]}-eps2-clip1.npz"
+
+
+def test_an_artifact_replaced_during_a_run_is_refused_not_used_under_the_old_key(tmp_path):
+    """The plan pins each artifact's content; a worker meeting another file refuses it in one line."""
+    import shutil
+    from pathlib import Path
+
+    from uniada_sim.errors import UserError
+    from uniada_sim.evaluation.closed_loop import episode_row, plan
+    from uniada_sim.evaluation.conditions import Condition
+    from uniada_sim.victims import load_victim
+
+    root = Path(__file__).resolve().parents[1]
+    art = tmp_path / "a.npz"
+    shutil.copy(root / "perturbations" / "highway-pilotnet-uniada-eps2.npz", art)
+    v = load_victim("highway-pilotnet")
+    p = plan(v, "highway", [Condition("uniada@2", "universal", str(art), 2.0)], 1, 100000, out_dir=tmp_path / "o")
+    job = p.jobs[0]
+    assert job.perturbation_sha256 and len(job.perturbation_sha256) == 64
+    shutil.copy(root / "perturbations" / "highway-pilotnet-uniada-eps1.npz", art)  # replaced after planning
+    with pytest.raises(UserError, match=r"a.npz: replaced during the run \(planned with sha256 [0-9a-f]{12}, now "
+                                        r"[0-9a-f]{12}\); the rows made so far are kept under the old file's key"):
+        episode_row(job)
+
+
+def test_an_npz_of_many_arrays_is_refused_on_its_total_size_before_any_is_read(tmp_path):
+    """Each array under the per-array cap, together over the total: refused from the headers, in one line,
+    without the memory the arrays would take (the file is a few kB of zeros)."""
+    import resource
+
+    import numpy as np
+
+    from uniada_sim.storage.artifact import MAX_TOTAL_BYTES, ArtifactError, load_perturbation
+
+    path = tmp_path / "many.npz"
+    big = np.zeros((4096, 4096, 3), np.float32)            # 192 MiB each, under the per-array cap
+    np.savez_compressed(path, tau=np.zeros((64, 128, 3), np.float32), metadata=np.array("{}"),
+                        trace_a=big, trace_b=big)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ArtifactError, match=rf"many.npz: its \d arrays hold \d+ MiB or more once decompressed; an "
+                                            rf"artifact holds at most {MAX_TOTAL_BYTES // 2**20} MiB"):
+        load_perturbation(path)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # kB: nothing was inflated

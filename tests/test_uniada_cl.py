@@ -29,7 +29,7 @@ def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_p
 
     monkeypatch.chdir(tmp_path)
     path = ensure_perturbation(tiny_victim, str(short_toml), "uniada-cl", 2.0, params=TINY_CL)
-    pert = load_perturbation(path)
+    pert = load_perturbation(path, traces=True)
     meta = pert.metadata
     assert meta["method"] == "uniada-cl" and meta["hyperparameters"]["rounds"] == 2
     # round 0 is the uniada artifact of the same UniAda settings, generated once and kept beside it

@@ -245,7 +245,7 @@ def cmd_offline(args) -> int:
         from uniada_sim.attacks import AttackResult
         from uniada_sim.storage.artifact import load_perturbation
 
-        pert = load_perturbation(first["artifact"])
+        pert = load_perturbation(first["artifact"], traces=True)
         res = AttackResult("uniada", True, pert.tau, pert.metadata["hyperparameters"], pert.traces)
         log_attack_search(stream.rec, victim.model, next(c for c in clips if c.name == first["clip"]), res,
                           args.eps, victim.units)

@@ -97,6 +97,23 @@ class Job:
     allow_transfer: bool = False
     keep: bool = False                 # return the Episode too (``drive --record``)
     metrics: tuple = ()                # closed-loop metrics asked for (:mod:`~uniada_sim.evaluation.episode_metrics`)
+    #: SHA-256 of the condition's artifact or texture when the run was planned: a worker refuses a file
+    #: replaced since, so no row is made from other content under the planned key
+    perturbation_sha256: str | None = None
+
+
+class InputChangedError(RuntimeError, UserError):
+    """An input file of a run changed between planning and an episode."""
+
+
+def check_pinned(path: str, sha256: str | None) -> None:
+    """Refuse ``path`` when its content is no longer what the run was planned with."""
+    if sha256 is not None:
+        now = file_sha256(path)
+        if now != sha256:
+            raise InputChangedError(f"{path}: replaced during the run (planned with sha256 {sha256[:12]}, now "
+                                    f"{now[:12]}); the rows made so far are kept under the old file's key: rerun "
+                                    "to drive the new file")
 
 
 def episode_row(job: Job):
@@ -106,6 +123,8 @@ def episode_row(job: Job):
     torch.set_num_threads(1)
 
     cond = job.condition
+    if cond.perturbation:
+        check_pinned(cond.perturbation, job.perturbation_sha256)
     sc = load_scenario(job.scenario)  # read once: the key and the env come from the same values
     env = _cached("env", (job.scenario, json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
     world = cond.world_surface()
@@ -235,7 +254,7 @@ def plan(victim, scenario: str, conditions: list[Condition], episodes: int, seed
 
     def key(c: Condition) -> str:
         """What an episode's result depends on; finished rows are reused only when it matches."""
-        pert = file_sha256(c.perturbation) if c.perturbation else None
+        pert = shas.get(c.name)
         # the weights, their arithmetic, and the spec's options (a TorchScript file's column mapping, scales)
         who = teacher if c.mode == "expert" else [victim.fingerprint, victim.precision, victim.spec.partition("?")[2]]
         parts = {"victim": who, "scenario": scenario, "scenario_values": scenario_values, "mode": c.mode,
@@ -252,11 +271,13 @@ def plan(victim, scenario: str, conditions: list[Condition], episodes: int, seed
     for r in read_jsonl(log) if log else []:
         if r["condition"] != keep:  # a kept condition's episodes are driven again: only rows are stored
             done[(r["condition"], r.get("key"), r["seed"])] = r
+    shas = {c.name: file_sha256(c.perturbation) for c in conditions if c.perturbation}  # pinned once, here
     keys = {c.name: key(c) for c in conditions}
     outputs = tuple(victim.outputs) or ("steer", "acc")
     jobs = [Job(victim.spec, victim.fingerprint, scenario, c, seed + i, keys[c.name], units, directions, teacher,
                 precision=victim.precision, outputs=outputs, victim_reusable=victim.reusable,
-                allow_transfer=allow_transfer, keep=c.name == keep, metrics=tuple(metrics))
+                allow_transfer=allow_transfer, keep=c.name == keep, metrics=tuple(metrics),
+                perturbation_sha256=shas.get(c.name))
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
     rows = [r for (name, k, s), r in done.items() if keys.get(name) == k and seed <= s < seed + episodes]
     message = None

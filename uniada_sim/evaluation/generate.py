@@ -66,7 +66,7 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
         base = {k: v for k, v in (params or {}).items() if k not in ROUND_KEYS}
         start_path = ensure_perturbation(victim, scenario, "uniada", eps, seed, log, preset, base or None,
                                          progress=progress)
-        start = load_perturbation(start_path)
+        start = load_perturbation(start_path, traces=True)
         clip = generation_clip(victim, scenario)
         log(f"generating {path}: {method}, closed-loop rounds from {start_path}")
         result, attack, seeds, rounds = uniada_cl.generate(victim, scenario, eps, seed, {**wanted}, start, clip, log)

@@ -619,7 +619,7 @@ def offline(victim, clips, methods, settings: AttackSettings, runs: int, *, out_
     plot_sr_ladder(out_dir / "sr_ladder.png", rows, units)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     if first is not None:  # the AWS figure from the first UniAda run's own traces
-        pert = load_perturbation(first["artifact"])
+        pert = load_perturbation(first["artifact"], traces=True)
         plot_traces(out_dir / "aws_trace.png", pert.traces, pert.metadata["hyperparameters"]["objectives"],
                     units, title=f"UniAda on {label}, {first['clip']}, eps={eps:g}, run 0")
     frames_total = sum(len(c.frames) for c in clips) * runs * len(methods)

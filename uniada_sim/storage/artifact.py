@@ -96,13 +96,16 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, An
 #: the most elements any array of an artifact may hold (a 4096 x 4096 RGB frame, times 4): checked in the
 #: .npz headers before anything is decompressed, so a small file cannot inflate to gigabytes
 MAX_ELEMENTS = 4 * 4096 * 4096 * 3
+#: the most bytes all arrays of an artifact may hold together once decompressed (a perturbation of a
+#: 4096 x 4096 frame with its traces is under 250 MiB): many arrays each under MAX_ELEMENTS cannot add up
+MAX_TOTAL_BYTES = 256 * 2**20
 
 
 def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
     """{array: shape} read from the headers of an ``.npz``, each bounded by :data:`MAX_ELEMENTS`, without
     decompressing the arrays; one line (``error`` class) naming the array and its shape otherwise."""
     error = error or ArtifactError
-    shapes = {}
+    shapes, total = {}, 0
     try:
         with zipfile.ZipFile(path) as zf:
             for info in zf.infolist():
@@ -115,6 +118,10 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
                     raise error(f"{path}: array {info.filename.removesuffix('.npy')!r} has shape {shape} "
                                 f"({n} elements); an artifact holds at most {MAX_ELEMENTS}")
                 shapes[info.filename.removesuffix(".npy")] = shape
+                total += n * dtype.itemsize
+                if total > MAX_TOTAL_BYTES:
+                    raise error(f"{path}: its {len(shapes)} arrays hold {total / 2**20:.0f} MiB or more once "
+                                f"decompressed; an artifact holds at most {MAX_TOTAL_BYTES // 2**20} MiB")
     except (zipfile.BadZipFile, ValueError, OSError) as err:
         raise error(f"{path}: unreadable .npz file: {err}") from None
     return shapes
@@ -130,8 +137,11 @@ def upgrade_metadata(meta: dict, fmt: str) -> dict:
     return meta
 
 
-def load_perturbation(path: str | Path) -> Perturbation:
+def load_perturbation(path: str | Path, traces: bool = False) -> Perturbation:
+    """A perturbation artifact, checked (sizes from the headers first, then metadata and bounds). The search
+    traces are read only with ``traces`` (figures, uniada-cl's start): an injection needs only tau."""
     path = Path(path)
+    want_traces = traces
     if path.is_dir():
         raise ArtifactError(f"{path}: is a folder; expected a perturbation (.npz file)")
     if not path.is_file():
@@ -145,7 +155,7 @@ def load_perturbation(path: str | Path) -> Perturbation:
                                     f"has {sorted(files)})")
             tau = z["tau"]
             meta = json.loads(str(z["metadata"]))
-            traces = {k[len("trace_"):]: z[k] for k in files if k.startswith("trace_")}
+            traces = {k[len("trace_"):]: z[k] for k in files if k.startswith("trace_")} if want_traces else {}
     except ArtifactError:
         raise
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
