@@ -78,3 +78,44 @@ def test_an_npz_of_many_arrays_is_refused_on_its_total_size_before_any_is_read(t
                                             rf"artifact holds at most {MAX_TOTAL_BYTES // 2**20} MiB"):
         load_perturbation(path)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # kB: nothing was inflated
+
+
+def test_two_runs_needing_one_artifact_make_it_once(tiny, short_toml):
+    """A second run waits on the maker's lock and then uses its file: one maker per key, no replaced artifact."""
+    import threading
+    import time
+
+    from uniada_sim.atomic import OutputLock
+    from uniada_sim.evaluation import generate as g
+
+    target = g.GENERATED_PERTURBATIONS / g._file_name(tiny, "uniada", 2.0, None, {"epochs": 1},
+                                                      g.directions_or_default(None), 0, str(short_toml))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    lock = OutputLock.for_file(target).__enter__()               # "the other run" holds the maker's lock
+
+    def other_run():
+        time.sleep(0.5)
+        g._generate(tiny, str(short_toml), "uniada", 2.0, 0, lambda *a: None, None, {"epochs": 1}, None, 0, False)
+        lock.release()
+
+    t = threading.Thread(target=other_run)
+    t.start()
+    lines = []
+    got = ensure_perturbation(tiny, str(short_toml), "uniada", 2.0, params={"epochs": 1}, log=lines.append,
+                              progress=False)
+    t.join()
+    made = got.stat().st_mtime_ns
+    assert got == target and any(ln.startswith("waiting: ") and "in use by another run" in ln for ln in lines)
+    assert lines[-1] == f"using {target}, made by another run meanwhile" and got.stat().st_mtime_ns == made
+    assert not target.with_name(target.name + ".lock").exists()
+
+
+def test_a_lock_that_is_a_folder_or_garbage_is_one_line(tmp_path):
+    from uniada_sim.atomic import LockError, OutputLock
+
+    (tmp_path / "a.npz.lock").mkdir()
+    with pytest.raises(LockError, match=r"a.npz.lock: is a folder, not a lock file; remove it"):
+        OutputLock.for_file(tmp_path / "a.npz").__enter__()
+    (tmp_path / "b.npz.lock").write_bytes(b"\xff\xfe garbage")   # not a lock this tool wrote
+    with pytest.raises(LockError, match=r"b.npz.lock: holds no run's owner \('.* garbage'\); remove it if no run uses it"):
+        OutputLock.for_file(tmp_path / "b.npz").__enter__()

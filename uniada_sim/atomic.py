@@ -168,7 +168,16 @@ class OutputLock:
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                host, _, pid = self.path.read_text().strip().partition(" ")
+                if self.path.is_dir() or self.path.is_symlink():
+                    raise LockError(f"{self.path}: is a {'folder' if self.path.is_dir() else 'link'}, not a lock "
+                                    "file; remove it") from None
+                try:
+                    host, _, pid = self.path.read_text(errors="replace").strip().partition(" ")
+                except OSError as err:
+                    raise LockError(f"{self.path}: unreadable lock file ({err.strerror}); remove it") from None
+                if not host or not pid.isdigit():
+                    raise LockError(f"{self.path}: holds no run's owner ({(host + ' ' + pid).strip()[:24]!r}); "
+                                    "remove it if no run uses it") from None
                 if host == socket.gethostname() and pid.isdigit() and _alive(int(pid)):
                     raise LockError(f"{self.what}: in use by another run (host {host}, PID {pid}); wait for it "
                                     "or choose another output") from None

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from uniada_sim.atomic import LockError, OutputLock
 from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, generation_seed, round_seeds
 from uniada_sim.sim.units import scenario_units
@@ -56,6 +57,45 @@ def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: in
     found = find_perturbation(victim, method, eps, log, preset, params, directions, clip, scenario)
     if found is not None:
         return found
+    target = GENERATED_PERTURBATIONS / _file_name(victim, method, eps, preset, params,
+                                                  directions_or_default(directions), clip, scenario)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with _maker_lock(target, log):  # one maker per file: a second run waits, then uses the first one's
+        found = find_perturbation(victim, method, eps, lambda *a: None, preset, params, directions, clip, scenario)
+        if found is not None:
+            log(f"using {found}, made by another run meanwhile")
+            return found
+        return _generate(victim, scenario, method, eps, seed, log, preset, params, directions, clip, progress)
+
+
+class _maker_lock:
+    """The lock of one generated file (``<file>.lock``, :class:`~uniada_sim.atomic.OutputLock`): taken by the
+    run that makes it; another run needing the same file waits for it (saying so once) instead of making a
+    second copy that would replace the first under rows already made with it."""
+
+    def __init__(self, path: Path, log=print, poll_s: float = 1.0):
+        self.lock, self.log, self.poll_s = OutputLock.for_file(path), log, poll_s
+
+    def __enter__(self):
+        said = False
+        while True:
+            try:
+                self.lock.__enter__()
+                return self
+            except LockError as err:
+                if "in use by another run" not in str(err):
+                    raise
+                if not said:
+                    self.log(f"waiting: {err}")
+                    said = True
+                time.sleep(self.poll_s)
+
+    def __exit__(self, *exc):
+        self.lock.__exit__(*exc)
+
+
+def _generate(victim, scenario: str, method: str, eps: float, seed: int, log, preset, params, directions, clip: int,
+              progress: bool) -> Path:
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
     wanted_dirs = directions_or_default(directions)
