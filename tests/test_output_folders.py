@@ -297,3 +297,21 @@ def test_no_writer_follows_a_planted_link_or_writes_into_a_linked_folder(tmp_pat
     (out / f"e.npz.{os.getpid()}.partial.npz").symlink_to(victim_file)  # the artifact writer's own temporary name
     save_npz(out / "e.npz", {"tau": np.zeros(3)}, {})
     assert victim_file.read_text() == "keep me" and np.load(out / "e.npz")["tau"].shape == (3,)
+
+
+def test_overwrite_moves_the_old_outputs_aside_before_the_new_settings_land(tmp_path):
+    """Claimed with --overwrite, a folder keeps its lock and keyed logs; the old report goes beside it, so a
+    run killed right after the claim never shows new settings next to the old report."""
+    out = tmp_path / "cmp"
+    claim_folder(out, {"episodes": 20})
+    (out / "report.md").write_text("old report")
+    (out / "episodes.jsonl").write_text('{"condition": "clean"}\n')
+    with pytest.raises(FolderTakenError):
+        claim_folder(out, {"episodes": 10})
+    claim_folder(out, {"episodes": 10}, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == ["episodes.jsonl", "settings.json"]
+    aside = tmp_path / "cmp.replaced-1"
+    assert (aside / "report.md").read_text() == "old report"
+    assert json.loads((aside / "settings.json").read_text()) == {"episodes": 20}
+    claim_folder(out, {"episodes": 5}, overwrite=True)
+    assert (tmp_path / "cmp.replaced-2" / "settings.json").is_file() and (aside / "report.md").is_file()

@@ -232,8 +232,30 @@ def claim_folder(folder: str | Path, settings: dict, overwrite: bool = False) ->
     elif not overwrite and folder.is_dir() and any(p.name != ".lock" for p in folder.iterdir()):
         raise FolderTakenError(f"{folder}: holds files but no settings.json saying what made them; pass --overwrite "
                                "to replace them, or choose another output folder")
+    if folder.is_dir():
+        _move_aside(folder)
     folder.mkdir(parents=True, exist_ok=True)
     write_text(record, json.dumps(now, indent=1, sort_keys=True) + "\n")
+
+
+#: what an --overwrite leaves in place: the lock and the append-only logs (their rows are keyed one by one,
+#: so rows of the new settings are reused and the others are not)
+KEPT_ON_OVERWRITE = (".lock", "episodes.jsonl", "rows.jsonl")
+
+
+def _move_aside(folder: Path) -> Path | None:
+    """Before a folder is claimed for other settings, its old outputs go to ``<folder>.replaced-<n>/`` (beside
+    it, never deleted): a run killed after the claim leaves the new settings with no old report beside them."""
+    old = [p for p in folder.iterdir() if p.name not in KEPT_ON_OVERWRITE]
+    if not old:
+        return None
+    n = 1
+    while (aside := folder.with_name(f"{folder.name}.replaced-{n}")).exists():
+        n += 1
+    aside.mkdir()
+    for p in old:
+        os.replace(p, aside / p.name)
+    return aside
 
 
 def _alive(pid: int) -> bool:

@@ -10,6 +10,7 @@ import os
 import sys
 from pathlib import Path
 
+from uniada_sim.errors import UserError
 from uniada_sim.cli_options import build_parser, canonical_argv, check_before_work, pool_of, rerun_options
 from uniada_sim.evaluation.conditions import ONLINE_MODES
 from uniada_sim.evaluation.seeds import EVAL_SEED
@@ -105,6 +106,8 @@ def _video(args, victim, scenario, seed, conds) -> Path | None:
     """--video: one seed replayed under every condition in this process (seeded: the episodes the rows count)."""
     if not args.video:
         return None
+    if Path(args.video).exists() and not getattr(args, "overwrite", False):
+        raise UserError(f"--video {args.video}: exists; --overwrite replaces it")
     from uniada_sim.video import write_video
 
     video = write_video(args.video, victim, scenario, seed if args.video_seed is None else args.video_seed, conds,

@@ -172,6 +172,16 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
         raise UsageError(f"--record {record}: exists; --overwrite replaces it")
     if card and victim.folder is None:
         raise UsageError(f"--card writes into an agent folder; victim {victim.name!r} has none")
+    if card and victim.scenario is not None and Path(scenario).stem != victim.scenario:
+        raise UsageError(f"--card: the card of {victim.name!r} describes it on its own scenario {victim.scenario!r}, "
+                         f"not {Path(scenario).stem!r}; use --json for another scenario")
+    if card and (victim.folder / "eval.json").is_file() and not overwrite:
+        had = json.loads((victim.folder / "eval.json").read_text()).get("episodes", 0)
+        if isinstance(had, int) and episodes < had:
+            raise UsageError(f"--card: {victim.folder / 'eval.json'} holds {had} episodes, this run {episodes}; "
+                             "a smaller run does not replace the card unless --overwrite")
+    if json_path is not None and json_path.exists() and not overwrite:
+        raise UsageError(f"--json {json_path}: exists; --overwrite replaces it")
     with _recording(victim, scenario, seed, record, overwrite) as write:
         rows, _ = evaluate(victim, scenario, [modes[c] for c in conditions], episodes, seed, pool=pool,
                            keep="clean" if record else None, desc="drive", on_kept=write,
