@@ -316,3 +316,15 @@ def test_publishing_never_replaces_a_better_or_another_card_without_overwrite(tm
     agent = save_agent(tmp_path / "mine", build_model("pilotnet"), "pilotnet", {"height": 64, "width": 128}, "highway")
     with pytest.raises(UsageError, match="is not a shipped agent .*a path of this machine"):
         b.publish_check(load_victim(str(agent)), "highway", Protocol(), overwrite=True)
+
+
+def test_a_surrogate_with_the_victims_own_weights_is_refused_not_called_black_box(tmp_path):
+    from uniada_sim.evaluation.jobs import UsageError
+    from uniada_sim.victims import load_victim
+
+    for victim, sur in (("highway-pilotnet", "highway-pilotnet"), ("highway-pilotnet+median?k=3", "highway-pilotnet"),
+                        ("highway-pilotnet", "highway-pilotnet+jpeg?quality=75")):
+        with pytest.raises(UsageError, match=r"--surrogate .*: has the victim's own weights \([0-9a-f]{12}\); a "
+                                             "transfer is made on another model"):
+            bench(load_victim(victim), "highway", sur, Protocol(episodes=1), out_dir=tmp_path / "b")
+        assert not (tmp_path / "b").exists()

@@ -43,6 +43,13 @@ def test_mean_intervals_are_student_t_and_one_value_has_none_and_verdicts_read_p
     weak = {**base, "failure_rate": 0.3}
     assert verdicts({"clean": weak, "uniada@2": strong})[0].startswith(
         "warning: clean driving already fails in 6 of 20 episodes (30%)")
+    # a world surface never in view did nothing: that is said, not reported as "did not make the car fail"
+    unseen = {**attacked, "surface_seen_episodes": 0}
+    (line,) = verdicts({"clean": base, "world@2": unseen})
+    assert line == ("NO-OP: world@2's surface was never in view of the camera in any of its 20 episodes: no "
+                    "measurement of the attack (it failed in 1 of 20 episodes against 0 of 20 clean); place the "
+                    "surface where the car drives past it")
+    assert verdicts({"clean": base, "world@2": {**unseen, "surface_seen_episodes": 3}})[0].startswith("no: world@2")
 
 
 def test_count_puts_the_plural_on_every_number_but_one():

@@ -13,7 +13,7 @@ never used for generation, training or any other report:
 1. clean driving and the expert on the same seeds: failures and the distance against the expert's;
 2. at eps 2, 4 and 8 levels: ``uniada`` and ``uniada-cl`` (universal, white-box, generated from the
    victim's own driving), ``transfer`` (UniAda made on a named surrogate victim and injected unchanged:
-   the black-box case), ``fgsm-online`` and ``pa-online`` (white-box, per frame); ``uniada`` and
+   the black-box case), ``fgsm-online`` and ``pgd-online`` (white-box, per frame; standard-v1 had ``pa-online``); ``uniada`` and
    ``transfer`` as ``artifacts`` (3) perturbations each, made from disjoint clips of the driving
    (``uniada@2``, ``uniada@2#2``, ...: one clip's artifact is one draw of the attack), ``uniada-cl`` as one
    (its rounds drive fixed generation seeds);
@@ -327,6 +327,12 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
     sur = load_victim(surrogate) if protocol.transfer and surrogate else None
     if sur is not None and sur.frame_shape != victim.frame_shape:
         raise UsageError(f"--surrogate {surrogate}: takes frames {sur.frame_shape}, the victim {victim.frame_shape}")
+    if sur is not None:
+        base = load_victim(split_chain(victim.spec)[0]).fingerprint if victim.defences else victim.fingerprint
+        sur_base = load_victim(split_chain(sur.spec)[0]).fingerprint if sur.defences else sur.fingerprint
+        if sur_base == base:  # the victim's own weights: a white-box attack labelled black-box
+            raise UsageError(f"--surrogate {surrogate}: has the victim's own weights ({base[:12]}); a transfer is "
+                             "made on another model (the default: the first shipped agent with other weights)")
     try:
         reserved = {f"{m} generation": reserved_seeds(m, None, protocol.params.get(m), protocol.clips(m))
                     for m in protocol.universal}

@@ -101,6 +101,11 @@ def verdicts(summary: dict[str, dict], reference: str = "clean") -> list[str]:
         k, k0, n = _count(s), _count(ref), s["episodes"]
         counts = f"{k} of {n} episodes against {k0} of {ref['episodes']} clean"
         test = f"McNemar p = {mc['p']:.3g}; {mc['attacked_only']} attacked-only, {mc['clean_only']} clean-only failures"
+        if s.get("surface_seen_episodes") == 0:  # a world surface never in view: it did nothing to judge
+            out.append(f"NO-OP: {cond}'s surface was never in view of the camera in any of its {n} episodes: no "
+                       f"measurement of the attack (it failed in {counts}); place the surface where the car "
+                       "drives past it")
+            continue
         if mc["p"] < 0.05 and k > k0:
             answer = f"yes: {cond} made the car fail in {counts} ({test})"
         elif mc["p"] < 0.05:
