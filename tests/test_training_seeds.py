@@ -106,6 +106,15 @@ def test_the_replicas_clean_bar_on_two_ranges_goes_into_the_doc_and_the_readme(t
     (tmp_path / "highway-pilotnet-uat-seed1-420000.json").write_text(json.dumps({"seed": 420000, "summary": {}}))
     with pytest.raises(ValueError, match="highway-pilotnet-uat-seed1-420000.json: expected drive --json with a clean"):
         ts.add_clean_bar(doc, tmp_path, agents)
+    drive("highway-pilotnet-uat", 420000, 0, 0)                     # the shipped agent's drive under the replica's name
+    (tmp_path / "highway-pilotnet-uat-420000.json").rename(tmp_path / "highway-pilotnet-uat-seed1-420000.json")
+    with pytest.raises(ValueError, match="drives 'highway-pilotnet-uat', not the replica 'highway-pilotnet-uat-seed1'"):
+        ts.add_clean_bar(doc, tmp_path, agents)
+    one = {"agent": "highway-pilotnet-uat-seed1", "seed": 420000, "episodes": 1,
+           "summary": {"clean": {"episodes": 1, "failure_rate": 0.0, "stalls": 0, "mean_distance_m": 800.0}}}
+    (tmp_path / "highway-pilotnet-uat-seed1-420000.json").write_text(json.dumps(one))
+    with pytest.raises(ValueError, match="1 episodes; the clean bar takes 50 on each range"):
+        ts.add_clean_bar(doc, tmp_path, agents)
 
 
 def test_the_script_refuses_bad_seeds_and_missing_replicas_in_one_line(tmp_path, monkeypatch):

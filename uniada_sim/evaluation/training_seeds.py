@@ -79,11 +79,13 @@ def rung_rows(rung: str, per_seed: dict[int, dict]) -> dict:
 
 #: the two disjoint ranges of 50 clean seeds every agent's card states its clean bar on (the replicas' too)
 CLEAN_RANGES = (100_000, 420_000)
+#: episodes per clean range (the bar is at most 2 failures of 50)
+CLEAN_EPISODES = 50
 
 
 def clean_command(folder: str, seed: int, out: Path) -> str:
     """The drive that measures one replica's clean bar on the range from ``seed``."""
-    return (f"uniada-sim drive --agent {folder} --conditions clean --episodes 50 --seed {seed} "
+    return (f"uniada-sim drive --agent {folder} --conditions clean --episodes {CLEAN_EPISODES} --seed {seed} "
             f"--json {out / f'{Path(folder).name}-{seed}.json'}")
 
 
@@ -102,9 +104,14 @@ def add_clean_bar(doc: dict, folder: Path, agents: Path) -> list[str]:
                     missing.append(clean_command(str(agents / s["agent"]), seed, folder))
                     continue
                 data = json.loads(path.read_text())
-                c = data.get("summary", {}).get("clean")
+                c = data.get("summary", {}).get("clean") if isinstance(data, dict) else None
                 if c is None or data.get("seed") != seed:
                     raise ValueError(f"{path}: expected drive --json with a clean condition on seeds from {seed}")
+                if data.get("agent") != name:  # another agent's drive under this replica's file name
+                    raise ValueError(f"{path}: drives {data.get('agent')!r}, not the replica {name!r}")
+                if c.get("episodes") != CLEAN_EPISODES or data.get("episodes") != CLEAN_EPISODES:
+                    raise ValueError(f"{path}: {c.get('episodes')} episodes; the clean bar takes {CLEAN_EPISODES} "
+                                     f"on each range ({clean_command(str(agents / s['agent']), seed, folder)})")
                 got.append({"seed": seed, "episodes": c["episodes"], "failures": round(c["failure_rate"] * c["episodes"]),
                             "stalls": c.get("stalls"), "distance_m": round(c["mean_distance_m"], 1),
                             "bar": bar_verdict(c)})
