@@ -119,3 +119,16 @@ def test_a_lock_that_is_a_folder_or_garbage_is_one_line(tmp_path):
     (tmp_path / "b.npz.lock").write_bytes(b"\xff\xfe garbage")   # not a lock this tool wrote
     with pytest.raises(LockError, match=r"b.npz.lock: holds no run's owner \('.* garbage'\); remove it if no run uses it"):
         OutputLock.for_file(tmp_path / "b.npz").__enter__()
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("highway-pilotnet" + "+bits" * 5, r"5 defences in a chain; at most 4"),
+    ("highway-pilotnet" + "+median" * 200, r"200 defences in a chain; at most 4"),
+    ("highway-pilotnet+smooth+smooth", r"more than one smooth term; a chain takes one"),
+])
+def test_defence_chains_are_bounded_in_length_and_cost(spec, message):
+    from uniada_sim.errors import UserError
+    from uniada_sim.victims import load_victim
+
+    with pytest.raises(UserError, match=message):
+        load_victim(spec)

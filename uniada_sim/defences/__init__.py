@@ -55,7 +55,17 @@ def split_chain(spec: str) -> tuple[str, list[tuple[str, str]]]:
             break
         chain.insert(0, (name, query))
         parts.pop()
+    if len(chain) > MAX_CHAIN:
+        raise DefenceError(f"victim {spec!r}: {len(chain)} defences in a chain; at most {MAX_CHAIN} (each is applied "
+                           "to every frame, and every attack differentiates through all of them)")
+    if sum(n == "smooth" for n, _ in chain) > 1:
+        raise DefenceError(f"victim {spec!r}: more than one smooth term; a chain takes one (each multiplies the "
+                           "frames a forward pass sees by its n, two by n x n)")
     return "+".join(parts), chain
+
+
+#: the most defence terms a victim spec may chain
+MAX_CHAIN = 4
 
 
 def build(name: str, query: str, spec: str):

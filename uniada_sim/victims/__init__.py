@@ -56,12 +56,21 @@ def load_victim(spec: str, device: str = "cpu", precision: str | None = None) ->
     from uniada_sim.defences import split_chain
 
     given = str(spec).partition(":")[2].partition("?")[0] if ":" in str(spec) else str(spec)
-    if not Path(spec).exists() and not Path(given).exists():  # a model file may hold a + in its name
+
+    def exists(p: str) -> bool:  # a spec too long or odd to be a file name is no file
+        try:
+            return Path(p).exists()
+        except (OSError, ValueError):
+            return False
+
+    if len(str(spec)) > 4096:
+        raise VictimError(f"victim {str(spec)[:60]!r}...: {len(str(spec))} characters; a spec holds at most 4096")
+    if not exists(spec) and not exists(given):  # a model file may hold a + in its name
         base, chain = split_chain(spec)
         if chain:
             return _defended(load_victim(base, device, precision), chain, spec)
     kind, sep, rest = str(spec).partition(":")
-    if sep and kind not in KINDS and not Path(spec).exists():
+    if sep and kind not in KINDS and not exists(spec):
         raise VictimError(f"victim {spec!r}: unknown kind {kind!r}; expected " + ", ".join(f"{k}:" for k in KINDS)
                           + " or an agent name")
     if not sep or kind not in KINDS:
