@@ -132,3 +132,27 @@ def test_defence_chains_are_bounded_in_length_and_cost(spec, message):
 
     with pytest.raises(UserError, match=message):
         load_victim(spec)
+
+
+def test_surfaces_are_bounded_by_the_schema_and_a_missing_lane_is_refused_not_clamped(tmp_path, short_toml):
+    from uniada_sim.sim.config import MAX_SURFACES, ScenarioError, check_surface_budget, load_scenario, \
+        parse_surface_option
+
+    patch = '[[surface]]\nkind = "road-patch"\nahead = 40\nlength = 10\nwidth = 3.5\n'
+    many = tmp_path / "many.toml"
+    many.write_text(short_toml.read_text() + patch * (MAX_SURFACES + 1))
+    with pytest.raises(ScenarioError, match=rf"many.toml: {MAX_SURFACES + 1} \[\[surface\]\] tables; a scenario holds "
+                                            rf"at most {MAX_SURFACES}"):
+        load_scenario(str(many))
+    wide = tmp_path / "wide.toml"
+    wide.write_text(short_toml.read_text() + patch.replace("length = 10\nwidth = 3.5", "length = 100\nwidth = 30\n"
+                                                          "resolution = 50\ncount = 20\nrepeat_every = 200"))
+    with pytest.raises(ScenarioError, match=r"the surfaces' textures hold \d+ pixels with their copies; at most"):
+        load_scenario(str(wide))
+    lanes = load_scenario(str(short_toml)).values["traffic"]["lanes_count"]
+    off = tmp_path / "off.toml"
+    off.write_text(short_toml.read_text() + patch + f"lane = {lanes}\n")
+    with pytest.raises(ScenarioError, match=rf"surface #1: lane = {lanes}: the road has {lanes} lanes"):
+        load_scenario(str(off))
+    with pytest.raises(ScenarioError, match=r"--surface 'x': surface #1: lane = 9: the road has 4 lanes"):
+        check_surface_budget("--surface 'x'", [parse_surface_option("road-patch:ahead=40,length=10,width=3,lane=9")], 4)

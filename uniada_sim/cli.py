@@ -285,6 +285,11 @@ def cmd_compare(args) -> int:
             raise SystemExit("uniada-sim compare: --surface '': expected KIND:KEY=VALUE,... (leave the flag out for "
                              "the default road patch)")
         surface = parse_surface_option(args.surface) if args.surface else None
+        if surface is not None:  # a lane the road does not have, or too many pixels: now, in one line
+            from uniada_sim.sim.config import check_surface_budget, load_scenario
+
+            check_surface_budget(f"--surface {args.surface!r}", [surface],
+                                 load_scenario(scenario).values.get("traffic", {}).get("lanes_count"))
         world_params = parse_world_params(args.world_param)
     conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods,
                                          _attack_settings(args, presets, params), allow_transfer=args.allow_transfer,

@@ -235,6 +235,29 @@ def parse_surface(where: str, table: Any) -> dict[str, Any]:
     return out
 
 
+#: the most [[surface]] tables of a scenario, and the most texture pixels all of them (every copy) may hold:
+#: a surface's texture is drawn into every frame, so both bound a run's memory by the scenario file
+MAX_SURFACES = 16
+MAX_TEXTURE_PIXELS = 16 * 2**20
+
+
+def check_surface_budget(where: str, surfaces: list[dict[str, Any]], lanes: int | None = None) -> None:
+    """Refuse, in one line, surfaces whose textures together pass :data:`MAX_TEXTURE_PIXELS`, or that name a
+    lane the road does not have (``lanes``: the scenario's lane count, when it has one)."""
+    from uniada_sim.sim.surfaces import texture_shape  # cv2 and numpy: only a scenario with surfaces pays for them
+
+    total = 0
+    for i, s in enumerate(surfaces):
+        rows, cols = texture_shape(s)
+        total += rows * cols * s.get("count", 1)
+        if lanes is not None and s.get("lane", -1) >= lanes:
+            raise ScenarioError(f"{where}: surface #{i + 1}: lane = {s['lane']}: the road has {lanes} lanes "
+                                f"(0 to {lanes - 1} from the left, or -1 for the ego's start lane)")
+    if total > MAX_TEXTURE_PIXELS:
+        raise ScenarioError(f"{where}: the surfaces' textures hold {total} pixels with their copies; at most "
+                            f"{MAX_TEXTURE_PIXELS} (lower resolution, size or count)")
+
+
 def _surface_extent(s: dict[str, Any]) -> float:
     """Extent of a surface along the road [m] (a billboard's width counts, whatever it faces)."""
     if s["kind"] == "road-patch":
@@ -321,8 +344,12 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
                 raise ScenarioError(
                     f"{path}: [{section}] missing key {key_name!r}: expected {key.expected()} ({key.doc})")
             values[section][key_name] = _check(path, section, key_name, key, given[key_name])
+    if len(surfaces) > MAX_SURFACES:
+        raise ScenarioError(f"{path}: {len(surfaces)} [[surface]] tables; a scenario holds at most {MAX_SURFACES} "
+                            "(each is drawn into every frame)")
     if surfaces:  # absent, not empty, without surfaces: the values (and every key made of them) stay as before
         values["surface"] = [parse_surface(f"{path}: [[surface]] #{i + 1}", t) for i, t in enumerate(surfaces)]
+        check_surface_budget(str(path), values["surface"], values.get("traffic", {}).get("lanes_count"))
     cam = values["camera"]
     given = [k for k in DASHCAM_KEYS if k in cam]
     if cam["view"] == "dashcam" and len(given) < len(DASHCAM_KEYS):

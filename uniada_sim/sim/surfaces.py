@@ -122,7 +122,10 @@ def place(surface: dict, road, ego) -> list[Quad]:
             quads.append(_billboard(surface, lanes, s_near, shape))
             continue
         lane_idx = surface.get("lane", -1)
-        lane = start if lane_idx < 0 else lanes[min(lane_idx, len(lanes) - 1)]
+        if lane_idx >= len(lanes):  # never clamped to another lane: the surface would be somewhere else
+            raise ValueError(f"surface lane = {lane_idx}: the road has {len(lanes)} lanes (0 to {len(lanes) - 1} "
+                             "from the left, or -1 for the ego's start lane)")
+        lane = start if lane_idx < 0 else lanes[lane_idx]
         if surface["kind"] == "road-patch":
             length, width = surface["length"], surface["width"]
             p, f, r = _lane_frame(lane, s_near + length / 2, surface["lateral"])
