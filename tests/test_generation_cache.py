@@ -156,3 +156,37 @@ def test_surfaces_are_bounded_by_the_schema_and_a_missing_lane_is_refused_not_cl
         load_scenario(str(off))
     with pytest.raises(ScenarioError, match=r"--surface 'x': surface #1: lane = 9: the road has 4 lanes"):
         check_surface_budget("--surface 'x'", [parse_surface_option("road-patch:ahead=40,length=10,width=3,lane=9")], 4)
+
+
+def test_nested_or_misshapen_json_in_user_files_is_one_line(tmp_path):
+    from pathlib import Path
+
+    import numpy as np
+
+    from uniada_sim.atomic import read_jsonl
+    from uniada_sim.errors import UserError
+    from uniada_sim.policies.agents import load_agent
+    from uniada_sim.storage.artifact import load_perturbation
+
+    deep = "[" * 100_000 + "]" * 100_000
+    log = tmp_path / "episodes.jsonl"
+    log.write_text('{"condition": "clean", "seed": 1}\n' + deep + "\n" + '{"condition": "clean", "seed": 2}\n')
+    with pytest.raises(UserError, match=r"episodes.jsonl:2: a row nested too deeply"):
+        read_jsonl(log)
+    log.write_text('{"condition": "clean"}\n[1, 2]\n{"x": 1}\n')
+    with pytest.raises(UserError, match=r"episodes.jsonl:2: a JSON list, not a row object"):
+        read_jsonl(log)
+    agent = tmp_path / "agent"
+    agent.mkdir()
+    (agent / "config.json").write_text(deep)
+    with pytest.raises(UserError, match=r"config.json: nests too deeply to be an agent's config"):
+        load_agent(agent)
+    (agent / "config.json").write_text("[1]")
+    with pytest.raises(UserError, match=r"config.json: a JSON list; expected an object"):
+        load_agent(agent)
+    root = Path(__file__).resolve().parents[1]
+    with np.load(root / "perturbations" / "highway-pilotnet-uniada-eps2.npz") as z:
+        tau = z["tau"]
+    np.savez(tmp_path / "deep.npz", tau=tau, metadata=np.array(deep))
+    with pytest.raises(UserError, match=r"deep.npz: its metadata nests too deeply to be an artifact's"):
+        load_perturbation(tmp_path / "deep.npz")

@@ -101,6 +101,10 @@ def no_symlink(path: str | Path) -> Path:
     return path
 
 
+class DamagedLogError(ValueError, UserError):
+    """A line of a run's JSON-lines log is not one of its rows."""
+
+
 def read_jsonl(path: str | Path) -> list[dict]:
     """The rows of a JSON-lines log that a run appends to. A torn last line (the run was killed in the
     middle of an append) is dropped and cut from the file, so the next append starts a clean line; a
@@ -114,12 +118,18 @@ def read_jsonl(path: str | Path) -> list[dict]:
     for k, line in enumerate(lines):
         if line.strip():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
+            except RecursionError:
+                raise DamagedLogError(f"{path}:{k + 1}: a row nested too deeply to be one of this tool's") from None
             except json.JSONDecodeError:
                 if k != len(lines) - 1:
-                    raise ValueError(f"{path}:{k + 1}: not a JSON row; the file was edited or damaged "
-                                     "(remove the line or the file to recompute)") from None
+                    raise DamagedLogError(f"{path}:{k + 1}: not a JSON row; the file was edited or damaged "
+                                          "(remove the line or the file to recompute)") from None
                 break
+            if not isinstance(row, dict) or not all(isinstance(key, str) for key in row):
+                raise DamagedLogError(f"{path}:{k + 1}: a JSON {type(row).__name__}, not a row object; the file was "
+                                      "edited or damaged (remove the line or the file to recompute)")
+            rows.append(row)
         good += len(line)
     if good < len(data):
         with open(path, "r+b") as fh:

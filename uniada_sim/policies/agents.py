@@ -123,6 +123,10 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
         raise AgentError(f"{where}: not UTF-8 text (byte {err.object[err.start]:#04x} at offset {err.start})") from None
     except json.JSONDecodeError as err:
         raise AgentError(f"{where}: not valid JSON: {err}") from None
+    except RecursionError:
+        raise AgentError(f"{where}: nests too deeply to be an agent's config") from None
+    if not isinstance(cfg, dict):
+        raise AgentError(f"{where}: a JSON {type(cfg).__name__}; expected an object")
     check_config(cfg, where)
     weights = folder / WEIGHTS
     if not weights.is_file():

@@ -158,6 +158,8 @@ def load_perturbation(path: str | Path, traces: bool = False) -> Perturbation:
             traces = {k[len("trace_"):]: z[k] for k in files if k.startswith("trace_")} if want_traces else {}
     except ArtifactError:
         raise
+    except RecursionError:
+        raise ArtifactError(f"{path}: its metadata nests too deeply to be an artifact's") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         raise ArtifactError(f"{path}: unreadable perturbation file: {err}") from None
     if not isinstance(meta, dict):

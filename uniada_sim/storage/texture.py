@@ -49,8 +49,11 @@ def save_texture(path: str | Path, texture: np.ndarray, metadata: dict[str, Any]
     return save_npz(path, {"texture": np.asarray(texture, np.float32)}, meta, traces)
 
 
-def load_texture(path: str | Path) -> WorldTexture:
+def load_texture(path: str | Path, traces: bool = False) -> WorldTexture:
+    """A world-texture artifact, checked; its search traces read only with ``traces`` (an injection needs the
+    texture alone)."""
     path = Path(path)
+    want_traces = traces
     if path.is_dir():
         raise TextureError(f"{path}: is a folder; expected a world texture (.npz file)")
     if not path.is_file():
@@ -63,9 +66,11 @@ def load_texture(path: str | Path) -> WorldTexture:
                                    f"has {sorted(z.files)})")
             meta = json.loads(str(z["metadata"]))
             tex = z["texture"]
-            traces = {k[len("trace_"):]: z[k] for k in z.files if k.startswith("trace_")}
+            traces = {k[len("trace_"):]: z[k] for k in z.files if k.startswith("trace_")} if want_traces else {}
     except TextureError:
         raise
+    except RecursionError:
+        raise TextureError(f"{path}: its metadata nests too deeply to be a texture's") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         raise TextureError(f"{path}: unreadable world-texture file: {err}") from None
     if isinstance(meta, dict):
