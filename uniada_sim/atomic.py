@@ -248,9 +248,10 @@ def claim_folder(folder: str | Path, settings: dict, overwrite: bool = False) ->
     write_text(record, json.dumps(now, indent=1, sort_keys=True) + "\n")
 
 
-#: what an --overwrite leaves in place: the lock and the append-only logs (their rows are keyed one by one,
-#: so rows of the new settings are reused and the others are not)
-KEPT_ON_OVERWRITE = (".lock", "episodes.jsonl", "rows.jsonl")
+#: what an --overwrite leaves in place: the lock, the append-only logs (their rows are keyed one by one, so
+#: rows of the new settings are reused and the others are not) and the artifacts those rows name (``offline``
+#: keys each file by its row's key)
+KEPT_ON_OVERWRITE = (".lock", "episodes.jsonl", "rows.jsonl", "artifacts")
 
 
 def _move_aside(folder: Path) -> Path | None:
