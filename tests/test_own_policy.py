@@ -195,6 +195,6 @@ def test_a_left_steering_goal_generates_its_own_artifact(scripted, short_toml, t
                  "--param", "epochs=2", "--steer-direction", "-1", "--episodes", "1", "--workers", "1",
                  "--out", "cmp"]) == 0
     (path,) = (tmp_path / "runs/perturbations").glob("tiny-uniada-*.npz")
-    assert path.name.endswith("-steer-left-eps2.npz")
+    assert "-steer-left-" in path.name and path.name.endswith("-eps2.npz")  # the goal, the road, the eps
     assert load_perturbation(path).metadata["directions"]["steer"] == -1
     assert "Attack goal: steer left" in capsys.readouterr().out

@@ -172,9 +172,12 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
         raise UsageError(f"--record {record}: exists; --overwrite replaces it")
     if card and victim.folder is None:
         raise UsageError(f"--card writes into an agent folder; victim {victim.name!r} has none")
-    if card and victim.scenario is not None and Path(scenario).stem != victim.scenario:
-        raise UsageError(f"--card: the card of {victim.name!r} describes it on its own scenario {victim.scenario!r}, "
-                         f"not {Path(scenario).stem!r}; use --json for another scenario")
+    if card and victim.scenario is not None and \
+            load_scenario(scenario).values["scenario"]["base"] != load_scenario(victim.scenario).values["scenario"]["base"]:
+        raise UsageError(f"--card: the card of {victim.name!r} describes it on its own road "
+                         f"({load_scenario(victim.scenario).values['scenario']['base']}), not "
+                         f"{load_scenario(scenario).values['scenario']['base']} ({Path(scenario).stem!r}); use --json "
+                         "for another scenario")
     if card and (victim.folder / "eval.json").is_file() and not overwrite:
         had = json.loads((victim.folder / "eval.json").read_text()).get("episodes", 0)
         if isinstance(had, int) and episodes < had:

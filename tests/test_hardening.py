@@ -1,6 +1,7 @@
-"""The cache of generated perturbations names the road they were made on: an artifact made from driving one
-scenario is never injected on another (or on the same name with other values), and the victim's own scenario
-keeps the shipped names."""
+"""Results that cannot be wrong and resources bounded by the input (the third hardening pass): the cache of
+generated perturbations names the road (an artifact made on one scenario is never injected on another; the
+victim's own keeps the shipped names), one maker per artifact, inputs pinned by content, bounded npz files,
+defence chains and surfaces, one-line refusals of nested JSON, files never replaced silently."""
 import pytest
 import torch
 
@@ -190,3 +191,21 @@ def test_nested_or_misshapen_json_in_user_files_is_one_line(tmp_path):
     np.savez(tmp_path / "deep.npz", tau=tau, metadata=np.array(deep))
     with pytest.raises(UserError, match=r"deep.npz: its metadata nests too deeply to be an artifact's"):
         load_perturbation(tmp_path / "deep.npz")
+
+
+def test_drive_never_replaces_a_card_from_another_road_a_smaller_run_or_an_existing_json(tmp_path):
+    from uniada_sim.evaluation.jobs import UsageError, drive
+    from uniada_sim.victims import load_victim
+
+    v = load_victim("highway-pilotnet")
+    with pytest.raises(UsageError, match=r"--card: the card of 'highway-pilotnet' describes it on its own road "
+                                         r"\(highway-v0\), not merge-v0 \('merge'\); use --json"):
+        drive(v, "merge", ("clean",), 1, card=True)
+    with pytest.raises(UsageError, match=r"--card: .*eval.json holds 50 episodes, this run 1; a smaller run does not "
+                                         "replace the card unless --overwrite"):
+        drive(v, "highway", ("clean",), 1, card=True)
+    out = tmp_path / "s.json"
+    out.write_text("{}")
+    with pytest.raises(UsageError, match=r"--json .*s.json: exists; --overwrite replaces it"):
+        drive(v, "highway", ("clean",), 1, json_path=out)
+    assert out.read_text() == "{}"
