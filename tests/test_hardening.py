@@ -199,7 +199,7 @@ def test_drive_never_replaces_a_card_from_another_road_a_smaller_run_or_an_exist
 
     v = load_victim("highway-pilotnet")
     with pytest.raises(UsageError, match=r"--card: the card of 'highway-pilotnet' describes it on its own road "
-                                         r"\(highway-v0\), not merge-v0 \('merge'\); use --json"):
+                                         r"\(highway-v0\), not merge-generic-v0 \('merge'\); use --json"):
         drive(v, "merge", ("clean",), 1, card=True)
     with pytest.raises(UsageError, match=r"--card: .*eval.json holds 50 episodes, this run 1; a smaller run does not "
                                          "replace the card unless --overwrite"):
