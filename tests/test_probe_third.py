@@ -176,7 +176,7 @@ CLI_CASES = [
        "--out", "{tmp}/kept.txt/o"], "kept.txt/o", "is a file, not a folder", id="out-offline-inside-a-file"),
     P([*COMPARE, "--out", "{ro}/cmp"], "ro/cmp", "not writable", id="out-compare-read-only-folder"),
     P(["record", "--scenario", SHORT, "--out", "{ro}/r.h5"], "ro/r.h5", "not writable", id="out-record-read-only-folder"),
-    P([*COMPARE, "--out", ""], "--out ''", id="out-compare-empty-string"),
+    P([*COMPARE, "--out", ""], "argument --out: '': expected a path", id="out-compare-empty-string"),
 ]
 
 
@@ -349,10 +349,8 @@ class WorkStarted(RuntimeError):
 #: (module, function) where work begins: patched to raise WorkStarted, so an accepted call ends at once
 HEAVY = [("uniada_sim.evaluation.closed_loop", "run_jobs"), ("uniada_sim.evaluation.closed_loop", "worker_pool"),
          ("uniada_sim.evaluation.schedule", "worker_pool"), ("uniada_sim.evaluation.generate", "worker_pool"),
-         ("uniada_sim.evaluation.generate", "_generate"), ("uniada_sim.evaluation.generate", "_drive_clip"),
-         ("uniada_sim.evaluation.generate", "run_attack"), ("uniada_sim.evaluation.offline", "run_attack"),
-         ("uniada_sim.evaluation.offline", "evaluate_offline"), ("uniada_sim.evaluation.jobs", "run_attack"),
-         ("uniada_sim.evaluation.jobs", "evaluate_offline"), ("uniada_sim.evaluation.jobs", "run_episode")]
+         ("uniada_sim.evaluation.generate", "_drive_clip"), ("uniada_sim.evaluation.jobs", "run_episode"),
+         ("uniada_sim.attacks.base", "Attack.generate")]  # every attack's search (its settings are checked before)
 
 
 @pytest.fixture
@@ -360,11 +358,14 @@ def no_work(monkeypatch, scratch):
     import importlib
 
     for mod, name in HEAVY:
-        m = importlib.import_module(mod)
-        if hasattr(m, name):
-            def stop(*a, _where=f"{mod}.{name}", **k):
+        target = importlib.import_module(mod)
+        *owner, name = name.split(".")
+        for part in owner:
+            target = getattr(target, part)
+        if hasattr(target, name):
+            def stop(*a, _where=f"{mod}.{'.'.join([*owner, name])}", **k):
                 raise WorkStarted(f"accepted: work started at {_where}")
-            monkeypatch.setattr(m, name, stop)
+            monkeypatch.setattr(target, name, stop)
     monkeypatch.chdir(scratch)
     return scratch
 

@@ -119,6 +119,9 @@ def read_jsonl(path: str | Path) -> list[dict]:
         if line.strip():
             try:
                 row = json.loads(line)
+            except UnicodeDecodeError:
+                raise DamagedLogError(f"{path}:{k + 1}: not UTF-8 text; the file was edited or damaged (remove the "
+                                      "line or the file to recompute)") from None
             except RecursionError:
                 raise DamagedLogError(f"{path}:{k + 1}: a row nested too deeply to be one of this tool's") from None
             except json.JSONDecodeError:
@@ -230,10 +233,15 @@ def claim_folder(folder: str | Path, settings: dict, overwrite: bool = False) ->
     if record.is_file():
         try:
             old = json.loads(record.read_text())
-        except (ValueError, UnicodeDecodeError):
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            old = None
+        if not isinstance(old, dict):  # not a settings record this tool wrote: unreadable, never reused
             old = None
         if old == now:
             return
+        if not overwrite and old is None:
+            raise FolderTakenError(f"{record}: not a settings record (unreadable, or not a JSON object); pass "
+                                   "--overwrite to replace the folder's results, or choose another output folder")
         if not overwrite:
             changed = sorted(k for k in set(now) | set(old or {}) if (old or {}).get(k) != now.get(k))
             what = ", ".join(changed) or "unreadable settings.json"

@@ -413,18 +413,24 @@ def main(argv: list[str] | None = None) -> int:
     from uniada_sim.atomic import OutputLock
 
     OutputLock.force = bool(getattr(args, "force", False))  # per command: a later call in this process starts over
-    check_before_work(args)
     if argv is not None:  # called from Python (tests): errors propagate
+        check_before_work(args)
         return run(args)
     import signal
 
     signal.signal(signal.SIGINT, signal.default_int_handler)  # the console script kept Ctrl-C quiet until here
     try:
+        check_before_work(args)
         return run(args)
     except KeyboardInterrupt as err:  # an Interrupted says what the run kept
         print(f"uniada-sim {args.command}: {str(err) or 'interrupted'}", file=sys.stderr)
         return 130
     except Exception as err:  # a bug, not bad input: one line, the traceback in a file
+        if isinstance(err, OSError) and err.filename is not None:  # a path the system refuses: the path and why
+            name = str(err.filename)
+            shown = repr(name[:80] + "...") if len(name) > 80 else repr(name)
+            print(f"uniada-sim {args.command}: {shown}: {err.strerror or err}", file=sys.stderr)
+            return 1
         import tempfile
         import traceback
 

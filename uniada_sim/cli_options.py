@@ -50,6 +50,16 @@ non_negative = inputs.parser(inputs.NON_NEGATIVE)
 artifacts_per_cell = inputs.parser(inputs.ARTIFACTS)
 
 
+def path_arg(text: str) -> Path:
+    """argparse type: a file or folder path, not empty (``--out ''`` would name the current folder) and without
+    a NUL byte (no system takes one)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a path")
+    if "\x00" in text:
+        raise argparse.ArgumentTypeError(f"{text!r}: a path holds no NUL byte")
+    return Path(text)
+
+
 def boolean(text: str) -> bool:
     """argparse type: true/false (also 1/0, yes/no)."""
     t = text.strip().lower()
@@ -188,7 +198,7 @@ def add_metric_arg(p) -> None:
 
 
 def add_video_arg(p) -> None:
-    p.add_argument("--video", type=Path, default=None, metavar="FILE.mp4",
+    p.add_argument("--video", type=path_arg, default=None, metavar="FILE.mp4",
                    help="write one seed's episodes, clean and attacked camera views side by side with the steering "
                         "arrows and the failure moment marked, as an MP4")
     p.add_argument("--video-seed", type=seed, default=None, help="the seed --video shows (default: the first seed)")
@@ -198,7 +208,7 @@ def add_rerun_args(p) -> None:
     """The shared option set of every command that can log to rerun."""
     g = p.add_argument_group("rerun")
     g.add_argument("--rerun", action="store_true", help="log to rerun (default: save to recordings/<command>.rrd)")
-    g.add_argument("--save", type=Path, default=None, help="write the rerun log to this .rrd file")
+    g.add_argument("--save", type=path_arg, default=None, help="write the rerun log to this .rrd file")
     g.add_argument("--spawn", action="store_true", help="open the native rerun viewer")
     g.add_argument("--serve", action="store_true",
                    help="serve the web viewer (port 9090, data on 9876) on --bind, and keep serving after the run "
@@ -233,7 +243,7 @@ def check_serve_ports(args) -> None:
 
 def add_attack_common(p, offline: bool = False) -> None:
     add_victim_arg(p, aliases=("--agent", "--model") if offline else ("--agent",))
-    p.add_argument("--recording", type=Path, required=not offline,
+    p.add_argument("--recording", type=path_arg, required=not offline,
                    help="recording (.h5) whose frames are attacked (the same as --dataset recording:PATH)")
     if offline:
         p.add_argument("--dataset", action="append", default=[],
@@ -317,7 +327,7 @@ def _add_record(sub) -> None:
     p.add_argument("--noise-std", type=non_negative, default=0.0,
                    help="std of Gaussian noise on the executed normalised action; frames stay labelled "
                         "with the clean expert action (default: 0)")
-    p.add_argument("--out", type=Path, default=None, help="output .h5 (default: recordings/<scenario>-<driver>.h5)")
+    p.add_argument("--out", type=path_arg, default=None, help="output .h5 (default: recordings/<scenario>-<driver>.h5)")
     p.add_argument("--resume", action="store_true",
                    help="append the missing episodes to an interrupted --out (after Ctrl-C or a hard kill)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out (default: refuse)")
@@ -349,9 +359,9 @@ def _add_drive(sub) -> None:
                    help="comma list of expert (the teacher on the same seeds), clean, noise (default: all three)")
     add_pool_args(p)
     add_metric_arg(p)
-    p.add_argument("--record", type=Path, default=None, help="write the victim's clean episodes to this .h5")
+    p.add_argument("--record", type=path_arg, default=None, help="write the victim's clean episodes to this .h5")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --record file (default: refuse)")
-    p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
+    p.add_argument("--json", type=path_arg, default=None, help="also write the summary as JSON")
     p.add_argument("--card", action="store_true",
                    help="write eval.json and the model card README.md into the agent folder")
     add_video_arg(p)
@@ -364,9 +374,9 @@ def _add_attack(sub) -> None:
     add_attack_common(p)
     p.add_argument("--method", "--methods", dest="method", default="uniada",
                    help=f"the attack: {', '.join(FRAME_ATTACK_NAMES)} (default: uniada); --methods is an alias")
-    p.add_argument("--out", type=Path, required=True, help="the artifact .npz to write")
+    p.add_argument("--out", type=path_arg, required=True, help="the artifact .npz to write")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out artifact (default: refuse)")
-    p.add_argument("--plot", type=Path, default=None, help="also write a PNG of the ME and AWS weight traces")
+    p.add_argument("--plot", type=path_arg, default=None, help="also write a PNG of the ME and AWS weight traces")
     add_rerun_args(p)
 
 
@@ -378,7 +388,7 @@ def _add_offline(sub) -> None:
                    help=f"comma list of {', '.join(FRAME_ATTACK_NAMES)}, or 'all' (default: all); --method is an alias")
     p.add_argument("--runs", type=count, default=5,
                    help="runs per method and clip, seeds seed..seed+runs-1 (default: 5)")
-    p.add_argument("--out", dest="out_dir", type=Path, default=None,
+    p.add_argument("--out", dest="out_dir", type=path_arg, default=None,
                    help="tables, figures, rows.jsonl and the artifacts (default: runs/offline/<victim>-<digest of the "
                         "settings, clips by content>)")
     p.add_argument("--overwrite", action="store_true",
@@ -391,7 +401,7 @@ def _add_compare(sub) -> None:
     p = sub.add_parser("compare", help="main job: paired clean / attacked closed-loop episodes")
     add_victim_arg(p, default=DEFAULT_VICTIM)
     add_scenario_arg(p)
-    p.add_argument("--perturbation", type=Path, action="append", default=[],
+    p.add_argument("--perturbation", type=path_arg, action="append", default=[],
                    help="universal artifact .npz (repeatable); each joins the conditions as <file stem>")
     p.add_argument("--conditions", dest="methods", default="uniada,noise",
                    help=f"comma list: universal methods generated (or taken from perturbations/) at --eps "
@@ -420,14 +430,14 @@ def _add_compare(sub) -> None:
                         "lines:ahead=40,width=0.5,lines=3,gap=2,angle=30); default: "
                         "road-patch:ahead=50,length=10,width=3.5,lateral=2 (one lane by 10 m, centred on the right "
                         "marking of the ego's lane)")
-    p.add_argument("--texture", type=Path, default=None,
+    p.add_argument("--texture", type=path_arg, default=None,
                    help="a world-texture .npz to inject as the world condition (its own surface) instead of "
                         "optimising one")
     p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
                    help=f"uniada-world hyperparameters ({', '.join(WORLD_ATTACK_KEYS)}; objectives=steer is "
                         f"DeepBillboard's objective) and its rounds ({', '.join(WORLD_ROUND_KEYS)}); the lines "
                         "search's queries, query_seeds; repeatable")
-    p.add_argument("--out", dest="out_dir", type=Path, default=None,
+    p.add_argument("--out", dest="out_dir", type=path_arg, default=None,
                    help="default: runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the "
                         "settings>; a folder holding the report of other settings is refused")
     p.add_argument("--overwrite", action="store_true",
@@ -464,7 +474,7 @@ def _add_sweep(sub) -> None:
     p.add_argument("--areas", default=None, help="comma list of surface areas [m²] for --surface (e.g. 10,20,35)")
     p.add_argument("--world-param", action="append", default=[], metavar="KEY=VALUE",
                    help="uniada-world hyperparameters and rounds for --surface (as on compare); repeatable")
-    p.add_argument("--out", dest="out_dir", type=Path, default=None,
+    p.add_argument("--out", dest="out_dir", type=path_arg, default=None,
                    help="sweep.csv, sweep.md, frontier.png and one resumable folder per victim (default: "
                         "runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the grid>; the world sweep: "
                         "runs/sweep-world/<victims>-n<episodes>-s<seed>-<digest>)")
@@ -507,7 +517,7 @@ def _add_bench(sub) -> None:
                    help="perturbations of uniada and of transfer per eps, made from disjoint clips of the driving "
                         "(default: 3, the protocol's; uniada-cl makes one; another number is stated on the card)")
     add_pool_args(p)
-    p.add_argument("--out", dest="out_dir", type=Path, default=None,
+    p.add_argument("--out", dest="out_dir", type=path_arg, default=None,
                    help="bench.json, bench.md and the resumable episodes.jsonl (default: "
                         "runs/bench/<victim>-n<episodes>-<digest of the settings>)")
     p.add_argument("--publish", action="store_true",

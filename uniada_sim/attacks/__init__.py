@@ -102,6 +102,8 @@ def parse_param_args(items: list[str], methods: list[str]) -> dict[str, dict]:
             raise AttackError(f"--param {item!r}: unknown parameter {bare!r} for {', '.join(methods)}; "
                               f"valid keys: {', '.join(valid)}")
         for m in targets:
+            if bare in out[m]:
+                raise AttackError(f"--param {item!r}: {bare!r} given twice for {m}; give each parameter once")
             out[m][bare] = parse_value(ATTACKS[m], bare, value)
     return out
 

@@ -285,7 +285,12 @@ def parse_value(cls: type[Attack], key: str, text: str):
                 raise ValueError
             return t.lower() in ("true", "1", "yes")
         if isinstance(default, int):
-            return int(t)
+            if not t.lstrip("-").isascii():
+                raise ValueError
+            v = int(t)
+            if abs(v) > MAX_INT_PARAM:  # epochs=10**12: refused now, not after a night of optimising
+                raise AttackError(f"{cls.name}: parameter {key}={text!r}: expected at most {MAX_INT_PARAM}")
+            return v
         if isinstance(default, float) or default is None:
             if "/" in t:  # 2/255, the authors' way of writing steps
                 num, den = t.split("/", 1)
@@ -304,6 +309,8 @@ def parse_value(cls: type[Attack], key: str, text: str):
 
 #: hyperparameters whose default is None and whose values are counts
 INT_OR_NONE = ("iterations", "bs")
+#: the largest whole-number hyperparameter (epochs, rounds, iterations, batch sizes)
+MAX_INT_PARAM = 100_000
 #: hyperparameters with a non-None default that also take none (PA: iterations none = reach the bound)
 NONE_ALLOWED = ("iterations",)
 

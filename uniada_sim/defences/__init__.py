@@ -44,6 +44,9 @@ def split_chain(spec: str) -> tuple[str, list[tuple[str, str]]]:
     Terms are taken from the right while they name a defence, so a path holding ``+`` stays whole;
     a trailing term whose name is close to a defence's (``+jpg``) is refused as a typo."""
     parts = str(spec).split("+")
+    if len(parts) > 1 and any(not p.strip() for p in parts[1:]) and "/" not in str(spec) and "." not in parts[0]:
+        raise DefenceError(f"victim {spec!r}: an empty defence term (a '+' with nothing after it); expected "
+                           "SPEC+DEFENCE[?key=value&...]")
     chain: list[tuple[str, str]] = []
     while len(parts) > 1:
         name, _, query = parts[-1].partition("?")

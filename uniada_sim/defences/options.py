@@ -26,8 +26,15 @@ class Option:
 def parse_options(cls, query: str, where: str) -> dict[str, Any]:
     """``quality=75&bpda=none`` -> {"quality": 75, "bpda": "none"}, every key and value checked."""
     values = {k: o.default for k, o in cls.OPTIONS.items()}
+    seen: set[str] = set()
     for item in filter(None, query.split("&")):
         key, sep, text = item.partition("=")
+        if key in seen:
+            raise DefenceError(f"{where}: option {key!r} given twice; give each option once")
+        seen.add(key)
+        if not text.isascii():  # int("７５") is 75: only what the user can see as ASCII digits
+            kind = "an integer" if getattr(cls.OPTIONS.get(key), "type", None) is int else "a value"
+            raise DefenceError(f"{where}: option {key}={text!r}: expected {kind} in ASCII characters")
         opt = cls.OPTIONS.get(key)
         if opt is None or not sep:
             raise DefenceError(f"{where}: {'unknown option ' + repr(key) if opt is None else repr(item) + ' has no value'}"

@@ -42,7 +42,7 @@ from uniada_sim.evaluation.report import count, markdown_table, metrics_table, v
 from uniada_sim.evaluation.world import (DEFAULT_LINES, DEFAULT_SURFACE, LINES_SEED, ensure_texture, search_lines,
                                          world_reserved_seeds)
 from uniada_sim.policies.card import write_card
-from uniada_sim.sim.config import load_scenario, parse_surface_option
+from uniada_sim.sim.config import check_surface_budget, load_scenario, parse_surface_option
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.sim.expert import ExpertConfig
 from uniada_sim.sim.rollout import ExpertPolicy, run_episode
@@ -260,6 +260,11 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
                                  f"(weights {victim.fingerprint[:12]}); --allow-transfer injects it anyway")
             warn(f"{texture}: made for {art.metadata.get('agent')!r}, injected into {victim.name!r} (transfer)")
         surface = art.surface
+        try:  # its surface on this road: a lane the road lacks is refused now, not at the first episode
+            check_surface_budget(f"--texture {texture}", [surface],
+                                 load_scenario(scenario).values.get("traffic", {}).get("lanes_count"))
+        except ValueError as err:
+            raise UsageError(str(err)) from None
     if mode == "lines-search":  # the black-box baseline: its own surface, found by driving
 
         start = surface if surface is not None and surface["kind"] == "lines" else parse_surface_option(DEFAULT_LINES)

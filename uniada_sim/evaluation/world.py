@@ -74,6 +74,8 @@ def parse_world_params(items: list[str]) -> dict:
         key = key.strip()
         if not sep or not key:
             raise AttackError(f"--world-param {item!r}: expected KEY=VALUE")
+        if key in out:
+            raise AttackError(f"--world-param {item!r}: {key!r} given twice; give each parameter once")
         if key in ("queries", "query_seeds"):   # the lines search's budget
             try:
                 out[key] = int(value)

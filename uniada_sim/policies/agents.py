@@ -9,6 +9,7 @@ the weights with strict key and shape checks; nothing is unpickled.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import TYPE_CHECKING
 
 from uniada_sim.atomic import file_sha256 as sha256, partial_path, write_text
 from uniada_sim.errors import UserError
+from uniada_sim.sim.config import scenario_names
 
 if TYPE_CHECKING:  # torch is imported where weights are read or written: finding a folder stays light
     import torch
@@ -83,6 +85,9 @@ def resolve(name_or_path: str | Path) -> Path:
     q = agents_dir() / str(name_or_path)
     if (q / CONFIG).is_file():
         return q
+    for folder in (p, q):
+        if (folder / CONFIG).is_dir():
+            raise AgentError(f"{folder / CONFIG}: is a folder; an agent folder holds the file {CONFIG}")
     raise AgentError(f"agent {str(name_or_path)!r}: no folder with {CONFIG} at {p} or {q}; "
                      f"shipped agents: {agent_names()}")
 
@@ -109,6 +114,22 @@ def check_config(cfg, where: Path) -> None:
     for key in ("train_config",):
         if key in cfg and not isinstance(cfg[key], dict):
             raise AgentError(f"{where}: field {key!r} is {cfg[key]!r}; expected an object")
+    for key, v in cfg["arch_kwargs"].items():  # the architecture's sizes: whole numbers, never NaN or text
+        if isinstance(v, float) and not (math.isfinite(v) and v.is_integer()):
+            raise AgentError(f"{where}: field arch_kwargs.{key} is {v!r}; expected a whole number")
+    if Path(cfg["scenario"]).suffix != ".toml" and cfg["scenario"] not in scenario_names():  # a name: a known one
+        raise AgentError(f"{where}: field 'scenario' is {cfg['scenario']!r}; expected one of {scenario_names()} "
+                         "or a path to a .toml file")
+
+
+def _no_duplicate_keys(pairs):
+    """json object hook: a key given twice is refused (JSON keeps the last one silently)."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise AgentError(f"key {k!r} given twice")
+        out[k] = v
+    return out
 
 
 def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
@@ -116,7 +137,9 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
     folder = resolve(name_or_path)
     where = folder / CONFIG
     try:
-        cfg = json.loads((folder / CONFIG).read_bytes().decode("utf-8"))
+        cfg = json.loads((folder / CONFIG).read_bytes().decode("utf-8"), object_pairs_hook=_no_duplicate_keys)
+    except AgentError as err:
+        raise AgentError(f"{where}: {err}") from None
     except FileNotFoundError:
         raise AgentError(f"{where}: missing (an agent folder holds config.json and model.safetensors)") from None
     except UnicodeDecodeError as err:
@@ -129,6 +152,8 @@ def load_agent(name_or_path: str | Path, device: str = "cpu") -> Agent:
         raise AgentError(f"{where}: a JSON {type(cfg).__name__}; expected an object")
     check_config(cfg, where)
     weights = folder / WEIGHTS
+    if weights.is_dir():
+        raise AgentError(f"{weights}: is a folder; expected the weights file (safetensors)")
     if not weights.is_file():
         raise AgentError(f"{weights}: weights file missing")
     digest = sha256(weights)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -279,6 +280,10 @@ def parse_surface_option(text: str) -> dict[str, Any]:
         name, eq, value = item.partition("=")
         if not eq:
             raise ScenarioError(f"--surface {text!r}: {item!r} is not key=value")
+        if name.strip() == "kind":
+            raise ScenarioError(f"--surface {text!r}: key 'kind' may not change the kind (the part before ':')")
+        if name.strip() in table:
+            raise ScenarioError(f"--surface {text!r}: {name.strip()!r} given twice; give each key once")
         try:
             table[name.strip()] = int(value) if value.strip().lstrip("-").isdigit() else float(value)
         except ValueError:
@@ -309,11 +314,18 @@ def parse_scenario(path: Path, text: str, name: str | None = None,
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+        m = re.search(r"at line (\d+)", str(err))
+        lines = text.splitlines()
+        at = lines[int(m[1]) - 1].strip() if m and 0 < int(m[1]) <= len(lines) else ""
+        why = " (a key given twice?)" if "overwrite" in str(err).lower() else ""
+        raise ScenarioError(f"{path}: not valid TOML: {err}" + (f": {at[:80]!r}{why}" if at else "")) from None
     for section, keys in (overrides or {}).items():
         if not isinstance(keys, dict):
             raise ScenarioError(f"{path}: override for [{section}] must be a dict of keys")
         raw.setdefault(section, {}).update(keys)
+    for section, body in raw.items():  # every top-level key is a [section] (or the [[surface]] array)
+        if section != "surface" and not isinstance(body, dict):
+            raise ScenarioError(f"{path}: {section} = {body!r}: {section} must be a table [{section}]")
     base = raw.get("scenario", {}).get("base")
     if base not in BASE_IDS:
         raise ScenarioError(
@@ -389,6 +401,8 @@ def load_scenario(name_or_path: str | Path,
     ``overrides`` (for example ``{"camera": {"height": 96}}``) are validated like the file.
     """
     p = Path(name_or_path)
+    if p.suffix.lower() == ".toml" and p.suffix != ".toml":
+        raise ScenarioError(f"{p}: a scenario file ends in .toml (lower case)")
     path = p if p.suffix == ".toml" else scenario_path(str(name_or_path))
     if path.exists() and not path.is_file():
         raise ScenarioError(f"{path}: not a regular file (a folder or a device); a scenario is a .toml file")

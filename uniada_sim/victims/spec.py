@@ -106,6 +106,8 @@ def split_options(spec: str, rest: str, allowed, hint: str = "") -> tuple[str, d
         k, _, v = item.partition("=")
         if k not in allowed:
             raise VictimError(f"{spec}: unknown option {k!r}" + (hint or f"; expected one of {sorted(allowed)}"))
+        if k in options:
+            raise VictimError(f"{spec}: option {k!r} given twice; give each option once")
         options[k] = v
     return path, options
 
