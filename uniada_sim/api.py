@@ -79,18 +79,35 @@ def _artifacts(n) -> int:
     return inputs.checked(inputs.ARTIFACTS, n, "artifacts")
 
 
-def _common(episodes=None, seed=None, eps=None, workers=None, **counts):
-    """The values every command shares, checked as the command line checks them."""
-    if episodes is not None:
+_UNSET = object()
+
+
+def _common(episodes=_UNSET, seed=_UNSET, eps=_UNSET, workers=_UNSET, scenario=_UNSET, **counts):
+    """The values every command shares, checked as the command line checks them (None is no number)."""
+    if episodes is not _UNSET:
         inputs.checked(inputs.COUNT, episodes, "episodes")
-    if seed is not None:
+    if seed is not _UNSET:
         inputs.checked(inputs.SEED, seed, "seed")
-    if eps is not None:
+    if eps is not _UNSET:
         inputs.checked(inputs.LEVELS, eps, "eps")
-    if workers is not None:
+    if workers is not _UNSET:
         inputs.checked(inputs.COUNT, workers, "workers")
+    if scenario is not _UNSET:
+        inputs.path_like(scenario, "scenario", optional=True)
     for name, v in counts.items():
         inputs.checked(inputs.COUNT, v, name)
+
+
+def _directions(directions):
+    """An attack goal: None (the default) or {objective: +1 | -1}."""
+    if directions is None:
+        return None
+    if not isinstance(directions, dict):
+        raise UserError(f"directions = {directions!r}: expected a dict such as {{'steer': -1, 'acc': 1}}")
+    for k, v in directions.items():
+        if isinstance(v, bool) or v not in (1, -1):
+            raise UserError(f"directions[{k!r}] = {v!r}: expected +1 or -1")
+    return directions
 
 
 def _pool(backend: str, workers: int) -> Pool:
@@ -109,10 +126,28 @@ def _metrics(names) -> tuple[str, ...]:
     return names
 
 
-def _victim(victim, scenario: str | None = None):
-    """(Victim, scenario) from a spec or a loaded victim; the scenario defaults to the victim's own."""
+def _load(victim, name: str = "victim") -> Victim:
+    """A Victim from a spec (str or path) or a loaded Victim; anything else refused in one line."""
+    import os
 
-    v = victim if isinstance(victim, Victim) else load_victim(str(victim))
+    if isinstance(victim, Victim):
+        return victim
+    if not isinstance(victim, (str, os.PathLike)) or not str(victim).strip():
+        shown = repr(victim).splitlines()[0][:60]
+        raise UserError(f"{name} = {shown}: expected a victim spec (a shipped agent's name, a folder, KIND:...) "
+                        "or a uniada_sim.victims.Victim")
+    return load_victim(str(victim))
+
+
+def _victim(victim, scenario: str | None = None):
+    """(Victim, scenario) from a spec or a loaded victim; the scenario defaults to the victim's own. A victim
+    that runs offline only is refused for the closed loop, as on the command line."""
+
+    v = _load(victim)
+    if hasattr(v.model, "bind_clips"):
+        raise UserError(f"victim {v.name!r}: its inputs are computed from a whole recorded clip (optical flow), so "
+                        "it runs offline only (api.offline)")
+    inputs.path_like(scenario, "scenario", optional=True)
     scenario = scenario or v.scenario
     if scenario is None:
         raise UserError(f"victim {v.name!r} names no scenario of its own; pass scenario=")
@@ -130,9 +165,12 @@ def drive(victim="highway-pilotnet", scenario: str | None = None, conditions: Se
     clean episodes to a ``record`` .h5, the summary to ``json_path``, the model card (``card``); ``metrics``:
     closed-loop metrics each row adds (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`)."""
 
-    _common(episodes=episodes, seed=seed, workers=workers)
+    _common(episodes=episodes, seed=seed, workers=workers, scenario=scenario)
     inputs.checked(inputs.LEVELS, noise_eps, "noise_eps")
     conditions = inputs.names(conditions, "conditions")
+    metrics = inputs.names(metrics, "metrics") if metrics else ()
+    for name, value in (("record", record), ("json_path", json_path)):
+        inputs.path_like(value, name, optional=True)
     v, scenario = _victim(victim, scenario)
     (summary, rows), log = _run(verbose, jobs.drive, v, scenario, tuple(conditions), episodes, seed, noise_eps,
                                 pool=_pool(backend, workers), record=Path(record) if record else None,
@@ -153,14 +191,22 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
     artifacts made from disjoint clips, with the spread of their failures in the report; ``metrics``: closed-loop
     metrics each row adds (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`)."""
 
-    _common(episodes=episodes, seed=seed, eps=eps, workers=workers)
+    _common(episodes=episodes, seed=seed, eps=eps, workers=workers, scenario=scenario)
     conditions = inputs.names(conditions, "conditions") if conditions or not perturbations else []
+    perturbations = [inputs.path_like(p, f"perturbations[{i}]")
+                     for i, p in enumerate(inputs.names(perturbations, "perturbations") if isinstance(perturbations, str)
+                                           else perturbations)]
+    directions = _directions(directions)
+    inputs.checked(inputs.COMPARE_ARTIFACTS, artifacts, "artifacts")
+    metrics = inputs.names(metrics, "metrics") if metrics else ()
+    for name, value in (("out", out), ("video", video)):
+        inputs.path_like(value, name, optional=True)
     v, scenario = _victim(victim, scenario)
     if _conditions is None:  # the command line passes the conditions it has built and checked itself
         _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
                                  list(conditions), AttackSettings(eps, directions=directions),
                                  allow_transfer=allow_transfer, seed=seed, episodes=episodes,
-                                 artifacts=_count("artifacts", artifacts), pool=_pool(backend, workers))
+                                 artifacts=artifacts, pool=_pool(backend, workers))
     else:
         log0 = ""
     (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,
@@ -179,11 +225,18 @@ def attack(victim, recording: str | Path, out: str | Path, method: str = "uniada
 
     _common(seed=seed, eps=eps, clip_len=clip_len)
     inputs.names([method], "method", set(ATTACKS))
+    if ATTACKS[method].closed_loop:
+        raise UserError(f"method = {method!r}: it drives the victim between rounds, so it is generated by compare / "
+                        f"sweep (conditions=[{method!r}]), not from a recording")
+    inputs.path_like(recording, "recording")
+    inputs.path_like(out, "out")
+    inputs.mapping(params, "params")
     if Path(out).exists() and not overwrite:
         raise UserError(f"attack: out={str(out)!r}: exists; overwrite=True replaces it")
-    v = victim if isinstance(victim, Victim) else load_victim(str(victim))
+    v = _load(victim)
     try:
         clip = bind_clips(v.model, recording_clips(recording, 1, clip_len))[0]
+        v.check_frames(clip.frames.shape[1:], str(recording))
     except ValueError as err:
         raise UserError(str(err)) from None
     result, log = _run(verbose, jobs.attack, v, clip, method,
@@ -198,7 +251,10 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
     """ME / SR tables of ``methods`` on clips of a recording or of dataset specs (``carla100:PATH``, ...)."""
     _common(seed=seed, eps=eps, runs=runs, clips=clips, clip_len=clip_len)
     methods = inputs.names(methods, "methods", set(ATTACKS))
-    v = victim if isinstance(victim, Victim) else load_victim(str(victim))
+    dataset = inputs.names(dataset, "dataset") if dataset else ()
+    inputs.path_like(recording, "recording", optional=True)
+    inputs.path_like(out, "out", optional=True)
+    v = _load(victim)
     if bool(recording) == bool(dataset):
         raise UserError("offline: give exactly one of recording= and dataset=")
     try:
@@ -206,6 +262,11 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
     except ValueError as err:
         raise UserError(str(err)) from None
     found = bind_clips(v.model, found)
+    try:
+        for c in found:  # a victim of other frames: refused naming the clip's file, before any attack runs
+            v.check_frames(c.frames.shape[1:], c.source)
+    except ValueError as err:
+        raise UserError(str(err)) from None
     (rows, folder), log = _run(verbose, jobs.offline, v, found, list(methods), AttackSettings(eps, seed=seed), runs,
                                out_dir=Path(out) if out else None, overwrite=overwrite)
     return Result(_frame(rows), {}, folder, log)
@@ -220,8 +281,10 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
 
     _common(episodes=episodes, seed=seed, workers=workers)
     _artifacts(artifacts)
+    inputs.path_like(out, "out", optional=True)
     eps = inputs.checked_list(inputs.LEVELS, eps, "eps")
     conditions = inputs.names(conditions, "conditions")
+    sw.grid(",".join(map(str, inputs.names(victims, "victims"))), ",".join(conditions), None, episodes)  # the CLI's checks
     vs = [_victim(v)[0] for v in inputs.names(victims, "victims")]
     res, log = _run(verbose, sw.sweep, vs, list(conditions), [float(e) for e in eps], episodes,
                     out_dir=Path(out) if out else None, seed=seed, pool=_pool(backend, workers), overwrite=overwrite,
@@ -238,8 +301,11 @@ def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str
     run at ``episodes`` and ``artifacts``), or a :class:`~uniada_sim.evaluation.bench.Protocol` used as it
     is; the card says when it is not a registered protocol, or not at its size (20 episodes, 3 artifacts)."""
 
-    _common(episodes=episodes, workers=workers)
+    _common(episodes=episodes, workers=workers, scenario=scenario)
     _artifacts(artifacts)
+    inputs.path_like(out, "out", optional=True)
+    if surrogate is not None:
+        _load(surrogate, "surrogate")
     if isinstance(protocol, Protocol):
         if artifacts != 3:
             raise UserError(f"artifacts = {artifacts!r} with a protocol: set the protocol's own artifacts field instead")

@@ -22,20 +22,6 @@ from uniada_sim.storage.datasets import KINDS as DATASET_KINDS
 from uniada_sim.rerun_server import ServeError, check_ports
 
 
-def _checked(kind, ok, expected: str):
-    """An argparse type: ``kind(text)`` that satisfies ``ok``, else one line naming the value."""
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            v = None
-        if v is None or not ok(v):
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {expected}")
-        return v
-    parse.__name__ = expected
-    return parse
-
-
 #: the checked values the API takes too (:mod:`uniada_sim.inputs`): one check, one refusal, both entry points
 MAX_COUNT, MAX_SEED = inputs.MAX_COUNT, inputs.MAX_SEED
 #: a whole number from 1 to MAX_COUNT (episodes, runs, clips, frames, workers)
@@ -410,7 +396,7 @@ def _add_compare(sub) -> None:
                         "the world attack world (uniada-world: a texture optimised on --surface) and its controls "
                         "world-random, world-grey, the black-box painted-lines search lines-search (Boloor et al.; "
                         "its own lines surface); clean always runs (default: uniada,noise); --methods is an alias")
-    p.add_argument("--artifacts", type=_checked(int, lambda v: 1 <= v <= 99, "a whole number from 1 to 99"), default=1,
+    p.add_argument("--artifacts", type=inputs.parser(inputs.COMPARE_ARTIFACTS), default=1,
                    help="artifacts per generated universal method, each made from another clip of the victim's "
                         "driving (seeds 50000, 75001, 75002, ...): conditions uniada@2, uniada@2#2, ... and the "
                         "spread of their failures (default: 1; uniada-cl makes one)")

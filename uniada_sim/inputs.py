@@ -46,6 +46,8 @@ SEED = Check(int, lambda v: 0 <= v <= MAX_SEED, f"a whole number from 0 to {MAX_
 LEVELS = Check(float, lambda v: 0 < v <= 255, "pixel levels out of 255 in (0, 255]")
 NON_NEGATIVE = Check(float, lambda v: 0 <= v < math.inf, "a finite number >= 0")
 ARTIFACTS = Check(int, lambda v: 1 <= v <= 9, "a whole number from 1 to 9")
+#: compare's --artifacts (one report; sweep and bench take at most 9)
+COMPARE_ARTIFACTS = Check(int, lambda v: 1 <= v <= 99, "a whole number from 1 to 99")
 
 
 def _convert(check: Check, value):
@@ -110,3 +112,27 @@ def parser(check: Check):
         return v
     parse.__name__ = check.expected
     return parse
+
+
+def path_like(value, name: str, optional: bool = False):
+    """A file or folder path (``str`` or ``os.PathLike``), not empty and without a NUL byte; None when
+    ``optional``."""
+    import os
+
+    if value is None and optional:
+        return None
+    if not isinstance(value, (str, os.PathLike)) or isinstance(value, bytes):
+        raise InputError(f"{name} = {value!r}: expected a path (str or pathlib.Path)")
+    text = os.fspath(value)
+    if not str(text).strip():
+        raise InputError(f"{name} = {value!r}: expected a path, not an empty string")
+    if "\x00" in str(text):
+        raise InputError(f"{name} = {value!r}: a path holds no NUL byte (\\x00)")
+    return value
+
+
+def mapping(value, name: str):
+    """A dict (or None for none), e.g. an attack's hyperparameters."""
+    if value is not None and not isinstance(value, dict):
+        raise InputError(f"{name} = {value!r}: expected a dict of name -> value")
+    return value
