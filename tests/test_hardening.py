@@ -209,3 +209,21 @@ def test_drive_never_replaces_a_card_from_another_road_a_smaller_run_or_an_exist
     with pytest.raises(UsageError, match=r"--json .*s.json: exists; --overwrite replaces it"):
         drive(v, "highway", ("clean",), 1, json_path=out)
     assert out.read_text() == "{}"
+
+
+def test_a_scenario_edited_or_weights_replaced_during_a_run_are_refused_by_the_worker(tmp_path, short_toml):
+    import dataclasses
+
+    from uniada_sim.errors import UserError
+    from uniada_sim.evaluation.closed_loop import episode_row, plan
+    from uniada_sim.evaluation.conditions import Condition
+    from uniada_sim.victims import load_victim
+
+    v = load_victim("highway-pilotnet")
+    job = plan(v, str(short_toml), [Condition("clean", "clean")], 1, 100000).jobs[0]
+    short_toml.write_text(short_toml.read_text().replace("vehicles_count = 5", "vehicles_count = 6"))
+    with pytest.raises(UserError, match=r"short.toml: the scenario's values changed during the run"):
+        episode_row(job)
+    with pytest.raises(UserError, match=r"highway-pilotnet: its weights changed during the run \(planned with "
+                                        r"000000000000, now [0-9a-f]{12}\)"):
+        episode_row(dataclasses.replace(job, victim_sha256="0" * 64, scenario_values=None))

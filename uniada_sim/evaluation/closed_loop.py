@@ -100,6 +100,8 @@ class Job:
     #: SHA-256 of the condition's artifact or texture when the run was planned: a worker refuses a file
     #: replaced since, so no row is made from other content under the planned key
     perturbation_sha256: str | None = None
+    #: the scenario's values as the plan read them (JSON): a worker refuses a file edited since
+    scenario_values: str | None = None
 
 
 class InputChangedError(RuntimeError, UserError):
@@ -126,6 +128,10 @@ def episode_row(job: Job):
     if cond.perturbation:
         check_pinned(cond.perturbation, job.perturbation_sha256)
     sc = load_scenario(job.scenario)  # read once: the key and the env come from the same values
+    if job.scenario_values is not None and json.dumps(sc.values, sort_keys=True) != job.scenario_values:
+        raise InputChangedError(f"{job.scenario}: the scenario's values changed during the run (its file was "
+                                "edited since the run was planned); the rows made so far are kept: rerun to drive "
+                                "the new values")
     env = _cached("env", (job.scenario, json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
     world = cond.world_surface()
     victim = pert = None
@@ -136,6 +142,10 @@ def episode_row(job: Job):
                              lambda: load_victim(job.victim, precision=job.precision))
         else:  # its forward may keep state: a fresh copy per episode
             victim = load_victim(job.victim, precision=job.precision)
+        if victim.fingerprint != job.victim_sha256:  # weights replaced since the plan: not under the old key
+            raise InputChangedError(f"{job.victim}: its weights changed during the run (planned with "
+                                    f"{job.victim_sha256[:12]}, now {victim.fingerprint[:12]}); the rows made so far "
+                                    "are kept: rerun to drive the new weights")
     ep, _ = drive_one(env, victim, cond.mode, job.seed, perturbation=pert, world=world, eps=cond.eps,
                       directions=job.directions, allow_transfer=job.allow_transfer, teacher=job.teacher)
     fail, first = ep.failed, ep.first_failure
@@ -277,7 +287,7 @@ def plan(victim, scenario: str, conditions: list[Condition], episodes: int, seed
     jobs = [Job(victim.spec, victim.fingerprint, scenario, c, seed + i, keys[c.name], units, directions, teacher,
                 precision=victim.precision, outputs=outputs, victim_reusable=victim.reusable,
                 allow_transfer=allow_transfer, keep=c.name == keep, metrics=tuple(metrics),
-                perturbation_sha256=shas.get(c.name))
+                perturbation_sha256=shas.get(c.name), scenario_values=json.dumps(scenario_values, sort_keys=True))
             for c in conditions for i in range(episodes) if (c.name, keys[c.name], seed + i) not in done]
     rows = [r for (name, k, s), r in done.items() if keys.get(name) == k and seed <= s < seed + episodes]
     message = None
