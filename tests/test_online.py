@@ -408,8 +408,9 @@ def test_a_worker_reuses_its_env_and_victim_and_rows_do_not_change(artifact, sho
     again, _ = cl.episode_row(job)
     assert [v for k, v in cl._CACHE.items() if k[0] == "env"] == env and len(env) == 1  # the same env object
     assert again == fresh
-    cl.episode_row(replace(job, victim_sha256="other weights"))
-    assert sum(k[0] == "victim" for k in cl._CACHE) == 2   # other weights: loaded afresh, not the cached one
+    with pytest.raises(cl.InputChangedError, match="its weights changed during the run"):
+        cl.episode_row(replace(job, victim_sha256="other weights"))  # the spec now loads other weights: refused
+    assert sum(k[0] == "victim" for k in cl._CACHE) == 2   # loaded afresh under the other key, not the cached one
     short_toml.write_text(short_toml.read_text().replace("reverse = false", "reverse = true"))
     cl.episode_row(job)
     assert sum(k[0] == "env" for k in cl._CACHE) == 2      # an edited scenario file builds a new env
