@@ -55,7 +55,9 @@ def _killed_after(args, cwd, sig, episodes: int, total: int):
     def read():
         while chunk := os.read(proc.stderr.fileno(), 4096):
             err.extend(chunk)
-            if f" {episodes}/{total} ".encode() in err or f"| {episodes}/{total} ".encode() in err:
+            # the bar redraws at most every 0.1 s, so it may skip a count: any count from ``episodes`` on
+            done = [int(k) for k in re.findall(rf"(\d+)/{total} ".encode(), bytes(err))]
+            if any(episodes <= k < total for k in done):
                 seen.set()
         seen.set()
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -128,8 +129,6 @@ def _metrics(names) -> tuple[str, ...]:
 
 def _load(victim, name: str = "victim") -> Victim:
     """A Victim from a spec (str or path) or a loaded Victim; anything else refused in one line."""
-    import os
-
     if isinstance(victim, Victim):
         return victim
     if not isinstance(victim, (str, os.PathLike)) or not str(victim).strip():

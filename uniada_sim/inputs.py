@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -117,8 +118,6 @@ def parser(check: Check):
 def path_like(value, name: str, optional: bool = False):
     """A file or folder path (``str`` or ``os.PathLike``), not empty and without a NUL byte; None when
     ``optional``."""
-    import os
-
     if value is None and optional:
         return None
     if not isinstance(value, (str, os.PathLike)) or isinstance(value, bytes):
