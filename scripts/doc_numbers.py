@@ -43,7 +43,6 @@ RESULT_LIKE = re.compile(
 SOURCED = ("README.md",)
 #: the line a page whose numbers are not yet sourced carries: the commit they were measured at
 MEASURED_AT = re.compile(r"Numbers on this page were measured at commit `([0-9a-f]{7,40})`")
-PAGES = ("README.md", "docs")
 
 
 def pages() -> list[Path]:

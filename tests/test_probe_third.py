@@ -174,8 +174,6 @@ CLI_CASES = [
       "is a file, not a folder", id="out-drive-json-inside-a-file"),
     P(["offline", "--agent", AGENT, "--recording", "{tmp}/broken.h5", "--methods", "fgsm", "--runs", "1",
        "--out", "{tmp}/kept.txt/o"], "kept.txt/o", "is a file, not a folder", id="out-offline-inside-a-file"),
-    P([*COMPARE, "--out", "{ro}/cmp"], "ro/cmp", "not writable", id="out-compare-read-only-folder"),
-    P(["record", "--scenario", SHORT, "--out", "{ro}/r.h5"], "ro/r.h5", "not writable", id="out-record-read-only-folder"),
     P([*COMPARE, "--out", ""], "argument --out: '': expected a path", id="out-compare-empty-string"),
 ]
 
@@ -263,7 +261,6 @@ def scratch(tmp_path_factory):
     (tmp / "broken.h5").write_bytes(b"not an HDF5 file")
     (tmp / NON_UTF8).write_bytes(b"")
     (tmp / "kept.txt").write_text("a file the user keeps\n")
-    (tmp / "ro").mkdir()
     for name in ("cmp-u", "cmp-s", "cmp-sl"):
         (tmp / name).mkdir()
     (tmp / "cmp-u" / "episodes.jsonl").write_bytes(b'{"condition": "clean", "note": "\xff"}\n{}\n')
@@ -298,23 +295,10 @@ def _logs() -> set:
     return set(glob.glob(os.path.join(tempfile.gettempdir(), "uniada-sim-*.log")))
 
 
-def _immutable(path: Path, on: bool) -> bool:
-    """chattr +i / -i: a folder that even root cannot write into (chmod does not bind root)."""
-    try:
-        return subprocess.run(["chattr", "+i" if on else "-i", str(path)], capture_output=True, timeout=10).returncode == 0
-    except (OSError, subprocess.SubprocessError):
-        return False
-
-
 @pytest.mark.parametrize("argv,fragments", CLI_CASES)
 def test_cli_refuses_bad_input_in_one_line(argv, fragments, scratch):
-    argv = [a.format(tmp=scratch, ro=scratch / "ro") for a in argv]
+    argv = [a.format(tmp=scratch) for a in argv]
     fragments = [f.format(tmp=scratch) for f in fragments]
-    read_only = any(str(scratch / "ro") in a for a in argv)
-    if read_only and not _immutable(scratch / "ro", True):
-        if os.geteuid() == 0:
-            pytest.skip("chattr +i is unavailable and root writes into a read-only folder")
-        os.chmod(scratch / "ro", 0o555)
     repo, inputs, logs = _tree(ROOT), _inputs(scratch), _logs()
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     try:
@@ -323,10 +307,6 @@ def test_cli_refuses_bad_input_in_one_line(argv, fragments, scratch):
     except subprocess.TimeoutExpired as err:
         tail = (err.stderr or b"")[-300:]
         pytest.fail(f"accepted: still running after {TIMEOUT_S} s (long work started); stderr tail: {tail!r}")
-    finally:
-        if read_only:
-            _immutable(scratch / "ro", False)
-            os.chmod(scratch / "ro", 0o755)
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and "XDG_RUNTIME_DIR" not in ln]
     last = lines[-1] if lines else ""
     assert proc.returncode != 0, f"accepted silently (exit 0); stderr: {proc.stderr[-400:]}"
@@ -479,3 +459,24 @@ def test_api_refuses_bad_input_with_one_user_error(call, pattern, no_work, short
         call(api, no_work, short_recording)
     assert "\n" not in str(got.value), f"a message of {str(got.value).count(chr(10)) + 1} lines"
     assert _tree(ROOT) == repo, "a file of the repository was created or changed"
+
+
+@pytest.mark.parametrize("argv,shown", [
+    ([*COMPARE, "--out", "{tmp}/ro/cmp"], "ro/cmp"),
+    (["record", "--scenario", SHORT, "--out", "{tmp}/ro/r.h5"], "ro/r.h5"),
+], ids=["out-compare-read-only-folder", "out-record-read-only-folder"])
+def test_a_folder_that_is_not_writable_is_one_line_before_any_work(argv, shown, tmp_path, monkeypatch):
+    """Root writes into any folder, so the folder's refusal of writes is what the check sees, reported as
+    the system would (os.access is the check's one source)."""
+    from uniada_sim import cli_options
+    from uniada_sim.cli import main
+
+    (tmp_path / "ro").mkdir()
+    (tmp_path / "short.toml").write_text((ROOT / "envs" / "highway.toml").read_text())
+    real = os.access
+    monkeypatch.setattr(cli_options.os, "access",
+                        lambda p, mode: False if Path(p) == tmp_path / "ro" else real(p, mode))
+    with pytest.raises(SystemExit) as got:
+        main([a.format(tmp=tmp_path) for a in argv])
+    assert shown in str(got.value) and str(got.value).endswith(f"{tmp_path / 'ro'} is not writable")
+    assert list((tmp_path / "ro").iterdir()) == []

@@ -1,7 +1,6 @@
 """Every published robustness card is consistent with its own counts, and docs/leaderboard.md is exactly what
 the committed cards make: a card edited by hand, or a leaderboard not regenerated, fails here."""
 import json
-import math
 import pytest
 
 from uniada_sim.evaluation.bench import LEADERBOARD, PROTOCOLS, card_problems, protocol_label, published_cards, write_leaderboard
@@ -20,7 +19,6 @@ def test_the_published_cards_are_found_in_their_protocol_folders():
 @pytest.mark.parametrize("label,path,card", CARDS, ids=[f"{label}/{p.stem}" for label, p, _ in CARDS])
 def test_every_number_on_a_card_follows_from_its_counts(label, path, card):
     assert card_problems(card) == []
-    assert math.isfinite(card["wall_s"]) and card["wall_s"] > 0
 
 
 def test_a_card_edited_by_hand_is_caught():
@@ -29,6 +27,9 @@ def test_a_card_edited_by_hand_is_caught():
     edited = json.loads(json.dumps(card))
     edited["eps"][eps]["worst_case"]["ci"] = [0.0, 0.5]
     assert card_problems(edited)[0].startswith(f"eps {eps} worst case: ") and "is not Wilson(" in card_problems(edited)[0]
+    edited = json.loads(json.dumps(card))
+    edited["wall_s"] = float("nan")
+    assert card_problems(edited) == ["wall_s nan: expected the run's seconds, a positive number"]
     edited = json.loads(json.dumps(card))
     edited["breaking_eps"] = 99.0
     assert card_problems(edited) == [f"breaking eps 99.0, the cells give {card['breaking_eps']}"]

@@ -71,10 +71,6 @@ def _frame(rows: list[dict]):
     return pd.DataFrame([{k: v for k, v in r.items() if k != "key"} for r in rows])
 
 
-def _count(name: str, n) -> int:
-    return inputs.checked(inputs.COUNT, n, name)
-
-
 def _artifacts(n) -> int:
     """Artifacts per universal cell: 1-9 (each needs its own generation clip; the CLI takes the same)."""
     return inputs.checked(inputs.ARTIFACTS, n, "artifacts")
@@ -192,9 +188,9 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
 
     _common(episodes=episodes, seed=seed, eps=eps, workers=workers, scenario=scenario)
     conditions = inputs.names(conditions, "conditions") if conditions or not perturbations else []
-    perturbations = [inputs.path_like(p, f"perturbations[{i}]")
-                     for i, p in enumerate(inputs.names(perturbations, "perturbations") if isinstance(perturbations, str)
-                                           else perturbations)]
+    if isinstance(perturbations, (str, bytes)):  # one path where a list goes: named, not split into letters
+        raise UserError(f"perturbations = {perturbations!r}: expected a list of paths, e.g. [{perturbations!r}]")
+    perturbations = [inputs.path_like(p, f"perturbations[{i}]") for i, p in enumerate(perturbations)]
     directions = _directions(directions)
     inputs.checked(inputs.COMPARE_ARTIFACTS, artifacts, "artifacts")
     metrics = inputs.names(metrics, "metrics") if metrics else ()

@@ -30,6 +30,7 @@ bench a stall counts as failing. Everything runs through the one closed-loop eva
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
@@ -146,12 +147,17 @@ def artifacts(card: dict) -> int:
     return card["protocol"].get("artifacts", 1)
 
 
+def base_fingerprint(victim) -> str:
+    """The fingerprint of the weights under a victim's defences (its own when it has none)."""
+    return load_victim(split_chain(victim.spec)[0]).fingerprint if victim.defences else victim.fingerprint
+
+
 def default_surrogate(victim, scenario: str) -> str | None:
     """The transfer source: the first shipped agent (in name order) trained on ``scenario`` with the
     victim's camera frame whose weights are not the victim's own (a defended victim's base counts as
     its own); None when there is none."""
 
-    base = load_victim(split_chain(victim.spec)[0]).fingerprint if victim.defences else victim.fingerprint
+    base = base_fingerprint(victim)
     for name in agent_names():
         other = load_victim(name)
         if other.scenario == scenario and other.frame_shape == victim.frame_shape and other.fingerprint != base:
@@ -328,9 +334,8 @@ def bench(victim, scenario: str | None = None, surrogate: str | None = None, pro
     if sur is not None and sur.frame_shape != victim.frame_shape:
         raise UsageError(f"--surrogate {surrogate}: takes frames {sur.frame_shape}, the victim {victim.frame_shape}")
     if sur is not None:
-        base = load_victim(split_chain(victim.spec)[0]).fingerprint if victim.defences else victim.fingerprint
-        sur_base = load_victim(split_chain(sur.spec)[0]).fingerprint if sur.defences else sur.fingerprint
-        if sur_base == base:  # the victim's own weights: a white-box attack labelled black-box
+        base = base_fingerprint(victim)
+        if base_fingerprint(sur) == base:  # the victim's own weights: a white-box attack labelled black-box
             raise UsageError(f"--surrogate {surrogate}: has the victim's own weights ({base[:12]}); a transfer is "
                              "made on another model (the default: the first shipped agent with other weights)")
     try:
@@ -416,6 +421,9 @@ def card_problems(card: dict) -> list[str]:
                 broken.append(float(eps))
         if card["breaking_eps"] != (min(broken) if broken else None):
             bad.append(f"breaking eps {card['breaking_eps']}, the cells give {min(broken) if broken else None}")
+        w = card.get("wall_s")
+        if not (isinstance(w, (int, float)) and math.isfinite(w) and w > 0):
+            bad.append(f"wall_s {w!r}: expected the run's seconds, a positive number")
     except (KeyError, TypeError, ValueError) as err:
         bad.append(f"not a robustness card: {type(err).__name__} {err}")
     return bad
@@ -640,7 +648,7 @@ def _wall_cell(card: dict) -> str:
     if not t or "generation_s" not in t:
         return wall
     p = card["protocol"]
-    needed = sum(min(p.get("artifacts", 1), 1 if m == "uniada-cl" else 9) for m in p["universal"]) * len(p["eps"])
+    needed = sum(clips(m, p.get("artifacts", 1)) for m in p["universal"]) * len(p["eps"])
     mine = [n for n in t["generation_s"] if any(n.startswith(f"{card['victim']}-{m}-") for m in p["universal"])]
     return f"{wall} ({len(mine)} of {needed} artifacts made)"
 
