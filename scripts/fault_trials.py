@@ -1,13 +1,18 @@
-"""Kill record, offline, compare, sweep and train at random points, resume, and check the result equals an
-uninterrupted run.
+"""Kill record, offline, compare, sweep, train and bench --publish at random points, resume, and check the
+result equals an uninterrupted run.
 
-    python scripts/fault_trials.py --trials 3 [--seed 0] [--out runs/fault-trials]
+    python scripts/fault_trials.py --trials 3 [--seed 0] [--out runs/fault-trials] [--json results/fault-trials.json]
 
 Per command: one uninterrupted reference run, then ``--trials`` runs each killed (SIGKILL or SIGINT, drawn)
 at a time drawn uniformly from 10-90% (``--window``) of the reference's wall time, then resumed by the same command (train
 with ``resume=True``). Equal means: the recording's frames, the offline rows' ME, the closed-loop rows'
-outcomes and distances, the trained weights, bit for bit; and no stale lock left. Prints one line per trial
-and a table; writes ``trials.json``. Everything runs on a 2 s highway scenario.
+outcomes and distances, the trained weights, bit for bit; and no stale lock left (an output's ``.lock`` or a
+generated file's ``<file>.lock``). ``bench`` runs a 2-episode, 1-artifact bench with ``--publish`` in a copy of
+the package (so that it publishes into the copy's ``docs/leaderboard/``, emptied of the victim's card), each
+trial in its own folder with its own cache of generated perturbations, so that a kill can land while an
+artifact is made; equal there also means the published card's cells, clean row and breaking eps, and the
+card in ``bench.json`` being the one published. Prints one line per trial and a table; writes ``trials.json``
+(and ``--json``, a result file with provenance). Everything runs on a 2 s highway scenario.
 """
 from __future__ import annotations
 
@@ -30,7 +35,8 @@ TRAIN = ("from uniada_sim.policies.train import TrainConfig, train; import sys; 
 
 
 def commands(scenario: Path, rec: Path) -> dict:
-    """name -> (argv builder for an output path, reader of what must be equal)."""
+    """name -> (argv builder for an output path, reader of what must be equal, extra resume flags[, setup of
+    the output path returning the run's cwd and environment])."""
     cli = [str(Path(sys.executable).with_name("uniada-sim"))]  # the console script, as a user runs it
     return {
         "record": (lambda out: cli + ["record", "--scenario", str(scenario), "--episodes", "12", "--out", str(out)],
@@ -51,7 +57,42 @@ def commands(scenario: Path, rec: Path) -> dict:
                   lambda out: []),
         "train": (lambda out: [sys.executable, "-c", TRAIN, str(scenario), str(out)],
                   lambda out: _weights(out / "model.safetensors"), lambda out: []),
+        "bench": (lambda out: cli + ["bench", "--victim", "highway-pilotnet", "--scenario", str(scenario),
+                                     "--episodes", "2", "--artifacts", "1", "--workers", "1", "--out", str(out / "b"),
+                                     "--publish"],
+                  lambda out: _bench(out), lambda out: [], _bench_tree),
     }
+
+
+#: what a bench card's outcome is: everything but where and how long (timing, wall time, provenance)
+CARD_OUTCOME = ("victim", "spec", "weights_sha256", "scenario", "protocol", "clean", "eps", "breaking_eps", "flags")
+
+
+def _bench_tree(out: Path) -> tuple[Path, dict]:
+    """A copy of the package beside the run, its leaderboard without the victim's card, so that --publish
+    writes there and not into this checkout; agents read from this checkout."""
+    import os
+
+    tree = out / "tree"
+    ignore = shutil.ignore_patterns("__pycache__")
+    shutil.copytree(ROOT / "uniada_sim", tree / "uniada_sim", ignore=ignore)
+    shutil.copytree(ROOT / "envs", tree / "envs", ignore=ignore)
+    shutil.copytree(ROOT / "docs" / "leaderboard", tree / "docs" / "leaderboard")
+    shutil.copy2(ROOT / "docs" / "leaderboard.md", tree / "docs" / "leaderboard.md")
+    for card in (tree / "docs" / "leaderboard").glob("*/highway-pilotnet.json"):
+        card.unlink()
+    env = {**os.environ, "PYTHONPATH": str(tree), "UNIADA_SIM_AGENTS": str(ROOT / "agents")}
+    return out, env
+
+
+def _bench(out: Path):
+    card = json.loads((out / "b" / "bench.json").read_text())
+    published = json.loads((out / "tree" / "docs" / "leaderboard" / "standard-v2" / "highway-pilotnet.json").read_text())
+    board = (out / "tree" / "docs" / "leaderboard.md").read_text()
+    v2 = board.split("## `standard-v2`", 1)[-1].split("\n## ", 1)[0]  # the default protocol's table
+    outcome = {k: published.get(k) for k in CARD_OUTCOME}
+    return (_rows(out / "b" / "episodes.jsonl", ("condition", "seed"), ("failure", "distance_m")), outcome,
+            {k: card.get(k) for k in CARD_OUTCOME} == outcome, "highway-pilotnet" in v2)
 
 
 def _recording(path: Path):
@@ -75,9 +116,10 @@ def _weights(path: Path):
 
 
 def _locks(out: Path) -> list[str]:
+    """Lock files left behind: the output's own and those of files it generated."""
     if out.is_file() or out.suffix == ".h5":
         return [str(p) for p in out.parent.glob(out.name + ".lock")]
-    return [str(p) for p in out.rglob(".lock")] if out.exists() else []
+    return sorted({str(p) for p in [*out.rglob(".lock"), *out.rglob("*.lock")]}) if out.exists() else []
 
 
 def main(argv=None) -> int:
@@ -88,6 +130,7 @@ def main(argv=None) -> int:
     p.add_argument("--window", default="0.1,0.9",
                    help="kill times as fractions of the reference's wall time, LOW,HIGH (default: 0.1,0.9)")
     p.add_argument("--out", type=Path, default=Path("runs/fault-trials"))
+    p.add_argument("--json", type=Path, default=None, help="also write the trials as a result file with provenance")
     args = p.parse_args(argv)
     rng = random.Random(args.seed)
     work = args.out.resolve()
@@ -100,25 +143,29 @@ def main(argv=None) -> int:
     subprocess.run([str(Path(sys.executable).with_name("uniada-sim")), "record", "--scenario", str(scenario), "--episodes", "12",
                     "--out", str(rec)], check=True, capture_output=True, cwd=work)
     results = []
-    for name, (argv_of, read, resume_extra) in commands(scenario, rec).items():
+    for name, (argv_of, read, resume_extra, *setup) in commands(scenario, rec).items():
         if args.only and name not in args.only.split(","):
             continue
+        prepare = setup[0] if setup else (lambda out: (work, None))
         ref_out = work / f"{name}-ref" if name != "record" else work / "record-ref.h5"
+        cwd, env = prepare(ref_out)
         t0 = time.time()
-        subprocess.run(argv_of(ref_out), check=True, capture_output=True, cwd=work)
+        subprocess.run(argv_of(ref_out), check=True, capture_output=True, cwd=cwd, env=env)
         wall = time.time() - t0
         want = read(ref_out)
         for t in range(args.trials):
             out = work / f"{name}-{t}" if name != "record" else work / f"record-{t}.h5"
+            cwd, env = prepare(out)
             sig = rng.choice([signal.SIGKILL, signal.SIGINT])
             when = rng.uniform(*map(float, args.window.split(","))) * wall
-            proc = subprocess.Popen(argv_of(out), cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            proc = subprocess.Popen(argv_of(out), cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                    text=True)
             time.sleep(when)
             finished_first = proc.poll() is not None
             proc.send_signal(sig)
             _, err = proc.communicate(timeout=120)
             traceback = "Traceback" in err or "what():" in err
-            resumed = subprocess.run(argv_of(out) + resume_extra(out), capture_output=True, text=True, cwd=work)
+            resumed = subprocess.run(argv_of(out) + resume_extra(out), capture_output=True, text=True, cwd=cwd, env=env)
             equal = resumed.returncode == 0 and read(out) == want
             row = {"command": name, "trial": t, "signal": sig.name, "kill_at_s": round(when, 2),
                    "reference_s": round(wall, 1), "finished_before_kill": finished_first, "traceback_on_kill": traceback,
@@ -133,6 +180,11 @@ def main(argv=None) -> int:
         print(f"{name:<8} {len(rs):>6} {sum(r['equal'] for r in rs):>6} {sum(not r['traceback_on_kill'] for r in rs):>13} "
               f"{sum(not r['stale_locks'] for r in rs):>14}")
     print(f"wrote {work / 'trials.json'}")
+    if args.json:
+        sys.path.insert(0, str(ROOT))
+        from uniada_sim.provenance import write_result
+
+        print(f"wrote {write_result(args.json, {'trials': results}, command=' '.join(['python', *sys.argv]))}")
     return 0 if all(r["equal"] and not r["traceback_on_kill"] and not r["stale_locks"] for r in results) else 1
 
 
