@@ -174,17 +174,18 @@ def main(argv=None) -> int:
             results.append(row)
             print(json.dumps(row), flush=True)
     (work / "trials.json").write_text(json.dumps(results, indent=1) + "\n")
-    print(f"\n{'command':<8} {'trials':>6} {'equal':>6} {'no traceback':>13} {'no stale lock':>14}")
+    table = ["| command | trials | resumed equal | no traceback on kill | no stale lock |", "|---|---:|---:|---:|---:|"]
     for name in dict.fromkeys(r["command"] for r in results):
         rs = [r for r in results if r["command"] == name]
-        print(f"{name:<8} {len(rs):>6} {sum(r['equal'] for r in rs):>6} {sum(not r['traceback_on_kill'] for r in rs):>13} "
-              f"{sum(not r['stale_locks'] for r in rs):>14}")
+        table.append(f"| `{name}` | {len(rs)} | {sum(r['equal'] for r in rs)} | {sum(not r['traceback_on_kill'] for r in rs)} | "
+                     f"{sum(not r['stale_locks'] for r in rs)} |")
+    print("\n" + "\n".join(table))
     print(f"wrote {work / 'trials.json'}")
     if args.json:
         sys.path.insert(0, str(ROOT))
         from uniada_sim.provenance import write_result
 
-        print(f"wrote {write_result(args.json, {'trials': results}, command=' '.join(['python', *sys.argv]))}")
+        print(f"wrote {write_result(args.json, {'table': table, 'trials': results}, command=' '.join(['python', *sys.argv]))}")
     return 0 if all(r["equal"] and not r["traceback_on_kill"] and not r["stale_locks"] for r in results) else 1
 
 
