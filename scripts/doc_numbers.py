@@ -10,7 +10,8 @@ items by index; ``A/B`` quotes two values as ``a/b``), a Python format spec (def
 writes it), ``x100`` to quote a fraction as a percentage or ``/60`` seconds as minutes, ``none=TEXT`` what a
 null quotes as (else a null is an error).
 No expression is evaluated. A printed answer is quoted whole, as a fenced ``text`` block between
-``<!--lines FILE PATH-->`` and ``<!--/lines-->`` (PATH: a list of lines).
+``<!--lines FILE PATH-->`` and ``<!--/lines-->`` (PATH: a list of lines); a Markdown table a command
+printed, as its lines between ``<!--table FILE PATH-->`` and ``<!--/table-->``.
 
     python scripts/doc_numbers.py --check     # exit 1, one line per span whose text differs from its file
     python scripts/doc_numbers.py --write     # rewrite every span's text from its file (the generator)
@@ -34,6 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SPAN = re.compile(r"<!--n (?P<spec>.*?)-->(?P<text>.*?)<!--/n-->", re.S)
 #: a fenced block quoted whole from a list of lines in a file (a command's printed answer)
 BLOCK = re.compile(r"<!--lines (?P<file>\S+) (?P<path>\S+)-->\n```text\n(?P<text>.*?)```\n<!--/lines-->", re.S)
+#: a Markdown table quoted whole from a list of lines in a file (a table a command printed)
+TABLE = re.compile(r"<!--table (?P<file>\S+) (?P<path>\S+)-->\n(?P<text>.*?)<!--/table-->", re.S)
 #: a number a reader would take for a measurement: k/n (not /255), a percentage (not an interval's level:
 #: "95% interval"), a ratio, a duration, a p value, a signed or decimal distance, speed or angle
 RESULT_LIKE = re.compile(
@@ -131,7 +134,7 @@ def check() -> list[str]:
                 problems.append(f"{rel}:{line}: quotes {m['text']!r}, {m['spec'].split()[0]} "
                                 f"{m['spec'].split()[1]} gives {want!r}")
         text = page.read_text()
-        for m in BLOCK.finditer(text):
+        for m in [*BLOCK.finditer(text), *TABLE.finditer(text)]:
             line = text.count("\n", 0, m.start()) + 1
             try:
                 want = render_lines(m["file"], m["path"])
@@ -144,14 +147,14 @@ def check() -> list[str]:
             for claim, line in unsourced(text):
                 problems.append(f"{rel}:{line}: quotes {claim!r} outside a span: no committed file holds it "
                                 "(mark it <!--n FILE PATH FORMAT-->...<!--/n-->)")
-        elif not MEASURED_AT.search(text) and RESULT_LIKE.search(_code_masked(SPAN.sub("", text))):
+        elif not MEASURED_AT.search(text) and RESULT_LIKE.search(_code_masked(SPAN.sub("", TABLE.sub("", text)))):
             problems.append(f"{rel}: quotes numbers outside spans and names no commit they were measured at "
                             "(a line 'Numbers on this page were measured at commit `abc1234`')")
     return problems
 
 
 def unsourced(text: str) -> list[tuple[str, int]]:
-    masked = _code_masked(SPAN.sub(lambda m: " " * len(m.group(0)), text))
+    masked = _code_masked(SPAN.sub(lambda m: " " * len(m.group(0)), TABLE.sub(lambda m: " " * len(m.group(0)), text)))
     masked = re.sub(r"<!--.*?-->", lambda m: " " * len(m.group(0)), masked, flags=re.S)
     return [(m.group(0), text.count("\n", 0, m.start()) + 1) for m in RESULT_LIKE.finditer(masked)]
 
@@ -178,6 +181,8 @@ def write() -> int:
         new = SPAN.sub(lambda m: f"<!--n {m['spec']}-->{render(m['spec'])}<!--/n-->", text)
         new = BLOCK.sub(lambda m: f"<!--lines {m['file']} {m['path']}-->\n```text\n"
                                   f"{render_lines(m['file'], m['path'])}```\n<!--/lines-->", new)
+        new = TABLE.sub(lambda m: f"<!--table {m['file']} {m['path']}-->\n{render_lines(m['file'], m['path'])}"
+                                  "<!--/table-->", new)
         if new != text:
             from uniada_sim.atomic import write_text
 

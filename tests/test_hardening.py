@@ -75,10 +75,15 @@ def test_an_npz_of_many_arrays_is_refused_on_its_total_size_before_any_is_read(t
     np.savez_compressed(path, tau=np.zeros((64, 128, 3), np.float32), metadata=np.array("{}"),
                         trace_a=big, trace_b=big)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(ArtifactError, match=rf"many.npz: its \d arrays hold \d+ MiB or more once decompressed; an "
+    with pytest.raises(ArtifactError, match=rf"^[^:]*many.npz: its first 4 arrays hold 384 MiB or more once decompressed; an "
                                             rf"artifact holds at most {MAX_TOTAL_BYTES // 2**20} MiB"):
         load_perturbation(path)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # kB: nothing was inflated
+    # one array over the total alone: the line says so in the singular, not "unreadable" around another line
+    one = tmp_path / "one.npz"
+    np.savez_compressed(one, tau=np.zeros((4096, 6000, 3), np.float32))  # 281 MiB
+    with pytest.raises(ArtifactError, match=r"^[^:]*one.npz: its first array holds 281 MiB or more once decompressed"):
+        load_perturbation(one)
 
 
 def test_two_runs_needing_one_artifact_make_it_once(tiny, short_toml):

@@ -120,8 +120,11 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
                 shapes[info.filename.removesuffix(".npy")] = shape
                 total += n * dtype.itemsize
                 if total > MAX_TOTAL_BYTES:
-                    raise error(f"{path}: its {len(shapes)} arrays hold {total / 2**20:.0f} MiB or more once "
-                                f"decompressed; an artifact holds at most {MAX_TOTAL_BYTES // 2**20} MiB")
+                    first = "its first array holds" if len(shapes) == 1 else f"its first {len(shapes)} arrays hold"
+                    raise error(f"{path}: {first} {total / 2**20:.0f} MiB or more once decompressed; an artifact "
+                                f"holds at most {MAX_TOTAL_BYTES // 2**20} MiB")
+    except error:  # already one line naming the file: not "unreadable"
+        raise
     except (zipfile.BadZipFile, ValueError, OSError) as err:
         raise error(f"{path}: unreadable .npz file: {err}") from None
     return shapes
