@@ -67,7 +67,7 @@ except MemoryError:
     outcome, line = "MemoryError", f"hit the {sys.argv[2]} GiB cap"
 except BaseException as err:  # noqa: BLE001 - the outcome is what is measured
     outcome = type(err).__name__
-    line = (str(err).strip().splitlines() or [""])[0][:160]
+    line = (str(err).strip().splitlines() or [""])[0][:400]
 # VmHWM: this process image's own high-water mark (ru_maxrss would also count the parent's image before exec)
 hwm = next(int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
 print(json.dumps({"outcome": outcome, "line": line, "peak_mib": round(hwm / 1024)}))
@@ -115,7 +115,7 @@ def run_case(case: str, tree: Path, folder: Path, cap_gib: float) -> dict:
     try:
         return json.loads(proc.stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
-        return {"outcome": f"child exit {proc.returncode}", "line": (proc.stderr.strip().splitlines() or [""])[-1][:160],
+        return {"outcome": f"child exit {proc.returncode}", "line": (proc.stderr.strip().splitlines() or [""])[-1][:400],
                 "peak_mib": None}
 
 
@@ -163,7 +163,7 @@ def _said(got: dict) -> str:
         return "accepted"
     line = got["line"].replace("|", "/")
     line = " ".join(f".../{Path(t).name}" if t.startswith("/") else t for t in line.split(" "))
-    return f"{got['outcome']}: {line[:110]}"
+    return f"{got['outcome']}: {line}"
 
 
 def _commit(tree: Path) -> str | None:
