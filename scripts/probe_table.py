@@ -97,7 +97,7 @@ def run(tree: Path, targets: list[str], junit: Path) -> dict[str, str]:
         for name in ("__init__.py", "conftest.py", *files):
             shutil.copy2(ROOT / "tests" / name, dest / name)
         where, prefix = tree, "tests_probe"
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=", "--continue-on-collection-errors",
                            f"--junitxml={junit}", *[f"{prefix}/{t}" for t in targets]], cwd=where, capture_output=True,
                           text=True, env={**__import__("os").environ, "PYTHONPATH": str(where)})
     out = {}
