@@ -97,9 +97,13 @@ def run(tree: Path, targets: list[str], junit: Path) -> dict[str, str]:
         for name in ("__init__.py", "conftest.py", *files):
             shutil.copy2(ROOT / "tests" / name, dest / name)
         where, prefix = tree, "tests_probe"
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=", "--continue-on-collection-errors",
-                           f"--junitxml={junit}", *[f"{prefix}/{t}" for t in targets]], cwd=where, capture_output=True,
-                          text=True, env={**__import__("os").environ, "PYTHONPATH": str(where)})
+    # whole files, narrowed by -k: a node id in a file the old tree cannot collect would stop the whole run
+    names = sorted({t.split("::")[1].split("[")[0] for t in targets if "::" in t} |
+                   {n for f in files if f in PROBE for n in re.findall(r"(?m)^def (test_\w+)", (ROOT / "tests" / f).read_text())})
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
+                           "--continue-on-collection-errors", f"--junitxml={junit}", "-k", " or ".join(names),
+                           *[f"{prefix}/{f}" for f in files]], cwd=where, capture_output=True, text=True,
+                          env={**__import__("os").environ, "PYTHONPATH": str(where)})
     out = {}
     for case in ET.parse(junit).getroot().iter("testcase"):
         file = case.get("classname", "").split(".")[-1] + ".py"
