@@ -7,7 +7,8 @@ package and against an earlier tree's, in one run.
 This checkout's test files are copied into ``<before>/tests_probe/`` and run there with that tree's package
 (``python -m pytest`` from the tree's root puts its own ``uniada_sim`` first), so a case is the same test,
 word for word, on both sides. A test that cannot even be collected there (it imports a name the pass added)
-counts as "could not run", never as held.
+counts as "could not run", never as held; a case the old tree accepts and that is still running after
+``LIMIT_S`` (it started the long work a refusal spares) is cut there and counts as not held.
 
 Two tables: the cases issue 45 names (its words, the test that holds each now), and this pass's own probe
 (``tests/test_probe_third.py``, ``tests/test_inputs.py``) by the section of the probe it sits in.
@@ -72,6 +73,25 @@ ISSUE_CASES = [
 ]
 
 
+#: appended to the old tree's copy of conftest.py: a case still running after LIMIT_S was accepted (it started
+#: the long work a refusal would have spared) and fails as such instead of running that work to its end
+LIMIT_S = 90
+CUT = f"""
+
+import signal as _signal
+
+
+@pytest.fixture(autouse=True)
+def _cut_accepted_work():
+    def _raise(signum, frame):
+        raise TimeoutError("accepted: still running after {LIMIT_S} s (the long work started)")
+    _signal.signal(_signal.SIGALRM, _raise)
+    _signal.alarm({LIMIT_S})
+    yield
+    _signal.alarm(0)
+"""
+
+
 def probe_sections() -> dict[str, str]:
     """{case id: the probe's section} from the ``# -- section ---`` comments of test_probe_third.py's case list."""
     out, section = {}, None
@@ -96,6 +116,8 @@ def run(tree: Path, targets: list[str], junit: Path) -> dict[str, str]:
         dest.mkdir()
         for name in ("__init__.py", "conftest.py", *files):
             shutil.copy2(ROOT / "tests" / name, dest / name)
+        with open(dest / "conftest.py", "a") as fh:  # a case the old tree accepts may start hours of work
+            fh.write(CUT)
         where, prefix = tree, "tests_probe"
     # whole files, narrowed by -k: a node id in a file the old tree cannot collect would stop the whole run
     names = sorted({t.split("::")[1].split("[")[0] for t in targets if "::" in t} |
