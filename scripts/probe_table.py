@@ -92,6 +92,17 @@ def _cut_accepted_work():
 """
 
 
+#: the old tree's run is capped at this much address space: a case that inflates a small file to gigabytes
+#: there ends in a MemoryError (not held) instead of the host's OOM killer ending the whole run
+CAP_GIB = 12
+
+
+def _cap_memory() -> None:
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_AS, (CAP_GIB * 2**30,) * 2)
+
+
 def probe_sections() -> dict[str, str]:
     """{case id: the probe's section} from the ``# -- section ---`` comments of test_probe_third.py's case list."""
     out, section = {}, None
@@ -125,7 +136,11 @@ def run(tree: Path, targets: list[str], junit: Path) -> dict[str, str]:
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
                            "--continue-on-collection-errors", f"--junitxml={junit}", "-k", " or ".join(names),
                            *[f"{prefix}/{f}" for f in files]], cwd=where, capture_output=True, text=True,
-                          env={**__import__("os").environ, "PYTHONPATH": str(where)})
+                          env={**__import__("os").environ, "PYTHONPATH": str(where)},
+                          preexec_fn=None if tree == ROOT else _cap_memory)
+    if not junit.is_file():
+        raise SystemExit(f"probe_table: pytest (exit {proc.returncode}) wrote no {junit.name}; its last output: "
+                         f"{(proc.stdout + proc.stderr)[-3000:]}")
     out = {}
     for case in ET.parse(junit).getroot().iter("testcase"):
         file = case.get("classname", "").split(".")[-1] + ".py"
