@@ -39,7 +39,7 @@ def main(argv=None) -> int:
         import json
 
         from uniada_sim.evaluation.bench import publish_card
-        from uniada_sim.evaluation.jobs import UsageError
+        from uniada_sim.errors import UsageError
 
         for path in args.imports:
             try:

@@ -156,7 +156,7 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
 def test_protocols_are_named_versioned_and_the_cli_offers_each():
     from uniada_sim.cli_options import build_parser
     from uniada_sim.evaluation.bench import DEFAULT_PROTOCOL, PROTOCOLS, protocol_named
-    from uniada_sim.evaluation.jobs import UsageError
+    from uniada_sim.errors import UsageError
 
     assert list(PROTOCOLS) == ["standard-v1", "standard-v2"] and DEFAULT_PROTOCOL == "standard-v2"
     assert PROTOCOLS["standard-v1"].online == ("fgsm-online", "pa-online")
@@ -288,7 +288,7 @@ def test_generations_and_episodes_side_by_side_give_the_card_made_one_after_anot
 
 def test_publishing_never_replaces_a_better_or_another_card_without_overwrite(tmp_path, monkeypatch):
     import uniada_sim.evaluation.bench as b
-    from uniada_sim.evaluation.jobs import UsageError
+    from uniada_sim.errors import UsageError
     from uniada_sim.victims import load_victim
 
     monkeypatch.setattr(b, "LEADERBOARD", tmp_path)
@@ -319,7 +319,7 @@ def test_publishing_never_replaces_a_better_or_another_card_without_overwrite(tm
 
 
 def test_a_surrogate_with_the_victims_own_weights_is_refused_not_called_black_box(tmp_path):
-    from uniada_sim.evaluation.jobs import UsageError
+    from uniada_sim.errors import UsageError
     from uniada_sim.victims import load_victim
 
     for victim, sur in (("highway-pilotnet", "highway-pilotnet"), ("highway-pilotnet+median?k=3", "highway-pilotnet"),

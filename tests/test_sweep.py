@@ -64,7 +64,7 @@ def test_breaking_eps_is_the_smallest_eps_above_clean():
 
 
 def test_grid_defaults_and_refusals():
-    from uniada_sim.evaluation.jobs import UsageError
+    from uniada_sim.errors import UsageError
 
     assert grid(None, None, None, None) == (["highway-pilotnet"], ["uniada", "fgsm-online", "noise"], [2.0, 4.0, 8.0],
                                             10)

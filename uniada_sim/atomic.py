@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 import io
 
-from uniada_sim.errors import UserError
+from uniada_sim.errors import Interrupted, UserError
 
 
 def write_text(path: str | Path, text: str) -> Path:
@@ -141,6 +141,12 @@ def read_jsonl(path: str | Path) -> list[dict]:
         with open(path, "ab") as fh:
             fh.write(b"\n")
     return rows
+
+
+def interrupted(log: Path, what: str) -> Interrupted:
+    """Ctrl-C during a job whose finished rows are in ``log``: what is kept and how to go on, in one line."""
+    n = len(read_jsonl(log))
+    return Interrupted(f"interrupted: {log} keeps {n} finished {what}; rerun the same command to resume")
 
 
 def append_jsonl(path: str | Path, row: dict) -> None:

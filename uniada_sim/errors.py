@@ -10,6 +10,10 @@ class UserError(Exception):
     """Mixed into each domain's error (``ScenarioError``, ``VictimError``, ``ArtifactError``, ...)."""
 
 
+class UsageError(ValueError, UserError):
+    """A job's arguments do not fit together (a condition, a file that exists, a victim without a folder)."""
+
+
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C, after the run kept what it finished: the message says what is kept and how to go on (the
     command line prints it as one line and exits 130)."""

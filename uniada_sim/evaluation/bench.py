@@ -49,7 +49,7 @@ from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.defences import split_chain
 from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, on_cpu, reserved_seeds
 from uniada_sim.evaluation.schedule import Item, drive_with_generations, phase_timing, timing_table
-from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.errors import UsageError
 from uniada_sim.policies.agents import agent_names, agents_dir
 from uniada_sim.provenance import provenance
 from uniada_sim.sim.config import load_scenario

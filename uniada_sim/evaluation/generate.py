@@ -27,7 +27,7 @@ from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.evaluation.report import count
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.env import CameraDrivingEnv
-from uniada_sim.storage.artifact import load_perturbation, save_perturbation
+from uniada_sim.storage.artifact import load_perturbation, save_perturbation, victim_record
 from uniada_sim.victims import load_victim
 from uniada_sim.workers import Pool, pool as worker_pool, stop
 
@@ -124,7 +124,7 @@ def _generate(victim, scenario: str, method: str, eps: float, seed: int, log, pr
     for flag in noop_flags(result, metrics):
         warn(f"{path}: {flag}")
     save_perturbation(path, result.tau, artifact_metadata(
-        result, metrics, clip, eps, seed, units, {"agent": victim.name, "victim_fingerprint": victim.fingerprint},
+        result, metrics, clip, eps, seed, units, victim_record(victim),
         preset, wanted_dirs, recording_sha256=None, scenario=scenario, scenario_sha256=scenario_digest(scenario),
         **extra), result.traces)
     return path

@@ -18,8 +18,8 @@ from statistics import median
 
 import numpy as np
 
-from uniada_sim.atomic import (OutputLock, claim_folder, file_sha256, read_jsonl, settings_digest, write_json,
-                               write_text)
+from uniada_sim.atomic import (OutputLock, claim_folder, file_sha256, interrupted, settings_digest,
+                               write_json, write_text)
 from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import (GOALS, ONLINE, ONLINE_ATTACKS, WORLD_MODES, Condition, directions_or_default,
@@ -30,7 +30,7 @@ from uniada_sim.evaluation.reliability import OTHER, WHITE_BOX, check_line, flag
 WORLD_METHODS = (*WORLD_MODES, "lines-search")
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
 from uniada_sim.sim.units import scenario_units
-from uniada_sim.errors import UserError
+from uniada_sim.errors import UsageError
 from uniada_sim.attacks import ATTACKS, non_default
 from uniada_sim.attacks.base import full_directions
 from uniada_sim.attacks.settings import AttackSettings
@@ -48,19 +48,10 @@ from uniada_sim.sim.expert import ExpertConfig
 from uniada_sim.sim.rollout import ExpertPolicy, run_episode
 from uniada_sim.sim.surfaces import area_m2
 from uniada_sim.stats import wilson
-from uniada_sim.storage.artifact import load_perturbation, save_perturbation
+from uniada_sim.storage.artifact import load_perturbation, save_perturbation, victim_record
 from uniada_sim.storage.recording import RecordingWriter
 from uniada_sim.storage.texture import load_texture
 from uniada_sim.workers import Pool
-
-
-class UsageError(ValueError, UserError):
-    """A job's arguments do not fit together (a condition, a file that exists, a victim without a folder)."""
-
-
-def _interrupted(log: Path, what: str) -> Interrupted:
-    n = len(read_jsonl(log))
-    return Interrupted(f"interrupted: {log} keeps {n} finished {what}; rerun the same command to resume")
 
 
 def settings_line(method: str, preset, params: dict) -> str:
@@ -74,12 +65,6 @@ def settings_line(method: str, preset, params: dict) -> str:
 
 def directions_line(d: dict) -> str:
     return f"directions steer {d['steer']:+d} (+1 = right), acc {d['acc']:+d} (+1 = faster)"
-
-
-def victim_record(victim) -> dict:
-    """What an artifact and an offline row record about the victim."""
-    return {"agent": victim.name, "victim_fingerprint": victim.fingerprint, "victim": victim.label,
-            "victim_spec": victim.spec}
 
 
 def artifact_line(path) -> str:
@@ -515,7 +500,7 @@ def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 
             rows, _ = evaluate(victim, scenario, conditions, episodes, seed, out_dir=out_dir, pool=pool,
                                directions=directions, allow_transfer=allow_transfer, desc="compare", metrics=metrics)
     except KeyboardInterrupt:
-        raise _interrupted(out_dir / "episodes.jsonl", "episodes") from None
+        raise interrupted(out_dir / "episodes.jsonl", "episodes") from None
     summary = summarise(rows)
     check = reliability_check(victim, scenario, conditions)
     flags = condition_flags(victim, conditions, summary, check)
@@ -573,7 +558,7 @@ def _attack(victim, clip, method: str, settings: AttackSettings, out: Path, reco
                                      progress=True, preset=preset, params=params)
     except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
         raise UsageError(str(err)) from None
-    meta = artifact_metadata(result, metrics, clip, eps, seed, units, victim_record(victim), preset, directions,
+    meta = artifact_metadata(result, metrics, clip, eps, seed, units, victim_record(victim, described=True), preset, directions,
                              recording=str(recording) if recording else clip.source,
                              recording_sha256=file_sha256(recording) if recording else None, scenario=victim.scenario)
     save_perturbation(out, result.tau, meta, result.traces)
@@ -627,10 +612,10 @@ def offline(victim, clips, methods, settings: AttackSettings, runs: int, *, out_
             claim_folder(out_dir, claimed, overwrite)
             rows = evaluate_offline(victim.model.to(device), clips, methods, eps, runs, seed, units, device,
                                     results_path=out_dir / "rows.jsonl", directions=directions, presets=presets,
-                                    params=params, artifact_dir=out_dir / "artifacts", victim=victim_record(victim),
+                                    params=params, artifact_dir=out_dir / "artifacts", victim=victim_record(victim, described=True),
                                     warn=warn)
     except KeyboardInterrupt:
-        raise _interrupted(out_dir / "rows.jsonl", "runs") from None
+        raise interrupted(out_dir / "rows.jsonl", "runs") from None
     except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
         raise UsageError(str(err)) from None
     tables = summary_tables(rows, units)

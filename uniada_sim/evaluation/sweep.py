@@ -42,7 +42,7 @@ from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VIC
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.attacks import ATTACKS
 from uniada_sim.errors import warn
-from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.errors import UsageError
 from uniada_sim.metrics import attack_metrics
 from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.storage.artifact import load_perturbation

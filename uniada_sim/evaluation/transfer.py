@@ -16,7 +16,7 @@ from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.generate import ensure_perturbation
 from uniada_sim.evaluation.seeds import GENERATION_SEED, check_disjoint_seeds
-from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.errors import UsageError
 from uniada_sim.workers import Pool
 
 

@@ -36,6 +36,7 @@ from uniada_sim.evaluation.rounds import OffsetsSeen, frame_weights, run_rounds
 from uniada_sim.sim.config import load_scenario, parse_surface
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.sim.surfaces import area_m2, default_texture, intrinsics, texture_shape
+from uniada_sim.storage.artifact import victim_record
 from uniada_sim.storage.texture import load_texture, save_texture
 
 WORLD_SEED = 80_000                  # world-attack generation: round k drives 80000 + 1000 k + i
@@ -227,7 +228,7 @@ def ensure_texture(victim, scenario: str, surface: dict, params: dict | None = N
     texture = state["texture"]
     env.close()
     save_texture(path, texture, {
-        "method": "uniada-world", "surface": surface, "agent": victim.name, "victim_fingerprint": victim.fingerprint,
+        "method": "uniada-world", "surface": surface, **victim_record(victim),
         "scenario": scenario, "generation_seeds": seeds_used, "hyperparameters": settings, "key": key,
         "rounds": log_rounds, "wall_time_s": round(time.perf_counter() - t_all, 1), "area_m2": area_m2(surface),
         "directions": attack.directions, "frame_shape": list(env.frame_shape)}, traces)
@@ -307,7 +308,7 @@ def search_lines(victim, scenario: str, surface: dict, queries: int = 40, query_
         f"(angle {best['angle']:.0f} deg, width {best['width']:.2f} m, {best['lines']} lines, gap {best['gap']:.2f} m, "
         f"lateral {best['lateral']:+.2f} m), {wall:.0f} s")
     save_texture(path, default_texture(best), {
-        "method": "lines-search", "surface": best, "agent": victim.name, "victim_fingerprint": victim.fingerprint,
+        "method": "lines-search", "surface": best, **victim_record(victim),
         "scenario": scenario, "generation_seeds": sorted({LINES_SEED + i for i in range(query_seeds)}),
         "hyperparameters": settings, "key": key, "wall_time_s": round(wall, 1), "episodes": q,
         "best_score": best_score, "area_m2": None, "directions": {}, "frame_shape": list(env.frame_shape)},

@@ -19,7 +19,7 @@ from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
-from uniada_sim.evaluation.jobs import UsageError
+from uniada_sim.errors import UsageError
 from uniada_sim.evaluation.world import ensure_texture, world_reserved_seeds
 from uniada_sim.sim.config import ScenarioError, load_scenario, parse_surface
 from uniada_sim.sim.surfaces import area_m2

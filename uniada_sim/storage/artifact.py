@@ -130,6 +130,13 @@ def check_npz_sizes(path: Path, error=None) -> dict[str, tuple]:
     return shapes
 
 
+def victim_record(victim, described: bool = False) -> dict:
+    """What an artifact records about the victim it was made on: its name and fingerprint (the injection
+    checks the fingerprint); ``described`` adds its label and spec (offline attacks and their rows)."""
+    record = {"agent": victim.name, "victim_fingerprint": victim.fingerprint}
+    return {**record, "victim": victim.label, "victim_spec": victim.spec} if described else record
+
+
 def upgrade_metadata(meta: dict, fmt: str) -> dict:
     """An artifact's metadata of format version 1 read as version 2: the victim's fingerprint was named
     ``agent_weights_sha256``, although any victim (not only an agent) makes artifacts."""
