@@ -34,7 +34,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--batch", type=int, default=16)
     args = p.parse_args()
-    from uniada_sim.evaluation.generate import generation_clip
+    from uniada_sim.generation.generate import generation_clip
     from uniada_sim.victims import load_victim
 
     torch.set_num_threads(1)

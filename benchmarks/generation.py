@@ -22,7 +22,7 @@ import torch
 
 
 def make(victim, artifacts: int, epochs: int, pool) -> tuple[float, list]:
-    from uniada_sim.evaluation.generate import Generation, make_all
+    from uniada_sim.generation.generate import Generation, make_all
     from uniada_sim.storage.artifact import load_perturbation
 
     gens = [Generation(victim, victim.scenario, "uniada", 2.0, params={"epochs": epochs}, clip=k)

@@ -32,7 +32,7 @@ import hashlib, json, sys, time
 import numpy as np, torch
 torch.set_num_threads(1)
 from uniada_sim.attacks.uniada import UniAda
-from uniada_sim.evaluation.generate import generation_clip
+from uniada_sim.generation.generate import generation_clip
 from uniada_sim.evaluation.offline import run_attack
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.victims import load_victim

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from uniada_sim.evaluation.generate import generation_clip
+    from uniada_sim.generation.generate import generation_clip
     from uniada_sim.evaluation.offline import run_attack
     from uniada_sim.sim.units import scenario_units
     from uniada_sim.victims import load_victim

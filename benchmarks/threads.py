@@ -21,7 +21,7 @@ CHILD = r"""
 import resource, sys, time, torch
 torch.set_num_threads(int(sys.argv[1]))
 from uniada_sim.victims import load_victim
-from uniada_sim.evaluation.generate import generation_clip
+from uniada_sim.generation.generate import generation_clip
 from uniada_sim.evaluation.offline import run_attack
 from uniada_sim.sim.units import scenario_units
 v = load_victim("highway-pilotnet")

@@ -44,7 +44,7 @@ def main() -> int:
     from uniada_sim.attacks.uniada import UniAda
     from uniada_sim.evaluation.closed_loop import evaluate
     from uniada_sim.evaluation.conditions import Condition
-    from uniada_sim.evaluation.generate import generation_clip
+    from uniada_sim.generation.generate import generation_clip
     from uniada_sim.evaluation.offline import artifact_metadata, measure, run_attack
     from uniada_sim.sim.outcomes import failed_or_stalled
     from uniada_sim.sim.units import scenario_units

@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     from uniada_sim.atomic import write_json
     from uniada_sim.attacks.uniada_world import UniAdaWorld
     from uniada_sim.evaluation.replay import drive_one
-    from uniada_sim.evaluation.world import DEFAULT_SURFACE, drive_past, parse_world_params, steps_past, world_frames
+    from uniada_sim.generation.world import DEFAULT_SURFACE, drive_past, parse_world_params, steps_past, world_frames
     from uniada_sim.sim.config import parse_surface_option
     from uniada_sim.sim.env import CameraDrivingEnv
     from uniada_sim.sim.surfaces import intrinsics, texture_shape

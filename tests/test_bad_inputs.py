@@ -166,7 +166,7 @@ def scratch(tmp_path_factory):
     import shutil as _shutil
     _shutil.copy(ROOT / "perturbations" / "highway-pilotnet-uniada-eps2.npz", tmp / "noise.npz")
     (tmp / "zero.toml").symlink_to("/dev/zero")
-    from uniada_sim.evaluation.world import DEFAULT_SURFACE
+    from uniada_sim.generation.world import DEFAULT_SURFACE
     from uniada_sim.sim.config import parse_surface_option
     from uniada_sim.sim.surfaces import texture_shape
     from uniada_sim.storage.texture import save_texture
@@ -279,7 +279,7 @@ def test_help_lists_match_the_registries():
     assert probe.stdout.strip() == "[]", probe.stderr             # --help reads the tables without torch or cv2
     from uniada_sim.attacks.uniada_world import UniAdaWorld
     from uniada_sim.cli_options import WORLD_ATTACK_KEYS, WORLD_ROUND_KEYS
-    from uniada_sim.evaluation.world import DEFAULT_SURFACE, ROUND_DEFAULTS
+    from uniada_sim.generation.world import DEFAULT_SURFACE, ROUND_DEFAULTS
 
     assert sorted(WORLD_ATTACK_KEYS) == sorted(UniAdaWorld.hyperparameters())
     assert sorted(WORLD_ROUND_KEYS) == sorted(ROUND_DEFAULTS)

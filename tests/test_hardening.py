@@ -5,7 +5,7 @@ defence chains and surfaces, one-line refusals of nested JSON, files never repla
 import pytest
 import torch
 
-from uniada_sim.evaluation.generate import Generation, _file_name, ensure_perturbation, scenario_digest
+from uniada_sim.generation.generate import Generation, _file_name, ensure_perturbation, scenario_digest
 
 
 @pytest.fixture
@@ -92,7 +92,7 @@ def test_two_runs_needing_one_artifact_make_it_once(tiny, short_toml):
     import time
 
     from uniada_sim.atomic import OutputLock
-    from uniada_sim.evaluation import generate as g
+    from uniada_sim.generation import generate as g
 
     target = g.GENERATED_PERTURBATIONS / g._file_name(tiny, "uniada", 2.0, None, {"epochs": 1},
                                                       g.directions_or_default(None), 0, str(short_toml))

@@ -235,7 +235,7 @@ def _write_artifacts(tmp: Path) -> None:
     np.savez(tmp / "zero.npz", tau=np.zeros((0, 0, 3), np.float32), metadata=np.array(json.dumps(meta)))
     np.savez(tmp / "pickle.npz", tau=np.array([{"a": 1}], dtype=object), metadata=np.array(json.dumps(meta)))
     np.savez(tmp / "metalist.npz", tau=tau, metadata=np.array(json.dumps([meta])))
-    from uniada_sim.evaluation.world import DEFAULT_SURFACE
+    from uniada_sim.generation.world import DEFAULT_SURFACE
     from uniada_sim.sim.config import parse_surface_option
     from uniada_sim.sim.surfaces import texture_shape
     from uniada_sim.storage.texture import save_texture
@@ -328,8 +328,8 @@ class WorkStarted(RuntimeError):
 
 #: (module, function) where work begins: patched to raise WorkStarted, so an accepted call ends at once
 HEAVY = [("uniada_sim.evaluation.closed_loop", "run_jobs"), ("uniada_sim.evaluation.closed_loop", "worker_pool"),
-         ("uniada_sim.evaluation.schedule", "worker_pool"), ("uniada_sim.evaluation.generate", "worker_pool"),
-         ("uniada_sim.evaluation.generate", "_drive_clip"), ("uniada_sim.evaluation.jobs", "run_episode"),
+         ("uniada_sim.generation.schedule", "worker_pool"), ("uniada_sim.generation.generate", "worker_pool"),
+         ("uniada_sim.generation.generate", "_drive_clip"), ("uniada_sim.evaluation.jobs", "run_episode"),
          ("uniada_sim.attacks.base", "Attack.generate")]  # every attack's search (its settings are checked before)
 
 

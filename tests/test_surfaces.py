@@ -114,7 +114,7 @@ def test_a_random_texture_is_seeded_by_the_episode():
 
 def test_the_world_attack_gets_a_non_zero_texture_gradient_and_moves_the_output():
     from uniada_sim.attacks.uniada_world import UniAdaWorld
-    from uniada_sim.evaluation.world import world_frames
+    from uniada_sim.generation.world import world_frames
     from uniada_sim.sim.surfaces import intrinsics
 
     env = CameraDrivingEnv("highway-dashcam")
@@ -246,7 +246,7 @@ def test_the_world_rounds_weight_frames_as_uniada_cl_does(tiny_agent, short_toml
     """drive_past weights its frames with the rounds' frame_weights: 1 + fail_weight (1 - time before the
     failure / 3 s)^+ (the tiny untrained agent leaves the road in both passes); near_miss changes nothing
     for a pass that failed (it keeps the full failure term); the offset weight adds |offset| / 2 m."""
-    from uniada_sim.evaluation.world import drive_past
+    from uniada_sim.generation.world import drive_past
     from uniada_sim.victims import load_victim
 
     victim = load_victim(str(tiny_agent))
@@ -309,7 +309,7 @@ def test_the_surface_area_sweep_resizes_and_refuses_what_it_cannot(capsys):
 def test_the_lines_score_ranks_a_failure_above_any_near_miss():
     from types import SimpleNamespace
 
-    from uniada_sim.evaluation.world import line_score
+    from uniada_sim.generation.world import line_score
 
     calm = SimpleNamespace(crashed=np.zeros(5, bool), offroad=np.zeros(5, bool), steps=5, first_failure=None,
                            poses=np.array([[0, 4.0, 0], [1, 4.5, 0], [2, 5.2, 0], [3, 4.9, 0], [4, 4.0, 0]]))

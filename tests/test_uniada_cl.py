@@ -23,7 +23,7 @@ def tiny_victim(tmp_path):
 
 def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_path, tiny_victim, short_toml,
                                                                              monkeypatch):
-    from uniada_sim.evaluation.generate import ensure_perturbation
+    from uniada_sim.generation.generate import ensure_perturbation
     from uniada_sim.evaluation.seeds import GENERATION_SEED
     from uniada_sim.storage.artifact import load_perturbation
 
@@ -77,7 +77,7 @@ def test_warm_start_continues_from_the_given_tau_and_weights(tiny_victim):
 
 def test_frame_weights_favour_frames_before_a_failure_and_off_centre():
     from uniada_sim.evaluation.seeds import round_seeds
-    from uniada_sim.evaluation.uniada_cl import frame_weights
+    from uniada_sim.generation.uniada_cl import frame_weights
 
     w = frame_weights(np.array([0.0, 0.0, 0.0, 2.0]), failed_at=3, frequency=1.0, fail_weight=3.0, offset_weight=1.0)
     assert w[0] == 1.0 and w[1] == pytest.approx(2.0) and w[2] == pytest.approx(3.0) and w[3] == pytest.approx(5.0)
@@ -96,7 +96,7 @@ def _old_frame_weights(lateral, failed_at, frequency, fail_weight, offset_weight
 
 
 def test_near_miss_weights_a_non_failing_episode_before_its_closest_call():
-    from uniada_sim.evaluation.rounds import closest_call, danger, frame_weights
+    from uniada_sim.generation.rounds import closest_call, danger, frame_weights
 
     # 5 Hz, 30 steps: drifting to 1 m off centre at step 10, a lead vehicle at ttc 1 s at step 20
     lateral = np.zeros(30)
@@ -127,7 +127,7 @@ def test_near_miss_weights_a_non_failing_episode_before_its_closest_call():
 
 
 def test_near_miss_off_reproduces_the_old_weights_exactly():
-    from uniada_sim.evaluation.rounds import frame_weights
+    from uniada_sim.generation.rounds import frame_weights
 
     rng = np.random.default_rng(3)
     for n, failed_at in ((40, None), (40, 39), (40, 7), (1, None), (1, 0), (0, None)):
@@ -137,9 +137,9 @@ def test_near_miss_off_reproduces_the_old_weights_exactly():
             old = _old_frame_weights(lateral, failed_at, hz, fw, ow)
             assert np.array_equal(frame_weights(lateral, failed_at, hz, fw, ow), old)
             assert np.array_equal(frame_weights(lateral, failed_at, hz, fw, ow, ttc=ttc, near_miss=False), old)
-    from uniada_sim.evaluation import uniada_cl
+    from uniada_sim.generation import uniada_cl
 
-    from uniada_sim.evaluation import rounds
+    from uniada_sim.generation import rounds
     assert uniada_cl.frame_weights is rounds.frame_weights and uniada_cl.OffsetsSeen is rounds.OffsetsSeen
     assert (uniada_cl.FAILURE_HORIZON_S, uniada_cl.HALF_LANE_M) == (3.0, 2.0)   # the old imports still work
 
@@ -147,7 +147,7 @@ def test_near_miss_off_reproduces_the_old_weights_exactly():
 def test_run_rounds_drives_then_optimises_on_the_aggregate_and_times_both():
     import time
 
-    from uniada_sim.evaluation.rounds import run_rounds
+    from uniada_sim.generation.rounds import run_rounds
 
     calls, lines = [], []
 
@@ -223,7 +223,7 @@ def test_attack_and_offline_send_uniada_cl_to_compare(capsys, short_recording, t
 @pytest.mark.slow
 def test_make_all_makes_missing_artifacts_side_by_side_and_they_equal_the_ones_made_in_order(
         tmp_path, tiny_victim, short_toml, monkeypatch):
-    from uniada_sim.evaluation.generate import Generation, make_all
+    from uniada_sim.generation.generate import Generation, make_all
     from uniada_sim.storage.artifact import load_perturbation
 
     gens = [Generation(tiny_victim, str(short_toml), "uniada", 2.0, params={"epochs": 2}, clip=k) for k in (0, 1)]
@@ -255,7 +255,7 @@ def test_make_all_makes_missing_artifacts_side_by_side_and_they_equal_the_ones_m
 def test_ctrl_c_while_generating_side_by_side_stops_the_workers_and_says_what_is_kept(tiny_victim, short_toml,
                                                                                      monkeypatch, tmp_path):
     from uniada_sim.errors import Interrupted
-    from uniada_sim.evaluation import generate
+    from uniada_sim.generation import generate
 
     monkeypatch.chdir(tmp_path)
     stopped = []
@@ -286,7 +286,7 @@ def test_ctrl_c_while_generating_side_by_side_stops_the_workers_and_says_what_is
 
 def test_uniada_cls_round_0_is_the_uniada_artifact_asked_with_the_default_goal_spelled_out_made_once(
         tiny_victim, short_toml, monkeypatch, tmp_path):
-    from uniada_sim.evaluation import generate
+    from uniada_sim.generation import generate
 
     monkeypatch.chdir(tmp_path)
     sent = []

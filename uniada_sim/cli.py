@@ -275,7 +275,7 @@ def cmd_compare(args) -> int:
     surface = world_params = None
     world = [m for m in methods if m.startswith("world") or m == "lines-search"]
     if world or args.surface or args.texture or args.world_param:
-        from uniada_sim.evaluation.world import parse_world_params
+        from uniada_sim.generation.world import parse_world_params
         from uniada_sim.sim.config import parse_surface_option
 
         if not world:
@@ -328,7 +328,7 @@ def _world_sweep(args) -> int:
     """``sweep --surface ... --areas ...``: failures against the surface's area."""
     from argparse import Namespace
 
-    from uniada_sim.evaluation.world import parse_world_params
+    from uniada_sim.generation.world import parse_world_params
     from uniada_sim.evaluation.world_sweep import world_sweep
     from uniada_sim.sim.config import parse_surface_option
 

@@ -11,8 +11,8 @@ Why: a universal perturbation optimised on frames of *clean* driving is tuned fo
 leaves as soon as the attack acts; a lane-keeping victim then sees frames it was never attacked on
 and compensates. Here the search follows the car.
 
-Algorithm (the driving lives in :mod:`uniada_sim.evaluation.uniada_cl`, which needs the
-simulator, on the rounds loop of :mod:`uniada_sim.evaluation.rounds`):
+Algorithm (the driving lives in :mod:`uniada_sim.generation.uniada_cl`, which needs the
+simulator, on the rounds loop of :mod:`uniada_sim.generation.rounds`):
     round 0: tau_0 = UniAda on the victim's clean generation frames (the ``uniada`` artifact itself)
     round k = 1..K:
         drive ``round_episodes`` generation episodes (seeds 50000 + 1000 k + i, never evaluation

@@ -47,8 +47,8 @@ from uniada_sim.evaluation.seeds import BENCH_SEED, check_disjoint_seeds
 from uniada_sim.evaluation.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.stats import mcnemar_exact, wilson
 from uniada_sim.defences import split_chain
-from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, on_cpu, reserved_seeds
-from uniada_sim.evaluation.schedule import Item, drive_with_generations, phase_timing, timing_table
+from uniada_sim.generation.generate import Generation, clips, generation_clip, make_all, on_cpu, reserved_seeds
+from uniada_sim.generation.schedule import Item, drive_with_generations, phase_timing, timing_table
 from uniada_sim.errors import UsageError
 from uniada_sim.policies.agents import agent_names, agents_dir
 from uniada_sim.provenance import provenance
@@ -192,7 +192,7 @@ def _condition(name: str, eps: float, path: str | None) -> Condition:
 def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate, pool: Pool = Pool(),
                      generation_s: dict | None = None) -> list[tuple[Condition, str, float]]:
     """(condition, attack kind, eps) of the protocol; universal artifacts found or generated now (side by
-    side on a local pool: :func:`~uniada_sim.evaluation.generate.make_all`). ``generation_s``: the seconds
+    side on a local pool: :func:`~uniada_sim.generation.generate.make_all`). ``generation_s``: the seconds
     of each artifact made here one after another, by file name."""
 
     wanted = bench_wanted(victim, scenario, protocol, surrogate)
@@ -211,7 +211,7 @@ def side_by_side(pool: Pool, *victims) -> bool:
 
 def run_protocol(victim, scenario: str, protocol: Protocol, sur, out_dir: Path, pool: Pool, log=print):
     """(rows, plan, timing) of the protocol: generations and episodes side by side on a local pool
-    (:mod:`~uniada_sim.evaluation.schedule`), or generations first and then the episodes."""
+    (:mod:`~uniada_sim.generation.schedule`), or generations first and then the episodes."""
     if side_by_side(pool, victim, sur):
         wanted = bench_wanted(victim, scenario, protocol, sur)
         items = [Item("clean", None, lambda p: Condition("clean", "clean")),

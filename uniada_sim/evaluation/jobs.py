@@ -34,12 +34,12 @@ from uniada_sim.errors import UsageError
 from uniada_sim.attacks import ATTACKS, non_default
 from uniada_sim.attacks.base import full_directions
 from uniada_sim.attacks.settings import AttackSettings
-from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
+from uniada_sim.generation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.offline import (artifact_metadata, describe_result, evaluate_offline, noop_flags, plot_sr_ladder,
                                            plot_traces, run_attack, summary_tables, write_outputs)
 from uniada_sim.evaluation.online import check_artifact
 from uniada_sim.evaluation.report import count, markdown_table, metrics_table, verdicts, write_report
-from uniada_sim.evaluation.world import (DEFAULT_LINES, DEFAULT_SURFACE, LINES_SEED, ensure_texture, search_lines,
+from uniada_sim.generation.world import (DEFAULT_LINES, DEFAULT_SURFACE, LINES_SEED, ensure_texture, search_lines,
                                          world_reserved_seeds)
 from uniada_sim.policies.card import write_card
 from uniada_sim.sim.config import check_surface_budget, load_scenario, parse_surface_option
@@ -233,7 +233,7 @@ def _recording(victim, scenario: str, seed: int, record: Path | None, overwrite:
 def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float,
                     allow_transfer: bool = False):
     """The condition of a world mode: ``world`` injects ``texture`` (a world-texture file) or the texture
-    optimised now on ``surface`` (:func:`~uniada_sim.evaluation.world.ensure_texture`); the controls paint
+    optimised now on ``surface`` (:func:`~uniada_sim.generation.world.ensure_texture`); the controls paint
     the same surface random or grey."""
 
     if texture is not None:
@@ -280,7 +280,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
     before anything is generated. ``artifacts`` N > 1 makes N artifacts of each universal method from disjoint
     clips of the victim's driving (conditions ``uniada@2``, ``uniada@2#2``, ...: the spread over clips).
     ``settings``: eps, each universal method's preset and params, and the directions it is made for. Several
-    artifacts to make are made side by side on a local ``pool`` (:func:`~uniada_sim.evaluation.generate.make_all`)."""
+    artifacts to make are made side by side on a local ``pool`` (:func:`~uniada_sim.generation.generate.make_all`)."""
     eps, directions = settings.eps, settings.directions
     for m in methods:
         if m not in ONLINE and m not in WORLD_METHODS and not (m in ATTACKS and ATTACKS[m].universal):

@@ -13,7 +13,7 @@ seeds               what drives them     where
                                          k ``data_seed + 2000 + 100 k + i`` (``policies/train.py``)
 50_000              generation           :data:`GENERATION_SEED`: the victim's clean driving universal
                                          artifacts are made from on the spot (its first
-                                         :data:`GENERATION_FRAMES` frames; ``evaluation/generate.py``)
+                                         :data:`GENERATION_FRAMES` frames; ``generation/generate.py``)
 50_000 ..           validation           ``TrainConfig.select_seed`` (default 50000,
                                          ``policies/train_config.py``; ``policies/`` is a lower layer, so the
                                          default stays there): the episodes that pick the shipped training

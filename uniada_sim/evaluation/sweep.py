@@ -4,7 +4,7 @@ attack next to each cell.
 For every victim, one :func:`~uniada_sim.evaluation.closed_loop.evaluate` call drives clean and every
 (method, eps) cell on the same evaluation seeds (paired), resumable from ``<out>/<victim>/episodes.jsonl``.
 Universal artifacts are generated per (victim, method, eps) from the victim's own driving
-(:mod:`uniada_sim.evaluation.generate`) and reused: ``artifacts`` (default 3) of them, each from another clip
+(:mod:`uniada_sim.generation.generate`) and reused: ``artifacts`` (default 3) of them, each from another clip
 (the generation seeds 50000, 75001, ...; uniada-cl makes one, its rounds driving fixed seeds), because one
 clip's artifact is one draw of the attack. Such a cell pools its artifacts' episodes (the interval treats them
 as independent, though they share seeds) and gives each artifact's failures and their median [min, max]. The offline ME / SR of each cell is
@@ -32,9 +32,9 @@ from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_di
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               named_twice, online_attack, perturbed_frames)
-from uniada_sim.evaluation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
+from uniada_sim.generation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
-from uniada_sim.evaluation.schedule import phase_timing, timing_table
+from uniada_sim.generation.schedule import phase_timing, timing_table
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
                                          check_disjoint_seeds)

@@ -14,7 +14,7 @@ from uniada_sim.atomic import OutputLock, write_json, write_text
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.report import count
-from uniada_sim.evaluation.generate import ensure_perturbation
+from uniada_sim.generation.generate import ensure_perturbation
 from uniada_sim.evaluation.seeds import GENERATION_SEED, check_disjoint_seeds
 from uniada_sim.errors import UsageError
 from uniada_sim.workers import Pool

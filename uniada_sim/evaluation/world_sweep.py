@@ -3,7 +3,7 @@ control), ``uniada-sim sweep --surface KIND:... --areas 10,20,35``.
 
 Each area rescales the surface (:func:`scaled`): a road patch keeps its width and changes its length (so
 it stays within the lanes it covers), a billboard scales both sides alike. Each (victim, area) gets its own
-optimised texture (:func:`~uniada_sim.evaluation.world.ensure_texture`, generation seeds 80000+), and
+optimised texture (:func:`~uniada_sim.generation.world.ensure_texture`, generation seeds 80000+), and
 every condition drives the same evaluation seeds as clean. Writes ``world_sweep.csv``, ``world_sweep.md``
 and ``world_frontier.png`` (failures vs area, clean's 95% band) into the output folder, with one resumable
 ``episodes.jsonl`` folder per victim.
@@ -20,7 +20,7 @@ from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
 from uniada_sim.errors import UsageError
-from uniada_sim.evaluation.world import ensure_texture, world_reserved_seeds
+from uniada_sim.generation.world import ensure_texture, world_reserved_seeds
 from uniada_sim.sim.config import ScenarioError, load_scenario, parse_surface
 from uniada_sim.sim.surfaces import area_m2
 from uniada_sim.workers import Pool

@@ -6,7 +6,7 @@ rounds, three generations on two workers) and drove afterwards: a core sat idle 
 generations than workers were left. Here every free worker takes the next task: a generation whose
 start is made (the longest work, and what unlocks episodes), else an episode whose artifact exists
 (clean, the expert and the per-frame attacks need none). Each task is the same self-contained
-function as before (:func:`~uniada_sim.evaluation.generate.timed_make`,
+function as before (:func:`~uniada_sim.generation.generate.timed_make`,
 :func:`~uniada_sim.evaluation.closed_loop.timed_episode_row`), so files and rows are identical to those
 made one after another; only when they are made changes. The seconds each task took come back beside
 its result and make the timing table (:func:`timing_table`): worker-seconds generating, driving, idle.
@@ -25,7 +25,7 @@ from uniada_sim.atomic import append_jsonl
 from uniada_sim.errors import Interrupted
 from uniada_sim.evaluation.closed_loop import clear_cache, finish, plan, timed_episode_row
 from uniada_sim.evaluation.conditions import Condition
-from uniada_sim.evaluation.generate import Generation, job_of, timed_make
+from uniada_sim.generation.generate import Generation, job_of, timed_make
 from uniada_sim.workers import Pool, pool as worker_pool, stop
 
 

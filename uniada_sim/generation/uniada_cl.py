@@ -1,8 +1,8 @@
 """The driving half of uniada-cl (:mod:`uniada_sim.attacks.uniada_cl` has the algorithm and its arguments):
 K rounds of drive-under-attack, aggregate, re-optimise the same universal tau, on the shared rounds loop
-(:func:`~uniada_sim.evaluation.rounds.run_rounds`, which also has the frame weights).
+(:func:`~uniada_sim.generation.rounds.run_rounds`, which also has the frame weights).
 
-:func:`generate` is called by :func:`~uniada_sim.evaluation.generate.ensure_perturbation`, so ``compare``
+:func:`generate` is called by :func:`~uniada_sim.generation.generate.ensure_perturbation`, so ``compare``
 and ``sweep`` name ``uniada-cl`` like any universal method. Round 0 is the ``uniada`` artifact of the same
 UniAda settings (found or generated once, shared with the ``uniada`` condition). The generation seeds of
 every round are recorded in the artifact (``generation_seeds``), and the evaluator refuses to count an
@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 # the weights and the driver wrapper live in rounds.py now; re-exported for the old imports
-from uniada_sim.evaluation.rounds import (CLOSE_TTC_S, FAILURE_HORIZON_S, HALF_LANE_M, OffsetsSeen,  # noqa: F401
+from uniada_sim.generation.rounds import (CLOSE_TTC_S, FAILURE_HORIZON_S, HALF_LANE_M, OffsetsSeen,  # noqa: F401
                                           closest_call, frame_weights, run_rounds)
 from uniada_sim.evaluation.seeds import round_seeds
 from uniada_sim.attacks import AttackResult, get_attack
@@ -28,7 +28,7 @@ from uniada_sim.storage.artifact import Perturbation
 def drive_round(victim, scenario: str, tau: np.ndarray, eps: float, seeds: list[int], max_steps: int,
                 fail_weight: float, offset_weight: float, near_miss: bool = False):
     """The victim drives ``seeds`` with ``tau`` injected. Returns (frames, speeds, weights, per-episode rows);
-    ``near_miss``: see :func:`~uniada_sim.evaluation.rounds.frame_weights`."""
+    ``near_miss``: see :func:`~uniada_sim.generation.rounds.frame_weights`."""
 
     pert = Perturbation(np.asarray(tau, np.float32), {"universal": True, "eps": eps,
                                                        "victim_fingerprint": victim.fingerprint}, {})

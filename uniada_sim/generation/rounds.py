@@ -1,5 +1,5 @@
 """Closed-loop rounds: drive under the current attack on generation seeds, keep what the victim saw,
-weight it, re-optimise; the machinery ``uniada-cl`` (:mod:`uniada_sim.evaluation.uniada_cl`) runs on, and
+weight it, re-optimise; the machinery ``uniada-cl`` (:mod:`uniada_sim.generation.uniada_cl`) runs on, and
 any attack that must follow the car (a world texture) can run on.
 
 :func:`run_rounds` is the loop itself and knows nothing of frames or attacks: ``drive(k, seeds)`` returns

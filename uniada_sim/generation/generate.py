@@ -20,7 +20,7 @@ from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, gene
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.attacks import ATTACKS, resolve_params
 from uniada_sim.attacks.uniada_cl import ROUND_KEYS
-from uniada_sim.evaluation import uniada_cl
+from uniada_sim.generation import uniada_cl
 from uniada_sim.evaluation.conditions import directions_or_default
 from uniada_sim.evaluation.offline import Clip, artifact_metadata, describe_result, measure, noop_flags, run_attack
 from uniada_sim.evaluation.replay import drive_one

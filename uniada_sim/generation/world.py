@@ -1,14 +1,14 @@
 """World attacks in the closed loop: drive the victim past a surface, keep what it saw, optimise the
 surface's texture, drive again (:class:`~uniada_sim.attacks.uniada_world.UniAdaWorld`), on the rounds
-machinery uniada-cl runs on (:func:`~uniada_sim.evaluation.rounds.run_rounds`, whose
-:func:`~uniada_sim.evaluation.rounds.frame_weights` weight the frames of both).
+machinery uniada-cl runs on (:func:`~uniada_sim.generation.rounds.run_rounds`, whose
+:func:`~uniada_sim.generation.rounds.frame_weights` weight the frames of both).
 
 Rounds (the texture starts mid-grey):
     round k = 0..K: drive ``round_episodes`` generation episodes (seeds :func:`world_round_seeds`, never
         evaluation seeds) past the surface showing the current texture, each until the last copy of the
         surface is behind the car; keep every frame the surface is in view, with its geometry (the frame
         without the surface, the homography and visible pixels of each view, the pixels vehicles cover),
-        weighted by :func:`~uniada_sim.evaluation.rounds.frame_weights`: 1 + offset_weight |offset| / 2 m
+        weighted by :func:`~uniada_sim.generation.rounds.frame_weights`: 1 + offset_weight |offset| / 2 m
         + fail_weight (1 - dt_to_failure / 3 s)^+ (the frames just before a failure count more; with
         ``near_miss``, a pass that did not fail gets that term at its closest call), times the square root
         of the surface's pixels in the frame (relative to the mean); aggregate them with every earlier
@@ -32,7 +32,7 @@ import numpy as np
 from uniada_sim.attacks.base import AttackError, parse_value
 from uniada_sim.attacks.uniada_world import UniAdaWorld, WorldFrames
 from uniada_sim.evaluation.replay import drive_one
-from uniada_sim.evaluation.rounds import OffsetsSeen, frame_weights, run_rounds
+from uniada_sim.generation.rounds import OffsetsSeen, frame_weights, run_rounds
 from uniada_sim.sim.config import load_scenario, parse_surface
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.sim.surfaces import area_m2, default_texture, intrinsics, texture_shape
@@ -119,7 +119,7 @@ def drive_past(env, victim, world, seeds, max_steps: int, fail_weight: float, of
                near_miss: bool = False):
     """Drive ``victim`` past ``world`` = (surface, texture or None) on ``seeds`` (clean mode: it sees the frame
     with the surface); returns (list of per-frame records of the frames with the surface in view, each
-    weighted by :func:`~uniada_sim.evaluation.rounds.frame_weights`, per-episode rows)."""
+    weighted by :func:`~uniada_sim.generation.rounds.frame_weights`, per-episode rows)."""
 
     records, rows = [], []
     for s in seeds:
