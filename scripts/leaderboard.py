@@ -4,9 +4,9 @@
     python scripts/leaderboard.py --check highway-cilrs+jpeg75 runs/compare/A runs/compare/B \\
         --command "uniada-sim compare ..." [--protocol standard-v1]
 
-A card is written by ``uniada-sim bench --victim SPEC --publish`` (uniada_sim/evaluation/bench.py).
+A card is written by ``uniada-sim bench --victim SPEC --publish`` (uniada_sim/bench/).
 ``--check VICTIM FOLDER...`` keeps, on that victim's card, what finished ``uniada-sim compare`` folders measured
-beyond the protocol (uniada_sim/evaluation/checks.py), with ``--command``, the compare command that made them.
+beyond the protocol (uniada_sim/bench/checks.py), with ``--command``, the compare command that made them.
 ``--import BENCH.json...`` publishes cards a bench wrote elsewhere (another machine, a pinned worktree) under
 the rules of ``bench --publish``: the card must follow from its counts, its protocol be registered, its victim
 a shipped agent; a better or another card is not replaced without ``--overwrite``; local paths are cut from
@@ -20,8 +20,8 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    from uniada_sim.evaluation.bench import LEADERBOARD, published_cards, write_leaderboard
-    from uniada_sim.evaluation.checks import CheckError, attach
+    from uniada_sim.bench.leaderboard import LEADERBOARD, published_cards, write_leaderboard
+    from uniada_sim.bench.checks import CheckError, attach
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--check", nargs="+", metavar=("VICTIM", "FOLDER"), default=None,
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     if args.imports:
         import json
 
-        from uniada_sim.evaluation.bench import publish_card
+        from uniada_sim.bench.leaderboard import publish_card
         from uniada_sim.errors import UsageError
 
         for path in args.imports:

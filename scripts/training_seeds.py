@@ -6,7 +6,7 @@ For every training seed: trains the ladder's three rungs with it where their fol
 seed 0 is the shipped agent, never retrained), runs ``uniada-sim sweep --conditions uniada --eps 2,4,8
 --episodes 10 --seed 100000 --artifacts 1`` on the three (resumable: a folder under --out per seed), and reports each rung's
 breaking eps as median [min, max] over the seeds. ``--publish`` writes docs/leaderboard/training-seeds.json
-and agents/seeds/README.md and regenerates docs/leaderboard.md. See uniada_sim/evaluation/training_seeds.py.
+and agents/seeds/README.md and regenerates docs/leaderboard.md. See uniada_sim/bench/training_seeds.py.
 """
 from __future__ import annotations
 
@@ -57,8 +57,8 @@ def main(argv=None) -> int:
     from uniada_sim import api
     from uniada_sim.atomic import write_json, write_text
     from uniada_sim.errors import UserError
-    from uniada_sim.evaluation import training_seeds as ts
-    from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
+    from uniada_sim.bench import training_seeds as ts
+    from uniada_sim.bench.leaderboard import LEADERBOARD, write_leaderboard
     from uniada_sim.policies.agents import agents_dir
 
     agents = agents_dir()
@@ -111,8 +111,8 @@ def _clean_bar(folder: Path, agents: Path) -> int:
     import json
 
     from uniada_sim.atomic import write_json, write_text
-    from uniada_sim.evaluation import training_seeds as ts
-    from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
+    from uniada_sim.bench import training_seeds as ts
+    from uniada_sim.bench.leaderboard import LEADERBOARD, write_leaderboard
 
     path = LEADERBOARD / ts.FILE
     if not path.is_file():

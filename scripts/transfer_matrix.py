@@ -4,7 +4,7 @@
         --eps 4 --episodes 10 --out runs/transfer
 
 Writes transfer.md and transfer.json into --out (one resumable folder per target); see
-uniada_sim/evaluation/transfer.py.
+uniada_sim/bench/transfer.py.
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("runs/transfer"))
     args = p.parse_args(argv)
     from uniada_sim.errors import UserError
-    from uniada_sim.evaluation.transfer import transfer_matrix
+    from uniada_sim.bench.transfer import transfer_matrix
     from uniada_sim.workers import Pool
     from uniada_sim.victims import load_victim
 

@@ -7,7 +7,10 @@ import pytest
 import torch
 
 from uniada_sim.workers import Pool
-from uniada_sim.evaluation.bench import Protocol, artifacts, bench, card_markdown, score, write_leaderboard
+from uniada_sim.bench.card import card_markdown
+from uniada_sim.bench.leaderboard import write_leaderboard
+from uniada_sim.bench.protocol import Protocol, artifacts
+from uniada_sim.bench.run import bench, score
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.reliability import flags, gradient_check
 
@@ -64,7 +67,7 @@ def test_artifacts_from_several_clips_give_a_spread_and_all_count_in_the_worst_c
     old = _card("old", 8.0, 9)                                      # a card from before the field: one artifact
     assert "one artifact per universal attack" in card_markdown(old) and artifacts(old) == 1
     # a folder's settings name the artifacts only above one, so a folder made before the field still matches
-    from uniada_sim.evaluation.bench import _keyed
+    from uniada_sim.bench.run import _keyed
     assert "artifacts" not in _keyed(Protocol(artifacts=1)) and _keyed(Protocol())["artifacts"] == 3
     from uniada_sim import api
     from uniada_sim.errors import UserError
@@ -155,7 +158,7 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
 
 def test_protocols_are_named_versioned_and_the_cli_offers_each():
     from uniada_sim.cli_options import build_parser
-    from uniada_sim.evaluation.bench import DEFAULT_PROTOCOL, PROTOCOLS, protocol_named
+    from uniada_sim.bench.protocol import DEFAULT_PROTOCOL, PROTOCOLS, protocol_named
     from uniada_sim.errors import UsageError
 
     assert list(PROTOCOLS) == ["standard-v1", "standard-v2"] and DEFAULT_PROTOCOL == "standard-v2"
@@ -229,7 +232,7 @@ def test_bench_refuses_a_surrogate_of_other_frames_in_one_line(capsys):
 
 @pytest.mark.slow
 def test_the_transfer_matrix_injects_each_victims_perturbation_into_every_other(tmp_path, short_toml, monkeypatch):
-    from uniada_sim.evaluation.transfer import transfer_matrix
+    from uniada_sim.bench.transfer import transfer_matrix
     from uniada_sim.victims import load_victim
 
     monkeypatch.chdir(tmp_path)
@@ -287,7 +290,7 @@ def test_generations_and_episodes_side_by_side_give_the_card_made_one_after_anot
 
 
 def test_publishing_never_replaces_a_better_or_another_card_without_overwrite(tmp_path, monkeypatch):
-    import uniada_sim.evaluation.bench as b
+    import uniada_sim.bench.leaderboard as b
     from uniada_sim.errors import UsageError
     from uniada_sim.victims import load_victim
 

@@ -1,4 +1,4 @@
-"""Checks beyond the protocol (uniada_sim/evaluation/checks.py): compare folders measured onto a card, and
+"""Checks beyond the protocol (uniada_sim/bench/checks.py): compare folders measured onto a card, and
 how the leaderboard shows them."""
 import json
 import subprocess
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from uniada_sim.evaluation import checks
-from uniada_sim.evaluation.bench import LEADERBOARD, write_leaderboard
+from uniada_sim.bench import checks
+from uniada_sim.bench.leaderboard import LEADERBOARD, write_leaderboard
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,8 +7,9 @@
                                          came from (commit, code fingerprint, packages, host)
     3  policies/                         the project's own policies: models, agents, training, cards
     4  victims/, defences/, attacks/     what is attacked, what stands in front of it, and how
-    5  evaluation/, generation/          offline ME / SR, online injection, the closed loop, reports; the
-                                         artifacts (universal perturbations, world textures) and their pool
+    5  evaluation/, generation/, bench/  offline ME / SR, online injection, the closed loop, reports; the
+                                         artifacts (universal perturbations, world textures) and their pool;
+                                         the bench's protocols, cards, leaderboard and checks
     6  viz, rerun_server, video, api     rerun logging, the --serve server, MP4s, the Python API
     7  cli, cli_options                  the command line
 
@@ -21,7 +22,7 @@ from pathlib import Path
 import uniada_sim
 
 LAYERS = {"errors": 0, "inputs": 0, "lazy": 0, "atomic": 0, "workers": 0, "stats": 0, "metrics": 0, "perturb": 0, "sim": 1, "storage": 2, "provenance": 2, "policies": 3,
-          "victims": 4, "defences": 4, "attacks": 4, "evaluation": 5, "generation": 5, "viz": 6, "rerun_server": 6, "video": 6, "api": 6, "cli": 7, "cli_options": 7, "entry": 7, "__main__": 7}
+          "victims": 4, "defences": 4, "attacks": 4, "evaluation": 5, "generation": 5, "bench": 5, "viz": 6, "rerun_server": 6, "video": 6, "api": 6, "cli": 7, "cli_options": 7, "entry": 7, "__main__": 7}
 ROOT = Path(uniada_sim.__file__).parent
 
 

@@ -3,7 +3,9 @@ the committed cards make: a card edited by hand, or a leaderboard not regenerate
 import json
 import pytest
 
-from uniada_sim.evaluation.bench import LEADERBOARD, PROTOCOLS, card_problems, protocol_label, published_cards, write_leaderboard
+from uniada_sim.bench.card import card_problems
+from uniada_sim.bench.leaderboard import LEADERBOARD, published_cards, write_leaderboard
+from uniada_sim.bench.protocol import PROTOCOLS, protocol_label
 
 CARDS = [(label, path, card) for label, found in published_cards().items() for path, card in found]
 

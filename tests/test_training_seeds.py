@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from uniada_sim.evaluation import training_seeds as ts
-from uniada_sim.evaluation.bench import write_leaderboard
+from uniada_sim.bench import training_seeds as ts
+from uniada_sim.bench.leaderboard import write_leaderboard
 
 
 def test_seed_zero_is_the_shipped_agent_and_other_seeds_live_under_agents_seeds():

@@ -29,7 +29,8 @@ from uniada_sim.attacks import ATTACKS
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.evaluation import jobs, sweep as sw
-from uniada_sim.evaluation.bench import PROTOCOLS, Protocol, bench as run_bench, protocol_named
+from uniada_sim.bench.protocol import PROTOCOLS, Protocol, protocol_named
+from uniada_sim.bench.run import bench as run_bench
 from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
 from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
 from uniada_sim.sim.config import load_scenario
@@ -290,10 +291,10 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
 def bench(victim="highway-pilotnet", scenario: str | None = None, surrogate: str | None = None, episodes: int = 20,
           out: str | Path | None = None, workers: int = 1, backend: str = "process", publish: bool = False,
           overwrite: bool = False, verbose: bool = False, protocol="standard-v2", artifacts: int = 3) -> Result:
-    """A robustness protocol (:mod:`uniada_sim.evaluation.bench`) on one victim: ``summary`` is
+    """A robustness protocol (:mod:`uniada_sim.bench`) on one victim: ``summary`` is
     the robustness card, ``rows`` one row per (eps, attack) plus the worst case, ``out`` the card's
-    folder. ``protocol``: a registered protocol's label (:data:`~uniada_sim.evaluation.bench.PROTOCOLS`,
-    run at ``episodes`` and ``artifacts``), or a :class:`~uniada_sim.evaluation.bench.Protocol` used as it
+    folder. ``protocol``: a registered protocol's label (:data:`~uniada_sim.bench.protocol.PROTOCOLS`,
+    run at ``episodes`` and ``artifacts``), or a :class:`~uniada_sim.bench.protocol.Protocol` used as it
     is; the card says when it is not a registered protocol, or not at its size (20 episodes, 3 artifacts)."""
 
     _common(episodes=episodes, workers=workers, scenario=scenario)

@@ -29,7 +29,7 @@ seeds               what drives them     where
 100_000 ..          evaluation           :data:`EVAL_SEED`: the first seed of ``drive``, ``compare`` and
                                          ``sweep`` (``--seed``); unseen in training and generation
 400_000 ..          bench                :data:`BENCH_SEED`: the fixed seeds of ``uniada-sim bench``
-                                         (``evaluation/bench.py``)
+                                         (``bench/``)
 ==================  ===================  =====================================================================
 """
 from __future__ import annotations

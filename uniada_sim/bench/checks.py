@@ -1,6 +1,6 @@
 """Checks beyond the protocol: attacks run with ``compare`` on a benched victim, kept on its card.
 
-The bench's ensemble is fixed (:mod:`~uniada_sim.evaluation.bench`); a row it does not break is where an
+The bench's ensemble is fixed (:mod:`~uniada_sim.bench`); a row it does not break is where an
 evaluation is most often wrong, so a stronger attack (``pgd-online``, another gradient, a larger eps) is
 run with ``uniada-sim compare``, or the ensemble's attacks on a second seed range, and the result attached to
 the card with the command that measured it::
