@@ -115,7 +115,7 @@ def test_artifacts_from_disjoint_clips_are_conditions_of_their_own_with_their_sp
 
 def test_drive_streams_the_recording_in_seed_order_from_a_pool(agent, short_toml, tmp_path):
     """--record writes each clean episode as it arrives (a pool finishes them in any order), in seed order."""
-    from uniada_sim.evaluation.jobs import _InSeedOrder
+    from uniada_sim.commands.drive import _InSeedOrder
 
     class Sink:
         def __init__(self):

@@ -217,7 +217,7 @@ def test_ctrl_c_while_the_command_starts_is_one_line_and_status_130(tmp_path, wh
 
 def test_a_ctrl_c_while_record_starts_says_nothing_was_written(tmp_path, monkeypatch):
     from uniada_sim.errors import Interrupted
-    from uniada_sim.evaluation import jobs
+    from uniada_sim.commands import record as jobs
 
     def cut(*a, **k):
         raise KeyboardInterrupt

@@ -200,7 +200,7 @@ def test_nested_or_misshapen_json_in_user_files_is_one_line(tmp_path):
 
 def test_drive_never_replaces_a_card_from_another_road_a_smaller_run_or_an_existing_json(tmp_path):
     from uniada_sim.errors import UsageError
-    from uniada_sim.evaluation.jobs import drive
+    from uniada_sim.commands.drive import drive
     from uniada_sim.victims import load_victim
 
     v = load_victim("highway-pilotnet")

@@ -7,11 +7,13 @@
                                          came from (commit, code fingerprint, packages, host)
     3  policies/                         the project's own policies: models, agents, training, cards
     4  victims/, defences/, attacks/     what is attacked, what stands in front of it, and how
-    5  evaluation/, generation/, bench/  offline ME / SR, online injection, the closed loop, reports; the
-                                         artifacts (universal perturbations, world textures) and their pool;
-                                         the bench's protocols, cards, leaderboard and checks
-    6  viz, rerun_server, video, api     rerun logging, the --serve server, MP4s, the Python API
-    7  cli, cli_options                  the command line
+    5  evaluation/                       the evaluator: seeds, conditions, online injection, replay, the closed
+                                         loop, episode metrics, offline ME / SR, reliability, reports
+    6  generation/                       the artifacts: universal perturbations, world textures, their pool
+    7  bench/, commands/                 the bench (protocols, cards, leaderboard, checks); the workflows
+                                         behind the commands (drive, compare, attack, offline, record, sweeps)
+    8  viz, rerun_server, video, api     rerun logging, the --serve server, MP4s, the Python API
+    9  cli, cli_options                  the command line
 
 No import circle either: within a layer, modules import each other one way only (every import statement
 counts, those inside function bodies too), so each concept has one home that others point to.
@@ -22,7 +24,8 @@ from pathlib import Path
 import uniada_sim
 
 LAYERS = {"errors": 0, "inputs": 0, "lazy": 0, "atomic": 0, "workers": 0, "stats": 0, "metrics": 0, "perturb": 0, "sim": 1, "storage": 2, "provenance": 2, "policies": 3,
-          "victims": 4, "defences": 4, "attacks": 4, "evaluation": 5, "generation": 5, "bench": 5, "viz": 6, "rerun_server": 6, "video": 6, "api": 6, "cli": 7, "cli_options": 7, "entry": 7, "__main__": 7}
+          "victims": 4, "defences": 4, "attacks": 4, "evaluation": 5, "generation": 6, "bench": 7, "commands": 7, "viz": 8, "rerun_server": 8, "video": 8, "api": 8,
+          "cli": 9, "cli_options": 9, "entry": 9, "__main__": 9}
 ROOT = Path(uniada_sim.__file__).parent
 
 
@@ -161,14 +164,15 @@ def test_the_circle_check_sees_imports_inside_functions(tmp_path):
 
 def test_old_import_paths_name_the_new_homes():
     """Scripts and tests import these from where they used to live; they are the same objects."""
-    from uniada_sim.evaluation import closed_loop, conditions, jobs, seeds, sweep
+    from uniada_sim.commands import sweep
+    from uniada_sim.evaluation import closed_loop, conditions, seeds
     from uniada_sim.sim import units
 
     assert closed_loop.Condition is conditions.Condition and closed_loop.MODES is conditions.MODES
     assert closed_loop.EVAL_SEED == seeds.EVAL_SEED and closed_loop.SeedOverlapError is seeds.SeedOverlapError
     assert closed_loop.check_disjoint_seeds is seeds.check_disjoint_seeds
     assert closed_loop.scenario_units is units.scenario_units
-    assert jobs.ONLINE is conditions.ONLINE and sweep.ONLINE_MODES is conditions.ONLINE_MODES
+    assert sweep.ONLINE_MODES is conditions.ONLINE_MODES
     assert sweep.OFFLINE_SEED == seeds.OFFLINE_SEED
 
 

@@ -38,7 +38,7 @@ def test_a_folder_with_files_but_no_settings_is_not_taken_silently(tmp_path):
 
 def test_the_default_compare_folder_is_keyed_on_episodes_seeds_and_weights():
     from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, Condition
-    from uniada_sim.evaluation.jobs import compare_out_dir
+    from uniada_sim.commands.compare import compare_out_dir
     from uniada_sim.victims import load_victim
 
     v = load_victim("highway-pilotnet")
@@ -54,7 +54,7 @@ def test_the_default_compare_folder_is_keyed_on_episodes_seeds_and_weights():
 
 
 def test_a_one_episode_compare_does_not_replace_a_report_of_other_seeds(short_toml, tmp_path):
-    from uniada_sim.evaluation import jobs
+    from uniada_sim.commands import compare as jobs
     from uniada_sim.evaluation.conditions import Condition
     from uniada_sim.victims import load_victim
 

@@ -329,7 +329,7 @@ class WorkStarted(RuntimeError):
 #: (module, function) where work begins: patched to raise WorkStarted, so an accepted call ends at once
 HEAVY = [("uniada_sim.evaluation.closed_loop", "run_jobs"), ("uniada_sim.evaluation.closed_loop", "worker_pool"),
          ("uniada_sim.generation.schedule", "worker_pool"), ("uniada_sim.generation.generate", "worker_pool"),
-         ("uniada_sim.generation.generate", "_drive_clip"), ("uniada_sim.evaluation.jobs", "run_episode"),
+         ("uniada_sim.generation.generate", "_drive_clip"), ("uniada_sim.commands.record", "run_episode"),
          ("uniada_sim.attacks.base", "Attack.generate")]  # every attack's search (its settings are checked before)
 
 

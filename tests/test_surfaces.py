@@ -225,7 +225,7 @@ def test_compare_runs_the_lines_search_and_names_it_in_the_report(tiny_agent, sh
 @pytest.mark.slow
 def test_the_world_sweep_claims_a_folder_keyed_on_its_settings(tiny_agent, short_toml, tmp_path, monkeypatch, capsys):
     from uniada_sim.atomic import FolderTakenError
-    from uniada_sim.evaluation.world_sweep import world_sweep
+    from uniada_sim.commands.world_sweep import world_sweep
     from uniada_sim.victims import load_victim
 
     monkeypatch.chdir(tmp_path)
@@ -296,7 +296,7 @@ def _cli(argv, capsys):
 
 
 def test_the_surface_area_sweep_resizes_and_refuses_what_it_cannot(capsys):
-    from uniada_sim.evaluation.world_sweep import scaled
+    from uniada_sim.commands.world_sweep import scaled
 
     b = scaled({"kind": "billboard", "width": 6.0, "height": 3.0}, 72.0)
     assert (b["width"], b["height"]) == (12.0, 6.0)
@@ -341,7 +341,7 @@ def test_the_report_line_of_a_repeated_surface_counts_its_copies():
     import json
 
     from uniada_sim.evaluation.conditions import Condition
-    from uniada_sim.evaluation.jobs import world_line
+    from uniada_sim.evaluation.report import world_line
 
     one = parse_surface_option("road-patch:ahead=50,length=10,width=3.5,lateral=2")
     five = parse_surface_option("road-patch:ahead=50,length=10,width=3.5,lateral=2,count=5,repeat_every=30")
@@ -351,7 +351,7 @@ def test_the_report_line_of_a_repeated_surface_counts_its_copies():
 
 
 def test_the_sightings_table_says_when_one_failure_has_no_interval():
-    from uniada_sim.evaluation.jobs import world_table
+    from uniada_sim.evaluation.report import world_table
 
     nan = float("nan")
     summary = {"clean": {"episodes": 20},
@@ -368,7 +368,7 @@ def test_a_world_only_comparison_does_not_claim_an_eps():
     """The figure title and the folder name carry eps only where a condition attacks at it, and the title
     names those conditions."""
     from uniada_sim.evaluation.conditions import Condition
-    from uniada_sim.evaluation.jobs import at_eps
+    from uniada_sim.commands.compare import at_eps
 
     world = [Condition("clean", "clean"), Condition("world-grey", "world-grey", surface="{}")]
     assert at_eps(world, 2.0) == []

@@ -7,7 +7,7 @@ import torch
 
 from uniada_sim.cli import main
 from uniada_sim.evaluation.seeds import OFFLINE_SEED
-from uniada_sim.evaluation.sweep import breaking_eps, check_seeds, grid
+from uniada_sim.commands.sweep import breaking_eps, check_seeds, grid
 from uniada_sim.policies.agents import save_agent
 from uniada_sim.policies.models import build_model
 

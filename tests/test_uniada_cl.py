@@ -50,7 +50,7 @@ def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_p
     assert all(set(r) >= {"frames_optimised", "aws_weights", "max_abs_tau"} for r in rounds[1:])
     assert 0 < np.abs(pert.tau).max() <= 2.0 + 1e-6
     assert not np.array_equal(pert.tau, base.tau)                          # the rounds changed tau
-    from uniada_sim.evaluation.jobs import artifact_line
+    from uniada_sim.evaluation.report import artifact_line
 
     line = artifact_line(path)                                             # what compare's report says of it
     assert "uniada-cl preset authors" in line and "generation episodes failed under tau_0..: " in line
@@ -195,7 +195,7 @@ def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_vi
 def test_compare_refuses_generation_seeds_before_generating(tmp_path, tiny_victim, short_toml, monkeypatch):
     from uniada_sim.attacks import AttackError, get_attack
     from uniada_sim.attacks.settings import AttackSettings
-    from uniada_sim.evaluation.jobs import compare_conditions
+    from uniada_sim.commands.conditions import compare_conditions
     from uniada_sim.evaluation.seeds import SeedOverlapError
 
     monkeypatch.chdir(tmp_path)

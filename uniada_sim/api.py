@@ -28,7 +28,12 @@ from uniada_sim import inputs
 from uniada_sim.attacks import ATTACKS
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.seeds import EVAL_SEED
-from uniada_sim.evaluation import jobs, sweep as sw
+from uniada_sim.commands import sweep as sw
+from uniada_sim.commands.attack import attack as run_attack
+from uniada_sim.commands.compare import compare as run_compare
+from uniada_sim.commands.conditions import compare_conditions
+from uniada_sim.commands.drive import drive as run_drive
+from uniada_sim.commands.offline import offline as run_offline
 from uniada_sim.bench.protocol import PROTOCOLS, Protocol, protocol_named
 from uniada_sim.bench.run import bench as run_bench
 from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
@@ -168,7 +173,7 @@ def drive(victim="highway-pilotnet", scenario: str | None = None, conditions: Se
     for name, value in (("record", record), ("json_path", json_path)):
         inputs.path_like(value, name, optional=True)
     v, scenario = _victim(victim, scenario)
-    (summary, rows), log = _run(verbose, jobs.drive, v, scenario, tuple(conditions), episodes, seed, noise_eps,
+    (summary, rows), log = _run(verbose, run_drive, v, scenario, tuple(conditions), episodes, seed, noise_eps,
                                 pool=_pool(backend, workers), record=Path(record) if record else None,
                                 overwrite=overwrite, json_path=Path(json_path) if json_path else None, card=card,
                                 metrics=_metrics(metrics))
@@ -199,13 +204,13 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
         inputs.path_like(value, name, optional=True)
     v, scenario = _victim(victim, scenario)
     if _conditions is None:  # the command line passes the conditions it has built and checked itself
-        _conditions, log0 = _run(verbose, jobs.compare_conditions, v, scenario, list(map(Path, perturbations)),
+        _conditions, log0 = _run(verbose, compare_conditions, v, scenario, list(map(Path, perturbations)),
                                  list(conditions), AttackSettings(eps, directions=directions),
                                  allow_transfer=allow_transfer, seed=seed, episodes=episodes,
                                  artifacts=artifacts, pool=_pool(backend, workers))
     else:
         log0 = ""
-    (summary, folder, rows), log = _run(verbose, jobs.compare, v, scenario, _conditions, episodes, seed,
+    (summary, folder, rows), log = _run(verbose, run_compare, v, scenario, _conditions, episodes, seed,
                                         out_dir=Path(out) if out else None, pool=_pool(backend, workers),
                                         directions=directions, allow_transfer=allow_transfer, eps=eps,
                                         video=Path(video) if video else None, overwrite=overwrite,
@@ -235,7 +240,7 @@ def attack(victim, recording: str | Path, out: str | Path, method: str = "uniada
         v.check_frames(clip.frames.shape[1:], str(recording))
     except ValueError as err:
         raise UserError(str(err)) from None
-    result, log = _run(verbose, jobs.attack, v, clip, method,
+    result, log = _run(verbose, run_attack, v, clip, method,
                        AttackSettings(eps, params={method: params} if params else {}, seed=seed), Path(out))
     pert = load_perturbation(out)
     return Result(None, pert.metadata.get("metrics", {}), Path(out), log, {"tau": result.tau, "result": result})
@@ -263,7 +268,7 @@ def offline(victim, recording: str | Path | None = None, dataset: Sequence[str] 
             v.check_frames(c.frames.shape[1:], c.source)
     except ValueError as err:
         raise UserError(str(err)) from None
-    (rows, folder), log = _run(verbose, jobs.offline, v, found, list(methods), AttackSettings(eps, seed=seed), runs,
+    (rows, folder), log = _run(verbose, run_offline, v, found, list(methods), AttackSettings(eps, seed=seed), runs,
                                out_dir=Path(out) if out else None, overwrite=overwrite)
     return Result(_frame(rows), {}, folder, log)
 

@@ -1,5 +1,5 @@
 """The ``uniada-sim`` command line: each command checks its input, calls one library function of
-:mod:`uniada_sim.evaluation.jobs` (or :func:`uniada_sim.policies.train.train`) and prints where it wrote.
+:mod:`uniada_sim.commands` (or :func:`uniada_sim.policies.train.train`) and prints where it wrote.
 
 Bad input (a file, a field, a flag) is one line naming it, before any long work; a bug is one line
 plus a traceback file. The parsers live in :mod:`uniada_sim.cli_options`.
@@ -129,16 +129,16 @@ def _rerun(args, app, victim, scenario, seed, conds) -> None:
 
 
 def cmd_record(args) -> int:
-    from uniada_sim.evaluation import jobs
+    from uniada_sim.commands.record import record
     from uniada_sim.viz import close_stream, open_stream, rollout_logger
 
     _scenario(args.scenario, "record")
     options = rerun_options(args)
     n = min(args.episodes, options.episodes)
     stream = open_stream(options, "record", [f"seed{args.seed + i}/expert" for i in range(n)])
-    jobs.record(args.scenario, args.episodes, args.seed, args.out, args.noise_std, args.resume, args.overwrite,
-                hook_for=lambda i, env, driver: rollout_logger(stream.rec, f"seed{args.seed + i}/expert", env, driver)
-                if stream is not None and i < options.episodes else None)
+    record(args.scenario, args.episodes, args.seed, args.out, args.noise_std, args.resume, args.overwrite,
+           hook_for=lambda i, env, driver: rollout_logger(stream.rec, f"seed{args.seed + i}/expert", env, driver)
+           if stream is not None and i < options.episodes else None)
     close_stream(stream)
     return 0
 
@@ -167,10 +167,10 @@ def cmd_train(args) -> int:
 
 def cmd_drive(args) -> int:
     from uniada_sim import api
-    from uniada_sim.evaluation import jobs
+    from uniada_sim.commands.drive import DRIVE_CONDITIONS
 
     conditions = tuple(dict.fromkeys(c.strip() for c in args.conditions.split(",") if c.strip()))
-    if set(conditions) - set(jobs.DRIVE_CONDITIONS) or not conditions:
+    if set(conditions) - set(DRIVE_CONDITIONS) or not conditions:
         raise SystemExit(f"uniada-sim drive: --conditions {args.conditions!r}: expected a comma list of "
                          "expert, clean, noise")
     victim, scenario = _victim(args, scenario_needed=True)
@@ -188,7 +188,7 @@ def cmd_drive(args) -> int:
 
 def cmd_attack(args) -> int:
     from uniada_sim.attacks import ATTACKS
-    from uniada_sim.evaluation import jobs
+    from uniada_sim.commands.attack import attack
 
     method = args.method
     if method not in ATTACKS:
@@ -209,8 +209,8 @@ def cmd_attack(args) -> int:
                          "(episode 0); offline runs several")
     victim, _ = _victim(args)
     clip = _clips(args, victim)[0]
-    result = jobs.attack(victim, clip, method, _attack_settings(args, presets, params), args.out,
-                         recording=args.recording, plot=args.plot)
+    result = attack(victim, clip, method, _attack_settings(args, presets, params), args.out,
+                    recording=args.recording, plot=args.plot)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
     stream = open_stream(rerun_options(args), "attack")
@@ -222,7 +222,7 @@ def cmd_attack(args) -> int:
 
 def cmd_offline(args) -> int:
     from uniada_sim.attacks import ATTACKS
-    from uniada_sim.evaluation import jobs
+    from uniada_sim.commands.offline import offline
 
     named = [m.strip() for m in args.methods.split(",")]
     for m in named:
@@ -238,8 +238,8 @@ def cmd_offline(args) -> int:
         raise SystemExit("uniada-sim offline: no data: give --recording FILE.h5 or --dataset PREFIX:PATH")
     victim, _ = _victim(args)
     clips = _clips(args, victim)
-    rows, _ = jobs.offline(victim, clips, methods, _attack_settings(args, presets, params), args.runs,
-                           out_dir=args.out_dir, overwrite=args.overwrite)
+    rows, _ = offline(victim, clips, methods, _attack_settings(args, presets, params), args.runs,
+                      out_dir=args.out_dir, overwrite=args.overwrite)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
@@ -259,7 +259,8 @@ def cmd_offline(args) -> int:
 def cmd_compare(args) -> int:
     from uniada_sim import api
     from uniada_sim.attacks import ATTACKS
-    from uniada_sim.evaluation import jobs
+    from uniada_sim.commands.compare import compare_out_dir
+    from uniada_sim.commands.conditions import check_directions, compare_conditions
 
     methods = list(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
     if not methods:
@@ -291,15 +292,14 @@ def cmd_compare(args) -> int:
             check_surface_budget(f"--surface {args.surface!r}", [surface],
                                  load_scenario(scenario).values.get("traffic", {}).get("lanes_count"))
         world_params = parse_world_params(args.world_param)
-    conditions = jobs.compare_conditions(victim, scenario, args.perturbation, methods,
-                                         _attack_settings(args, presets, params), allow_transfer=args.allow_transfer,
-                                         seed=args.seed, episodes=args.episodes, surface=surface, texture=args.texture,
-                                         world_params=world_params, artifacts=args.artifacts,
-                                         pool=pool_of(args))
-    jobs.check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
+    conditions = compare_conditions(victim, scenario, args.perturbation, methods,
+                                    _attack_settings(args, presets, params), allow_transfer=args.allow_transfer,
+                                    seed=args.seed, episodes=args.episodes, surface=surface, texture=args.texture,
+                                    world_params=world_params, artifacts=args.artifacts, pool=pool_of(args))
+    check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
     metrics = tuple(dict.fromkeys(args.metric))
-    out_dir = args.out_dir or jobs.compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
-                                                   args.seed, args.allow_transfer, metrics=metrics)
+    out_dir = args.out_dir or compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
+                                              args.seed, args.allow_transfer, metrics=metrics)
     video = _video(args, victim, scenario, args.seed, conditions)
     api.compare(victim, scenario, eps=args.eps, episodes=args.episodes, seed=args.seed, out=out_dir, workers=args.workers,
                 backend=args.backend, directions=directions, allow_transfer=args.allow_transfer, overwrite=args.overwrite,
@@ -311,7 +311,7 @@ def cmd_compare(args) -> int:
 def cmd_sweep(args) -> int:
     from argparse import Namespace
 
-    from uniada_sim.evaluation import sweep as sw
+    from uniada_sim.commands import sweep as sw
 
     if args.surface or args.areas or args.world_param:
         return _world_sweep(args)
@@ -329,7 +329,7 @@ def _world_sweep(args) -> int:
     from argparse import Namespace
 
     from uniada_sim.generation.world import parse_world_params
-    from uniada_sim.evaluation.world_sweep import world_sweep
+    from uniada_sim.commands.world_sweep import world_sweep
     from uniada_sim.sim.config import parse_surface_option
 
     if not (args.surface and args.areas):

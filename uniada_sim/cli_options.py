@@ -434,7 +434,7 @@ def _add_compare(sub) -> None:
 
 def _add_sweep(sub) -> None:
     """sweep: the frontier grid (eps, or a world surface's area)."""
-    from uniada_sim.evaluation.sweep_grid import FULL_METHODS, FULL_VICTIMS
+    from uniada_sim.commands.sweep_grid import FULL_METHODS, FULL_VICTIMS
 
     p = sub.add_parser("sweep", help="the frontier: failure rate vs eps for victims x methods, offline ME beside it")
     p.add_argument("--victim", dest="victims", default=None,

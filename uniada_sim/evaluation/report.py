@@ -1,4 +1,6 @@
-"""The closed-loop comparison's report: verdicts, the Markdown table, the failure-rate figure.
+"""The closed-loop comparison's report: verdicts, the Markdown table, the failure-rate figure, and the lines
+a report's header says about its conditions (an attack's settings and directions, an artifact, a world
+surface, a defence, the spread over artifacts).
 
 It reads :func:`uniada_sim.evaluation.closed_loop.summarise`'s metric names only. A failure is a crash or an
 off-road exit; a stall (the car stood still for 5 s or more, :mod:`uniada_sim.sim.outcomes`) is shown next to
@@ -6,15 +8,23 @@ the failures and is not one of them.
 """
 from __future__ import annotations
 
+import json
 import math
-from pathlib import Path
 import os
+from pathlib import Path
+from statistics import median
 
 import numpy as np
 
 from uniada_sim.atomic import save_figure, write_csv, write_text
+from uniada_sim.attacks import ATTACKS, non_default
+from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
 from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
+from uniada_sim.sim.surfaces import area_m2
+from uniada_sim.stats import wilson
+from uniada_sim.storage.artifact import load_perturbation
+from uniada_sim.storage.texture import load_texture
 
 
 def _z(x: float, digits: int = 2) -> float:
@@ -219,3 +229,124 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
              f"({os.path.relpath(Path(video).resolve(), out_dir.resolve())})\n" if video else ""))
     write_text(md_path, md)
     return [md_path, csv_path, png]
+
+
+def settings_line(method: str, preset, params: dict) -> str:
+    """The preset and every non-default hyperparameter of one method, for report headers."""
+
+    cls = ATTACKS[method]
+    nd = non_default({**cls.hyperparameters(), **cls.presets.get(preset or "authors", {}), **params}, cls)
+    extra = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in nd.items())
+    return f"{method} (preset {preset or 'authors'}" + (f"; {extra})" if extra else ")")
+
+
+
+def directions_line(d: dict) -> str:
+    return f"directions steer {d['steer']:+d} (+1 = right), acc {d['acc']:+d} (+1 = faster)"
+
+
+
+def artifact_line(path) -> str:
+    """What a perturbation artifact is: method, preset, non-default settings, directions, injection stats."""
+
+    meta = load_perturbation(path).metadata
+    nd = meta.get("non_default") or {}
+    inj = meta.get("injection") or {}
+    dirs = ", ".join(f"{o} {d:+d}" for o, d in (meta.get("directions") or {}).items())
+    parts = [f"{meta.get('method')} preset {meta.get('preset', 'unrecorded')}"]
+    if nd:
+        parts.append("non-default " + ", ".join(f"{k}={v}" for k, v in nd.items()))
+    parts.append(f"directions {dirs}")
+    if inj:
+        parts.append(f"max |tau| {inj['max_abs_over_eps']:.2f} x eps, {100 * inj['survival']:.0f}% of pixel values changed")
+    rounds = [r for r in meta.get("rounds") or [] if r.get("round", 0) > 0]
+    if rounds:  # uniada-cl: how the generation episodes went under each round's starting tau
+        parts.append("generation episodes failed under tau_0..: " + ", ".join(
+            f"{r['failures']}/{len(r['seeds'])}" for r in rounds) + f" (seeds {meta['generation_seeds'][0]}-"
+            f"{meta['generation_seeds'][-1]}; {sum(r['drive_s'] + r['optimise_s'] for r in rounds):.0f} s of rounds)")
+    return "; ".join(parts)
+
+
+
+def world_line(c: Condition) -> str:
+    """What a world condition shows: the surface, and for ``world`` how its texture was made."""
+
+    surface = json.loads(c.surface)
+    keys = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in surface.items()
+                     if k not in ("kind", "texture"))
+    copies = int(surface.get("count", 1))
+    text = (f"{copies} copies of " if copies > 1 else "") + f"{surface['kind']} of {area_m2(surface):g} m², {keys}"
+    if c.mode == "world":
+        meta = load_texture(c.perturbation).metadata
+        rounds = meta.get("rounds") or []
+        method = meta.get("method", "uniada-world")
+        text += f"; texture `{c.perturbation}`, {method} for {meta.get('agent')!r}"
+        if method == "lines-search":   # a gradient-free search of the stripes' parameters, no texture goal
+            text += (f", the best of {meta.get('episodes')} closed-loop query episodes on seeds "
+                     + ", ".join(map(str, meta.get("generation_seeds") or [])) + f" ({meta.get('wall_time_s', 0):.0f} s)")
+        if meta.get("directions"):
+            text += ", directions " + ", ".join(f"{o} {d:+d}" for o, d in meta["directions"].items())
+        if rounds:
+            text += (f", {len(rounds)} rounds on seeds {meta['generation_seeds'][0]}-{meta['generation_seeds'][-1]} "
+                     "(generation episodes failed: " + ", ".join(f"{r['failures']}/{len(r['seeds'])}" for r in rounds)
+                     + f"; {meta.get('wall_time_s', 0):.0f} s)")
+    return text
+
+
+
+def world_table(summary: dict) -> str:
+    """The world conditions' sightings: episodes the surface was seen in, the distance at first sight,
+    its largest size in the frame, the time from first sight to failure."""
+    rows = [(name, s) for name, s in summary.items() if "surface_max_px" in s]
+    if not rows:
+        return ""
+
+    def tri(t, form=".1f"):   # (mean, lo, hi); one value has no interval (nan bounds), and says so
+        if t is None:
+            return "n/a"
+        return f"{t[0]:{form}} " + ("(n = 1, no interval)" if np.isnan(t[1]) else f"[{t[1]:{form}}, {t[2]:{form}}]")
+
+    lines = ["", "", "| condition | surface seen | distance at first sight [m] | largest in frame [px] | "
+             "first sight to failure [s] | ME steer while in view [deg] | ME acc while in view [m/s²] |",
+             "|---|---|---|---|---|---|---|"]
+    for name, s in rows:
+        lines.append(f"| {name} | {s['surface_seen_episodes']}/{s['episodes']} | {tri(s['surface_first_seen_m'])} | "
+                     f"{s['surface_max_px']} | {tri(s['sight_to_failure_s'])} | "
+                     f"{tri(s.get('in_view_me_steer'), '+.2f')} | {tri(s.get('in_view_me_acc'), '+.2f')} |")
+    return "\n".join(lines)
+
+
+
+def artifact_spread(summary: dict) -> list[str]:
+    """For each method injected as several artifacts made from disjoint clips (``uniada@2``, ``uniada@2#2``,
+    ...): the failures of each, their median [min, max], and the pooled rate with its Wilson interval."""
+
+    groups: dict[str, list[str]] = {}
+    for name in summary:
+        groups.setdefault(name.split("#")[0], []).append(name)
+    out = []
+    for base, names in groups.items():
+        if len(names) < 2:
+            continue
+        ks = [round(summary[n]["failure_rate"] * summary[n]["episodes"]) for n in names]
+        n = summary[names[0]]["episodes"]
+        lo, hi = wilson(sum(ks), n * len(ks))
+        stalls = [summary[x].get("stalls") for x in names]
+        out.append(f"{base} over {len(names)} artifacts made from disjoint clips of the victim's driving: failures "
+                   f"{', '.join(f'{k}/{n}' for k in ks)} (median {median(ks):g} [{min(ks)}, {max(ks)}]); pooled "
+                   f"{sum(ks)}/{n * len(ks)} = {100 * sum(ks) / (n * len(ks)):.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+                   + (f"; stalls {', '.join(str(x) for x in stalls)}" if all(x is not None for x in stalls) else "")
+                   + " (the pooled interval treats the artifacts' episodes as independent, though they share seeds). "
+                   "The per-episode intervals above do not cover the clip an artifact was made from; the spread "
+                   "across artifacts shows how much that clip matters.")
+    return out
+
+
+
+def defence_line(victim) -> str:
+    """Which defences stand in front of the victim and how attacks get their gradients through them."""
+    if not victim.defences:
+        return "No defence in front of the victim."
+    return (f"Defences: {' then '.join(f'`{t}`' for t in victim.defences)}; attacks take gradients by "
+            f"{victim.defence_gradient} (BPDA identity: the backward pass of a non-differentiable step is the "
+            "identity; EOT: averaged over random draws).")

@@ -23,7 +23,7 @@ seeds               what drives them     where
 60_000 ..           shipped recordings   ``recordings/<agent>.h5`` (``scripts/reproduce.sh``): the shipped
                                          artifacts were made from them
 70_000              offline ME           :data:`OFFLINE_SEED`: the clip the sweep's offline ME is measured on
-                                         (``evaluation/sweep.py``)
+                                         (``commands/sweep.py``)
 75_001 .. 75_099    more generation      :func:`generation_seed`: clip k >= 1 of ``--artifacts N`` (compare, sweep, bench)
                     clips                (one artifact per clip: the spread over generation clips)
 100_000 ..          evaluation           :data:`EVAL_SEED`: the first seed of ``drive``, ``compare`` and

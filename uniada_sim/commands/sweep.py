@@ -38,7 +38,7 @@ from uniada_sim.generation.schedule import phase_timing, timing_table
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATION_SEED, OFFLINE_SEED,
                                          check_disjoint_seeds)
-from uniada_sim.evaluation.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
+from uniada_sim.commands.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.attacks import ATTACKS
 from uniada_sim.errors import warn
