@@ -175,3 +175,20 @@ def top_speed(ep, frequency, units):
     printed = capsys.readouterr().out
     assert "| condition | top_speed_ms (top-speed) |" in printed and "top-speed: top speed [m/s]" in printed
     sys.modules.pop("toy_metric", None)
+
+
+def test_a_toy_bench_protocol_is_one_registry_entry(tmp_path, monkeypatch, short_toml):
+    """A protocol is one entry of PROTOCOLS: ``bench --protocol`` offers it, the card records its name and
+    version, and the ensemble is what the entry says (here clean, the expert and fgsm-online at eps 2)."""
+    from uniada_sim.bench.protocol import PROTOCOLS, Protocol
+
+    monkeypatch.setitem(PROTOCOLS, "tiny-v1", Protocol(name="tiny", version=1, eps=(2.0,), episodes=1, universal=(),
+                                                       online=("fgsm-online",), transfer=False))  # the line
+    out = tmp_path / "b"
+    assert main(["bench", "--victim", "highway-pilotnet", "--scenario", str(short_toml), "--protocol", "tiny-v1",
+                 "--episodes", "1", "--backend", "serial", "--out", str(out)]) == 0
+    card = json.loads((out / "bench.json").read_text())
+    assert (card["protocol"]["name"], card["protocol"]["version"], card["protocol_label"]) == ("tiny", 1, "tiny-v1")
+    assert card["default_protocol"] and list(card["eps"]) == ["2"]
+    assert sorted(card["eps"]["2"]["attacks"]) == ["fgsm-online@2"]
+    assert "protocol `tiny-v1`" in (out / "bench.md").read_text()

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from uniada_sim import inputs
 from uniada_sim.attacks import KINDS as ATTACK_KINDS
+from uniada_sim.bench.protocol import DEFAULT_PROTOCOL, PROTOCOLS
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.storage.datasets import KINDS as DATASET_KINDS
 from uniada_sim.rerun_server import ServeError, check_ports
@@ -490,8 +491,8 @@ def _add_bench(sub) -> None:
                                    "min when the surrogate's artifacts exist (results/bench-highway-pilotnet*).")
     add_victim_arg(p)
     add_scenario_arg(p)
-    p.add_argument("--protocol", default="standard-v2", choices=("standard-v1", "standard-v2"),
-                   help="the protocol and its version (default: standard-v2); the card records it and the "
+    p.add_argument("--protocol", default=DEFAULT_PROTOCOL, choices=tuple(PROTOCOLS),
+                   help=f"the protocol and its version (default: {DEFAULT_PROTOCOL}); the card records it and the "
                         "leaderboard has one table per protocol")
     p.add_argument("--surrogate", default=None, metavar="SPEC",
                    help="the victim the transfer perturbation is made on (default: the first shipped agent, in name "

@@ -124,3 +124,10 @@ def check_preset(preset: str | None, methods: list[str]) -> dict[str, str | None
 
 __all__ = ["ATTACKS", "KINDS", "Attack", "AttackError", "AttackResult", "check_preset", "get_attack", "non_default",
            "parse_param_args", "parse_value", "resolve_params"]
+
+
+def clips(method: str, artifacts: int) -> int:
+    """Artifacts a universal ``method`` gets per eps under ``--artifacts``: a closed-loop attack (uniada-cl)
+    one, its rounds driving fixed generation seeds; any other ``artifacts``. Read from :data:`KINDS`, so the
+    protocol and the command line use it without importing torch."""
+    return 1 if KINDS[method].closed_loop else artifacts

@@ -6,13 +6,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from uniada_sim.attacks import clips
 from uniada_sim.atomic import write_json, write_text
 from uniada_sim.bench import checks
 from uniada_sim.bench.card import _no_transfer, _pct, card_problems
 from uniada_sim.bench.protocol import CHANGES, DEFAULT_PROTOCOL, PROTOCOLS, Protocol, artifacts, protocol_label
 from uniada_sim.bench.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.errors import UsageError
-from uniada_sim.generation.generate import clips
 from uniada_sim.policies.agents import agents_dir
 
 

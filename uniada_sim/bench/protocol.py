@@ -1,13 +1,14 @@
 """The bench's protocols: named and versioned (:data:`PROTOCOLS`), the rules written once (RobustBench's
 ``model_info`` and AutoAttack's ``version=`` are the anchors). A change to the ensemble, the eps or the rules is a
-new version, never a silently different leaderboard."""
+new version, never a silently different leaderboard. A new protocol is one entry of :data:`PROTOCOLS`
+(``bench --protocol`` offers what it holds). Torch-free: the command line's parser reads the registry."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 
+from uniada_sim.attacks import clips
 from uniada_sim.errors import UsageError
 from uniada_sim.evaluation.seeds import BENCH_SEED
-from uniada_sim.generation.generate import clips
 
 
 @dataclass(frozen=True)

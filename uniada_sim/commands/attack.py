@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy
+import numpy as np
 
 from uniada_sim.atomic import OutputLock, file_sha256
 from uniada_sim.attacks.settings import AttackSettings

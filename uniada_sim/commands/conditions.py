@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 import json
 
-from uniada_sim.attacks import ATTACKS
+from uniada_sim.attacks import ATTACKS, clips
 from uniada_sim.attacks.base import full_directions
 from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.errors import UsageError
@@ -13,7 +13,7 @@ from uniada_sim.errors import warn
 from uniada_sim.evaluation.conditions import ONLINE, WORLD_MODES, Condition, named_twice
 from uniada_sim.evaluation.online import check_artifact
 from uniada_sim.evaluation.seeds import check_disjoint_seeds
-from uniada_sim.generation.generate import Generation, clips, make_all, reserved_seeds
+from uniada_sim.generation.generate import Generation, make_all, reserved_seeds
 from uniada_sim.generation.world import (DEFAULT_LINES, DEFAULT_SURFACE, LINES_SEED, ensure_texture, search_lines,
                                          world_reserved_seeds)
 from uniada_sim.sim.config import check_surface_budget, load_scenario, parse_surface_option

@@ -7,7 +7,6 @@ import contextlib
 import json
 
 from uniada_sim.atomic import write_json
-from uniada_sim.commands.record import record
 from uniada_sim.errors import UsageError
 from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
 from uniada_sim.evaluation.conditions import Condition

@@ -12,7 +12,6 @@ from uniada_sim.errors import warn
 from uniada_sim.evaluation.conditions import directions_or_default
 from uniada_sim.evaluation.offline import evaluate_offline, plot_sr_ladder, plot_traces, summary_tables, write_outputs
 from uniada_sim.evaluation.report import defence_line, directions_line, settings_line
-from uniada_sim.generation.generate import clips
 from uniada_sim.storage.artifact import load_perturbation, victim_record
 
 

@@ -32,7 +32,7 @@ from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_di
 from uniada_sim.evaluation.closed_loop import evaluate, summarise
 from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
                                               named_twice, online_attack, perturbed_frames)
-from uniada_sim.generation.generate import Generation, clips, generation_clip, make_all, reserved_seeds
+from uniada_sim.generation.generate import Generation, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
 from uniada_sim.generation.schedule import phase_timing, timing_table
 from uniada_sim.evaluation.report import count
@@ -40,7 +40,7 @@ from uniada_sim.evaluation.seeds import (EVAL_SEED, GENERATION_FRAMES, GENERATIO
                                          check_disjoint_seeds)
 from uniada_sim.commands.sweep_grid import DEFAULT_EPS, FULL_METHODS, FULL_VICTIMS, SMALL
 from uniada_sim.sim.units import scenario_units
-from uniada_sim.attacks import ATTACKS
+from uniada_sim.attacks import ATTACKS, clips
 from uniada_sim.errors import warn
 from uniada_sim.errors import UsageError
 from uniada_sim.metrics import attack_metrics

@@ -309,12 +309,6 @@ def _make(job: tuple) -> list[str]:
     return lines
 
 
-def clips(method: str, artifacts: int) -> int:
-    """Artifacts a universal ``method`` gets per eps under ``--artifacts``: uniada-cl one (its rounds drive
-    fixed generation seeds)."""
-    return 1 if ATTACKS[method].closed_loop else artifacts
-
-
 def reserved_seeds(method: str, preset: str | None = None, params: dict | None = None, artifacts: int = 1) -> list[int]:
     """The simulator seeds generating ``method``'s artifact here drives (before generating anything: a
     closed loop evaluated on them is refused at once, not after the generation)."""
