@@ -5,7 +5,7 @@ defence chains and surfaces, one-line refusals of nested JSON, files never repla
 import pytest
 import torch
 
-from uniada_sim.evaluation.generate import Generation, _file_name, ensure_perturbation, scenario_digest
+from uniada_sim.generation.generate import Generation, _file_name, ensure_perturbation, scenario_digest
 
 
 @pytest.fixture
@@ -92,7 +92,7 @@ def test_two_runs_needing_one_artifact_make_it_once(tiny, short_toml):
     import time
 
     from uniada_sim.atomic import OutputLock
-    from uniada_sim.evaluation import generate as g
+    from uniada_sim.generation import generate as g
 
     target = g.GENERATED_PERTURBATIONS / g._file_name(tiny, "uniada", 2.0, None, {"epochs": 1},
                                                       g.directions_or_default(None), 0, str(short_toml))
@@ -199,7 +199,8 @@ def test_nested_or_misshapen_json_in_user_files_is_one_line(tmp_path):
 
 
 def test_drive_never_replaces_a_card_from_another_road_a_smaller_run_or_an_existing_json(tmp_path):
-    from uniada_sim.evaluation.jobs import UsageError, drive
+    from uniada_sim.errors import UsageError
+    from uniada_sim.commands.drive import drive
     from uniada_sim.victims import load_victim
 
     v = load_victim("highway-pilotnet")

@@ -114,7 +114,7 @@ def test_a_random_texture_is_seeded_by_the_episode():
 
 def test_the_world_attack_gets_a_non_zero_texture_gradient_and_moves_the_output():
     from uniada_sim.attacks.uniada_world import UniAdaWorld
-    from uniada_sim.evaluation.world import world_frames
+    from uniada_sim.generation.world import world_frames
     from uniada_sim.sim.surfaces import intrinsics
 
     env = CameraDrivingEnv("highway-dashcam")
@@ -225,7 +225,7 @@ def test_compare_runs_the_lines_search_and_names_it_in_the_report(tiny_agent, sh
 @pytest.mark.slow
 def test_the_world_sweep_claims_a_folder_keyed_on_its_settings(tiny_agent, short_toml, tmp_path, monkeypatch, capsys):
     from uniada_sim.atomic import FolderTakenError
-    from uniada_sim.evaluation.world_sweep import world_sweep
+    from uniada_sim.commands.world_sweep import world_sweep
     from uniada_sim.victims import load_victim
 
     monkeypatch.chdir(tmp_path)
@@ -246,7 +246,7 @@ def test_the_world_rounds_weight_frames_as_uniada_cl_does(tiny_agent, short_toml
     """drive_past weights its frames with the rounds' frame_weights: 1 + fail_weight (1 - time before the
     failure / 3 s)^+ (the tiny untrained agent leaves the road in both passes); near_miss changes nothing
     for a pass that failed (it keeps the full failure term); the offset weight adds |offset| / 2 m."""
-    from uniada_sim.evaluation.world import drive_past
+    from uniada_sim.generation.world import drive_past
     from uniada_sim.victims import load_victim
 
     victim = load_victim(str(tiny_agent))
@@ -296,7 +296,7 @@ def _cli(argv, capsys):
 
 
 def test_the_surface_area_sweep_resizes_and_refuses_what_it_cannot(capsys):
-    from uniada_sim.evaluation.world_sweep import scaled
+    from uniada_sim.commands.world_sweep import scaled
 
     b = scaled({"kind": "billboard", "width": 6.0, "height": 3.0}, 72.0)
     assert (b["width"], b["height"]) == (12.0, 6.0)
@@ -309,7 +309,7 @@ def test_the_surface_area_sweep_resizes_and_refuses_what_it_cannot(capsys):
 def test_the_lines_score_ranks_a_failure_above_any_near_miss():
     from types import SimpleNamespace
 
-    from uniada_sim.evaluation.world import line_score
+    from uniada_sim.generation.world import line_score
 
     calm = SimpleNamespace(crashed=np.zeros(5, bool), offroad=np.zeros(5, bool), steps=5, first_failure=None,
                            poses=np.array([[0, 4.0, 0], [1, 4.5, 0], [2, 5.2, 0], [3, 4.9, 0], [4, 4.0, 0]]))
@@ -341,7 +341,7 @@ def test_the_report_line_of_a_repeated_surface_counts_its_copies():
     import json
 
     from uniada_sim.evaluation.conditions import Condition
-    from uniada_sim.evaluation.jobs import world_line
+    from uniada_sim.evaluation.report import world_line
 
     one = parse_surface_option("road-patch:ahead=50,length=10,width=3.5,lateral=2")
     five = parse_surface_option("road-patch:ahead=50,length=10,width=3.5,lateral=2,count=5,repeat_every=30")
@@ -351,7 +351,7 @@ def test_the_report_line_of_a_repeated_surface_counts_its_copies():
 
 
 def test_the_sightings_table_says_when_one_failure_has_no_interval():
-    from uniada_sim.evaluation.jobs import world_table
+    from uniada_sim.evaluation.report import world_table
 
     nan = float("nan")
     summary = {"clean": {"episodes": 20},
@@ -368,7 +368,7 @@ def test_a_world_only_comparison_does_not_claim_an_eps():
     """The figure title and the folder name carry eps only where a condition attacks at it, and the title
     names those conditions."""
     from uniada_sim.evaluation.conditions import Condition
-    from uniada_sim.evaluation.jobs import at_eps
+    from uniada_sim.commands.compare import at_eps
 
     world = [Condition("clean", "clean"), Condition("world-grey", "world-grey", surface="{}")]
     assert at_eps(world, 2.0) == []

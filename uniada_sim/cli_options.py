@@ -17,6 +17,7 @@ from pathlib import Path
 
 from uniada_sim import inputs
 from uniada_sim.attacks import KINDS as ATTACK_KINDS
+from uniada_sim.bench.protocol import DEFAULT_PROTOCOL, PROTOCOLS
 from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.storage.datasets import KINDS as DATASET_KINDS
 from uniada_sim.rerun_server import ServeError, check_ports
@@ -434,7 +435,7 @@ def _add_compare(sub) -> None:
 
 def _add_sweep(sub) -> None:
     """sweep: the frontier grid (eps, or a world surface's area)."""
-    from uniada_sim.evaluation.sweep_grid import FULL_METHODS, FULL_VICTIMS
+    from uniada_sim.commands.sweep_grid import FULL_METHODS, FULL_VICTIMS
 
     p = sub.add_parser("sweep", help="the frontier: failure rate vs eps for victims x methods, offline ME beside it")
     p.add_argument("--victim", dest="victims", default=None,
@@ -490,8 +491,8 @@ def _add_bench(sub) -> None:
                                    "min when the surrogate's artifacts exist (results/bench-highway-pilotnet*).")
     add_victim_arg(p)
     add_scenario_arg(p)
-    p.add_argument("--protocol", default="standard-v2", choices=("standard-v1", "standard-v2"),
-                   help="the protocol and its version (default: standard-v2); the card records it and the "
+    p.add_argument("--protocol", default=DEFAULT_PROTOCOL, choices=tuple(PROTOCOLS),
+                   help=f"the protocol and its version (default: {DEFAULT_PROTOCOL}); the card records it and the "
                         "leaderboard has one table per protocol")
     p.add_argument("--surrogate", default=None, metavar="SPEC",
                    help="the victim the transfer perturbation is made on (default: the first shipped agent, in name "

@@ -13,7 +13,7 @@ seeds               what drives them     where
                                          k ``data_seed + 2000 + 100 k + i`` (``policies/train.py``)
 50_000              generation           :data:`GENERATION_SEED`: the victim's clean driving universal
                                          artifacts are made from on the spot (its first
-                                         :data:`GENERATION_FRAMES` frames; ``evaluation/generate.py``)
+                                         :data:`GENERATION_FRAMES` frames; ``generation/generate.py``)
 50_000 ..           validation           ``TrainConfig.select_seed`` (default 50000,
                                          ``policies/train_config.py``; ``policies/`` is a lower layer, so the
                                          default stays there): the episodes that pick the shipped training
@@ -23,13 +23,13 @@ seeds               what drives them     where
 60_000 ..           shipped recordings   ``recordings/<agent>.h5`` (``scripts/reproduce.sh``): the shipped
                                          artifacts were made from them
 70_000              offline ME           :data:`OFFLINE_SEED`: the clip the sweep's offline ME is measured on
-                                         (``evaluation/sweep.py``)
+                                         (``commands/sweep.py``)
 75_001 .. 75_099    more generation      :func:`generation_seed`: clip k >= 1 of ``--artifacts N`` (compare, sweep, bench)
                     clips                (one artifact per clip: the spread over generation clips)
 100_000 ..          evaluation           :data:`EVAL_SEED`: the first seed of ``drive``, ``compare`` and
                                          ``sweep`` (``--seed``); unseen in training and generation
 400_000 ..          bench                :data:`BENCH_SEED`: the fixed seeds of ``uniada-sim bench``
-                                         (``evaluation/bench.py``)
+                                         (``bench/``)
 ==================  ===================  =====================================================================
 """
 from __future__ import annotations

@@ -20,14 +20,14 @@ from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, gene
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.attacks import ATTACKS, resolve_params
 from uniada_sim.attacks.uniada_cl import ROUND_KEYS
-from uniada_sim.evaluation import uniada_cl
+from uniada_sim.generation import uniada_cl
 from uniada_sim.evaluation.conditions import directions_or_default
 from uniada_sim.evaluation.offline import Clip, artifact_metadata, describe_result, measure, noop_flags, run_attack
 from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.evaluation.report import count
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.env import CameraDrivingEnv
-from uniada_sim.storage.artifact import load_perturbation, save_perturbation
+from uniada_sim.storage.artifact import load_perturbation, save_perturbation, victim_record
 from uniada_sim.victims import load_victim
 from uniada_sim.workers import Pool, pool as worker_pool, stop
 
@@ -124,7 +124,7 @@ def _generate(victim, scenario: str, method: str, eps: float, seed: int, log, pr
     for flag in noop_flags(result, metrics):
         warn(f"{path}: {flag}")
     save_perturbation(path, result.tau, artifact_metadata(
-        result, metrics, clip, eps, seed, units, {"agent": victim.name, "victim_fingerprint": victim.fingerprint},
+        result, metrics, clip, eps, seed, units, victim_record(victim),
         preset, wanted_dirs, recording_sha256=None, scenario=scenario, scenario_sha256=scenario_digest(scenario),
         **extra), result.traces)
     return path
@@ -307,12 +307,6 @@ def _make(job: tuple) -> list[str]:
     lines: list[str] = []
     Generation(load_victim(spec, precision=precision), *args).ensure(log=lines.append, progress=False)
     return lines
-
-
-def clips(method: str, artifacts: int) -> int:
-    """Artifacts a universal ``method`` gets per eps under ``--artifacts``: uniada-cl one (its rounds drive
-    fixed generation seeds)."""
-    return 1 if ATTACKS[method].closed_loop else artifacts
 
 
 def reserved_seeds(method: str, preset: str | None = None, params: dict | None = None, artifacts: int = 1) -> list[int]:
