@@ -291,16 +291,19 @@ def _inputs(tmp: Path) -> dict:
     return {p.name: p.read_bytes() for p in tmp.iterdir() if p.is_file()}
 
 
-def _logs() -> set:
-    return set(glob.glob(os.path.join(tempfile.gettempdir(), "uniada-sim-*.log")))
+def _logs(folder) -> set:
+    """The traceback files (``uniada-sim-*.log``, written where a bug is reported) in ``folder``: each case runs
+    with TMPDIR of its own, so another process's traceback file on this host never counts as this case's."""
+    return set(glob.glob(os.path.join(folder, "uniada-sim-*.log")))
 
 
 @pytest.mark.parametrize("argv,fragments", CLI_CASES)
 def test_cli_refuses_bad_input_in_one_line(argv, fragments, scratch):
     argv = [a.format(tmp=scratch) for a in argv]
     fragments = [f.format(tmp=scratch) for f in fragments]
-    repo, inputs, logs = _tree(ROOT), _inputs(scratch), _logs()
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    tmpdir = tempfile.mkdtemp(prefix="tmpdir-", dir=scratch)
+    repo, inputs = _tree(ROOT), _inputs(scratch)
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "TMPDIR": tmpdir}
     try:
         proc = subprocess.run([sys.executable, "-m", "uniada_sim.cli", *argv], cwd=scratch, capture_output=True, text=True,
                               timeout=TIMEOUT_S, env=env)
@@ -317,7 +320,7 @@ def test_cli_refuses_bad_input_in_one_line(argv, fragments, scratch):
     assert proc.returncode == (2 if last.startswith("uniada-sim") and ": error: " in last else 1), proc.returncode
     assert _inputs(scratch) == inputs, "an input file in the scratch folder changed"
     assert _tree(ROOT) == repo, "a file of the repository was created or changed"
-    assert _logs() == logs, f"a traceback file was written outside the scratch folder: {sorted(_logs() - logs)}"
+    assert not _logs(tmpdir), f"a traceback file was written (a bug, not a refusal): {sorted(_logs(tmpdir))}"
 
 
 # -- the Python API ------------------------------------------------------------------------------------------------
