@@ -4,9 +4,10 @@ package and against an earlier tree's, in one run.
     python scripts/probe_table.py --before /tmp/before45 [--json results/probe-table.json]
 
 ``--before`` is a worktree of the commit before the pass (``git worktree add --detach /tmp/before45 513c88e``).
-This checkout's test files are copied into ``<before>/tests_probe/`` and run there with that tree's package
-(``python -m pytest`` from the tree's root puts its own ``uniada_sim`` first), so a case is the same test,
-word for word, on both sides. A test that cannot even be collected there (it imports a name the pass added)
+This checkout's test files (or, with ``--tests-from COMMIT``, that commit's: the same tests before a later
+move renamed the modules they import) are copied into ``<before>/tests_probe/`` and run there with that
+tree's package (``python -m pytest`` from the tree's root puts its own ``uniada_sim`` first), so a case is
+the same test on both sides. A test that cannot even be collected there (it imports a name the pass added)
 counts as "could not run", never as held; a case the old tree accepts and that is still running after
 ``LIMIT_S`` (it started the long work a refusal spares) is cut there and counts as not held.
 
@@ -115,7 +116,7 @@ def probe_sections() -> dict[str, str]:
     return out
 
 
-def run(tree: Path, targets: list[str], junit: Path) -> dict[str, str]:
+def run(tree: Path, targets: list[str], junit: Path, tests_from: str | None = None) -> dict[str, str]:
     """{file::name: passed | failed | skipped | could not run} of ``targets`` (files, or file::test) run with
     ``tree``'s package."""
     files = sorted({t.split("::")[0] for t in targets})
@@ -126,7 +127,12 @@ def run(tree: Path, targets: list[str], junit: Path) -> dict[str, str]:
         shutil.rmtree(dest, ignore_errors=True)
         dest.mkdir()
         for name in ("__init__.py", "conftest.py", *files):
-            shutil.copy2(ROOT / "tests" / name, dest / name)
+            if tests_from:  # the tests as of that commit: module paths the old tree has
+                shown = subprocess.run(["git", "show", f"{tests_from}:tests/{name}"], cwd=ROOT, capture_output=True,
+                                       text=True, check=True)
+                (dest / name).write_text(shown.stdout)
+            else:
+                shutil.copy2(ROOT / "tests" / name, dest / name)
         with open(dest / "conftest.py", "a") as fh:  # a case the old tree accepts may start hours of work
             fh.write(CUT)
         where, prefix = tree, "tests_probe"
@@ -202,13 +208,16 @@ def same_refusals() -> list[str]:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--before", type=Path, required=True)
+    p.add_argument("--tests-from", default=None, metavar="COMMIT",
+                   help="take the old tree's copies of the tests from this commit (where a later move renamed the "
+                        "modules they import); default: this checkout's")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     targets = [*PROBE, *sorted({t.split("[")[0] for _, _, t in ISSUE_CASES if t.split("::")[0] not in PROBE})]
     nodes = {}
     with tempfile.TemporaryDirectory() as tmp:
         for label, tree in (("before", args.before.resolve()), ("after", ROOT)):
-            nodes[label] = run(tree, targets, Path(tmp) / f"{label}.xml")
+            nodes[label] = run(tree, targets, Path(tmp) / f"{label}.xml", args.tests_from if label == "before" else None)
             print(f"{label}: {nodes[label]['_summary']}", flush=True)
     issue = [{"class": c, "case": case, "test": t, "before": status_of(nodes["before"], t),
               "after": status_of(nodes["after"], t)} for c, case, t in ISSUE_CASES]
@@ -251,7 +260,7 @@ def main(argv=None) -> int:
 
         before = subprocess.run(["git", "-C", str(args.before), "rev-parse", "HEAD"], capture_output=True, text=True)
         command = " ".join(["python", *(f".../{Path(a).name}" if a.startswith("/") else a for a in sys.argv)])
-        print(f"wrote {write_result(args.json, {'before_commit': before.stdout.strip(), 'issue_table': issue_table, 'probe_table': probe_table, 'both_doors_table': both, 'issue_cases': issue, 'probe': probe, 'probe_total': total, 'summaries': {k: v['_summary'] for k, v in nodes.items()}}, command=command)}")
+        print(f"wrote {write_result(args.json, {'before_commit': before.stdout.strip(), 'tests_from': args.tests_from, 'issue_table': issue_table, 'probe_table': probe_table, 'both_doors_table': both, 'issue_cases': issue, 'probe': probe, 'probe_total': total, 'summaries': {k: v['_summary'] for k, v in nodes.items()}}, command=command)}")
     return 0 if all(r["after"].startswith("held") for r in issue) and total["held_after"] == total["cases"] else 1
 
 
