@@ -84,3 +84,16 @@ def test_the_readme_and_the_docs_read_in_short_paragraphs():
         w = dn.paragraph_words(page.read_text())
         assert not w or max(w) <= 150, f"{page.name}: a paragraph of {max(w)} words (at most 150)"
     assert dn.paragraph_words("one two\n\n| a | b |\n|---|---|\n\n- x y z\n\n```\nw w w\n```\n\nthree") == [2, 1]
+
+
+def test_a_quoted_table_is_checked_whole_and_rewritten_from_its_file(copy):
+    page = copy / "docs" / "trust.md"
+    text = page.read_text()
+    m = next(m for m in dn.TABLE.finditer(text) if m["file"] == "results/fault-trials.json")
+    assert m["text"].startswith("| command | trials |") and "| `bench` |" in m["text"]  # quoted, not empty
+    line = text.count("\n", 0, m.start()) + 1
+    edited = text[:m.start()] + m.group(0).replace("| `bench` |", "| `bench` (a cell edited by hand) |") + text[m.end():]
+    page.write_text(edited)
+    assert [g for g in dn.check() if g.startswith("docs/trust.md")] == [
+        f"docs/trust.md:{line}: the block differs from results/fault-trials.json table"]
+    assert dn.write() == 1 and page.read_text() == text
