@@ -1,7 +1,7 @@
 """The third hardening pass's cases by class, before and after: each case's test run against this checkout's
 package and against an earlier tree's, in one run.
 
-    python scripts/probe_table.py --before /tmp/before45 [--json results/probe-table.json]
+    python scripts/probe_table.py --before /tmp/before45 [--tests-from 5c6ef62] [--json results/probe-table.json]
 
 ``--before`` is a worktree of the commit before the pass (``git worktree add --detach /tmp/before45 513c88e``).
 This checkout's test files (or, with ``--tests-from COMMIT``, that commit's: the same tests before a later
@@ -17,7 +17,7 @@ Two tables: the cases issue 45 names (its words, the test that holds each now), 
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import re
 import shutil
 import subprocess
@@ -142,7 +142,7 @@ def run(tree: Path, targets: list[str], junit: Path, tests_from: str | None = No
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
                            "--continue-on-collection-errors", f"--junitxml={junit}", "-k", " or ".join(names),
                            *[f"{prefix}/{f}" for f in files]], cwd=where, capture_output=True, text=True,
-                          env={**__import__("os").environ, "PYTHONPATH": str(where)},
+                          env={**os.environ, "PYTHONPATH": str(where)},
                           preexec_fn=None if tree == ROOT else _cap_memory)
     if not junit.is_file():
         raise SystemExit(f"probe_table: pytest (exit {proc.returncode}) wrote no {junit.name}; its last output: "
@@ -260,7 +260,10 @@ def main(argv=None) -> int:
 
         before = subprocess.run(["git", "-C", str(args.before), "rev-parse", "HEAD"], capture_output=True, text=True)
         command = " ".join(["python", *(f".../{Path(a).name}" if a.startswith("/") else a for a in sys.argv)])
-        print(f"wrote {write_result(args.json, {'before_commit': before.stdout.strip(), 'tests_from': args.tests_from, 'issue_table': issue_table, 'probe_table': probe_table, 'both_doors_table': both, 'issue_cases': issue, 'probe': probe, 'probe_total': total, 'summaries': {k: v['_summary'] for k, v in nodes.items()}}, command=command)}")
+        numbers = {"before_commit": before.stdout.strip(), "tests_from": args.tests_from, "issue_table": issue_table,
+                   "probe_table": probe_table, "both_doors_table": both, "issue_cases": issue, "probe": probe,
+                   "probe_total": total, "summaries": {k: v["_summary"] for k, v in nodes.items()}}
+        print(f"wrote {write_result(args.json, numbers, command=command)}")
     return 0 if all(r["after"].startswith("held") for r in issue) and total["held_after"] == total["cases"] else 1
 
 
