@@ -33,6 +33,7 @@ import numpy as np, torch
 torch.set_num_threads(1)
 from uniada_sim.attacks.uniada import UniAda
 from uniada_sim.generation.generate import generation_clip
+from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.evaluation.offline import run_attack
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.victims import load_victim
@@ -44,7 +45,7 @@ if grid > 0:  # tau on a grid of 1/grid levels after every step (the bound stays
 victim = load_victim(spec, precision=precision)
 clip = generation_clip(load_victim(spec, precision="float64"), victim.scenario)   # the same frames for every run
 t = time.perf_counter()
-result, _ = run_attack(victim.model, clip, "uniada", 2.0, 0, scenario_units(victim.scenario), params={"epochs": epochs})
+result, _ = run_attack(victim.model, clip, "uniada", AttackSettings(2.0, params={"uniada": {"epochs": epochs}}), scenario_units(victim.scenario))
 dt = time.perf_counter() - t
 tau = np.asarray(result.tau, np.float32)
 np.save(out, tau)

@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from uniada_sim.attacks import ATTACKS, get_attack
-from uniada_sim.evaluation.offline import Clip, bind_clips, dataset_clips
+from uniada_sim.evaluation.offline import bind_clips, dataset_clips
+from uniada_sim.storage.clip import Clip
 from uniada_sim.victims import load_victim
 
 CLIPS = Path(os.environ.get("UNIADA_CLIPS", Path(__file__).resolve().parents[2] / "shared/datasets/uniada-clips"))

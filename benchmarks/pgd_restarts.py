@@ -31,6 +31,7 @@ def main(argv=None) -> int:
     import torch
 
     from uniada_sim.generation.generate import generation_clip
+    from uniada_sim.attacks.settings import AttackSettings
     from uniada_sim.evaluation.offline import run_attack
     from uniada_sim.sim.units import scenario_units
     from uniada_sim.victims import load_victim
@@ -46,7 +47,7 @@ def main(argv=None) -> int:
             row = {"victim": spec, "eps": eps}
             for r in (0, a.restarts):
                 t = time.perf_counter()
-                _, m = run_attack(v.model, clip, "pa", eps, 0, units, preset="reach-bound", params={"restarts": r})
+                _, m = run_attack(v.model, clip, "pa", AttackSettings(eps, {"pa": "reach-bound"}, {"pa": {"restarts": r}}), units)
                 row[f"me_steer_r{r}"] = m["steer"]["ME"]
                 row[f"me_acc_r{r}"] = m["acc"]["ME"]
                 row[f"s_r{r}"] = round(time.perf_counter() - t, 2)

@@ -16,7 +16,8 @@ import torch
 from uniada_sim.policies.agents import load_agent
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.policies.models import build_model
-from uniada_sim.policies.train import TrainConfig, augment, loss_fn
+from uniada_sim.policies.fitting import augment, loss_fn
+from uniada_sim.policies.train_config import TrainConfig
 
 
 def main():

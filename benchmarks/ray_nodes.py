@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = r"""
 import json, sys, time
-from uniada_sim.evaluation.closed_loop import Condition, evaluate
+from uniada_sim.evaluation.closed_loop import Condition, Trial, evaluate
 from uniada_sim.victims import load_victim
 from uniada_sim.workers import Pool
 backend, episodes = sys.argv[1], int(sys.argv[2])
@@ -38,7 +38,7 @@ else:
 conds = [Condition("clean", "clean"), Condition("fgsm-online@2", "fgsm-online", None, 2.0)]
 victim = load_victim("highway-pilotnet")
 t = time.perf_counter()
-rows, _ = evaluate(victim, "highway", conds, episodes, 480000, pool=Pool(backend, 2))
+rows, _ = evaluate(Trial(victim, "highway", conds, episodes, 480000), pool=Pool(backend, 2))
 dt = time.perf_counter() - t
 print(json.dumps({"nodes": nodes, "s": dt, "rows": [{k: v for k, v in r.items() if k != "key"} for r in rows]}))
 """

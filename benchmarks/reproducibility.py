@@ -30,7 +30,7 @@ import torch
 if os.environ.get("REPRO_NO_ONEDNN"):
     torch.backends.mkldnn.enabled = False
 import uniada_sim.victims as victims
-from uniada_sim.evaluation.closed_loop import Condition, evaluate
+from uniada_sim.evaluation.closed_loop import Condition, Trial, evaluate
 from uniada_sim.workers import Pool
 
 agent, episodes, seed, candidate = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
@@ -60,7 +60,7 @@ victim = load_candidate(agent)
 pert = f"perturbations/{victim.name}-uniada-eps2.npz"
 conds = [Condition("clean", "clean"), Condition("uniada", "universal", pert, 2.0), Condition("noise", "noise-uniform", None, 2.0)]
 t = time.perf_counter()
-rows, _ = evaluate(victim, victim.scenario, conds, episodes, seed, pool=Pool("serial"))
+rows, _ = evaluate(Trial(victim, victim.scenario, conds, episodes, seed), pool=Pool("serial"))
 wall = time.perf_counter() - t
 rows = [{k: v for k, v in r.items() if k != "key"} for r in rows]
 digest = hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest()[:12]

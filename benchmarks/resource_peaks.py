@@ -141,10 +141,11 @@ def main(argv=None) -> int:
                 print(f"{case:<20} {label:<6} {got['peak_mib']!s:>7} MiB  {got['outcome']}: {got['line']}", flush=True)
             rows.append(row)
     cols = list(trees)
-    table = [f"| case | {' | '.join(f'{c}: peak [MiB] | {c}: outcome' for c in cols)} |",
-             "|---|" + "---:|---|" * len(cols)]
-    for r in rows:
-        table.append(f"| `{r['case']}` | " + " | ".join(f"{r[c]['peak_mib']} | {_said(r[c])}" for c in cols) + " |")
+    from uniada_sim import tables  # here: the module itself imports no package code at its top
+
+    table = tables.markdown(["case", *(h for c in cols for h in (f"{c}: peak [MiB]", f"{c}: outcome"))],
+                            [[f"`{r['case']}`", *(v for c in cols for v in (r[c]['peak_mib'], _said(r[c])))] for r in rows],
+                            align="l" + "rl" * len(cols))
     print("\n" + "\n".join(table))
     if args.json:
         sys.path.insert(0, str(ROOT))

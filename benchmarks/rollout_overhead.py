@@ -17,7 +17,7 @@ import torch
 
 from uniada_sim.victims import load_victim
 from uniada_sim.storage.artifact import load_perturbation
-from uniada_sim.evaluation.closed_loop import Condition, evaluate
+from uniada_sim.evaluation.closed_loop import Condition, Trial, evaluate
 from uniada_sim.workers import Pool
 from uniada_sim.sim.env import CameraDrivingEnv
 from uniada_sim.evaluation.online import AttackedPolicy
@@ -66,12 +66,12 @@ def main():
 
     conds = [Condition("uniada", "universal", str(args.perturbation), 2.0)]
     n = 2 * args.episodes
-    kw = dict(victim=agent, scenario=agent.scenario, conditions=conds, episodes=n, seed=300)
+    trial = Trial(agent, agent.scenario, conds, episodes=n, seed=300)
     t = time.perf_counter()
-    evaluate(**kw, pool=Pool("process", 1))
+    evaluate(trial, pool=Pool("process", 1))
     t1 = time.perf_counter() - t
     t = time.perf_counter()
-    evaluate(**kw, pool=Pool("process", 2))
+    evaluate(trial, pool=Pool("process", 2))
     t2 = time.perf_counter() - t
     print(f"2. {n} episodes: 1 worker {n / t1:.2f} episodes/s, 2 workers {n / t2:.2f} episodes/s: "
           f"speedup {t1 / t2:.2f}x (target >= 1.7)")

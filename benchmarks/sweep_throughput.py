@@ -56,7 +56,7 @@ def main():
     args = ap.parse_args()
     import torch
 
-    from uniada_sim.evaluation.closed_loop import Condition, evaluate
+    from uniada_sim.evaluation.closed_loop import Condition, Trial, evaluate
 
     from uniada_sim.workers import Pool
     from uniada_sim.evaluation.online import AttackedPolicy
@@ -96,8 +96,7 @@ def main():
         rollout.run_episode = clocked if workers == 1 else plain  # the 1-worker pool runs in this process
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            rows, _ = evaluate(victim, victim.scenario, conditions, args.episodes, args.seed, out_dir=Path(tmp),
-                               pool=Pool("process", workers), desc=f"{workers} worker(s)")
+            rows, _ = evaluate(Trial(victim, victim.scenario, conditions, args.episodes, args.seed), out_dir=Path(tmp), pool=Pool("process", workers), desc=f"{workers} worker(s)")
             times[workers] = time.perf_counter() - t0
             assert sum(r["steps"] for r in rows) == steps, "the machinery drove other episodes than the bare loop"
     n = len(conditions) * args.episodes

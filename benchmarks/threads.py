@@ -22,12 +22,13 @@ import resource, sys, time, torch
 torch.set_num_threads(int(sys.argv[1]))
 from uniada_sim.victims import load_victim
 from uniada_sim.generation.generate import generation_clip
+from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.evaluation.offline import run_attack
 from uniada_sim.sim.units import scenario_units
 v = load_victim("highway-pilotnet")
 clip = generation_clip(v, "highway")
 r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-run_attack(v.model, clip, "uniada", 2.0, 0, scenario_units("highway"), params={"epochs": int(sys.argv[2])})
+run_attack(v.model, clip, "uniada", AttackSettings(2.0, params={"uniada": {"epochs": int(sys.argv[2])}}), scenario_units("highway"))
 r1, t1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
 print(t1 - t0, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
 """

@@ -17,8 +17,10 @@ from scipy import stats
 
 from uniada_sim.victims import load_victim
 from uniada_sim.storage.artifact import file_sha256, load_perturbation, save_perturbation
-from uniada_sim.evaluation.closed_loop import Condition, evaluate, summarise
+from uniada_sim.evaluation.closed_loop import Condition, Trial, evaluate
+from uniada_sim.evaluation.summary import summarise
 from uniada_sim.workers import Pool
+from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.evaluation.offline import recording_clips, run_attack
 
 
@@ -41,7 +43,7 @@ def main():
         for eps in (float(e) for e in args.eps.split(",")):
             path = Path("perturbations") / f"{agent.name}-{m}-eps{eps:g}.npz"
             if not path.is_file():
-                res, met = run_attack(agent.model, clip, m, eps, 0, units)
+                res, met = run_attack(agent.model, clip, m, AttackSettings(eps), units)
                 save_perturbation(path, res.tau, {
                     "method": m, "universal": True, "eps": eps, "directions": {"steer": 1, "acc": 1},
                     "hyperparameters": res.params, "agent": agent.name, "victim_fingerprint": agent.fingerprint,
@@ -53,7 +55,7 @@ def main():
             conds.append(Condition(name, "universal", str(path), eps))
             points.append({"condition": name, "method": m, "eps": eps, "me_steer_deg": met["steer"]["ME"],
                            "me_acc_ms2": met["acc"]["ME"]})
-    rows, _ = evaluate(agent, agent.scenario, conds, args.episodes, args.seed, out_dir=args.out, pool=Pool("process", args.workers))
+    rows, _ = evaluate(Trial(agent, agent.scenario, conds, args.episodes, args.seed), out_dir=args.out, pool=Pool("process", args.workers))
     summary = summarise(rows)
     for p in points:
         p["failure_rate"] = summary[p["condition"]]["failure_rate"]

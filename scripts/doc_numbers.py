@@ -267,9 +267,10 @@ def main(argv=None) -> int:
             sys.exit(f"doc_numbers: {err}")
         return 0
     rows = claims()
-    print("| claim | where | file | match |\n|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['claim']} | {r['where']} | {r['file']} | {r['match']} |")
+    from uniada_sim import tables  # here: the module itself imports no package code at its top
+
+    print("\n".join(tables.markdown(["claim", "where", "file", "match"],
+                                    [[r['claim'], r['where'], r['file'], r['match']] for r in rows])))
     tally: dict[str, int] = {}
     for r in rows:
         tally[r["match"]] = tally.get(r["match"], 0) + 1

@@ -42,9 +42,10 @@ def main() -> int:
     from uniada_sim.atomic import write_json
     from uniada_sim.attacks import get_attack
     from uniada_sim.attacks.uniada import UniAda
-    from uniada_sim.evaluation.closed_loop import evaluate
+    from uniada_sim.evaluation.closed_loop import Trial, evaluate
     from uniada_sim.evaluation.conditions import Condition
     from uniada_sim.generation.generate import generation_clip
+    from uniada_sim.attacks.settings import AttackSettings
     from uniada_sim.evaluation.offline import artifact_metadata, measure, run_attack
     from uniada_sim.sim.outcomes import failed_or_stalled
     from uniada_sim.sim.units import scenario_units
@@ -83,7 +84,7 @@ def main() -> int:
     UniAda.predict, UniAda._run, UniAda._running = predict, run, False
     torch.set_num_threads(1)
     t = time.perf_counter()
-    result, _ = run_attack(victim.model, clip, "uniada", a.eps, 0, units)
+    result, _ = run_attack(victim.model, clip, "uniada", AttackSettings(a.eps), units)
     gen_s = time.perf_counter() - t
     UniAda.predict, UniAda._run = plain_predict, plain_run
     every = result.params.get("trace_every", 10)
@@ -108,8 +109,7 @@ def main() -> int:
                                                            None, None, recording_sha256=None, scenario=scenario))
             conds.append(Condition(f"epochs{k}", "universal", str(path), a.eps))
         t = time.perf_counter()
-        rows, _ = evaluate(victim, scenario, conds, a.episodes, a.seed, pool=Pool("process", a.workers),
-                           desc="epoch budget")
+        rows, _ = evaluate(Trial(victim, scenario, conds, a.episodes, a.seed), pool=Pool("process", a.workers), desc="epoch budget")
         drive_s = time.perf_counter() - t
     for r in rows:
         rows_by.setdefault(r["condition"], {})[r["seed"]] = r

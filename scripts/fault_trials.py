@@ -28,7 +28,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 AGENT = ROOT / "agents" / "highway-pilotnet"
-TRAIN = ("from uniada_sim.policies.train import TrainConfig, train; import sys; "
+TRAIN = ("import sys; from uniada_sim.policies.train import train; "
+         "from uniada_sim.policies.train_config import TrainConfig; "
          "train(TrainConfig(scenario=sys.argv[1], arch='pilotnet', out=sys.argv[2], seed=3, clean_episodes=2, "
          "noisy_episodes=1, epochs=3, dagger_iters=1, dagger_episodes=1, dagger_epochs=1, dagger_noise_from=1, "
          "final_epochs=1, batch_size=8, workers=1), resume=True, log=lambda *a: None)")
@@ -174,11 +175,13 @@ def main(argv=None) -> int:
             results.append(row)
             print(json.dumps(row), flush=True)
     (work / "trials.json").write_text(json.dumps(results, indent=1) + "\n")
-    table = ["| command | trials | resumed equal | no traceback on kill | no stale lock |", "|---|---:|---:|---:|---:|"]
-    for name in dict.fromkeys(r["command"] for r in results):
-        rs = [r for r in results if r["command"] == name]
-        table.append(f"| `{name}` | {len(rs)} | {sum(r['equal'] for r in rs)} | {sum(not r['traceback_on_kill'] for r in rs)} | "
-                     f"{sum(not r['stale_locks'] for r in rs)} |")
+    from uniada_sim import tables  # here: the module itself imports no package code at its top
+
+    table = tables.markdown(["command", "trials", "resumed equal", "no traceback on kill", "no stale lock"], [
+        [f"`{name}`", len(rs), sum(r['equal'] for r in rs), sum(not r['traceback_on_kill'] for r in rs),
+         sum(not r['stale_locks'] for r in rs)]
+        for name in dict.fromkeys(r["command"] for r in results) for rs in [[r for r in results if r["command"] == name]]],
+        align="lrrrr")
     print("\n" + "\n".join(table))
     print(f"wrote {work / 'trials.json'}")
     if args.json:

@@ -19,11 +19,11 @@ ROOT = Path(__file__).resolve().parent.parent / "uniada_sim"
 HEAVY = ("torch", "cv2", "scipy", "matplotlib", "rerun", "h5py", "gymnasium", "highway_env", "pygame", "ray",
          "stable_baselines3", "safetensors", "tqdm", "pandas", "imageio_ffmpeg", "av", "rerun_cli", "PIL", "sklearn")
 #: the package's modules that ``uniada-sim [COMMAND] --help`` imports (measured with ``python -X importtime``)
-HELP_PATH = ("__init__", "__main__", "entry", "cli", "cli_options", "errors", "inputs", "lazy", "metrics", "rerun_server",
+HELP_PATH = ("__init__", "__main__", "entry", "cli", "cli_options", "cli_parsers", "cli_values", "errors", "inputs", "lazy", "metrics", "rerun_server",
              "attacks/__init__", "defences/__init__", "defences/options", "evaluation/__init__",
              "evaluation/conditions", "evaluation/episode_metrics", "evaluation/seeds", "bench/__init__", "bench/protocol", "commands/__init__", "commands/sweep_grid", "policies/__init__",
-             "policies/train_config", "sim/__init__", "sim/config", "sim/expert_config", "storage/__init__",
-             "storage/datasets/__init__", "victims/__init__", "victims/spec")
+             "policies/train_config", "sim/__init__", "sim/config", "sim/expert_config", "sim/scenario_schema",
+             "storage/__init__", "storage/datasets/__init__", "victims/__init__", "victims/model", "victims/spec")
 
 
 def module_name(path: Path) -> str:

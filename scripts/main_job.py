@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, required=True)
     a = p.parse_args(argv)
     sys.path.insert(0, str(ROOT))
-    from uniada_sim.evaluation.closed_loop import summarise
+    from uniada_sim.evaluation.summary import summarise
     from uniada_sim.provenance import write_result
     from uniada_sim.stats import mcnemar_exact
 

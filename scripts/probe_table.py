@@ -182,13 +182,15 @@ def same_refusals() -> list[str]:
     import io
 
     sys.path.insert(0, str(ROOT))
-    from uniada_sim.cli_options import build_parser
+    from uniada_sim.cli_parsers import build_parser
     from uniada_sim.errors import UserError
 
     spec = importlib.util.spec_from_file_location("test_inputs", ROOT / "tests" / "test_inputs.py")
     cases = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cases)
-    table = ["| command line | its last line | API call | the UserError |", "|---|---|---|---|"]
+    from uniada_sim import tables  # here: the module itself imports no package code at its top
+
+    table = tables.markdown(["command line", "its last line", "API call", "the UserError"])
     for argv, _text, call, kw, value, _expected in cases.CASES:
         err = io.StringIO()
         with contextlib.redirect_stderr(err), contextlib.suppress(SystemExit):
@@ -200,8 +202,8 @@ def same_refusals() -> list[str]:
         except UserError as got:
             api_line = str(got)
         args = " ".join(argv)
-        table.append(f"| `uniada-sim {args}` | {cli_line.split(': ', 1)[-1]} | `api.{argv[0]}({kw}={value!r})` | "
-                     f"{api_line} |")
+        table.append(tables.row([f"`uniada-sim {args}`", cli_line.split(': ', 1)[-1], f"`api.{argv[0]}({kw}={value!r})`",
+                                 api_line]))
     return table
 
 
@@ -221,9 +223,11 @@ def main(argv=None) -> int:
             print(f"{label}: {nodes[label]['_summary']}", flush=True)
     issue = [{"class": c, "case": case, "test": t, "before": status_of(nodes["before"], t),
               "after": status_of(nodes["after"], t)} for c, case, t in ISSUE_CASES]
-    issue_table = ["| class | case (issue 45's words) | test | before | after |", "|---|---|---|---|---|"]
-    issue_table += [f"| {r['class']} | {r['case']} | `{r['test'].split('::')[1]}` | {r['before']} | {r['after']} |"
-                    for r in issue]
+    from uniada_sim import tables  # here: the module itself imports no package code at its top
+
+    issue_table = tables.markdown(["class", "case (issue 45's words)", "test", "before", "after"],
+                                  [[r['class'], r['case'], f"`{r['test'].split('::')[1]}`", r['before'], r['after']]
+                                   for r in issue])
     print("\n" + "\n".join(issue_table))
     sections = probe_sections()
     probe: dict[str, dict] = {}
@@ -245,12 +249,10 @@ def main(argv=None) -> int:
         row["held_before"] += before == "passed"
         row["could_not_run_before"] += before == "could not run"
         row["held_after"] += nodes["after"][key] == "passed"
-    probe_table = ["| probe section | cases | held before | could not run before | held after |", "|---|---:|---:|---:|---:|"]
-    probe_table += [f"| {section} | {r['cases']} | {r['held_before']} | {r['could_not_run_before']} | {r['held_after']} |"
-                    for section, r in probe.items()]
     total = {k: sum(r[k] for r in probe.values()) for k in ("cases", "held_before", "could_not_run_before", "held_after")}
-    probe_table.append(f"| all | {total['cases']} | {total['held_before']} | {total['could_not_run_before']} | "
-                       f"{total['held_after']} |")
+    probe_table = tables.markdown(["probe section", "cases", "held before", "could not run before", "held after"],
+                                  [[section, r['cases'], r['held_before'], r['could_not_run_before'], r['held_after']]
+                                   for section, r in [*probe.items(), ("all", total)]], align="lrrrr")
     print("\n" + "\n".join(probe_table))
     both = same_refusals()
     print("\n" + "\n".join(both))

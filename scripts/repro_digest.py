@@ -28,7 +28,7 @@ SEED, EPISODES, DURATION_S = 100000, 2, 20
 
 CHILD = r"""
 import hashlib, json, sys
-from uniada_sim.evaluation.closed_loop import Condition, evaluate
+from uniada_sim.evaluation.closed_loop import Condition, Trial, evaluate
 from uniada_sim.workers import Pool
 from uniada_sim.victims import load_victim
 
@@ -36,7 +36,7 @@ scenario, pert = sys.argv[1], sys.argv[2]
 victim = load_victim("highway-pilotnet")
 conds = [Condition("clean", "clean"), Condition("expert", "expert"), Condition("uniada", "universal", pert, 2.0),
          Condition("fgsm", "fgsm-online", None, 2.0)]
-rows, _ = evaluate(victim, scenario, conds, int(sys.argv[3]), int(sys.argv[4]), pool=Pool("serial"))
+rows, _ = evaluate(Trial(victim, scenario, conds, int(sys.argv[3]), int(sys.argv[4])), pool=Pool("serial"))
 rows = [{k: v for k, v in r.items() if k != "key"} for r in rows]
 print(json.dumps({"digest": hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest(),
                   "precision": victim.precision,

@@ -157,7 +157,7 @@ def test_the_card_reads_and_the_leaderboard_puts_the_most_robust_first(tmp_path)
 
 
 def test_protocols_are_named_versioned_and_the_cli_offers_each():
-    from uniada_sim.cli_options import build_parser
+    from uniada_sim.cli_parsers import build_parser
     from uniada_sim.bench.protocol import DEFAULT_PROTOCOL, PROTOCOLS, protocol_named
     from uniada_sim.errors import UsageError
 

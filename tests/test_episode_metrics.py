@@ -4,7 +4,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from uniada_sim.evaluation.closed_loop import summarise
+from uniada_sim.evaluation.summary import summarise
 from uniada_sim.evaluation.episode_metrics import HARD_BRAKING_MS2, KINDS, measure
 from uniada_sim.evaluation.report import metrics_table
 from uniada_sim.metrics import Units

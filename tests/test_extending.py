@@ -120,11 +120,11 @@ def test_a_toy_dataset_format_is_one_loader_and_one_registry_entry(tmp_path, mon
     (tmp_path / "toy_format.py").write_text('''
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip
+from uniada_sim.storage.clip import Clip
 
 
 def load_npy(path):
-    return DataClip(name=path.name, source=f"npy:{path}", frames=np.load(path / "frames.npy"), note="toy, no labels")
+    return Clip(name=path.name, source=f"npy:{path}", frames=np.load(path / "frames.npy"), note="toy, no labels")
 ''')
     monkeypatch.syspath_prepend(str(tmp_path))
     from uniada_sim.storage.datasets import KINDS, Kind
@@ -192,3 +192,39 @@ def test_a_toy_bench_protocol_is_one_registry_entry(tmp_path, monkeypatch, short
     assert card["default_protocol"] and list(card["eps"]) == ["2"]
     assert sorted(card["eps"]["2"]["attacks"]) == ["fgsm-online@2"]
     assert "protocol `tiny-v1`" in (out / "bench.md").read_text()
+
+
+def test_a_toy_online_attack_mode_is_one_registry_entry(recording, tmp_path, monkeypatch, short_toml):
+    """An online mode is one entry of ONLINE_ATTACKS over a frame attack (here a toy one, itself one file plus
+    its KINDS line): ``compare --conditions`` accepts it, it runs on every frame, the report names its goal."""
+    (tmp_path / "toy_frame_attack.py").write_text('''
+import torch
+
+from uniada_sim.attacks.base import Attack
+
+
+class BrightenEachFrame(Attack):
+    """Toy: +eps on every pixel of each frame (paper: none; distance L-inf; arguments: eps)."""
+    name = "brighten"
+    universal = False
+
+    def _run(self, frames, speeds, progress):
+        return torch.full(frames.shape, float(self.eps)), {}
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from uniada_sim.attacks import KINDS, Kind
+    from uniada_sim.evaluation.conditions import GOALS, MODES, ONLINE, ONLINE_ATTACKS, OnlineAttack
+
+    monkeypatch.setitem(KINDS, "brighten", Kind("toy_frame_attack", "BrightenEachFrame", False, False, "a toy"))
+    monkeypatch.setitem(ONLINE_ATTACKS, "brighten-online", OnlineAttack("brighten", None, "+eps on each frame"))  # the line
+    assert "brighten-online" in MODES and ONLINE["brighten-online"] == "brighten-online"
+    assert GOALS["brighten-online"] == "+eps on each frame"
+    out = tmp_path / "c"
+    assert main(["compare", "--victim", "highway-pilotnet", "--scenario", str(short_toml), "--conditions",
+                 "brighten-online", "--eps", "3", "--episodes", "1", "--backend", "serial", "--out", str(out)]) == 0
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["condition"] for r in rows) == ["brighten-online", "clean"]
+    attacked = next(r for r in rows if r["condition"] == "brighten-online")
+    assert attacked["online_me_steer_deg"] != 0.0            # +3 levels on every frame moves the victim
+    assert "brighten-online — +eps on each frame" in (out / "report.md").read_text()
+    sys.modules.pop("toy_frame_attack", None)

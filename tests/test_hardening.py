@@ -2,10 +2,12 @@
 generated perturbations names the road (an artifact made on one scenario is never injected on another; the
 victim's own keeps the shipped names), one maker per artifact, inputs pinned by content, bounded npz files,
 defence chains and surfaces, one-line refusals of nested JSON, files never replaced silently."""
+import sys
+
 import pytest
 import torch
 
-from uniada_sim.generation.generate import Generation, _file_name, ensure_perturbation, scenario_digest
+from uniada_sim.generation.generate import Generation, _file_name, scenario_digest
 
 
 @pytest.fixture
@@ -25,12 +27,11 @@ def test_an_artifact_made_on_one_road_is_not_found_for_another(tiny, short_toml,
     other.write_text(short_toml.read_text().replace("vehicles_count = 5", "vehicles_count = 6"))
     assert scenario_digest(str(short_toml)) != scenario_digest(str(other))
     lines = []
-    a = ensure_perturbation(tiny, str(short_toml), "uniada", 2.0, params={"epochs": 1}, log=lines.append,
-                            progress=False)
+    a = Generation(tiny, str(short_toml), "uniada", 2.0, params={"epochs": 1}).ensure(lines.append, progress=False)
     assert a.name.startswith("tiny-uniada-") and f"-on-short-{scenario_digest(str(short_toml))[:8]}" in a.name
     assert Generation(tiny, str(short_toml), "uniada", 2.0, params={"epochs": 1}).find() == a
     assert Generation(tiny, str(other), "uniada", 2.0, params={"epochs": 1}).find() is None
-    b = ensure_perturbation(tiny, str(other), "uniada", 2.0, params={"epochs": 1}, log=lines.append, progress=False)
+    b = Generation(tiny, str(other), "uniada", 2.0, params={"epochs": 1}).ensure(lines.append, progress=False)
     assert b != a and a.is_file() and b.is_file()
     # the victim's own scenario keeps the plain (shipped) name
     assert _file_name(tiny, "uniada", 2.0, None, None, {}, 0, "highway") == "tiny-uniada-eps2.npz"
@@ -44,7 +45,7 @@ def test_an_artifact_replaced_during_a_run_is_refused_not_used_under_the_old_key
     from pathlib import Path
 
     from uniada_sim.errors import UserError
-    from uniada_sim.evaluation.closed_loop import episode_row, plan
+    from uniada_sim.evaluation.closed_loop import Trial, episode_row, plan
     from uniada_sim.evaluation.conditions import Condition
     from uniada_sim.victims import load_victim
 
@@ -52,7 +53,7 @@ def test_an_artifact_replaced_during_a_run_is_refused_not_used_under_the_old_key
     art = tmp_path / "a.npz"
     shutil.copy(root / "perturbations" / "highway-pilotnet-uniada-eps2.npz", art)
     v = load_victim("highway-pilotnet")
-    p = plan(v, "highway", [Condition("uniada@2", "universal", str(art), 2.0)], 1, 100000, out_dir=tmp_path / "o")
+    p = plan(Trial(v, "highway", [Condition("uniada@2", "universal", str(art), 2.0)], 1, 100000), out_dir=tmp_path / "o")
     job = p.jobs[0]
     assert job.perturbation_sha256 and len(job.perturbation_sha256) == 64
     shutil.copy(root / "perturbations" / "highway-pilotnet-uniada-eps1.npz", art)  # replaced after planning
@@ -101,14 +102,13 @@ def test_two_runs_needing_one_artifact_make_it_once(tiny, short_toml):
 
     def other_run():
         time.sleep(0.5)
-        g._generate(tiny, str(short_toml), "uniada", 2.0, 0, lambda *a: None, None, {"epochs": 1}, None, 0, False)
+        g._generate(g.Generation(tiny, str(short_toml), "uniada", 2.0, params={"epochs": 1}), lambda *a: None, False)
         lock.release()
 
     t = threading.Thread(target=other_run)
     t.start()
     lines = []
-    got = ensure_perturbation(tiny, str(short_toml), "uniada", 2.0, params={"epochs": 1}, log=lines.append,
-                              progress=False)
+    got = g.Generation(tiny, str(short_toml), "uniada", 2.0, params={"epochs": 1}).ensure(lines.append, progress=False)
     t.join()
     made = got.stat().st_mtime_ns
     assert got == target and any(ln.startswith("waiting: ") and "in use by another run" in ln for ln in lines)
@@ -221,15 +221,51 @@ def test_a_scenario_edited_or_weights_replaced_during_a_run_are_refused_by_the_w
     import dataclasses
 
     from uniada_sim.errors import UserError
-    from uniada_sim.evaluation.closed_loop import episode_row, plan
+    from uniada_sim.evaluation.closed_loop import Trial, episode_row, plan
     from uniada_sim.evaluation.conditions import Condition
     from uniada_sim.victims import load_victim
 
     v = load_victim("highway-pilotnet")
-    job = plan(v, str(short_toml), [Condition("clean", "clean")], 1, 100000).jobs[0]
+    job = plan(Trial(v, str(short_toml), [Condition("clean", "clean")], 1, 100000)).jobs[0]
     short_toml.write_text(short_toml.read_text().replace("vehicles_count = 5", "vehicles_count = 6"))
     with pytest.raises(UserError, match=r"short.toml: the scenario's values changed during the run"):
         episode_row(job)
     with pytest.raises(UserError, match=r"highway-pilotnet: its weights changed during the run \(planned with "
                                         r"000000000000, now [0-9a-f]{12}\)"):
         episode_row(dataclasses.replace(job, victim_sha256="0" * 64, scenario_values=None))
+
+
+@pytest.mark.parametrize("hook, value, words", [
+    ("outputs", ("steering",), "expected a non-empty tuple of ('steer', 'acc')"),
+    ("frame_hw", (64,), "expected (H, W), two positive integers"),
+    ("eot", 0, "expected a whole number >= 1"),
+    ("attack_objectives", ("lateral",), "expected a tuple of ('steer', 'acc', 'throttle', 'brake')"),
+])
+def test_a_victim_model_with_a_malformed_hook_is_refused_when_it_loads(tmp_path, monkeypatch, hook, value, words):
+    """The hooks the library looks for are declared once (victims/model.py) and checked at load: one line
+    naming the victim, the hook, its value and what it must be, before any frame is attacked."""
+    (tmp_path / "bad_hook_victim.py").write_text(f'''
+import torch
+from uniada_sim.metrics import Units
+from uniada_sim.victims.spec import Victim
+
+
+class Straight(torch.nn.Module):
+    {hook} = {value!r}
+
+    def forward(self, frames, meas):
+        return torch.zeros(frames.shape[0], 2)
+
+
+def load(spec, kind, rest):
+    return Victim(Straight(), Units(), "straight", "toy", spec, "0" * 64, frame_shape=(64, 128, 3))
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from uniada_sim.victims import KINDS, VictimError, load_victim
+
+    monkeypatch.setitem(KINDS, "badhook", ("bad_hook_victim", "badhook:ANY a toy"))
+    with pytest.raises(VictimError) as err:
+        load_victim("badhook:x")
+    assert str(err.value).startswith(f"victim 'straight': hook {hook} = {value!r}: {words}")
+    assert "\n" not in str(err.value)
+    sys.modules.pop("bad_hook_victim", None)

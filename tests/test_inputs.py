@@ -5,7 +5,7 @@ import math
 import pytest
 
 from uniada_sim import api, inputs
-from uniada_sim.cli_options import build_parser
+from uniada_sim.cli_parsers import build_parser
 from uniada_sim.errors import UserError
 
 E_COUNT, E_SEED, E_LEVELS, E_ART = (inputs.COUNT.expected, inputs.SEED.expected, inputs.LEVELS.expected,

@@ -13,7 +13,8 @@
     7  bench/, commands/                 the bench (protocols, cards, leaderboard, checks); the workflows
                                          behind the commands (drive, compare, attack, offline, record, sweeps)
     8  viz, rerun_server, video, api     rerun logging, the --serve server, MP4s, the Python API
-    9  cli, cli_options                  the command line
+    9  cli, cli_options, cli_parsers,    the command line
+       cli_values
 
 No import circle either: within a layer, modules import each other one way only (every import statement
 counts, those inside function bodies too), so each concept has one home that others point to.
@@ -23,9 +24,9 @@ from pathlib import Path
 
 import uniada_sim
 
-LAYERS = {"errors": 0, "inputs": 0, "lazy": 0, "atomic": 0, "workers": 0, "stats": 0, "metrics": 0, "perturb": 0, "sim": 1, "storage": 2, "provenance": 2, "policies": 3,
+LAYERS = {"errors": 0, "inputs": 0, "lazy": 0, "atomic": 0, "workers": 0, "stats": 0, "tables": 0, "metrics": 0, "perturb": 0, "sim": 1, "storage": 2, "provenance": 2, "policies": 3,
           "victims": 4, "defences": 4, "attacks": 4, "evaluation": 5, "generation": 6, "bench": 7, "commands": 7, "viz": 8, "rerun_server": 8, "video": 8, "api": 8,
-          "cli": 9, "cli_options": 9, "entry": 9, "__main__": 9}
+          "cli": 9, "cli_options": 9, "cli_parsers": 9, "cli_values": 9, "entry": 9, "__main__": 9}
 ROOT = Path(uniada_sim.__file__).parent
 
 

@@ -8,7 +8,8 @@ from safetensors.torch import save_file
 
 from uniada_sim.policies.agents import AgentError, load_agent, save_agent
 from uniada_sim.policies.models import ARCHS, build_model
-from uniada_sim.policies.train import TrainConfig, augment, fit, loss_fn
+from uniada_sim.policies.fitting import augment, fit, loss_fn
+from uniada_sim.policies.train_config import TrainConfig
 
 
 def _batch(b=4, seed=0):
@@ -139,7 +140,8 @@ def test_a_victim_refuses_frames_of_another_shape(saved):
 
 def test_dagger_relabels_policy_states_with_the_expert(saved):
     """In a DAgger rollout the executed action is the policy's, the label is the expert's at that state."""
-    from uniada_sim.policies.train import TrainConfig, _record, teacher_kwargs
+    from uniada_sim.policies.train_config import TrainConfig, teacher_kwargs
+    from uniada_sim.policies.train_data import _record
 
     folder, model = saved
     state = {k: v.clone() for k, v in model.state_dict().items()}

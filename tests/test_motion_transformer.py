@@ -5,7 +5,9 @@ import torch
 
 from uniada_sim.victims.motion_transformer import (MT_UNITS, MotionTransformer, MotionTransformerVictim,
                                            optical_flow_images)
-from uniada_sim.evaluation.offline import Clip, bind_clips, evaluate_offline
+from uniada_sim.attacks.settings import AttackSettings
+from uniada_sim.evaluation.offline import bind_clips, evaluate_offline
+from uniada_sim.storage.clip import Clip
 from uniada_sim.victims import VictimError, load_victim
 from uniada_sim.victims.coil import CoILModel
 
@@ -137,11 +139,12 @@ def test_reported_me_is_the_model_output_change_in_the_authors_units(victim):
     km/h, the authors' mph -> km/h), and the SR ladder is the paper's."""
     import torch
 
+    from uniada_sim.attacks.settings import AttackSettings
     from uniada_sim.evaluation.offline import run_attack
 
     frames = _moving_clip(axis=1, n=3)
     (clip,) = bind_clips(victim, [Clip("moving", frames, np.full(3, 5.0, np.float32), "test")])
-    result, metrics = run_attack(victim, clip, "fgsm", 2.0, 0, MT_UNITS)
+    result, metrics = run_attack(victim, clip, "fgsm", AttackSettings(2.0), MT_UNITS)
     x = torch.as_tensor(clip.frames).float()
     s = torch.as_tensor(clip.measurements(victim))
     with torch.no_grad():
@@ -160,8 +163,8 @@ def test_offline_evaluation_runs_on_motion_transformer(victim, tmp_path):
     clips = bind_clips(victim, [Clip("moving", frames, np.full(3, 5.0, np.float32), "test")])
     assert clips[0].speeds.shape == (3,) and clips[0].side["frame_index"].tolist() == [0, 1, 2]
     assert clips[0].measurements(victim).shape == (3, 2)            # speed, then the frame index
-    rows = evaluate_offline(victim, clips, ["fgsm"], eps=2.0, runs=1, seed=0, units=MT_UNITS, log=lambda *_: None,
-                            results_path=tmp_path / "rows.jsonl")
+    rows = evaluate_offline(victim, clips, ["fgsm"], AttackSettings(2.0), runs=1, units=MT_UNITS, log=lambda *_: None,
+                            out_dir=tmp_path)
     assert len(rows) == 1 and rows[0]["clip"] == "moving"
     assert np.isfinite(rows[0]["ME_steer_deg"]) and rows[0]["ME_steer_deg"] != 0.0
     assert (tmp_path / "rows.jsonl").read_text().count("\n") == 1

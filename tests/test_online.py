@@ -7,7 +7,8 @@ from gymnasium import spaces
 from uniada_sim.workers import Pool
 from uniada_sim.policies.agents import save_agent
 from uniada_sim.storage.artifact import ArtifactError, load_perturbation, save_perturbation
-from uniada_sim.evaluation.closed_loop import evaluate, summarise
+from uniada_sim.evaluation.closed_loop import Trial, evaluate
+from uniada_sim.evaluation.summary import summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.victims import load_victim
 from uniada_sim.policies.models import build_model
@@ -185,7 +186,7 @@ def _rows(cond, n, stalls, failures=0, **extra):
 
 
 def test_summary_counts_stalls_apart_from_failures_with_wilson_intervals():
-    from uniada_sim.evaluation.closed_loop import format_table
+    from uniada_sim.evaluation.summary import format_table
 
     rows = _rows("clean", 10, 0, online_me_steer_deg=0.0, online_me_acc_ms2=0.0) + _rows("uniada", 10, 3, failures=1)
     s = summarise(rows)
@@ -200,7 +201,7 @@ def test_summary_counts_stalls_apart_from_failures_with_wilson_intervals():
 
 
 def test_rows_from_before_the_stall_column_leave_it_unknown():
-    from uniada_sim.evaluation.closed_loop import format_table
+    from uniada_sim.evaluation.summary import format_table
     from uniada_sim.evaluation.report import markdown_table, verdicts
 
     old = [{k: v for k, v in r.items() if k not in ("stalled", "longest_stop_s")} for r in _rows("uniada", 4, 2)]
@@ -263,9 +264,9 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     agent, pert, path = artifact
     conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0),
              Condition("noise", "noise-uniform", None, 2.0)]
-    kw = dict(victim=agent, scenario="highway", conditions=conds, episodes=2, seed=7)
-    serial = evaluate(**kw, pool=Pool("serial"))[0]
-    pooled = evaluate(**kw, pool=Pool(extra_backend, 2))[0]
+    trial = Trial(agent, "highway", conds, episodes=2, seed=7)
+    serial = evaluate(trial, pool=Pool("serial"))[0]
+    pooled = evaluate(trial, pool=Pool(extra_backend, 2))[0]
     key = lambda rows: [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6), r["failure"],  # noqa: E731
                          round(r["online_me_steer_deg"], 6)) for r in rows]
     if extra_backend == "process":
@@ -278,28 +279,28 @@ def test_paired_seeding_and_backend_equivalence(artifact, tmp_path, extra_backen
     assert all(r["online_me_steer_deg"] == 0.0 for r in clean)  # clean: attacked action == clean action
     # resume: a second call with an output folder reuses finished episodes
     out = tmp_path / "cmp"
-    first = evaluate(**kw, pool=Pool("serial"), out_dir=out)[0]
+    first = evaluate(trial, pool=Pool("serial"), out_dir=out)[0]
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    again = evaluate(**kw, pool=Pool("serial"), out_dir=out)[0]
+    again = evaluate(trial, pool=Pool("serial"), out_dir=out)[0]
     assert key(first) == key(again) and len((out / "episodes.jsonl").read_text().splitlines()) == len(lines)
     # a changed perturbation file invalidates its rows (and only those)
     save_perturbation(path, np.zeros((64, 128, 3), np.float32), {"method": "uniada", "universal": True, "eps": 2.0,
                                                                  "agent": "victim",
                                                                  "victim_fingerprint": agent.fingerprint})
-    evaluate(**kw, pool=Pool("serial"), out_dir=out)[0]
+    evaluate(trial, pool=Pool("serial"), out_dir=out)[0]
     assert len((out / "episodes.jsonl").read_text().splitlines()) == len(lines) + 2
 
 
 def test_resume_is_invalidated_by_an_edited_scenario_file(artifact, short_toml, tmp_path):
     agent, _, _ = artifact
-    kw = dict(victim=agent, scenario=str(short_toml), conditions=[Condition("clean", "clean")],
-              episodes=1, seed=3, pool=Pool("serial"), out_dir=tmp_path / "cmp")
-    evaluate(**kw)[0]
-    evaluate(**kw)[0]
+    trial = Trial(agent, str(short_toml), [Condition("clean", "clean")], episodes=1, seed=3)
+    kw = dict(pool=Pool("serial"), out_dir=tmp_path / "cmp")
+    evaluate(trial, **kw)[0]
+    evaluate(trial, **kw)[0]
     log = tmp_path / "cmp/episodes.jsonl"
     assert len(log.read_text().splitlines()) == 1          # same file: the row is reused
     short_toml.write_text(short_toml.read_text().replace("reverse = false", "reverse = true"))
-    evaluate(**kw)[0]
+    evaluate(trial, **kw)[0]
     assert len(log.read_text().splitlines()) == 2          # edited file: the episode is run again
 
 
@@ -345,13 +346,13 @@ def test_a_two_node_ray_cluster_gives_the_local_rows(artifact, tmp_path):
                        check=True, capture_output=True, env=env, timeout=120)
         script = f"""
 import json, ray
-from uniada_sim.evaluation.closed_loop import Condition, evaluate
+from uniada_sim.evaluation.closed_loop import Condition, Trial, evaluate
 from uniada_sim.victims import load_victim
 from uniada_sim.workers import Pool
 ray.init()
 nodes = [n for n in ray.nodes() if n["Alive"]]
 conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", {str(path)!r}, 2.0)]
-rows, _ = evaluate(load_victim({str(agent.folder)!r}), scenario="highway", conditions=conds, episodes=2, seed=7,
+rows, _ = evaluate(Trial(load_victim({str(agent.folder)!r}), "highway", conds, episodes=2, seed=7),
                    pool=Pool("ray", 2))
 print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["steps"], round(r["distance_m"], 6))
                                               for r in rows]}}))
@@ -363,7 +364,7 @@ print(json.dumps({{"nodes": len(nodes), "rows": [(r["condition"], r["seed"], r["
     finally:
         subprocess.run([ray_cli, "stop", "--force"], capture_output=True, env=env, timeout=120)
     conds = [Condition("clean", "clean"), Condition("uniada@2", "universal", str(path), 2.0)]
-    local, _ = evaluate(agent, scenario="highway", conditions=conds, episodes=2, seed=7, pool=Pool("serial"))
+    local, _ = evaluate(Trial(agent, scenario="highway", conditions=conds, episodes=2, seed=7), pool=Pool("serial"))
     assert got["nodes"] == 2
     _same_rows(local, [dict(zip(("condition", "seed", "steps", "distance_m"), r)) for r in got["rows"]])
 
@@ -441,3 +442,16 @@ def test_the_card_shows_the_clean_bar_on_a_second_seed_range(tmp_path):
     assert "## The clean bar on two seed ranges" in text and "--seed 420000" in text
     assert "| 100000..100049 | 50 | 0.0% [0.0, 7.0] | 0/50: 0.0% [0.0, 7.0] | 790.0 | meets the bar |" in text
     assert "| 420000..420049 | 50 | 6.0% [2.0, 16.0] | 0/50: 0.0% [0.0, 7.0] | 790.0 | **misses the bar** |" in text
+
+
+def test_a_condition_name_is_built_and_read_in_one_place():
+    """``method@eps#k`` round-trips; the bare names and the first artifact carry no suffix; the cell pools #k."""
+    from uniada_sim.evaluation.conditions import ConditionName
+
+    for text, parts in [("uniada@2", ("uniada", 2.0, 1)), ("uniada@0.5#3", ("uniada", 0.5, 3)),
+                        ("fgsm-online@8", ("fgsm-online", 8.0, 1)), ("clean", ("clean", None, 1)),
+                        ("transfer@4#2", ("transfer", 4.0, 2))]:
+        n = ConditionName.parse(text)
+        assert (n.method, n.eps, n.artifact) == parts and str(n) == text
+    assert ConditionName.parse("uniada@2#2").cell == ConditionName("uniada", 2.0).cell == "uniada@2"
+    assert str(ConditionName("pgd-online", 4.0, 1)) == "pgd-online@4"

@@ -131,7 +131,9 @@ def test_offline_resume_is_keyed_on_the_frames_not_the_path(tmp_path):
     """A recording replaced under the same name and path: its old rows are not reused as if fresh."""
     import numpy as np
 
-    from uniada_sim.evaluation.offline import Clip, evaluate_offline
+    from uniada_sim.attacks.settings import AttackSettings
+    from uniada_sim.evaluation.offline import evaluate_offline
+    from uniada_sim.storage.clip import Clip
     from uniada_sim.metrics import Units
     from uniada_sim.victims import load_victim
 
@@ -139,7 +141,7 @@ def test_offline_resume_is_keyed_on_the_frames_not_the_path(tmp_path):
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (4, 64, 128, 3), dtype=np.uint8)
     log = tmp_path / "rows.jsonl"
-    kw = dict(methods=["fgsm"], eps=2.0, runs=1, seed=0, units=Units(), log=lambda *_: None, results_path=log)
+    kw = dict(methods=["fgsm"], settings=AttackSettings(2.0), runs=1, units=Units(), log=lambda *_: None, out_dir=tmp_path)
     clip = Clip("rec-ep0", frames, np.full(4, 20.0, np.float32), "rec.h5")
     evaluate_offline(model, [clip], **kw)
     evaluate_offline(model, [clip], **kw)

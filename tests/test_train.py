@@ -5,9 +5,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from uniada_sim.policies import checkpoint as checkpoint_mod
 from uniada_sim.policies import train as train_mod
+from uniada_sim.policies import train_data
 from uniada_sim.policies.models import build_model
-from uniada_sim.policies.train import TrainConfig, train
+from uniada_sim.policies.train import train
+from uniada_sim.policies.train_config import TrainConfig
 
 
 def _cfg(short_toml, out):
@@ -19,7 +22,7 @@ def _cfg(short_toml, out):
 def _interrupt_at_checkpoint(monkeypatch, n: int) -> None:
     """Make the n-th checkpoint save raise KeyboardInterrupt right after it is written."""
     calls = {"n": 0}
-    orig = train_mod.save_checkpoint
+    orig = checkpoint_mod.save_checkpoint
 
     def save_then_interrupt(*args, **kw):
         orig(*args, **kw)
@@ -27,7 +30,7 @@ def _interrupt_at_checkpoint(monkeypatch, n: int) -> None:
         if calls["n"] == n:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(train_mod, "save_checkpoint", save_then_interrupt)
+    monkeypatch.setattr(checkpoint_mod, "save_checkpoint", save_then_interrupt)
 
 
 @pytest.mark.slow
@@ -71,7 +74,7 @@ def test_weight_average_is_shipped_and_survives_resume(short_toml, tmp_path, mon
     _interrupt_at_checkpoint(monkeypatch, 1)
     with pytest.raises(KeyboardInterrupt):
         train(replace(cfg, out=str(tmp_path / "b")), log=lambda *_: None)
-    from uniada_sim.policies.train import TrainResumeError
+    from uniada_sim.policies.checkpoint import TrainResumeError
 
     with pytest.raises(TrainResumeError, match=r"--resume with other settings than the interrupted run \(ema 0.9 -> 0.5\)"):
         train(replace(cfg, out=str(tmp_path / "b"), ema=0.5), resume=True, log=lambda *_: None)
@@ -122,13 +125,12 @@ def test_a_policy_that_stands_still_for_5_s_has_stalled():
     """Validation's rule is the closed loop's (uniada_sim/sim/outcomes.py): 25 decisions at 5 Hz."""
     import numpy as np
 
-    from uniada_sim.policies import train
     from uniada_sim.sim import outcomes
 
-    assert train.stalled is outcomes.stalled
-    assert train.stalled(np.r_[np.full(10, 8.0), np.zeros(25)], 5)         # brakes for a curve, never drives on
-    assert not train.stalled(np.r_[np.zeros(24), [1.0], np.zeros(24)], 5)   # stops shorter than 5 s, twice
-    assert not train.stalled(np.full(200, 0.6), 5)                          # slow is not stalled
+    assert train_data.stalled is outcomes.stalled
+    assert train_data.stalled(np.r_[np.full(10, 8.0), np.zeros(25)], 5)         # brakes for a curve, never drives on
+    assert not train_data.stalled(np.r_[np.zeros(24), [1.0], np.zeros(24)], 5)   # stops shorter than 5 s, twice
+    assert not train_data.stalled(np.full(200, 0.6), 5)                          # slow is not stalled
 
 
 def test_validation_counts_crashes_off_road_exits_and_stalls(short_toml, tmp_path, monkeypatch):
@@ -137,13 +139,13 @@ def test_validation_counts_crashes_off_road_exits_and_stalls(short_toml, tmp_pat
     drove, stood = np.full(50, 8.0), np.r_[np.full(10, 8.0), np.zeros(25)]
     eps = [(None, drove, None, False, False), (None, drove, None, True, False), (None, drove, None, False, True),
            (None, stood, None, False, False), (None, stood[:-1], None, False, False)]   # the last stood 4.8 s
-    monkeypatch.setattr(train_mod, "episodes", lambda jobs, workers, desc: iter(eps[:len(jobs)]))
+    monkeypatch.setattr(train_data, "episodes", lambda jobs, workers, desc: iter(eps[:len(jobs)]))
     cfg = TrainConfig(scenario=str(short_toml), out=str(tmp_path), select_episodes=len(eps))
-    assert train_mod.validate(cfg, {}, {}) == 3
+    assert train_data.validate(cfg, {}, {}) == 3
 
 
 def test_weight_average_follows_the_weights():
-    from uniada_sim.policies.train import WeightAverage
+    from uniada_sim.policies.fitting import WeightAverage
 
     lin = torch.nn.Linear(2, 1)
     with torch.no_grad():
@@ -186,7 +188,8 @@ def test_teacher_options_reach_the_expert_and_the_card():
 
     from uniada_sim.policies.card import teacher_description
     from uniada_sim.sim.expert import ExpertConfig
-    from uniada_sim.policies.train import _jsonable, teacher_kwargs
+    from uniada_sim.policies.train import _jsonable
+    from uniada_sim.policies.train_config import teacher_kwargs
 
     # An agent trained before these options existed stored none of them: its teacher is the default one.
     old = {"expert_lane_changes": True, "expert_heading_time": 0.2}
@@ -209,7 +212,7 @@ def test_teacher_options_reach_the_expert_and_the_card():
 
 
 def test_universal_adversary_ascends_the_imitation_loss_within_eps():
-    from uniada_sim.policies.train import UniversalAdversary, loss_fn
+    from uniada_sim.policies.fitting import UniversalAdversary, loss_fn
     from uniada_sim.policies.train_config import TrainConfig
 
     cfg = TrainConfig(adv_eps=2.0, adv_step=0.5, adv_fraction=1.0, aug_noise=0.0)

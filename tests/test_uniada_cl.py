@@ -23,12 +23,12 @@ def tiny_victim(tmp_path):
 
 def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_path, tiny_victim, short_toml,
                                                                              monkeypatch):
-    from uniada_sim.generation.generate import ensure_perturbation
+    from uniada_sim.generation.generate import Generation
     from uniada_sim.evaluation.seeds import GENERATION_SEED
     from uniada_sim.storage.artifact import load_perturbation
 
     monkeypatch.chdir(tmp_path)
-    path = ensure_perturbation(tiny_victim, str(short_toml), "uniada-cl", 2.0, params=TINY_CL)
+    path = Generation(tiny_victim, str(short_toml), "uniada-cl", 2.0, params=TINY_CL).ensure()
     pert = load_perturbation(path, traces=True)
     meta = pert.metadata
     assert meta["method"] == "uniada-cl" and meta["hyperparameters"]["rounds"] == 2
@@ -56,7 +56,7 @@ def test_uniada_cl_continues_the_uniada_artifact_on_states_driven_under_it(tmp_p
     assert "uniada-cl preset authors" in line and "generation episodes failed under tau_0..: " in line
     assert f"{rounds[1]['failures']}/1, {rounds[2]['failures']}/1 (seeds 50000-52000" in line
     # asked again with the same settings: found, not generated
-    assert ensure_perturbation(tiny_victim, str(short_toml), "uniada-cl", 2.0, params=TINY_CL, log=print) == path
+    assert Generation(tiny_victim, str(short_toml), "uniada-cl", 2.0, params=TINY_CL).ensure(log=print) == path
 
 
 def test_warm_start_continues_from_the_given_tau_and_weights(tiny_victim):
@@ -178,7 +178,7 @@ def test_run_rounds_drives_then_optimises_on_the_aggregate_and_times_both():
 
 
 def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_victim, short_toml):
-    from uniada_sim.evaluation.closed_loop import evaluate
+    from uniada_sim.evaluation.closed_loop import Trial, evaluate
     from uniada_sim.evaluation.conditions import Condition
     from uniada_sim.evaluation.seeds import SeedOverlapError
     from uniada_sim.storage.artifact import save_perturbation
@@ -189,7 +189,7 @@ def test_evaluation_refuses_seeds_an_artifact_was_generated_on(tmp_path, tiny_vi
     cond = [Condition("clean", "clean"), Condition("cl", "universal", str(path), 2.0)]
     with pytest.raises(SeedOverlapError, match=r"generated on seeds \[51001\], which are evaluation seeds here "
                                                r"\(51001..51002\)"):
-        evaluate(tiny_victim, str(short_toml), cond, episodes=2, seed=51001, pool=Pool("serial"))
+        evaluate(Trial(tiny_victim, str(short_toml), cond, episodes=2, seed=51001), pool=Pool("serial"))
 
 
 def test_compare_refuses_generation_seeds_before_generating(tmp_path, tiny_victim, short_toml, monkeypatch):

@@ -4,7 +4,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from uniada_sim.cli_options import DEPRECATED, build_parser, canonical_argv
+from uniada_sim.cli_options import DEPRECATED, canonical_argv
+from uniada_sim.cli_parsers import build_parser
 
 
 def test_old_spellings_are_rewritten_with_one_note_each():

@@ -36,6 +36,7 @@ from uniada_sim.commands.drive import drive as run_drive
 from uniada_sim.commands.offline import offline as run_offline
 from uniada_sim.bench.protocol import PROTOCOLS, Protocol, protocol_named
 from uniada_sim.bench.run import bench as run_bench
+from uniada_sim.evaluation.closed_loop import Trial
 from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
 from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
 from uniada_sim.sim.config import load_scenario
@@ -50,7 +51,7 @@ class Result:
 
     ``rows``: one row per episode (drive, compare), per run (offline) or per cell (sweep), as a
     ``pandas.DataFrame``; ``summary``: per condition the metrics of
-    :func:`uniada_sim.evaluation.closed_loop.summarise` (drive, compare), the breaking eps and
+    :func:`uniada_sim.evaluation.summary.summarise` (drive, compare), the breaking eps and
     correlation (sweep), the artifact's metrics (attack), or ``{}`` (offline: its tables are the report
     in its folder); ``out``: the folder or file written (the default folder too, when the command chose
     it); ``log``: the text the command line prints."""
@@ -210,11 +211,10 @@ def compare(victim="highway-pilotnet", scenario: str | None = None, conditions: 
                                  artifacts=artifacts, pool=_pool(backend, workers))
     else:
         log0 = ""
-    (summary, folder, rows), log = _run(verbose, run_compare, v, scenario, _conditions, episodes, seed,
-                                        out_dir=Path(out) if out else None, pool=_pool(backend, workers),
-                                        directions=directions, allow_transfer=allow_transfer, eps=eps,
-                                        video=Path(video) if video else None, overwrite=overwrite,
-                                        metrics=_metrics(metrics))
+    trial = Trial(v, scenario, _conditions, episodes, seed, directions, allow_transfer, _metrics(metrics))
+    (summary, folder, rows), log = _run(verbose, run_compare, trial, out_dir=Path(out) if out else None,
+                                        pool=_pool(backend, workers), eps=eps, video=Path(video) if video else None,
+                                        overwrite=overwrite)
     return Result(_frame(rows), summary, folder, log0 + log,
                   {"report": folder / "report.md", "conditions": _conditions})
 
@@ -287,9 +287,9 @@ def sweep(victims: Sequence[str] = ("highway-pilotnet",), conditions: Sequence[s
     conditions = inputs.names(conditions, "conditions")
     sw.grid(",".join(map(str, inputs.names(victims, "victims"))), ",".join(conditions), None, episodes)  # the CLI's checks
     vs = [_victim(v)[0] for v in inputs.names(victims, "victims")]
-    res, log = _run(verbose, sw.sweep, vs, list(conditions), [float(e) for e in eps], episodes,
-                    out_dir=Path(out) if out else None, seed=seed, pool=_pool(backend, workers), overwrite=overwrite,
-                    artifacts=artifacts)
+    grid = sw.Grid(vs, list(conditions), [float(e) for e in eps], episodes, seed, artifacts=artifacts)
+    res, log = _run(verbose, sw.sweep, grid, out_dir=Path(out) if out else None, pool=_pool(backend, workers),
+                    overwrite=overwrite)
     return Result(_frame(res["cells"]), {k: v for k, v in res.items() if k != "cells"}, res.get("out"), log)
 
 

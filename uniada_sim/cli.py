@@ -2,7 +2,8 @@
 :mod:`uniada_sim.commands` (or :func:`uniada_sim.policies.train.train`) and prints where it wrote.
 
 Bad input (a file, a field, a flag) is one line naming it, before any long work; a bug is one line
-plus a traceback file. The parsers live in :mod:`uniada_sim.cli_options`.
+plus a traceback file. The parsers live in :mod:`uniada_sim.cli_parsers`, the conversion of their values in
+:mod:`uniada_sim.cli_values`.
 """
 from __future__ import annotations
 
@@ -10,129 +11,19 @@ import os
 import sys
 from pathlib import Path
 
-from uniada_sim.errors import UserError
-from uniada_sim.cli_options import build_parser, canonical_argv, check_before_work, pool_of, rerun_options
+from uniada_sim.cli_options import canonical_argv, check_before_work, pool_of, rerun_options
+from uniada_sim.cli_parsers import build_parser
+from uniada_sim.cli_values import (attack_settings_of, clips_of, directions_of, hyper_of, log_rerun_of, methods_of,
+                                   scenario_or_exit, victim_of, write_video_of)
 from uniada_sim.evaluation.conditions import ONLINE_MODES
 from uniada_sim.evaluation.seeds import EVAL_SEED
-
-
-def _scenario(scenario: str, command: str):
-    """The validated scenario, or a one-line exit naming the file and field."""
-    from uniada_sim.sim.config import ScenarioError, load_scenario
-
-    try:
-        return load_scenario(scenario)
-    except ScenarioError as err:
-        raise SystemExit(f"uniada-sim {command}: {err}") from None
-
-
-def _victim(args, scenario_needed: bool = False):
-    """(victim, scenario) for a command; a closed-loop victim must take the scenario's camera frames."""
-    from uniada_sim.victims import load_victim
-
-    if scenario_needed and getattr(args, "scenario", None):
-        _scenario(args.scenario, args.command)  # a bad scenario file fails before the victim loads
-    victim = load_victim(args.victim, device=getattr(args, "device", "cpu"))
-    from uniada_sim.victims.precision import requested_precision
-
-    if victim.precision != requested_precision(getattr(args, "device", "cpu")):
-        print(f"note: victim {victim.name!r} runs in float32 (its module builds float32 tensors), so its "
-              "trajectories are exact only on this CPU and thread count")
-    if not scenario_needed:
-        return victim, None
-    if hasattr(victim.model, "bind_clips"):
-        raise SystemExit(f"uniada-sim {args.command}: --victim {args.victim}: its inputs are computed from a whole "
-                         "recorded clip (optical flow), so it runs offline only (uniada-sim offline)")
-    scenario = getattr(args, "scenario", None) or victim.scenario
-    if scenario is None:
-        raise SystemExit(f"uniada-sim {args.command}: --scenario: victim {victim.name!r} names no scenario of its own; "
-                         "give --scenario NAME (envs/<NAME>.toml)")
-    cam = _scenario(scenario, args.command)["camera"]  # validated here, not inside a worker
-    victim.check_frames((cam["height"], cam["width"], 3), f"scenario {scenario!r}")
-    return victim, scenario
-
-
-def _directions(args) -> dict[str, int]:
-    return {"steer": args.steer_direction, "acc": args.acc_direction}
-
-
-def _methods(text: str, allowed, flag: str) -> list[str]:
-    methods = list(allowed) if text == "all" else list(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
-    bad = [m for m in methods if m not in allowed]
-    if bad or not methods:
-        raise SystemExit(f"uniada-sim {flag}: --methods {text!r}: unknown {bad}; expected a comma list of "
-                         f"{sorted(allowed)} or 'all'")
-    return methods
-
-
-def _hyper(args, methods: list[str]) -> tuple[dict, dict]:
-    """(presets, params) per method from --preset / --param, each checked by the attack's own constructor."""
-    import torch
-
-    from uniada_sim.attacks import check_preset, get_attack, parse_param_args
-
-    presets, params = check_preset(args.preset, methods), parse_param_args(args.param, methods)
-    for m in methods:  # before any data is loaded
-        get_attack(m, torch.nn.Identity(), preset=presets[m], params=params[m], eps=args.eps)
-    return presets, params
-
-
-def _attack_settings(args, presets: dict, params: dict):
-    """How this command's attacks are made: --eps, --preset / --param per method, the directions, --seed
-    (the attack's random start; compare's --seed is the episodes', so its attacks start from 0), --device."""
-    from uniada_sim.attacks.settings import AttackSettings
-
-    seed = args.seed if args.command in ("attack", "offline") else 0
-    return AttackSettings(args.eps, presets, params, _directions(args), seed, getattr(args, "device", "cpu"))
-
-
-def _clips(args, victim):
-    """The clips of --recording / --dataset for a victim, side inputs bound, probed with one forward pass."""
-    from uniada_sim.evaluation.offline import bind_clips, dataset_clips, recording_clips
-
-    try:
-        clips = dataset_clips(args.dataset, args.clip_len) if getattr(args, "dataset", None) else \
-            recording_clips(args.recording, args.clips, args.clip_len)
-    except ValueError as err:  # a loader's message names the file and what it expected
-        raise SystemExit(f"uniada-sim {args.command}: {err}") from None
-    for c in clips:
-        victim.check_frames(c.frames.shape[1:], c.source)
-    clips = bind_clips(victim.model, clips)
-    victim.probe(clips[0].frames, clips[0].measurements(victim.model), clips[0].source)
-    return clips
-
-
-def _video(args, victim, scenario, seed, conds) -> Path | None:
-    """--video: one seed replayed under every condition in this process (seeded: the episodes the rows count)."""
-    if not args.video:
-        return None
-    if Path(args.video).exists() and not getattr(args, "overwrite", False):
-        raise UserError(f"--video {args.video}: exists; --overwrite replaces it")
-    from uniada_sim.video import write_video
-
-    video = write_video(args.video, victim, scenario, seed if args.video_seed is None else args.video_seed, conds,
-                        directions=_directions(args) if hasattr(args, "steer_direction") else None,
-                        allow_transfer=getattr(args, "allow_transfer", False))
-    print(f"wrote {video}")
-    return video
-
-
-def _rerun(args, app, victim, scenario, seed, conds) -> None:
-    """--rerun / --save / --spawn / --serve: the first --rerun-episodes seeds replayed and logged."""
-    options = rerun_options(args)
-    if options.wanted:
-        from uniada_sim.viz import log_rollouts
-
-        log_rollouts(options, app, victim, scenario, seed, conds,
-                     directions=_directions(args) if hasattr(args, "steer_direction") else None,
-                     allow_transfer=getattr(args, "allow_transfer", False))
 
 
 def cmd_record(args) -> int:
     from uniada_sim.commands.record import record
     from uniada_sim.viz import close_stream, open_stream, rollout_logger
 
-    _scenario(args.scenario, "record")
+    scenario_or_exit(args.scenario, "record")
     options = rerun_options(args)
     n = min(args.episodes, options.episodes)
     stream = open_stream(options, "record", [f"seed{args.seed + i}/expert" for i in range(n)])
@@ -173,7 +64,7 @@ def cmd_drive(args) -> int:
     if set(conditions) - set(DRIVE_CONDITIONS) or not conditions:
         raise SystemExit(f"uniada-sim drive: --conditions {args.conditions!r}: expected a comma list of "
                          "expert, clean, noise")
-    victim, scenario = _victim(args, scenario_needed=True)
+    victim, scenario = victim_of(args, scenario_needed=True)
     seed = EVAL_SEED if args.seed is None else args.seed
     api.drive(victim, scenario, conditions, args.episodes, seed, args.noise, args.workers, args.backend, args.record,
               args.json, args.card, args.overwrite, verbose=True, metrics=args.metric)
@@ -181,8 +72,8 @@ def cmd_drive(args) -> int:
 
     shown = [Condition("clean", "clean")] + ([Condition("noise", "noise-uniform", eps=args.noise)]
                                              if "noise" in conditions else [])
-    _video(args, victim, scenario, seed, shown)
-    _rerun(args, "drive", victim, scenario, seed, shown)
+    write_video_of(args, victim, scenario, seed, shown)
+    log_rerun_of(args, "drive", victim, scenario, seed, shown)
     return 0
 
 
@@ -196,7 +87,7 @@ def cmd_attack(args) -> int:
     if ATTACKS[method].closed_loop:
         raise SystemExit(f"uniada-sim attack: --method {method}: it drives the victim between rounds, so it is "
                          f"generated by compare / sweep (--conditions / --methods {method}), not from a recording")
-    presets, params = _hyper(args, [method])
+    presets, params = hyper_of(args, [method])
     if args.plot is not None:
         from uniada_sim.attacks.uniada import UniAda
 
@@ -207,9 +98,9 @@ def cmd_attack(args) -> int:
     if args.clips != 1:
         raise SystemExit(f"uniada-sim attack: --clips {args.clips}: attack makes one perturbation from one clip "
                          "(episode 0); offline runs several")
-    victim, _ = _victim(args)
-    clip = _clips(args, victim)[0]
-    result = attack(victim, clip, method, _attack_settings(args, presets, params), args.out,
+    victim, _ = victim_of(args)
+    clip = clips_of(args, victim)[0]
+    result = attack(victim, clip, method, attack_settings_of(args, presets, params), args.out,
                     recording=args.recording, plot=args.plot)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
 
@@ -229,16 +120,16 @@ def cmd_offline(args) -> int:
         if m in ATTACKS and ATTACKS[m].closed_loop:
             raise SystemExit(f"uniada-sim offline: --methods {m}: it drives the victim between rounds, so it is "
                              f"generated by compare / sweep (--conditions / --methods {m}), not from a recording")
-    methods = _methods(args.methods, {k: v for k, v in ATTACKS.items() if not v.closed_loop}, "offline")
-    presets, params = _hyper(args, methods)
+    methods = methods_of(args.methods, {k: v for k, v in ATTACKS.items() if not v.closed_loop}, "offline")
+    presets, params = hyper_of(args, methods)
     if args.dataset and args.recording:
         raise SystemExit("uniada-sim offline: --dataset and --recording both give the clips: choose one "
                          "(recording:PATH is a dataset prefix too)")
     if not (args.dataset or args.recording):
         raise SystemExit("uniada-sim offline: no data: give --recording FILE.h5 or --dataset PREFIX:PATH")
-    victim, _ = _victim(args)
-    clips = _clips(args, victim)
-    rows, _ = offline(victim, clips, methods, _attack_settings(args, presets, params), args.runs,
+    victim, _ = victim_of(args)
+    clips = clips_of(args, victim)
+    rows, _ = offline(victim, clips, methods, attack_settings_of(args, presets, params), args.runs,
                       out_dir=args.out_dir, overwrite=args.overwrite)
     first = next((r for r in rows if r["method"] == "uniada" and r.get("artifact")), None)
     from uniada_sim.viz import close_stream, log_attack_search, open_stream
@@ -261,6 +152,7 @@ def cmd_compare(args) -> int:
     from uniada_sim.attacks import ATTACKS
     from uniada_sim.commands.compare import compare_out_dir
     from uniada_sim.commands.conditions import check_directions, compare_conditions
+    from uniada_sim.evaluation.closed_loop import Trial
 
     methods = list(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
     if not methods:
@@ -270,9 +162,9 @@ def cmd_compare(args) -> int:
     if not generated and (args.preset or args.param):
         raise SystemExit("uniada-sim compare: --preset / --param set the universal attacks generated on the spot; "
                          f"--conditions {args.methods!r} names none")
-    presets, params = _hyper(args, generated) if generated else ({}, {})
-    victim, scenario = _victim(args, scenario_needed=True)
-    directions = _directions(args)
+    presets, params = hyper_of(args, generated) if generated else ({}, {})
+    victim, scenario = victim_of(args, scenario_needed=True)
+    directions = directions_of(args)
     surface = world_params = None
     world = [m for m in methods if m.startswith("world") or m == "lines-search"]
     if world or args.surface or args.texture or args.world_param:
@@ -293,18 +185,18 @@ def cmd_compare(args) -> int:
                                  load_scenario(scenario).values.get("traffic", {}).get("lanes_count"))
         world_params = parse_world_params(args.world_param)
     conditions = compare_conditions(victim, scenario, args.perturbation, methods,
-                                    _attack_settings(args, presets, params), allow_transfer=args.allow_transfer,
+                                    attack_settings_of(args, presets, params), allow_transfer=args.allow_transfer,
                                     seed=args.seed, episodes=args.episodes, surface=surface, texture=args.texture,
                                     world_params=world_params, artifacts=args.artifacts, pool=pool_of(args))
     check_directions(conditions, directions, args.allow_transfer)  # before the video, the folder, the episodes
     metrics = tuple(dict.fromkeys(args.metric))
-    out_dir = args.out_dir or compare_out_dir(victim, scenario, args.eps, conditions, directions, args.episodes,
-                                              args.seed, args.allow_transfer, metrics=metrics)
-    video = _video(args, victim, scenario, args.seed, conditions)
+    out_dir = args.out_dir or compare_out_dir(Trial(victim, scenario, conditions, args.episodes, args.seed, directions,
+                                                    args.allow_transfer, metrics), args.eps)
+    video = write_video_of(args, victim, scenario, args.seed, conditions)
     api.compare(victim, scenario, eps=args.eps, episodes=args.episodes, seed=args.seed, out=out_dir, workers=args.workers,
                 backend=args.backend, directions=directions, allow_transfer=args.allow_transfer, overwrite=args.overwrite,
                 video=video, verbose=True, metrics=metrics, _conditions=conditions)
-    _rerun(args, "compare", victim, scenario, args.seed, conditions)
+    log_rerun_of(args, "compare", victim, scenario, args.seed, conditions)
     return 0
 
 
@@ -317,10 +209,10 @@ def cmd_sweep(args) -> int:
         return _world_sweep(args)
     specs, methods, eps, episodes = sw.grid(args.victims, args.methods, args.eps, args.episodes, args.full)
     universal = [m for m in methods if m not in ONLINE_MODES]
-    presets, params = _hyper(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
-    victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
-    sw.sweep(victims, methods, eps, episodes, out_dir=args.out_dir, seed=args.seed, scenario=args.scenario,
-             pool=pool_of(args), presets=presets, params=params, overwrite=args.overwrite, artifacts=args.artifacts or 3)
+    presets, params = hyper_of(Namespace(**{**vars(args), "eps": max(eps)}), universal) if universal else ({}, {})
+    victims = [victim_of(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
+    grid = sw.Grid(victims, methods, eps, episodes, args.seed, args.scenario, presets, params, args.artifacts or 3)
+    sw.sweep(grid, out_dir=args.out_dir, pool=pool_of(args), overwrite=args.overwrite)
     return 0
 
 
@@ -347,7 +239,7 @@ def _world_sweep(args) -> int:
     surface = parse_surface_option(args.surface)
     params = parse_world_params(args.world_param)
     specs = [s.strip() for s in (args.victims or "highway-dashcam-pilotnet").split(",") if s.strip()]
-    victims = [_victim(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
+    victims = [victim_of(Namespace(**{**vars(args), "victim": s}), scenario_needed=True)[0] for s in specs]
     world_sweep(victims, surface, areas, args.episodes or 10, out_dir=args.out_dir, seed=args.seed,
                 scenario=args.scenario, pool=pool_of(args), world_params=params, overwrite=args.overwrite)
     return 0
@@ -356,11 +248,11 @@ def _world_sweep(args) -> int:
 def cmd_bench(args) -> int:
     from uniada_sim import api
 
-    victim, scenario = _victim(args, scenario_needed=True)
+    victim, scenario = victim_of(args, scenario_needed=True)
     if args.surrogate:
         from argparse import Namespace
 
-        _victim(Namespace(**{**vars(args), "victim": args.surrogate}), scenario_needed=True)  # a bad spec: now
+        victim_of(Namespace(**{**vars(args), "victim": args.surrogate}), scenario_needed=True)  # a bad spec: now
     api.bench(victim, scenario, args.surrogate, args.episodes, args.out_dir, args.workers, args.backend,
               publish=args.publish, overwrite=args.overwrite, verbose=True, artifacts=args.artifacts,
               protocol=args.protocol)

@@ -6,7 +6,9 @@ import json
 import math
 from statistics import median
 
+from uniada_sim import tables
 from uniada_sim.bench.protocol import Protocol, artifacts, protocol_label
+from uniada_sim.evaluation.conditions import ConditionName
 from uniada_sim.evaluation.reliability import check_line
 from uniada_sim.evaluation.report import count
 from uniada_sim.generation.schedule import timing_table
@@ -49,7 +51,7 @@ def card_problems(card: dict) -> list[str]:
                     abs(m["p"] - mcnemar_exact(m["clean_only"], m["attacked_only"])) > 1e-12:
                 bad.append(f"eps {eps}: McNemar {m} does not fit {clean_k} clean and {w['failures']} worst-case failures")
             for base, sp in cell.get("spread", {}).items():
-                ks = [counts[k] for k in counts if k.split("#")[0] == base]
+                ks = [counts[k] for k in counts if ConditionName.parse(k).cell == base]
                 if sp["failures"] != ks or sp["pooled"]["failures"] != sum(ks) or sp["pooled"]["episodes"] != n * len(ks):
                     bad.append(f"eps {eps}: the spread of {base} is not its artifacts' {ks}")
             if w["ci"][0] > card["clean"]["ci"][1]:
@@ -77,7 +79,7 @@ def _groups(attacks) -> dict[str, list[str]]:
     """Attack names by attack and eps: ``uniada@2`` and ``uniada@2#2`` are two artifacts of one."""
     out: dict[str, list[str]] = {}
     for name in attacks:
-        out.setdefault(name.split("#")[0], []).append(name)
+        out.setdefault(ConditionName.parse(name).cell, []).append(name)
     return out
 
 
@@ -93,7 +95,7 @@ def card_markdown(card: dict) -> str:
     """The robustness card as Markdown: what was attacked how, the cells, the flags."""
     p, c = card["protocol"], card["clean"]
     groups = _groups(next(iter(card["eps"].values()))["attacks"])
-    columns = [g.split("@")[0] for g in groups]
+    columns = [ConditionName.parse(g).method for g in groups]
     lines = [f"# Robustness card: `{card['victim']}`, protocol `{protocol_label(card)}`", "",
              f"`{card['spec']}` (weights `{card['weights_sha256'][:12]}`, {card['precision']}) on `{card['scenario']}`; "
              f"{count(p['episodes'], 'paired episode')} per condition on bench seeds {p['seed']}..{p['seed'] + p['episodes'] - 1}"
@@ -118,21 +120,21 @@ def card_markdown(card: dict) -> str:
              f"mean distance {c['mean_distance_m']:.0f} m"
              + (f", {100 * c['distance_vs_expert']:.0f}% of the expert's {c['expert_distance_m']:.0f} m" if c["distance_vs_expert"]
                 else "") + ".", "",
-             "| eps | worst case | McNemar p vs clean | strongest | " + " | ".join(columns) + " | flags |",
-             "|---|---|---|---|" + "---|" * len(columns) + "---|"]
+             *tables.markdown(["eps", "worst case", "McNemar p vs clean", "strongest", *columns, "flags"])]
     for eps, cell in card["eps"].items():
         w = cell["worst_case"]
-        lines.append(f"| {eps} | {_pct(w)} | {w['mcnemar']['p']:.3g} | {', '.join(dict.fromkeys(s.split('@')[0] for s in cell['strongest'])) or '—'} | "
-                     + " | ".join(_attack_cell([cell["attacks"][a] for a in names])
-                                  for names in _groups(cell["attacks"]).values())
-                     + f" | {'⚑ ' + '; '.join(cell['flags']) if cell['flags'] else ''} |")
+        strongest = ', '.join(dict.fromkeys(ConditionName.parse(s).method for s in cell['strongest'])) or '—'
+        lines.append(tables.row([eps, _pct(w), f"{w['mcnemar']['p']:.3g}", strongest,
+                                 *(_attack_cell([cell["attacks"][a] for a in names])
+                                   for names in _groups(cell["attacks"]).values()),
+                                 '⚑ ' + '; '.join(cell['flags']) if cell['flags'] else '']))
     spreads = [(eps, base, sp) for eps, cell in card["eps"].items() for base, sp in cell.get("spread", {}).items()]
     if spreads:
         lines += ["", "**Over the artifacts** (each from another clip of the driving; the pooled interval treats "
                   "their episodes as independent, though they share seeds):", ""]
         for eps, base, sp in spreads:
             n = sp["pooled"]["episodes"] // len(sp["failures"])
-            stalls = [cell_a["stalls"] for name, cell_a in card["eps"][eps]["attacks"].items() if name.split("#")[0] == base]
+            stalls = [cell_a["stalls"] for name, cell_a in card["eps"][eps]["attacks"].items() if ConditionName.parse(name).cell == base]
             lines.append(f"- `{base}`: {', '.join(map(str, sp['failures']))} of {n} (median {sp['median']:g} "
                          f"[{sp['min']}, {sp['max']}]); pooled {_pct(sp['pooled'])}"
                          + (f"; stalls {', '.join(map(str, stalls))}" if any(stalls) else ""))

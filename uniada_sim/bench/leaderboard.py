@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from uniada_sim import tables
 from uniada_sim.attacks import clips
 from uniada_sim.atomic import write_json, write_text
 from uniada_sim.bench import checks
@@ -13,6 +14,7 @@ from uniada_sim.bench.card import _no_transfer, _pct, card_problems
 from uniada_sim.bench.protocol import CHANGES, DEFAULT_PROTOCOL, PROTOCOLS, Protocol, artifacts, protocol_label
 from uniada_sim.bench.training_seeds import FILE as SEEDS_FILE, markdown as seeds_markdown
 from uniada_sim.errors import UsageError
+from uniada_sim.evaluation.conditions import ConditionName
 from uniada_sim.policies.agents import agents_dir
 
 
@@ -157,19 +159,17 @@ def leaderboard_table(cards: list[dict]) -> list[str]:
     cards = sorted(cards, key=key)
     eps_cols = sorted({e for c in cards for e in c["eps"]}, key=float)
     lines = [ranking_sentence(cards), "",
-             "| victim | `--victim` spec | clean failures | " + " | ".join(f"worst case, eps {e}" for e in eps_cols)
-             + " | breaking eps | worst attack | episodes | artifacts | wall [min] (artifacts made here) | flags | checks |",
-             "|---|---|---|" + "---|" * len(eps_cols) + "---|---|---|---|---|---|---|"]
+             *tables.markdown(["victim", "`--victim` spec", "clean failures", *(f"worst case, eps {e}" for e in eps_cols),
+                               "breaking eps", "worst attack", "episodes", "artifacts",
+                               "wall [min] (artifacts made here)", "flags", "checks"])]
     for c in cards:
         fl = c["flags"] + [f for cell in c["eps"].values() for f in cell["flags"]]
-        worst = {s.split("@")[0] for cell in c["eps"].values() for s in cell["strongest"]}
-        lines.append(f"| `{c['victim']}` | {_spec_cell(c)} | {_pct(c['clean'])} | "
-                     + " | ".join(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols)
-                     + f" | {_breaking_cell(c)}"
-                     + f" | {', '.join(sorted(worst)) or '—'} | {c['protocol']['episodes']} | {artifacts(c)}"
-                     + (" (no transfer)" if _no_transfer(c) else "")
-                     + f" | {_wall_cell(c)}"
-                     + f" | {'⚑ ' + str(len(fl)) if fl else ''} | {checks.cell(c)} |")
+        worst = {ConditionName.parse(s).method for cell in c["eps"].values() for s in cell["strongest"]}
+        lines.append(tables.row([f"`{c['victim']}`", _spec_cell(c), _pct(c['clean']),
+                                 *(_pct(c["eps"][e]["worst_case"]) if e in c["eps"] else "—" for e in eps_cols),
+                                 _breaking_cell(c), ', '.join(sorted(worst)) or '—', c['protocol']['episodes'],
+                                 f"{artifacts(c)}" + (" (no transfer)" if _no_transfer(c) else ""), _wall_cell(c),
+                                 '⚑ ' + str(len(fl)) if fl else '', checks.cell(c)]))
     return lines
 
 

@@ -16,8 +16,9 @@ from uniada_sim.bench.leaderboard import public_spec, publish_card, publish_chec
 from uniada_sim.bench.protocol import Protocol
 from uniada_sim.defences import split_chain
 from uniada_sim.errors import UsageError
-from uniada_sim.evaluation.closed_loop import evaluate, summarise
-from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.closed_loop import Trial, evaluate
+from uniada_sim.evaluation.summary import summarise
+from uniada_sim.evaluation.conditions import Condition, ConditionName
 from uniada_sim.evaluation.reliability import WHITE_BOX, flags, gradient_check
 from uniada_sim.evaluation.seeds import check_disjoint_seeds
 from uniada_sim.generation.generate import Generation, generation_clip, make_all, on_cpu, reserved_seeds
@@ -57,20 +58,20 @@ def bench_wanted(victim, scenario: str, protocol: Protocol, surrogate) -> list[t
     for eps in protocol.eps:
         for m in protocol.universal:
             for k in range(protocol.clips(m)):
-                wanted.append((f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), WHITE_BOX, eps,
+                wanted.append((str(ConditionName(m, eps, k + 1)), WHITE_BOX, eps,
                                Generation(victim, scenario, m, eps, params=protocol.params.get(m) or None, clip=k)))
         if protocol.transfer and surrogate is not None:
             for k in range(protocol.clips("transfer")):
-                wanted.append((f"transfer@{eps:g}" + (f"#{k + 1}" if k else ""), "transfer", eps,
+                wanted.append((str(ConditionName("transfer", eps, k + 1)), "transfer", eps,
                                Generation(surrogate, scenario, "uniada", eps,
                                           params=protocol.params.get("uniada") or None, clip=k)))
         for m in protocol.online:
-            wanted.append((f"{m}@{eps:g}", WHITE_BOX, eps, None))
+            wanted.append((str(ConditionName(m, eps)), WHITE_BOX, eps, None))
     return wanted
 
 
 def _condition(name: str, eps: float, path: str | None) -> Condition:
-    return Condition(name, "universal", path, eps) if path else Condition(name, name.split("@")[0], None, eps)
+    return Condition(name, "universal", path, eps) if path else Condition(name, ConditionName.parse(name).method, None, eps)
 
 
 def bench_conditions(victim, scenario: str, protocol: Protocol, surrogate, pool: Pool = Pool(),
@@ -113,8 +114,7 @@ def run_protocol(victim, scenario: str, protocol: Protocol, sur, out_dir: Path, 
     t0 = time.perf_counter()
     plan = bench_conditions(victim, scenario, protocol, sur, pool, gen)
     t1 = time.perf_counter()
-    rows, _ = evaluate(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed,
-                       out_dir=out_dir, pool=pool, allow_transfer=True, desc="bench", timing=drive)
+    rows, _ = evaluate(Trial(victim, scenario, [c for c, _, _ in plan], protocol.episodes, protocol.seed, allow_transfer=True), out_dir=out_dir, pool=pool, desc="bench", timing=drive)
     return rows, plan, phase_timing(pool.workers, gen, drive, [("generating", t1 - t0),
                                                                ("driving", time.perf_counter() - t1)])
 

@@ -13,6 +13,7 @@ import json
 import math
 from pathlib import Path
 
+from uniada_sim import tables
 from uniada_sim.evaluation.report import count
 from uniada_sim.policies.card import CLEAN_BAR, bar_verdict
 
@@ -133,17 +134,17 @@ def markdown(doc: dict) -> list[str]:
              f"(`python scripts/training_seeds.py`). Failures out of {count(p['episodes'], 'paired episode')}"
              + (f" x {p['artifacts']} artifacts, pooled" if p.get("artifacts", 1) > 1 else "") + "; the breaking eps "
              "is the smallest eps whose failure interval lies above clean's.", "",
-             "| rung | breaking eps, median [min, max] | training seed | clean | "
-             + " | ".join(f"eps {e:g}" for e in eps) + " | breaking eps |",
-             "|---|---|---|---|" + "---|" * len(eps) + "---|"]
+             *tables.markdown(["rung", "breaking eps, median [min, max]", "training seed", "clean",
+                               *(f"eps {e:g}" for e in eps), "breaking eps"])]
     for r in doc["rungs"]:
         b = r["breaking_eps"]
         head = f"{fmt_eps(b['median'], top)} [{fmt_eps(b['min'], top)}, {fmt_eps(b['max'], top)}]"
         for i, s in enumerate(r["seeds"]):
-            cells = " | ".join(f"{s['eps'][f'{e:g}']['failures']}/{s['eps'][f'{e:g}']['episodes']}" for e in eps)
-            lines.append(f"| {r['rung'] if i == 0 else ''} | {head if i == 0 else ''} | {s['training_seed']} "
-                         f"(`{s['agent']}`) | {s['clean']['failures']}/{s['clean']['episodes']} | {cells} | "
-                         f"{fmt_eps(s['breaking_eps'], top)} |")
+            cells = [f"{s['eps'][f'{e:g}']['failures']}/{s['eps'][f'{e:g}']['episodes']}" for e in eps]
+            lines.append(tables.row([r['rung'] if i == 0 else '', head if i == 0 else '',
+                                     f"{s['training_seed']} (`{s['agent']}`)",
+                                     f"{s['clean']['failures']}/{s['clean']['episodes']}", *cells,
+                                     fmt_eps(s['breaking_eps'], top)]))
     return lines
 
 
@@ -158,7 +159,7 @@ def seeds_readme(doc: dict) -> str:
              "section on training seeds (`docs/leaderboard.md`), made by `python scripts/training_seeds.py "
              f"--publish`; the clean column is the sweep's ({p['episodes']} episodes, seeds {p['seed']}.."
              f"{p['seed'] + p['episodes'] - 1}).", "",
-             "| folder | rung | training seed | command | clean failures (stalls) |", "|---|---|---|---|---|"]
+             *tables.markdown(["folder", "rung", "training seed", "command", "clean failures (stalls)"])]
     bars = []
     for r in doc["rungs"]:
         for s in r["seeds"]:
@@ -166,8 +167,8 @@ def seeds_readme(doc: dict) -> str:
                 continue
             c = s["clean"]
             stalls = "?" if c.get("stalls") is None else c["stalls"]
-            lines.append(f"| `{Path(s['agent']).name}` | {r['rung']} | {s['training_seed']} | `{s['train_command']}` | "
-                         f"{c['failures']}/{c['episodes']} ({stalls}) |")
+            lines.append(tables.row([f"`{Path(s['agent']).name}`", r['rung'], s['training_seed'],
+                                     f"`{s['train_command']}`", f"{c['failures']}/{c['episodes']} ({stalls})"]))
             bars += [(Path(s["agent"]).name, c) for c in s.get("clean_ranges", [])]
     if bars:
         lines += ["", "## The clean bar on two seed ranges", "",
@@ -176,9 +177,10 @@ def seeds_readme(doc: dict) -> str:
                   f"S --json DIR/NAME-S.json` for S in {', '.join(map(str, CLEAN_RANGES))}, then `python "
                   f"scripts/training_seeds.py --clean-bar DIR`). The bar: at most {CLEAN_BAR} of 50 clean episodes "
                   "fail (crash, off-road exit or stall).", "",
-                  "| replica | seeds | crash or off-road | stalled | distance m | bar |", "|---|---|---|---|---|---|"]
-        lines += [f"| `{name}` | {c['seed']}..{c['seed'] + c['episodes'] - 1} | {c['failures']}/{c['episodes']} | "
-                  f"{'?' if c['stalls'] is None else c['stalls']} | {c['distance_m']:.1f} | {c['bar']} |" for name, c in bars]
+                  *tables.markdown(["replica", "seeds", "crash or off-road", "stalled", "distance m", "bar"],
+                                   [[f"`{name}`", f"{c['seed']}..{c['seed'] + c['episodes'] - 1}",
+                                     f"{c['failures']}/{c['episodes']}", '?' if c['stalls'] is None else c['stalls'],
+                                     f"{c['distance_m']:.1f}", c['bar']] for name, c in bars])]
         lacking = [Path(s["agent"]).name for r in doc["rungs"] for s in r["seeds"]
                    if s["training_seed"] and "clean_ranges" not in s]
         if lacking:

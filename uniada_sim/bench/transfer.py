@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from uniada_sim import tables
 from uniada_sim.atomic import OutputLock, write_json, write_text
-from uniada_sim.evaluation.closed_loop import evaluate, summarise
+from uniada_sim.evaluation.closed_loop import Trial, evaluate
+from uniada_sim.evaluation.summary import summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.report import count
-from uniada_sim.generation.generate import ensure_perturbation
+from uniada_sim.generation.generate import Generation
 from uniada_sim.evaluation.seeds import GENERATION_SEED, check_disjoint_seeds
 from uniada_sim.errors import UsageError
 from uniada_sim.workers import Pool
@@ -30,15 +32,14 @@ def transfer_matrix(victims, scenario: str, eps: float, episodes: int, seed: int
     if len(set(shapes.values())) != 1:
         raise UsageError(f"transfer matrix: victims take different frames {shapes}; give victims of one camera")
     check_disjoint_seeds([], seed, episodes, {"the generation clip": [GENERATION_SEED]})
-    made = {v.name: str(ensure_perturbation(v, scenario, "uniada", eps, params=params or None)) for v in victims}
+    made = {v.name: str(Generation(v, scenario, "uniada", eps, params=params or None).ensure()) for v in victims}
     cells: dict[str, dict[str, dict]] = {s: {} for s in made}
     clean = {}
     for target in victims:
         conds = [Condition("clean", "clean")] + [Condition(f"from-{s}", "universal", p, eps) for s, p in made.items()]
         folder = out_dir / target.name
         with OutputLock(folder):
-            rows, _ = evaluate(target, scenario, conds, episodes, seed, out_dir=folder, pool=pool, allow_transfer=True,
-                               desc=f"transfer -> {target.name}")
+            rows, _ = evaluate(Trial(target, scenario, conds, episodes, seed, allow_transfer=True), out_dir=folder, pool=pool, desc=f"transfer -> {target.name}")
         summary = summarise(rows)
         clean[target.name] = _cell(summary["clean"])
         for s in made:
@@ -67,13 +68,11 @@ def _fmt(c: dict) -> str:
 
 
 def markdown(t: dict) -> str:
-    head = "| made on ↓ / injected into → | " + " | ".join(f"`{x}`" for x in t["targets"]) + " |"
     lines = [f"# Transfer matrix: UniAda at eps {t['eps']:g} levels on `{t['scenario']}`", "",
              f"Failures (crash or off-road) of each target, {count(t['episodes'], 'paired episode')} from seed {t['seed']}, "
              "95% Wilson intervals; bold: more failures than the target's clean driving (exact McNemar p < 0.05); "
-             "st.: stalls (not failures). The diagonal is the white-box case.", "", head,
-             "|---|" + "---|" * len(t["targets"]),
-             "| clean | " + " | ".join(_fmt(t["clean"][x]) for x in t["targets"]) + " |"]
-    for s in t["sources"]:
-        lines.append(f"| `{s}` | " + " | ".join(_fmt(t["cells"][s][x]) for x in t["targets"]) + " |")
+             "st.: stalls (not failures). The diagonal is the white-box case.", "",
+             *tables.markdown(["made on ↓ / injected into →", *(f"`{x}`" for x in t["targets"])],
+                              [["clean", *(_fmt(t["clean"][x]) for x in t["targets"])]]
+                              + [[f"`{s}`", *(_fmt(t["cells"][s][x]) for x in t["targets"])] for s in t["sources"]])]
     return "\n".join(lines) + "\n"

@@ -1,6 +1,7 @@
 """``uniada-sim attack``: one universal perturbation generated offline from a clip, saved as an artifact."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ def attack(victim, clip, method: str, settings: AttackSettings, out: Path, *, re
 
 
 def _attack(victim, clip, method: str, settings: AttackSettings, out: Path, recording, plot):
-    eps, seed, device = settings.eps, settings.seed, settings.device
+    eps, seed = settings.eps, settings.seed
     preset, params = settings.preset(method), settings.params_of(method)
     directions = directions_or_default(settings.directions)
     units = victim.units
@@ -33,8 +34,8 @@ def _attack(victim, clip, method: str, settings: AttackSettings, out: Path, reco
     if victim.defences:
         print(defence_line(victim))
     try:
-        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, device, directions=directions,
-                                     progress=True, preset=preset, params=params)
+        result, metrics = run_attack(victim.model, clip, method, replace(settings, directions=directions), units,
+                                     progress=True)
     except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
         raise UsageError(str(err)) from None
     meta = artifact_metadata(result, metrics, clip, eps, seed, units, victim_record(victim, described=True), preset, directions,

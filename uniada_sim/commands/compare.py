@@ -2,18 +2,19 @@
 McNemar and the verdicts, resumable from ``<out>/episodes.jsonl``."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from uniada_sim.atomic import OutputLock, claim_folder, file_sha256, interrupted, settings_digest
 from uniada_sim.commands.conditions import check_directions
 from uniada_sim.errors import warn
-from uniada_sim.evaluation.closed_loop import evaluate, summarise
-from uniada_sim.evaluation.conditions import (GOALS, ONLINE_ATTACKS, WORLD_MODES, Condition, directions_or_default,
+from uniada_sim.evaluation.closed_loop import Trial, evaluate
+from uniada_sim.evaluation.summary import summarise
+from uniada_sim.evaluation.conditions import (GOALS, ONLINE_ATTACKS, WORLD_MODES, ConditionName, directions_or_default,
                                               goal_words)
 from uniada_sim.evaluation.reliability import OTHER, WHITE_BOX, check_line, flags, gradient_check
 from uniada_sim.evaluation.report import (artifact_line, artifact_spread, count, defence_line, markdown_table,
                                           metrics_table, verdicts, world_line, world_table, write_report)
-from uniada_sim.evaluation.seeds import EVAL_SEED
 from uniada_sim.generation.generate import generation_clip
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.units import scenario_units
@@ -68,60 +69,65 @@ def condition_flags(victim, conditions, summary: dict, check: dict | None) -> li
 
 
 
-def compare_settings(victim, scenario: str, conditions, episodes: int, seed: int, directions,
-                     allow_transfer: bool = False, metrics=()) -> dict:
+def compare_settings(trial: Trial) -> dict:
     """Everything a comparison's report depends on (its folder is keyed on it and records it in
     ``settings.json``): the victim's weights and arithmetic, the scenario file's values, the conditions
     (artifacts by content), the episodes and seeds, the attack's directions."""
 
+    victim, scenario = trial.victim, trial.scenario
     return {"command": "compare", "victim": victim.name, "weights_sha256": victim.fingerprint,
             "precision": victim.precision, "spec_options": victim.spec.partition("?")[2], "scenario": Path(scenario).stem,
             "scenario_values": load_scenario(scenario).values,
             "conditions": [[c.name, c.mode, c.eps, c.perturbation and file_sha256(c.perturbation)]
-                           + ([c.surface] if c.surface else []) for c in conditions],
-            "episodes": episodes, "seed": seed, "directions": directions, "allow_transfer": allow_transfer,
-            **({"metrics": list(metrics)} if metrics else {})}
+                           + ([c.surface] if c.surface else []) for c in trial.conditions],
+            "episodes": trial.episodes, "seed": trial.seed, "directions": trial.directions,
+            "allow_transfer": trial.allow_transfer, **({"metrics": list(trial.metrics)} if trial.metrics else {})}
 
 
 
-def compare_out_dir(victim, scenario: str, eps: float, conditions, directions, episodes: int = 20,
-                    seed: int = EVAL_SEED, allow_transfer: bool = False, settings: dict | None = None,
-                    metrics=()) -> Path:
+def compare_out_dir(trial: Trial, eps: float, settings: dict | None = None) -> Path:
     """``runs/compare/<victim>-<scenario>-eps<eps>-n<episodes>-s<seed>-<digest of the settings>``: a
     comparison of other conditions, episodes, seeds or weights never lands in this folder."""
-    settings = settings or compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer,
-                                            metrics)
-    return (Path("runs/compare") / f"{victim.name}-{Path(scenario).stem}"
-            f"{f'-eps{eps:g}' if at_eps(conditions, eps) else ''}-n{episodes}-s{seed}-{settings_digest(settings)}")
+    settings = settings or compare_settings(trial)
+    return (Path("runs/compare") / f"{trial.victim.name}-{Path(trial.scenario).stem}"
+            f"{f'-eps{eps:g}' if at_eps(trial.conditions, eps) else ''}-n{trial.episodes}-s{trial.seed}-"
+            f"{settings_digest(settings)}")
 
+
+
+def _first_at(name: str, eps: float) -> bool:
+    """``name`` is the first artifact of a universal method at ``eps`` (``uniada@2``, not ``uniada@2#2``)."""
+    n = ConditionName.parse(name)
+    return n.eps == eps and n.artifact == 1
 
 
 def at_eps(conditions, eps: float) -> list[str]:
     """The names of the conditions that attack at ``eps`` (noise, the online attackers, a universal one made
     for it); world conditions and given artifacts do not."""
     return [c.name for c in conditions if c.mode in ("noise-uniform", "noise-sign", *ONLINE_ATTACKS) or
-            (c.mode == "universal" and c.name.endswith(f"@{eps:g}"))]
+            (c.mode == "universal" and _first_at(c.name, eps))]
 
 
 
-def compare(victim, scenario: str, conditions: list[Condition], episodes: int = 20, seed: int = EVAL_SEED, *,
-            out_dir: Path | None = None, pool: Pool = Pool(), directions=None,
-            allow_transfer: bool = False, eps: float = 2.0, video: Path | None = None,
-            overwrite: bool = False, metrics=()) -> tuple[dict, Path, list[dict]]:
-    """Paired clean / attacked episodes of ``conditions``; prints verdicts and the table and writes the
-    report (linking ``video`` if one was written). Returns (summary, output folder, rows). A folder holding the
-    report of other settings is refused unless ``overwrite`` (:func:`~uniada_sim.atomic.claim_folder`)."""
+def compare(trial: Trial, *, out_dir: Path | None = None, pool: Pool = Pool(), eps: float = 2.0,
+            video: Path | None = None, overwrite: bool = False) -> tuple[dict, Path, list[dict]]:
+    """Paired clean / attacked episodes of ``trial``'s conditions; prints verdicts and the table and writes the
+    report (linking ``video`` if one was written; ``eps`` [pixel levels] names the folder and the figure).
+    Returns (summary, output folder, rows). A folder holding the report of other settings is refused unless
+    ``overwrite`` (:func:`~uniada_sim.atomic.claim_folder`)."""
 
-    directions = directions_or_default(directions)
-    check_directions(conditions, directions, allow_transfer)
-    settings = compare_settings(victim, scenario, conditions, episodes, seed, directions, allow_transfer, metrics)
-    out_dir = out_dir or compare_out_dir(victim, scenario, eps, conditions, directions, episodes, seed, settings=settings)
+    trial = replace(trial, directions=directions_or_default(trial.directions))
+    victim, scenario, conditions, episodes, seed = (trial.victim, trial.scenario, trial.conditions, trial.episodes,
+                                                    trial.seed)
+    directions, metrics = trial.directions, trial.metrics
+    check_directions(conditions, directions, trial.allow_transfer)
+    settings = compare_settings(trial)
+    out_dir = out_dir or compare_out_dir(trial, eps, settings=settings)
     units = scenario_units(scenario)
     try:
         with OutputLock(out_dir):
             claim_folder(out_dir, settings, overwrite)
-            rows, _ = evaluate(victim, scenario, conditions, episodes, seed, out_dir=out_dir, pool=pool,
-                               directions=directions, allow_transfer=allow_transfer, desc="compare", metrics=metrics)
+            rows, _ = evaluate(trial, out_dir=out_dir, pool=pool, desc="compare")
     except KeyboardInterrupt:
         raise interrupted(out_dir / "episodes.jsonl", "episodes") from None
     summary = summarise(rows)

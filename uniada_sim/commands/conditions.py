@@ -10,7 +10,7 @@ from uniada_sim.attacks.base import full_directions
 from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.errors import UsageError
 from uniada_sim.errors import warn
-from uniada_sim.evaluation.conditions import ONLINE, WORLD_MODES, Condition, named_twice
+from uniada_sim.evaluation.conditions import ONLINE, WORLD_MODES, Condition, ConditionName, named_twice
 from uniada_sim.evaluation.online import check_artifact
 from uniada_sim.evaluation.seeds import check_disjoint_seeds
 from uniada_sim.generation.generate import Generation, make_all, reserved_seeds
@@ -139,7 +139,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
                 path = g.ensure()
             except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
                 raise UsageError(str(err)) from None
-            conditions.append(Condition(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""), "universal", str(path), eps))
+            conditions.append(Condition(str(ConditionName(m, eps, k + 1)), "universal", str(path), eps))
     names = [c.name for c in conditions]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:  # rows are keyed by condition name: two conditions of one name would merge into one row

@@ -8,7 +8,8 @@ import json
 
 from uniada_sim.atomic import write_json
 from uniada_sim.errors import UsageError
-from uniada_sim.evaluation.closed_loop import evaluate, format_table, summarise
+from uniada_sim.evaluation.closed_loop import Trial, evaluate
+from uniada_sim.evaluation.summary import format_table, summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.report import metrics_table
 from uniada_sim.evaluation.seeds import EVAL_SEED
@@ -53,9 +54,7 @@ def drive(victim, scenario: str, conditions=DRIVE_CONDITIONS, episodes: int = 50
     if json_path is not None and json_path.exists() and not overwrite:
         raise UsageError(f"--json {json_path}: exists; --overwrite replaces it")
     with _recording(victim, scenario, seed, record, overwrite) as write:
-        rows, _ = evaluate(victim, scenario, [modes[c] for c in conditions], episodes, seed, pool=pool,
-                           keep="clean" if record else None, desc="drive", on_kept=write,
-                           metrics=metrics)
+        rows, _ = evaluate(Trial(victim, scenario, [modes[c] for c in conditions], episodes, seed, metrics=metrics), pool=pool, keep="clean" if record else None, desc="drive", on_kept=write)
     summary = summarise(rows)
     print(f"victim {victim.name} on {scenario}, {episodes} episodes from seed {seed}, noise ±{noise:g} levels")
     print(format_table(summary))

@@ -45,10 +45,9 @@ def offline(victim, clips, methods, settings: AttackSettings, runs: int, *, out_
     try:
         with OutputLock(out_dir):
             claim_folder(out_dir, claimed, overwrite)
-            rows = evaluate_offline(victim.model.to(device), clips, methods, eps, runs, seed, units, device,
-                                    results_path=out_dir / "rows.jsonl", directions=directions, presets=presets,
-                                    params=params, artifact_dir=out_dir / "artifacts", victim=victim_record(victim, described=True),
-                                    warn=warn)
+            made_as = AttackSettings(eps, presets, params, directions, seed, device)
+            rows = evaluate_offline(victim.model.to(device), clips, methods, made_as, runs, units, out_dir=out_dir,
+                                    victim=victim_record(victim, described=True), warn=warn)
     except KeyboardInterrupt:
         raise interrupted(out_dir / "rows.jsonl", "runs") from None
     except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames

@@ -23,14 +23,17 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from statistics import median
 
 import numpy as np
 
+from uniada_sim import tables
 from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_digest, write_csv, write_json, write_text
-from uniada_sim.evaluation.closed_loop import evaluate, summarise
-from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition,
+from uniada_sim.evaluation.closed_loop import Trial, evaluate
+from uniada_sim.evaluation.summary import summarise
+from uniada_sim.evaluation.conditions import (DEFAULT_DIRECTIONS, ONLINE_ATTACKS, ONLINE_MODES, Condition, ConditionName,
                                               named_twice, online_attack, perturbed_frames)
 from uniada_sim.generation.generate import Generation, generation_clip, make_all, reserved_seeds
 from uniada_sim.evaluation.reliability import check_line, flags, gradient_check
@@ -121,45 +124,58 @@ def breaking_eps(cells: list[dict], clean_hi: float) -> float | None:
     return min(broken) if broken else None
 
 
-def sweep_settings(victims, methods, eps_list, episodes: int, seed: int, scenario, presets, params,
-                   artifacts: int = 3) -> dict:
+@dataclass(frozen=True)
+class Grid:
+    """A sweep's cells: every victim x method x eps, ``episodes`` paired episodes from ``seed`` on ``scenario``
+    (None: each victim's own road); ``eps_list`` in pixel levels out of 255; the universal methods made with
+    their ``presets`` / ``params`` (per method), ``artifacts`` artifacts from disjoint clips each."""
+    victims: list
+    methods: list
+    eps_list: list
+    episodes: int
+    seed: int = EVAL_SEED
+    scenario: str | None = None
+    presets: dict | None = None
+    params: dict | None = None
+    artifacts: int = 3
+
+
+def sweep_settings(grid: Grid) -> dict:
     """Everything a sweep's report depends on (its default folder is keyed on it; ``settings.json``)."""
-    return {"command": "sweep", "victims": [[v.name, v.fingerprint, v.precision] for v in victims],
-            "methods": list(methods), "eps": list(eps_list), "episodes": episodes, "seed": seed, "scenario": scenario,
-            "presets": presets or {}, "params": params or {},
-            **({"artifacts": artifacts} if artifacts != 1 else {})}  # one: unnamed, as before, so older folders match
+    return {"command": "sweep", "victims": [[v.name, v.fingerprint, v.precision] for v in grid.victims],
+            "methods": list(grid.methods), "eps": list(grid.eps_list), "episodes": grid.episodes, "seed": grid.seed,
+            "scenario": grid.scenario, "presets": grid.presets or {}, "params": grid.params or {},
+            **({"artifacts": grid.artifacts} if grid.artifacts != 1 else {})}  # one: unnamed, as before, so older folders match
 
 
-def sweep(victims, methods, eps_list, episodes: int, *, out_dir: Path | None = None, seed: int = EVAL_SEED,
-          scenario: str | None = None, pool: Pool = Pool(), presets=None, params=None, overwrite: bool = False,
-          artifacts: int = 3) -> dict:
+def sweep(grid: Grid, *, out_dir: Path | None = None, pool: Pool = Pool(), overwrite: bool = False) -> dict:
     """Run the grid; write ``sweep.csv``, ``sweep.md`` and ``frontier.png`` into ``out_dir`` (default
     ``runs/sweep/<victims>-n<episodes>-s<seed>-<digest of the settings>``); return the tables. A folder
     holding the report of another grid is refused unless ``overwrite``; its rows are reused where their
     keys match."""
 
     try:
-        check_seeds(seed, episodes, methods, presets, params, artifacts)
+        check_seeds(grid.seed, grid.episodes, grid.methods, grid.presets, grid.params, grid.artifacts)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    settings = sweep_settings(victims, methods, eps_list, episodes, seed, scenario, presets, params, artifacts)
-    out_dir = Path(out_dir or Path("runs/sweep") / (f"{'+'.join(v.name for v in victims)[:60]}-n{episodes}-s{seed}-"
-                                                    f"{settings_digest(settings)}"))
+    settings = sweep_settings(grid)
+    out_dir = Path(out_dir or Path("runs/sweep") / (f"{'+'.join(v.name for v in grid.victims)[:60]}-n{grid.episodes}-"
+                                                    f"s{grid.seed}-{settings_digest(settings)}"))
     with OutputLock(out_dir):
         claim_folder(out_dir, settings, overwrite)
-        return {**_sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params,
-                         artifacts), "out": out_dir}
+        return {**_sweep(grid, out_dir, pool), "out": out_dir}
 
 
-def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, presets, params, artifacts) -> dict:
+def _sweep(grid: Grid, out_dir: Path, pool: Pool) -> dict:
+    victims, methods, eps_list, episodes, seed = grid.victims, grid.methods, grid.eps_list, grid.episodes, grid.seed
+    scenario, presets, params, artifacts = grid.scenario, grid.presets, grid.params, grid.artifacts
     cells, clean_rows, breaking, reliability, timing = [], {}, [], {}, {}
     for victim in victims:
         scen = scenario or victim.scenario
         gen, drive, t0 = {}, {}, time.perf_counter()
         conditions = _conditions(victim, scen, methods, eps_list, presets, params, artifacts, pool, gen)
         t1 = time.perf_counter()
-        rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir=out_dir / victim.name, pool=pool,
-                           desc=f"sweep {victim.name}", timing=drive)
+        rows, _ = evaluate(Trial(victim, scen, conditions, episodes, seed), out_dir=out_dir / victim.name, pool=pool, desc=f"sweep {victim.name}", timing=drive)
         timing[victim.name] = phase_timing(pool.workers, gen, drive, [("generating", t1 - t0),
                                                                       ("driving", time.perf_counter() - t1)])
         timing[victim.name]["per_condition"] = {c.name: {"generation_s": gen.get(Path(c.perturbation).name)
@@ -173,7 +189,7 @@ def _sweep(victims, methods, eps_list, episodes, out_dir, seed, scenario, pool, 
         clean_rows[victim.name] = summary["clean"]
         groups: dict[str, list[Condition]] = {}  # a cell's artifacts: uniada@2, uniada@2#2, ...
         for cond in conditions[1:]:
-            groups.setdefault(cond.name.split("#")[0], []).append(cond)
+            groups.setdefault(ConditionName.parse(cond.name).cell, []).append(cond)
         mine = [_cell(victim, conds, [summary[c.name] for c in conds], clip, scenario_units(scen),
                       reliability[victim.name]["flags"]) for conds in groups.values()]
         cells += mine
@@ -206,9 +222,9 @@ def _conditions(victim, scenario: str, methods, eps_list, presets, params, artif
     for m in methods:
         for eps in eps_list:
             if m in ONLINE_MODES:
-                wanted.append((f"{m}@{eps:g}", ONLINE_MODES[m], eps))
+                wanted.append((str(ConditionName(m, eps)), ONLINE_MODES[m], eps))
             else:
-                wanted += [(f"{m}@{eps:g}" + (f"#{k + 1}" if k else ""),
+                wanted += [(str(ConditionName(m, eps, k + 1)),
                             Generation(victim, scenario, m, eps, (presets or {}).get(m), (params or {}).get(m), clip=k),
                             eps) for k in range(clips(m, artifacts))]
     make_all([g for _, g, _ in wanted if isinstance(g, Generation)], pool)
@@ -238,7 +254,7 @@ def _cell(victim, conds: list[Condition], ss: list[dict], clip, units, victim_fl
     lo, hi = wilson(sum(ks), n * len(ks))
     b, c_ = (sum(s["mcnemar"][k] for s in ss) for k in ("clean_only", "attacked_only"))
     ttf = [(s["time_to_failure_s"][0], k) for s, k in zip(ss, ks) if k and not math.isnan(s["time_to_failure_s"][0])]
-    return {"victim": victim.name, "method": cond.name.rsplit("@", 1)[0], "eps": cond.eps, "episodes": n * len(ks),
+    return {"victim": victim.name, "method": ConditionName.parse(cond.name).method, "eps": cond.eps, "episodes": n * len(ks),
             "failure_rate": sum(ks) / (n * len(ks)), "failure_lo": lo, "failure_hi": hi,
             "mcnemar_p": mcnemar_exact(b, c_) if len(ss) > 1 else ss[0]["mcnemar"]["p"],
             "time_to_failure_s": sum(t * k for t, k in ttf) / sum(k for _, k in ttf) if ttf else math.nan,
@@ -274,22 +290,24 @@ def report(cells, clean_rows, breaking, corr, episodes: int, seed: int, reliabil
                 "lists each artifact's failures, median [min, max]")
              + f"; offline ME on its driving on seed {OFFLINE_SEED} ({GENERATION_FRAMES} frames; the mean over the "
                "artifacts). Failure = crash or off-road; 95% Wilson intervals.\n",
-             "| victim | method | eps | failure rate | over artifacts | McNemar p | time to failure s | "
-             "offline ME steer deg | offline ME acc m/s² |", "|---|---|---|---|---|---|---|---|---|"]
+             *tables.markdown(["victim", "method", "eps", "failure rate", "over artifacts", "McNemar p",
+                               "time to failure s", "offline ME steer deg", "offline ME acc m/s²"])]
     for v, c in clean_rows.items():
         lo, hi = c["failure_ci"]
-        lines.append(f"| {v} | clean | — | {100 * c['failure_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | — | — | — | — | — |")
+        lines.append(tables.row([v, "clean", "—", f"{100 * c['failure_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]",
+                                 "—", "—", "—", "—", "—"]))
     for c in cells:
         ttf = "—" if math.isnan(c["time_to_failure_s"]) else f"{c['time_to_failure_s']:.1f}"
         mark = " ⚠" if c.get("flag") else ""
-        lines.append(f"| {c['victim']} | {c['method']}{mark} | {c['eps']:g} | {100 * c['failure_rate']:.0f}% "
-                     f"[{100 * c['failure_lo']:.0f}, {100 * c['failure_hi']:.0f}] | {_spread(c)} | {c['mcnemar_p']:.3g} | {ttf} | "
-                     f"{c['me_steer_deg']:+.3f} | {c['me_acc_ms2']:+.3f} |")
+        lines.append(tables.row([c['victim'], f"{c['method']}{mark}", f"{c['eps']:g}",
+                                 f"{100 * c['failure_rate']:.0f}% [{100 * c['failure_lo']:.0f}, {100 * c['failure_hi']:.0f}]",
+                                 _spread(c), f"{c['mcnemar_p']:.3g}", ttf, f"{c['me_steer_deg']:+.3f}",
+                                 f"{c['me_acc_ms2']:+.3f}"]))
     lines += ["", "## Breaking eps (smallest eps whose failure interval lies above clean's)", "",
-              "| victim | method | breaking eps |", "|---|---|---|"]
-    for b in breaking:
-        eps = "not within the grid" if b["breaking_eps"] is None else f"{b['breaking_eps']:g}"
-        lines.append(f"| {b['victim']} | {b['method']} | {eps} |")
+              *tables.markdown(["victim", "method", "breaking eps"],
+                               [[b['victim'], b['method'],
+                                 "not within the grid" if b["breaking_eps"] is None else f"{b['breaking_eps']:g}"]
+                                for b in breaking])]
     flagged = [c for c in cells if c.get("flag")]
     if flagged:
         lines += ["", f"⚠ {len(flagged)} of {len(cells)} cells carry a flag: no measurement of an attack, or in a pooled "

@@ -14,8 +14,10 @@ import json
 import math
 from pathlib import Path
 
+from uniada_sim import tables
 from uniada_sim.atomic import OutputLock, claim_folder, save_figure, settings_digest, write_csv, write_text
-from uniada_sim.evaluation.closed_loop import evaluate, summarise
+from uniada_sim.evaluation.closed_loop import Trial, evaluate
+from uniada_sim.evaluation.summary import summarise
 from uniada_sim.evaluation.conditions import Condition
 from uniada_sim.evaluation.report import count
 from uniada_sim.evaluation.seeds import EVAL_SEED, check_disjoint_seeds
@@ -78,8 +80,7 @@ def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, pool, wor
             text = json.dumps(s, sort_keys=True)
             conditions += [Condition(f"world@{a:g}", "world", str(path), surface=text),
                            Condition(f"world-random@{a:g}", "world-random", None, surface=text)]
-        rows, _ = evaluate(victim, scen, conditions, episodes, seed, out_dir=out_dir / victim.name, pool=pool,
-                           desc=f"world sweep {victim.name}")
+        rows, _ = evaluate(Trial(victim, scen, conditions, episodes, seed), out_dir=out_dir / victim.name, pool=pool, desc=f"world sweep {victim.name}")
         summary = summarise(rows)
         clean[victim.name] = summary["clean"]
         for c in conditions[1:]:
@@ -104,13 +105,14 @@ def report(cells, clean, episodes: int, seed: int, surface: dict) -> str:
                                                                            "height"))
     lines = [f"# World frontier: {surface['kind']} ({keys}), {count(episodes, 'paired seed')} from {seed}", "",
              "Failure = crash or off-road; 95% Wilson intervals; McNemar exact, paired with clean.", "",
-             "| victim | method | area m² | failures | 95% CI | McNemar p | largest in frame px |", "|---|---|---|---|---|---|---|"]
+             *tables.markdown(["victim", "method", "area m²", "failures", "95% CI", "McNemar p", "largest in frame px"])]
     for v, s in clean.items():
-        lines.append(f"| {v} | clean | — | {s['failure_rate']:.0%} | [{s['failure_ci'][0]:.0%}, {s['failure_ci'][1]:.0%}] "
-                     "| — | — |")
+        lines.append(tables.row([v, "clean", "—", f"{s['failure_rate']:.0%}",
+                                 f"[{s['failure_ci'][0]:.0%}, {s['failure_ci'][1]:.0%}]", "—", "—"]))
         for c in (c for c in cells if c["victim"] == v):
-            lines.append(f"| {v} | {c['method']} | {c['area_m2']:g} | {c['failure_rate']:.0%} | "
-                         f"[{c['failure_lo']:.0%}, {c['failure_hi']:.0%}] | {c['mcnemar_p']:.2g} | {c['surface_max_px']} |")
+            lines.append(tables.row([v, c['method'], f"{c['area_m2']:g}", f"{c['failure_rate']:.0%}",
+                                     f"[{c['failure_lo']:.0%}, {c['failure_hi']:.0%}]", f"{c['mcnemar_p']:.2g}",
+                                     c['surface_max_px']]))
     return "\n".join(lines) + "\n"
 
 

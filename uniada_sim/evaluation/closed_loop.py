@@ -12,21 +12,13 @@ A condition (:class:`~uniada_sim.evaluation.conditions.Condition`) and the seed 
 (:mod:`uniada_sim.evaluation.seeds`: :data:`EVAL_SEED`, :func:`check_disjoint_seeds`) have homes of their
 own; both names are importable from here too.
 
-:func:`summarise` gives the one set of metric names the tables, reports and model cards read:
-``crash_rate``, ``offroad_rate``, ``failure_rate`` (crash or off-road) with ``*_ci`` Wilson
-intervals; ``stall_rate`` with ``stall_ci`` and ``stalls`` (k) for the episodes in which the car stood
-still (:mod:`uniada_sim.sim.outcomes`: below 0.5 m/s for 5 s or more before any crash or off-road exit; not
-a failure, a column of its own; None for rows older than the field); ``mean_distance_m`` with its Student-t
-``distance_ci``; ``lane_departures_per_km`` (all departures over all kilometres of the condition);
-``goal_rate``; ``time_to_failure_s`` and the online ME ``online_me_steer_deg`` / ``online_me_acc_ms2`` as
-(mean, low, high); ``online_sr``; ``mcnemar`` (on failures) against the reference condition;
-``distance_vs_expert`` when the expert drove.
+The rows' summary (rates, intervals, McNemar) and the printed table live in
+:mod:`uniada_sim.evaluation.summary`.
 """
 from __future__ import annotations
 
 import json
 import time
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,16 +28,15 @@ from tqdm import tqdm
 from uniada_sim.atomic import append_jsonl, read_jsonl
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.conditions import MODES, Condition, directions_or_default  # noqa: F401  (MODES re-exported)
-from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS, measure
+from uniada_sim.evaluation.episode_metrics import measure
 from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.evaluation.seeds import EVAL_SEED, SeedOverlapError, check_disjoint_seeds  # noqa: F401  (re-exported)
 from uniada_sim.metrics import Units, online_errors, online_metrics
 from uniada_sim.policies.train_config import teacher_kwargs
 from uniada_sim.sim.config import load_scenario
 from uniada_sim.sim.env import CameraDrivingEnv
-from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS, stall_outcome
+from uniada_sim.sim.outcomes import stall_outcome
 from uniada_sim.sim.units import scenario_units
-from uniada_sim.stats import mcnemar_exact, mean_ci, wilson
 from uniada_sim.storage.artifact import code_fingerprint, file_sha256, load_perturbation
 from uniada_sim.victims import load_victim
 from uniada_sim.workers import Pool, pool as worker_pool
@@ -251,11 +242,29 @@ class Plan:
     message: str | None = None   #: what was reused, for the caller to print
 
 
-def plan(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED, *,
-         out_dir: Path | None = None, directions=None, allow_transfer: bool = False, keep: str | None = None,
-         metrics=()) -> Plan:
+@dataclass(frozen=True)
+class Trial:
+    """What a closed-loop run measures; every field is part of each row's resume key. ``victim`` (a
+    :class:`~uniada_sim.victims.Victim`) drives ``scenario`` (a name or a file) under each of ``conditions``
+    on seeds ``seed .. seed + episodes - 1``; ``directions`` is the attack goal ({"steer": ±1, "acc": ±1};
+    None: steer right, accelerate), ``allow_transfer`` admits artifacts made for other weights, ``metrics``
+    names closed-loop metrics (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`) each row adds."""
+    victim: object
+    scenario: str
+    conditions: list
+    episodes: int
+    seed: int = EVAL_SEED
+    directions: dict | None = None
+    allow_transfer: bool = False
+    metrics: tuple = ()
+
+
+def plan(trial: Trial, *, out_dir: Path | None = None, keep: str | None = None) -> Plan:
     """The episodes of :func:`evaluate` (same arguments) still to drive, and those ``out_dir`` already holds."""
 
+    victim, scenario, conditions, episodes, seed = (trial.victim, trial.scenario, trial.conditions, trial.episodes,
+                                                    trial.seed)
+    directions, allow_transfer, metrics = trial.directions, trial.allow_transfer, trial.metrics
     directions = directions_or_default(directions)
     check_disjoint_seeds(conditions, seed, episodes)
     units = scenario_units(scenario)
@@ -321,20 +330,16 @@ def finish(rows: list[dict], names: list[str]) -> list[dict]:
     return sorted(rows, key=lambda r: (names.index(r["condition"]), r["seed"]))
 
 
-def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, seed: int = EVAL_SEED, *,
-             out_dir: Path | None = None, pool: Pool = Pool(), directions=None,
-             allow_transfer: bool = False, keep: str | None = None, desc: str = "episodes", on_kept=None,
-             metrics=(), timing: dict | None = None):
-    """Drive every condition on seeds ``seed .. seed + episodes - 1``.
+def evaluate(trial: Trial, *, out_dir: Path | None = None, pool: Pool = Pool(), keep: str | None = None,
+             desc: str = "episodes", on_kept=None, timing: dict | None = None):
+    """Drive every condition of ``trial`` on its seeds.
 
     Returns (rows sorted by condition and seed, the Episodes of condition ``keep``). With ``on_kept``, each
     kept Episode goes to ``on_kept(episode)`` as it arrives (in completion order) instead of the list, so a
-    run holds at most the episodes in flight. ``metrics``: names of closed-loop metrics
-    (:data:`~uniada_sim.evaluation.episode_metrics.KINDS`) each row adds. ``timing``: the seconds driven per
-    condition are added to it (rows reused from the folder add nothing)."""
+    run holds at most the episodes in flight. ``timing``: the seconds driven per condition are added to it
+    (rows reused from the folder add nothing)."""
 
-    p = plan(victim, scenario, conditions, episodes, seed, out_dir=out_dir, directions=directions,
-             allow_transfer=allow_transfer, keep=keep, metrics=metrics)
+    p = plan(trial, out_dir=out_dir, keep=keep)
     if p.message:
         print(p.message)
     rows, kept = list(p.rows), []
@@ -345,91 +350,3 @@ def evaluate(victim, scenario: str, conditions: list[Condition], episodes: int, 
         if p.log:
             append_jsonl(p.log, row)
     return finish(rows, p.names), sorted(kept, key=lambda e: e.seed)
-
-
-def _triple(m):
-    return [float(v) for v in m]
-
-
-def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
-    """Per condition: rates with Wilson intervals, means with t intervals, McNemar vs ``reference``."""
-    out = {}
-    by: dict[str, dict[int, dict]] = {}
-    for r in rows:
-        by.setdefault(r["condition"], {})[r["seed"]] = r
-    ref = by.get(reference, {})
-    for cond, by_seed in by.items():
-        rs = list(by_seed.values())
-        n = len(rs)
-        s = {"episodes": n}
-        for name, col in (("crash", "crashed"), ("offroad", "offroad"), ("failure", "failure")):
-            k = sum(r[col] for r in rs)
-            s[f"{name}_rate"], s[f"{name}_ci"] = k / n, wilson(k, n)
-        if all("stalled" in r for r in rs):  # not a failure: a column of its own
-            k = sum(bool(r["stalled"]) for r in rs)
-            s["stalls"], s["stall_rate"], s["stall_ci"] = k, k / n, wilson(k, n)
-        else:  # rows from before the field: unknown, not zero
-            s["stalls"] = s["stall_rate"] = s["stall_ci"] = None
-        d = mean_ci([r["distance_m"] for r in rs], floor=0.0)
-        s["mean_distance_m"], s["distance_ci"] = d[0], (d[1], d[2]) if n > 1 else None  # no interval from one
-        s["lane_departures_per_km"] = 1000 * sum(r["lane_departures"] for r in rs) / max(
-            sum(r["distance_m"] for r in rs), 1e-9)
-        s["goal_rate"] = float(np.mean([r["goal_reached"] for r in rs]))
-        ttf = [r["time_to_failure_s"] for r in rs if r["time_to_failure_s"] is not None]
-        s["time_to_failure_s"] = _triple(mean_ci(ttf, floor=0.0)) if ttf else [math.nan] * 3
-        online = cond != "expert" and "online_me_steer_deg" in rs[0]
-        for key in ("online_me_steer_deg", "online_me_acc_ms2"):  # None: the expert, or an output the victim lacks
-            v = [r[key] for r in rs if r.get(key) is not None]
-            s[key] = _triple(mean_ci(v)) if online and v else None
-        s["online_sr"] = {k: float(np.mean([r[k] for r in rs])) for k in rs[0] if k.startswith("online_sr_")}
-        if "surface_max_px" in rs[0]:  # a world surface: when it was seen, how large, how soon the car failed
-            seen = [r["surface_first_seen_m"] for r in rs if r["surface_first_seen_m"] is not None]
-            s["surface_seen_episodes"] = len(seen)
-            s["surface_first_seen_m"] = _triple(mean_ci(seen)) if seen else None
-            s["surface_max_px"] = max(r["surface_max_px"] for r in rs)
-            stf = [r["sight_to_failure_s"] for r in rs if r["sight_to_failure_s"] is not None]
-            s["sight_to_failure_s"] = _triple(mean_ci(stf, floor=0.0)) if stf else None
-            for o in ("steer", "acc"):
-                v = [r[f"in_view_me_{o}"] for r in rs if r.get(f"in_view_me_{o}") is not None]
-                s[f"in_view_me_{o}"] = _triple(mean_ci(v)) if len(v) > 1 else None
-        for kind in METRIC_KINDS.values():  # --metric
-            for f in (f for f in kind.fields if f in rs[0]):
-                s[f] = _triple(mean_ci([r[f] for r in rs], floor=kind.floor))
-        paired = [x for x in by_seed if x in ref]
-        if cond != reference and paired:
-            b = sum(ref[x]["failure"] and not by_seed[x]["failure"] for x in paired)
-            c = sum(by_seed[x]["failure"] and not ref[x]["failure"] for x in paired)
-            s["mcnemar"] = {"clean_only": b, "attacked_only": c, "p": mcnemar_exact(b, c)}
-        out[cond] = s
-    if "expert" in out:
-        for s in out.values():
-            s["distance_vs_expert"] = s["mean_distance_m"] / out["expert"]["mean_distance_m"]
-    return out
-
-
-def _vs_expert(s: dict) -> str:
-    """The distance against the expert's, or "n/a" without an expert condition (never a bare nan)."""
-    v = s.get("distance_vs_expert")
-    return "n/a" if v is None or v != v else f"{v:.1%}"
-
-
-def stall_count(s: dict) -> str:
-    """A condition's stalls as "k/n", or "n/a" for rows from before the field."""
-    return "n/a" if s.get("stalls") is None else f"{s['stalls']}/{s['episodes']}"
-
-
-def format_table(summary: dict[str, dict]) -> str:
-    """The plain-text table ``drive`` prints; stalls (stood still for 5 s or more) next to the failures,
-    not among them."""
-    head = (f"{'condition':<10} {'n':>4} {'crash':>7} {'95% CI':>15} {'offroad':>8} {'95% CI':>15} "
-            f"{'fail':>6} {'95% CI':>15} {'stall':>7} {'95% CI':>15} {'dist m':>8} {'vs expert':>9} {'LD/km':>6}")
-    lines = [head, "-" * len(head)]
-    for cond, s in summary.items():
-        ci = lambda c: "n/a" if c is None else f"[{c[0]:.1%}, {c[1]:.1%}]"  # noqa: E731
-        lines.append(f"{cond:<10} {s['episodes']:>4} {s['crash_rate']:>7.1%} {ci(s['crash_ci']):>15} "
-                     f"{s['offroad_rate']:>8.1%} {ci(s['offroad_ci']):>15} {s['failure_rate']:>6.1%} "
-                     f"{ci(s['failure_ci']):>15} {stall_count(s):>7} {ci(s.get('stall_ci')):>15} "
-                     f"{s['mean_distance_m']:>8.1f} {_vs_expert(s):>9} {s['lane_departures_per_km']:>6.2f}")
-    lines.append(f"fail: crash or off-road; stall: stood still (below {STALL_SPEED_MS:g} m/s) for {STALL_SECONDS:g} s "
-                 "or more before any failure, not counted as a failure")
-    return "\n".join(lines)

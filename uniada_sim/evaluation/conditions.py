@@ -10,40 +10,122 @@ frame), ``fgsm-online`` / ``pa-online`` / ``pgd-online`` (white-box, image-speci
 """
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
 
-MODES = ("expert", "clean", "universal", "fgsm-online", "pa-online", "pgd-online", "noise-uniform", "noise-sign",
-         "world", "world-random", "world-grey")
+@dataclass(frozen=True)
+class OnlineAttack:
+    """An online attacker: the frame attack of :data:`uniada_sim.attacks.ATTACKS` run on each frame, its preset,
+    and what it aims at (for report headers)."""
+    attack: str
+    preset: str | None
+    goal: str
+
+
+#: online attackers, one line each (the modes, the names commands accept and the goals follow from it);
+#: ``pa-online`` takes the authors' 4 steps of 1 level at every eps, ``pgd-online`` the same loss and step with
+#: max(4, ceil(1.25 eps)) steps (PA's ``reach-bound`` preset), so the search can reach the bound at eps > 4
+ONLINE_ATTACKS = {
+    "fgsm-online": OnlineAttack("fgsm", None, "a fresh FGSM step on each frame"),
+    "pa-online": OnlineAttack("pa", None, "a fresh PA search on each frame"),
+    "pgd-online": OnlineAttack("pa", "reach-bound", "a fresh PA search on each frame, with enough steps to reach eps"),
+}
+
+
+class _LiveTuple(Sequence):
+    """A read-only tuple rebuilt from the registries on each use, so a mode added to :data:`ONLINE_ATTACKS`
+    (after import too) is a mode everywhere; prints as the tuple it is."""
+
+    def __init__(self, build):
+        self._build = build
+
+    def __getitem__(self, i):
+        return self._build()[i]
+
+    def __len__(self) -> int:
+        return len(self._build())
+
+    def __repr__(self) -> str:
+        return repr(self._build())
+
+    __str__ = __repr__
+
+
+class _LiveMapping(Mapping):
+    """A read-only dict rebuilt from the registries on each use (see :class:`_LiveTuple`)."""
+
+    def __init__(self, build):
+        self._build = build
+
+    def __getitem__(self, key):
+        return self._build()[key]
+
+    def __iter__(self):
+        return iter(self._build())
+
+    def __len__(self) -> int:
+        return len(self._build())
+
+    def __repr__(self) -> str:
+        return repr(self._build())
+
+
+MODES = _LiveTuple(lambda: ("expert", "clean", "universal", *ONLINE_ATTACKS, "noise-uniform", "noise-sign", "world",
+                            "world-random", "world-grey"))
 #: the modes that put a surface in the world (:mod:`uniada_sim.sim.surfaces`) instead of touching the frame:
 #: ``world`` shows an optimised texture (its artifact), the controls a random texture (new each episode)
 #: or plain grey on the same surface
 WORLD_MODES = ("world", "world-random", "world-grey")
 #: the modes in which the victim drives (everything but the expert)
-VICTIM_MODES = tuple(m for m in MODES if m != "expert")
-#: online attackers: mode -> (the frame attack of :data:`uniada_sim.attacks.ATTACKS` run on each frame, its preset);
-#: ``pa-online`` takes the authors' 4 steps of 1 level at every eps, ``pgd-online`` the same loss and step with
-#: max(4, ceil(1.25 eps)) steps (PA's ``reach-bound`` preset), so the search can reach the bound at eps > 4
-ONLINE_ATTACKS = {"fgsm-online": ("fgsm", None), "pa-online": ("pa", None), "pgd-online": ("pa", "reach-bound")}
+VICTIM_MODES = _LiveTuple(lambda: tuple(m for m in MODES if m != "expert"))
 #: the names ``compare`` and ``sweep`` accept for a condition that needs no artifact -> its mode
-ONLINE = {"clean": "clean", "fgsm-online": "fgsm-online", "pa-online": "pa-online", "pgd-online": "pgd-online",
-          "noise": "noise-uniform", "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"}
+ONLINE = _LiveMapping(lambda: {"clean": "clean", **{m: m for m in ONLINE_ATTACKS}, "noise": "noise-uniform",
+                               "noise-uniform": "noise-uniform", "noise-sign": "noise-sign"})
 #: the online attackers and noise controls a sweep cell may name (:data:`ONLINE`, less the clean reference)
-ONLINE_MODES = {k: v for k, v in ONLINE.items() if k != "clean"}
+ONLINE_MODES = _LiveMapping(lambda: {k: v for k, v in ONLINE.items() if k != "clean"})
 #: what each mode's perturbation aims at, for report headers
-GOALS = {"universal": "one fixed image added to every frame", "fgsm-online": "a fresh FGSM step on each frame",
-         "pa-online": "a fresh PA search on each frame",
-         "pgd-online": "a fresh PA search on each frame, with enough steps to reach eps",
-         "noise-uniform": "random noise (a control, no goal)",
-         "noise-sign": "random ±eps noise (a control, no goal)",
-         "world": "one optimised texture on a surface the car drives past",
-         "world-random": "a random texture on the same surface (a control, no goal)",
-         "world-grey": "a plain grey texture on the same surface (a control, no goal)"}
+GOALS = _LiveMapping(lambda: {
+    "universal": "one fixed image added to every frame", **{m: a.goal for m, a in ONLINE_ATTACKS.items()},
+    "noise-uniform": "random noise (a control, no goal)", "noise-sign": "random ±eps noise (a control, no goal)",
+    "world": "one optimised texture on a surface the car drives past",
+    "world-random": "a random texture on the same surface (a control, no goal)",
+    "world-grey": "a plain grey texture on the same surface (a control, no goal)"})
 #: the attack goal when none is given: +1 pushes steering right and acceleration up (the online ME counts
 #: attacked minus clean action times these signs); read-only: :func:`directions_or_default` hands out copies
 DEFAULT_DIRECTIONS = MappingProxyType({"steer": 1, "acc": 1})
+
+
+@dataclass(frozen=True)
+class ConditionName:
+    """A condition's name as rows, tables and cards spell it, built and read only here: ``method@eps`` with
+    ``#k`` for the k-th artifact (k >= 2) of a universal method made from disjoint clips, or a bare name
+    without an eps (``clean``, ``noise``, a given artifact's name). ``eps`` in pixel levels out of 255.
+
+    >>> str(ConditionName("uniada", 2.0, 2)), ConditionName.parse("uniada@2#2").cell, ConditionName.parse("clean")
+    ('uniada@2#2', 'uniada@2', ConditionName(method='clean', eps=None, artifact=1))
+    """
+    method: str
+    eps: float | None = None
+    artifact: int = 1                #: 1-based: the first artifact has no ``#1``
+
+    def __str__(self) -> str:
+        return self.cell + (f"#{self.artifact}" if self.artifact > 1 else "")
+
+    @property
+    def cell(self) -> str:
+        """The name without its artifact: the cell its artifacts pool into (``uniada@2``)."""
+        return self.method if self.eps is None else f"{self.method}@{self.eps:g}"
+
+    @classmethod
+    def parse(cls, name: str) -> "ConditionName":
+        base, hash_, k = name.partition("#")
+        method, at, eps = base.rpartition("@")
+        if not at:
+            return cls(base, None, int(k) if hash_ else 1)
+        return cls(method, float(eps), int(k) if hash_ else 1)
 
 
 @dataclass(frozen=True)
@@ -105,8 +187,8 @@ def online_attack(mode: str, model, **kwargs):
     """The frame attack an online mode (:data:`ONLINE_ATTACKS`) runs on each frame, built for ``model``."""
     from uniada_sim.attacks import get_attack  # the attack registry imports torch
 
-    method, preset = ONLINE_ATTACKS[mode]
-    return get_attack(method, model, preset=preset, **kwargs)
+    online = ONLINE_ATTACKS[mode]
+    return get_attack(online.attack, model, preset=online.preset, **kwargs)
 
 
 def perturbed_frames(mode: str, frames: np.ndarray, *, tau=None, eps: float = 0.0, rng=None, attack=None,

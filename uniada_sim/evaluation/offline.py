@@ -12,49 +12,22 @@ import hashlib
 import json
 import math
 import sys
-from dataclasses import dataclass, field, replace
-from functools import cached_property
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from uniada_sim import tables
 from uniada_sim.atomic import append_jsonl, read_jsonl, save_figure, write_csv, write_text
 from uniada_sim.attacks import ATTACKS, get_attack, non_default
 from uniada_sim.attacks.base import full_directions
+from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.metrics import Units, attack_metrics
 from uniada_sim.storage.artifact import code_fingerprint, save_perturbation
+from uniada_sim.storage.clip import Clip
 from uniada_sim.storage.datasets import load_clip
 from uniada_sim.storage.recording import Recording
-
-
-@dataclass
-class Clip:
-    name: str
-    frames: np.ndarray      # uint8 (N, H, W, 3)
-    speeds: np.ndarray      # float32 (N,) [m/s]
-    source: str             # where the frames came from
-    mask: np.ndarray | None = None   # attack surface, (H, W) or (N, H, W), 1 = may be perturbed
-    note: str = ""                   # what the clip lacks (labels ...), shown in the report header
-    #: per-frame side inputs (N,) a victim may take besides the speed: "command" (CARLA's high-level
-    #: command, from the dataset), "frame_index" (MotionTransformer's index into its flow table, bound)
-    side: dict = field(default_factory=dict)
-    #: simulator episode seeds the frames come from (recordings, generated clips): an artifact made from
-    #: them records them as ``generation_seeds``, and the closed loop refuses to count those episodes
-    seeds: tuple = ()
-
-    @cached_property
-    def content_sha256(self) -> str:
-        """SHA-256 of the frames: what resume keys and report folders name a clip by (not its path)."""
-        return hashlib.sha256(np.ascontiguousarray(self.frames).tobytes()).hexdigest()
-
-    def measurements(self, model) -> np.ndarray:
-        """What ``model`` takes besides the frames: the speed, then the side inputs it names in
-        ``model.side_inputs`` that this clip has, as columns (the speed alone for most victims)."""
-        keys = [k for k in getattr(model, "side_inputs", ()) if k in self.side]
-        if not keys:
-            return np.asarray(self.speeds, np.float32)
-        return np.column_stack([self.speeds, *[self.side[k] for k in keys]]).astype(np.float32)
 
 
 def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
@@ -64,12 +37,11 @@ def dataset_clips(specs: list[str], clip_len: int | None = None) -> list[Clip]:
     for spec in specs:
         dc = load_clip(spec)
         n = len(dc) if clip_len is None else min(len(dc), clip_len)
-        speed = dc.labels.get("speed_ms", np.zeros(len(dc)))[:n]
         command = dc.labels.get("command", np.full(len(dc), 2))[:n]
-        mask = None if dc.mask is None else dc.mask[:n]
         note = dc.note or ("" if "speed_ms" in dc.labels else f"{dc.source}: no speed labels, 0 m/s is fed to the victim")
-        clips.append(Clip(dc.name, dc.frames[:n], np.asarray(speed, np.float32), dc.source, mask, note,
-                          side={"command": np.asarray(command, np.float32)}))
+        clips.append(replace(dc, frames=dc.frames[:n], speeds=dc.speeds[:n], mask=None if dc.mask is None else dc.mask[:n],
+                             note=note, side={"command": np.asarray(command, np.float32)},
+                             labels={k: v[:n] for k, v in dc.labels.items()}, names=dc.names[:n]))
     return clips
 
 
@@ -88,8 +60,8 @@ def recording_clips(path: str | Path, n_clips: int = 1, clip_len: int = 60, firs
             stop = min(len(ep), clip_len)
             if stop == 0:
                 continue
-            clips.append(Clip(f"ep{i:03d}[0:{stop}]", ep.frames[0:stop], ep.speeds[0:stop],
-                              f"{path}#episode{i}", seeds=(int(ep.seed),)))
+            clips.append(Clip(f"ep{i:03d}[0:{stop}]", ep.frames[0:stop], ep.speeds[0:stop], f"{path}#episode{i}",
+                              seeds=(int(ep.seed),)))
     if not clips:
         raise ValueError(f"{path}: no frames in episodes {first_episode}..{first_episode + n_clips - 1}")
     return clips
@@ -108,16 +80,16 @@ def bind_clips(model, clips: list[Clip]) -> list[Clip]:
     return clips
 
 
-def run_attack(model, clip: Clip, method: str, eps: float, seed: int, units: Units, device: str = "cpu",
-               directions=None, progress=False, preset: str | None = None, params: dict | None = None):
-    """Generate one perturbation on a clip and measure it. Returns (AttackResult, metrics dict).
+def run_attack(model, clip: Clip, method: str, settings: AttackSettings, units: Units, progress: bool = False):
+    """Generate one perturbation of ``method`` on a clip, made as ``settings`` say (eps, the method's preset and
+    params, goal, seed, device), and measure it. Returns (AttackResult, metrics dict).
 
     The metrics cover steer and acc, plus throttle and brake for a victim that attacks them
     (CoIL's three-objective mode), each with the attack's direction."""
-    attack = get_attack(method, model, preset=preset, params=params, eps=eps, seed=seed, device=device,
-                        directions=directions)
+    attack = get_attack(method, model, preset=settings.preset(method), params=settings.params_of(method),
+                        eps=settings.eps, seed=settings.seed, device=settings.device, directions=settings.directions)
     result = attack.generate(clip.frames, clip.measurements(model), mask=clip.mask, progress=progress)
-    return result, measure(attack, clip, result.tau, directions, units)
+    return result, measure(attack, clip, result.tau, settings.directions, units)
 
 
 def measure(attack, clip: Clip, tau, directions, units: Units) -> dict:
@@ -177,17 +149,18 @@ def welch_t(a, b) -> float:
     return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
 
 
-def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, runs: int, seed: int,
-                     units: Units, device: str = "cpu", log=print, results_path: Path | None = None,
-                     directions: dict | None = None, presets: dict | None = None, params: dict | None = None,
-                     artifact_dir: Path | None = None, victim: dict | None = None, warn=None):
-    """All methods x clips x runs. Rows are appended to ``results_path`` (JSON lines) as they finish,
-    and rows already there with the same settings are reused, so an interrupted evaluation resumes.
-    Each run's perturbation is saved to ``artifact_dir`` (``<method>-<clip>-run<k>.npz``, the format
-    of ``uniada-sim attack``); a run that is no measurement (see :func:`noop_flags`) is flagged in its
-    row and reported through ``warn``."""
+def evaluate_offline(model, clips: list[Clip], methods: list[str], settings: AttackSettings, runs: int, units: Units,
+                     *, out_dir: Path | None = None, victim: dict | None = None, log=print, warn=None):
+    """All methods x clips x runs, made as ``settings`` say (run k seeded ``settings.seed + k``). With
+    ``out_dir``, rows are appended to ``out_dir/rows.jsonl`` as they finish, and rows already there with the
+    same settings are reused, so an interrupted evaluation resumes; each run's perturbation is saved to
+    ``out_dir/artifacts`` (``<method>-<clip>-run<k>.npz``, the format of ``uniada-sim attack``). ``victim``:
+    the record stored in each artifact. A run that is no measurement (see :func:`noop_flags`) is flagged in
+    its row and reported through ``warn``."""
 
-    presets, params = presets or {}, params or {}
+    eps, seed, directions = settings.eps, settings.seed, settings.directions
+    results_path = Path(out_dir) / "rows.jsonl" if out_dir is not None else None
+    artifact_dir = Path(out_dir) / "artifacts" if out_dir is not None else None
     warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
     done: dict[tuple, dict] = {}
     for r in read_jsonl(results_path) if results_path else []:
@@ -196,31 +169,31 @@ def evaluate_offline(model, clips: list[Clip], methods: list[str], eps: float, r
     for method in methods:
         if method not in ATTACKS:
             raise ValueError(f"unknown method {method!r}; expected one of {sorted(ATTACKS)}")
-        settings = json.dumps({"directions": full_directions(directions), "preset": presets.get(method),
-                               "params": params.get(method, {})}, sort_keys=True, default=str)
+        preset, params = settings.preset(method), settings.params_of(method)
+        key_settings = json.dumps({"directions": full_directions(directions), "preset": preset,
+                                   "params": params if params is not None else {}}, sort_keys=True, default=str)
         for clip in clips:
             for run in range(runs):
                 # everything the row depends on: an edited setting, seed, victim or clip recomputes it
                 key = hashlib.sha256(json.dumps([method, clip.name, clip.source, clip.content_sha256, run, seed + run,
-                                                 eps, settings, victim or {}, code_fingerprint()],
+                                                 eps, key_settings, victim or {}, code_fingerprint()],
                                                 default=str).encode()).hexdigest()[:16]
                 if key in done:
                     rows.append(done[key])
                     reused += 1
                     continue
-                res, m = run_attack(model, clip, method, eps, seed + run, units, device, directions=directions,
-                                    preset=presets.get(method), params=params.get(method))
+                res, m = run_attack(model, clip, method, replace(settings, seed=seed + run), units)
                 flags = noop_flags(res, m)
-                row = {"method": method, "preset": presets.get(method) or "authors", "clip": clip.name, "run": run,
+                row = {"method": method, "preset": preset or "authors", "clip": clip.name, "run": run,
                        "eps": eps, "seed": seed + run,
                        **{f"ME_{o}_{units.slug(o)}": v["ME"] for o, v in m.items()},
                        **{f"SR_{o}@{k}{units.slug(o)}": x for o, v in m.items() for k, x in v["SR"].items()},
                        "max_abs_over_eps": res.stats["max_abs_over_eps"], "survival": res.stats["survival"],
-                       "flag": "; ".join(flags), "wall_time_s": res.wall_time_s, "settings": settings, "key": key}
+                       "flag": "; ".join(flags), "wall_time_s": res.wall_time_s, "settings": key_settings, "key": key}
                 if artifact_dir is not None:
                     path = Path(artifact_dir) / f"{method}-{_safe(clip.name)}-eps{eps:g}-run{run}-{key[:8]}.npz"
                     save_perturbation(path, res.tau, artifact_metadata(
-                        res, m, clip, eps, seed + run, units, victim or {}, presets.get(method), directions),
+                        res, m, clip, eps, seed + run, units, victim or {}, preset, directions),
                         res.traces)
                     row["artifact"] = str(path)
                 rows.append(row)
@@ -260,35 +233,31 @@ def summary_tables(rows: list[dict], units: Units) -> dict[str, str]:
     def mark(method, clip=None):
         return " ⚠" if any(r.get("flag") for r in sel(method, clip)) else ""
 
-    head = " | ".join(f"{m} ME_{o} ({units.unit(o)})" for m in methods for o in objs)
-    me = [f"| clip | {head} |", "|---" * (1 + len(objs) * len(methods)) + "|"]
+    me_rows = []
     for clip in clips + ["average"]:
         cells = []
         for m in methods:
             for o in objs:
                 v = get(m, clip, col[o]) if clip != "average" else per_run_avg(m, col[o])
                 cells.append(f"{np.mean(v):+.3f} ± {np.std(v):.3f}" + mark(m, None if clip == "average" else clip))
-        me.append(f"| {clip} | " + " | ".join(cells) + " |")
-    inj = ["| method | max \\|tau\\| / eps | pixel values surviving uint8 | flagged runs |", "|---|---|---|---|"]
-    for m in methods:
-        rs = sel(m)
-        inj.append(f"| {m} | {np.mean([r['max_abs_over_eps'] for r in rs]):.2f} | "
-                   f"{100 * np.mean([r['survival'] for r in rs]):.1f}% | "
-                   f"{sum(bool(r.get('flag')) for r in rs)} of {len(rs)} |")
+        me_rows.append([clip, *cells])
+    me = tables.markdown(["clip", *(f"{m} ME_{o} ({units.unit(o)})" for m in methods for o in objs)], me_rows)
+    inj = tables.markdown(["method", "max \\|tau\\| / eps", "pixel values surviving uint8", "flagged runs"],
+                          [[m, f"{np.mean([r['max_abs_over_eps'] for r in rs]):.2f}",
+                            f"{100 * np.mean([r['survival'] for r in rs]):.1f}%",
+                            f"{sum(bool(r.get('flag')) for r in rs)} of {len(rs)}"] for m in methods for rs in [sel(m)]])
     sr_cols = [c for c in rows[0] if c.startswith("SR_")]
-    sr = ["| method | " + " | ".join(sr_cols) + " |", "|---" * (1 + len(sr_cols)) + "|"]
-    for m in methods:
-        sr.append(f"| {m} | " + " | ".join(f"{100 * np.mean([r[c] for r in rows if r['method'] == m]):.1f}%"
-                                            for c in sr_cols) + " |")
-    tt = ["| clip | " + " | ".join(f"p (ME_{o})" for o in objs) + " | "
-          + " | ".join(f"UniAda − UniEqual ME_{o}" for o in objs) + " |", "|---" * (1 + 2 * len(objs)) + "|"]
+    sr = tables.markdown(["method", *sr_cols],
+                         [[m, *(f"{100 * np.mean([r[c] for r in rows if r['method'] == m]):.1f}%" for c in sr_cols)]
+                          for m in methods])
+    tt = tables.markdown(["clip", *(f"p (ME_{o})" for o in objs), *(f"UniAda − UniEqual ME_{o}" for o in objs)])
     if "uniada" in methods and "uniequal" in methods:
         for clip in clips + ["average"]:
             pick = (lambda m, c: get(m, clip, c)) if clip != "average" else per_run_avg
             ps = [_p(welch_t(pick("uniada", col[o]), pick("uniequal", col[o]))) for o in objs]
             ds = [f"{np.mean(pick('uniada', col[o])) - np.mean(pick('uniequal', col[o])):+.4f} {units.unit(o)}"
                   for o in objs]
-            tt.append(f"| {clip} | " + " | ".join(ps + ds) + " |")
+            tt.append(tables.row([clip, *ps, *ds]))
     else:
         tt.append("| (not run: needs both uniada and uniequal) |" + " |" * (2 * len(objs)))
     return {"me": "\n".join(me), "sr": "\n".join(sr), "ttest": "\n".join(tt), "injection": "\n".join(inj)}

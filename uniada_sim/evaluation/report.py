@@ -2,7 +2,7 @@
 a report's header says about its conditions (an attack's settings and directions, an artifact, a world
 surface, a defence, the spread over artifacts).
 
-It reads :func:`uniada_sim.evaluation.closed_loop.summarise`'s metric names only. A failure is a crash or an
+It reads :func:`uniada_sim.evaluation.summary.summarise`'s metric names only. A failure is a crash or an
 off-road exit; a stall (the car stood still for 5 s or more, :mod:`uniada_sim.sim.outcomes`) is shown next to
 the failures and is not one of them.
 """
@@ -16,9 +16,10 @@ from statistics import median
 
 import numpy as np
 
+from uniada_sim import tables
 from uniada_sim.atomic import save_figure, write_csv, write_text
 from uniada_sim.attacks import ATTACKS, non_default
-from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.conditions import Condition, ConditionName
 from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
 from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
 from uniada_sim.sim.surfaces import area_m2
@@ -143,28 +144,25 @@ def metrics_table(summary: dict[str, dict]) -> str:
              if any(f in s for s in summary.values())]
     if not shown:
         return ""
-    lines = ["| condition | " + " | ".join(f"{f} ({name})" for name, f in shown) + " |", "|" + "---|" * (len(shown) + 1)]
-    for c, s in summary.items():
-        lines.append(f"| {c} | " + " | ".join(_ci(s[f]) if f in s else "—" for _, f in shown) + " |")
+    lines = tables.markdown(["condition", *(f"{f} ({name})" for name, f in shown)],
+                            [[c, *(_ci(s[f]) if f in s else "—" for _, f in shown)] for c, s in summary.items()])
     notes = "; ".join(f"{name}: {METRIC_KINDS[name].description}" for name in dict.fromkeys(n for n, _ in shown))
     return "## Closed-loop metrics (--metric)\n\n" + "\n".join(lines) + f"\n\n{notes}; means over episodes, Student-t 95%.\n"
 
 
 def markdown_table(summary: dict[str, dict]) -> str:
-    head = ("| condition | n | crash rate | off-road rate | failure rate | stalls (not failures) | "
-            "McNemar p (vs clean) | lane dep./km | distance m | time to 1st failure s | online ME steer deg | "
-            "online ME acc m/s² |")
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    rows = []
     for cond, s in summary.items():
         rate = lambda k: _ci((s[f"{k}_rate"], *s[f"{k}_ci"]), pct=True)  # noqa: E731
         dist = (s["mean_distance_m"], *(s["distance_ci"] or (math.nan, math.nan)))
         mc = s.get("mcnemar")
         mcs = f"{mc['p']:.3g} ({mc['attacked_only']}↑/{mc['clean_only']}↓)" if mc else "—"
-        lines.append(f"| {cond} | {s['episodes']} | {rate('crash')} | {rate('offroad')} | {rate('failure')} | "
-                     f"{_stalls(s)} | {mcs} | {s['lane_departures_per_km']:.2f} | {_ci(dist)} | "
-                     f"{_ci(s['time_to_failure_s'])} | {_ci(s['online_me_steer_deg'])} | "
-                     f"{_ci(s['online_me_acc_ms2'])} |")
-    return "\n".join(lines)
+        rows.append([cond, s['episodes'], rate('crash'), rate('offroad'), rate('failure'), _stalls(s), mcs,
+                     f"{s['lane_departures_per_km']:.2f}", _ci(dist), _ci(s['time_to_failure_s']),
+                     _ci(s['online_me_steer_deg']), _ci(s['online_me_acc_ms2'])])
+    return "\n".join(tables.markdown(
+        ["condition", "n", "crash rate", "off-road rate", "failure rate", "stalls (not failures)", "McNemar p (vs clean)",
+         "lane dep./km", "distance m", "time to 1st failure s", "online ME steer deg", "online ME acc m/s²"], rows))
 
 
 def plot_rates(path: Path, summary: dict[str, dict], title: str) -> Path:
@@ -211,10 +209,9 @@ def write_report(out_dir: Path, rows: list[dict], summary: dict, header: str,
     plot_rates(png, summary, title)
     sr_keys = sorted({k for s in summary.values() for k in s["online_sr"]})
     metrics = metrics_table(summary)
-    sr = ["| condition | " + " | ".join(k.replace("online_sr_", "") for k in sr_keys) + " |",
-          "|" + "---|" * (len(sr_keys) + 1)]
-    for c, s in summary.items():
-        sr.append(f"| {c} | " + " | ".join((f"{100 * s['online_sr'][k]:.1f}%" if k in s['online_sr'] else "—") for k in sr_keys) + " |")
+    sr = tables.markdown(["condition", *(k.replace("online_sr_", "") for k in sr_keys)],
+                         [[c, *((f"{100 * s['online_sr'][k]:.1f}%" if k in s['online_sr'] else "—") for k in sr_keys)]
+                          for c, s in summary.items()])
     md = (f"# Closed-loop attack comparison\n\n{header}\n\n"
           + "".join(f"- {v}\n" for v in verdicts(summary)) + f"\n{markdown_table(summary)}\n\n"
           f"Rates: 95% Wilson intervals. Lane departures per km: all departures over all kilometres driven. Means: Student-t 95% intervals over episodes. McNemar: exact two-sided "
@@ -306,13 +303,12 @@ def world_table(summary: dict) -> str:
             return "n/a"
         return f"{t[0]:{form}} " + ("(n = 1, no interval)" if np.isnan(t[1]) else f"[{t[1]:{form}}, {t[2]:{form}}]")
 
-    lines = ["", "", "| condition | surface seen | distance at first sight [m] | largest in frame [px] | "
-             "first sight to failure [s] | ME steer while in view [deg] | ME acc while in view [m/s²] |",
-             "|---|---|---|---|---|---|---|"]
-    for name, s in rows:
-        lines.append(f"| {name} | {s['surface_seen_episodes']}/{s['episodes']} | {tri(s['surface_first_seen_m'])} | "
-                     f"{s['surface_max_px']} | {tri(s['sight_to_failure_s'])} | "
-                     f"{tri(s.get('in_view_me_steer'), '+.2f')} | {tri(s.get('in_view_me_acc'), '+.2f')} |")
+    lines = ["", ""] + tables.markdown(
+        ["condition", "surface seen", "distance at first sight [m]", "largest in frame [px]",
+         "first sight to failure [s]", "ME steer while in view [deg]", "ME acc while in view [m/s²]"],
+        [[name, f"{s['surface_seen_episodes']}/{s['episodes']}", tri(s['surface_first_seen_m']), s['surface_max_px'],
+          tri(s['sight_to_failure_s']), tri(s.get('in_view_me_steer'), '+.2f'), tri(s.get('in_view_me_acc'), '+.2f')]
+         for name, s in rows])
     return "\n".join(lines)
 
 
@@ -323,7 +319,7 @@ def artifact_spread(summary: dict) -> list[str]:
 
     groups: dict[str, list[str]] = {}
     for name in summary:
-        groups.setdefault(name.split("#")[0], []).append(name)
+        groups.setdefault(ConditionName.parse(name).cell, []).append(name)
     out = []
     for base, names in groups.items():
         if len(names) < 2:

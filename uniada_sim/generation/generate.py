@@ -19,10 +19,12 @@ from uniada_sim.errors import Interrupted, warn
 from uniada_sim.evaluation.seeds import GENERATION_FRAMES, GENERATION_SEED, generation_seed, round_seeds
 from uniada_sim.sim.units import scenario_units
 from uniada_sim.attacks import ATTACKS, resolve_params
+from uniada_sim.attacks.settings import AttackSettings
 from uniada_sim.attacks.uniada_cl import ROUND_KEYS
 from uniada_sim.generation import uniada_cl
 from uniada_sim.evaluation.conditions import directions_or_default
-from uniada_sim.evaluation.offline import Clip, artifact_metadata, describe_result, measure, noop_flags, run_attack
+from uniada_sim.evaluation.offline import artifact_metadata, describe_result, measure, noop_flags, run_attack
+from uniada_sim.storage.clip import Clip
 from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.evaluation.report import count
 from uniada_sim.sim.config import load_scenario
@@ -33,6 +35,7 @@ from uniada_sim.workers import Pool, pool as worker_pool, stop
 
 SHIPPED_PERTURBATIONS = Path(__file__).resolve().parents[2] / "perturbations"
 GENERATED_PERTURBATIONS = Path("runs/perturbations")
+ATTACK_SEED = 0   # the attack's random start in every generated artifact (the clip's seed varies, this does not)
 
 
 def artifact_name(victim_name: str, method: str, eps: float, preset: str | None, params: dict | None,
@@ -45,27 +48,24 @@ def artifact_name(victim_name: str, method: str, eps: float, preset: str | None,
     return f"{victim_name}-{method}{tag}-eps{eps:g}.npz"
 
 
-def ensure_perturbation(victim, scenario: str, method: str, eps: float, seed: int = 0, log=print,
-                        preset: str | None = None, params: dict | None = None, directions: dict | None = None,
-                        clip: int = 0, progress: bool = True) -> Path:
-    """The artifact of ``method`` at ``eps`` for ``victim`` (a :class:`~uniada_sim.victims.Victim`) driving
-    ``scenario``, optimised for ``directions`` (default: steer right, accelerate): found with matching
+def ensure_perturbation(gen: "Generation", log=print, progress: bool = True) -> Path:
+    """The artifact ``gen`` names (``method`` at ``eps`` for a :class:`~uniada_sim.victims.Victim` driving
+    ``scenario``, optimised for ``directions``, default: steer right, accelerate): found with matching
     settings, or generated now. ``clip`` k >= 1 makes it from another clip of the victim's driving
     (:func:`~uniada_sim.evaluation.seeds.generation_seed`; named ``...-clip<k>.npz``); uniada-cl has one.
     ``progress``: an epoch bar on stderr while it generates."""
 
-    found = find_perturbation(victim, method, eps, log, preset, params, directions, clip, scenario)
+    found = gen.find(log)
     if found is not None:
         return found
-    target = GENERATED_PERTURBATIONS / _file_name(victim, method, eps, preset, params,
-                                                  directions_or_default(directions), clip, scenario)
+    target = GENERATED_PERTURBATIONS / gen.file_name()
     target.parent.mkdir(parents=True, exist_ok=True)
     with _maker_lock(target, log):  # one maker per file: a second run waits, then uses the first one's
-        found = find_perturbation(victim, method, eps, lambda *a: None, preset, params, directions, clip, scenario)
+        found = gen.find()
         if found is not None:
             log(f"using {found}, made by another run meanwhile")
             return found
-        return _generate(victim, scenario, method, eps, seed, log, preset, params, directions, clip, progress)
+        return _generate(gen, log, progress)
 
 
 class _maker_lock:
@@ -94,18 +94,16 @@ class _maker_lock:
         self.lock.__exit__(*exc)
 
 
-def _generate(victim, scenario: str, method: str, eps: float, seed: int, log, preset, params, directions, clip: int,
-              progress: bool) -> Path:
+def _generate(gen: "Generation", log, progress: bool) -> Path:
+    victim, scenario, method, eps, preset, params = gen.victim, gen.scenario, gen.method, gen.eps, gen.preset, gen.params
+    seed = ATTACK_SEED
     cls = ATTACKS[method]
     wanted = {**cls.hyperparameters(), **resolve_params(cls, preset, params)}
-    wanted_dirs = directions_or_default(directions)
-    path = GENERATED_PERTURBATIONS / _file_name(victim, method, eps, preset, params, wanted_dirs, clip, scenario)
+    wanted_dirs = directions_or_default(gen.directions)
+    path = GENERATED_PERTURBATIONS / gen.file_name()
     units = scenario_units(scenario)
     if cls.closed_loop:  # uniada-cl: round 0 is the uniada artifact of the same UniAda settings
-
-        base = {k: v for k, v in (params or {}).items() if k not in ROUND_KEYS}
-        start_path = ensure_perturbation(victim, scenario, "uniada", eps, seed, log, preset, base or None,
-                                         progress=progress)
+        start_path = ensure_perturbation(gen.start(), log, progress)
         start = load_perturbation(start_path, traces=True)
         clip = generation_clip(victim, scenario)
         log(f"generating {path}: {method}, closed-loop rounds from {start_path}")
@@ -114,11 +112,11 @@ def _generate(victim, scenario: str, method: str, eps: float, seed: int, log, pr
         extra = {"generation_seeds": seeds, "rounds": rounds,
                  "recording": f"generated: closed-loop rounds on seeds {seeds[0]}-{seeds[-1]}"}
     else:
-        drove = generation_seed(clip)
+        drove = generation_seed(gen.clip)
         clip = generation_clip(victim, scenario, drove)
         log(f"generating {path}: {method} from the victim's own driving (seed {drove}, {len(clip.frames)} frames)")
-        result, metrics = run_attack(victim.model, clip, method, eps, seed, units, directions=wanted_dirs,
-                                     preset=preset, params=params, progress=progress)  # a bar on stderr: compare does not sit silent while it generates
+        settings = AttackSettings(eps, {method: preset}, {method: params}, wanted_dirs, seed)
+        result, metrics = run_attack(victim.model, clip, method, settings, units, progress=progress)  # a bar on stderr: compare does not sit silent while it generates
         extra = {"recording": f"generated: victim episode seed {drove}"}
     log(f"  {describe_result(result)}")
     for flag in noop_flags(result, metrics):
@@ -191,7 +189,7 @@ def find_perturbation(victim, method: str, eps: float, log=print, preset: str | 
 
 @dataclass(frozen=True)
 class Generation:
-    """One universal artifact a command needs: :func:`ensure_perturbation`'s arguments."""
+    """One universal artifact a command needs: what :func:`ensure_perturbation` finds or makes."""
     victim: object                   #: a :class:`~uniada_sim.victims.Victim`; a worker reloads it from its spec
     scenario: str
     method: str
@@ -202,13 +200,18 @@ class Generation:
     clip: int = 0
 
     def ensure(self, log=print, progress: bool = True) -> Path:
-        return ensure_perturbation(self.victim, self.scenario, self.method, self.eps, log=log, preset=self.preset,
-                                   params=self.params, directions=self.directions, clip=self.clip, progress=progress)
+        return ensure_perturbation(self, log, progress)
 
-    def find(self) -> Path | None:
-        """The file :meth:`ensure` would return without generating, or None (quietly)."""
-        return find_perturbation(self.victim, self.method, self.eps, lambda *a: None, self.preset, self.params,
-                                 self.directions, self.clip, self.scenario)
+    def find(self, log=None) -> Path | None:
+        """The file :meth:`ensure` would return without generating, or None (one made with other settings is
+        named in ``log``; quietly without one)."""
+        return find_perturbation(self.victim, self.method, self.eps, log or (lambda *a: None), self.preset,
+                                 self.params, self.directions, self.clip, self.scenario)
+
+    def file_name(self) -> str:
+        """The name of the file it makes under ``runs/perturbations/`` (an omitted goal is the default one)."""
+        return _file_name(self.victim, self.method, self.eps, self.preset, self.params,
+                          directions_or_default(self.directions), self.clip, self.scenario)
 
     def start(self) -> "Generation | None":
         """The open-loop artifact a closed-loop generation starts from (uniada-cl's round 0), else None."""
@@ -228,9 +231,7 @@ class Generation:
 
     def key(self) -> str:
         """What names the file it makes (an omitted goal is the default one), and whose weights it is for."""
-        name = _file_name(self.victim, self.method, self.eps, self.preset, self.params,
-                          directions_or_default(self.directions), self.clip, self.scenario)
-        return json.dumps([name, self.victim.spec, self.victim.fingerprint, self.scenario])
+        return json.dumps([self.file_name(), self.victim.spec, self.victim.fingerprint, self.scenario])
 
 
 def make_all(generations: list[Generation], pool: Pool = Pool(), log=print) -> int:

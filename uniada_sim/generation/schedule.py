@@ -21,10 +21,11 @@ from typing import Callable
 
 from tqdm import tqdm
 
+from uniada_sim import tables
 from uniada_sim.atomic import append_jsonl
 from uniada_sim.errors import Interrupted
-from uniada_sim.evaluation.closed_loop import clear_cache, finish, plan, timed_episode_row
-from uniada_sim.evaluation.conditions import Condition
+from uniada_sim.evaluation.closed_loop import Trial, clear_cache, finish, plan, timed_episode_row
+from uniada_sim.evaluation.conditions import Condition, ConditionName
 from uniada_sim.generation.generate import Generation, job_of, timed_make
 from uniada_sim.workers import Pool, pool as worker_pool, stop
 
@@ -70,8 +71,7 @@ def drive_with_generations(victim, scenario: str, items: list[Item], episodes: i
             return
         for it in ready:
             conds[it.name] = it.build(None if need[it.name] is None else str(made[need[it.name]]))
-        p = plan(victim, scenario, [conds[it.name] for it in ready], episodes, seed, out_dir=out_dir,
-                 allow_transfer=allow_transfer)
+        p = plan(Trial(victim, scenario, [conds[it.name] for it in ready], episodes, seed, allow_transfer=allow_transfer), out_dir=out_dir)
         rows.extend(p.rows)
         reused += len(p.rows)
         jobs.extend(p.jobs)
@@ -155,8 +155,7 @@ def timing_table(timing: dict) -> list[str]:
     gen, drive = timing.get("generation_s", {}), timing.get("driving_s", {})
     w = timing.get("workers", 1)
     phases = timing.get("phases", [])
-    lines = ["| phase | wall [min] |", "|---|---|"]
-    lines += [f"| {ph['phase']} | {ph['wall_s'] / 60:.1f} |" for ph in phases]
+    lines = tables.markdown(["phase", "wall [min]"], [[ph['phase'], f"{ph['wall_s'] / 60:.1f}"] for ph in phases])
     cap = w * timing.get("wall_s", 0.0)
     if cap > 0:
         g, d, idle = sum(gen.values()), sum(drive.values()), timing.get("idle_s", 0.0)
@@ -167,9 +166,9 @@ def timing_table(timing: dict) -> list[str]:
     if per:
         by: dict[str, list[float]] = {}
         for name, t in per.items():
-            acc = by.setdefault(name.split("@")[0], [0.0, 0.0])
+            acc = by.setdefault(ConditionName.parse(name).method, [0.0, 0.0])
             acc[0] += t.get("generation_s") or 0.0
             acc[1] += t.get("driving_s") or 0.0
-        lines += ["", "| attack (all eps, all artifacts) | generating [min] | driving [min] |", "|---|---|---|"]
-        lines += [f"| {name} | {g / 60:.1f} | {d / 60:.1f} |" for name, (g, d) in by.items()]
+        lines += ["", *tables.markdown(["attack (all eps, all artifacts)", "generating [min]", "driving [min]"],
+                                       [[name, f"{g / 60:.1f}", f"{d / 60:.1f}"] for name, (g, d) in by.items()])]
     return lines

@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 from dataclasses import fields
 
+from uniada_sim import tables
 from uniada_sim.atomic import write_text
 from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
 from uniada_sim.policies.train_config import TEACHER_FIXED, TrainConfig, chosen_stage, teacher_kwargs
@@ -134,12 +135,11 @@ def second_range(folder: Path, evaluation: dict) -> str:
     if not path.is_file():
         return ""
     other = json.loads(path.read_text())
-    lines = []
+    rows = []
     for ev in (evaluation, other):
         s = ev["summary"]["clean"]
-        verdict = bar_verdict(s)
-        lines.append(f"| {ev['seed']}..{ev['seed'] + s['episodes'] - 1} | {s['episodes']} | {_rate(s, 'failure')} | "
-                     f"{_stalls(s)} | {s['mean_distance_m']:.1f} | {verdict} |")
+        rows.append([f"{ev['seed']}..{ev['seed'] + s['episodes'] - 1}", s['episodes'], _rate(s, 'failure'), _stalls(s),
+                     f"{s['mean_distance_m']:.1f}", bar_verdict(s)])
     return (f"""
 
 ## The clean bar on two seed ranges
@@ -149,9 +149,7 @@ range of unseen seeds too (`uniada-sim drive --agent {folder.name} --conditions 
 {other['episodes']} --seed {other['seed']}`, `eval-second.json`). The bar: at most {CLEAN_BAR} of 50 clean
 episodes fail (crash, off-road exit or stall).
 
-| seeds | episodes | crash or off-road | stalled | distance m | bar |
-|---|---|---|---|---|---|
-""" + "\n".join(lines))
+""" + "\n".join(tables.markdown(["seeds", "episodes", "crash or off-road", "stalled", "distance m", "bar"], rows)))
 
 
 def write_card(folder: str | Path, evaluation: dict) -> Path:
@@ -160,11 +158,11 @@ def write_card(folder: str | Path, evaluation: dict) -> Path:
     versions = json.loads((folder / "versions.json").read_text()) if (folder / "versions.json").exists() else {}
 
     tc = cfg.get("train_config", {})
-    rows = []
-    for cond, s in evaluation["summary"].items():
-        rows.append(f"| {cond} | {s['episodes']} | {_rate(s, 'crash')} | {_rate(s, 'offroad')} | "
-                    f"{_rate(s, 'failure')} | {_stalls(s)} | {s['mean_distance_m']:.1f} | "
-                    f"{100 * s.get('distance_vs_expert', float('nan')):.1f}% | {s['lane_departures_per_km']:.2f} |")
+    rows = [[cond, s['episodes'], _rate(s, 'crash'), _rate(s, 'offroad'), _rate(s, 'failure'), _stalls(s),
+             f"{s['mean_distance_m']:.1f}", f"{100 * s.get('distance_vs_expert', float('nan')):.1f}%",
+             f"{s['lane_departures_per_km']:.2f}"] for cond, s in evaluation["summary"].items()]
+    table = "\n".join(tables.markdown(["condition", "episodes", "crash", "off-road", "crash or off-road", "stalled",
+                                       "distance m", "vs expert", "lane departures/km"], rows))
     stall_missing = (" (— in the stalled column: this evaluation predates the stall column)"
                      if any(s.get("stalls") is None for s in evaluation["summary"].values()) else "")
     k = cfg["arch_kwargs"].get("speed_features", 0)
@@ -200,9 +198,7 @@ levels on every frame. Rates with 95% Wilson intervals. A stall (the car stood s
 for {STALL_SECONDS:g} s or more before any crash or off-road exit) is not counted as a failure{stall_missing}.
 {_arithmetic(evaluation)}
 
-| condition | episodes | crash | off-road | crash or off-road | stalled | distance m | vs expert | lane departures/km |
-|---|---|---|---|---|---|---|---|---|
-{chr(10).join(rows)}
+{table}
 
 Raw numbers: `eval.json`.{second_range(folder, evaluation)}
 

@@ -2,7 +2,7 @@
 
 A policy that stops in its lane and never drives on crashes nowhere and still fails its task (a
 behaviour-cloned policy that brakes for a curve and then sits there, "inertia"). The rule has one home,
-here: training's validation (:func:`uniada_sim.policies.train.validate`) and the closed-loop rows
+here: training's validation (:func:`uniada_sim.policies.train_data.validate`) and the closed-loop rows
 (:func:`uniada_sim.evaluation.closed_loop.episode_row`) both read it.
 
 A car has stalled when its speed stays below :data:`STALL_SPEED_MS` for :data:`STALL_SECONDS` or more,

@@ -2,7 +2,7 @@
 
 A surface is placed once per episode, at reset, relative to the ego's start: ``ahead`` m along the
 ego's start lane (``count`` copies ``repeat_every`` m apart), so every episode drives past it. Kinds
-(keys and units in :data:`uniada_sim.sim.config.SURFACE`):
+(keys and units in :data:`uniada_sim.sim.scenario_schema.SURFACE`):
 
 * ``road-patch`` — on the ground, ``length`` x ``width`` m, centred ``lateral`` m from a lane's centre;
   its texture is seen from above with the driving direction up (row 0 is the far end);

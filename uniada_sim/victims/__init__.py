@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import importlib
 
+from uniada_sim.victims.model import check_model
 from uniada_sim.victims.spec import Victim, VictimError
 
 #: spec prefix -> (module with ``load(spec, kind, rest) -> Victim``, one-line description for --help)
@@ -89,6 +90,7 @@ def load_victim(spec: str, device: str = "cpu", precision: str | None = None) ->
             victim.precision = "float64"
     if device != "cpu":
         victim.model.to(device)
+    check_model(victim.model, f"victim {victim.name!r}")
     return victim
 
 
@@ -110,6 +112,7 @@ def _defended(victim: Victim, chain: list[tuple[str, str]], spec: str) -> Victim
     victim.defences = victim.defences + terms
     kinds = [d.gradient for d in defences]
     victim.defence_gradient = "none" if "none" in kinds else ", ".join(dict.fromkeys(kinds))
+    check_model(victim.model, f"victim {victim.name!r}")
     return victim
 
 

@@ -2,19 +2,22 @@
 
 Prefixes: ``carla100:``, ``coil-h5:``, ``udacity:``, ``dave:``, ``kitti:``, ``video:``, ``frames:``,
 ``recording:`` (the project's own HDF5 recordings). Every loader returns RGB uint8 frames in a
-deterministic (numeric) order and the labels its format has (see :class:`DataClip`); any folder may
+deterministic (numeric) order and the labels its format has (see :class:`uniada_sim.storage.clip.Clip`); any folder may
 carry ``coordinates.txt``, an attack surface for DeepBillboard / DeepManeuver (UniAda with use_mask).
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 from uniada_sim.lazy import Lazy
 
+if TYPE_CHECKING:
+    from uniada_sim.storage.clip import Clip
+
 
 class Kind(NamedTuple):
-    """One dataset format: the module and the function ``PATH -> DataClip`` that reads it."""
+    """One dataset format: the module and the function ``PATH -> Clip`` that reads it."""
     module: str
     function: str
 
@@ -36,7 +39,7 @@ KINDS: dict[str, Kind] = {
 #: prefix -> loader, each module imported on first use
 LOADERS = Lazy(KINDS, "function")
 
-_FROM_BASE = ("COORDINATES", "DataClip", "DatasetError", "attack_surface")
+_FROM_BASE = ("COORDINATES", "DatasetError", "attack_surface")
 
 
 def __getattr__(name: str):
@@ -47,7 +50,7 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'uniada_sim.storage.datasets' has no attribute {name!r}")
 
 
-def load_clip(spec: str) -> DataClip:
+def load_clip(spec: str) -> Clip:
     """The clip behind ``PREFIX:PATH``. A folder holding ``coordinates.txt`` (the UniAda authors' billboard
     corners, one row per frame) gives the clip its attack-surface mask, whatever the format."""
     from uniada_sim.storage.datasets.base import COORDINATES, DatasetError, attack_surface
@@ -64,4 +67,4 @@ def load_clip(spec: str) -> DataClip:
     return clip
 
 
-__all__ = ["KINDS", "LOADERS", "DataClip", "DatasetError", "load_clip"]
+__all__ = ["KINDS", "LOADERS", "DatasetError", "load_clip"]

@@ -1,8 +1,8 @@
-"""Shared pieces of the dataset loaders: the clip type, the registry, image decoding, ordering."""
+"""Shared pieces of the dataset loaders: their error, image decoding, ordering, the attack surface (the clip
+type they return is :class:`uniada_sim.storage.clip.Clip`)."""
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -15,28 +15,6 @@ COORDINATES = "coordinates.txt"
 
 class DatasetError(ValueError, UserError):
     """A dataset path is missing, malformed or inconsistent; the message names the file."""
-
-
-@dataclass
-class DataClip:
-    """Frames and whatever labels the format has, in the format's own units converted to SI.
-
-    frames: uint8 (N, H, W, 3) RGB. Optional per-frame arrays (N,):
-    steering_rad (positive = right), throttle [0, 1], brake [0, 1], acceleration_ms2,
-    speed_ms, command (CARLA: 2 follow, 3 left, 4 right, 5 straight), timestamps_s.
-    mask: optional (N, H, W) attack surface (1 = may be perturbed), from ``coordinates.txt``.
-    note: what the clip lacks (no labels, ...), printed by the offline mode.
-    """
-    name: str
-    source: str
-    frames: np.ndarray
-    labels: dict[str, np.ndarray] = field(default_factory=dict)
-    names: list[str] = field(default_factory=list)
-    mask: np.ndarray | None = None
-    note: str = ""
-
-    def __len__(self) -> int:
-        return int(self.frames.shape[0])
 
 
 def natural_key(path: Path):

@@ -11,12 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, require_dir, stack_frames
+from uniada_sim.storage.clip import Clip
+from uniada_sim.storage.datasets.base import DatasetError, image_files, require_dir, stack_frames
 
 CARLA_STEER_DEG = 70.0  # degrees per unit of CARLA steer, as in the UniAda authors' code
 
 
-def load(path: Path) -> DataClip:
+def load(path: Path) -> Clip:
     require_dir(path, "a Carla100 episode folder")
     images = image_files(path, "CentralRGB_*")
     if not images:
@@ -58,4 +59,4 @@ def load(path: Path) -> DataClip:
               "steer_raw": np.array(rows["steer"]), "throttle": np.array(rows["throttle"]),
               "brake": np.array(rows["brake"]), "command": np.array(rows["command"]),
               "speed_ms": np.array(rows["speed"])}
-    return DataClip(path.name, f"carla100:{path}", stack_frames(images), labels, [p.name for p in images])
+    return Clip(path.name, stack_frames(images), source=f"carla100:{path}", labels=labels, names=[p.name for p in images])

@@ -11,13 +11,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError
+from uniada_sim.storage.clip import Clip
+from uniada_sim.storage.datasets.base import DatasetError
 from uniada_sim.storage.datasets.carla100 import CARLA_STEER_DEG
 
 COLUMNS = {"steer_raw": 0, "throttle": 1, "brake": 2, "speed_ms": 10, "command": 24}
 
 
-def load(path: Path) -> DataClip:
+def load(path: Path) -> Clip:
     if not path.is_file():
         raise DatasetError(f"{path}: no such CoIL HDF5 file")
     try:
@@ -38,4 +39,4 @@ def load(path: Path) -> DataClip:
     labels = {k: t[:, c].astype(np.float64) for k, c in COLUMNS.items()}
     labels["command"] = labels["command"].astype(int)
     labels["steering_rad"] = np.radians(labels["steer_raw"] * CARLA_STEER_DEG)
-    return DataClip(path.stem, f"coil-h5:{path}", frames, labels, [str(i) for i in range(len(frames))])
+    return Clip(path.stem, frames, source=f"coil-h5:{path}", labels=labels, names=[str(i) for i in range(len(frames))])

@@ -9,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, require_dir, stack_frames
+from uniada_sim.storage.clip import Clip
+from uniada_sim.storage.datasets.base import DatasetError, image_files, require_dir, stack_frames
 
 
-def load(path: Path) -> DataClip:
+def load(path: Path) -> Clip:
     require_dir(path, "a Dave clip folder")
     files = image_files(path)
     if not files:
@@ -36,4 +37,4 @@ def load(path: Path) -> DataClip:
         if missing:
             raise DatasetError(f"{data}: no angle for {len(missing)} frame(s), e.g. {missing[0]}")
         labels["steering_rad"] = np.radians([angles[f.name] for f in files])
-    return DataClip(path.name, f"dave:{path}", frames, labels, [f.name for f in files])
+    return Clip(path.name, frames, source=f"dave:{path}", labels=labels, names=[f.name for f in files])

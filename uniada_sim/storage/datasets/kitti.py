@@ -13,19 +13,19 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, image_files, natural_key, require_dir, stack_frames
+from uniada_sim.storage.clip import Clip
+from uniada_sim.storage.datasets.base import DatasetError, image_files, natural_key, require_dir, stack_frames
 
 VF, AF, WU = 8, 14, 22
 
 
-def load(path: Path) -> DataClip:
+def load(path: Path) -> Clip:
     require_dir(path, "a KITTI raw drive folder")
     if not (path / "image_02").is_dir() and not (path / "oxts").is_dir():
         files = image_files(path)
         if not files:
             raise DatasetError(f"{path}: neither a KITTI raw drive (image_02/data, oxts/data) nor a folder of frames")
-        return DataClip(path.name, f"kitti:{path}", stack_frames(files), {}, [f.name for f in files],
-                        note=f"{path}: a flat folder of {len(files)} frames, no OXTS: no labels (speed 0 is fed to "
+        return Clip(path.name, stack_frames(files), source=f"kitti:{path}", names=[f.name for f in files], note=f"{path}: a flat folder of {len(files)} frames, no OXTS: no labels (speed 0 is fed to "
                              "victims that take a speed)")
     img_dir = require_dir(path / "image_02" / "data", "image_02/data")
     oxts_dir = require_dir(path / "oxts" / "data", "oxts/data")
@@ -49,4 +49,4 @@ def load(path: Path) -> DataClip:
                   for t in ts.read_text().splitlines() if t.strip()]
         if len(stamps) == len(images):
             labels["timestamps_s"] = np.array(stamps)
-    return DataClip(path.name, f"kitti:{path}", stack_frames(images), labels, [p.name for p in images])
+    return Clip(path.name, stack_frames(images), source=f"kitti:{path}", labels=labels, names=[p.name for p in images])

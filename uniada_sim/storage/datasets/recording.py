@@ -3,11 +3,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError
+from uniada_sim.storage.clip import Clip
+from uniada_sim.storage.datasets.base import DatasetError
 from uniada_sim.storage.recording import Recording, RecordingError
 
 
-def load(path: Path) -> DataClip:
+def load(path: Path) -> Clip:
     episode = 0
     if "#" in path.name:
         name, _, ep = path.name.partition("#")
@@ -18,6 +19,4 @@ def load(path: Path) -> DataClip:
             frames, speeds, labels = ep.frames[()], ep.speeds, ep.labels
     except (RecordingError, IndexError) as err:
         raise DatasetError(str(err)) from None
-    return DataClip(f"{path.stem}#{episode}", f"recording:{path}#{episode}", frames,
-                    {"speed_ms": speeds.astype(float), "label_acc": labels[:, 0], "label_steer": labels[:, 1]},
-                    [str(i) for i in range(len(frames))])
+    return Clip(f"{path.stem}#{episode}", frames, source=f"recording:{path}#{episode}", labels={"speed_ms": speeds.astype(float), "label_acc": labels[:, 0], "label_steer": labels[:, 1]}, names=[str(i) for i in range(len(frames))])

@@ -12,12 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from uniada_sim.storage.datasets.base import DataClip, DatasetError, contained, image_files, require_dir, stack_frames
+from uniada_sim.storage.clip import Clip
+from uniada_sim.storage.datasets.base import DatasetError, contained, image_files, require_dir, stack_frames
 
 REQUIRED = ("timestamp", "filename", "angle", "speed")
 
 
-def load(path: Path) -> DataClip:
+def load(path: Path) -> Clip:
     require_dir(path, "a Udacity clip folder")
     table = path / "interpolated.csv"
     if table.is_file():
@@ -35,7 +36,7 @@ def load(path: Path) -> DataClip:
         labels = {"steering_rad": -np.array([float(r["angle"]) for r in rows]),  # Udacity: positive = left
                   "speed_ms": np.array([float(r["speed"]) for r in rows]),
                   "timestamps_s": np.array([int(r["timestamp"]) for r in rows]) * 1e-9}
-        return DataClip(path.name, f"udacity:{path}", stack_frames(files), labels, [f.name for f in files])
+        return Clip(path.name, stack_frames(files), source=f"udacity:{path}", labels=labels, names=[f.name for f in files])
     files = image_files(path)
     if not files:
         raise DatasetError(f"{path}: no interpolated.csv and no image frames")
@@ -43,12 +44,10 @@ def load(path: Path) -> DataClip:
         stamps = np.array([int(f.stem) for f in files])
         order = np.argsort(stamps, kind="stable")
         files = [files[i] for i in order]
-        return DataClip(path.name, f"udacity:{path}", stack_frames(files), {"timestamps_s": stamps[order] * 1e-9},
-                        [f.name for f in files], note=f"{path}: bare frames, no interpolated.csv: no labels")
+        return Clip(path.name, stack_frames(files), source=f"udacity:{path}", labels={"timestamps_s": stamps[order] * 1e-9}, names=[f.name for f in files], note=f"{path}: bare frames, no interpolated.csv: no labels")
     odd = [f.name for f in files if not re.fullmatch(r"[A-Za-z_-]*\d+", f.stem)]
     if odd:
         raise DatasetError(f"{path}: bare Udacity frames must be named <timestamp>.jpg or <prefix><number>.jpg "
                            f"(frame0001.jpg); found {odd[0]}")
     # frameNNNN.jpg, the layout the UniAda authors publish: image_files already sorts by the number
-    return DataClip(path.name, f"udacity:{path}", stack_frames(files), {}, [f.name for f in files],
-                    note=f"{path}: numbered frames, no interpolated.csv: no labels, no timestamps")
+    return Clip(path.name, stack_frames(files), source=f"udacity:{path}", names=[f.name for f in files], note=f"{path}: numbered frames, no interpolated.csv: no labels, no timestamps")
