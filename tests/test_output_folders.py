@@ -37,36 +37,37 @@ def test_a_folder_with_files_but_no_settings_is_not_taken_silently(tmp_path):
 
 
 def test_the_default_compare_folder_is_keyed_on_episodes_seeds_and_weights():
+    from uniada_sim.evaluation.closed_loop import Trial
     from uniada_sim.evaluation.conditions import DEFAULT_DIRECTIONS, Condition
     from uniada_sim.commands.compare import compare_out_dir
     from uniada_sim.victims import load_victim
 
     v = load_victim("highway-pilotnet")
     conds = [Condition("clean", "clean"), Condition("noise", "noise-uniform", None, 2.0)]
-    main = compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 20, 100000)
+    folder = lambda c, n, s: compare_out_dir(Trial(v, "highway", c, n, s, DEFAULT_DIRECTIONS), 2.0)  # noqa: E731
+    main = folder(conds, 20, 100000)
     assert main.name.startswith("highway-pilotnet-highway-eps2-n20-s100000-")
-    others = {compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 1, 100000),
-              compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 20, 100005),
-              compare_out_dir(v, "highway", 2.0, conds[:1], DEFAULT_DIRECTIONS, 20, 100000)}
+    others = {folder(conds, 1, 100000), folder(conds, 20, 100005), folder(conds[:1], 20, 100000)}
     assert main not in others and len(others) == 3
     v.fingerprint = "other weights"
-    assert compare_out_dir(v, "highway", 2.0, conds, DEFAULT_DIRECTIONS, 20, 100000) != main
+    assert folder(conds, 20, 100000) != main
 
 
 def test_a_one_episode_compare_does_not_replace_a_report_of_other_seeds(short_toml, tmp_path):
     from uniada_sim.commands import compare as jobs
+    from uniada_sim.evaluation.closed_loop import Trial
     from uniada_sim.evaluation.conditions import Condition
     from uniada_sim.victims import load_victim
 
     v = load_victim("highway-pilotnet")
-    kw = dict(victim=v, scenario=str(short_toml), conditions=[Condition("clean", "clean")], episodes=1,
-              out_dir=tmp_path / "cmp", pool=Pool("serial"))
-    jobs.compare(seed=3, **kw)
+    trial = lambda seed: Trial(v, str(short_toml), [Condition("clean", "clean")], 1, seed)  # noqa: E731
+    kw = dict(out_dir=tmp_path / "cmp", pool=Pool("serial"))
+    jobs.compare(trial(3), **kw)
     report = (tmp_path / "cmp" / "report.md").read_text()
     with pytest.raises(FolderTakenError, match=r"cmp: holds results of other settings \(seed differ\)"):
-        jobs.compare(seed=4, **kw)
+        jobs.compare(trial(4), **kw)
     assert (tmp_path / "cmp" / "report.md").read_text() == report
-    jobs.compare(seed=3, **kw)                                      # the same run again: resumes, same report
+    jobs.compare(trial(3), **kw)                                    # the same run again: resumes, same report
     assert (tmp_path / "cmp" / "report.md").read_text() == report
 
 
