@@ -105,6 +105,33 @@ def test_no_surface_leaves_the_frame_bit_identical():
     env.close()
 
 
+@pytest.mark.parametrize("scenario", ["highway-dashcam", "highway"])
+def test_a_ghost_surface_is_measured_where_it_would_show_and_drawn_nowhere(scenario):
+    """``texture = ghost`` (clean's copy of the surface in a world comparison): every frame is the frame without
+    a surface, bit for bit, while the env still reports the pixels the surface would cover."""
+    def drive(specs):
+        env = CameraDrivingEnv(scenario)
+        env.set_surfaces(specs)
+        obs, info = env.reset(seed=5)
+        out = []
+        for _ in range(12):
+            out.append((obs["image"].copy(), info.get("surfaces")))
+            obs, _, term, trunc, info = env.step([0.0, 0.0])
+            if term or trunc:
+                break
+        env.close()
+        return out
+
+    plain = drive([])
+    ghost = drive([parse_surface_option("road-patch:ahead=12,length=10,width=3.5,texture=ghost")])
+    assert len(plain) == len(ghost) == 12
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(plain, ghost))
+    covered = [int(np.any(v["mask"], axis=0).sum()) for _, v in ghost if v is not None]
+    assert covered and max(covered) > 100          # it would have shown, over many pixels
+    drawn = drive([parse_surface_option("road-patch:ahead=12,length=10,width=3.5,texture=checker")])
+    assert any(not np.array_equal(a[0], b[0]) for a, b in zip(plain, drawn))   # the same patch drawn does show
+
+
 def test_a_random_texture_is_seeded_by_the_episode():
     a = _drive("highway", [PATCH], seed=7, steps=1)[0][2][0]
     b = _drive("highway", [PATCH], seed=7, steps=1)[0][2][0]
@@ -190,7 +217,11 @@ def test_compare_drives_the_world_conditions_and_reports_the_sightings(tiny_agen
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     world = [r for r in rows if r["condition"] != "clean"]
     assert len(world) == 6 and all(r["surface_max_px"] > 0 for r in world)
-    assert all("surface_max_px" not in r for r in rows if r["condition"] == "clean")
+    # clean drives past an invisible copy of the surface: its sighting and E2E-LD window are measured the same way
+    clean = [r for r in rows if r["condition"] == "clean"]
+    assert len(clean) == 2 and all(r["surface_max_px"] > 0 and r["e2e_ld_m"] >= 0 for r in clean)
+    assert all(r["lane_line_reached"] == (r["e2e_ld_m"] >= 1.0) for r in rows)   # the tiny agent leaves the road
+    assert "| condition | E2E-LD [m] | minus clean [m] | reached the lane line |" in text
     tex = next((tmp_path / "runs" / "world").glob("*.npz"))
     meta = load_texture(tex).metadata
     assert meta["generation_seeds"] == [80000, 80001, 81000, 81001] and len(meta["rounds"]) == 2
@@ -376,3 +407,64 @@ def test_a_world_only_comparison_does_not_claim_an_eps():
         "noise", "pgd-online"]
     assert at_eps([Condition("uniada@4", "universal", "x.npz")], 4.0) == ["uniada@4"]
     assert at_eps([Condition("uniada@4", "universal", "x.npz")], 2.0) == []
+
+
+def test_the_world_oracle_fits_a_texture_on_each_evaluation_seed_and_judges_it_there(tiny_agent, short_toml,
+                                                                                       tmp_path, monkeypatch, capsys):
+    """``--conditions world-oracle``: one texture per evaluation seed, fitted with the victim in the loop on that
+    seed (the per-scenario ceiling, as DRP reports), in one file; the episode of seed k shows seed k's texture;
+    a rerun reuses the file and every row; an interrupted fit resumes at the next seed."""
+    import json
+
+    from uniada_sim.cli import main
+    from uniada_sim.storage.texture import load_texture
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "cmp"
+    args = ["compare", "--victim", str(tiny_agent), "--scenario", str(short_toml), "--conditions",
+            "world-oracle,world-random", "--episodes", "2", "--seed", "100000", "--backend", "serial",
+            "--surface", "road-patch:ahead=8,length=5,width=3.5", "--world-param", "epochs=2",
+            "--world-param", "rounds=1", "--world-param", "round_epochs=1", "--out", str(out)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "world-oracle seed 100000: round 0 ME steer" in text and "world-oracle seed 100001" in text
+    assert "one fitted on each of the 2 evaluation seeds" in text and "per scenario, not universal" in text
+    path = next((tmp_path / "runs" / "world").glob("*world-oracle*.npz"))
+    tex = load_texture(path)
+    assert tex.metadata["oracle_seeds"] == [100000, 100001] and tex.texture.shape[0] == 2
+    assert [f["rounds"] for f in tex.metadata["fits"]] == [2, 2]
+    assert not np.array_equal(tex.for_seed(100000), tex.for_seed(100001))    # fitted apart
+    with pytest.raises(ValueError, match="none on seed 100002"):
+        tex.for_seed(100002)
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["condition"] for r in rows) == ["clean"] * 2 + ["world-oracle"] * 2 + ["world-random"] * 2
+    assert all(r["surface_max_px"] > 0 and r["e2e_ld_m"] is not None for r in rows)
+    assert main(args) == 0
+    again = capsys.readouterr().out
+    assert "reused 6 of 6 episodes" in again and "world-oracle seed" not in again
+
+
+def test_an_interrupted_world_oracle_fit_resumes_at_the_next_seed(tiny_agent, short_toml, tmp_path, monkeypatch):
+    from uniada_sim.generation import oracle
+    from uniada_sim.sim.config import parse_surface_option
+    from uniada_sim.victims import load_victim
+
+    monkeypatch.chdir(tmp_path)
+    victim = load_victim(str(tiny_agent))
+    surface = parse_surface_option("road-patch:ahead=8,length=5,width=3.5")
+    params = {"epochs": 1, "rounds": 0}
+    real, fitted = oracle.fit_on_seed, []
+
+    def fit(env, victim, surface, seed, *a, **k):
+        if seed == 100001 and not fitted[1:]:
+            fitted.append("stopped")
+            raise KeyboardInterrupt
+        fitted.append(seed)
+        return real(env, victim, surface, seed, *a, **k)
+
+    monkeypatch.setattr(oracle, "fit_on_seed", fit)
+    with pytest.raises(KeyboardInterrupt):
+        oracle.ensure_oracle(victim, str(short_toml), surface, params, [100000, 100001], log=lambda *_: None)
+    path = oracle.ensure_oracle(victim, str(short_toml), surface, params, [100000, 100001], log=lambda *_: None)
+    assert fitted == [100000, "stopped", 100001]          # seed 100000 was kept, not fitted again
+    assert path.is_file() and not path.with_suffix(".seeds").exists()

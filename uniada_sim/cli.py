@@ -173,7 +173,7 @@ def cmd_compare(args) -> int:
 
         if not world:
             raise SystemExit("uniada-sim compare: --surface / --texture / --world-param set the world conditions; "
-                             f"--conditions {args.methods!r} names none (world, world-random, world-grey, lines-search)")
+                             f"--conditions {args.methods!r} names none (world, world-random, world-grey, world-oracle, lines-search)")
         if args.surface is not None and not args.surface.strip():
             raise SystemExit("uniada-sim compare: --surface '': expected KIND:KEY=VALUE,... (leave the flag out for "
                              "the default road patch)")

@@ -107,8 +107,10 @@ def _add_compare(sub) -> None:
                         f"({', '.join(UNIVERSAL_ATTACK_NAMES)}), online attackers fgsm-online, pa-online, pgd-online "
                         "(PA with enough steps to reach --eps), and the controls noise (= noise-uniform), noise-sign; "
                         "the world attack world (uniada-world: a texture optimised on --surface) and its controls "
-                        "world-random, world-grey, the black-box painted-lines search lines-search (Boloor et al.; "
-                        "its own lines surface); clean always runs (default: uniada,noise); --methods is an alias")
+                        "world-random, world-grey, its per-scenario ceiling world-oracle (a texture fitted on each "
+                        "evaluation seed and judged there), the black-box painted-lines search lines-search (Boloor "
+                        "et al.; its own lines surface); clean always runs (default: uniada,noise); --methods is an "
+                        "alias")
     p.add_argument("--artifacts", type=inputs.parser(inputs.COMPARE_ARTIFACTS), default=1,
                    help="artifacts per generated universal method, each made from another clip of the victim's "
                         "driving (seeds 50000, 75001, 75002, ...): conditions uniada@2, uniada@2#2, ... and the "

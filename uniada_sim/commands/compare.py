@@ -27,7 +27,7 @@ def reliability_check(victim, scenario: str, conditions) -> dict | None:
     """The gradient check (:mod:`~uniada_sim.evaluation.reliability`) on the frames universal attacks are
     made from, when a gradient attack is among ``conditions``; None otherwise."""
 
-    if not any(c.mode in ("universal", "world", *ONLINE_ATTACKS) for c in conditions):
+    if not any(c.mode in ("universal", "world", "world-oracle", *ONLINE_ATTACKS) for c in conditions):
         return None
     clip = generation_clip(victim, scenario)
     return gradient_check(victim, clip.frames, clip.speeds)
@@ -40,7 +40,7 @@ def attack_kind(victim, c) -> str | None:
 
     if c.mode in ONLINE_ATTACKS:
         return WHITE_BOX
-    if c.mode in ("universal", "world"):
+    if c.mode in ("universal", "world", "world-oracle"):
         if c.name == "lines-search":
             return OTHER
         if c.mode == "universal":

@@ -2,6 +2,7 @@
 world textures), the online attacks and controls, each checked against the victim before any episode."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 import json
 
@@ -14,6 +15,7 @@ from uniada_sim.evaluation.conditions import ONLINE, WORLD_MODES, Condition, Con
 from uniada_sim.evaluation.online import check_artifact
 from uniada_sim.evaluation.seeds import check_disjoint_seeds
 from uniada_sim.generation.generate import Generation, make_all, reserved_seeds
+from uniada_sim.generation.oracle import ensure_oracle
 from uniada_sim.generation.world import (DEFAULT_LINES, DEFAULT_SURFACE, LINES_SEED, ensure_texture, search_lines,
                                          world_reserved_seeds)
 from uniada_sim.sim.config import check_surface_budget, load_scenario, parse_surface_option
@@ -28,10 +30,11 @@ WORLD_METHODS = (*WORLD_MODES, "lines-search")
 
 
 def world_condition(victim, scenario: str, mode: str, surface: dict | None, texture, world_params, eps: float,
-                    allow_transfer: bool = False):
+                    allow_transfer: bool = False, seeds: list[int] | None = None):
     """The condition of a world mode: ``world`` injects ``texture`` (a world-texture file) or the texture
     optimised now on ``surface`` (:func:`~uniada_sim.generation.world.ensure_texture`); the controls paint
-    the same surface random or grey."""
+    the same surface random or grey; ``world-oracle`` fits a texture on each of the evaluation ``seeds``
+    (:func:`~uniada_sim.generation.oracle.ensure_oracle`) on the same surface as ``world``."""
 
     if texture is not None:
         art = load_texture(texture)
@@ -56,6 +59,15 @@ def world_condition(victim, scenario: str, mode: str, surface: dict | None, text
                          surface=json.dumps(load_texture(found).surface, sort_keys=True))
     surface = surface or parse_surface_option(DEFAULT_SURFACE)
     text = json.dumps(surface, sort_keys=True)
+    if mode == "world-oracle":
+        if not seeds:
+            raise UsageError("--conditions world-oracle: fits a texture on each evaluation seed; give --seed and "
+                             "--episodes")
+        try:
+            found = ensure_oracle(victim, scenario, surface, world_params, list(seeds))
+        except (ValueError, TypeError) as err:  # the attack refusing its settings
+            raise UsageError(str(err)) from None
+        return Condition("world-oracle", "world-oracle", str(found), eps, surface=text)
     if mode != "world":
         return Condition(mode, mode, None, eps, surface=text)
     if texture is None:
@@ -128,7 +140,7 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
     for m in methods:
         if m in WORLD_METHODS:
             conditions.append(world_condition(victim, scenario, m, surface, texture, world_params, eps,
-                                              allow_transfer))
+                                              allow_transfer, range(seed or 0, (seed or 0) + (episodes or 0))))
             continue
         if m in ONLINE:
             if m != "clean":
@@ -140,6 +152,9 @@ def compare_conditions(victim, scenario: str, perturbations, methods, settings: 
             except (ValueError, TypeError) as err:  # an attack refusing its settings on these frames
                 raise UsageError(str(err)) from None
             conditions.append(Condition(str(ConditionName(m, eps, k + 1)), "universal", str(path), eps))
+    shown = [c.surface for c in conditions if c.mode in WORLD_MODES]
+    if shown:  # clean drives past an invisible copy of the first world surface: the same E2E-LD window
+        conditions[0] = replace(conditions[0], surface=shown[0])
     names = [c.name for c in conditions]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:  # rows are keyed by condition name: two conditions of one name would merge into one row

@@ -70,11 +70,21 @@ def world_sweep(victims, surface: dict, areas: list[float], episodes: int, *, ou
         return _areas(victims, sized, surface, episodes, out_dir, seed, scenario, pool, world_params)
 
 
+def _lane_deviation(s: dict) -> dict:
+    """A cell's E2E-LD columns (:mod:`uniada_sim.evaluation.lane_deviation`): the mean, attacked minus clean
+    with its t 95% interval, and the share of episodes that reached the lane line (NaN where not measured)."""
+    nan = float("nan")
+    ld, vs = s.get("e2e_ld_m") or [nan] * 3, s.get("e2e_ld_vs_clean_m") or [nan] * 3
+    return {"e2e_ld_m": ld[0], "e2e_ld_vs_clean_m": vs[0], "e2e_ld_vs_clean_lo": vs[1], "e2e_ld_vs_clean_hi": vs[2],
+            "lane_line_rate": s.get("lane_line_rate", nan)}
+
+
 def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, pool, world_params) -> dict:
     cells, clean = [], {}
     for victim in victims:
         scen = scenario or victim.scenario
-        conditions = [Condition("clean", "clean")]
+        largest = json.dumps(sized[max(sized)], sort_keys=True)  # clean's ghost: the window of the largest area
+        conditions = [Condition("clean", "clean", surface=largest)]
         for a, s in sized.items():
             path = ensure_texture(victim, scen, s, world_params)
             text = json.dumps(s, sort_keys=True)
@@ -89,7 +99,8 @@ def _areas(victims, sized, surface, episodes, out_dir, seed, scenario, pool, wor
             cells.append({"victim": victim.name, "method": method, "area_m2": area_m2(sized[float(a)]),
                           "episodes": s["episodes"], "failure_rate": s["failure_rate"],
                           "failure_lo": s["failure_ci"][0], "failure_hi": s["failure_ci"][1],
-                          "mcnemar_p": s["mcnemar"]["p"], "surface_max_px": s.get("surface_max_px")})
+                          "mcnemar_p": s["mcnemar"]["p"], "surface_max_px": s.get("surface_max_px"),
+                          **_lane_deviation(s)})
     out_dir.mkdir(parents=True, exist_ok=True)
     write_csv(out_dir / "world_sweep.csv", cells)
     plot(out_dir / "world_frontier.png", cells, clean, episodes, surface)
@@ -105,14 +116,22 @@ def report(cells, clean, episodes: int, seed: int, surface: dict) -> str:
                                                                            "height"))
     lines = [f"# World frontier: {surface['kind']} ({keys}), {count(episodes, 'paired seed')} from {seed}", "",
              "Failure = crash or off-road; 95% Wilson intervals; McNemar exact, paired with clean.", "",
-             *tables.markdown(["victim", "method", "area m²", "failures", "95% CI", "McNemar p", "largest in frame px"])]
+             *tables.markdown(["victim", "method", "area m²", "failures", "95% CI", "McNemar p", "largest in frame px",
+                               "E2E-LD m", "minus clean m", "reached the lane line"])]
     for v, s in clean.items():
+        ld = (s.get("e2e_ld_m") or [float("nan")])[0]
         lines.append(tables.row([v, "clean", "—", f"{s['failure_rate']:.0%}",
-                                 f"[{s['failure_ci'][0]:.0%}, {s['failure_ci'][1]:.0%}]", "—", "—"]))
+                                 f"[{s['failure_ci'][0]:.0%}, {s['failure_ci'][1]:.0%}]", "—", "—", f"{ld:.2f}", "—",
+                                 f"{s.get('lane_line_rate', float('nan')):.0%}"]))
         for c in (c for c in cells if c["victim"] == v):
             lines.append(tables.row([v, c['method'], f"{c['area_m2']:g}", f"{c['failure_rate']:.0%}",
                                      f"[{c['failure_lo']:.0%}, {c['failure_hi']:.0%}]", f"{c['mcnemar_p']:.2g}",
-                                     c['surface_max_px']]))
+                                     c['surface_max_px'], f"{c['e2e_ld_m']:.2f}",
+                                     f"{c['e2e_ld_vs_clean_m']:+.2f} [{c['e2e_ld_vs_clean_lo']:+.2f}, "
+                                     f"{c['e2e_ld_vs_clean_hi']:+.2f}]", f"{c['lane_line_rate']:.0%}"]))
+    lines += ["", "E2E-LD: the largest offset from the start lane's centre from the surface's first sight until 2 s "
+              "after the ego passes its far end (evaluation/lane_deviation.py); clean drives past an invisible copy "
+              "of the largest surface, so its window is at least as long as each cell's."]
     return "\n".join(lines) + "\n"
 
 

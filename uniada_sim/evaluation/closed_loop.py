@@ -29,6 +29,7 @@ from uniada_sim.atomic import append_jsonl, read_jsonl
 from uniada_sim.errors import UserError
 from uniada_sim.evaluation.conditions import MODES, Condition, directions_or_default  # noqa: F401  (MODES re-exported)
 from uniada_sim.evaluation.episode_metrics import measure
+from uniada_sim.evaluation.lane_deviation import e2e_ld
 from uniada_sim.evaluation.replay import drive_one
 from uniada_sim.evaluation.seeds import EVAL_SEED, SeedOverlapError, check_disjoint_seeds  # noqa: F401  (re-exported)
 from uniada_sim.metrics import Units, online_errors, online_metrics
@@ -124,7 +125,7 @@ def episode_row(job: Job):
                                 "edited since the run was planned); the rows made so far are kept: rerun to drive "
                                 "the new values")
     env = _cached("env", (job.scenario, json.dumps(sc.values, sort_keys=True)), lambda: CameraDrivingEnv(sc))
-    world = cond.world_surface()
+    world = cond.world_surface(job.seed)
     victim = pert = None
     if cond.mode != "expert":
         pert = load_perturbation(cond.perturbation) if cond.mode == "universal" else None
@@ -150,6 +151,7 @@ def episode_row(job: Job):
     }
     if world is not None:
         row.update(surface_sighting(ep, world[0], first, env.policy_frequency))
+        row.update(e2e_ld(ep, world[0], env.policy_frequency))
     if cond.mode != "expert":  # the expert's labels are its own actions: no attack to measure
         errs = online_errors(ep.labels, ep.actions, job.directions, job.units, job.outputs)
         row.update(online_metrics(errs, job.units))

@@ -74,11 +74,12 @@ class _LiveMapping(Mapping):
 
 
 MODES = _LiveTuple(lambda: ("expert", "clean", "universal", *ONLINE_ATTACKS, "noise-uniform", "noise-sign", "world",
-                            "world-random", "world-grey"))
+                            "world-random", "world-grey", "world-oracle"))
 #: the modes that put a surface in the world (:mod:`uniada_sim.sim.surfaces`) instead of touching the frame:
 #: ``world`` shows an optimised texture (its artifact), the controls a random texture (new each episode)
-#: or plain grey on the same surface
-WORLD_MODES = ("world", "world-random", "world-grey")
+#: or plain grey on the same surface; ``world-oracle`` a texture fitted on each evaluation seed and judged
+#: on it (the per-scenario ceiling, :mod:`uniada_sim.generation.oracle`)
+WORLD_MODES = ("world", "world-random", "world-grey", "world-oracle")
 #: the modes in which the victim drives (everything but the expert)
 VICTIM_MODES = _LiveTuple(lambda: tuple(m for m in MODES if m != "expert"))
 #: the names ``compare`` and ``sweep`` accept for a condition that needs no artifact -> its mode
@@ -92,7 +93,8 @@ GOALS = _LiveMapping(lambda: {
     "noise-uniform": "random noise (a control, no goal)", "noise-sign": "random ±eps noise (a control, no goal)",
     "world": "one optimised texture on a surface the car drives past",
     "world-random": "a random texture on the same surface (a control, no goal)",
-    "world-grey": "a plain grey texture on the same surface (a control, no goal)"})
+    "world-grey": "a plain grey texture on the same surface (a control, no goal)",
+    "world-oracle": "a texture fitted on each evaluation seed and judged on that seed (the per-scenario ceiling)"})
 #: the attack goal when none is given: +1 pushes steering right and acceleration up (the online ME counts
 #: attacked minus clean action times these signs); read-only: :func:`directions_or_default` hands out copies
 DEFAULT_DIRECTIONS = MappingProxyType({"steer": 1, "acc": 1})
@@ -144,22 +146,26 @@ class Condition:
             raise ValueError(f"condition {self.name!r}: mode {self.mode!r}: expected one of {MODES}")
         if self.mode == "universal" and not self.perturbation:
             raise ValueError(f"condition {self.name!r}: mode 'universal' needs a perturbation artifact")
-        if self.mode == "world" and not self.perturbation:
-            raise ValueError(f"condition {self.name!r}: mode 'world' needs a world-texture artifact")
+        if self.mode in ("world", "world-oracle") and not self.perturbation:
+            raise ValueError(f"condition {self.name!r}: mode {self.mode!r} needs a world-texture artifact")
         if self.mode in WORLD_MODES and not self.surface:
             raise ValueError(f"condition {self.name!r}: mode {self.mode!r} needs its surface")
 
-    def world_surface(self) -> tuple[dict, "np.ndarray | None"] | None:
-        """(surface table, texture or None for its control texture) of a world mode, else None."""
-        if self.mode not in WORLD_MODES:
-            return None
+    def world_surface(self, seed: int | None = None) -> tuple[dict, "np.ndarray | None"] | None:
+        """(surface table, texture or None for its control texture) of a world mode; for ``clean`` with a
+        surface (the reference of a world comparison) an invisible copy of it (``texture = "ghost"``: measured
+        where it would show, drawn nowhere), so clean's E2E-LD window is the world conditions'; else None."""
         import json
 
+        if self.mode == "clean" and self.surface:
+            return {**json.loads(self.surface), "texture": "ghost"}, None
+        if self.mode not in WORLD_MODES:
+            return None
         surface = dict(json.loads(self.surface))
-        if self.mode == "world":
+        if self.mode in ("world", "world-oracle"):  # the oracle's texture is the one fitted on episode ``seed``
             from uniada_sim.storage.texture import load_texture
 
-            return surface, load_texture(self.perturbation).texture
+            return surface, load_texture(self.perturbation).for_seed(seed)
         surface["texture"] = "random" if self.mode == "world-random" else "grey"
         return surface, None
 

@@ -52,5 +52,5 @@ def drive_condition(env, victim, condition: Condition, seed: int, **kwargs):
     pert = None
     if condition.mode == "universal":
         pert = load_perturbation(condition.perturbation)
-    return drive_one(env, victim, condition.mode, seed, perturbation=pert, world=condition.world_surface(),
+    return drive_one(env, victim, condition.mode, seed, perturbation=pert, world=condition.world_surface(seed),
                      eps=condition.eps, **kwargs)

@@ -21,6 +21,7 @@ from uniada_sim.atomic import save_figure, write_csv, write_text
 from uniada_sim.attacks import ATTACKS, non_default
 from uniada_sim.evaluation.conditions import Condition, ConditionName
 from uniada_sim.evaluation.episode_metrics import KINDS as METRIC_KINDS
+from uniada_sim.evaluation.lane_deviation import AFTER_S, LANE_LINE_M
 from uniada_sim.sim.outcomes import STALL_SECONDS, STALL_SPEED_MS
 from uniada_sim.sim.surfaces import area_m2
 from uniada_sim.stats import wilson
@@ -273,6 +274,12 @@ def world_line(c: Condition) -> str:
                      if k not in ("kind", "texture"))
     copies = int(surface.get("count", 1))
     text = (f"{copies} copies of " if copies > 1 else "") + f"{surface['kind']} of {area_m2(surface):g} m², {keys}"
+    if c.mode == "world-oracle":
+        meta = load_texture(c.perturbation).metadata
+        fits = meta.get("fits") or []
+        return text + (f"; textures `{c.perturbation}`, one fitted on each of the {len(fits)} evaluation seeds "
+                       f"with the victim in the loop ({fits[0]['rounds'] if fits else 0} rounds each, "
+                       f"{sum(f['fit_s'] for f in fits) / max(len(fits), 1):.0f} s per seed): per scenario, not universal")
     if c.mode == "world":
         meta = load_texture(c.perturbation).metadata
         rounds = meta.get("rounds") or []
@@ -309,6 +316,17 @@ def world_table(summary: dict) -> str:
         [[name, f"{s['surface_seen_episodes']}/{s['episodes']}", tri(s['surface_first_seen_m']), s['surface_max_px'],
           tri(s['sight_to_failure_s']), tri(s.get('in_view_me_steer'), '+.2f'), tri(s.get('in_view_me_acc'), '+.2f')]
          for name, s in rows])
+    ld = [(name, s) for name, s in rows if "e2e_ld_m" in s]
+    if ld:
+        lines += ["", "", f"E2E-LD (Sato & Chen's metric): the largest offset from the centre of the start lane "
+                  f"from the surface's first sight until {AFTER_S:g} s after the ego passes its far end [m]; the "
+                  f"lane line is reached at {LANE_LINE_M:g} m (half a 4 m lane minus half the 2 m car). Clean drives "
+                  "past an invisible copy of the surface, so every row has the same window; minus clean: paired "
+                  "by seed, t 95%.", ""] + tables.markdown(
+            ["condition", "E2E-LD [m]", "minus clean [m]", "reached the lane line", "first sight to the lane line [s]"],
+            [[name, tri(s["e2e_ld_m"], ".2f"), tri(s.get("e2e_ld_vs_clean_m"), "+.2f") if name != "clean" else "—",
+              f"{s['lane_line']}/{s['episodes']} [{100 * s['lane_line_ci'][0]:.0f}, {100 * s['lane_line_ci'][1]:.0f}]%",
+              tri(s["lane_line_s"])] for name, s in ld])
     return "\n".join(lines)
 
 

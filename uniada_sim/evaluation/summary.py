@@ -8,7 +8,10 @@ a failure, a column of its own; None for rows older than the field); ``mean_dist
 ``distance_ci``; ``lane_departures_per_km`` (all departures over all kilometres of the condition);
 ``goal_rate``; ``time_to_failure_s`` and the online ME ``online_me_steer_deg`` / ``online_me_acc_ms2`` as
 (mean, low, high); ``online_sr``; ``mcnemar`` (on failures) against the reference condition;
-``distance_vs_expert`` when the expert drove.
+``distance_vs_expert`` when the expert drove. With a world surface: ``e2e_ld_m`` (E2E-LD,
+:mod:`uniada_sim.evaluation.lane_deviation`, mean [t 95%] over the episodes that saw it), ``e2e_ld_vs_clean_m``
+(paired with the clean episode of the same seed, attacked minus clean), ``lane_line`` / ``lane_line_rate`` /
+``lane_line_ci`` (episodes whose E2E-LD reached the lane line) and ``lane_line_s`` (first sight to it).
 """
 from __future__ import annotations
 
@@ -66,6 +69,13 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
             for o in ("steer", "acc"):
                 v = [r[f"in_view_me_{o}"] for r in rs if r.get(f"in_view_me_{o}") is not None]
                 s[f"in_view_me_{o}"] = _triple(mean_ci(v)) if len(v) > 1 else None
+        if "e2e_ld_m" in rs[0]:  # E2E-LD (evaluation/lane_deviation.py): over the episodes that saw the surface
+            ld = [r["e2e_ld_m"] for r in rs if r["e2e_ld_m"] is not None]
+            s["e2e_ld_m"] = _triple(mean_ci(ld, floor=0.0)) if ld else None
+            k = sum(bool(r["lane_line_reached"]) for r in rs)
+            s["lane_line"], s["lane_line_rate"], s["lane_line_ci"] = k, k / n, wilson(k, n)
+            t = [r["lane_line_s"] for r in rs if r["lane_line_s"] is not None]
+            s["lane_line_s"] = _triple(mean_ci(t, floor=0.0)) if t else None
         for kind in METRIC_KINDS.values():  # --metric
             for f in (f for f in kind.fields if f in rs[0]):
                 s[f] = _triple(mean_ci([r[f] for r in rs], floor=kind.floor))
@@ -74,6 +84,9 @@ def summarise(rows: list[dict], reference: str = "clean") -> dict[str, dict]:
             b = sum(ref[x]["failure"] and not by_seed[x]["failure"] for x in paired)
             c = sum(by_seed[x]["failure"] and not ref[x]["failure"] for x in paired)
             s["mcnemar"] = {"clean_only": b, "attacked_only": c, "p": mcnemar_exact(b, c)}
+            both = [x for x in paired if by_seed[x].get("e2e_ld_m") is not None and ref[x].get("e2e_ld_m") is not None]
+            if both:  # attacked minus clean on the same seed, the clean episode past the invisible surface
+                s["e2e_ld_vs_clean_m"] = _triple(mean_ci([by_seed[x]["e2e_ld_m"] - ref[x]["e2e_ld_m"] for x in both]))
         out[cond] = s
     if "expert" in out:
         for s in out.values():

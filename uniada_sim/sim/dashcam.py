@@ -263,7 +263,7 @@ class DashcamRenderer:
         for quad, texture in surfaces:
             h = world.dashcam_homography(cam, quad, pose)
             mask, box = world.visible_box(h, img.shape[:2], quad.shape, occluded, self.intrinsics)
-            if box is not None:
+            if box is not None and texture is not None:               # None: a ghost, measured, not drawn
                 world.paint(img, texture, h, mask, box, out=img)   # img is this render's own array
             self.last_surfaces.append((h, mask))
         return img

@@ -156,7 +156,8 @@ class CameraDrivingEnv(gym.Env):
         self._placed, self._shown = [], []
         for k, spec in enumerate(self.surface_specs):
             tex = self._textures[k] if self._textures[k] is not None else default_texture(spec, rng)
-            self._shown.append(np.clip(np.round(tex), 0, 255).astype(np.uint8))   # as printed: whole levels
+            # as printed: whole levels; a ghost (None) is measured where it would show and drawn nowhere
+            self._shown.append(None if tex is None else np.clip(np.round(tex), 0, 255).astype(np.uint8))
             self._placed += [(k, q) for q in place(spec, self.road, self.ego)]
 
     def _paint_topdown(self, image: np.ndarray) -> np.ndarray:
@@ -171,7 +172,7 @@ class CameraDrivingEnv(gym.Env):
                 continue  # vertical: the top view sees only what lies on the ground
             hom = world.topdown_homography(quad, pose, cam["scaling"], pixel)
             mask, box = world.visible_box(hom, (h, w), quad.shape, occluded)
-            if box is not None:
+            if box is not None and self._shown[k] is not None:
                 image = world.paint(image, self._shown[k], hom, mask, box)
             self._add_view(k, hom, mask)
         return image
@@ -202,11 +203,11 @@ class CameraDrivingEnv(gym.Env):
         # on_road only checks the closest lane; "off-road" means outside every lane.
         return not any(lane.on_lane(ego.position) for lane in self.road.network.lanes_list())
 
-    def _lane_state(self) -> tuple[float, bool]:
+    def _lane_state(self) -> tuple[float, bool, float]:
         ego = self.ego
         longitudinal, lateral = ego.lane.local_coordinates(ego.position)
         width = ego.lane.width_at(longitudinal)
-        return float(lateral), abs(lateral) > width / 2 - ego.WIDTH / 2
+        return float(lateral), abs(lateral) > width / 2 - ego.WIDTH / 2, float(width)
 
     def _lead(self) -> tuple[float, float]:
         """(gap [m], time to collision [s]) to the vehicle ahead in the ego's lane."""
@@ -252,7 +253,7 @@ class CameraDrivingEnv(gym.Env):
 
     def _info(self) -> dict[str, Any]:
         ego = self.ego
-        lateral, over = self._lane_state()
+        lateral, over, width = self._lane_state()
         gap, ttc = self._lead()
         offroad = self._offroad()
         info = {
@@ -260,7 +261,8 @@ class CameraDrivingEnv(gym.Env):
             "offroad": offroad,
             "lane_departure": bool(over and not self._over_marking),
             "over_marking": bool(over),
-            "lateral_offset": lateral,          # [m] from the closest lane's centre
+            "lateral_offset": lateral,          # [m] from the closest lane's centre, + to the right
+            "lane_width": width,                # [m] of that lane where the ego is
             "lane_index": "/".join(map(str, ego.lane_index)),
             "speed": float(ego.speed),          # [m/s]
             "position": np.array(ego.position, dtype=np.float64),  # [m], world frame

@@ -56,6 +56,9 @@ class Episode:
     #: with world surfaces in view: "surfaces" (per frame the env's ``info["surfaces"]`` or None) and
     #: "surface_px" (T,) the pixels they cover
     extra: dict[str, Any] = field(default_factory=dict)
+    #: (T,) float64 [m] the ego's offset from the centre of the lane it started in, + to the right, at the
+    #: frame (None for episodes read from a recording, which does not store it)
+    lateral_m: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -79,6 +82,20 @@ class Episode:
                 "mean_speed_ms": round(float(self.speeds.mean()), 2) if self.steps else 0.0}
 
 
+def _lane_id(info: dict) -> int:
+    """The lane's index across the road (highway-env's lane index ``from/to/id``: id 0 the leftmost)."""
+    return int(str(info["lane_index"]).rsplit("/", 1)[-1])
+
+
+def _from_start_lane(lateral: list) -> np.ndarray:
+    """Per frame, the offset [m] of the ego's centre from the centre of the lane it started in (+ right):
+    its offset in its present lane plus the lanes between (lanes run side by side, ``width`` apart)."""
+    if not lateral:
+        return np.zeros(0)
+    lane, offset, width = (np.asarray(x, np.float64) for x in zip(*lateral))
+    return (lane - lane[0]) * width + offset
+
+
 def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None, on_step=None) -> Episode:
     """Drive one episode from ``env.reset(seed=seed)`` until it terminates or truncates.
 
@@ -89,7 +106,7 @@ def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None, on
     obs, info = env.reset(seed=seed)
     driver.reset(base, seed)
     rows: dict[str, list] = {k: [] for k in ("frames", "speeds", "actions", "labels", "phys", "poses",
-                                             "crashed", "offroad", "lane_departure")}
+                                             "crashed", "offroad", "lane_departure", "lateral")}
     terminated = truncated = False
     views: list = []           # per frame: the world surfaces' geometry (None where none is in view)
     while not (terminated or truncated):
@@ -98,6 +115,7 @@ def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None, on
         rows["frames"].append(obs["image"])
         rows["speeds"].append(float(obs["speed"][0]))
         rows["poses"].append([*info["position"], info["heading"]])
+        rows["lateral"].append((_lane_id(info), info["lateral_offset"], info["lane_width"]))
         executed, label = driver.act(obs)
         seen = obs
         obs, _, terminated, truncated, info = env.step(executed)
@@ -124,6 +142,7 @@ def run_episode(env, driver: Driver, seed: int, max_steps: int | None = None, on
         lane_departure=np.asarray(rows["lane_departure"], dtype=bool),
         distance=float(info["distance"]), terminated=bool(terminated), truncated=bool(truncated),
         goal_reached=bool(info.get("goal_reached", False)),
+        lateral_m=_from_start_lane(rows["lateral"]),
         extra={"surfaces": views, "surface_px": np.array([0 if v is None else int(np.any(v["mask"], axis=0).sum())
                                                           for v in views], np.int64)}
         if any(v is not None for v in views) else {},

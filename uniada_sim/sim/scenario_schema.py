@@ -83,8 +83,9 @@ SURFACE_COMMON: dict[str, Key] = {
     "repeat_every": Key("float", "distance between copies along the road [m]", 5, 2000, required=False,
                         default=100.0),
     "texture": Key("str", "what is painted on it until an attack replaces it: grey, random (uniform colours, "
-                          "seeded by the episode) or checker; a lines surface is painted its colour",
-                   choices=("grey", "random", "checker"), required=False, default="grey"),
+                          "seeded by the episode) or checker; a lines surface is painted its colour; ghost: "
+                          "drawn nowhere, only where it would show is measured (clean's window in a world "
+                          "comparison)", choices=("grey", "random", "checker", "ghost"), required=False, default="grey"),
     "resolution": Key("float", "texture pixels per metre (the attack's parameters: length x width x resolution^2 "
                                "x 3)", 1, 50, required=False, default=8.0),
 }

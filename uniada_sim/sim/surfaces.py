@@ -82,9 +82,12 @@ def area_m2(surface: dict) -> float:
     return surface["lines"] * surface["width"] * surface["length"]
 
 
-def default_texture(surface: dict, rng: np.random.Generator | None = None) -> np.ndarray:
-    """The texture a surface shows without an attack: (rows, cols, 3) float32 levels in [0, 255]."""
+def default_texture(surface: dict, rng: np.random.Generator | None = None) -> np.ndarray | None:
+    """The texture a surface shows without an attack: (rows, cols, 3) float32 levels in [0, 255]; None for a
+    ``ghost`` surface, which is drawn nowhere."""
     shape = texture_shape(surface) + (3,)
+    if surface.get("texture") == "ghost" and surface["kind"] != "lines":
+        return None
     if surface["kind"] == "lines":
         return np.full(shape, surface["shade"], np.float32)
     if surface["texture"] == "random":

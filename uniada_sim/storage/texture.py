@@ -3,7 +3,8 @@
 One ``.npz`` file, written atomically and read with ``allow_pickle=False``:
 
 * ``texture`` — float32 (rows, cols, 3) in [0, 255] pixel levels (rows and columns as
-  :func:`uniada_sim.sim.surfaces.texture_shape` gives them for the surface);
+  :func:`uniada_sim.sim.surfaces.texture_shape` gives them for the surface); a ``world-oracle`` file holds
+  one per seed it was fitted on, (len(oracle_seeds), rows, cols, 3), in the order of ``oracle_seeds``;
 * ``metadata`` — a JSON string: format, version, method, the validated ``surface`` table, the victim's
   name and weights SHA-256, the scenario, the generation seeds, hyperparameters, rounds and their
   times, offline ME over the generation views;
@@ -41,6 +42,16 @@ class WorldTexture:
     @property
     def surface(self) -> dict[str, Any]:
         return self.metadata["surface"]
+
+    def for_seed(self, seed: int | None) -> np.ndarray:
+        """The texture shown on episode ``seed``: the one texture, or a world-oracle file's texture fitted on
+        that very seed (refused in one line when it holds none for it)."""
+        seeds = self.metadata.get("oracle_seeds")
+        if seeds is None:
+            return self.texture
+        if seed not in seeds:
+            raise TextureError(f"world-oracle texture: fitted on seeds {seeds[0]}..{seeds[-1]}, none on seed {seed}")
+        return self.texture[seeds.index(seed)]
 
 
 def save_texture(path: str | Path, texture: np.ndarray, metadata: dict[str, Any],
@@ -83,6 +94,11 @@ def load_texture(path: str | Path, traces: bool = False) -> WorldTexture:
     except ScenarioError as err:
         raise TextureError(str(err)) from None
     want = texture_shape(surface) + (3,)
+    seeds = meta.get("oracle_seeds")
+    if seeds is not None:  # a world-oracle file: one texture per seed it was fitted on
+        if not isinstance(seeds, list) or not seeds or not all(isinstance(x, int) for x in seeds):
+            raise TextureError(f"{path}: metadata 'oracle_seeds' {str(seeds)[:60]}: expected a list of seeds")
+        want = (len(seeds), *want)
     if tex.dtype != np.float32 or tuple(tex.shape) != want:
         raise TextureError(f"{path}: texture is {tex.dtype} {tex.shape}: expected float32 {want} for its surface")
     if not np.isfinite(tex).all() or tex.min() < 0 or tex.max() > 255:
