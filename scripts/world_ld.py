@@ -31,28 +31,40 @@ def main(argv=None) -> int:
     from uniada_sim import tables
     from uniada_sim.evaluation.summary import summarise
     from uniada_sim.provenance import write_result
+    from uniada_sim.sim.config import load_scenario
     from uniada_sim.storage.texture import load_texture
 
     exe = Path(sys.executable).with_name("uniada-sim")
     command = ["uniada-sim", "compare", *extra, "--out", str(a.out)]
     t = time.perf_counter()
-    run = subprocess.run([str(exe), *command[1:]], cwd=ROOT)
+    run = subprocess.run([str(exe), *command[1:]], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t
+    print(run.stdout, end="")
+    LAST_OUTPUT["stdout"] = run.stdout
     if run.returncode != 0:
         sys.exit(f"world_ld: uniada-sim compare exited {run.returncode}")
     rows = [json.loads(line) for line in (a.out / "episodes.jsonl").read_text().splitlines() if line.strip()]
+    if a.json.is_file() and _drove_nothing(a.out):  # a rerun that reused every row keeps the first run's time
+        wall = json.loads(a.json.read_text()).get("wall_s", wall)
     settings = json.loads((a.out / "settings.json").read_text())
     summary = summarise(rows)
+    sc = load_scenario(settings["scenario"])   # its name (a file's stem names one of envs/)
+    f, frame_px = sc["episode"]["policy_frequency"], sc["camera"]["height"] * sc["camera"]["width"]
     conds, table = {}, []
     for name, s in summary.items():
         meta = _texture_meta(a.out, name, load_texture) if name in ("world", "world-oracle", "lines-search") else {}
+        mine = [r for r in rows if r["condition"] == name]
         mc = s.get("mcnemar") or {}
         ld, vs = s.get("e2e_ld_m"), s.get("e2e_ld_vs_clean_m")
         conds[name] = {"failures": round(s["failure_rate"] * s["episodes"]), "episodes": s["episodes"],
                        "failure_ci": s["failure_ci"], "mcnemar_p": mc.get("p"), "e2e_ld_m": ld,
                        "e2e_ld_vs_clean_m": vs, "lane_line": s.get("lane_line"), "lane_line_s": s.get("lane_line_s"),
                        "surface_max_px": s.get("surface_max_px"), "in_view_me_steer": s.get("in_view_me_steer"),
-                       "texture_wall_s": meta.get("wall_time_s")}
+                       "texture_wall_s": meta.get("wall_time_s"),
+                       # how long the surface was in view, how fast the car drove, how much of the frame it took
+                       "in_view_s": _mean([r.get("in_view_steps", 0) / f for r in mine]),
+                       "mean_speed_ms": _mean([r["distance_m"] / (r["steps"] / f) for r in mine]),
+                       "largest_share_of_frame": (s.get("surface_max_px") or 0) / frame_px}
         tri = (lambda t, f: "n/a" if t is None else f"{t[0]:{f}} [{t[1]:{f}}, {t[2]:{f}}]")
         table.append([name, f"{conds[name]['failures']}/{s['episodes']}",
                       f"[{100 * s['failure_ci'][0]:.1f}, {100 * s['failure_ci'][1]:.1f}]",
@@ -69,6 +81,20 @@ def main(argv=None) -> int:
     print("\n".join(md))
     print(f"wrote {a.json} ({wall / 60:.1f} min)")
     return 0
+
+
+def _drove_nothing(out: Path) -> bool:
+    """Whether the compare just run in ``out`` reused every episode there (its printed line says so)."""
+    import re
+
+    return bool(re.search(rf"reused (\d+) of \1 episodes from {re.escape(str(out))}", LAST_OUTPUT.get("stdout", "")))
+
+
+LAST_OUTPUT: dict = {}
+
+
+def _mean(values) -> float:
+    return round(sum(values) / len(values), 3) if values else float("nan")
 
 
 def _texture_meta(out: Path, name: str, load_texture) -> dict:
