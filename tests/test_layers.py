@@ -212,3 +212,16 @@ def test_the_help_path_of_the_import_audit_is_what_help_imports():
         rel = name.removeprefix("uniada_sim").lstrip(".").replace(".", "/") or "__init__"
         loaded.add(rel if (ROOT / f"{rel}.py").is_file() else f"{rel}/__init__")
     assert loaded == set(audit.HELP_PATH) - {"__main__"}
+
+
+def test_the_size_rules_hold():
+    """No module over 400 lines, no sub-package over 20% of the package, at most 3 functions outside the API
+    over 10 parameters (scripts/signatures.py counts them)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("signatures", ROOT.parent / "scripts" / "signatures.py")
+    sig = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sig)
+    assert {m: n for m, n in sig.module_lines().items() if n > sig.MAX_LINES} == {}
+    assert max(sig.package_shares().values()) <= sig.MAX_SHARE
+    assert len(sig.long_signatures()) <= 3, sig.long_signatures()
