@@ -40,11 +40,10 @@ def main(argv=None) -> int:
     run = subprocess.run([str(exe), *command[1:]], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t
     print(run.stdout, end="")
-    LAST_OUTPUT["stdout"] = run.stdout
     if run.returncode != 0:
         sys.exit(f"world_ld: uniada-sim compare exited {run.returncode}")
     rows = [json.loads(line) for line in (a.out / "episodes.jsonl").read_text().splitlines() if line.strip()]
-    if a.json.is_file() and _drove_nothing(a.out):  # a rerun that reused every row keeps the first run's time
+    if a.json.is_file() and _drove_nothing(a.out, run.stdout):  # a rerun that reused every row keeps the first run's time
         wall = json.loads(a.json.read_text()).get("wall_s", wall)
     settings = json.loads((a.out / "settings.json").read_text())
     summary = summarise(rows)
@@ -83,14 +82,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def _drove_nothing(out: Path) -> bool:
-    """Whether the compare just run in ``out`` reused every episode there (its printed line says so)."""
+def _drove_nothing(out: Path, printed: str) -> bool:
+    """Whether the compare that printed ``printed`` reused every episode of ``out`` (its line says so)."""
     import re
 
-    return bool(re.search(rf"reused (\d+) of \1 episodes from {re.escape(str(out))}", LAST_OUTPUT.get("stdout", "")))
-
-
-LAST_OUTPUT: dict = {}
+    return bool(re.search(rf"reused (\d+) of \1 episodes from {re.escape(str(out))}", printed))
 
 
 def _mean(values) -> float:
